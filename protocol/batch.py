@@ -1,0 +1,105 @@
+"""`TransitionBatch`: a recorded set of transitions <s, a, s', r> and its one file format.
+
+Written by `rlguard collect` (clean runs, Algorithm 1) and by the evaluation tools; read by
+`rlguard fit`. The file is a NumPy `.npz` read with `allow_pickle=False`.
+"""
+
+from __future__ import annotations
+
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from protocol.errors import RecordFileError
+
+BATCH_FORMAT_VERSION = 1
+_ARRAYS = ("s", "a", "s_next", "r", "episode", "step", "terminated", "truncated", "label")
+
+
+@dataclass(frozen=True)
+class TransitionBatch:
+    """Rows of transitions, episodes back to back, with their episode and step indices.
+
+    `label` is ground truth for evaluation only: 0 = unperturbed, i > 0 = perturbation i.
+    """
+
+    domain: str
+    s: NDArray[np.float64]  # (N, n)
+    a: NDArray[np.int64]  # (N,)
+    s_next: NDArray[np.float64]  # (N, n)
+    r: NDArray[np.float64]  # (N,)
+    episode: NDArray[np.int64]  # (N,)
+    step: NDArray[np.int64]  # (N,)
+    terminated: NDArray[np.bool_]  # (N,)
+    truncated: NDArray[np.bool_]  # (N,)
+    label: NDArray[np.int64]  # (N,)
+
+    def __post_init__(self) -> None:
+        n_rows = len(self.a)
+        if self.s.ndim != 2 or self.s_next.shape != self.s.shape:
+            shapes = f"{self.s.shape}, {self.s_next.shape}"
+            msg = f"s and s_next must share one (N, n) shape, got {shapes}"
+            raise RecordFileError(msg)
+        for name in _ARRAYS:
+            if len(getattr(self, name)) != n_rows:
+                msg = f"column {name!r} has {len(getattr(self, name))} rows, expected {n_rows}"
+                raise RecordFileError(msg)
+        if not (np.isfinite(self.s).all() and np.isfinite(self.s_next).all()):
+            raise RecordFileError("states contain NaN or inf")
+        if not np.isfinite(self.r).all():
+            raise RecordFileError("rewards contain NaN or inf")
+
+    def __len__(self) -> int:
+        return len(self.a)
+
+    @property
+    def state_dim(self) -> int:
+        return int(self.s.shape[1])
+
+    @property
+    def n_episodes(self) -> int:
+        return len(np.unique(self.episode))
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with path.open("wb") as f:
+            np.savez_compressed(
+                f,
+                format_version=np.array(BATCH_FORMAT_VERSION),
+                domain=np.array(self.domain),
+                **{name: getattr(self, name) for name in _ARRAYS},
+            )
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> TransitionBatch:
+        path = Path(path)
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                version = int(data["format_version"])
+                if version != BATCH_FORMAT_VERSION:
+                    msg = f"{path}: batch format version {version}, expected {BATCH_FORMAT_VERSION}"
+                    raise RecordFileError(msg)
+                columns = {name: data[name] for name in _ARRAYS}
+                domain = str(data["domain"])
+        except FileNotFoundError as exc:
+            raise RecordFileError(f"{path}: no such file") from exc
+        except (KeyError, ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
+            msg = f"{path}: not a readable transition-batch file ({exc})"
+            raise RecordFileError(msg) from exc
+        return cls(
+            domain=domain,
+            s=columns["s"].astype(np.float64),
+            a=columns["a"].astype(np.int64),
+            s_next=columns["s_next"].astype(np.float64),
+            r=columns["r"].astype(np.float64),
+            episode=columns["episode"].astype(np.int64),
+            step=columns["step"].astype(np.int64),
+            terminated=columns["terminated"].astype(bool),
+            truncated=columns["truncated"].astype(bool),
+            label=columns["label"].astype(np.int64),
+        )
