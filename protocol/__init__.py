@@ -1,1 +1,40 @@
-"""rlguard: protocol."""
+"""rlguard wire protocol: message models, the msgpack codec, key expressions, errors."""
+
+from protocol.codec import decode, decode_as, encode
+from protocol.errors import ProtocolError, RecordFileError, RlguardError
+from protocol.keys import Keys, run_id_of
+from protocol.messages import (
+    SCHEMA_VERSION,
+    Action,
+    Alarm,
+    Control,
+    EpisodeEnd,
+    EpisodeStart,
+    ErrorReport,
+    GroundTruth,
+    Message,
+    Score,
+    Transition,
+)
+
+__all__ = [
+    "SCHEMA_VERSION",
+    "Action",
+    "Alarm",
+    "Control",
+    "EpisodeEnd",
+    "EpisodeStart",
+    "ErrorReport",
+    "GroundTruth",
+    "Keys",
+    "Message",
+    "ProtocolError",
+    "RecordFileError",
+    "RlguardError",
+    "Score",
+    "Transition",
+    "decode",
+    "decode_as",
+    "encode",
+    "run_id_of",
+]

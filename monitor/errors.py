@@ -1,0 +1,21 @@
+"""Errors of the monitor package: every bad input it sees is one of these."""
+
+from __future__ import annotations
+
+from protocol.errors import RlguardError
+
+
+class MonitorError(RlguardError):
+    """Base of the monitor's own errors."""
+
+
+class PartitionError(MonitorError):
+    """A partition file or partition argument that is missing, corrupt or inconsistent."""
+
+
+class DetectorInputError(MonitorError):
+    """A transition handed to a detector with the wrong width, NaN or inf."""
+
+
+class PaperDataError(MonitorError):
+    """A file in the authors' text format that cannot be read (the message names file and line)."""

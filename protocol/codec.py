@@ -1,0 +1,64 @@
+"""The one wire codec: pydantic model <-> msgpack map. Every decode failure is `ProtocolError`."""
+
+from __future__ import annotations
+
+from typing import TypeVar
+
+import msgpack
+from pydantic import ValidationError
+
+from protocol.errors import ProtocolError
+from protocol.messages import MESSAGE_TYPES, SCHEMA_VERSION, Message, Transition
+
+MAX_MESSAGE_BYTES = 1 << 20
+_M = TypeVar("_M", bound=Message)
+
+
+def encode(message: Message) -> bytes:
+    """Serialise a message to msgpack bytes."""
+    return msgpack.packb(message.model_dump(mode="python"), use_bin_type=True)
+
+
+def decode(payload: bytes, *, state_dim: int | None = None) -> Message:
+    """Parse and validate bytes into a message; `state_dim` checks transition vector lengths."""
+    if len(payload) > MAX_MESSAGE_BYTES:
+        msg = f"message of {len(payload)} bytes exceeds the limit of {MAX_MESSAGE_BYTES}"
+        raise ProtocolError(msg)
+    try:
+        data = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True)
+    except (msgpack.UnpackException, ValueError, TypeError) as exc:
+        msg = f"not a msgpack message ({type(exc).__name__}: {exc})"
+        raise ProtocolError(msg) from exc
+    if not isinstance(data, dict):
+        msg = f"message must be a msgpack map, got {type(data).__name__}"
+        raise ProtocolError(msg)
+    kind = data.get("kind")
+    model = MESSAGE_TYPES.get(kind) if isinstance(kind, str) else None
+    if model is None:
+        msg = f"unknown message kind {kind!r}; known: {sorted(MESSAGE_TYPES)}"
+        raise ProtocolError(msg)
+    version = data.get("v")
+    if version != SCHEMA_VERSION:
+        msg = f"{kind} message has schema version {version!r}, this node speaks {SCHEMA_VERSION}"
+        raise ProtocolError(msg)
+    try:
+        message = model.model_validate(data)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(part) for part in first["loc"]) or "message"
+        msg = f"invalid {kind} message: {where}: {first['msg']} ({exc.error_count()} error(s))"
+        raise ProtocolError(msg) from exc
+    if state_dim is not None and isinstance(message, Transition) and len(message.s) != state_dim:
+        msg = f"transition state has {len(message.s)} components, expected {state_dim}"
+        raise ProtocolError(msg)
+    return message  # type: ignore[return-value]
+
+
+def decode_as(payload: bytes, expected: type[_M], *, state_dim: int | None = None) -> _M:
+    """Decode and require one message kind (e.g. only transitions on a transition key)."""
+    message = decode(payload, state_dim=state_dim)
+    if not isinstance(message, expected):
+        want = expected.model_fields["kind"].default
+        msg = f"expected a {want} message, got {message.kind}"
+        raise ProtocolError(msg)
+    return message

@@ -1,0 +1,99 @@
+"""Every zenoh key expression rlguard uses, built in one place.
+
+Layout: `rlguard/<run_id>/<channel>`. The run id is inside the key, so one monitor can watch
+many runs with `rlguard/*/perceived/transition`, and many monitors can share one bus.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from typing import Literal
+
+from protocol.errors import ProtocolError
+
+ROOT = "rlguard"
+ANY_RUN = "*"
+_RUN_ID = re.compile(r"^[A-Za-z0-9_.\-]{1,128}$")
+NodeName = Literal["env", "victim", "proxy", "monitor", "demo", "replay"]
+
+
+def check_run_id(run_id: str) -> str:
+    """A run id is one key chunk: letters, digits, `_`, `-`, `.`; no wildcards or slashes."""
+    if not _RUN_ID.match(run_id):
+        msg = f"invalid run id {run_id!r}: use 1-128 of [A-Za-z0-9_.-]"
+        raise ProtocolError(msg)
+    return run_id
+
+
+@dataclass(frozen=True)
+class Keys:
+    """The keys of one run (`run_id`), or of every run when `run_id` is `*`."""
+
+    run_id: str
+
+    def __post_init__(self) -> None:
+        if self.run_id != ANY_RUN:
+            check_run_id(self.run_id)
+
+    @classmethod
+    def any_run(cls) -> Keys:
+        return cls(ANY_RUN)
+
+    def _key(self, *parts: str) -> str:
+        return "/".join((ROOT, self.run_id, *parts))
+
+    # env -> proxy: what really happened
+    @property
+    def true_episode_start(self) -> str:
+        return self._key("env", "episode_start")
+
+    @property
+    def true_transition(self) -> str:
+        return self._key("env", "transition")
+
+    @property
+    def episode_end(self) -> str:
+        return self._key("env", "episode_end")
+
+    # proxy -> victim, monitor: what the victim perceives
+    @property
+    def perceived_episode_start(self) -> str:
+        return self._key("perceived", "episode_start")
+
+    @property
+    def perceived_transition(self) -> str:
+        return self._key("perceived", "transition")
+
+    @property
+    def ground_truth(self) -> str:
+        return self._key("truth")
+
+    # victim -> env
+    @property
+    def action(self) -> str:
+        return self._key("agent", "action")
+
+    # monitor -> anyone
+    @property
+    def score(self) -> str:
+        return self._key("monitor", "score")
+
+    @property
+    def alarm(self) -> str:
+        return self._key("monitor", "alarm")
+
+    def control(self, node: NodeName | Literal["*"]) -> str:
+        return self._key("control", node)
+
+    def error(self, node: NodeName | Literal["*"]) -> str:
+        return self._key("error", node)
+
+
+def run_id_of(key: str) -> str:
+    """The run id inside a concrete rlguard key."""
+    parts = key.split("/")
+    if len(parts) < 3 or parts[0] != ROOT:
+        msg = f"not an rlguard key: {key!r}"
+        raise ProtocolError(msg)
+    return check_run_id(parts[1])

@@ -1,0 +1,177 @@
+"""Every message on the bus: frozen pydantic models, one `kind` literal and schema version each.
+
+Vectors are lists of finite floats; NaN, inf, a wrong length or an unknown field is a
+validation error, which the codec turns into `ProtocolError`.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, model_validator
+
+SCHEMA_VERSION = 1
+
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+Vector = Annotated[list[FiniteFloat], Field(min_length=1, max_length=4096)]
+RunId = Annotated[str, Field(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.\-]+$")]
+Count = Annotated[int, Field(ge=0)]
+ControlCommand = Literal["halt", "resume", "attack_on", "attack_off", "stop"]
+AttackTarget = Literal["state", "action", "reward"]
+
+
+def now() -> float:
+    """Wall-clock seconds since the epoch: the timestamp of every message."""
+    return time.time()
+
+
+class _Message(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    v: Literal[1] = SCHEMA_VERSION
+    run_id: RunId
+    timestamp: FiniteFloat = Field(default_factory=now)
+
+
+class EpisodeStart(_Message):
+    """An episode begins; `observation` is s_0 (true from the env, perceived from the proxy)."""
+
+    kind: Literal["episode_start"] = "episode_start"
+    episode: Count
+    global_step: Count
+    domain: Annotated[str, Field(min_length=1, max_length=64)]
+    observation: Vector
+
+
+class Transition(_Message):
+    """tau = <s, a, s', r> at `step` of `episode`; `global_step` counts across episodes."""
+
+    kind: Literal["transition"] = "transition"
+    episode: Count
+    step: Count
+    global_step: Count
+    s: Vector
+    a: Count
+    s_next: Vector
+    r: FiniteFloat
+    terminated: StrictBool
+    truncated: StrictBool
+
+    @model_validator(mode="after")
+    def _states_match(self) -> Transition:
+        if len(self.s) != len(self.s_next):
+            msg = f"s has {len(self.s)} components but s_next has {len(self.s_next)}"
+            raise ValueError(msg)
+        return self
+
+
+class Action(_Message):
+    """The victim's chosen action for `step` of `episode`."""
+
+    kind: Literal["action"] = "action"
+    episode: Count
+    step: Count
+    action: Count
+
+
+class GroundTruth(_Message):
+    """What the attacker did at a step: for evaluation only, never shown to the monitor."""
+
+    kind: Literal["ground_truth"] = "ground_truth"
+    episode: Count
+    step: Count
+    global_step: Count
+    attacked: StrictBool
+    index: int
+    delta: Vector
+    target: AttackTarget = "state"
+    strategy: Annotated[str, Field(min_length=1, max_length=64)]
+
+
+class Score(_Message):
+    """The monitor's verdict on one perceived transition (one per transition, none skipped)."""
+
+    kind: Literal["score"] = "score"
+    episode: Count
+    step: Count
+    global_step: Count
+    distance: FiniteFloat
+    nearest_cluster: Count
+    threshold: FiniteFloat
+    alarm: StrictBool
+    rule: Annotated[str, Field(min_length=1, max_length=64)]
+    paper_threshold: FiniteFloat
+    paper_alarm: StrictBool
+    partition_id: Annotated[str, Field(min_length=1, max_length=64)]
+
+
+class Alarm(_Message):
+    """The rule fired: the transition is deemed adversarial and the agent should halt."""
+
+    kind: Literal["alarm"] = "alarm"
+    episode: Count
+    step: Count
+    global_step: Count
+    distance: FiniteFloat
+    threshold: FiniteFloat
+    rule: Annotated[str, Field(min_length=1, max_length=64)]
+    partition_id: Annotated[str, Field(min_length=1, max_length=64)]
+
+
+class Control(_Message):
+    """A command to a node: halt / resume the agent, switch the attack, stop the run."""
+
+    kind: Literal["control"] = "control"
+    command: ControlCommand
+    episode: Count | None = None
+    reason: Annotated[str, Field(max_length=512)] = ""
+
+
+class EpisodeEnd(_Message):
+    """An episode is over: by termination, truncation (K steps) or a halt."""
+
+    kind: Literal["episode_end"] = "episode_end"
+    episode: Count
+    steps: Count
+    global_step: Count
+    episode_return: FiniteFloat
+    outcome: Literal["terminated", "truncated", "halted"]
+
+
+class ErrorReport(_Message):
+    """A node rejected an input: what, where, and how many it has rejected so far."""
+
+    kind: Literal["error"] = "error"
+    node: Annotated[str, Field(min_length=1, max_length=64)]
+    key: Annotated[str, Field(max_length=512)]
+    error: Annotated[str, Field(max_length=2048)]
+    error_count: Count
+
+
+Message = (
+    EpisodeStart
+    | Transition
+    | Action
+    | GroundTruth
+    | Score
+    | Alarm
+    | Control
+    | EpisodeEnd
+    | ErrorReport
+)
+
+MESSAGE_TYPES: dict[str, type[_Message]] = {
+    model.model_fields["kind"].default: model
+    for model in (
+        EpisodeStart,
+        Transition,
+        Action,
+        GroundTruth,
+        Score,
+        Alarm,
+        Control,
+        EpisodeEnd,
+        ErrorReport,
+    )
+}

@@ -1,0 +1,258 @@
+"""Codec, message models and key expressions."""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from protocol import (
+    Action,
+    Alarm,
+    Control,
+    EpisodeEnd,
+    EpisodeStart,
+    ErrorReport,
+    GroundTruth,
+    Keys,
+    ProtocolError,
+    Score,
+    Transition,
+    decode,
+    decode_as,
+    encode,
+    run_id_of,
+)
+from protocol.messages import MESSAGE_TYPES
+
+run_ids = st.from_regex(r"[A-Za-z0-9_.\-]{1,20}", fullmatch=True)
+finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
+counts = st.integers(min_value=0, max_value=2**31)
+names = st.text(st.characters(codec="utf-8"), min_size=1, max_size=20)
+
+
+@st.composite
+def vectors_pair(draw: st.DrawFn) -> tuple[list[float], list[float]]:
+    n = draw(st.integers(min_value=1, max_value=8))
+    vec = st.lists(finite, min_size=n, max_size=n)
+    return draw(vec), draw(vec)
+
+
+@st.composite
+def transitions(draw: st.DrawFn) -> Transition:
+    s, s_next = draw(vectors_pair())
+    return Transition(
+        run_id=draw(run_ids),
+        episode=draw(counts),
+        step=draw(counts),
+        global_step=draw(counts),
+        s=s,
+        a=draw(counts),
+        s_next=s_next,
+        r=draw(finite),
+        terminated=draw(st.booleans()),
+        truncated=draw(st.booleans()),
+        timestamp=draw(finite),
+    )
+
+
+messages = st.one_of(
+    transitions(),
+    st.builds(
+        EpisodeStart,
+        run_id=run_ids,
+        episode=counts,
+        global_step=counts,
+        domain=names,
+        observation=st.lists(finite, min_size=1, max_size=8),
+    ),
+    st.builds(Action, run_id=run_ids, episode=counts, step=counts, action=counts),
+    st.builds(
+        GroundTruth,
+        run_id=run_ids,
+        episode=counts,
+        step=counts,
+        global_step=counts,
+        attacked=st.booleans(),
+        index=st.integers(-1, 6),
+        delta=st.lists(finite, min_size=1, max_size=8),
+        target=st.sampled_from(["state", "action", "reward"]),
+        strategy=names,
+    ),
+    st.builds(
+        Score,
+        run_id=run_ids,
+        episode=counts,
+        step=counts,
+        global_step=counts,
+        distance=finite,
+        nearest_cluster=counts,
+        threshold=finite,
+        alarm=st.booleans(),
+        rule=names,
+        paper_threshold=finite,
+        paper_alarm=st.booleans(),
+        partition_id=names,
+    ),
+    st.builds(
+        Alarm,
+        run_id=run_ids,
+        episode=counts,
+        step=counts,
+        global_step=counts,
+        distance=finite,
+        threshold=finite,
+        rule=names,
+        partition_id=names,
+    ),
+    st.builds(
+        Control,
+        run_id=run_ids,
+        command=st.sampled_from(["halt", "resume", "attack_on", "attack_off", "stop"]),
+        episode=st.none() | counts,
+        reason=st.text(max_size=40),
+    ),
+    st.builds(
+        EpisodeEnd,
+        run_id=run_ids,
+        episode=counts,
+        steps=counts,
+        global_step=counts,
+        episode_return=finite,
+        outcome=st.sampled_from(["terminated", "truncated", "halted"]),
+    ),
+    st.builds(
+        ErrorReport,
+        run_id=run_ids,
+        node=names,
+        key=st.text(max_size=40),
+        error=st.text(max_size=80),
+        error_count=counts,
+    ),
+)
+
+
+def _transition(**overrides: object) -> dict[str, object]:
+    fields: dict[str, object] = {
+        "kind": "transition",
+        "v": 1,
+        "run_id": "run1",
+        "timestamp": 1.0,
+        "episode": 0,
+        "step": 3,
+        "global_step": 3,
+        "s": [0.1, 0.2],
+        "a": 1,
+        "s_next": [0.2, 0.3],
+        "r": 1.0,
+        "terminated": False,
+        "truncated": False,
+    }
+    fields.update(overrides)
+    return fields
+
+
+def _packed(fields: dict[str, object]) -> bytes:
+    return msgpack.packb(fields, use_bin_type=True)
+
+
+@settings(max_examples=300, deadline=None)
+@given(messages)
+def test_round_trip_every_kind(message: object) -> None:
+    """decode(encode(m)) == m for every message kind."""
+    assert decode(encode(message)) == message  # type: ignore[arg-type]
+
+
+def test_strategy_covers_every_kind() -> None:
+    """The property test draws from every registered message kind."""
+    assert set(MESSAGE_TYPES) == {
+        "episode_start",
+        "transition",
+        "action",
+        "ground_truth",
+        "score",
+        "alarm",
+        "control",
+        "episode_end",
+        "error",
+    }
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=200))
+def test_garbage_bytes_raise_protocol_error_only(payload: bytes) -> None:
+    """Random bytes either decode to a valid message or raise ProtocolError, nothing else."""
+    try:
+        decode(payload)
+    except ProtocolError:
+        pass
+
+
+@pytest.mark.parametrize(
+    ("payload", "needle"),
+    [
+        (b"\xc1", "not a msgpack message"),
+        (b"", "not a msgpack message"),
+        (msgpack.packb([1, 2, 3]), "must be a msgpack map"),
+        (_packed(_transition(kind="teleport")), "unknown message kind 'teleport'"),
+        (_packed({k: v for k, v in _transition().items() if k != "kind"}), "unknown message kind"),
+        (_packed(_transition(v=2)), "schema version 2"),
+        (_packed(_transition(s=[0.1, float("nan")])), "s.1"),
+        (_packed(_transition(r=math.inf)), "r:"),
+        (_packed(_transition(s_next=[0.1])), "s has 2 components but s_next has 1"),
+        (_packed(_transition(s=[])), "s:"),
+        (_packed(_transition(extra_field=1)), "extra_field"),
+        (_packed(_transition(a=-1)), "a:"),
+        (_packed(_transition(terminated="yes")), "terminated"),
+        (_packed(_transition(run_id="a/b")), "run_id"),
+    ],
+)
+def test_malformed_messages_are_named(payload: bytes, needle: str) -> None:
+    """Each malformed input raises ProtocolError whose message says what is wrong."""
+    with pytest.raises(ProtocolError, match=None) as info:
+        decode(payload)
+    assert needle in str(info.value)
+
+
+def test_wrong_state_dim_is_rejected() -> None:
+    """A transition of the wrong width for the stream is an error."""
+    payload = _packed(_transition())
+    assert decode(payload, state_dim=2).kind == "transition"
+    with pytest.raises(ProtocolError, match="expected 4"):
+        decode(payload, state_dim=4)
+
+
+def test_decode_as_rejects_other_kinds() -> None:
+    """A score arriving on a transition key is an error."""
+    control = Control(run_id="r", command="halt")
+    with pytest.raises(ProtocolError, match="expected a transition message, got control"):
+        decode_as(encode(control), Transition)
+
+
+def test_oversized_payload_rejected() -> None:
+    """Payloads above the limit are refused before unpacking."""
+    with pytest.raises(ProtocolError, match="exceeds the limit"):
+        decode(b"\x00" * (2 << 20))
+
+
+def test_messages_are_frozen() -> None:
+    """Messages cannot be mutated after construction."""
+    action = Action(run_id="r", episode=0, step=0, action=1)
+    with pytest.raises(ValueError, match="frozen"):
+        action.action = 0  # type: ignore[misc]
+
+
+def test_keys_carry_run_id_and_wildcard() -> None:
+    """Keys put the run id second, and the wildcard form matches any run."""
+    keys = Keys("run-7")
+    assert keys.perceived_transition == "rlguard/run-7/perceived/transition"
+    assert keys.control("victim") == "rlguard/run-7/control/victim"
+    assert Keys.any_run().alarm == "rlguard/*/monitor/alarm"
+    assert run_id_of(keys.score) == "run-7"
+    with pytest.raises(ProtocolError, match="invalid run id"):
+        Keys("a/b")
+    with pytest.raises(ProtocolError, match="not an rlguard key"):
+        run_id_of("other/x/y")
