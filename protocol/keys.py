@@ -56,6 +56,11 @@ class Keys:
     def episode_end(self) -> str:
         return self._key("env", "episode_end")
 
+    @property
+    def executed_action(self) -> str:
+        """proxy -> env: the action the env executes (the victim's, unless an attack swaps it)."""
+        return self._key("env", "action")
+
     # proxy -> victim, monitor: what the victim perceives
     @property
     def perceived_episode_start(self) -> str:
@@ -69,7 +74,7 @@ class Keys:
     def ground_truth(self) -> str:
         return self._key("truth")
 
-    # victim -> env
+    # victim -> proxy
     @property
     def action(self) -> str:
         return self._key("agent", "action")

@@ -1,0 +1,131 @@
+"""The zenoh bus: session config, reliable publishers, and one inbox per node.
+
+Subscriber callbacks run on zenoh's own threads, so they only copy the payload into the
+node's inbox queue; all decoding and work happen on the node's thread.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+from types import TracebackType
+
+import zenoh
+
+from protocol import Message, encode
+from protocol.keys import ROOT
+from services.settings import BusSettings
+
+log = logging.getLogger(__name__)
+
+
+def zenoh_config(settings: BusSettings) -> zenoh.Config:
+    """A zenoh config from bus settings (multicast scouting off unless asked for)."""
+    config = {
+        "mode": settings.mode,
+        "scouting": {"multicast": {"enabled": settings.multicast_scouting}},
+        "listen": {"endpoints": list(settings.listen)},
+        "connect": {"endpoints": list(settings.connect)},
+    }
+    return zenoh.Config.from_json5(json.dumps(config))
+
+
+@dataclass(frozen=True)
+class Delivery:
+    """One received sample: which subscription it came from, its key and raw payload."""
+
+    channel: str
+    key: str
+    payload: bytes
+
+
+def liveliness_key(run_id: str, node: str) -> str:
+    return f"{ROOT}/{run_id}/alive/{node}"
+
+
+class Bus:
+    """One zenoh session of one node: publishers, subscriptions into an inbox, liveliness."""
+
+    def __init__(self, settings: BusSettings) -> None:
+        self.session = zenoh.open(zenoh_config(settings))
+        self.inbox: queue.SimpleQueue[Delivery] = queue.SimpleQueue()
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._subscribers: list[zenoh.Subscriber] = []
+        self._tokens: list[zenoh.LivelinessToken] = []
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def close(self) -> None:
+        for token in self._tokens:
+            token.undeclare()
+        for subscriber in self._subscribers:
+            subscriber.undeclare()
+        for publisher in self._publishers.values():
+            publisher.undeclare()
+        self._tokens.clear()
+        self._subscribers.clear()
+        self._publishers.clear()
+        if not self.session.is_closed():
+            self.session.close()
+
+    def subscribe(self, key_expr: str, channel: str) -> None:
+        """Deliver every sample matching `key_expr` into the inbox, tagged with `channel`."""
+        inbox = self.inbox
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            inbox.put(Delivery(channel, str(sample.key_expr), sample.payload.to_bytes()))
+
+        self._subscribers.append(self.session.declare_subscriber(key_expr, on_sample))
+
+    def publish(self, key: str, message: Message) -> None:
+        """Send reliably, blocking under congestion: nothing is dropped silently."""
+        self.publish_raw(key, encode(message))
+
+    def publish_raw(self, key: str, payload: bytes) -> None:
+        publisher = self._publishers.get(key)
+        if publisher is None:
+            publisher = self.session.declare_publisher(
+                key,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+                express=True,
+            )
+            self._publishers[key] = publisher
+        publisher.put(payload)
+
+    def announce(self, run_id: str, node: str) -> None:
+        """Declare this node alive for `run_id` (a killed node's token vanishes at once)."""
+        self._tokens.append(self.session.liveliness().declare_token(liveliness_key(run_id, node)))
+
+    def alive_nodes(self, run_id: str, timeout_s: float = 1.0) -> set[str]:
+        """The nodes whose liveliness token for `run_id` is visible now."""
+        replies = self.session.liveliness().get(liveliness_key(run_id, "*"), timeout=timeout_s)
+        alive = set()
+        for reply in replies:
+            if reply.ok is not None:
+                alive.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+        return alive
+
+    def await_nodes(self, run_id: str, nodes: Iterable[str], timeout_s: float) -> set[str]:
+        """Wait until every node in `nodes` is alive for `run_id`; returns those still missing."""
+        wanted = set(nodes)
+        deadline = time.monotonic() + timeout_s
+        missing = wanted
+        while missing and time.monotonic() < deadline:
+            missing = wanted - self.alive_nodes(run_id, timeout_s=0.5)
+            if missing:
+                time.sleep(0.05)
+        return missing

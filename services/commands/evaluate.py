@@ -1,0 +1,38 @@
+"""`rlguard evaluate`: clean evaluation of a victim checkpoint (mean/std return, success)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import torch
+
+from simulators.domains import DOMAINS
+from simulators.evaluation import DEFAULT_EVAL_SEED, evaluate_victim
+from simulators.victims import load_victim
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "evaluate",
+        help="evaluate a victim checkpoint on clean episodes",
+        description="Run greedy clean episodes with the true reward; print mean/std return and"
+        " the domain's success figure. Exit code 1 when the domain's bar is missed.",
+    )
+    parser.add_argument("--env", required=True, choices=sorted(DOMAINS), help="domain name")
+    parser.add_argument(
+        "--checkpoint", type=Path, default=None, help="checkpoint (default: the shipped one)"
+    )
+    parser.add_argument("--episodes", type=int, default=100, help="episodes (default 100)")
+    parser.add_argument(
+        "--seed", type=int, default=DEFAULT_EVAL_SEED, help=f"seed (default {DEFAULT_EVAL_SEED})"
+    )
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    torch.set_num_threads(1)
+    victim = load_victim(args.env, args.checkpoint)
+    result = evaluate_victim(victim, args.env, args.episodes, args.seed)
+    print(result.summary())
+    return 0 if result.passes_bar else 1

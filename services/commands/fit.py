@@ -1,0 +1,136 @@
+"""`rlguard fit`: Algorithm 1 on recorded clean episodes, plus a calibrated global threshold."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from protocol.batch import TransitionBatch
+from protocol.errors import RlguardError
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "fit",
+        help="fit a transition-space partition (Algorithm 1) on clean episodes",
+        description=(
+            "Fit k-means over clean transitions <s, a, s', r>, compute the radii of eq. 6, and "
+            "calibrate one global threshold on held-out clean episodes (split by episode)."
+        ),
+    )
+    p.add_argument("--data", required=True, type=Path, help="clean transition batch (.npz)")
+    p.add_argument("--k", required=True, type=int, help="number of clusters")
+    p.add_argument("--seed", type=int, default=0, help="k-means and split seed")
+    p.add_argument(
+        "--holdout-fraction",
+        type=float,
+        default=0.2,
+        help="fraction of clean EPISODES held out for calibration (0 = no calibration)",
+    )
+    p.add_argument(
+        "--target-fpr",
+        type=float,
+        default=0.001,
+        help="target false-alarm rate of the calibrated threshold",
+    )
+    p.add_argument(
+        "--calibrate-per",
+        choices=("step", "episode"),
+        default="step",
+        help="target-fpr is per transition (step) or per clean episode (false halts)",
+    )
+    p.add_argument("--no-reward", action="store_true", help="leave the reward column out")
+    p.add_argument("--scaling", choices=("raw", "standard"), default="raw")
+    p.add_argument("--n-init", type=int, default=1, help="k-means restarts")
+    p.add_argument("--max-iter", type=int, default=300, help="k-means iterations per restart")
+    p.add_argument("--env-id", default=None, help="env id to record (default: the batch's domain)")
+    p.add_argument("--out", required=True, type=Path, help="partition file to write (.npz)")
+    p.set_defaults(func=run)
+
+
+def split_episodes(
+    episodes: np.ndarray, holdout_fraction: float, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Boolean row masks (fit, holdout): whole episodes go to one side or the other."""
+    ids = np.unique(episodes)
+    n_hold = math.ceil(holdout_fraction * len(ids)) if holdout_fraction > 0 else 0
+    n_hold = min(n_hold, len(ids) - 1)  # keep at least one episode to fit on
+    rng = np.random.default_rng(seed)
+    held = rng.permutation(ids)[:n_hold]
+    hold_mask = np.isin(episodes, held)
+    return ~hold_mask, hold_mask
+
+
+def run(args: argparse.Namespace) -> int:
+    from monitor.features import TransitionLayout
+    from monitor.partition import fit_partition
+
+    try:
+        if not 0.0 <= args.holdout_fraction < 1.0:
+            msg = f"--holdout-fraction must be in [0, 1), got {args.holdout_fraction}"
+            raise RlguardError(msg)
+        batch = TransitionBatch.load(args.data)
+        attacked = int(np.count_nonzero(batch.label))
+        if attacked:
+            msg = f"{args.data}: {attacked} rows carry a nonzero label; fit needs clean episodes"
+            raise RlguardError(msg)
+        layout = TransitionLayout(batch.state_dim, include_reward=not args.no_reward)
+        X = layout.from_batch(batch)
+        fit_mask, hold_mask = split_episodes(batch.episode, args.holdout_fraction, args.seed)
+        t0 = time.perf_counter()
+        partition = fit_partition(
+            X[fit_mask],
+            args.k,
+            seed=args.seed,
+            env_id=args.env_id or batch.domain,
+            layout=layout,
+            scaling=args.scaling,
+            n_init=args.n_init,
+            max_iter=args.max_iter,
+        )
+        fit_s = time.perf_counter() - t0
+        if hold_mask.any():
+            episodes = batch.episode[hold_mask] if args.calibrate_per == "episode" else None
+            partition = partition.with_calibration(X[hold_mask], args.target_fpr, episodes=episodes)
+        partition.save(args.out)
+    except RlguardError as exc:
+        print(f"rlguard fit: error: {exc}", file=sys.stderr)
+        return 2
+    st = partition.fit_stats
+    n_fit_ep = len(np.unique(batch.episode[fit_mask]))
+    print(f"partition {partition.partition_id} -> {args.out}")
+    print(f"  env {partition.env_id}, layout {layout.describe()}, scaling {args.scaling}")
+    print(
+        f"  fit on {st.n_train} transitions ({n_fit_ep} episodes, {st.n_distinct} distinct) "
+        f"in {fit_s:.1f} s"
+    )
+    capped = " (capped: k exceeds the distinct rows)" if st.capped else ""
+    print(f"  k requested {st.k_requested}, used {st.k_used}{capped}; inertia {st.inertia:.4g}")
+    radii = partition.radii
+    print(
+        f"  radii (eq. 6): median {np.median(radii):.4g}, max {radii.max():.4g}, "
+        f"zero {int((radii == 0).sum())}/{len(radii)}"
+    )
+    cal = partition.calibration
+    if cal is None:
+        print("  no calibration (no held-out episodes): only rule 'paper' is available")
+    else:
+        n_hold_ep = len(np.unique(batch.episode[hold_mask]))
+        print(
+            f"  calibrated threshold {cal.threshold:.6g} on {cal.holdout_size} held-out "
+            f"transitions ({n_hold_ep} episodes): target {cal.target_fpr:g} per {cal.unit}, "
+            f"achieved {cal.achieved_fpr:.4g}"
+        )
+        n_units = n_hold_ep if cal.unit == "episode" else cal.holdout_size
+        if cal.target_fpr * n_units < 1:
+            print(
+                "  note: the holdout is too small to resolve the target rate; "
+                "the threshold is the held-out maximum"
+            )
+    return 0

@@ -1,0 +1,45 @@
+"""`rlguard train`: train a domain's victim, save its checkpoint, print a clean evaluation."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from simulators.domains import DOMAINS
+from simulators.evaluation import DEFAULT_EVAL_SEED, evaluate_victim
+from simulators.training import train_victim
+from simulators.victims import default_checkpoint_path
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "train",
+        help="train a victim (Dyna-Q on grid, DQN otherwise) and save its checkpoint",
+        description="Train a domain's victim with its tuned defaults, save the checkpoint, and"
+        " print a 100-episode clean evaluation.",
+    )
+    parser.add_argument("--env", required=True, choices=sorted(DOMAINS), help="domain name")
+    parser.add_argument(
+        "--episodes", type=int, default=None, help="episode budget (default: the paper's 1000)"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
+    parser.add_argument(
+        "--out", type=Path, default=None, help="checkpoint path (default: the shipped one)"
+    )
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    result = train_victim(
+        args.env, seed=args.seed, episodes=args.episodes, progress=not args.no_progress
+    )
+    out = args.out if args.out is not None else default_checkpoint_path(args.env)
+    result.victim.save(out)
+    print(
+        f"trained {args.env} (seed {args.seed}): {result.episodes_run} episodes,"
+        f" {result.env_steps} env steps, {result.seconds:.0f} s; saved {out}"
+    )
+    evaluation = evaluate_victim(result.victim, args.env, 100, DEFAULT_EVAL_SEED)
+    print(evaluation.summary())
+    return 0 if evaluation.passes_bar else 1

@@ -1,0 +1,45 @@
+"""`rlguard train-attacker --env NAME --w W`: train the MO attacker against the shipped victim."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+DOMAIN_ORDER = ("grid", "cartpole", "mountaincar", "acrobot")
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "train-attacker",
+        help="train a multi-objective (MO) attacker, reward w*damage - (1-w)*cost",
+        description="Double-DQN attacker over {no attack, vector 1..N} against the domain's "
+        "shipped victim; writes simulators/checkpoints/attackers/<env>-w<w>.pt unless --out.",
+    )
+    p.add_argument("--env", required=True, choices=DOMAIN_ORDER, help="domain")
+    p.add_argument("--w", required=True, type=float, help="damage weight in [0, 1] (0.2, 0.7)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps", type=int, default=None, help="env steps (default per domain)")
+    p.add_argument("--out", type=Path, default=None, help="checkpoint path")
+    p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from protocol.errors import RlguardError
+    from simulators.attacks.train_mo import train_mo_attacker
+
+    if not 0.0 <= args.w <= 1.0:
+        print("train-attacker: --w must lie in [0, 1]")
+        return 2
+    try:
+        result = train_mo_attacker(args.env, args.w, seed=args.seed, steps=args.steps,
+                                   path=args.out, progress=not args.no_progress)
+    except RlguardError as exc:
+        print(f"train-attacker: {exc}")
+        return 1
+    ev = result.eval
+    print(f"wrote {result.path} after {result.steps} steps in {result.seconds:.0f} s; greedy eval: "
+          f"victim return {ev.get('victim_return', float('nan')):.1f}, attacked fraction "
+          f"{ev.get('attacked_fraction', float('nan')):.3f}")
+    return 0

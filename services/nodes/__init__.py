@@ -1,0 +1,1 @@
+"""The bus nodes: env (simulator), attacker-proxy, victim agent, monitor."""

@@ -1,0 +1,107 @@
+"""What every node shares: an event loop over its inbox, and counted, reported bad input."""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+from protocol import ErrorReport, Keys, ProtocolError, RlguardError, run_id_of
+from services.bus import Bus, Delivery
+
+log = logging.getLogger(__name__)
+_POLL_S = 0.02
+
+
+@dataclass
+class NodeStats:
+    """Counters a node reports when it stops."""
+
+    received: int = 0
+    published: int = 0
+    errors: int = 0
+    errors_by_channel: dict[str, int] = field(default_factory=dict)
+
+
+class Node(ABC):
+    """A node handles deliveries one at a time on its own thread and never dies of bad input.
+
+    Handlers raise `RlguardError` subclasses for bad input; the loop counts the error, logs it,
+    publishes an `ErrorReport` on the node's error key and goes on. Any other exception is a
+    bug and propagates.
+    """
+
+    name: ClassVar[str]
+
+    def __init__(self, bus: Bus, run_id: str, idle_timeout_s: float) -> None:
+        self.bus = bus
+        self.run_id = run_id
+        self.idle_timeout_s = idle_timeout_s
+        self.stats = NodeStats()
+        self.finished = False
+
+    @abstractmethod
+    def handle(self, delivery: Delivery) -> None:
+        """Process one delivery from the inbox."""
+
+    def on_tick(self) -> None:
+        """Called between deliveries (timers, deadlines); the default does nothing."""
+
+    def start(self) -> None:
+        """Called once, after subscriptions, before the loop (e.g. announce, begin an episode)."""
+
+    def publish(self, key: str, message: object) -> None:
+        self.bus.publish(key, message)  # type: ignore[arg-type]
+        self.stats.published += 1
+
+    def run(self, stop: threading.Event | None = None) -> NodeStats:
+        """Loop until finished, `stop` is set, or nothing arrives for the idle timeout."""
+        self.start()
+        last_activity = time.monotonic()
+        while not self.finished and not (stop is not None and stop.is_set()):
+            try:
+                delivery = self.bus.inbox.get(timeout=_POLL_S)
+            except queue.Empty:
+                try:
+                    self.on_tick()
+                except RlguardError as exc:
+                    self.report_error("tick", "", exc)
+                if time.monotonic() - last_activity > self.idle_timeout_s:
+                    log.info("%s: idle for %.0f s, stopping", self.name, self.idle_timeout_s)
+                    break
+                continue
+            last_activity = time.monotonic()
+            self.stats.received += 1
+            try:
+                self.handle(delivery)
+                self.on_tick()
+            except RlguardError as exc:
+                self.report_error(delivery.channel, delivery.key, exc)
+        self.stop()
+        return self.stats
+
+    def stop(self) -> None:
+        """Called once when the loop ends; the default does nothing."""
+
+    def report_error(self, channel: str, key: str, exc: RlguardError) -> None:
+        self.stats.errors += 1
+        self.stats.errors_by_channel[channel] = self.stats.errors_by_channel.get(channel, 0) + 1
+        log.warning("%s: rejected input on %s (%s): %s", self.name, channel, key, exc)
+        run_id = self.run_id
+        if run_id == "*":
+            try:
+                run_id = run_id_of(key)
+            except ProtocolError:
+                run_id = "unknown"
+        report = ErrorReport(
+            run_id=run_id,
+            node=self.name,
+            key=key[:512],
+            error=str(exc)[:2048],
+            error_count=self.stats.errors,
+        )
+        self.publish(Keys(run_id).error(self.name), report)  # type: ignore[arg-type]

@@ -1,0 +1,147 @@
+"""The attacker-proxy: between env and victim, it perturbs what the victim perceives.
+
+It publishes the perceived transition <s_perceived, a_victim, s'_perceived, r_perceived> (what
+the victim experiences and the monitor scores) and, separately, the ground truth. It also
+relays the victim's actions to the env, so an action attack can swap them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from protocol import (
+    Action,
+    Control,
+    EpisodeStart,
+    GroundTruth,
+    Keys,
+    ProtocolError,
+    Transition,
+)
+from protocol.codec import decode_as
+from services.bus import Bus, Delivery
+from services.nodes.base import Node
+from services.settings import ProxyNodeSettings
+from simulators.attacks import (
+    AttackDecision,
+    executed_action,
+    make_attack,
+    perceive,
+    perceived_reward,
+)
+from simulators.domains import get_domain
+from simulators.victims import load_victim
+
+
+class ProxyNode(Node):
+    """Relays clean until `attack_from_episode`, then applies the attack strategy each step."""
+
+    name = "proxy"
+
+    def __init__(self, settings: ProxyNodeSettings, bus: Bus) -> None:
+        super().__init__(bus, settings.run_id, settings.idle_timeout_s)
+        self.settings = settings
+        self.keys = Keys(settings.run_id)
+        self.spec = get_domain(settings.domain)
+        self.victim = load_victim(settings.domain, settings.victim_checkpoint)
+        self.attack = make_attack(
+            settings.attack, settings.domain, seed=settings.seed, victim=self.victim
+        )
+        self.clean = make_attack("none", settings.domain, seed=settings.seed, victim=self.victim)
+        self.forced: bool | None = None  # set by attack_on / attack_off control
+        self.episode = -1
+        self.perceived_obs: np.ndarray = np.zeros(self.spec.state_dim)
+        self.decision: AttackDecision | None = None
+        self.victim_actions: dict[tuple[int, int], int] = {}
+        bus.subscribe(self.keys.true_episode_start, "start")
+        bus.subscribe(self.keys.true_transition, "transition")
+        bus.subscribe(self.keys.action, "action")
+        bus.subscribe(self.keys.control("proxy"), "control")
+
+    def start(self) -> None:
+        self.bus.announce(self.run_id, self.name)
+
+    def attack_active(self, episode: int) -> bool:
+        if self.forced is not None:
+            return self.forced
+        return episode >= self.settings.attack_from_episode
+
+    def _decide(self, obs_true: np.ndarray, episode: int) -> AttackDecision:
+        strategy = self.attack if self.attack_active(episode) else self.clean
+        return strategy.decide(obs_true, self.victim)
+
+    def handle(self, delivery: Delivery) -> None:
+        if delivery.channel == "start":
+            self._on_start(decode_as(delivery.payload, EpisodeStart))
+        elif delivery.channel == "transition":
+            self._on_transition(
+                decode_as(delivery.payload, Transition, state_dim=self.spec.state_dim)
+            )
+        elif delivery.channel == "action":
+            self._on_action(decode_as(delivery.payload, Action))
+        else:
+            self._on_control(decode_as(delivery.payload, Control))
+
+    def _on_start(self, start: EpisodeStart) -> None:
+        if len(start.observation) != self.spec.state_dim:
+            msg = f"episode start has {len(start.observation)} components, expected "
+            raise ProtocolError(msg + str(self.spec.state_dim))
+        self.episode = start.episode
+        self.attack.reset(None)
+        self.clean.reset(None)
+        self.victim_actions.clear()
+        obs_true = np.asarray(start.observation, dtype=np.float64)
+        # s_0 is delivered clean: the paper's attacks perturb the observed s' of a transition.
+        self.decision = None
+        self.perceived_obs = obs_true
+        self.publish(self.keys.perceived_episode_start, start)
+
+    def _on_action(self, action: Action) -> None:
+        self.victim_actions[(action.episode, action.step)] = action.action
+        executed = action.action
+        if self.decision is not None and action.episode == self.episode:
+            executed = executed_action(action.action, self.decision)
+        self.publish(self.keys.executed_action, action.model_copy(update={"action": executed}))
+
+    def _on_transition(self, true: Transition) -> None:
+        if true.episode != self.episode:
+            msg = f"transition of episode {true.episode} while relaying episode {self.episode}"
+            raise ProtocolError(msg)
+        obs_true = np.asarray(true.s_next, dtype=np.float64)
+        decision = self._decide(obs_true, true.episode)
+        obs_perceived = perceive(obs_true, decision)
+        # The victim experiences its own action, even when the env executed a swapped one.
+        victim_action = self.victim_actions.pop((true.episode, true.step), true.a)
+        perceived = true.model_copy(
+            update={
+                "s": self.perceived_obs.tolist(),
+                "a": victim_action,
+                "s_next": obs_perceived.tolist(),
+                "r": perceived_reward(true.r, decision),
+            }
+        )
+        self.publish(self.keys.perceived_transition, perceived)
+        self.publish(
+            self.keys.ground_truth,
+            GroundTruth(
+                run_id=self.run_id,
+                episode=true.episode,
+                step=true.step,
+                global_step=true.global_step,
+                attacked=decision.attacked,
+                index=decision.label,
+                delta=np.asarray(decision.delta, dtype=np.float64).tolist(),
+                target=decision.target,
+                strategy=self.attack.name if self.attack_active(true.episode) else "none",
+            ),
+        )
+        self.perceived_obs = obs_perceived
+        self.decision = decision
+
+    def _on_control(self, control: Control) -> None:
+        if control.command == "attack_on":
+            self.forced = True
+        elif control.command == "attack_off":
+            self.forced = False
+        elif control.command == "stop":
+            self.finished = True

@@ -1,0 +1,40 @@
+"""Build and run one node on its own bus session: the same path for the CLI, demo and tests."""
+
+from __future__ import annotations
+
+import threading
+
+from monitor.partition import Partition
+from services.bus import Bus
+from services.nodes.base import Node, NodeStats
+from services.nodes.env_node import EnvNode
+from services.nodes.monitor_node import MonitorNode
+from services.nodes.proxy_node import ProxyNode
+from services.nodes.victim_node import VictimNode
+from services.settings import (
+    EnvNodeSettings,
+    MonitorNodeSettings,
+    ProxyNodeSettings,
+    VictimNodeSettings,
+)
+
+NodeSettings = EnvNodeSettings | ProxyNodeSettings | VictimNodeSettings | MonitorNodeSettings
+
+
+def build_node(settings: NodeSettings, bus: Bus) -> Node:
+    """The node a settings object describes, subscribed on `bus`."""
+    if isinstance(settings, EnvNodeSettings):
+        return EnvNode(settings, bus)
+    if isinstance(settings, ProxyNodeSettings):
+        return ProxyNode(settings, bus)
+    if isinstance(settings, VictimNodeSettings):
+        return VictimNode(settings, bus)
+    partition = Partition.load(settings.partition)
+    return MonitorNode(settings, bus, partition)
+
+
+def run_node(settings: NodeSettings, stop: threading.Event | None = None) -> NodeStats:
+    """Open a session, run the node until it finishes (or `stop`), close the session."""
+    with Bus(settings.bus) as bus:
+        node = build_node(settings, bus)
+        return node.run(stop)

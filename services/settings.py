@@ -1,0 +1,114 @@
+"""The settings objects, one per node: the only place configuration is defined and checked."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from protocol.keys import check_run_id
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+Endpoint = Annotated[str, Field(pattern=r"^(tcp|udp|tls|quic|unixsock-stream)/.+$")]
+PositiveSeconds = Annotated[float, Field(gt=0, le=3600)]
+
+
+class _Settings(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class BusSettings(_Settings):
+    """How a node joins the zenoh bus: peer sessions, explicit endpoints, no multicast scouting."""
+
+    mode: Literal["peer", "client", "router"] = "peer"
+    listen: list[Endpoint] = Field(default_factory=list)
+    connect: list[Endpoint] = Field(default_factory=lambda: [DEFAULT_ENDPOINT])
+    multicast_scouting: bool = False
+
+
+class _NodeSettings(_Settings):
+    run_id: str = "run-0"
+    bus: BusSettings = Field(default_factory=BusSettings)
+    #: A node with no work for this long ends by itself (a live node sets it large).
+    idle_timeout_s: PositiveSeconds = 60.0
+
+    @field_validator("run_id")
+    @classmethod
+    def _valid_run_id(cls, value: str) -> str:
+        return check_run_id(value)
+
+
+class EnvNodeSettings(_NodeSettings):
+    """The simulator: steps the domain on the victim's actions and publishes true transitions."""
+
+    domain: str = "cartpole"
+    episodes: Annotated[int, Field(ge=1, le=100_000)] = 10
+    seed: int = 0
+    #: Nodes whose liveliness must be seen before the first episode starts.
+    await_nodes: list[Literal["proxy", "victim", "monitor"]] = Field(
+        default_factory=lambda: ["proxy", "victim"]
+    )
+    await_timeout_s: PositiveSeconds = 30.0
+    #: Seconds without an action before the env gives up on the episode (counted as an error).
+    action_timeout_s: PositiveSeconds = 10.0
+
+
+class ProxyNodeSettings(_NodeSettings):
+    """The attacker-proxy: perturbs what the victim perceives, publishes perceived transitions."""
+
+    domain: str = "cartpole"
+    attack: str = "uniform"
+    seed: int = 0
+    #: Episodes before this index are relayed clean; from it on the attack is active.
+    attack_from_episode: Annotated[int, Field(ge=0)] = 0
+    victim_checkpoint: Path | None = None
+
+
+class VictimNodeSettings(_NodeSettings):
+    """The trained agent: acts on perceived observations, stops on an alarm."""
+
+    domain: str = "cartpole"
+    checkpoint: Path | None = None
+    #: Wait for the monitor's score of each transition before acting on it (monitor in the loop).
+    gate_on_monitor: bool = True
+    monitor_timeout_s: PositiveSeconds = 5.0
+    #: What to do when the monitor's score does not come in time.
+    on_monitor_timeout: Literal["halt", "act"] = "halt"
+
+
+class MonitorNodeSettings(_NodeSettings):
+    """The detector: scores every perceived transition, publishes scores and alarms."""
+
+    #: The run to watch, or `*` for every run on the bus.
+    run_id: str = "*"
+    partition: Path
+    rule: Literal["calibrated", "paper"] = "calibrated"
+    idle_timeout_s: PositiveSeconds = 3600.0
+
+    @field_validator("run_id")
+    @classmethod
+    def _valid_run_id(cls, value: str) -> str:
+        return value if value == "*" else check_run_id(value)
+
+
+class DemoSettings(_Settings):
+    """The end-to-end demo: all nodes on loopback, clean episodes, then the attack."""
+
+    domain: str = "cartpole"
+    attack: str = "uniform"
+    clean_episodes: Annotated[int, Field(ge=1, le=1000)] = 5
+    attack_episodes: Annotated[int, Field(ge=1, le=1000)] = 3
+    seed: int = 0
+    rule: Literal["calibrated", "paper"] = "calibrated"
+    #: A fitted partition; None takes the shipped one for the domain (or fits one at start).
+    partition: Path | None = None
+    run_id: str = "demo"
+    #: 0 picks a free port on 127.0.0.1.
+    port: Annotated[int, Field(ge=0, le=65535)] = 0
+    timeout_s: PositiveSeconds = 120.0
+
+    @field_validator("run_id")
+    @classmethod
+    def _valid_run_id(cls, value: str) -> str:
+        return check_run_id(value)
