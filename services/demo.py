@@ -225,7 +225,7 @@ def run_demo(settings: DemoSettings, out: TextIO = sys.stdout) -> dict[str, Any]
     observer = Observer(settings.clean_episodes)
     children: dict[str, subprocess.Popen[bytes]] = {}
     previous_handler = signal.signal(signal.SIGTERM, _raise_on_sigterm)
-    hub = BusSettings(listen=[f"tcp/127.0.0.1:{port}"], connect=[])
+    hub = BusSettings(mode="router", listen=[f"tcp/127.0.0.1:{port}"], connect=[])
     try:
         with Bus(hub) as bus:
             for channel, key in (("end", keys.episode_end), ("score", keys.score),

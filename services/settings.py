@@ -19,9 +19,13 @@ class _Settings(BaseModel):
 
 
 class BusSettings(_Settings):
-    """How a node joins the zenoh bus: peer sessions, explicit endpoints, no multicast scouting."""
+    """How a node joins the zenoh bus: explicit endpoints, no multicast scouting.
 
-    mode: Literal["peer", "client", "router"] = "peer"
+    Nodes are clients of one router (the demo hub, or `rlguard router`): the router knows every
+    subscription, so a node that has seen its peers alive cannot publish into a void.
+    """
+
+    mode: Literal["peer", "client", "router"] = "client"
     listen: list[Endpoint] = Field(default_factory=list)
     connect: list[Endpoint] = Field(default_factory=lambda: [DEFAULT_ENDPOINT])
     multicast_scouting: bool = False

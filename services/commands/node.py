@@ -26,7 +26,7 @@ log = logging.getLogger(__name__)
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     """The zenoh options every bus command shares."""
-    parser.add_argument("--mode", choices=["peer", "client", "router"], default="peer")
+    parser.add_argument("--mode", choices=["peer", "client", "router"], default="client")
     parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                         help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
     parser.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",

@@ -1,0 +1,131 @@
+"""The nodes over a real zenoh bus on loopback: flow, nothing lost, halting, bad input."""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import msgpack
+import pytest
+
+from protocol import (
+    Control,
+    EpisodeEnd,
+    ErrorReport,
+    GroundTruth,
+    Keys,
+    Message,
+    Score,
+    Transition,
+)
+from services.settings import (
+    EnvNodeSettings,
+    MonitorNodeSettings,
+    ProxyNodeSettings,
+    VictimNodeSettings,
+)
+
+from .conftest import Hub
+
+pytestmark = pytest.mark.integration
+
+
+def _start_system(hub: Hub, run_id: str, partition: Path, *, attack: str, episodes: int,
+                  attack_from: int = 0) -> None:
+    bus = hub.client()
+    hub.start("monitor", MonitorNodeSettings(run_id=run_id, partition=partition, bus=bus,
+                                             idle_timeout_s=30))
+    hub.start("proxy", ProxyNodeSettings(run_id=run_id, attack=attack, bus=bus,
+                                         attack_from_episode=attack_from, idle_timeout_s=30))
+    hub.start("victim", VictimNodeSettings(run_id=run_id, bus=bus, idle_timeout_s=30))
+    hub.start("env", EnvNodeSettings(run_id=run_id, episodes=episodes, seed=3, bus=bus,
+                                     await_nodes=["proxy", "victim", "monitor"],
+                                     idle_timeout_s=30))
+
+
+def _ends(seen: list[tuple[str, Message]]) -> list[EpisodeEnd]:
+    return [m for _, m in seen if isinstance(m, EpisodeEnd)]
+
+
+def _of(seen: list[tuple[str, Message]], kind: type) -> list:  # type: ignore[type-arg]
+    return [m for _, m in seen if isinstance(m, kind)]
+
+
+def _observe(hub: Hub, keys: Keys) -> None:
+    for channel, key in (("end", keys.episode_end), ("score", keys.score),
+                         ("truth", keys.ground_truth), ("perceived", keys.perceived_transition),
+                         ("error", keys.error("*")), ("alarm", keys.alarm)):
+        hub.bus.subscribe(key, channel)
+
+
+def test_clean_run_flows_through_proxy_and_loses_nothing(hub: Hub,
+                                                         cartpole_partition: Path) -> None:
+    """Every perceived transition gets exactly one score; clean episodes run to their end."""
+    keys = Keys("flow")
+    _observe(hub, keys)
+    _start_system(hub, "flow", cartpole_partition, attack="none", episodes=2)
+
+    def done(seen: list[tuple[str, Message]]) -> bool:
+        ends = _ends(seen)
+        return len(ends) == 2 and len(_of(seen, Score)) >= sum(e.steps for e in ends)
+
+    seen = hub.collect(done)
+    ends = _ends(seen)
+    assert [e.episode for e in ends] == [0, 1]
+    assert all(e.outcome != "halted" for e in ends), ends
+    total_steps = sum(e.steps for e in ends)
+    assert total_steps > 50
+    scores = _of(seen, Score)
+    perceived = _of(seen, Transition)
+    truths = _of(seen, GroundTruth)
+    assert len(perceived) == len(truths) == len(scores) == total_steps
+    assert sorted(s.global_step for s in scores) == list(range(total_steps))
+    assert not any(t.attacked for t in truths)
+    assert not _of(seen, ErrorReport)
+    # The perceived stream chains: each s is the previous s' within an episode.
+    by_step = sorted(perceived, key=lambda t: t.global_step)
+    for prev, cur in itertools.pairwise(by_step):
+        if prev.episode == cur.episode:
+            assert cur.s == prev.s_next
+
+
+def test_alarm_halts_the_victim(hub: Hub, cartpole_partition: Path) -> None:
+    """Under the uniform attack the monitor alarms and the episode ends halted, at once."""
+    keys = Keys("halt")
+    _observe(hub, keys)
+    _start_system(hub, "halt", cartpole_partition, attack="uniform", episodes=2, attack_from=1)
+    seen = hub.collect(lambda s: len(_ends(s)) == 2)
+    clean, attacked = _ends(seen)
+    assert clean.outcome != "halted"
+    assert attacked.outcome == "halted"
+    alarm_steps = [s.step for s in _of(seen, Score) if s.episode == 1 and s.alarm]
+    assert alarm_steps, "no alarm in the attacked episode"
+    # Gated on the monitor, the victim takes no action after the first alarm.
+    assert attacked.steps == alarm_steps[0] + 1
+
+
+def test_garbage_on_transition_key_is_reported_and_scoring_goes_on(
+    hub: Hub, cartpole_partition: Path
+) -> None:
+    """Bad bytes and a wrong-width transition are reported; the next valid one is scored."""
+    keys = Keys("garbage")
+    _observe(hub, keys)
+    hub.start("monitor", MonitorNodeSettings(run_id="garbage", partition=cartpole_partition,
+                                             bus=hub.client(), idle_timeout_s=30))
+    assert not hub.bus.await_nodes("garbage", ["monitor"], timeout_s=20)
+    good = Transition(run_id="garbage", episode=0, step=0, global_step=0, s=[0.0] * 4, a=1,
+                      s_next=[0.01] * 4, r=1.0, terminated=False, truncated=False)
+    wide = good.model_copy(update={"s": [0.0] * 5, "s_next": [0.0] * 5, "global_step": 1})
+    hub.bus.publish_raw(keys.perceived_transition, b"\x00garbage\xff")
+    hub.bus.publish_raw(keys.perceived_transition, msgpack.packb({"kind": "transition", "v": 9}))
+    hub.bus.publish(keys.perceived_transition, wide)
+    hub.bus.publish(keys.perceived_transition, good)
+    seen = hub.collect(lambda s: bool(_of(s, Score)) and len(_of(s, ErrorReport)) >= 3)
+    errors = _of(seen, ErrorReport)
+    assert [e.error_count for e in errors] == [1, 2, 3]
+    assert "not a msgpack message" in errors[0].error
+    assert "schema version 9" in errors[1].error
+    assert "expected 4" in errors[2].error
+    scores = _of(seen, Score)
+    assert [s.global_step for s in scores] == [0]
+    hub.bus.publish(keys.control("monitor"), Control(run_id="garbage", command="stop"))

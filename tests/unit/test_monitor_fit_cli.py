@@ -1,0 +1,98 @@
+"""`rlguard fit`: fit on clean episodes, calibrate on held-out episodes, write a partition."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from monitor.features import TransitionLayout
+from monitor.partition import Partition
+from protocol.batch import TransitionBatch
+from services.commands import fit
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="rlguard")
+    sub = parser.add_subparsers(dest="command", required=True)
+    fit.register(sub)
+    return parser
+
+
+def _batch(n_episodes: int = 10, length: int = 7, labelled: bool = False) -> TransitionBatch:
+    rng = np.random.default_rng(0)
+    n = n_episodes * length
+    s = rng.normal(size=(n, 2))
+    label = np.zeros(n, dtype=np.int64)
+    if labelled:
+        label[3] = 2
+    return TransitionBatch(
+        domain="toy",
+        s=s,
+        a=rng.integers(0, 2, n),
+        s_next=s + 0.1,
+        r=np.ones(n),
+        episode=np.repeat(np.arange(n_episodes), length),
+        step=np.tile(np.arange(length), n_episodes),
+        terminated=np.tile(np.arange(length) == length - 1, n_episodes),
+        truncated=np.zeros(n, dtype=bool),
+        label=label,
+    )
+
+
+def test_fit_writes_calibrated_partition(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Holdout is whole episodes; the file carries layout, env and calibration."""
+    data = _batch().save(tmp_path / "clean.npz")
+    out = tmp_path / "p.npz"
+    args = _parser().parse_args(
+        ["fit", "--data", str(data), "--k", "5", "--holdout-fraction", "0.3", "--out", str(out)]
+    )
+    assert args.func(args) == 0
+    p = Partition.load(out, expected_layout=TransitionLayout(2), expected_env_id="toy")
+    assert p.calibration is not None
+    assert p.calibration.holdout_size == 3 * 7  # ceil(0.3 * 10) episodes of 7 steps
+    assert p.fit_stats.n_train == 7 * 7
+    assert p.partition_id in capsys.readouterr().out
+
+
+def test_fit_no_reward_and_standard(tmp_path: Path) -> None:
+    """--no-reward drops the reward column; --scaling standard records the scaling."""
+    data = _batch().save(tmp_path / "clean.npz")
+    out = tmp_path / "p.npz"
+    argv = ["fit", "--data", str(data), "--k", "3", "--no-reward", "--scaling", "standard"]
+    args = _parser().parse_args([*argv, "--out", str(out)])
+    assert args.func(args) == 0
+    p = Partition.load(out)
+    assert p.layout == TransitionLayout(2, include_reward=False)
+    assert p.scaling is not None
+
+
+def test_fit_refuses_attacked_rows(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A batch with nonzero labels is not clean: exit code 2 and a message."""
+    data = _batch(labelled=True).save(tmp_path / "dirty.npz")
+    args = _parser().parse_args(
+        ["fit", "--data", str(data), "--k", "3", "--out", str(tmp_path / "p.npz")]
+    )
+    assert args.func(args) == 2
+    assert "nonzero label" in capsys.readouterr().err
+
+
+def test_fit_reports_unreadable_data(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A missing batch file is reported, not raised."""
+    args = _parser().parse_args(
+        ["fit", "--data", str(tmp_path / "none.npz"), "--k", "3", "--out", str(tmp_path / "p")]
+    )
+    assert args.func(args) == 2
+    assert "no such file" in capsys.readouterr().err
+
+
+def test_split_is_by_episode() -> None:
+    """No episode is split between fit and holdout."""
+    ep = np.repeat(np.arange(20), 5)
+    fit_mask, hold_mask = fit.split_episodes(ep, 0.25, seed=1)
+    assert not set(ep[fit_mask]) & set(ep[hold_mask])
+    assert len(set(ep[hold_mask])) == 5
