@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test test-all lint clean
+.PHONY: setup demo test test-all lint clean partitions
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -29,6 +29,17 @@ test-all: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+
+# The shipped partitions: Algorithm 1 on 200 clean episodes of the shipped victim (the paper's H),
+# k = 1024, threshold calibrated on 400 more held-out clean episodes (0.5% of them may be halted).
+DOMAINS ?= grid cartpole mountaincar acrobot
+partitions: $(STAMP)
+	mkdir -p out
+	for d in $(DOMAINS); do \
+	  $(BIN)/rlguard collect --env $$d --episodes 600 --seed 10000 --out out/$$d-clean.npz --no-progress && \
+	  $(BIN)/rlguard fit --data out/$$d-clean.npz --k 1024 --holdout-fraction 0.6667 \
+	    --calibrate-per episode --target-fpr 0.005 --out monitor/partitions/$$d.npz || exit 1; \
+	done
 
 clean:
 	rm -rf $(VENV) build *.egg-info

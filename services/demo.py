@@ -154,18 +154,16 @@ def _node_command(kind: str, settings: DemoSettings, port: int, partition: Path)
             "--seed", str(settings.seed), "--await", "proxy,victim,monitor"]
 
 
-def resolve_partition(settings: DemoSettings, out: TextIO) -> Path:
-    """The given partition, else the shipped one, else one fitted now on clean episodes."""
+def resolve_partition(settings: DemoSettings) -> Path:
+    """The given partition, else the one shipped for the domain (`make partitions`)."""
     if settings.partition is not None:
         return settings.partition
     shipped = shipped_partition(settings.domain)
-    if shipped.exists():
-        return shipped
-    from services.fitting import fit_domain_partition
-
-    print(f"no shipped partition for {settings.domain}: fitting one now", file=out)
-    target = Path(".rlguard") / f"{settings.domain}-demo-partition.npz"
-    return fit_domain_partition(settings.domain, target, seed=settings.seed)
+    if not shipped.exists():
+        msg = (f"no shipped partition for {settings.domain}: fit one with `rlguard collect` and "
+               "`rlguard fit`, then pass --partition")
+        raise DemoError(msg)
+    return shipped
 
 
 def summarize(observer: Observer, settings: DemoSettings, partition_id: str,
@@ -218,7 +216,7 @@ def run_demo(settings: DemoSettings, out: TextIO = sys.stdout) -> dict[str, Any]
     from monitor.partition import Partition
 
     t0 = time.monotonic()
-    partition_path = resolve_partition(settings, out)
+    partition_path = resolve_partition(settings)
     partition = Partition.load(partition_path, expected_env_id=settings.domain)
     port = settings.port or free_port()
     keys = Keys(settings.run_id)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import msgpack
@@ -185,10 +186,8 @@ def test_strategy_covers_every_kind() -> None:
 @given(st.binary(max_size=200))
 def test_garbage_bytes_raise_protocol_error_only(payload: bytes) -> None:
     """Random bytes either decode to a valid message or raise ProtocolError, nothing else."""
-    try:
+    with contextlib.suppress(ProtocolError):
         decode(payload)
-    except ProtocolError:
-        pass
 
 
 @pytest.mark.parametrize(
