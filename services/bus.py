@@ -16,11 +16,15 @@ from types import TracebackType
 
 import zenoh
 
-from protocol import Message, encode
+from protocol import Message, RlguardError, encode
 from protocol.keys import ROOT
 from services.settings import BusSettings
 
 log = logging.getLogger(__name__)
+
+
+class BusError(RlguardError):
+    """The bus cannot be joined (no router at the endpoint, an endpoint in use)."""
 
 
 def zenoh_config(settings: BusSettings) -> zenoh.Config:
@@ -51,7 +55,13 @@ class Bus:
     """One zenoh session of one node: publishers, subscriptions into an inbox, liveliness."""
 
     def __init__(self, settings: BusSettings) -> None:
-        self.session = zenoh.open(zenoh_config(settings))
+        try:
+            self.session = zenoh.open(zenoh_config(settings))
+        except zenoh.ZError as exc:
+            where = ", ".join(settings.connect or settings.listen) or "(no endpoint)"
+            msg = (f"cannot open a {settings.mode} session on {where}: {exc}. "
+                   "Is a router running (`rlguard router`)?")
+            raise BusError(msg) from exc
         self.inbox: queue.SimpleQueue[Delivery] = queue.SimpleQueue()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscribers: list[zenoh.Subscriber] = []
@@ -95,6 +105,9 @@ class Bus:
         self.publish_raw(key, encode(message))
 
     def publish_raw(self, key: str, payload: bytes) -> None:
+        self._publisher(key).put(payload)
+
+    def _publisher(self, key: str) -> zenoh.Publisher:
         publisher = self._publishers.get(key)
         if publisher is None:
             publisher = self.session.declare_publisher(
@@ -104,7 +117,17 @@ class Bus:
                 express=True,
             )
             self._publishers[key] = publisher
-        publisher.put(payload)
+        return publisher
+
+    def await_subscribers(self, key: str, timeout_s: float) -> bool:
+        """Wait until some subscriber matches `key` (zenoh drops what nobody subscribes to)."""
+        publisher = self._publisher(key)
+        deadline = time.monotonic() + timeout_s
+        while not publisher.matching_status.matching:
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.02)
+        return True
 
     def announce(self, run_id: str, node: str) -> None:
         """Declare this node alive for `run_id` (a killed node's token vanishes at once)."""

@@ -21,7 +21,7 @@ from services.settings import (
 NodeSettings = EnvNodeSettings | ProxyNodeSettings | VictimNodeSettings | MonitorNodeSettings
 
 
-def build_node(settings: NodeSettings, bus: Bus) -> Node:
+def build_node(settings: NodeSettings, bus: Bus, partition: Partition | None = None) -> Node:
     """The node a settings object describes, subscribed on `bus`."""
     if isinstance(settings, EnvNodeSettings):
         return EnvNode(settings, bus)
@@ -29,12 +29,14 @@ def build_node(settings: NodeSettings, bus: Bus) -> Node:
         return ProxyNode(settings, bus)
     if isinstance(settings, VictimNodeSettings):
         return VictimNode(settings, bus)
-    partition = Partition.load(settings.partition)
-    return MonitorNode(settings, bus, partition)
+    return MonitorNode(settings, bus, partition or Partition.load(settings.partition))
 
 
 def run_node(settings: NodeSettings, stop: threading.Event | None = None) -> NodeStats:
     """Open a session, run the node until it finishes (or `stop`), close the session."""
+    # A bad partition file fails before any session opens.
+    partition = (Partition.load(settings.partition)
+                 if isinstance(settings, MonitorNodeSettings) else None)
     with Bus(settings.bus) as bus:
-        node = build_node(settings, bus)
+        node = build_node(settings, bus, partition)
         return node.run(stop)

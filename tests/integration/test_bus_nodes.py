@@ -67,7 +67,10 @@ def test_clean_run_flows_through_proxy_and_loses_nothing(hub: Hub,
 
     def done(seen: list[tuple[str, Message]]) -> bool:
         ends = _ends(seen)
-        return len(ends) == 2 and len(_of(seen, Score)) >= sum(e.steps for e in ends)
+        steps = sum(e.steps for e in ends)
+        return len(ends) == 2 and all(
+            len(_of(seen, kind)) >= steps for kind in (Score, Transition, GroundTruth)
+        )
 
     seen = hub.collect(done)
     ends = _ends(seen)

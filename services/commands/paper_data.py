@@ -1,0 +1,288 @@
+"""`rlguard paper-data DIR --json OUT [--plots DIR]`: the whole evaluation on the authors' data.
+
+For each folder holding `standard_transitions.txt` and each attack file: k in --ks, with and
+without the reward column, raw and standardised, the state-only baseline, and every rule.
+Prints the results beside the paper's published values.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+from protocol.errors import RlguardError
+
+
+def _ints(text: str) -> tuple[int, ...]:
+    try:
+        values = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError as exc:
+        msg = f"expected comma-separated integers, got {text!r}"
+        raise argparse.ArgumentTypeError(msg) from exc
+    if not values or min(values) < 1:
+        msg = f"expected positive integers, got {text!r}"
+        raise argparse.ArgumentTypeError(msg)
+    return values
+
+
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(v.strip() for v in text.split(",") if v.strip())
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "paper-data",
+        help="evaluate the detector on the authors' published transitions",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("root", type=Path, help="folder tree in the authors' text format")
+    p.add_argument("--json", required=True, type=Path, help="flat list of records (JSON)")
+    p.add_argument("--plots", type=Path, default=None, help="folder for ROC/elbow/Gamma PNGs")
+    p.add_argument(
+        "--ks", type=_ints, default=(64, 256, 1024), help="k values (default 64,256,1024)"
+    )
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-iter", type=int, default=100, help="k-means iterations (n_init=1)")
+    p.add_argument("--scalings", type=_names, default=("raw", "standard"))
+    p.add_argument(
+        "--reward",
+        choices=("both", "with", "without"),
+        default="both",
+        help="variants with/without the reward column",
+    )
+    p.add_argument("--no-state-baseline", action="store_true", help="skip the s'-only detector")
+    p.add_argument(
+        "--calibration-fraction",
+        type=float,
+        default=0.5,
+        help="share of validation episodes used to calibrate (the rest: clean test)",
+    )
+    p.add_argument("--target-fpr", type=float, default=0.001, help="per-step target, 'calibrated'")
+    p.add_argument(
+        "--target-false-halts",
+        type=float,
+        default=1.0,
+        help="false halts per 100 clean episodes targeted by the episode-level rules",
+    )
+    p.add_argument("--elbow-ks", type=_ints, default=(8, 16, 32, 64, 128, 256, 512, 1024))
+    p.add_argument(
+        "--elbow-runs",
+        type=int,
+        default=3,
+        help="initialisations per k (the paper used 10; 0 = no elbow)",
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def _fmt(x: float | None, spec: str = ".3f") -> str:
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "-"
+    return format(x, spec)
+
+
+def _table(results: list[Any], k: int) -> list[str]:
+    from monitor.evaluation import (
+        DEPLOYABLE_RULES,
+        PAPER_AUC_FLOOR,
+        PAPER_TABLE3,
+        best_deployable,
+        paper_attack_column,
+        paper_domain,
+    )
+
+    lines = [
+        f"Detection at k = {k} (raw features). AUC: global-threshold sweep over the attack file's "
+        "transitions (paper Fig. 5: > 0.8 for grid and CartPole).",
+        "paper rule: TPR / accuracy on the attack file, clean false halts per 100 episodes, beside "
+        "Table 3's accuracy.",
+        "best deployable: the calibrated/sequential rule with <= 1 false halt per 100 clean test "
+        "episodes and the highest episode detection rate.",
+        "",
+        "columns: AUC (transition detector), AUCst (state-only baseline, Section 6.2); paper rule "
+        "TPR, acc, FH (false halts / 100 clean episodes), T3 (Table 3); best deployable rule: "
+        "det (episode detection rate), FH, median and p90 delay in steps.",
+        "",
+        f"{'domain/folder':28} {'attack':10} {'reward':6} {'AUC':>6} {'AUCst':>6} "
+        f"{'TPR':>5} {'acc':>5} {'FH':>5} {'T3':>5} | {'best rule':18} {'det':>5} {'FH':>5} "
+        f"{'med':>4} {'p90':>4} {'clean ep':>8}",
+    ]
+    for res in results:
+        f = res.folder
+        dom = paper_domain(f.domain)
+        recs = [r for r in res.records if r["k"] == k and r["scaling"] == "raw"]
+        attacks = list(dict.fromkeys(r["attack"] for r in recs))
+        for reward in (True, False):
+            for a in attacks:
+                sel = [
+                    r
+                    for r in recs
+                    if r["attack"] == a
+                    and r["features"] == "transition"
+                    and r["reward_column"] == reward
+                ]
+                if not sel:
+                    continue
+                by_rule = {r["rule"]: r for r in sel}
+                paper = by_rule.get("paper", sel[0])
+                state = [r for r in recs if r["attack"] == a and r["features"] == "state"]
+                col = paper_attack_column(a, f.folder)
+                t3 = PAPER_TABLE3.get(dom or "", {}).get(col or "")
+                best = best_deployable([r for r in sel if r["rule"] in DEPLOYABLE_RULES])
+                floor = PAPER_AUC_FLOOR.get(dom or "")
+                auc_txt = _fmt(paper["auc"])
+                if floor is not None and paper["auc"] is not None and paper["auc"] < floor:
+                    auc_txt += "!"
+                best_txt = (
+                    f"{best['rule']:18} {_fmt(best['episode_detection_rate'])[:5]:>5} "
+                    f"{_fmt(best['false_halts_per_100_clean_episodes'], '.1f'):>5} "
+                    f"{_fmt(best['median_delay_steps'], '.0f'):>4} "
+                    f"{_fmt(best['p90_delay_steps'], '.0f'):>4}"
+                    if best
+                    else f"{'(none within budget)':18} {'':>5} {'':>5} {'':>4} {'':>4}"
+                )
+                lines.append(
+                    f"{f.domain + '/' + f.folder:28} {a:10} {'yes' if reward else 'no':6} "
+                    f"{auc_txt:>6} {_fmt(state[0]['auc'] if state else None):>6} "
+                    f"{_fmt(paper['tpr'])[:5]:>5} {_fmt(paper['accuracy'])[:5]:>5} "
+                    f"{_fmt(paper['false_halts_per_100_clean_episodes'], '.0f'):>5} "
+                    f"{_fmt(t3, '.2f'):>5} | {best_txt} {paper['clean_test_episodes']:>8}"
+                )
+    return lines
+
+
+def _elbow_table(results: list[Any]) -> list[str]:
+    from monitor.evaluation import PAPER_TABLE4, paper_domain
+
+    lines = ["", "Elbow (distortion = k-means inertia, mean +- std) beside Table 4:"]
+    for res in results:
+        if not res.elbow:
+            continue
+        dom = paper_domain(res.folder.domain) or ""
+        ref = PAPER_TABLE4.get(dom, {})
+        lines.append(f"  {res.folder.domain}/{res.folder.folder} (reward, raw):")
+        for pt in res.elbow:
+            paper = ref.get(pt.k)
+            paper_txt = f"{paper[0]:.1f} +- {paper[1]:.1f}" if paper else "-"
+            lines.append(
+                f"    k={pt.k:5d}  ours {pt.mean:12.3f} +- {pt.std:9.3f} ({len(pt.runs)} runs, "
+                f"{pt.n_distinct} distinct rows)   paper {paper_txt}"
+            )
+    return lines
+
+
+def _plots(results: list[Any], out: Path, window: int) -> list[Path]:
+    from monitor.plots import plot_elbow, plot_gamma, plot_roc
+
+    written = []
+    for res in results:
+        f = res.folder
+        stem = f"{f.domain}_{f.folder}".replace("/", "_")
+        for variant, panels in res.roc.items():
+            written.append(
+                plot_roc(
+                    out / f"roc_{stem}_{variant}.png",
+                    f"ROC {f.domain}/{f.folder} {variant}",
+                    panels,
+                )
+            )
+        if res.elbow:
+            written.append(
+                plot_elbow(out / f"elbow_{stem}.png", f"Elbow {f.domain}/{f.folder}", res.elbow)
+            )
+        for variant, (clean, attacked) in res.gamma.items():
+            total = len(clean) + max((len(d) for d in attacked.values()), default=0)
+            w = max(1, min(window, total // 20))
+            written.append(
+                plot_gamma(
+                    out / f"gamma_{stem}_{variant}.png",
+                    f"Gamma^C {f.domain}/{f.folder} {variant}",
+                    clean,
+                    attacked,
+                    w,
+                )
+            )
+    return written
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from monitor.evaluation import (
+        EvalConfig,
+        default_variants,
+        evaluate_folder,
+        units_of_work,
+    )
+    from monitor.paper_data import discover_folders
+
+    rewards = {"both": (True, False), "with": (True,), "without": (False,)}[args.reward]
+    try:
+        bad = [s for s in args.scalings if s not in ("raw", "standard")]
+        if bad:
+            msg = f"unknown scaling {bad[0]!r}: use raw and/or standard"
+            raise RlguardError(msg)
+        if not 0.0 < args.calibration_fraction < 1.0:
+            msg = f"--calibration-fraction must be in (0, 1), got {args.calibration_fraction}"
+            raise RlguardError(msg)
+        config = EvalConfig(
+            ks=args.ks,
+            variants=default_variants(args.scalings, rewards, not args.no_state_baseline),
+            seed=args.seed,
+            max_iter=args.max_iter,
+            calibration_fraction=args.calibration_fraction,
+            target_fpr=args.target_fpr,
+            target_false_halt_rate=args.target_false_halts / 100.0,
+            elbow_ks=args.elbow_ks if args.elbow_runs > 0 else (),
+            elbow_runs=max(args.elbow_runs, 0),
+        )
+        folders = discover_folders(args.root)
+        results = []
+        with tqdm(
+            total=units_of_work(config, len(folders)),
+            disable=args.quiet,
+            file=sys.stderr,
+            unit="fit",
+            dynamic_ncols=True,
+        ) as bar:
+            for folder in folders:
+                results.append(
+                    evaluate_folder(folder, config, progress=bar.set_description, tick=bar.update)
+                )
+        records = [r for res in results for r in res.records]
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(records, indent=1))
+        elbow_path = args.json.with_suffix(".elbow.json")
+        elbow_path.write_text(
+            json.dumps(
+                [
+                    {"domain": res.folder.domain, "folder": res.folder.folder, **pt.to_dict()}
+                    for res in results
+                    for pt in res.elbow
+                ],
+                indent=1,
+            )
+        )
+        plots = _plots(results, args.plots, config.sma_window) if args.plots else []
+    except (RlguardError, OSError) as exc:
+        print(f"rlguard paper-data: error: {exc}", file=sys.stderr)
+        return 2
+    k_top = max(config.ks)
+    for line in _table(results, k_top):
+        print(line)
+    for line in _elbow_table(results):
+        print(line)
+    print("")
+    for res in results:
+        print(f"{res.folder.domain}/{res.folder.folder}: {res.seconds:.1f} s")
+        for note in res.notes:
+            print(f"  note: {note}")
+    print(f"{len(records)} records -> {args.json}; elbow -> {elbow_path}")
+    if plots:
+        print(f"{len(plots)} plots -> {args.plots}")
+    return 0

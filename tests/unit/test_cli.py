@@ -1,0 +1,58 @@
+"""CLI edges: wrong arguments and bad files give a clear message and a non-zero exit."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from services.cli import main
+
+
+def test_unknown_command_exits_2(capsys: pytest.CaptureFixture[str]) -> None:
+    """argparse refuses an unknown sub-command."""
+    with pytest.raises(SystemExit) as info:
+        main(["teleport"])
+    assert info.value.code == 2
+    assert "invalid choice" in capsys.readouterr().err
+
+
+def test_monitor_with_corrupt_partition_is_a_clear_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A corrupt partition file stops the monitor at start with a message naming the file."""
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a partition")
+    code = main(["node", "monitor", "--partition", str(bad), "--connect", "tcp/127.0.0.1:1"])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "rlguard node monitor:" in err
+    assert "bad.npz" in err
+
+
+def test_invalid_run_id_is_rejected(capsys: pytest.CaptureFixture[str]) -> None:
+    """A run id with a key separator is refused before any session opens."""
+    code = main(["node", "env", "--run-id", "a/b"])
+    assert code == 2
+    assert "invalid run id" in capsys.readouterr().err
+
+
+def test_invalid_endpoint_is_rejected(capsys: pytest.CaptureFixture[str]) -> None:
+    """A malformed endpoint is a settings error, not a zenoh crash."""
+    code = main(["node", "victim", "--connect", "127.0.0.1:7447"])
+    assert code == 2
+    assert "invalid setting connect.0" in capsys.readouterr().err
+
+
+def test_demo_with_missing_partition(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The demo names a partition file that does not exist."""
+    code = main(["demo", "--partition", str(tmp_path / "none.npz")])
+    assert code == 1
+    assert "none.npz" in capsys.readouterr().err
+
+
+def test_no_router_is_a_clear_error(capsys: pytest.CaptureFixture[str]) -> None:
+    """A node that cannot reach a router says so and exits 2."""
+    code = main(["node", "victim", "--connect", "tcp/127.0.0.1:1"])
+    assert code == 2
+    assert "Is a router running" in capsys.readouterr().err
