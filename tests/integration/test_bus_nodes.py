@@ -132,3 +132,25 @@ def test_garbage_on_transition_key_is_reported_and_scoring_goes_on(
     scores = _of(seen, Score)
     assert [s.global_step for s in scores] == [0]
     hub.bus.publish(keys.control("monitor"), Control(run_id="garbage", command="stop"))
+
+
+def test_every_node_survives_garbage_on_its_inputs(hub: Hub, cartpole_partition: Path) -> None:
+    """Garbage on each node's input keys is reported by that node; the run still completes."""
+    keys = Keys("robust")
+    _observe(hub, keys)
+    _start_system(hub, "robust", cartpole_partition, attack="none", episodes=1)
+    assert not hub.bus.await_nodes("robust", ["env", "proxy", "victim", "monitor"], 20)
+    for key in (keys.true_transition, keys.perceived_transition, keys.executed_action,
+                keys.action, keys.score, keys.control("env")):
+        hub.bus.publish_raw(key, b"\x92garbage")
+
+    def done(seen: list[tuple[str, Message]]) -> bool:
+        ends = _ends(seen)
+        return bool(ends) and len(_of(seen, Score)) >= ends[0].steps
+
+    seen = hub.collect(done)
+    (end,) = _ends(seen)
+    assert end.outcome != "halted"
+    assert len(_of(seen, Score)) == end.steps
+    reporters = {e.node for e in _of(seen, ErrorReport)}
+    assert reporters == {"env", "proxy", "victim", "monitor"}
