@@ -76,13 +76,19 @@ class Action(_Message):
 
 
 class GroundTruth(_Message):
-    """What the attacker did at a step: for evaluation only, never shown to the monitor."""
+    """What the attacker did at a step: for evaluation only, never shown to the monitor.
+
+    `attacked`/`index`/`delta` describe the decision on this transition's s' (and, for action
+    and reward targets, its action or reward); `s_attacked` says whether its s, the previous
+    perceived state, was perturbed: a transition with either is adversarial.
+    """
 
     kind: Literal["ground_truth"] = "ground_truth"
     episode: Count
     step: Count
     global_step: Count
     attacked: StrictBool
+    s_attacked: StrictBool = False
     index: int
     delta: Vector
     target: AttackTarget = "state"

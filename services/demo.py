@@ -109,7 +109,7 @@ class Observer:
         elif isinstance(message, GroundTruth):
             self.transitions += 1
             rec = self.record(message.episode)
-            if message.attacked:
+            if message.attacked or message.s_attacked:
                 rec.attacked_steps += 1
                 if rec.first_attacked_step is None:
                     rec.first_attacked_step = message.global_step

@@ -184,6 +184,8 @@ def _plots(results: list[Any], out: Path, window: int) -> list[Path]:
         f = res.folder
         stem = f"{f.domain}_{f.folder}".replace("/", "_")
         for variant, panels in res.roc.items():
+            if variant.endswith("-standard"):  # figures for raw features; JSON has both
+                continue
             written.append(
                 plot_roc(
                     out / f"roc_{stem}_{variant}.png",
@@ -196,6 +198,8 @@ def _plots(results: list[Any], out: Path, window: int) -> list[Path]:
                 plot_elbow(out / f"elbow_{stem}.png", f"Elbow {f.domain}/{f.folder}", res.elbow)
             )
         for variant, (clean, attacked) in res.gamma.items():
+            if variant.endswith("-standard"):
+                continue
             total = len(clean) + max((len(d) for d in attacked.values()), default=0)
             w = max(1, min(window, total // 20))
             written.append(

@@ -90,16 +90,18 @@ class ProxyNode(Node):
         self.attack.reset(None)
         self.clean.reset(None)
         self.victim_actions.clear()
+        # s_0 is an observation like any other: the attack may perturb it (as the wrapper does).
         obs_true = np.asarray(start.observation, dtype=np.float64)
-        # s_0 is delivered clean: the paper's attacks perturb the observed s' of a transition.
-        self.decision = None
-        self.perceived_obs = obs_true
-        self.publish(self.keys.perceived_episode_start, start)
+        self.decision = self._decide(obs_true, start.episode)
+        self.perceived_obs = perceive(obs_true, self.decision)
+        self.publish(self.keys.perceived_episode_start,
+                     start.model_copy(update={"observation": self.perceived_obs.tolist()}))
 
     def _on_action(self, action: Action) -> None:
         self.victim_actions[(action.episode, action.step)] = action.action
         executed = action.action
         if self.decision is not None and action.episode == self.episode:
+            # The decision on the observation the victim acted upon may swap its action.
             executed = executed_action(action.action, self.decision)
         self.publish(self.keys.executed_action, action.model_copy(update={"action": executed}))
 
@@ -129,6 +131,8 @@ class ProxyNode(Node):
                 step=true.step,
                 global_step=true.global_step,
                 attacked=decision.attacked,
+                s_attacked=bool(self.decision is not None and self.decision.attacked
+                                and self.decision.target == "state"),
                 index=decision.label,
                 delta=np.asarray(decision.delta, dtype=np.float64).tolist(),
                 target=decision.target,
