@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 from pathlib import Path
 from typing import Any
@@ -20,8 +19,6 @@ from services.settings import (
     ProxyNodeSettings,
     VictimNodeSettings,
 )
-
-log = logging.getLogger(__name__)
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
@@ -115,6 +112,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
-    log.info("%s node done: received %d, published %d, rejected %d", args.node,
-             stats.received, stats.published, stats.errors)
+    rejected = ", ".join(f"{c}: {n}" for c, n in sorted(stats.errors_by_channel.items()))
+    print(f"{args.node} node done: received {stats.received}, published {stats.published}, "
+          f"rejected {stats.errors}" + (f" ({rejected})" if rejected else ""), flush=True)
     return 0

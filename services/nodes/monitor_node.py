@@ -45,6 +45,11 @@ class MonitorNode(Node):
         log.info("monitor: partition %s (%s, k=%d), rule %s", self.partition.partition_id,
                  self.layout.describe(), self.partition.k, self.detector.rule.name)
 
+    def stop(self) -> None:
+        for run_id in sorted(self.scored):
+            log.info("monitor: run %s: %d transitions scored, %d alarms", run_id,
+                     self.scored[run_id], self.alarms[run_id])
+
     def handle(self, delivery: Delivery) -> None:
         if delivery.channel == "control":
             if decode_as(delivery.payload, Control).command == "stop":
