@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
-import torch
-
-from simulators.collect import collect_clean
+from protocol.errors import RlguardError
 from simulators.domains import DOMAINS
-from simulators.victims import load_victim
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -33,9 +31,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from simulators.collect import collect_clean
+    from simulators.victims import load_victim
+
     torch.set_num_threads(1)
-    victim = load_victim(args.env, args.checkpoint)
-    batch = collect_clean(victim, args.env, args.episodes, args.seed, progress=not args.no_progress)
-    out = batch.save(args.out)
+    if args.episodes < 1:
+        print("collect: --episodes must be >= 1", file=sys.stderr)
+        return 2
+    try:
+        victim = load_victim(args.env, args.checkpoint)
+        batch = collect_clean(
+            victim, args.env, args.episodes, args.seed, progress=not args.no_progress
+        )
+        out = batch.save(args.out)
+    except (RlguardError, OSError) as exc:
+        print(f"collect: {exc}", file=sys.stderr)
+        return 2
     print(f"collected {len(batch)} clean transitions in {batch.n_episodes} episodes -> {out}")
     return 0

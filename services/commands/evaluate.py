@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
-import torch
-
+from protocol.errors import RlguardError
 from simulators.domains import DOMAINS
-from simulators.evaluation import DEFAULT_EVAL_SEED, evaluate_victim
-from simulators.victims import load_victim
+
+DEFAULT_EVAL_SEED = 100_000  # simulators.evaluation.DEFAULT_EVAL_SEED, without importing torch
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -31,8 +31,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from simulators.evaluation import evaluate_victim
+    from simulators.victims import load_victim
+
     torch.set_num_threads(1)
-    victim = load_victim(args.env, args.checkpoint)
+    if args.episodes < 1:
+        print("evaluate: --episodes must be >= 1", file=sys.stderr)
+        return 2
+    try:
+        victim = load_victim(args.env, args.checkpoint)
+    except RlguardError as exc:
+        print(f"evaluate: {exc}", file=sys.stderr)
+        return 2
     result = evaluate_victim(victim, args.env, args.episodes, args.seed)
     print(result.summary())
     return 0 if result.passes_bar else 1

@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
+from protocol.errors import RlguardError
 from simulators.domains import DOMAINS
-from simulators.evaluation import DEFAULT_EVAL_SEED, evaluate_victim
-from simulators.training import train_victim
-from simulators.victims import default_checkpoint_path
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -16,7 +15,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "train",
         help="train a victim (Dyna-Q on grid, DQN otherwise) and save its checkpoint",
         description="Train a domain's victim with its tuned defaults, save the checkpoint, and"
-        " print a 100-episode clean evaluation.",
+        " print a 100-episode clean evaluation. Exit code 1 when the domain's bar is missed.",
     )
     parser.add_argument("--env", required=True, choices=sorted(DOMAINS), help="domain name")
     parser.add_argument(
@@ -24,18 +23,33 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
     parser.add_argument(
-        "--out", type=Path, default=None, help="checkpoint path (default: the shipped one)"
+        "--out",
+        type=Path,
+        default=None,
+        help="checkpoint path (default: the shipped one in simulators/checkpoints/)",
     )
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    result = train_victim(
-        args.env, seed=args.seed, episodes=args.episodes, progress=not args.no_progress
-    )
-    out = args.out if args.out is not None else default_checkpoint_path(args.env)
-    result.victim.save(out)
+    # torch loads here, not when the CLI assembles its sub-commands
+    from simulators.evaluation import DEFAULT_EVAL_SEED, evaluate_victim
+    from simulators.training import train_victim
+    from simulators.victims import default_checkpoint_path
+
+    if args.episodes is not None and args.episodes < 1:
+        print("train: --episodes must be >= 1", file=sys.stderr)
+        return 2
+    try:
+        result = train_victim(
+            args.env, seed=args.seed, episodes=args.episodes, progress=not args.no_progress
+        )
+        out = args.out if args.out is not None else default_checkpoint_path(args.env)
+        result.victim.save(out)
+    except (RlguardError, OSError) as exc:
+        print(f"train: {exc}", file=sys.stderr)
+        return 2
     print(
         f"trained {args.env} (seed {args.seed}): {result.episodes_run} episodes,"
         f" {result.env_steps} env steps, {result.seconds:.0f} s; saved {out}"
