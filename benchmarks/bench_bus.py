@@ -35,7 +35,7 @@ class EchoNode(Node):
     def __init__(self, bus: Bus, run_id: str) -> None:
         super().__init__(bus, run_id, idle_timeout_s=30)
         self.keys = Keys(run_id)
-        bus.subscribe(self.keys.perceived_transition, "transition")
+        bus.subscribe(self.keys.perceived_stream, "transition")
 
     def start(self) -> None:
         self.bus.announce(self.run_id, self.name)
@@ -63,17 +63,17 @@ def measure(client: BusSettings, run_id: str, n: int, pings: int) -> tuple[float
         bus.subscribe(keys.score, "score")
         if bus.await_nodes(run_id, ["monitor"], timeout_s=20):
             raise RuntimeError("node did not come up")
-        bus.await_subscribers(keys.perceived_transition, timeout_s=20)
+        bus.await_subscribers(keys.perceived_stream, timeout_s=20)
         t0 = time.perf_counter()
         for message in messages:
-            bus.publish(keys.perceived_transition, message)
+            bus.publish(keys.perceived_stream, message)
         for _ in range(n):
             bus.inbox.get(timeout=30)
         throughput = n / (time.perf_counter() - t0)
         latencies = []
         for message in messages[:pings]:
             t1 = time.perf_counter()
-            bus.publish(keys.perceived_transition, message)
+            bus.publish(keys.perceived_stream, message)
             bus.inbox.get(timeout=30)
             latencies.append((time.perf_counter() - t1) * 1e6)
     return throughput, np.asarray(latencies)

@@ -1,7 +1,7 @@
 """Every zenoh key expression rlguard uses, built in one place.
 
 Layout: `rlguard/<run_id>/<channel>`. The run id is inside the key, so one monitor can watch
-many runs with `rlguard/*/perceived/transition`, and many monitors can share one bus.
+many runs with `rlguard/*/perceived/stream`, and many monitors can share one bus.
 """
 
 from __future__ import annotations
@@ -43,14 +43,11 @@ class Keys:
     def _key(self, *parts: str) -> str:
         return "/".join((ROOT, self.run_id, *parts))
 
-    # env -> proxy: what really happened
+    # env -> proxy: what really happened. One key for episode starts and transitions, so
+    # they arrive in the order they were published (zenoh orders per publisher, not across).
     @property
-    def true_episode_start(self) -> str:
-        return self._key("env", "episode_start")
-
-    @property
-    def true_transition(self) -> str:
-        return self._key("env", "transition")
+    def true_stream(self) -> str:
+        return self._key("env", "stream")
 
     @property
     def episode_end(self) -> str:
@@ -61,14 +58,10 @@ class Keys:
         """proxy -> env: the action the env executes (the victim's, unless an attack swaps it)."""
         return self._key("env", "action")
 
-    # proxy -> victim, monitor: what the victim perceives
+    # proxy (or a live agent, or a replay) -> victim, monitor: what the victim perceives
     @property
-    def perceived_episode_start(self) -> str:
-        return self._key("perceived", "episode_start")
-
-    @property
-    def perceived_transition(self) -> str:
-        return self._key("perceived", "transition")
+    def perceived_stream(self) -> str:
+        return self._key("perceived", "stream")
 
     @property
     def ground_truth(self) -> str:

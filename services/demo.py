@@ -234,8 +234,10 @@ def run_demo(settings: DemoSettings, out: TextIO = sys.stdout) -> dict[str, Any]
                   f"{partition.partition_id} (k={partition.k}), bus tcp/127.0.0.1:{port}",
                   file=out)
             for kind in ("monitor", "proxy", "victim"):
+                # Children's stdout (their counters) would interleave with the live lines.
                 children[kind] = subprocess.Popen(
-                    _node_command(kind, settings, port, partition_path))
+                    _node_command(kind, settings, port, partition_path),
+                    stdout=subprocess.DEVNULL)
             missing = bus.await_nodes(settings.run_id, ("monitor", "proxy", "victim"),
                                       timeout_s=min(60.0, settings.timeout_s))
             if missing:
@@ -243,7 +245,7 @@ def run_demo(settings: DemoSettings, out: TextIO = sys.stdout) -> dict[str, Any]
                 raise DemoError(msg)
             t_ready = time.monotonic()
             children["env"] = subprocess.Popen(
-                _node_command("env", settings, port, partition_path))
+                _node_command("env", settings, port, partition_path), stdout=subprocess.DEVNULL)
             deadline = t_ready + settings.timeout_s
             while time.monotonic() < deadline:
                 with contextlib.suppress(queue.Empty):

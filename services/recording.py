@@ -82,13 +82,13 @@ def replay(batch: TransitionBatch, bus_settings: BusSettings, run_id: str, *,
     labels = batch.label
     with Bus(bus_settings) as bus:
         bus.subscribe(keys.score, "score")
-        if not bus.await_subscribers(keys.perceived_transition, timeout_s=wait_s):
-            msg = f"no monitor subscribes to {keys.perceived_transition} after {wait_s} s"
+        if not bus.await_subscribers(keys.perceived_stream, timeout_s=wait_s):
+            msg = f"no monitor subscribes to {keys.perceived_stream} after {wait_s} s"
             raise ReplayError(msg)
         period = 1.0 / rate_hz if rate_hz else 0.0
         for message in tqdm(batch_transitions(batch, run_id), desc="replay", unit="tr",
                             disable=not progress):
-            bus.publish(keys.perceived_transition, message)
+            bus.publish(keys.perceived_stream, message)
             report.sent += 1
             if period:
                 time.sleep(period)
@@ -119,7 +119,7 @@ def record(bus_settings: BusSettings, run_id: str, domain: str, *, duration_s: f
     transitions: dict[int, Transition] = {}
     labels: dict[int, int] = {}
     with Bus(bus_settings) as bus:
-        bus.subscribe(keys.perceived_transition, "transition")
+        bus.subscribe(keys.perceived_stream, "transition")
         bus.subscribe(keys.ground_truth, "truth")
         deadline = time.monotonic() + duration_s
         while time.monotonic() < deadline and len(transitions) < max_transitions:
@@ -136,7 +136,7 @@ def record(bus_settings: BusSettings, run_id: str, domain: str, *, duration_s: f
             elif isinstance(message, GroundTruth):
                 labels[message.global_step] = message.index if message.attacked else 0
     if not transitions:
-        msg = f"no transitions recorded on {keys.perceived_transition} in {duration_s} s"
+        msg = f"no transitions recorded on {keys.perceived_stream} in {duration_s} s"
         raise ReplayError(msg)
     rows = [transitions[g] for g in sorted(transitions)]
     return TransitionBatch(

@@ -39,11 +39,21 @@ def run(args: argparse.Namespace) -> int:
         print("attack-table: --episodes must be >= 1")
         return 2
 
-    def show(rec: dict[str, Any]) -> None:
+    def show(rec: dict[str, Any], clean: Any, attacked: Any) -> None:
+        # Episode lengths too: the grid's return (10 or 0) hides delays short of a miss.
         print(f"{rec['domain']:12s} {rec['attack']:10s} clean {rec['clean_return']:9.2f}  "
-              f"attacked {rec['attacked_return']:9.2f}  fraction {rec['attacked_fraction']:.3f}",
-              flush=True)
+              f"attacked {rec['attacked_return']:9.2f}  fraction {rec['attacked_fraction']:.3f}  "
+              f"length {clean.mean_length:6.1f} -> {attacked.mean_length:6.1f}", flush=True)
 
+    from simulators.attacks.domain_stats import DOMAIN_STATS
+    from simulators.attacks.stats import victim_checksum
+
+    for domain in args.domains:
+        # Thresholds, epsilons and MO attackers were measured on one victim checkpoint.
+        if DOMAIN_STATS.get(domain, {}).get("victim_sha256") != victim_checksum(domain):
+            print(f"attack-table: warning: {domain} victim checkpoint changed since its attack "
+                  "statistics were measured; rerun `python -m simulators.attacks.stats` and "
+                  "retrain its MO attackers")
     try:
         records = attack_table(args.domains, args.attacks, args.episodes, args.seed, show)
     except RlguardError as exc:

@@ -92,67 +92,80 @@ def _table(results: list[Any], k: int) -> list[str]:
         PAPER_AUC_FLOOR,
         PAPER_TABLE3,
         best_deployable,
+        closest_deployable,
         paper_attack_column,
         paper_domain,
     )
 
     lines = [
-        f"Detection at k = {k} (raw features). AUC: global-threshold sweep over the attack file's "
-        "transitions (paper Fig. 5: > 0.8 for grid and CartPole).",
-        "paper rule: TPR / accuracy on the attack file, clean false halts per 100 episodes, beside "
-        "Table 3's accuracy.",
-        "best deployable: the calibrated/sequential rule with <= 1 false halt per 100 clean test "
-        "episodes and the highest episode detection rate.",
+        f"Detection at k = {k}. variant: reward column yes/no, raw/standardised features.",
+        "AUC: one global threshold swept over the attack file's transitions (paper Fig. 5: "
+        "> 0.8 for grid and CartPole; '!' marks a miss); AUCst: the state-only baseline (6.2).",
+        "paper rule (eq. 6): TPR and accuracy on the attack file, FH = false halts per 100 clean "
+        "test episodes; T3 = Table 3's accuracy.",
+        "best: the deployable rule (calibrated / sequential) with FH <= 1 and the highest episode "
+        "detection rate (det); FHp = false halts per 100 over clean test + unattacked episodes of "
+        "the attack files; med / p90 = detection delay in steps; '*': no rule met FH <= 1, the "
+        "one with the fewest false halts is shown.",
         "",
-        "columns: AUC (transition detector), AUCst (state-only baseline, Section 6.2); paper rule "
-        "TPR, acc, FH (false halts / 100 clean episodes), T3 (Table 3); best deployable rule: "
-        "det (episode detection rate), FH, median and p90 delay in steps.",
-        "",
-        f"{'domain/folder':28} {'attack':10} {'reward':6} {'AUC':>6} {'AUCst':>6} "
-        f"{'TPR':>5} {'acc':>5} {'FH':>5} {'T3':>5} | {'best rule':18} {'det':>5} {'FH':>5} "
-        f"{'med':>4} {'p90':>4} {'clean ep':>8}",
+        f"{'domain/folder':26} {'attack':9} {'variant':17} {'AUC':>6} {'AUCst':>6} "
+        f"{'TPR':>5} {'acc':>5} {'FH':>4} {'T3':>4} | {'best':14} {'det':>5} {'FH':>4} "
+        f"{'FHp':>5} {'med':>3} {'p90':>4} {'clean':>5}",
     ]
     for res in results:
         f = res.folder
         dom = paper_domain(f.domain)
-        recs = [r for r in res.records if r["k"] == k and r["scaling"] == "raw"]
+        recs = [r for r in res.records if r["k"] == k]
         attacks = list(dict.fromkeys(r["attack"] for r in recs))
-        for reward in (True, False):
-            for a in attacks:
-                sel = [
-                    r
-                    for r in recs
-                    if r["attack"] == a
-                    and r["features"] == "transition"
-                    and r["reward_column"] == reward
-                ]
-                if not sel:
-                    continue
-                by_rule = {r["rule"]: r for r in sel}
-                paper = by_rule.get("paper", sel[0])
-                state = [r for r in recs if r["attack"] == a and r["features"] == "state"]
-                col = paper_attack_column(a, f.folder)
-                t3 = PAPER_TABLE3.get(dom or "", {}).get(col or "")
-                best = best_deployable([r for r in sel if r["rule"] in DEPLOYABLE_RULES])
-                floor = PAPER_AUC_FLOOR.get(dom or "")
-                auc_txt = _fmt(paper["auc"])
-                if floor is not None and paper["auc"] is not None and paper["auc"] < floor:
-                    auc_txt += "!"
-                best_txt = (
-                    f"{best['rule']:18} {_fmt(best['episode_detection_rate'])[:5]:>5} "
-                    f"{_fmt(best['false_halts_per_100_clean_episodes'], '.1f'):>5} "
-                    f"{_fmt(best['median_delay_steps'], '.0f'):>4} "
-                    f"{_fmt(best['p90_delay_steps'], '.0f'):>4}"
-                    if best
-                    else f"{'(none within budget)':18} {'':>5} {'':>5} {'':>4} {'':>4}"
-                )
-                lines.append(
-                    f"{f.domain + '/' + f.folder:28} {a:10} {'yes' if reward else 'no':6} "
-                    f"{auc_txt:>6} {_fmt(state[0]['auc'] if state else None):>6} "
-                    f"{_fmt(paper['tpr'])[:5]:>5} {_fmt(paper['accuracy'])[:5]:>5} "
-                    f"{_fmt(paper['false_halts_per_100_clean_episodes'], '.0f'):>5} "
-                    f"{_fmt(t3, '.2f'):>5} | {best_txt} {paper['clean_test_episodes']:>8}"
-                )
+        for a in attacks:
+            for reward in (True, False):
+                for scaling in ("raw", "standard"):
+                    sel = [
+                        r
+                        for r in recs
+                        if r["attack"] == a
+                        and r["features"] == "transition"
+                        and r["reward_column"] == reward
+                        and r["scaling"] == scaling
+                    ]
+                    if not sel:
+                        continue
+                    paper = next((r for r in sel if r["rule"] == "paper"), sel[0])
+                    state = [
+                        r
+                        for r in recs
+                        if r["attack"] == a and r["features"] == "state" and r["scaling"] == scaling
+                    ]
+                    t3 = PAPER_TABLE3.get(dom or "", {}).get(paper_attack_column(a, f.folder) or "")
+                    deployable = [r for r in sel if r["rule"] in DEPLOYABLE_RULES]
+                    best = best_deployable(deployable)
+                    mark = ""
+                    if best is None:  # nothing within budget: show the closest, marked '*'
+                        best, mark = closest_deployable(deployable), "*"
+                    floor = PAPER_AUC_FLOOR.get(dom or "")
+                    auc_txt = _fmt(paper["auc"])
+                    if floor is not None and paper["auc"] is not None and paper["auc"] < floor:
+                        auc_txt += "!"
+                    if best:
+                        fh_pool = best["false_halts_per_100_clean_and_unattacked_episodes"]
+                        det = _fmt(best["episode_detection_rate"])[:5]
+                        best_txt = (
+                            f"{best['rule'] + mark:14} {det:>5} "
+                            f"{_fmt(best['false_halts_per_100_clean_episodes'], '.0f'):>4} "
+                            f"{_fmt(fh_pool, '.1f'):>5} "
+                            f"{_fmt(best['median_delay_steps'], '.0f'):>3} "
+                            f"{_fmt(best['p90_delay_steps'], '.0f'):>4}"
+                        )
+                    else:
+                        best_txt = f"{'(no detection)':14} {'':>5} {'':>4} {'':>5} {'':>3} {'':>4}"
+                    variant = f"{'reward' if reward else 'no-reward'}/{scaling}"
+                    lines.append(
+                        f"{f.domain + '/' + f.folder:26} {a:9} {variant:17} {auc_txt:>6} "
+                        f"{_fmt(state[0]['auc'] if state else None):>6} "
+                        f"{_fmt(paper['tpr'])[:5]:>5} {_fmt(paper['accuracy'])[:5]:>5} "
+                        f"{_fmt(paper['false_halts_per_100_clean_episodes'], '.0f'):>4} "
+                        f"{_fmt(t3, '.2f'):>4} | {best_txt} {paper['clean_test_episodes']:>5}"
+                    )
     return lines
 
 

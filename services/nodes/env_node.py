@@ -57,7 +57,7 @@ class EnvNode(Node):
         self.episode_return = 0.0
         self.waiting_since = time.monotonic()
         self.publish(
-            self.keys.true_episode_start,
+            self.keys.true_stream,
             EpisodeStart(
                 run_id=self.run_id,
                 episode=self.episode,
@@ -111,7 +111,7 @@ class EnvNode(Node):
         self.obs, reward, terminated, truncated, _ = self.env.step(action.action)
         self.episode_return += float(reward)
         self.publish(
-            self.keys.true_transition,
+            self.keys.true_stream,
             Transition(
                 run_id=self.run_id,
                 episode=self.episode,

@@ -12,8 +12,17 @@ from collections import Counter
 from monitor.detector import Detector
 from monitor.partition import Partition
 from monitor.rules import PaperRadiusRule, rule_from_partition
-from protocol import Alarm, Control, Keys, Score, Transition, run_id_of
-from protocol.codec import decode_as
+from protocol import (
+    Alarm,
+    Control,
+    EpisodeStart,
+    Keys,
+    ProtocolError,
+    Score,
+    Transition,
+    run_id_of,
+)
+from protocol.codec import decode, decode_as
 from services.bus import Bus, Delivery
 from services.nodes.base import Node
 from services.settings import MonitorNodeSettings
@@ -36,7 +45,7 @@ class MonitorNode(Node):
         self.scored: Counter[str] = Counter()
         self.alarms: Counter[str] = Counter()
         keys = Keys(settings.run_id)
-        bus.subscribe(keys.perceived_transition, "transition")
+        bus.subscribe(keys.perceived_stream, "stream")
         bus.subscribe(keys.control("monitor"), "control")
 
     def start(self) -> None:
@@ -55,8 +64,15 @@ class MonitorNode(Node):
             if decode_as(delivery.payload, Control).command == "stop":
                 self.finished = True
             return
-        transition = decode_as(delivery.payload, Transition, state_dim=self.layout.state_dim)
-        run_id = run_id_of(delivery.key)
+        message = decode(delivery.payload, state_dim=self.layout.state_dim)
+        if isinstance(message, EpisodeStart):
+            return  # no transition yet: the first one of the episode is scored
+        if not isinstance(message, Transition):
+            msg = f"a {message.kind} message on the perceived stream"
+            raise ProtocolError(msg)
+        self._score(run_id_of(delivery.key), message)
+
+    def _score(self, run_id: str, transition: Transition) -> None:
         row = self.layout.vectorize(transition.s, transition.a, transition.s_next, transition.r)
         verdict = self.detector.score_one(row)
         paper_threshold, paper_alarm = self.paper_rule.apply(

@@ -18,7 +18,7 @@ from protocol import (
     ProtocolError,
     Transition,
 )
-from protocol.codec import decode_as
+from protocol.codec import decode, decode_as
 from services.bus import Bus, Delivery
 from services.nodes.base import Node
 from services.settings import ProxyNodeSettings
@@ -53,8 +53,7 @@ class ProxyNode(Node):
         self.perceived_obs: np.ndarray = np.zeros(self.spec.state_dim)
         self.decision: AttackDecision | None = None
         self.victim_actions: dict[tuple[int, int], int] = {}
-        bus.subscribe(self.keys.true_episode_start, "start")
-        bus.subscribe(self.keys.true_transition, "transition")
+        bus.subscribe(self.keys.true_stream, "stream")
         bus.subscribe(self.keys.action, "action")
         bus.subscribe(self.keys.control("proxy"), "control")
 
@@ -71,12 +70,15 @@ class ProxyNode(Node):
         return strategy.decide(obs_true, self.victim)
 
     def handle(self, delivery: Delivery) -> None:
-        if delivery.channel == "start":
-            self._on_start(decode_as(delivery.payload, EpisodeStart))
-        elif delivery.channel == "transition":
-            self._on_transition(
-                decode_as(delivery.payload, Transition, state_dim=self.spec.state_dim)
-            )
+        if delivery.channel == "stream":
+            message = decode(delivery.payload, state_dim=self.spec.state_dim)
+            if isinstance(message, EpisodeStart):
+                self._on_start(message)
+            elif isinstance(message, Transition):
+                self._on_transition(message)
+            else:
+                msg = f"a {message.kind} message on the env stream"
+                raise ProtocolError(msg)
         elif delivery.channel == "action":
             self._on_action(decode_as(delivery.payload, Action))
         else:
@@ -94,7 +96,7 @@ class ProxyNode(Node):
         obs_true = np.asarray(start.observation, dtype=np.float64)
         self.decision = self._decide(obs_true, start.episode)
         self.perceived_obs = perceive(obs_true, self.decision)
-        self.publish(self.keys.perceived_episode_start,
+        self.publish(self.keys.perceived_stream,
                      start.model_copy(update={"observation": self.perceived_obs.tolist()}))
 
     def _on_action(self, action: Action) -> None:
@@ -122,7 +124,7 @@ class ProxyNode(Node):
                 "r": perceived_reward(true.r, decision),
             }
         )
-        self.publish(self.keys.perceived_transition, perceived)
+        self.publish(self.keys.perceived_stream, perceived)
         self.publish(
             self.keys.ground_truth,
             GroundTruth(

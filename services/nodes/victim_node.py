@@ -22,7 +22,7 @@ from protocol import (
     Score,
     Transition,
 )
-from protocol.codec import decode_as
+from protocol.codec import decode, decode_as
 from services.bus import Bus, Delivery
 from services.nodes.base import Node
 from services.settings import VictimNodeSettings
@@ -56,8 +56,7 @@ class VictimNode(Node):
         self.halts = 0
         self.pending: dict[int, _PendingStep] = {}  # global_step -> step waiting for its score
         self.early_scores: dict[int, Score] = {}  # scores that arrived before their transition
-        bus.subscribe(self.keys.perceived_episode_start, "start")
-        bus.subscribe(self.keys.perceived_transition, "transition")
+        bus.subscribe(self.keys.perceived_stream, "stream")
         bus.subscribe(self.keys.score, "score")
         bus.subscribe(self.keys.alarm, "alarm")
         bus.subscribe(self.keys.control("victim"), "control")
@@ -67,12 +66,15 @@ class VictimNode(Node):
 
     def handle(self, delivery: Delivery) -> None:
         match delivery.channel:
-            case "start":
-                self._on_start(decode_as(delivery.payload, EpisodeStart))
-            case "transition":
-                self._on_transition(
-                    decode_as(delivery.payload, Transition, state_dim=self.spec.state_dim)
-                )
+            case "stream":
+                message = decode(delivery.payload, state_dim=self.spec.state_dim)
+                if isinstance(message, EpisodeStart):
+                    self._on_start(message)
+                elif isinstance(message, Transition):
+                    self._on_transition(message)
+                else:
+                    msg = f"a {message.kind} message on the perceived stream"
+                    raise ProtocolError(msg)
             case "score":
                 self._on_score(decode_as(delivery.payload, Score))
             case "alarm":

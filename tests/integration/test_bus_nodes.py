@@ -53,7 +53,7 @@ def _of(seen: list[tuple[str, Message]], kind: type) -> list:  # type: ignore[ty
 
 def _observe(hub: Hub, keys: Keys) -> None:
     for channel, key in (("end", keys.episode_end), ("score", keys.score),
-                         ("truth", keys.ground_truth), ("perceived", keys.perceived_transition),
+                         ("truth", keys.ground_truth), ("perceived", keys.perceived_stream),
                          ("error", keys.error("*")), ("alarm", keys.alarm)):
         hub.bus.subscribe(key, channel)
 
@@ -119,10 +119,10 @@ def test_garbage_on_transition_key_is_reported_and_scoring_goes_on(
     good = Transition(run_id="garbage", episode=0, step=0, global_step=0, s=[0.0] * 4, a=1,
                       s_next=[0.01] * 4, r=1.0, terminated=False, truncated=False)
     wide = good.model_copy(update={"s": [0.0] * 5, "s_next": [0.0] * 5, "global_step": 1})
-    hub.bus.publish_raw(keys.perceived_transition, b"\x00garbage\xff")
-    hub.bus.publish_raw(keys.perceived_transition, msgpack.packb({"kind": "transition", "v": 9}))
-    hub.bus.publish(keys.perceived_transition, wide)
-    hub.bus.publish(keys.perceived_transition, good)
+    hub.bus.publish_raw(keys.perceived_stream, b"\x00garbage\xff")
+    hub.bus.publish_raw(keys.perceived_stream, msgpack.packb({"kind": "transition", "v": 9}))
+    hub.bus.publish(keys.perceived_stream, wide)
+    hub.bus.publish(keys.perceived_stream, good)
     seen = hub.collect(lambda s: bool(_of(s, Score)) and len(_of(s, ErrorReport)) >= 3)
     errors = _of(seen, ErrorReport)
     assert [e.error_count for e in errors] == [1, 2, 3]
@@ -140,7 +140,7 @@ def test_every_node_survives_garbage_on_its_inputs(hub: Hub, cartpole_partition:
     _observe(hub, keys)
     _start_system(hub, "robust", cartpole_partition, attack="none", episodes=1)
     assert not hub.bus.await_nodes("robust", ["env", "proxy", "victim", "monitor"], 20)
-    for key in (keys.true_transition, keys.perceived_transition, keys.executed_action,
+    for key in (keys.true_stream, keys.perceived_stream, keys.executed_action,
                 keys.action, keys.score, keys.control("env")):
         hub.bus.publish_raw(key, b"\x92garbage")
 

@@ -40,7 +40,7 @@ def test_proxy_node_and_wrapper_agree(hub: Hub, attack: str) -> None:
     run_id = f"agree-{attack}"
     keys = Keys(run_id)
     for channel, key in (("end", keys.episode_end), ("truth", keys.ground_truth),
-                         ("perceived", keys.perceived_transition)):
+                         ("perceived", keys.perceived_stream)):
         hub.bus.subscribe(key, channel)
     bus = hub.client()
     hub.start("proxy", ProxyNodeSettings(run_id=run_id, attack=attack, seed=SEED, bus=bus,
@@ -54,7 +54,8 @@ def test_proxy_node_and_wrapper_agree(hub: Hub, attack: str) -> None:
         ends = [m for _, m in seen if isinstance(m, EpisodeEnd)]
         steps = sum(e.steps for e in ends)
         truths = sum(isinstance(m, GroundTruth) for _, m in seen)
-        return len(ends) == 2 and truths >= steps
+        perceived = sum(isinstance(m, Transition) for _, m in seen)
+        return len(ends) == 2 and min(truths, perceived) >= steps
 
     seen = hub.collect(done)
     perceived = sorted((m for _, m in seen if isinstance(m, Transition)),

@@ -247,7 +247,7 @@ def test_messages_are_frozen() -> None:
 def test_keys_carry_run_id_and_wildcard() -> None:
     """Keys put the run id second, and the wildcard form matches any run."""
     keys = Keys("run-7")
-    assert keys.perceived_transition == "rlguard/run-7/perceived/transition"
+    assert keys.perceived_stream == "rlguard/run-7/perceived/stream"
     assert keys.control("victim") == "rlguard/run-7/control/victim"
     assert Keys.any_run().alarm == "rlguard/*/monitor/alarm"
     assert run_id_of(keys.score) == "run-7"
