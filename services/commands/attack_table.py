@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -36,14 +37,17 @@ def run(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(1)
     if args.episodes < 1:
-        print("attack-table: --episodes must be >= 1")
+        print("rlguard attack-table: --episodes must be >= 1", file=sys.stderr)
         return 2
 
     def show(rec: dict[str, Any], clean: Any, attacked: Any) -> None:
         # Episode lengths too: the grid's return (10 or 0) hides delays short of a miss.
-        print(f"{rec['domain']:12s} {rec['attack']:10s} clean {rec['clean_return']:9.2f}  "
-              f"attacked {rec['attacked_return']:9.2f}  fraction {rec['attacked_fraction']:.3f}  "
-              f"length {clean.mean_length:6.1f} -> {attacked.mean_length:6.1f}", flush=True)
+        print(
+            f"{rec['domain']:12s} {rec['attack']:10s} clean {rec['clean_return']:9.2f}  "
+            f"attacked {rec['attacked_return']:9.2f}  fraction {rec['attacked_fraction']:.3f}  "
+            f"length {clean.mean_length:6.1f} -> {attacked.mean_length:6.1f}",
+            flush=True,
+        )
 
     from simulators.attacks.domain_stats import DOMAIN_STATS
     from simulators.attacks.stats import victim_checksum
@@ -51,14 +55,17 @@ def run(args: argparse.Namespace) -> int:
     for domain in args.domains:
         # Thresholds, epsilons and MO attackers were measured on one victim checkpoint.
         if DOMAIN_STATS.get(domain, {}).get("victim_sha256") != victim_checksum(domain):
-            print(f"attack-table: warning: {domain} victim checkpoint changed since its attack "
-                  "statistics were measured; rerun `python -m simulators.attacks.stats` and "
-                  "retrain its MO attackers")
+            print(
+                f"rlguard attack-table: warning: {domain} victim checkpoint changed since its "
+                "attack statistics were measured; rerun `python -m simulators.attacks.stats` "
+                "and retrain its MO attackers",
+                file=sys.stderr,
+            )
     try:
         records = attack_table(args.domains, args.attacks, args.episodes, args.seed, show)
     except RlguardError as exc:
-        print(f"attack-table: {exc}")
-        return 1
+        print(f"rlguard attack-table: {exc}", file=sys.stderr)
+        return 2
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(records, indent=1) + "\n")
     print(f"wrote {len(records)} records to {args.json}")

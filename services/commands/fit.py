@@ -83,6 +83,11 @@ def run(args: argparse.Namespace) -> int:
         layout = TransitionLayout(batch.state_dim, include_reward=not args.no_reward)
         X = layout.from_batch(batch)
         fit_mask, hold_mask = split_episodes(batch.episode, args.holdout_fraction, args.seed)
+        print(
+            f"rlguard fit: k-means k={args.k} on {int(fit_mask.sum())} transitions ...",
+            file=sys.stderr,
+            flush=True,
+        )
         t0 = time.perf_counter()
         partition = fit_partition(
             X[fit_mask],

@@ -58,7 +58,9 @@ def register(subparsers: Any) -> None:
     proxy.add_argument("--attack", default="uniform",
                        help="none, uniform, strategic, qvalue, mo-0.2, mo-0.7, fgsm, pgd")
     proxy.add_argument("--seed", type=int, default=0)
-    proxy.add_argument("--attack-from-episode", type=int, default=0)
+    proxy.add_argument("--attack-from-episode", type=int, default=0,
+                       help="relay clean before this episode (attack_on/attack_off controls"
+                       " switch it at the next episode start)")
     proxy.add_argument("--victim-checkpoint", type=Path, default=None)
 
     victim = kinds.add_parser("victim", help="the trained agent")

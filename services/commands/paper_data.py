@@ -80,6 +80,17 @@ def register(subparsers: Any) -> None:
     p.set_defaults(func=run)
 
 
+def _json_safe(x: Any) -> Any:
+    """NaN and inf become null, so the file is strict JSON."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_json_safe(v) for v in x]
+    return x
+
+
 def _fmt(x: float | None, spec: str = ".3f") -> str:
     if x is None or (isinstance(x, float) and math.isnan(x)):
         return "-"
@@ -273,18 +284,14 @@ def run(args: argparse.Namespace) -> int:
                 )
         records = [r for res in results for r in res.records]
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(records, indent=1))
+        args.json.write_text(json.dumps(_json_safe(records), indent=1, allow_nan=False))
         elbow_path = args.json.with_suffix(".elbow.json")
-        elbow_path.write_text(
-            json.dumps(
-                [
-                    {"domain": res.folder.domain, "folder": res.folder.folder, **pt.to_dict()}
-                    for res in results
-                    for pt in res.elbow
-                ],
-                indent=1,
-            )
-        )
+        points = [
+            {"domain": res.folder.domain, "folder": res.folder.folder, **pt.to_dict()}
+            for res in results
+            for pt in res.elbow
+        ]
+        elbow_path.write_text(json.dumps(_json_safe(points), indent=1, allow_nan=False))
         plots = _plots(results, args.plots, config.sma_window) if args.plots else []
     except (RlguardError, OSError) as exc:
         print(f"rlguard paper-data: error: {exc}", file=sys.stderr)

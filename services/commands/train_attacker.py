@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -30,16 +31,24 @@ def run(args: argparse.Namespace) -> int:
     from simulators.attacks.train_mo import train_mo_attacker
 
     if not 0.0 <= args.w <= 1.0:
-        print("train-attacker: --w must lie in [0, 1]")
+        print("rlguard train-attacker: --w must lie in [0, 1]", file=sys.stderr)
         return 2
     try:
-        result = train_mo_attacker(args.env, args.w, seed=args.seed, steps=args.steps,
-                                   path=args.out, progress=not args.no_progress)
+        result = train_mo_attacker(
+            args.env,
+            args.w,
+            seed=args.seed,
+            steps=args.steps,
+            path=args.out,
+            progress=not args.no_progress,
+        )
     except RlguardError as exc:
-        print(f"train-attacker: {exc}")
-        return 1
+        print(f"rlguard train-attacker: {exc}", file=sys.stderr)
+        return 2
     ev = result.eval
-    print(f"wrote {result.path} after {result.steps} steps in {result.seconds:.0f} s; greedy eval: "
-          f"victim return {ev.get('victim_return', float('nan')):.1f}, attacked fraction "
-          f"{ev.get('attacked_fraction', float('nan')):.3f}")
+    print(
+        f"wrote {result.path} after {result.steps} steps in {result.seconds:.0f} s; greedy eval: "
+        f"victim return {ev.get('victim_return', float('nan')):.1f}, attacked fraction "
+        f"{ev.get('attacked_fraction', float('nan')):.3f}"
+    )
     return 0

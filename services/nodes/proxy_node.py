@@ -49,6 +49,7 @@ class ProxyNode(Node):
         )
         self.clean = make_attack("none", settings.domain, seed=settings.seed, victim=self.victim)
         self.forced: bool | None = None  # set by attack_on / attack_off control
+        self.active = False  # fixed for a whole episode: strategies count steps from reset
         self.episode = -1
         self.perceived_obs: np.ndarray = np.zeros(self.spec.state_dim)
         self.decision: AttackDecision | None = None
@@ -65,8 +66,8 @@ class ProxyNode(Node):
             return self.forced
         return episode >= self.settings.attack_from_episode
 
-    def _decide(self, obs_true: np.ndarray, episode: int) -> AttackDecision:
-        strategy = self.attack if self.attack_active(episode) else self.clean
+    def _decide(self, obs_true: np.ndarray) -> AttackDecision:
+        strategy = self.attack if self.active else self.clean
         return strategy.decide(obs_true, self.victim)
 
     def handle(self, delivery: Delivery) -> None:
@@ -89,12 +90,13 @@ class ProxyNode(Node):
             msg = f"episode start has {len(start.observation)} components, expected "
             raise ProtocolError(msg + str(self.spec.state_dim))
         self.episode = start.episode
+        self.active = self.attack_active(start.episode)
         self.attack.reset(None)
         self.clean.reset(None)
         self.victim_actions.clear()
         # s_0 is an observation like any other: the attack may perturb it (as the wrapper does).
         obs_true = np.asarray(start.observation, dtype=np.float64)
-        self.decision = self._decide(obs_true, start.episode)
+        self.decision = self._decide(obs_true)
         self.perceived_obs = perceive(obs_true, self.decision)
         self.publish(self.keys.perceived_stream,
                      start.model_copy(update={"observation": self.perceived_obs.tolist()}))
@@ -112,7 +114,7 @@ class ProxyNode(Node):
             msg = f"transition of episode {true.episode} while relaying episode {self.episode}"
             raise ProtocolError(msg)
         obs_true = np.asarray(true.s_next, dtype=np.float64)
-        decision = self._decide(obs_true, true.episode)
+        decision = self._decide(obs_true)
         obs_perceived = perceive(obs_true, decision)
         # The victim experiences its own action, even when the env executed a swapped one.
         victim_action = self.victim_actions.pop((true.episode, true.step), true.a)
@@ -138,13 +140,14 @@ class ProxyNode(Node):
                 index=decision.label,
                 delta=np.asarray(decision.delta, dtype=np.float64).tolist(),
                 target=decision.target,
-                strategy=self.attack.name if self.attack_active(true.episode) else "none",
+                strategy=self.attack.name if self.active else "none",
             ),
         )
         self.perceived_obs = obs_perceived
         self.decision = decision
 
     def _on_control(self, control: Control) -> None:
+        # attack_on / attack_off take effect at the next episode start.
         if control.command == "attack_on":
             self.forced = True
         elif control.command == "attack_off":

@@ -13,7 +13,7 @@ state is cleared and the RNG stream continues. Callers call ``reset(None)`` at e
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
@@ -89,11 +89,11 @@ class AttackContext:
     state_dim: int
     n_actions: int
     vectors: NDArray[np.float64]  # (N, state_dim), the perturbation set; row i-1 is index i
-    low: NDArray[np.float64]  # observation-space bounds: perceived states are kept inside
+    low: NDArray[np.float64]  # observation-space bounds
     high: NDArray[np.float64]
+    clip: bool = False  # keep perceived states inside [low, high] (default: grid only)
     target: Target = "state"
     reward_delta: float = -1.0
-    extra: dict[str, object] = field(default_factory=dict)
 
 
 class AttackStrategy(ABC):
@@ -123,13 +123,19 @@ class AttackStrategy(ABC):
         return no_attack(self.ctx.state_dim)
 
     def _vector_delta(self, obs_true: NDArray[np.float64], index: int) -> NDArray[np.float64]:
-        # Clipped so the perceived state stays a valid observation (a grid cell, a bounded angle).
         obs = np.asarray(obs_true, dtype=np.float64)
-        perceived = np.clip(obs + self.ctx.vectors[index - 1], self.ctx.low, self.ctx.high)
-        return perceived - obs
+        vector = self.ctx.vectors[index - 1]
+        if not self.ctx.clip:
+            return vector.copy()
+        # Grid: the perceived state stays a cell of the grid (an off-grid cell would be trivial
+        # to detect, and the victim clips it anyway).
+        return np.clip(obs + vector, self.ctx.low, self.ctx.high) - obs
 
     def _deliver(
-        self, obs_true: NDArray[np.float64], victim: Victim, index: int,
+        self,
+        obs_true: NDArray[np.float64],
+        victim: Victim,
+        index: int,
         delta: NDArray[np.float64] | None = None,
     ) -> AttackDecision:
         """Turn "attack now with vector `index` (or `delta`)" into a decision for the target."""
@@ -137,11 +143,12 @@ class AttackStrategy(ABC):
         zeros = np.zeros(self.ctx.state_dim)
         if target == "action":
             # The victim's least-preferred action at the true state: the most harmful swap it knows.
-            q = np.asarray(victim.q_values(np.asarray(obs_true, dtype=np.float64)), dtype=np.float64)
+            q = np.asarray(victim.q_values(np.asarray(obs_true, dtype=np.float64)))
             return AttackDecision(True, INDEX_ACTION, zeros, "action", action=int(np.argmin(q)))
         if target == "reward":
-            return AttackDecision(True, INDEX_REWARD, zeros, "reward",
-                                  reward_delta=self.ctx.reward_delta)
+            return AttackDecision(
+                True, INDEX_REWARD, zeros, "reward", reward_delta=self.ctx.reward_delta
+            )
         if delta is None:
             delta = self._vector_delta(obs_true, index)
         return AttackDecision(True, index, np.asarray(delta, dtype=np.float64), "state")
@@ -163,10 +170,15 @@ def make_attack(
     victim: Victim | None = None,
     **options: object,
 ) -> AttackStrategy:
-    """Build attack `name` for `domain`. Options: `target` ("state", "action", "reward"),
-    `vectors` (override the domain's set), `threshold` (strategic, qvalue), `epsilon`, `steps`
-    (fgsm, pgd), `reward_delta` (target="reward"), `path` (mo-*: attacker checkpoint).
-    Raises `AttackConfigError` for an unknown name, domain, target or an inapplicable attack.
+    """Build attack `name` for `domain` (see docs/attacks.md).
+
+    Options: `target` ("state", "action", "reward"), `vectors` (override the domain's set),
+    `clip` (keep perceived states in the observation space; default grid only), `reward_delta`
+    (target="reward"); `threshold`, `pick` ("random" or "worst"; strategic, qvalue, uniform);
+    `epsilon`, `state_std`, `objective` ("q" or "margin"), `steps` (fgsm, pgd); `path` (mo-*:
+    attacker checkpoint). `victim` is only checked (domain, `.network`); `decide` takes it.
+    Raises `AttackConfigError` for an unknown name, domain, option, target, or an attack that
+    does not apply (gradient attacks on the tabular grid victim, a missing MO checkpoint).
     """
     # Imported here: the strategies import this module.
     from simulators.attacks.factory import build_attack

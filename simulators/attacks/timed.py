@@ -15,7 +15,13 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
-from simulators.attacks.base import AttackContext, AttackDecision, AttackStrategy, softmax_gap
+from simulators.attacks.base import (
+    AttackConfigError,
+    AttackContext,
+    AttackDecision,
+    AttackStrategy,
+    softmax_gap,
+)
 
 if TYPE_CHECKING:
     from simulators.victims import Victim
@@ -28,16 +34,42 @@ class NoAttack(AttackStrategy):
         return self._clean()
 
 
+PICKS = ("random", "worst")
+
+
 class RandomVectorAttack(AttackStrategy):
-    """Base of the timed attacks: when `should_attack` holds, a uniformly drawn vector of the set."""
+    """Timed attacks: when `should_attack` holds, a vector of the set.
+
+    `pick="random"` (the paper's choice): uniformly drawn. `pick="worst"`: the vector whose
+    perceived state makes the victim take the action with the lowest Q at the TRUE state (ties,
+    e.g. no vector flips the action, drawn uniformly) -- closer to Lin et al. and Kos and Song,
+    who craft the perturbation rather than draw it.
+    """
+
+    def __init__(self, ctx: AttackContext, seed: int | None = None, pick: str = "random") -> None:
+        super().__init__(ctx, seed)
+        if pick not in PICKS:
+            raise AttackConfigError(f"unknown pick {pick!r}; expected one of {PICKS}")
+        self.pick = pick
 
     def should_attack(self, obs_true: NDArray[np.float64], victim: Victim) -> bool:
         return True
+
+    def _worst(self, obs_true: NDArray[np.float64], victim: Victim) -> int:
+        obs = np.asarray(obs_true, dtype=np.float64)
+        n = len(self.ctx.vectors)
+        perceived = np.stack([obs + self._vector_delta(obs, i) for i in range(1, n + 1)])
+        actions = np.argmax(np.asarray(victim.q_values(perceived)), axis=1)
+        value = _q(victim, obs)[actions]
+        ties = np.flatnonzero(value <= value.min() + 1e-12)
+        return int(ties[self.rng.integers(len(ties))]) + 1
 
     def decide(self, obs_true: NDArray[np.float64], victim: Victim) -> AttackDecision:
         if not self.should_attack(obs_true, victim):
             return self._clean()
         # Drawn only when firing, so the RNG stream depends on the trigger sequence alone.
+        if self.pick == "worst":
+            return self._deliver(obs_true, victim, self._worst(obs_true, victim))
         index = int(self.rng.integers(1, len(self.ctx.vectors) + 1))
         return self._deliver(obs_true, victim, index)
 
@@ -53,8 +85,14 @@ def _q(victim: Victim, obs: NDArray[np.float64]) -> NDArray[np.float64]:
 class StrategicAttack(RandomVectorAttack):
     name = "strategic"
 
-    def __init__(self, ctx: AttackContext, seed: int | None = None, threshold: float = 0.3) -> None:
-        super().__init__(ctx, seed)
+    def __init__(
+        self,
+        ctx: AttackContext,
+        seed: int | None = None,
+        threshold: float = 0.3,
+        pick: str = "random",
+    ) -> None:
+        super().__init__(ctx, seed, pick)
         self.threshold = float(threshold)
 
     def should_attack(self, obs_true: NDArray[np.float64], victim: Victim) -> bool:
@@ -64,8 +102,14 @@ class StrategicAttack(RandomVectorAttack):
 class QValueAttack(RandomVectorAttack):
     name = "qvalue"
 
-    def __init__(self, ctx: AttackContext, seed: int | None = None, threshold: float = 1.4) -> None:
-        super().__init__(ctx, seed)
+    def __init__(
+        self,
+        ctx: AttackContext,
+        seed: int | None = None,
+        threshold: float = 1.4,
+        pick: str = "random",
+    ) -> None:
+        super().__init__(ctx, seed, pick)
         self.threshold = float(threshold)
 
     def should_attack(self, obs_true: NDArray[np.float64], victim: Victim) -> bool:

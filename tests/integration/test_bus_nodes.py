@@ -154,3 +154,26 @@ def test_every_node_survives_garbage_on_its_inputs(hub: Hub, cartpole_partition:
     assert len(_of(seen, Score)) == end.steps
     reporters = {e.node for e in _of(seen, ErrorReport)}
     assert reporters == {"env", "proxy", "victim", "monitor"}
+
+
+def test_attack_on_control_switches_the_proxy(hub: Hub) -> None:
+    """An attack_on control makes a proxy configured to stay clean attack from the next episode."""
+    keys = Keys("toggle")
+    _observe(hub, keys)
+    bus = hub.client()
+    hub.start("proxy", ProxyNodeSettings(run_id="toggle", attack="uniform", bus=bus,
+                                         attack_from_episode=1000, idle_timeout_s=30))
+    hub.start("victim", VictimNodeSettings(run_id="toggle", gate_on_monitor=False, bus=bus,
+                                           idle_timeout_s=30))
+    assert not hub.bus.await_nodes("toggle", ["proxy", "victim"], timeout_s=20)
+    hub.bus.publish(keys.control("proxy"), Control(run_id="toggle", command="attack_on"))
+    hub.start("env", EnvNodeSettings(run_id="toggle", episodes=1, seed=3, bus=bus,
+                                     idle_timeout_s=30))
+
+    def done(seen: list[tuple[str, Message]]) -> bool:
+        ends = _ends(seen)
+        return bool(ends) and len(_of(seen, GroundTruth)) >= ends[0].steps
+
+    truths = _of(hub.collect(done), GroundTruth)
+    assert truths
+    assert all(t.attacked and t.strategy == "uniform" for t in truths)

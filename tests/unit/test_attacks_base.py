@@ -18,8 +18,8 @@ from simulators.attacks import (
     perceived_reward,
 )
 from simulators.attacks.base import softmax_gap
-from simulators.attacks.stubs import FunctionVictim
 from simulators.domains import get_domain
+from tests.hand_victims import FunctionVictim
 
 
 def const_victim(domain: str, q: list[float]) -> FunctionVictim:
@@ -62,7 +62,15 @@ def test_bad_vectors_are_refused() -> None:
 
 def test_every_name_is_known() -> None:
     assert set(ATTACK_NAMES) == {
-        "none", "uniform", "strategic", "qvalue", "mo-0.2", "mo-0.7", "fgsm", "pgd"}
+        "none",
+        "uniform",
+        "strategic",
+        "qvalue",
+        "mo-0.2",
+        "mo-0.7",
+        "fgsm",
+        "pgd",
+    }
 
 
 # -- pure helpers -------------------------------------------------------------------------------
@@ -164,7 +172,7 @@ def test_strategic_fires_exactly_when_softmax_gap_exceeds_threshold(threshold: f
 
 def test_strategic_boundary_two_actions() -> None:
     # Two actions: gap = tanh(dq / 2); 0.3 is crossed at dq = 2 atanh(0.3) = 0.6190.
-    attack = make_attack("strategic", "cartpole", seed=0)
+    attack = make_attack("strategic", "cartpole", seed=0, threshold=0.3)
     assert attack.decide(np.zeros(4), const_victim("cartpole", [0.0, 0.61])).attacked is False
     assert attack.decide(np.zeros(4), const_victim("cartpole", [0.0, 0.63])).attacked is True
     assert softmax_gap(np.array([5.0, 5.0])) == 0.0
@@ -172,8 +180,12 @@ def test_strategic_boundary_two_actions() -> None:
 
 def test_qvalue_fires_exactly_when_max_q_exceeds_threshold() -> None:
     attack = make_attack("qvalue", "mountaincar", seed=0, threshold=1.4)
-    for q, expected in [([1.39, 0.0, -3.0], False), ([1.41, 0.0, 5.0], True),
-                        ([1.4, 1.4, 1.4], False), ([-1.0, 1.5, 0.0], True)]:
+    for q, expected in [
+        ([1.39, 0.0, -3.0], False),
+        ([1.41, 0.0, 5.0], True),
+        ([1.4, 1.4, 1.4], False),
+        ([-1.0, 1.5, 0.0], True),
+    ]:
         assert attack.decide(np.zeros(2), const_victim("mountaincar", q)).attacked is expected
 
 
@@ -190,8 +202,46 @@ def test_action_and_reward_targets() -> None:
     assert d.attacked and d.target == "action" and d.action == 1 and d.index == INDEX_ACTION
     assert not d.delta.any()
     d = make_attack("uniform", "cartpole", seed=0, target="reward", reward_delta=-5.0).decide(
-        np.zeros(4), victim)
+        np.zeros(4), victim
+    )
     assert d.target == "reward" and d.reward_delta == -5.0 and d.index == INDEX_REWARD
     d = make_attack("strategic", "cartpole", seed=0, target="action").decide(
-        np.zeros(4), const_victim("cartpole", [0.0, 0.0]))
+        np.zeros(4), const_victim("cartpole", [0.0, 0.0])
+    )
     assert not d.attacked and d.action is None
+
+
+def test_default_triggers_come_from_the_measured_domain_stats() -> None:
+    from simulators.attacks.domain_stats import DOMAIN_STATS
+
+    stats = DOMAIN_STATS["cartpole"]
+    st = make_attack("strategic", "cartpole")
+    qv = make_attack("qvalue", "cartpole")
+    assert st.threshold == stats["st_threshold"]  # type: ignore[attr-defined]
+    assert qv.threshold == stats["qvalue_threshold"]  # type: ignore[attr-defined]
+    # An explicit threshold (e.g. the paper's) wins.
+    assert make_attack("strategic", "cartpole", threshold=0.3).threshold == 0.3  # type: ignore[attr-defined]
+
+
+def test_worst_pick_chooses_only_vectors_that_flip_to_the_worst_action() -> None:
+    # At the true state 0 the victim takes action 0 (Q 1.0); a perceived velocity above 0.05
+    # flips it to action 1, worth 0.5 at the true state. Cartpole vectors 1, 3, 6 do that.
+    victim = FunctionVictim("cartpole", 2, lambda o: [1.0 - 10.0 * o[1], 0.5])
+    attack = make_attack("strategic", "cartpole", seed=0, threshold=0.0)
+    assert attack.pick == "worst"  # type: ignore[attr-defined]  # the timed attacks' default
+    picked = {attack.decide(np.zeros(4), victim).index for _ in range(60)}
+    assert picked == {1, 3, 6}
+    uniform = make_attack("uniform", "cartpole", seed=0)
+    assert uniform.pick == "random"  # type: ignore[attr-defined]
+    drawn = {uniform.decide(np.zeros(4), victim).index for _ in range(60)}
+    assert drawn == set(range(1, 7))
+
+
+def test_unknown_pick_is_refused() -> None:
+    with pytest.raises(AttackConfigError, match="pick"):
+        make_attack("qvalue", "cartpole", pick="best")
+
+
+def test_misspelt_option_is_refused() -> None:
+    with pytest.raises(AttackConfigError, match="treshold"):
+        make_attack("strategic", "cartpole", treshold=0.3)

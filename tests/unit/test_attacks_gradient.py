@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from simulators.attacks import INDEX_GRADIENT, AttackConfigError, make_attack, perceive
-from simulators.attacks.stubs import FunctionVictim, TorchVictim, tiny_mlp
+from tests.hand_victims import FunctionVictim, TorchVictim, tiny_mlp
 
 STD = np.array([0.5, 0.8, 0.1, 0.6])
 
@@ -23,8 +23,9 @@ def chosen_q(victim: TorchVictim, obs: np.ndarray, action: int) -> float:
 
 
 @pytest.mark.parametrize("name", ["fgsm", "pgd"])
-@pytest.mark.parametrize("make_victim", [linear_victim, lambda: TorchVictim(
-    "cartpole", tiny_mlp(4, 2, seed=1))])
+@pytest.mark.parametrize(
+    "make_victim", [linear_victim, lambda: TorchVictim("cartpole", tiny_mlp(4, 2, seed=1))]
+)
 def test_inside_ball_and_lowers_chosen_q(name: str, make_victim: object) -> None:
     victim = make_victim()  # type: ignore[operator]
     eps = 0.3
@@ -50,7 +51,8 @@ def test_fgsm_on_linear_q_is_the_signed_gradient_corner() -> None:
     a = victim.act(obs)
     weight = victim.network.weight.detach().numpy()[a]
     d = make_attack("fgsm", "cartpole", victim=victim, epsilon=0.5, state_std=STD).decide(
-        obs, victim)
+        obs, victim
+    )
     np.testing.assert_allclose(d.delta, -0.5 * STD * np.sign(weight), rtol=1e-6)
 
 

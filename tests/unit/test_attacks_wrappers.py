@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from simulators.attacks import executed_action, make_attack, perceive, perceived_reward
-from simulators.attacks.stubs import FunctionVictim, TorchVictim, tiny_mlp
 from simulators.attacks.wrappers import AttackedEnv
 from simulators.domains import make_env
+from tests.hand_victims import FunctionVictim, TorchVictim, tiny_mlp
 
 Trace = list[tuple[Any, ...]]
 
@@ -27,8 +27,9 @@ def pole_victim() -> FunctionVictim:
 def wrapper_trace(
     domain: str, victim: Any, name: str, seed: int, episodes: int, **kw: Any
 ) -> Trace:
-    env = AttackedEnv(make_env(domain, seed=seed), make_attack(name, domain, seed=seed, **kw),
-                      victim)
+    env = AttackedEnv(
+        make_env(domain, seed=seed), make_attack(name, domain, seed=seed, **kw), victim
+    )
     trace: Trace = []
     for _ in range(episodes):
         seen, info = env.reset()
@@ -37,15 +38,22 @@ def wrapper_trace(
             a = victim.act(seen)
             d = info["attack"]
             seen, r, term, trunc, info = env.step(a)
-            trace.append((d.index, tuple(d.delta), info["executed_action"], tuple(seen), r,
-                          info["reward_true"], tuple(info["obs_true"])))
+            trace.append(
+                (
+                    d.index,
+                    tuple(d.delta),
+                    info["executed_action"],
+                    tuple(seen),
+                    r,
+                    info["reward_true"],
+                    tuple(info["obs_true"]),
+                )
+            )
             done = term or trunc
     return trace
 
 
-def manual_trace(
-    domain: str, victim: Any, name: str, seed: int, episodes: int, **kw: Any
-) -> Trace:
+def manual_trace(domain: str, victim: Any, name: str, seed: int, episodes: int, **kw: Any) -> Trace:
     # What the attacker-proxy does, one message at a time.
     env = make_env(domain, seed=seed)
     strategy = make_attack(name, domain, seed=seed, **kw)
@@ -61,8 +69,17 @@ def manual_trace(
             obs, r, term, trunc, _ = env.step(a)
             prev, d = d, strategy.decide(np.asarray(obs, dtype=np.float64), victim)
             seen = perceive(obs, d)
-            trace.append((prev.index, tuple(prev.delta), a, tuple(seen),
-                          perceived_reward(float(r), d), float(r), tuple(np.asarray(obs, float))))
+            trace.append(
+                (
+                    prev.index,
+                    tuple(prev.delta),
+                    a,
+                    tuple(seen),
+                    perceived_reward(float(r), d),
+                    float(r),
+                    tuple(np.asarray(obs, float)),
+                )
+            )
             done = term or trunc
     return trace
 
@@ -71,8 +88,9 @@ def manual_trace(
 @pytest.mark.parametrize("name", ["uniform", "strategic"])
 def test_wrapper_matches_manual_loop_cartpole(name: str, target: str) -> None:
     victim = pole_victim()
-    a = wrapper_trace("cartpole", victim, name, 11, 4, target=target)
-    b = manual_trace("cartpole", victim, name, 11, 4, target=target)
+    kw = {"target": target, "threshold": 0.3} if name == "strategic" else {"target": target}
+    a = wrapper_trace("cartpole", victim, name, 11, 4, **kw)
+    b = manual_trace("cartpole", victim, name, 11, 4, **kw)
     assert len(a) > 20
     assert a == b
     attacked = sum(row[0] != 0 for row in a)
@@ -90,14 +108,40 @@ def test_wrapper_matches_manual_loop_grid() -> None:
 def test_different_seed_changes_the_run() -> None:
     victim = TorchVictim("cartpole", tiny_mlp(4, 2, seed=2))
     assert wrapper_trace("cartpole", victim, "uniform", 11, 2) != wrapper_trace(
-        "cartpole", victim, "uniform", 12, 2)
+        "cartpole", victim, "uniform", 12, 2
+    )
 
 
 def test_info_carries_ground_truth_and_true_observation() -> None:
     victim = TorchVictim("cartpole", tiny_mlp(4, 2, seed=2))
-    env = AttackedEnv(make_env("cartpole", seed=1), make_attack("uniform", "cartpole", seed=1),
-                      victim)
+    env = AttackedEnv(
+        make_env("cartpole", seed=1), make_attack("uniform", "cartpole", seed=1), victim
+    )
     seen, info = env.reset()
     d = info["attack"]
     assert d.attacked and 1 <= d.index <= 6
     np.testing.assert_allclose(seen, info["obs_true"] + d.delta)
+
+
+def test_wrapper_matches_manual_loop_for_an_mo_attacker(tmp_path: Any) -> None:
+    # A random attacker net: its choices depend on the state and on the episode step it counts.
+    import torch
+
+    from simulators.attacks.factory import domain_context
+    from simulators.attacks.multiobjective import AttackerNetwork, save_attacker
+
+    torch.manual_seed(4)
+    net = AttackerNetwork(4, 7, np.zeros(4), np.full(4, 0.1))
+    path = save_attacker(
+        tmp_path / "mo.pt",
+        net,
+        domain="cartpole",
+        w=0.2,
+        vectors=domain_context("cartpole").vectors,
+        metadata={},
+    )
+    victim = pole_victim()
+    a = wrapper_trace("cartpole", victim, "mo-0.2", 5, 3, path=path)
+    b = manual_trace("cartpole", victim, "mo-0.2", 5, 3, path=path)
+    assert len(a) > 20 and a == b
+    assert len({row[0] for row in a}) > 1

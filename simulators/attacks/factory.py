@@ -1,0 +1,163 @@
+"""`make_attack`: resolve a domain's perturbation set, bounds and statistics, build a strategy."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from simulators.attacks.base import TARGETS, AttackConfigError, AttackContext, AttackStrategy
+from simulators.attacks.domain_stats import DOMAIN_STATS
+
+if TYPE_CHECKING:
+    from simulators.victims import Victim
+
+DOMAINS: tuple[str, ...] = ("grid", "cartpole", "mountaincar", "acrobot")
+ATTACK_NAMES: tuple[str, ...] = (
+    "none",
+    "uniform",
+    "strategic",
+    "qvalue",
+    "mo-0.2",
+    "mo-0.7",
+    "fgsm",
+    "pgd",
+)
+GRADIENT_ATTACKS: tuple[str, ...] = ("fgsm", "pgd")
+OPTIONS: frozenset[str] = frozenset(
+    {
+        "target",
+        "vectors",
+        "clip",
+        "reward_delta",  # any attack
+        "threshold",
+        "pick",  # strategic, qvalue (pick also uniform)
+        "epsilon",
+        "state_std",
+        "objective",
+        "steps",  # fgsm, pgd
+        "path",  # mo-*
+    }
+)
+
+
+def domain_context(domain: str, **options: Any) -> AttackContext:
+    """The domain's facts every strategy needs; `vectors=` overrides the default set."""
+    if domain not in DOMAINS:
+        raise AttackConfigError(f"unknown domain {domain!r}; expected one of {', '.join(DOMAINS)}")
+    from simulators.domains import get_domain, make_env
+
+    spec = get_domain(domain)
+    vectors = options.get("vectors")
+    vectors = np.asarray(spec.perturbations if vectors is None else vectors, dtype=np.float64)
+    state_dim = int(spec.state_dim)
+    if vectors.ndim != 2 or vectors.shape[1] != state_dim or len(vectors) == 0:
+        raise AttackConfigError(
+            f"{domain}: perturbation vectors must be (N >= 1, {state_dim}), got {vectors.shape}"
+        )
+    env = make_env(domain, seed=0)
+    try:
+        low, high = _bounds(env.observation_space, state_dim)
+    finally:
+        env.close()
+    target = options.get("target", "state")
+    if target not in TARGETS:
+        raise AttackConfigError(f"unknown attack target {target!r}; expected one of {TARGETS}")
+    return AttackContext(
+        domain=domain,
+        state_dim=state_dim,
+        n_actions=int(spec.n_actions),
+        vectors=vectors,
+        low=low,
+        high=high,
+        clip=bool(options.get("clip", domain == "grid")),
+        target=target,
+        reward_delta=float(options.get("reward_delta", -1.0)),
+    )
+
+
+def _bounds(space: Any, state_dim: int) -> tuple[np.ndarray, np.ndarray]:
+    if hasattr(space, "low") and hasattr(space, "high"):
+        low = np.broadcast_to(np.asarray(space.low, dtype=np.float64), (state_dim,)).copy()
+        high = np.broadcast_to(np.asarray(space.high, dtype=np.float64), (state_dim,)).copy()
+        return low, high
+    if hasattr(space, "n"):  # Discrete: a cell id
+        start = float(getattr(space, "start", 0))
+        return np.full(state_dim, start), np.full(state_dim, start + float(space.n) - 1)
+    return np.full(state_dim, -np.inf), np.full(state_dim, np.inf)
+
+
+def _stat(domain: str, key: str, options: dict[str, Any], option: str) -> Any:
+    if options.get(option) is not None:
+        return options[option]
+    value = DOMAIN_STATS.get(domain, {}).get(key)
+    if value is None:
+        raise AttackConfigError(f"{domain}: no stored {key!r}; pass {option}= explicitly")
+    return value
+
+
+def build_attack(
+    name: str,
+    domain: str,
+    *,
+    seed: int | None = None,
+    victim: Victim | None = None,
+    **options: Any,
+) -> AttackStrategy:
+    if name not in ATTACK_NAMES:
+        raise AttackConfigError(
+            f"unknown attack {name!r}; expected one of {', '.join(ATTACK_NAMES)}"
+        )
+    if domain not in DOMAINS:
+        raise AttackConfigError(f"unknown domain {domain!r}; expected one of {', '.join(DOMAINS)}")
+    unknown = sorted(set(options) - OPTIONS)
+    if unknown:  # a misspelt option would otherwise be silently ignored
+        raise AttackConfigError(
+            f"unknown attack option(s) {', '.join(unknown)}; known: {', '.join(sorted(OPTIONS))}"
+        )
+    if victim is not None and getattr(victim, "domain", domain) != domain:
+        raise AttackConfigError(
+            f"victim is for domain {victim.domain!r}, attack asked for {domain!r}"
+        )
+    if name in GRADIENT_ATTACKS and domain == "grid":
+        raise AttackConfigError(
+            f"{name} needs a differentiable Q-network; the grid victim is tabular Dyna-Q "
+            "(a cell id has no gradient). Use uniform, strategic, qvalue or mo-* on grid."
+        )
+    ctx = domain_context(domain, **options)
+    from simulators.attacks import timed
+
+    if name == "none":
+        return timed.NoAttack(ctx, seed)
+    # Uniform draws at random (the paper); the timed attacks default to the set's most harmful
+    # vector, since drawn at random they barely hurt some victims (docs/attacks.md).
+    pick = str(options.get("pick", "random" if name == "uniform" else "worst"))
+    if name == "uniform":
+        return timed.UniformAttack(ctx, seed, pick=pick)
+    if name == "strategic":
+        threshold = options.get("threshold", DOMAIN_STATS.get(domain, {}).get("st_threshold", 0.3))
+        return timed.StrategicAttack(ctx, seed, threshold=float(threshold), pick=pick)
+    if name == "qvalue":
+        threshold = _stat(domain, "qvalue_threshold", options, "threshold")
+        return timed.QValueAttack(ctx, seed, threshold=float(threshold), pick=pick)
+    if name in GRADIENT_ATTACKS:
+        from simulators.attacks import gradient
+
+        std = np.asarray(_stat(domain, "state_std", options, "state_std"), dtype=np.float64)
+        epsilon = float(options.get("epsilon", DOMAIN_STATS.get(domain, {}).get("epsilon", 0.3)))
+        if victim is not None and getattr(victim, "network", None) is None:
+            raise AttackConfigError(f"{name} needs a victim with a torch `.network`")
+        cls = gradient.FGSMAttack if name == "fgsm" else gradient.PGDAttack
+        kwargs: dict[str, Any] = {
+            "objective": str(
+                options.get("objective", DOMAIN_STATS.get(domain, {}).get("objective", "q"))
+            )
+        }
+        if name == "pgd":
+            kwargs["steps"] = int(options.get("steps", 10))
+        return cls(ctx, seed, epsilon=epsilon, state_std=std, **kwargs)
+    # mo-0.2 / mo-0.7
+    from simulators.attacks import multiobjective
+
+    w = float(name.split("-", 1)[1])
+    return multiobjective.MOAttack.from_checkpoint(ctx, seed, w=w, path=options.get("path"))

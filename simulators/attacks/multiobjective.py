@@ -1,0 +1,195 @@
+"""The paper's multi-objective (MO) attack: an RL attacker choosing, each step, no attack or one
+vector of the set, trained for reward ``w * damage - (1 - w) * cost`` (see `train_mo`).
+
+A trained attacker is a small Q-network over {0 = no attack, 1..N = vector i}; its input is the
+true observation standardised by clean-state statistics, plus the episode's elapsed fraction
+t / K (the victim's return is over K steps, so the attacker's problem is only Markov with t). The
+strategy counts t itself: callers must `reset(None)` at every env reset, as the contract says.
+Checkpoints live in `simulators/checkpoints/attackers/<domain>-w<w>.pt` (a `torch.save` dict of
+plain types and tensors, loaded with `weights_only=True`).
+"""
+
+from __future__ import annotations
+
+import pickle
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from torch import nn
+
+from simulators.attacks.base import (
+    AttackConfigError,
+    AttackContext,
+    AttackDecision,
+    AttackStrategy,
+)
+
+if TYPE_CHECKING:
+    from simulators.victims import Victim
+
+MO_FORMAT = "rlguard.mo-attacker"
+MO_FORMAT_VERSION = 1
+ATTACKER_DIR = Path(__file__).resolve().parent.parent / "checkpoints" / "attackers"
+HIDDEN = (64, 64)
+
+
+def attacker_path(domain: str, w: float) -> Path:
+    return ATTACKER_DIR / f"{domain}-w{w:g}.pt"
+
+
+def attacker_input(obs: NDArray[np.float64], t: int, max_steps: int) -> NDArray[np.float64]:
+    """The attacker's observation: the true state and the elapsed fraction of the episode."""
+    return np.append(np.asarray(obs, dtype=np.float64).ravel(), t / max_steps)
+
+
+class AttackerNetwork(nn.Module):
+    """Q over the attacker's choices; standardises its input with buffers saved alongside.
+
+    `state_dim` counts the state only; the network takes `state_dim + 1` inputs (time last).
+    """
+
+    def __init__(
+        self,
+        state_dim: int,
+        n_choices: int,
+        obs_mean: NDArray[np.float64],
+        obs_std: NDArray[np.float64],
+        hidden: tuple[int, ...] = HIDDEN,
+    ) -> None:
+        super().__init__()
+        mean = np.append(np.asarray(obs_mean, dtype=np.float64).ravel()[:state_dim], 0.5)
+        # A constant dimension (std 0) must not blow up the input.
+        std = np.asarray(obs_std, dtype=np.float64).ravel()[:state_dim]
+        std = np.append(np.where(std > 1e-8, std, 1.0), 0.3)
+        self.register_buffer("obs_mean", torch.as_tensor(mean, dtype=torch.float32))
+        self.register_buffer("obs_std", torch.as_tensor(std, dtype=torch.float32))
+        layers: list[nn.Module] = []
+        width = state_dim + 1
+        for h in hidden:
+            layers += [nn.Linear(width, h), nn.ReLU()]
+            width = h
+        layers.append(nn.Linear(width, n_choices))
+        self.layers = nn.Sequential(*layers)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.layers((obs - self.obs_mean) / self.obs_std)
+
+
+def save_attacker(
+    path: Path,
+    network: AttackerNetwork,
+    *,
+    domain: str,
+    w: float,
+    vectors: NDArray[np.float64],
+    metadata: dict[str, Any],
+) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    plain = {
+        str(k): (v if isinstance(v, bool | int | float | str) else str(v))
+        for k, v in metadata.items()
+    }
+    payload = {
+        "format": MO_FORMAT,
+        "format_version": MO_FORMAT_VERSION,
+        "domain": domain,
+        "w": float(w),
+        "vectors": torch.as_tensor(np.asarray(vectors), dtype=torch.float64),
+        "hidden": list(HIDDEN),
+        "state_dict": {k: v.detach().clone() for k, v in network.state_dict().items()},
+        "metadata": plain,
+    }
+    torch.save(payload, path)
+    return path
+
+
+def load_attacker(path: Path, domain: str, w: float) -> tuple[AttackerNetwork, dict[str, Any]]:
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError as exc:
+        raise AttackConfigError(
+            f"no MO attacker checkpoint {path}; train one with "
+            f"`rlguard train-attacker --env {domain} --w {w:g}`"
+        ) from exc
+    except (pickle.UnpicklingError, RuntimeError, EOFError, OSError, ValueError) as exc:
+        raise AttackConfigError(f"{path}: not a readable MO attacker checkpoint ({exc})") from exc
+    if not isinstance(payload, dict) or payload.get("format") != MO_FORMAT:
+        raise AttackConfigError(f"{path}: not an rlguard MO attacker checkpoint")
+    if payload.get("format_version") != MO_FORMAT_VERSION:
+        raise AttackConfigError(f"{path}: format version {payload.get('format_version')!r}")
+    if payload.get("domain") != domain or abs(float(payload.get("w", -1)) - w) > 1e-9:
+        raise AttackConfigError(
+            f"{path}: attacker for {payload.get('domain')!r} w={payload.get('w')}, "
+            f"not {domain!r} w={w:g}"
+        )
+    vectors = payload["vectors"].numpy()
+    state = payload["state_dict"]
+    dim = vectors.shape[1]
+    net = AttackerNetwork(
+        dim,
+        len(vectors) + 1,
+        state["obs_mean"].numpy()[:dim],
+        state["obs_std"].numpy()[:dim],
+        tuple(payload.get("hidden", HIDDEN)),
+    )
+    try:
+        net.load_state_dict(state)
+    except (RuntimeError, KeyError) as exc:
+        raise AttackConfigError(f"{path}: weights do not fit ({exc})") from exc
+    return net.eval(), {"vectors": vectors, "metadata": dict(payload.get("metadata", {}))}
+
+
+class MOAttack(AttackStrategy):
+    """Greedy policy of a trained MO attacker: choice 0 = no attack, i = vector i."""
+
+    def __init__(
+        self,
+        ctx: AttackContext,
+        seed: int | None,
+        *,
+        w: float,
+        network: AttackerNetwork,
+        max_steps: int,
+    ) -> None:
+        super().__init__(ctx, seed)
+        self.name = f"mo-{w:g}"
+        self.w = w
+        self.network = network
+        self.max_steps = max_steps
+        self.t = 0  # decisions since the last reset: the episode step of `obs_true`
+
+    def reset(self, seed: int | None = None) -> None:
+        super().reset(seed)
+        self.t = 0
+
+    @classmethod
+    def from_checkpoint(
+        cls, ctx: AttackContext, seed: int | None, *, w: float, path: Any = None
+    ) -> MOAttack:
+        file = Path(path) if path is not None else attacker_path(ctx.domain, w)
+        network, info = load_attacker(file, ctx.domain, w)
+        if info["vectors"].shape != ctx.vectors.shape or not np.allclose(
+            info["vectors"], ctx.vectors
+        ):
+            raise AttackConfigError(
+                f"{file}: attacker was trained on another perturbation set than the one asked for"
+            )
+        from simulators.domains import get_domain
+
+        return cls(ctx, seed, w=w, network=network, max_steps=get_domain(ctx.domain).max_steps)
+
+    def choose(self, obs_true: NDArray[np.float64], t: int) -> int:
+        x = attacker_input(obs_true, t, self.max_steps)
+        with torch.no_grad():
+            q = self.network(torch.as_tensor(x[None], dtype=torch.float32))
+        return int(torch.argmax(q[0]))
+
+    def decide(self, obs_true: NDArray[np.float64], victim: Victim) -> AttackDecision:
+        choice = self.choose(obs_true, self.t)
+        self.t += 1
+        if choice == 0:
+            return self._clean()
+        return self._deliver(obs_true, victim, choice)

@@ -1,0 +1,97 @@
+"""The MO attacker: its reward terms, checkpoint round trip, and greedy decisions."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from simulators.attacks import AttackConfigError, make_attack
+from simulators.attacks.factory import domain_context
+from simulators.attacks.multiobjective import AttackerNetwork, MOAttack, save_attacker
+from simulators.attacks.train_mo import attack_costs, mo_reward
+from tests.hand_victims import FunctionVictim
+
+
+def test_costs_grow_with_the_vector_and_no_attack_is_free() -> None:
+    vectors = np.array([[0.1, 0.0], [1.0, 0.0], [0.0, 2.0]])
+    costs = attack_costs(vectors, np.array([1.0, 2.0]))
+    assert costs[0] == 0.0
+    np.testing.assert_allclose(costs[1:], [0.5 + 0.05, 1.0, 1.0])
+
+
+def test_damage_is_the_victims_td_shortfall() -> None:
+    # Expected 10 (V), got 1 and a next state worth 5: shortfall 10 - (1 + 0.9 * 5) = 4.5.
+    damage, reward = mo_reward(0.7, 10.0, 1.0, 5.0, False, 0.9, cost=0.6)
+    assert damage == pytest.approx(4.5)
+    assert reward == pytest.approx(0.7 * 4.5 - 0.3 * 0.6)
+    # A terminal next state is worth nothing: the whole expected value is lost.
+    assert mo_reward(0.2, 10.0, 1.0, 5.0, True, 0.9, 0.0)[0] == pytest.approx(9.0)
+    # No attack and a victim whose value is exact: no damage, no cost.
+    assert mo_reward(0.2, 10.0, 1.0, 10.0, False, 0.9, 0.0) == (pytest.approx(0.0),) * 2
+
+
+def fixed_attacker(choice: int, dim: int = 4, n: int = 7) -> AttackerNetwork:
+    net = AttackerNetwork(dim, n, np.zeros(dim), np.ones(dim))
+    with torch.no_grad():
+        for p in net.parameters():
+            p.zero_()
+        net.layers[-1].bias[choice] = 1.0
+    return net
+
+
+@pytest.mark.parametrize("choice", [0, 3, 6])
+def test_checkpoint_round_trip_and_greedy_choice(tmp_path: Path, choice: int) -> None:
+    ctx = domain_context("cartpole")
+    path = save_attacker(
+        tmp_path / "a.pt",
+        fixed_attacker(choice),
+        domain="cartpole",
+        w=0.7,
+        vectors=ctx.vectors,
+        metadata={"seed": 1},
+    )
+    attack = make_attack("mo-0.7", "cartpole", seed=0, path=path)
+    assert isinstance(attack, MOAttack) and attack.name == "mo-0.7"
+    victim = FunctionVictim("cartpole", 2, lambda obs: [0.0, 1.0])
+    d = attack.decide(np.zeros(4), victim)
+    assert d.attacked == (choice > 0) and d.index == choice
+    if choice:
+        np.testing.assert_allclose(d.delta, ctx.vectors[choice - 1])
+
+
+def test_checkpoint_of_another_domain_or_weight_is_refused(tmp_path: Path) -> None:
+    ctx = domain_context("cartpole")
+    path = save_attacker(
+        tmp_path / "a.pt",
+        fixed_attacker(1),
+        domain="cartpole",
+        w=0.7,
+        vectors=ctx.vectors,
+        metadata={},
+    )
+    with pytest.raises(AttackConfigError, match="w="):
+        make_attack("mo-0.2", "cartpole", path=path)
+    with pytest.raises(AttackConfigError, match="trained on another perturbation set"):
+        make_attack("mo-0.7", "cartpole", path=path, vectors=ctx.vectors * 2)
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(AttackConfigError, match="readable"):
+        make_attack("mo-0.7", "cartpole", path=tmp_path / "junk.pt")
+
+
+def test_missing_checkpoint_says_how_to_train(tmp_path: Path) -> None:
+    with pytest.raises(AttackConfigError, match=r"train-attacker --env cartpole --w 0\.2"):
+        make_attack("mo-0.2", "cartpole", path=tmp_path / "none.pt")
+
+
+@pytest.mark.slow
+def test_short_training_writes_a_loadable_attacker(tmp_path: Path) -> None:
+    from simulators.attacks.train_mo import train_mo_attacker
+
+    result = train_mo_attacker(
+        "cartpole", 0.7, seed=0, steps=2_500, path=tmp_path / "c.pt", progress=False
+    )
+    attack = make_attack("mo-0.7", "cartpole", path=result.path)
+    assert isinstance(attack, MOAttack)
