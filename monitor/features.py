@@ -126,9 +126,7 @@ class Scaling:
         return (X - self.mean) / self.std
 
 
-def resolve_scaling(
-    scaling: Scaling | str | None, X: NDArray[np.float64]
-) -> Scaling | None:
+def resolve_scaling(scaling: Scaling | str | None, X: NDArray[np.float64]) -> Scaling | None:
     """`None`/"raw" -> no scaling; "standard" -> fitted on X; a `Scaling` is used as given."""
     if scaling is None or scaling == "raw":
         return None

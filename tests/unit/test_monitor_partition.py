@@ -10,7 +10,13 @@ import numpy as np
 import pytest
 
 from monitor.features import Scaling, TransitionLayout
-from monitor.partition import PARTITION_FORMAT_VERSION, Partition, PartitionError, fit_partition
+from monitor.partition import (
+    PARTITION_FORMAT_VERSION,
+    FitStats,
+    Partition,
+    PartitionError,
+    fit_partition,
+)
 from protocol.errors import RlguardError
 
 LAYOUT = TransitionLayout(state_dim=2)  # width 6
@@ -222,3 +228,26 @@ def test_partition_is_frozen(fitted: tuple[Partition, np.ndarray]) -> None:
     p, _ = fitted
     with pytest.raises(AttributeError):
         p.env_id = "x"  # type: ignore[misc]
+
+
+def test_exact_where_the_expanded_form_cancels() -> None:
+    """Coordinates near 1e8: |c|^2 - 2 z.c loses every digit that decides the ranking, the exact
+    re-check must still find the brute-force nearest centroid, in a batch and row by row."""
+    layout = TransitionLayout(state_dim=1, include_reward=False)
+    centroids = np.array([[1e8 + i, 0.0, 0.0] for i in range(6)])
+    p = Partition(
+        centroids=centroids,
+        radii=np.zeros(6),
+        member_counts=np.ones(6, dtype=np.int64),
+        layout=layout,
+        env_id="toy",
+        fit_stats=FitStats(6, 6, 0.0, 0, 6, 6),
+    )
+    rng = np.random.default_rng(0)
+    Z = np.column_stack([1e8 + np.round(rng.uniform(0, 5, 400), 2), np.zeros(400), np.zeros(400)])
+    d, j = p.score_batch(Z)
+    j_ref = np.argmin(np.abs(Z[:, :1] - centroids[:, 0][None, :]), axis=1)
+    np.testing.assert_array_equal(j, j_ref)
+    np.testing.assert_allclose(d, np.abs(Z[:, 0] - centroids[j_ref, 0]), atol=1e-7)
+    for i in range(0, 400, 37):
+        assert p.score(Z[i]) == (d[i], j[i])

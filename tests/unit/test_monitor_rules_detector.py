@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from monitor.detector import Detector, DetectorInputError, Verdict
+from monitor.detector import Detector, DetectorInputError, SequentialMonitor, Verdict
 from monitor.errors import PartitionError
 from monitor.features import TransitionLayout
 from monitor.partition import fit_partition
@@ -18,6 +18,7 @@ from monitor.rules import (
     per_cluster_quantile_rule,
     rule_from_partition,
 )
+from monitor.sequential import CusumDetector
 from protocol.errors import RlguardError
 
 LAYOUT = TransitionLayout(state_dim=2)
@@ -38,6 +39,11 @@ def test_paper_rule_is_radius_of_nearest() -> None:
     np.testing.assert_array_equal(thr, [1, 1, 2, 2])
     np.testing.assert_array_equal(alarm, [False, True, False, True])
     assert rule.name == "paper"
+    # The monitor node calls it with one scalar distance and cluster index.
+    thr1, alarm1 = rule.apply(1.5, 1)  # type: ignore[arg-type]
+    assert (float(thr1), bool(alarm1)) == (2.0, False)
+    thr_g, alarm_g = GlobalThresholdRule(1.0).apply(1.5, 0)  # type: ignore[arg-type]
+    assert (float(thr_g), bool(alarm_g)) == (1.0, True)
 
 
 def test_calibrate_global_threshold_by_hand() -> None:
@@ -141,3 +147,25 @@ def test_detector_rejects_bad_input(detector_parts) -> None:  # type: ignore[no-
         det.score_batch(bad[None, :])
     with pytest.raises(DetectorInputError, match="not numeric"):
         det.score_one(["a"] * 6)
+
+
+def test_sequential_monitor_live_equals_replay(detector_parts) -> None:  # type: ignore[no-untyped-def]
+    """A CUSUM over a partition: step by step with resets equals the recorded replay."""
+    p, X = detector_parts
+    clean_d, _ = p.score_batch(X[100:400])
+    det = CusumDetector.from_clean(clean_d, np.repeat(np.arange(30), 10), 0.05, drift=0.5)
+    mon = SequentialMonitor(p, det)
+    Y = np.vstack([X[:40], X[:40] + 1.5])
+    episodes = np.repeat([0, 1, 2, 3], 20)
+    dist, stat, alarm = mon.score_episodes(Y, episodes)
+    live = []
+    for i, row in enumerate(Y):
+        if i == 0 or episodes[i] != episodes[i - 1]:
+            mon.reset()
+        live.append(mon.score_one(row))
+    assert [v.alarm for v in live] == alarm.tolist()
+    assert [v.statistic for v in live] == stat.tolist()
+    assert [v.distance for v in live] == dist.tolist()
+    assert alarm[40:].any() and not alarm[:40].any()
+    with pytest.raises(DetectorInputError):
+        mon.score_one(np.zeros(3))

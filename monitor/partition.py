@@ -1,0 +1,544 @@
+"""The transition-space partition of Algorithm 1: k-means centroids, radii (eq. 6), scoring, file.
+
+Scoring is plain numpy: the per-step path is dominated by fixed per-call cost (scikit-learn's
+`predict` costs ~160 us a call, numpy ~10 us). Candidates come from the expanded form
+`|c|^2 - 2 z.c` with precomputed norms; every centroid within a rounding tolerance of the best
+is then re-checked with the direct `sqrt(sum((z - c)^2))`, summed column by column, so one row
+and the same row inside a batch give bit-identical results (those of a brute-force search).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import warnings
+import zipfile
+from dataclasses import dataclass, field, replace
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from monitor.errors import PartitionError
+from monitor.features import Scaling, TransitionLayout, resolve_scaling
+from monitor.rules import calibrate_episode_threshold, calibrate_global_threshold
+
+__all__ = [
+    "PARTITION_FORMAT_VERSION",
+    "Calibration",
+    "FitStats",
+    "Partition",
+    "PartitionError",
+    "fit_partition",
+    "nearest_centroid",
+]
+
+PARTITION_FORMAT_VERSION = 1
+_FORMAT_NAME = "rlguard-partition"
+# Candidate tolerance on squared distance: ~1e5 times the rounding of the expanded form.
+_REL_TOL = 1e-9
+_ABS_TOL = 1e-300
+_CHUNK_ROWS = 4096  # bounds the (rows x k) work matrix to ~32 MB at k = 1024
+_ARRAY_NAMES = ("centroids", "radii", "radii_std", "member_counts", "scaling_mean", "scaling_std")
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """A global threshold set on held-out clean transitions.
+
+    `unit="step"`: at most `target_fpr` of clean transitions exceed it (per-step FPR).
+    `unit="episode"`: at most `target_fpr` of clean episodes contain a transition above it.
+    """
+
+    threshold: float
+    target_fpr: float
+    holdout_size: int
+    achieved_fpr: float
+    unit: str = "step"
+    holdout_episodes: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "threshold": float(self.threshold),
+            "target_fpr": float(self.target_fpr),
+            "holdout_size": int(self.holdout_size),
+            "achieved_fpr": float(self.achieved_fpr),
+            "unit": self.unit,
+            "holdout_episodes": int(self.holdout_episodes),
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Calibration:
+        return cls(
+            threshold=float(data["threshold"]),
+            target_fpr=float(data["target_fpr"]),
+            holdout_size=int(data["holdout_size"]),
+            achieved_fpr=float(data["achieved_fpr"]),
+            unit=str(data.get("unit", "step")),
+            holdout_episodes=int(data.get("holdout_episodes", 0)),
+        )
+
+
+@dataclass(frozen=True)
+class FitStats:
+    """How the partition was fitted; `k_used < k_requested` when k exceeded the distinct rows."""
+
+    n_train: int
+    n_distinct: int
+    inertia: float
+    seed: int
+    k_requested: int
+    k_used: int
+    n_init: int = 1
+    max_iter: int = 300
+    empty_dropped: int = 0
+
+    @property
+    def capped(self) -> bool:
+        return self.k_used < self.k_requested
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "n_train": int(self.n_train),
+            "n_distinct": int(self.n_distinct),
+            "inertia": float(self.inertia),
+            "seed": int(self.seed),
+            "k_requested": int(self.k_requested),
+            "k_used": int(self.k_used),
+            "n_init": int(self.n_init),
+            "max_iter": int(self.max_iter),
+            "empty_dropped": int(self.empty_dropped),
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> FitStats:
+        return cls(**{k: data[k] for k in cls.__dataclass_fields__ if k in data})
+
+
+def nearest_centroid(
+    Z: NDArray[np.float64], centroids: NDArray[np.float64], c_norm2: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """Distance to, and index of, the nearest centroid for each row of Z.
+
+    The result equals the brute-force argmin over all centroids of `_exact_sq` (ties to the
+    lowest index), so it does not depend on how rows are batched: the expanded form only
+    proposes candidates, and every row whose proposal is not unique within a tolerance far
+    above float64 rounding is settled exactly.
+    """
+    n_rows = Z.shape[0]
+    c_max = float(c_norm2.max())
+    if n_rows == 1:
+        d_one, j_one = _nearest_one(Z[0], centroids, c_norm2, c_max)
+        return np.array([d_one]), np.array([j_one], dtype=np.int64)
+    dist = np.empty(n_rows, dtype=np.float64)
+    nearest = np.empty(n_rows, dtype=np.int64)
+    for start in range(0, n_rows, _CHUNK_ROWS):
+        z = Z[start : start + _CHUNK_ROWS]
+        # |z|^2 is the same for every centroid of a row, so it is left out of the ranking.
+        approx = z @ centroids.T
+        approx *= -2.0
+        approx += c_norm2
+        best = approx.argmin(axis=1)
+        rows = np.arange(len(z))
+        tol = _REL_TOL * (np.einsum("ij,ij->i", z, z) + c_max) + _ABS_TOL
+        mask = approx <= (approx[rows, best] + tol)[:, None]
+        ambiguous = np.flatnonzero(mask.sum(axis=1) > 1)
+        if ambiguous.size:
+            r, c = np.nonzero(mask[ambiguous])
+            d2 = _exact_sq(z[ambiguous[r]], centroids[c])
+            order = np.lexsort((c, d2, r))  # by row, then distance, then centroid index
+            first = np.unique(r[order], return_index=True)[1]
+            best[ambiguous] = c[order][first]
+        dist[start : start + len(z)] = np.sqrt(_exact_sq(z, centroids[best]))
+        nearest[start : start + len(z)] = best
+    return dist, nearest
+
+
+def _nearest_one(
+    z: NDArray[np.float64],
+    centroids: NDArray[np.float64],
+    c_norm2: NDArray[np.float64],
+    c_max: float,
+) -> tuple[float, int]:
+    """The one-row path of `nearest_centroid`: same answer, a fraction of the fixed cost."""
+    approx = centroids @ z
+    approx *= -2.0
+    approx += c_norm2
+    best = int(approx.argmin())
+    tol = _REL_TOL * (float(z @ z) + c_max) + _ABS_TOL
+    cand = np.flatnonzero(approx <= approx[best] + tol)
+    zl = z.tolist()
+    best_d2 = math.inf
+    for j in cand.tolist():  # usually one candidate; ascending, so ties keep the lowest index
+        d2 = _exact_sq_py(zl, centroids[j].tolist())
+        if d2 < best_d2:
+            best_d2, best = d2, j
+    return math.sqrt(best_d2), best
+
+
+def _exact_sq_py(a: list[float], b: list[float]) -> float:
+    """`_exact_sq` for one pair in plain floats: the same IEEE operations in the same order."""
+    diff = a[0] - b[0]
+    acc = diff * diff
+    for x, y in zip(a[1:], b[1:], strict=True):
+        diff = x - y
+        acc += diff * diff
+    return acc
+
+
+def _exact_sq(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Row-wise squared distance, summed column by column in a fixed order."""
+    diff = a - b
+    acc = diff[:, 0] * diff[:, 0]
+    for col in range(1, diff.shape[1]):
+        acc += diff[:, col] * diff[:, col]
+    return acc
+
+
+@dataclass(frozen=True, eq=False)
+class Partition:
+    """A fitted partition C with its radii beta (eq. 6); centroids live in the scaled space."""
+
+    centroids: NDArray[np.float64]
+    radii: NDArray[np.float64]
+    member_counts: NDArray[np.int64]
+    layout: TransitionLayout
+    env_id: str
+    fit_stats: FitStats
+    scaling: Scaling | None = None
+    calibration: Calibration | None = None
+    radii_std: NDArray[np.float64] | None = None
+    _c_norm2: NDArray[np.float64] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        c = self.centroids
+        if c.ndim != 2 or c.shape[0] < 1 or c.shape[1] != self.layout.width:
+            msg = f"centroids of shape {c.shape} do not fit layout {self.layout.describe()}"
+            raise PartitionError(msg)
+        k = c.shape[0]
+        for name in ("radii", "member_counts"):
+            if getattr(self, name).shape != (k,):
+                msg = f"{name} has shape {getattr(self, name).shape}, expected ({k},)"
+                raise PartitionError(msg)
+        if self.radii_std is not None and self.radii_std.shape != (k,):
+            msg = f"radii_std has shape {self.radii_std.shape}, expected ({k},)"
+            raise PartitionError(msg)
+        if not (np.isfinite(c).all() and np.isfinite(self.radii).all()):
+            raise PartitionError("centroids or radii contain NaN or inf")
+        if self.scaling is not None and self.scaling.mean.shape != (c.shape[1],):
+            msg = f"scaling has {self.scaling.mean.shape[0]} dims, layout has {c.shape[1]}"
+            raise PartitionError(msg)
+        object.__setattr__(self, "_c_norm2", np.einsum("ij,ij->i", c, c))
+
+    @property
+    def k(self) -> int:
+        return int(self.centroids.shape[0])
+
+    @property
+    def scaling_name(self) -> str:
+        return "raw" if self.scaling is None else "standard"
+
+    def transform(self, X: ArrayLike) -> NDArray[np.float64]:
+        """Raw feature rows -> the space the centroids live in (2-D)."""
+        X2 = np.asarray(X, dtype=np.float64)
+        if X2.ndim == 1:
+            X2 = X2[None, :]
+        if X2.ndim != 2 or X2.shape[1] != self.layout.width:
+            msg = f"rows of width {X2.shape[-1]} given, partition expects {self.layout.width}"
+            raise PartitionError(msg)
+        return X2 if self.scaling is None else self.scaling.apply(X2)
+
+    def score(
+        self, X: ArrayLike
+    ) -> tuple[NDArray[np.float64], NDArray[np.int64]] | tuple[float, int]:
+        """(distance, nearest) for a batch (2-D -> arrays) or one row (1-D -> float, int)."""
+        arr = np.asarray(X, dtype=np.float64)
+        dist, nearest = nearest_centroid(self.transform(arr), self.centroids, self._c_norm2)
+        if arr.ndim == 1:
+            return float(dist[0]), int(nearest[0])
+        return dist, nearest
+
+    def score_batch(self, X: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+        """(distance, nearest) arrays for a 2-D batch (the typed form of `score`)."""
+        dist, nearest = nearest_centroid(self.transform(X), self.centroids, self._c_norm2)
+        return dist, nearest
+
+    def with_calibration(
+        self,
+        clean_holdout_X: ArrayLike,
+        target_fpr: float,
+        *,
+        episodes: ArrayLike | None = None,
+    ) -> Partition:
+        """A copy carrying a global threshold calibrated on held-out clean rows.
+
+        Without `episodes` the target is the per-step FPR; with the episode index of each row it
+        is the fraction of clean episodes that would be halted.
+        """
+        dist, _ = self.score_batch(clean_holdout_X)
+        if episodes is None:
+            threshold = calibrate_global_threshold(dist, target_fpr)
+            achieved = float(np.mean(dist > threshold))
+            unit, n_ep = "step", 0
+        else:
+            ep = np.asarray(episodes)
+            threshold = calibrate_episode_threshold(dist, ep, target_fpr)
+            halted = {int(e) for e in np.unique(ep[dist > threshold])}
+            n_ep = len(np.unique(ep))
+            achieved = len(halted) / n_ep
+            unit = "episode"
+        cal = Calibration(
+            threshold=float(threshold),
+            target_fpr=float(target_fpr),
+            holdout_size=len(dist),
+            achieved_fpr=achieved,
+            unit=unit,
+            holdout_episodes=n_ep,
+        )
+        return replace(self, calibration=cal)
+
+    # -- file format ---------------------------------------------------------------------
+
+    def _arrays(self) -> dict[str, NDArray[Any]]:
+        empty = np.zeros(0, dtype=np.float64)
+        std = self.radii_std if self.radii_std is not None else np.full(self.k, np.nan)
+        return {
+            "centroids": np.ascontiguousarray(self.centroids, dtype=np.float64),
+            "radii": np.ascontiguousarray(self.radii, dtype=np.float64),
+            "radii_std": np.ascontiguousarray(std, dtype=np.float64),
+            "member_counts": np.ascontiguousarray(self.member_counts, dtype=np.int64),
+            "scaling_mean": empty if self.scaling is None else self.scaling.mean,
+            "scaling_std": empty if self.scaling is None else self.scaling.std,
+        }
+
+    def _metadata(self) -> dict[str, Any]:
+        return {
+            "format": _FORMAT_NAME,
+            "format_version": PARTITION_FORMAT_VERSION,
+            "env_id": self.env_id,
+            "layout": self.layout.to_dict(),
+            "scaling": self.scaling_name,
+            "calibration": None if self.calibration is None else self.calibration.to_dict(),
+            "fit_stats": self.fit_stats.to_dict(),
+        }
+
+    @cached_property
+    def checksum(self) -> str:
+        meta = json.dumps(self._metadata(), sort_keys=True)
+        return _checksum(self._arrays(), meta)
+
+    @property
+    def partition_id(self) -> str:
+        return self.checksum[:12]
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        meta = json.dumps(self._metadata(), sort_keys=True)
+        arrays = self._arrays()
+        with path.open("wb") as f:
+            np.savez(
+                f,
+                metadata=np.array(meta),
+                checksum=np.array(_checksum(arrays, meta)),
+                **arrays,
+            )
+        return path
+
+    @classmethod
+    def load(
+        cls,
+        path: str | Path,
+        *,
+        expected_layout: TransitionLayout | None = None,
+        expected_env_id: str | None = None,
+    ) -> Partition:
+        path = Path(path)
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                meta_text = str(data["metadata"])
+                stored_sum = str(data["checksum"])
+                arrays = {name: np.array(data[name]) for name in _ARRAY_NAMES}
+        except FileNotFoundError as exc:
+            msg = f"{path}: no such partition file"
+            raise PartitionError(msg) from exc
+        except (KeyError, ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
+            msg = f"{path}: not a readable partition file ({exc})"
+            raise PartitionError(msg) from exc
+        try:
+            meta = json.loads(meta_text)
+        except json.JSONDecodeError as exc:
+            msg = f"{path}: partition metadata is not valid JSON ({exc})"
+            raise PartitionError(msg) from exc
+        if not isinstance(meta, dict) or meta.get("format") != _FORMAT_NAME:
+            msg = f"{path}: not an rlguard partition file"
+            raise PartitionError(msg)
+        version = meta.get("format_version")
+        if version != PARTITION_FORMAT_VERSION:
+            msg = (
+                f"{path}: partition format version {version!r}, "
+                f"this rlguard reads version {PARTITION_FORMAT_VERSION}"
+            )
+            raise PartitionError(msg)
+        actual_sum = _checksum(arrays, meta_text)
+        if actual_sum != stored_sum:
+            msg = (
+                f"{path}: checksum mismatch (stored {stored_sum[:12]}, "
+                f"content {actual_sum[:12]}): the file is corrupt or was modified"
+            )
+            raise PartitionError(msg)
+        try:
+            layout = TransitionLayout.from_dict(meta["layout"])
+            scaling = None
+            if meta["scaling"] == "standard":
+                scaling = Scaling(mean=arrays["scaling_mean"], std=arrays["scaling_std"])
+            cal = meta["calibration"]
+            std = arrays["radii_std"]
+            partition = cls(
+                centroids=arrays["centroids"].astype(np.float64),
+                radii=arrays["radii"].astype(np.float64),
+                member_counts=arrays["member_counts"].astype(np.int64),
+                layout=layout,
+                env_id=str(meta["env_id"]),
+                fit_stats=FitStats.from_dict(meta["fit_stats"]),
+                scaling=scaling,
+                calibration=None if cal is None else Calibration.from_dict(cal),
+                radii_std=None if np.isnan(std).all() else std.astype(np.float64),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            msg = f"{path}: inconsistent partition metadata ({exc!r})"
+            raise PartitionError(msg) from exc
+        except PartitionError as exc:
+            msg = f"{path}: {exc}"
+            raise PartitionError(msg) from exc
+        if expected_layout is not None and layout != expected_layout:
+            msg = (
+                f"{path}: partition layout is {layout.describe()}, "
+                f"the stream is {expected_layout.describe()}"
+            )
+            raise PartitionError(msg)
+        if expected_env_id is not None and partition.env_id != expected_env_id:
+            msg = f"{path}: partition is for env {partition.env_id!r}, expected {expected_env_id!r}"
+            raise PartitionError(msg)
+        return partition
+
+
+def _checksum(arrays: dict[str, NDArray[Any]], meta_text: str) -> str:
+    h = hashlib.sha256()
+    for name in _ARRAY_NAMES:
+        arr = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}|{arr.dtype.str}|{arr.shape}|".encode())
+        h.update(arr.tobytes())
+    h.update(meta_text.encode())
+    return h.hexdigest()
+
+
+def _validate_rows(X: ArrayLike, layout: TransitionLayout) -> NDArray[np.float64]:
+    arr = np.asarray(X, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[0] < 1 or arr.shape[1] != layout.width:
+        msg = f"training rows of shape {arr.shape} do not fit layout {layout.describe()}"
+        raise PartitionError(msg)
+    if not np.isfinite(arr).all():
+        raise PartitionError("training rows contain NaN or inf")
+    return arr
+
+
+def run_kmeans(
+    Z: NDArray[np.float64],
+    k: int,
+    *,
+    seed: int,
+    n_init: int = 1,
+    max_iter: int = 300,
+) -> tuple[NDArray[np.float64], int, float]:
+    """k-means on the distinct rows of Z, weighted by multiplicity.
+
+    Returns (centroids, n_distinct, inertia).
+    Equivalent to k-means on Z itself, cheaper when rows repeat, and safe for k >= distinct rows:
+    then every distinct row is its own centroid and the inertia is 0.
+    """
+    from sklearn.cluster import KMeans  # the import costs ~0.5 s; only fitting needs it
+
+    uniq, counts = np.unique(Z, axis=0, return_counts=True)
+    n_distinct = len(uniq)
+    if k >= n_distinct:
+        return uniq.astype(np.float64), n_distinct, 0.0
+    km = KMeans(
+        n_clusters=k,
+        n_init=n_init,
+        max_iter=max_iter,
+        random_state=seed,
+        algorithm="lloyd",
+    )
+    with warnings.catch_warnings():
+        # Near-duplicate rows can still trigger ConvergenceWarning; the stats say what happened.
+        warnings.simplefilter("ignore")
+        # float32 fits 2-3x faster (k = 1024, 28k rows: ~4 s instead of ~12 s); the centroids are
+        # means anyway, and radii and scores are recomputed in float64 from them.
+        km.fit(uniq.astype(np.float32), sample_weight=counts.astype(np.float32))
+    centroids = km.cluster_centers_.astype(np.float64)
+    d, _ = nearest_centroid(uniq, centroids, np.einsum("ij,ij->i", centroids, centroids))
+    return centroids, n_distinct, float(np.dot(counts, d * d))  # inertia, in float64
+
+
+def fit_partition(
+    X: ArrayLike,
+    k: int,
+    *,
+    seed: int,
+    env_id: str,
+    layout: TransitionLayout,
+    scaling: Scaling | str | None = None,
+    n_init: int = 1,
+    max_iter: int = 300,
+) -> Partition:
+    """Algorithm 1, line 11: k-means over clean transitions, radii by eq. 6.
+
+    Members are re-assigned with the partition's own exact nearest-centroid rule, so the radii
+    describe exactly what `score` will report; clusters left empty are dropped.
+    """
+    if int(k) < 1:
+        msg = f"k must be >= 1, got {k}"
+        raise PartitionError(msg)
+    arr = _validate_rows(X, layout)
+    sc = resolve_scaling(scaling, arr)
+    Z = arr if sc is None else sc.apply(arr)
+    centroids, n_distinct, _ = run_kmeans(Z, int(k), seed=seed, n_init=n_init, max_iter=max_iter)
+    norms = np.einsum("ij,ij->i", centroids, centroids)
+    dist, nearest = nearest_centroid(Z, centroids, norms)
+    counts = np.bincount(nearest, minlength=len(centroids))
+    empty = int((counts == 0).sum())
+    if empty:
+        centroids = centroids[counts > 0]
+        norms = np.einsum("ij,ij->i", centroids, centroids)
+        dist, nearest = nearest_centroid(Z, centroids, norms)
+        counts = np.bincount(nearest, minlength=len(centroids))
+    radii = np.bincount(nearest, weights=dist, minlength=len(centroids)) / counts
+    mean_sq = np.bincount(nearest, weights=dist * dist, minlength=len(centroids)) / counts
+    radii_std = np.sqrt(np.clip(mean_sq - radii * radii, 0.0, None))
+    stats = FitStats(
+        n_train=len(arr),
+        n_distinct=n_distinct,
+        inertia=float(np.sum(dist * dist)),
+        seed=int(seed),
+        k_requested=int(k),
+        k_used=len(centroids),
+        n_init=int(n_init),
+        max_iter=int(max_iter),
+        empty_dropped=empty,
+    )
+    if not math.isfinite(stats.inertia):
+        raise PartitionError("k-means produced a non-finite inertia")
+    return Partition(
+        centroids=centroids,
+        radii=radii,
+        member_counts=counts.astype(np.int64),
+        layout=layout,
+        env_id=env_id,
+        fit_stats=stats,
+        scaling=sc,
+        radii_std=radii_std,
+    )
