@@ -2,7 +2,23 @@
 
 For each folder holding `standard_transitions.txt` and each attack file: k in --ks, with and
 without the reward column, raw and standardised, the state-only baseline, and every rule.
-Prints the results beside the paper's published values.
+Fit on standard_transitions, calibrate on one part of validation (by episode), count false
+halts on the rest. Prints the results beside the paper's published values.
+
+JSON: a flat list, one record per domain/folder/attack/k/rule/variant (features, reward_column,
+scaling). Metrics (null where undefined):
+  auc                  ROC area of one global threshold over the attack file's transitions
+  auc_vs_clean         the same, adversarial transitions against the clean test transitions
+  tpr, fpr             per step: adversarial transitions alarmed / clean test transitions alarmed
+  fpr_attack_file      per step, non-adversarial transitions of the attack file
+  accuracy             (TP + TN) / N on the attack file (Table 3 compares to this)
+  episode_detection_rate   attacked episodes whose first alarm is at/after the first attacked step
+  false_halts_per_100_clean_episodes   clean test episodes with any alarm, per 100
+  false_halts_per_100_clean_and_unattacked_episodes   also counting unattacked episodes of the
+                       attack files (same policy; their reward encoding differs, see README)
+  median_delay_steps, p90_delay_steps   first attacked step -> first alarm
+An adversarial transition is one whose s or s' is perturbed: label != 0, or the previous row of
+the same episode has label != 0 (its perturbed s' is this row's s).
 """
 
 from __future__ import annotations
