@@ -17,13 +17,16 @@ import zipfile
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from monitor.errors import PartitionError
 from monitor.features import Scaling, TransitionLayout, resolve_scaling
+
+if TYPE_CHECKING:
+    from monitor.sequential import SequentialDetector
 from monitor.rules import calibrate_episode_threshold, calibrate_global_threshold
 
 __all__ = [
@@ -80,6 +83,40 @@ class Calibration:
             unit=str(data.get("unit", "step")),
             holdout_episodes=int(data.get("holdout_episodes", 0)),
         )
+
+
+@dataclass(frozen=True)
+class SequentialCalibration:
+    """A sequential detector over Gamma^C (z-scores), calibrated on held-out clean episodes.
+
+    `mu0`/`sigma0` are the clean reference statistics; at most `target_rate` of the
+    `holdout_episodes` clean episodes reach `threshold`.
+    """
+
+    name: str
+    mu0: float
+    sigma0: float
+    allowance: float
+    threshold: float
+    target_rate: float
+    holdout_episodes: int
+    prior_weight: float = 20.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "mu0": float(self.mu0),
+            "sigma0": float(self.sigma0),
+            "allowance": float(self.allowance),
+            "threshold": float(self.threshold),
+            "target_rate": float(self.target_rate),
+            "holdout_episodes": int(self.holdout_episodes),
+            "prior_weight": float(self.prior_weight),
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> SequentialCalibration:
+        return cls(**{k: data[k] for k in cls.__dataclass_fields__})
 
 
 @dataclass(frozen=True)
@@ -211,6 +248,7 @@ class Partition:
     scaling: Scaling | None = None
     calibration: Calibration | None = None
     radii_std: NDArray[np.float64] | None = None
+    sequential: tuple[SequentialCalibration, ...] = ()
     _c_norm2: NDArray[np.float64] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -300,6 +338,45 @@ class Partition:
         )
         return replace(self, calibration=cal)
 
+    def with_sequential(
+        self,
+        clean_holdout_X: ArrayLike,
+        episodes: ArrayLike,
+        target_rate: float,
+        *,
+        names: tuple[str, ...] = ("cusum", "page-hinkley"),
+        allowance: float = 5.0,
+    ) -> Partition:
+        """A copy carrying CUSUM / Page-Hinkley calibrated on held-out clean episodes."""
+        from monitor.sequential import reference_stats, zscore_detector
+
+        dist, _ = self.score_batch(clean_holdout_X)
+        ep = np.asarray(episodes)
+        mu0, sigma0 = reference_stats(dist)
+        found = []
+        for name in names:
+            det = zscore_detector(name, mu0, sigma0, allowance)
+            det.calibrate(dist, ep, target_rate)
+            found.append(SequentialCalibration(
+                name=name, mu0=mu0, sigma0=det.sigma0, allowance=allowance,
+                threshold=float(det.threshold), target_rate=float(target_rate),
+                holdout_episodes=len(np.unique(ep)),
+            ))
+        return replace(self, sequential=tuple(found))
+
+    def sequential_detector(self, name: str) -> SequentialDetector:
+        """A fresh detector `name` with the calibration this partition carries."""
+        from monitor.sequential import zscore_detector
+
+        for cal in self.sequential:
+            if cal.name == name:
+                return zscore_detector(cal.name, cal.mu0, cal.sigma0, cal.allowance,
+                                       threshold=cal.threshold, prior_weight=cal.prior_weight)
+        have = ", ".join(c.name for c in self.sequential) or "none"
+        msg = (f"partition {self.partition_id} carries no calibrated {name!r} detector "
+               f"(it has: {have}); refit with `rlguard fit` and a clean holdout")
+        raise PartitionError(msg)
+
     # -- file format ---------------------------------------------------------------------
 
     def _arrays(self) -> dict[str, NDArray[Any]]:
@@ -322,6 +399,7 @@ class Partition:
             "layout": self.layout.to_dict(),
             "scaling": self.scaling_name,
             "calibration": None if self.calibration is None else self.calibration.to_dict(),
+            "sequential": [cal.to_dict() for cal in self.sequential],
             "fit_stats": self.fit_stats.to_dict(),
         }
 
@@ -407,6 +485,8 @@ class Partition:
                 scaling=scaling,
                 calibration=None if cal is None else Calibration.from_dict(cal),
                 radii_std=None if np.isnan(std).all() else std.astype(np.float64),
+                sequential=tuple(SequentialCalibration.from_dict(c)
+                                 for c in meta.get("sequential", [])),
             )
         except (KeyError, TypeError, ValueError) as exc:
             msg = f"{path}: inconsistent partition metadata ({exc!r})"

@@ -40,7 +40,14 @@ from numpy.typing import ArrayLike, NDArray
 from monitor.errors import MonitorError
 from monitor.rules import calibrate_global_threshold, episode_maxima
 
-__all__ = ["CusumDetector", "PageHinkleyDetector", "SequentialDetector", "reference_stats"]
+__all__ = [
+    "SEQUENTIAL_NAMES",
+    "CusumDetector",
+    "PageHinkleyDetector",
+    "SequentialDetector",
+    "reference_stats",
+    "zscore_detector",
+]
 
 _SIGMA_FLOOR = 1e-12  # clean distances can all be 0 (grid): any positive distance is then news
 Score = Literal["pvalue", "zscore"]
@@ -207,3 +214,36 @@ class PageHinkleyDetector(SequentialDetector):
         )
         det.calibrate(clean_distances, clean_episodes, target_rate)
         return det
+
+
+SEQUENTIAL_NAMES = ("cusum", "page-hinkley")
+
+
+def zscore_detector(
+    name: str,
+    mu0: float,
+    sigma0: float,
+    allowance: float,
+    *,
+    threshold: float = math.inf,
+    prior_weight: float = 20.0,
+) -> SequentialDetector:
+    """A z-score detector from its clean reference statistics alone (what a partition stores).
+
+    Its clean mean score is exactly 0, so a detector rebuilt from the same numbers is the one
+    that was calibrated, bit for bit.
+    """
+    reference = np.array([mu0])
+    det: SequentialDetector
+    if name == "cusum":
+        det = CusumDetector(reference=reference, drift=allowance, threshold=threshold)
+    elif name == "page-hinkley":
+        det = PageHinkleyDetector(
+            reference=reference, delta=allowance, prior_weight=prior_weight, threshold=threshold
+        )
+    else:
+        msg = f"unknown sequential detector {name!r}: choose one of {', '.join(SEQUENTIAL_NAMES)}"
+        raise MonitorError(msg)
+    det.mu0, det.sigma0, det.mean0 = float(mu0), max(float(sigma0), _SIGMA_FLOOR), 0.0
+    det.reset()
+    return det

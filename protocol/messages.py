@@ -110,6 +110,8 @@ class Score(_Message):
     paper_threshold: FiniteFloat
     paper_alarm: StrictBool
     partition_id: Annotated[str, Field(min_length=1, max_length=64)]
+    #: A sequential rule's statistic (compared with `threshold` instead of the distance).
+    statistic: FiniteFloat | None = None
 
 
 class Alarm(_Message):

@@ -87,7 +87,9 @@ class MonitorNodeSettings(_NodeSettings):
     #: The run to watch, or `*` for every run on the bus.
     run_id: str = "*"
     partition: Path
-    rule: Literal["calibrated", "paper"] = "calibrated"
+    #: `calibrated` (one global threshold), `paper` (eq. 6), or a sequential detector over the
+    #: distance stream (`cusum`, `page-hinkley`), reset at every episode.
+    rule: Literal["calibrated", "paper", "cusum", "page-hinkley"] = "calibrated"
     idle_timeout_s: PositiveSeconds = 3600.0
 
     @field_validator("run_id")
@@ -104,7 +106,7 @@ class DemoSettings(_Settings):
     clean_episodes: Annotated[int, Field(ge=1, le=1000)] = 5
     attack_episodes: Annotated[int, Field(ge=1, le=1000)] = 3
     seed: int = 0
-    rule: Literal["calibrated", "paper"] = "calibrated"
+    rule: Literal["calibrated", "paper", "cusum", "page-hinkley"] = "calibrated"
     #: A fitted partition; None takes the shipped one for the domain (or fits one at start).
     partition: Path | None = None
     run_id: str = "demo"

@@ -23,7 +23,8 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--attack", default="uniform")
     parser.add_argument("--clean-episodes", type=int, default=5)
     parser.add_argument("--attack-episodes", type=int, default=3)
-    parser.add_argument("--rule", choices=["calibrated", "paper"], default="calibrated")
+    parser.add_argument("--rule", choices=["calibrated", "paper", "cusum", "page-hinkley"],
+                        default="calibrated")
     parser.add_argument("--partition", type=Path, default=None,
                         help="fitted partition (default: the shipped one for the domain)")
     parser.add_argument("--seed", type=int, default=0)

@@ -45,6 +45,15 @@ def register(subparsers: Any) -> None:
         default="step",
         help="target-fpr is per transition (step) or per clean episode (false halts)",
     )
+    p.add_argument(
+        "--sequential-target",
+        type=float,
+        default=0.005,
+        help="calibrate CUSUM and Page-Hinkley for this fraction of clean episodes halted",
+    )
+    p.add_argument(
+        "--no-sequential", action="store_true", help="do not calibrate sequential detectors"
+    )
     p.add_argument("--no-reward", action="store_true", help="leave the reward column out")
     p.add_argument("--scaling", choices=("raw", "standard"), default="raw")
     p.add_argument("--n-init", type=int, default=1, help="k-means restarts")
@@ -103,6 +112,10 @@ def run(args: argparse.Namespace) -> int:
         if hold_mask.any():
             episodes = batch.episode[hold_mask] if args.calibrate_per == "episode" else None
             partition = partition.with_calibration(X[hold_mask], args.target_fpr, episodes=episodes)
+            if not args.no_sequential:
+                partition = partition.with_sequential(
+                    X[hold_mask], batch.episode[hold_mask], args.sequential_target
+                )
         partition.save(args.out)
     except RlguardError as exc:
         print(f"rlguard fit: error: {exc}", file=sys.stderr)
@@ -132,6 +145,11 @@ def run(args: argparse.Namespace) -> int:
             f"transitions ({n_hold_ep} episodes): target {cal.target_fpr:g} per {cal.unit}, "
             f"achieved {cal.achieved_fpr:.4g}"
         )
+        for seq in partition.sequential:
+            print(
+                f"  {seq.name}: allowance {seq.allowance:g} clean std, threshold "
+                f"{seq.threshold:.6g}, target {seq.target_rate:g} of clean episodes halted"
+            )
         n_units = n_hold_ep if cal.unit == "episode" else cal.holdout_size
         if cal.target_fpr * n_units < 1:
             print(

@@ -73,7 +73,8 @@ def register(subparsers: Any) -> None:
 
     monitor = kinds.add_parser("monitor", help="the detector: scores, alarms")
     monitor.add_argument("--partition", type=Path, required=True)
-    monitor.add_argument("--rule", choices=["calibrated", "paper"], default="calibrated")
+    monitor.add_argument("--rule", choices=["calibrated", "paper", "cusum", "page-hinkley"],
+                         default="calibrated")
 
     for sub in (env, proxy, victim, monitor):
         sub.add_argument("--run-id", default="*" if sub is monitor else "run-0")

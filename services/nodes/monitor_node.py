@@ -9,9 +9,12 @@ from __future__ import annotations
 import logging
 from collections import Counter
 
+import numpy as np
+
 from monitor.detector import Detector
 from monitor.partition import Partition
-from monitor.rules import PaperRadiusRule, rule_from_partition
+from monitor.rules import AlarmRule, PaperRadiusRule, rule_from_partition
+from monitor.sequential import SEQUENTIAL_NAMES, SequentialDetector
 from protocol import (
     Alarm,
     Control,
@@ -40,8 +43,15 @@ class MonitorNode(Node):
         self.settings = settings
         self.partition = partition
         self.layout = partition.layout
-        self.detector = Detector(partition, rule_from_partition(partition, settings.rule))
-        self.paper_rule = PaperRadiusRule(partition.radii)
+        # The paper rule's detector gives distance and nearest cluster for every rule.
+        self.detector = Detector(partition, PaperRadiusRule(partition.radii))
+        self.rule_name = settings.rule
+        self.rule: AlarmRule | None = None
+        if settings.rule in SEQUENTIAL_NAMES:
+            partition.sequential_detector(settings.rule)  # fails now if not calibrated
+        else:
+            self.rule = rule_from_partition(partition, settings.rule)
+        self.sequential: dict[str, tuple[int, SequentialDetector]] = {}
         self.scored: Counter[str] = Counter()
         self.alarms: Counter[str] = Counter()
         keys = Keys(settings.run_id)
@@ -52,7 +62,15 @@ class MonitorNode(Node):
         if self.settings.run_id != "*":
             self.bus.announce(self.settings.run_id, self.name)
         log.info("monitor: partition %s (%s, k=%d), rule %s", self.partition.partition_id,
-                 self.layout.describe(), self.partition.k, self.detector.rule.name)
+                 self.layout.describe(), self.partition.k, self.rule_name)
+
+    def _sequential_for(self, run_id: str, episode: int) -> SequentialDetector:
+        """The run's detector for this episode: a fresh one when the episode changes."""
+        current = self.sequential.get(run_id)
+        if current is None or current[0] != episode:
+            current = (episode, self.partition.sequential_detector(self.rule_name))
+            self.sequential[run_id] = current
+        return current[1]
 
     def stop(self) -> None:
         for run_id in sorted(self.scored):
@@ -66,7 +84,8 @@ class MonitorNode(Node):
             return
         message = decode(delivery.payload, state_dim=self.layout.state_dim)
         if isinstance(message, EpisodeStart):
-            return  # no transition yet: the first one of the episode is scored
+            self.sequential.pop(run_id_of(delivery.key), None)  # a new episode starts afresh
+            return
         if not isinstance(message, Transition):
             msg = f"a {message.kind} message on the perceived stream"
             raise ProtocolError(msg)
@@ -74,10 +93,17 @@ class MonitorNode(Node):
 
     def _score(self, run_id: str, transition: Transition) -> None:
         row = self.layout.vectorize(transition.s, transition.a, transition.s_next, transition.r)
-        verdict = self.detector.score_one(row)
-        paper_threshold, paper_alarm = self.paper_rule.apply(
-            verdict.distance, verdict.nearest  # type: ignore[arg-type]
-        )
+        paper = self.detector.score_one(row)
+        statistic = None
+        if self.rule is None:
+            sequential = self._sequential_for(run_id, transition.episode)
+            alarm = sequential.update(paper.distance)
+            threshold, statistic = sequential.threshold, sequential.statistic
+        else:
+            thresholds, alarms = self.rule.apply(
+                np.array([paper.distance]), np.array([paper.nearest])
+            )
+            threshold, alarm = float(thresholds[0]), bool(alarms[0])
         keys = Keys(run_id)
         self.publish(
             keys.score,
@@ -86,18 +112,19 @@ class MonitorNode(Node):
                 episode=transition.episode,
                 step=transition.step,
                 global_step=transition.global_step,
-                distance=verdict.distance,
-                nearest_cluster=verdict.nearest,
-                threshold=verdict.threshold,
-                alarm=verdict.alarm,
-                rule=self.detector.rule.name,
-                paper_threshold=float(paper_threshold),
-                paper_alarm=bool(paper_alarm),
+                distance=paper.distance,
+                nearest_cluster=paper.nearest,
+                threshold=threshold,
+                alarm=alarm,
+                rule=self.rule_name,
+                paper_threshold=paper.threshold,
+                paper_alarm=paper.alarm,
                 partition_id=self.partition.partition_id,
+                statistic=statistic,
             ),
         )
         self.scored[run_id] += 1
-        if verdict.alarm:
+        if alarm:
             self.alarms[run_id] += 1
             self.publish(
                 keys.alarm,
@@ -106,9 +133,9 @@ class MonitorNode(Node):
                     episode=transition.episode,
                     step=transition.step,
                     global_step=transition.global_step,
-                    distance=verdict.distance,
-                    threshold=verdict.threshold,
-                    rule=self.detector.rule.name,
+                    distance=paper.distance,
+                    threshold=threshold,
+                    rule=self.rule_name,
                     partition_id=self.partition.partition_id,
                 ),
             )

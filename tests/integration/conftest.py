@@ -85,7 +85,7 @@ def cartpole_partition(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A small partition of clean CartPole transitions, calibrated to the clean maximum."""
     victim = load_victim("cartpole")
     env = make_env("cartpole", seed=500)
-    rows = []
+    rows, episodes = [], []
     for episode in range(12):
         obs, _ = env.reset(seed=500 + episode)
         done = False
@@ -93,11 +93,12 @@ def cartpole_partition(tmp_path_factory: pytest.TempPathFactory) -> Path:
             action = victim.act(obs)
             nxt, reward, terminated, truncated, _ = env.step(action)
             rows.append(np.concatenate([obs, [action], nxt, [reward]]))
+            episodes.append(episode)
             obs, done = nxt, terminated or truncated
     X = np.asarray(rows)
     partition = fit_partition(X, 32, seed=0, env_id="cartpole", layout=TransitionLayout(4))
     # Threshold well above the clean maximum: clean test episodes must not be halted.
-    partition = partition.with_calibration(X, 0.0)
+    partition = partition.with_calibration(X, 0.0).with_sequential(X, np.array(episodes), 0.0)
     cal = partition.calibration
     assert cal is not None
     path = tmp_path_factory.mktemp("partition") / "cartpole.npz"

@@ -31,10 +31,10 @@ pytestmark = pytest.mark.integration
 
 
 def _start_system(hub: Hub, run_id: str, partition: Path, *, attack: str, episodes: int,
-                  attack_from: int = 0) -> None:
+                  attack_from: int = 0, rule: str = "calibrated") -> None:
     bus = hub.client()
     hub.start("monitor", MonitorNodeSettings(run_id=run_id, partition=partition, bus=bus,
-                                             idle_timeout_s=30))
+                                             rule=rule, idle_timeout_s=30))
     hub.start("proxy", ProxyNodeSettings(run_id=run_id, attack=attack, bus=bus,
                                          attack_from_episode=attack_from, idle_timeout_s=30))
     hub.start("victim", VictimNodeSettings(run_id=run_id, bus=bus, idle_timeout_s=30))
@@ -92,16 +92,21 @@ def test_clean_run_flows_through_proxy_and_loses_nothing(hub: Hub,
             assert cur.s == prev.s_next
 
 
-def test_alarm_halts_the_victim(hub: Hub, cartpole_partition: Path) -> None:
+@pytest.mark.parametrize("rule", ["calibrated", "cusum", "page-hinkley"])
+def test_alarm_halts_the_victim(hub: Hub, cartpole_partition: Path, rule: str) -> None:
     """Under the uniform attack the monitor alarms and the episode ends halted, at once."""
     keys = Keys("halt")
     _observe(hub, keys)
-    _start_system(hub, "halt", cartpole_partition, attack="uniform", episodes=2, attack_from=1)
+    _start_system(hub, "halt", cartpole_partition, attack="uniform", episodes=2, attack_from=1,
+                  rule=rule)
     seen = hub.collect(lambda s: len(_ends(s)) == 2)
     clean, attacked = _ends(seen)
     assert clean.outcome != "halted"
     assert attacked.outcome == "halted"
-    alarm_steps = [s.step for s in _of(seen, Score) if s.episode == 1 and s.alarm]
+    scores = _of(seen, Score)
+    assert {s.rule for s in scores} == {rule}
+    assert all((s.statistic is not None) == (rule != "calibrated") for s in scores)
+    alarm_steps = [s.step for s in scores if s.episode == 1 and s.alarm]
     assert alarm_steps, "no alarm in the attacked episode"
     # Gated on the monitor, the victim takes no action after the first alarm.
     assert attacked.steps == alarm_steps[0] + 1
