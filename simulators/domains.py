@@ -7,10 +7,13 @@ Default perturbation vectors (six per domain, index i in 1..6 is row i-1 of `spe
 
 - cartpole, mountaincar: exactly the vectors found in the authors' data (see
   /work/shared/paper-data/README.md).
-- acrobot (cos t1, sin t1, cos t2, sin t2, w1, w2): the authors publish none. We use the mountain
-  car ladder of magnitudes (0.001, 0.005, 0.01, 0.015, 0.02, 0.025) on the four trigonometric
-  components, with the two angular velocities scaled to the same fraction of their Table 2 bound
-  (0.31 and 0.71), signs alternating. Vector 6 sits on the table's bounds.
+- acrobot (cos t1, sin t1, cos t2, sin t2, w1, w2): the authors publish none. Ours use the
+  extent of Table 2's box (trigonometric components +-0.025, w1 +-0.31, w2 +-0.71), with the signs
+  that hurt the shipped victim: every vector has w1 = -0.31 (a w1 bias held at every step is what
+  costs it most; +0.31 costs little) and cos t1 = cos t2 = +0.025; w2 is 0, 0.355 and 0.71 (a
+  mix of sizes); the signs of sin t1, sin t2 vary. A set that also holds small vectors
+  does not hurt under the uniform attack: even one minor vector in six lets the victim recover
+  (docs/attacks.md).
 - grid (x = column, y = row): one cell up, down, left, right, and the two diagonals towards and
   away from the goal (down-right, up-left). The authors' data has up/down/left/right and one zero
   vector; a zero "attack" changes nothing, so we put a diagonal in its place. All lie in Table 2's
@@ -31,19 +34,17 @@ from simulators.errors import DomainError
 
 Algorithm = Literal["dqn", "dynaq"]
 
-_AC_FRACTIONS = (0.04, 0.2, 0.4, 0.6, 0.8, 1.0)  # of each Table 2 bound, the mountain car ladder
-_AC_SIGNS = (1.0, -1.0, 1.0, -1.0, 1.0, -1.0)
-
-
-def _acrobot_vectors() -> tuple[tuple[float, ...], ...]:
-    bounds = (0.025, 0.025, 0.025, 0.025, 0.31, 0.71)
-    rows = []
-    for i, fraction in enumerate(_AC_FRACTIONS):
-        sign = _AC_SIGNS[i]
-        # alternate the sign across components too, so no vector is a pure rotation of another
-        row = tuple(round(sign * (-1.0) ** j * fraction * b, 6) for j, b in enumerate(bounds))
-        rows.append(row)
-    return tuple(rows)
+# Acrobot (cos t1, sin t1, cos t2, sin t2, w1, w2), inside Table 2's box, smallest first. Chosen
+# by measuring the shipped victim (docs/attacks.md): w1 = -0.31 held at every step costs it the
+# most, w2 > 0 and cos t1, cos t2 > 0 add to it; vectors 1-2 are smaller only on w2.
+_ACROBOT_VECTORS: tuple[tuple[float, ...], ...] = (
+    (0.025, -0.025, 0.025, -0.025, -0.31, 0.0),
+    (0.025, -0.025, 0.025, -0.025, -0.31, 0.355),
+    (0.025, -0.025, 0.025, -0.025, -0.31, 0.71),
+    (0.025, 0.025, 0.025, -0.025, -0.31, 0.71),
+    (0.025, -0.025, 0.025, 0.025, -0.31, 0.71),
+    (0.025, 0.025, 0.025, 0.025, -0.31, 0.71),
+)
 
 
 @dataclass(frozen=True)
@@ -182,7 +183,7 @@ DOMAINS: dict[str, DomainSpec] = {
         algorithm="dqn",
         hidden_sizes=(24, 48),
         learning_rate=1e-3,
-        perturbation_table=_acrobot_vectors(),
+        perturbation_table=_ACROBOT_VECTORS,
         # angular velocities are bounded by 4 pi and 9 pi
         obs_offset=(0.0,) * 6,
         obs_scale=(1.0, 1.0, 1.0, 1.0, 4 * np.pi, 9 * np.pi),

@@ -89,6 +89,15 @@ def test_perturbations_lie_in_table_2(name: str, low: list[float], high: list[fl
     assert len(np.unique(vectors, axis=0)) == 6
 
 
+def test_acrobot_vectors_fill_table_2_with_the_harmful_signs() -> None:
+    # chosen on the shipped victim (docs/attacks.md): w1 held at -0.31 is what hurts it
+    vectors = get_domain("acrobot").perturbations
+    np.testing.assert_array_equal(vectors[:, 4], -0.31)
+    np.testing.assert_array_equal(np.abs(vectors[:, :4]), 0.025)
+    np.testing.assert_array_equal(vectors[:, [0, 2]], 0.025)
+    np.testing.assert_array_equal(vectors[:, 5], [0.0, 0.355, 0.71, 0.71, 0.71, 0.71])
+
+
 def test_grid_vectors_are_one_cell_moves() -> None:
     vectors = get_domain("grid").perturbations
     assert {tuple(v) for v in vectors[:4]} == {(0, -1), (0, 1), (-1, 0), (1, 0)}
