@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/rlguard demo --json demo-summary.json
+	$(BIN)/rlguard demo --json demo-summary.json --plot demo-distances.png
 
 test: $(STAMP)
 	$(BIN)/ruff check .

@@ -10,7 +10,13 @@ from numpy.typing import NDArray
 
 from monitor.elbow import ElbowPoint
 
-__all__ = ["plot_elbow", "plot_gamma", "plot_roc", "simple_moving_average"]
+__all__ = [
+    "plot_distance_stream",
+    "plot_elbow",
+    "plot_gamma",
+    "plot_roc",
+    "simple_moving_average",
+]
 
 
 def _pyplot():  # type: ignore[no-untyped-def]
@@ -103,6 +109,47 @@ def plot_gamma(
     ax.axvline(n0, color="grey", ls="--")
     ax.set(xlabel="time step", ylabel=f"SMA({window}) of d", title=title)
     ax.legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_distance_stream(
+    path: Path,
+    title: str,
+    steps: NDArray[np.int64],
+    distances: NDArray[np.float64],
+    thresholds: NDArray[np.float64],
+    alarms: NDArray[np.bool_],
+    *,
+    attack_start: int | None = None,
+    paper_thresholds: NDArray[np.float64] | None = None,
+) -> Path:
+    """A live run's Gamma^C step by step: distance, the rule's threshold, alarms, attack start."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    # Log scale: distances span decades; exact zeros (the grid) sit on a floor below the rest.
+    positive = distances[distances > 0]
+    floor = float(positive.min()) / 10 if positive.size else 1e-9
+    distances = np.maximum(distances, floor)
+    thresholds = np.maximum(thresholds, floor)
+    if paper_thresholds is not None:
+        paper_thresholds = np.maximum(paper_thresholds, floor)
+    ax.plot(steps, distances, color="tab:blue", lw=0.8, label="distance to nearest centroid")
+    if paper_thresholds is not None:
+        ax.plot(steps, paper_thresholds, color="tab:orange", lw=0.6, alpha=0.7,
+                label="paper threshold (eq. 6 radius)")
+    ax.plot(steps, thresholds, color="tab:red", lw=1.0, ls="--", label="rule threshold")
+    if alarms.any():
+        ax.scatter(steps[alarms], distances[alarms], color="red", marker="x", zorder=3,
+                   label="alarm")
+    if attack_start is not None:
+        ax.axvline(attack_start, color="grey", ls=":", label="attack starts")
+    ax.set_yscale("log")
+    ax.set(xlabel="global step", ylabel="d", title=title)
+    ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

@@ -85,6 +85,8 @@ class Observer:
     transitions: int = 0
     scores: int = 0
     printed: set[int] = field(default_factory=set)
+    #: (global step, distance, threshold, paper threshold, alarm) of every score, for the plot.
+    stream: list[tuple[int, float, float, float, bool]] = field(default_factory=list)
 
     def record(self, episode: int) -> EpisodeRecord:
         if episode not in self.episodes:
@@ -100,6 +102,8 @@ class Observer:
             return
         if isinstance(message, Score):
             self.scores += 1
+            self.stream.append((message.global_step, message.distance, message.threshold,
+                                message.paper_threshold, message.alarm))
             rec = self.record(message.episode)
             rec.scores += 1
             rec.alarms += int(message.alarm)
@@ -211,7 +215,8 @@ def _raise_on_sigterm(signum: int, frame: FrameType | None) -> None:
     raise SystemExit(128 + signum)
 
 
-def run_demo(settings: DemoSettings, out: TextIO = sys.stdout) -> dict[str, Any]:
+def run_demo(settings: DemoSettings, out: TextIO = sys.stdout,
+             plot_path: Path | None = None) -> dict[str, Any]:
     """Run the whole system once and return the summary; never leaves a child running."""
     from monitor.partition import Partition
 
@@ -283,7 +288,10 @@ def run_demo(settings: DemoSettings, out: TextIO = sys.stdout) -> dict[str, Any]
         "total": round(time.monotonic() - t0, 3),
         "steps_per_s": round(steps / max(t_done - t_ready, 1e-9), 1),
     }
-    return summarize(observer, settings, partition.partition_id, timings)
+    summary = summarize(observer, settings, partition.partition_id, timings)
+    if plot_path is not None:
+        plot_run(observer, summary, plot_path)
+    return summary
 
 
 def _stop_children(children: dict[str, subprocess.Popen[bytes]]) -> None:
@@ -328,6 +336,23 @@ def print_summary(summary: dict[str, Any], out: TextIO = sys.stdout) -> None:
           f"total {t['total']} s ({t['steps_per_s']} steps/s)", file=out)
     for error in summary["errors"]:
         print(f"  error: {error}", file=out)
+
+
+def plot_run(observer: Observer, summary: dict[str, Any], path: Path) -> Path:
+    """The run's distance stream with the rule's and the paper's thresholds, as a PNG."""
+    import numpy as np
+
+    from monitor.plots import plot_distance_stream
+
+    rows = sorted(observer.stream)
+    if not rows:
+        msg = "no scores were received: nothing to plot"
+        raise DemoError(msg)
+    steps, dist, thr, paper, alarm = (np.array(col) for col in zip(*rows, strict=True))
+    title = (f"{summary['domain']}, attack {summary['attack']}, rule {summary['rule']} "
+             f"(partition {summary['partition_id']})")
+    return plot_distance_stream(path, title, steps, dist, thr, alarm.astype(bool),
+                                attack_start=summary["attack_start_step"], paper_thresholds=paper)
 
 
 def write_summary(summary: dict[str, Any], path: Path) -> None:

@@ -32,6 +32,8 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--timeout", type=float, default=120.0, dest="timeout_s")
     parser.add_argument("--json", type=Path, default=None, dest="json_path",
                         help="write the summary as JSON here")
+    parser.add_argument("--plot", type=Path, default=None, dest="plot_path",
+                        help="write the run's distance stream as a PNG here")
     parser.set_defaults(func=run)
 
 
@@ -42,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
             attack_episodes=args.attack_episodes, rule=args.rule, partition=args.partition,
             seed=args.seed, port=args.port, timeout_s=args.timeout_s,
         )
-        summary = run_demo(settings)
+        summary = run_demo(settings, plot_path=args.plot_path)
     except ValidationError as exc:
         print(f"rlguard demo: {settings_error(exc)}", file=sys.stderr)
         return 2
@@ -53,4 +55,6 @@ def run(args: argparse.Namespace) -> int:
     if args.json_path is not None:
         write_summary(summary, args.json_path)
         print(f"summary written to {args.json_path}")
+    if args.plot_path is not None:
+        print(f"distance stream plotted to {args.plot_path}")
     return 0
