@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
@@ -12,6 +12,10 @@ from protocol.keys import check_run_id
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 Endpoint = Annotated[str, Field(pattern=r"^(tcp|udp|tls|quic|unixsock-stream)/.+$")]
 PositiveSeconds = Annotated[float, Field(gt=0, le=3600)]
+#: The monitor's alarm rules: `calibrated` (one global threshold set on clean episodes), `paper`
+#: (eq. 6), `mean-std` (beta_j + 3 std_j), or a sequential detector over the distance stream.
+MonitorRule = Literal["calibrated", "paper", "mean-std", "cusum", "page-hinkley"]
+MONITOR_RULES: tuple[str, ...] = get_args(MonitorRule)
 
 
 class _Settings(BaseModel):
@@ -87,9 +91,8 @@ class MonitorNodeSettings(_NodeSettings):
     #: The run to watch, or `*` for every run on the bus.
     run_id: str = "*"
     partition: Path
-    #: `calibrated` (one global threshold), `paper` (eq. 6), or a sequential detector over the
-    #: distance stream (`cusum`, `page-hinkley`), reset at every episode.
-    rule: Literal["calibrated", "paper", "cusum", "page-hinkley"] = "calibrated"
+    #: Sequential detectors restart at every episode.
+    rule: MonitorRule = "calibrated"
     idle_timeout_s: PositiveSeconds = 3600.0
 
     @field_validator("run_id")
@@ -106,7 +109,7 @@ class DemoSettings(_Settings):
     clean_episodes: Annotated[int, Field(ge=1, le=1000)] = 5
     attack_episodes: Annotated[int, Field(ge=1, le=1000)] = 3
     seed: int = 0
-    rule: Literal["calibrated", "paper", "cusum", "page-hinkley"] = "calibrated"
+    rule: MonitorRule = "calibrated"
     #: A fitted partition; None takes the shipped one for the domain (or fits one at start).
     partition: Path | None = None
     run_id: str = "demo"

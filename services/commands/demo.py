@@ -12,7 +12,7 @@ from pydantic import ValidationError
 from protocol import RlguardError
 from services.commands.node import settings_error
 from services.demo import print_summary, run_demo, write_summary
-from services.settings import DemoSettings
+from services.settings import MONITOR_RULES, DemoSettings
 
 
 def register(subparsers: Any) -> None:
@@ -23,7 +23,7 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--attack", default="uniform")
     parser.add_argument("--clean-episodes", type=int, default=5)
     parser.add_argument("--attack-episodes", type=int, default=3)
-    parser.add_argument("--rule", choices=["calibrated", "paper", "cusum", "page-hinkley"],
+    parser.add_argument("--rule", choices=MONITOR_RULES,
                         default="calibrated")
     parser.add_argument("--partition", type=Path, default=None,
                         help="fitted partition (default: the shipped one for the domain)")

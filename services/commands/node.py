@@ -13,6 +13,7 @@ from protocol import RlguardError
 from services.runner import run_node
 from services.settings import (
     DEFAULT_ENDPOINT,
+    MONITOR_RULES,
     BusSettings,
     EnvNodeSettings,
     MonitorNodeSettings,
@@ -73,7 +74,7 @@ def register(subparsers: Any) -> None:
 
     monitor = kinds.add_parser("monitor", help="the detector: scores, alarms")
     monitor.add_argument("--partition", type=Path, required=True)
-    monitor.add_argument("--rule", choices=["calibrated", "paper", "cusum", "page-hinkley"],
+    monitor.add_argument("--rule", choices=MONITOR_RULES,
                          default="calibrated")
 
     for sub in (env, proxy, victim, monitor):
