@@ -80,15 +80,22 @@ class Detector:
             raise DetectorInputError(msg)
         return arr
 
+    def _nearest(self, arr: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+        with np.errstate(over="ignore"):
+            dist, nearest = self.partition.score_batch(arr)
+        if not np.isfinite(dist).all():
+            row = int(np.argmax(~np.isfinite(dist)))
+            msg = f"distance overflows for row {row}: its values are too large to score"
+            raise DetectorInputError(msg)
+        return dist, nearest
+
     def score_batch(self, X: ArrayLike) -> BatchVerdict:
-        arr = self._check(X, 2)
-        dist, nearest = self.partition.score_batch(arr)
+        dist, nearest = self._nearest(self._check(X, 2))
         thr, alarm = self.rule.apply(dist, nearest)
         return BatchVerdict(dist, nearest, thr, alarm)
 
     def score_one(self, x: ArrayLike) -> Verdict:
-        arr = self._check(x, 1)
-        dist, nearest = self.partition.score_batch(arr[None, :])
+        dist, nearest = self._nearest(self._check(x, 1)[None, :])
         thr, alarm = self.rule.apply(dist, nearest)
         return Verdict(float(dist[0]), int(nearest[0]), float(thr[0]), bool(alarm[0]))
 

@@ -8,7 +8,7 @@ import msgpack
 from pydantic import ValidationError
 
 from protocol.errors import ProtocolError
-from protocol.messages import MESSAGE_TYPES, SCHEMA_VERSION, Message, Transition
+from protocol.messages import MESSAGE_TYPES, SCHEMA_VERSION, EpisodeStart, Message, Transition
 
 MAX_MESSAGE_BYTES = 1 << 20
 _M = TypeVar("_M", bound=Message)
@@ -20,7 +20,7 @@ def encode(message: Message) -> bytes:
 
 
 def decode(payload: bytes, *, state_dim: int | None = None) -> Message:
-    """Parse and validate bytes into a message; `state_dim` checks transition vector lengths."""
+    """Parse and validate bytes into a message; `state_dim` checks the states' lengths."""
     if len(payload) > MAX_MESSAGE_BYTES:
         msg = f"message of {len(payload)} bytes exceeds the limit of {MAX_MESSAGE_BYTES}"
         raise ProtocolError(msg)
@@ -38,7 +38,7 @@ def decode(payload: bytes, *, state_dim: int | None = None) -> Message:
         msg = f"unknown message kind {kind!r}; known: {sorted(MESSAGE_TYPES)}"
         raise ProtocolError(msg)
     version = data.get("v")
-    if version != SCHEMA_VERSION:
+    if type(version) is not int or version != SCHEMA_VERSION:
         msg = f"{kind} message has schema version {version!r}, this node speaks {SCHEMA_VERSION}"
         raise ProtocolError(msg)
     try:
@@ -48,9 +48,15 @@ def decode(payload: bytes, *, state_dim: int | None = None) -> Message:
         where = ".".join(str(part) for part in first["loc"]) or "message"
         msg = f"invalid {kind} message: {where}: {first['msg']} ({exc.error_count()} error(s))"
         raise ProtocolError(msg) from exc
-    if state_dim is not None and isinstance(message, Transition) and len(message.s) != state_dim:
-        msg = f"transition state has {len(message.s)} components, expected {state_dim}"
-        raise ProtocolError(msg)
+    if state_dim is not None:
+        width = None
+        if isinstance(message, Transition):
+            width = len(message.s)
+        elif isinstance(message, EpisodeStart):
+            width = len(message.observation)
+        if width is not None and width != state_dim:
+            msg = f"{message.kind} state has {width} components, expected {state_dim}"
+            raise ProtocolError(msg)
     return message  # type: ignore[return-value]
 
 

@@ -14,8 +14,10 @@ from protocol.errors import ProtocolError
 
 ROOT = "rlguard"
 ANY_RUN = "*"
-_RUN_ID = re.compile(r"^[A-Za-z0-9_.\-]{1,128}$")
-NodeName = Literal["env", "victim", "proxy", "monitor", "demo", "replay"]
+#: What a run id may be: one key chunk, no wildcards or separators (also the messages' rule).
+RUN_ID_PATTERN = r"^[A-Za-z0-9_.\-]{1,128}$"
+_RUN_ID = re.compile(RUN_ID_PATTERN)
+NodeName = Literal["env", "victim", "proxy", "monitor", "demo", "recorder"]
 
 
 def check_run_id(run_id: str) -> str:
@@ -86,6 +88,10 @@ class Keys:
 
     def error(self, node: NodeName | Literal["*"]) -> str:
         return self._key("error", node)
+
+    def alive(self, node: NodeName | Literal["*"]) -> str:
+        """A node's liveliness token (a killed node's token vanishes at once)."""
+        return self._key("alive", node)
 
 
 def run_id_of(key: str) -> str:

@@ -11,11 +11,13 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, model_validator
 
+from protocol.keys import RUN_ID_PATTERN
+
 SCHEMA_VERSION = 1
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 Vector = Annotated[list[FiniteFloat], Field(min_length=1, max_length=4096)]
-RunId = Annotated[str, Field(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.\-]+$")]
+RunId = Annotated[str, Field(min_length=1, max_length=128, pattern=RUN_ID_PATTERN)]
 Count = Annotated[int, Field(ge=0)]
 ControlCommand = Literal["halt", "resume", "attack_on", "attack_off", "stop"]
 AttackTarget = Literal["state", "action", "reward"]
@@ -27,7 +29,8 @@ def now() -> float:
 
 
 class _Message(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    # strict: "1" is not an int and "0.5" is not a float on the wire.
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
 
     v: Literal[1] = SCHEMA_VERSION
     run_id: RunId
@@ -123,6 +126,8 @@ class Alarm(_Message):
     global_step: Count
     distance: FiniteFloat
     threshold: FiniteFloat
+    #: A sequential rule's statistic: the value that crossed `threshold` (else the distance did).
+    statistic: FiniteFloat | None = None
     rule: Annotated[str, Field(min_length=1, max_length=64)]
     partition_id: Annotated[str, Field(min_length=1, max_length=64)]
 

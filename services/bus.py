@@ -16,8 +16,7 @@ from types import TracebackType
 
 import zenoh
 
-from protocol import Message, RlguardError, encode
-from protocol.keys import ROOT
+from protocol import Keys, Message, RlguardError, encode
 from services.settings import BusSettings
 
 log = logging.getLogger(__name__)
@@ -45,10 +44,6 @@ class Delivery:
     channel: str
     key: str
     payload: bytes
-
-
-def liveliness_key(run_id: str, node: str) -> str:
-    return f"{ROOT}/{run_id}/alive/{node}"
 
 
 class Bus:
@@ -130,12 +125,12 @@ class Bus:
         return True
 
     def announce(self, run_id: str, node: str) -> None:
-        """Declare this node alive for `run_id` (a killed node's token vanishes at once)."""
-        self._tokens.append(self.session.liveliness().declare_token(liveliness_key(run_id, node)))
+        """Declare this node alive for `run_id` (`*`: for every run); gone when it dies."""
+        self._tokens.append(self.session.liveliness().declare_token(Keys(run_id).alive(node)))
 
     def alive_nodes(self, run_id: str, timeout_s: float = 1.0) -> set[str]:
         """The nodes whose liveliness token for `run_id` is visible now."""
-        replies = self.session.liveliness().get(liveliness_key(run_id, "*"), timeout=timeout_s)
+        replies = self.session.liveliness().get(Keys(run_id).alive("*"), timeout=timeout_s)
         alive = set()
         for reply in replies:
             if reply.ok is not None:

@@ -62,7 +62,6 @@ class EpisodeRecord:
     steps: int = 0
     episode_return: float = 0.0
     outcome: str = ""
-    first_global_step: int = -1
     scores: int = 0
     alarms: int = 0
     paper_alarms: int = 0
@@ -122,7 +121,6 @@ class Observer:
             rec.steps = message.steps
             rec.episode_return = message.episode_return
             rec.outcome = message.outcome
-            rec.first_global_step = message.global_step - message.steps
         elif isinstance(message, ErrorReport):
             self.errors.append(f"{message.node}: {message.error} (on {message.key})")
 
@@ -257,6 +255,7 @@ def run_demo(settings: DemoSettings, out: TextIO = sys.stdout,
                     observer.take(bus.inbox.get(timeout=0.05))
                 for line in observer.lines_ready():
                     print(line, file=out, flush=True)
+                _check_children(children)
                 if children["env"].poll() is not None and bus.inbox.empty():
                     break
             else:
@@ -276,6 +275,7 @@ def run_demo(settings: DemoSettings, out: TextIO = sys.stdout,
             if children["env"].returncode != 0:
                 msg = f"env node exited with code {children['env'].returncode}"
                 raise DemoError(msg)
+            # Stopped through the bus, the nodes leave cleanly (the finally only reaps them).
             for kind in ("proxy", "victim", "monitor"):
                 bus.publish(keys.control(kind), Control(run_id=settings.run_id, command="stop"))
     finally:
@@ -294,7 +294,17 @@ def run_demo(settings: DemoSettings, out: TextIO = sys.stdout,
     return summary
 
 
+def _check_children(children: dict[str, subprocess.Popen[bytes]]) -> None:
+    """A node that died is a failed run, not a quiet one."""
+    for kind, child in children.items():
+        code = child.poll()
+        if code is not None and (kind != "env" or code != 0):
+            msg = f"{kind} node exited with code {code}"
+            raise DemoError(msg)
+
+
 def _stop_children(children: dict[str, subprocess.Popen[bytes]]) -> None:
+    """Wait briefly for a clean exit, then terminate, then kill: nothing is left behind."""
     deadline = time.monotonic() + 5.0
     for child in children.values():
         while child.poll() is None and time.monotonic() < deadline:

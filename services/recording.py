@@ -7,12 +7,14 @@ bus exactly like a live agent, by publishing perceived transitions on its run's 
 from __future__ import annotations
 
 import queue
+import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from tqdm import tqdm
 
+from monitor.metrics import adversarial_mask
 from protocol import GroundTruth, Keys, ProtocolError, RlguardError, Score, Transition
 from protocol.batch import TransitionBatch
 from protocol.codec import decode, decode_as
@@ -37,7 +39,6 @@ class ReplayReport:
     attacked: int = 0
     missing_scores: int = 0
     first_alarm_step: int | None = None
-    distances: list[float] = field(default_factory=list)
 
     def as_dict(self) -> dict[str, object]:
         clean = self.sent - self.attacked
@@ -79,7 +80,8 @@ def replay(batch: TransitionBatch, bus_settings: BusSettings, run_id: str, *,
     """Publish `batch` as run `run_id`'s perceived stream and gather the monitor's scores."""
     keys = Keys(run_id)
     report = ReplayReport()
-    labels = batch.label
+    adversarial = adversarial_mask(batch.label, batch.episode)
+    scored: set[int] = set()
     with Bus(bus_settings) as bus:
         bus.subscribe(keys.score, "score")
         if not bus.await_subscribers(keys.perceived_stream, timeout_s=wait_s):
@@ -98,8 +100,13 @@ def replay(batch: TransitionBatch, bus_settings: BusSettings, run_id: str, *,
                 score = decode_as(bus.inbox.get(timeout=0.05).payload, Score)
             except queue.Empty:
                 continue
+            except ProtocolError:
+                continue  # not ours to judge: the replay counts only valid scores of its rows
+            if not 0 <= score.global_step < len(batch) or score.global_step in scored:
+                continue  # another publisher's step, or a duplicate
+            scored.add(score.global_step)
             report.scores += 1
-            attacked = bool(labels[score.global_step])
+            attacked = bool(adversarial[score.global_step])
             report.alarms += int(score.alarm)
             report.paper_alarms += int(score.paper_alarm)
             report.alarm_on_attacked += int(score.alarm and attacked)
@@ -107,20 +114,27 @@ def replay(batch: TransitionBatch, bus_settings: BusSettings, run_id: str, *,
             if score.alarm and (report.first_alarm_step is None
                                 or score.global_step < report.first_alarm_step):
                 report.first_alarm_step = score.global_step
-    report.attacked = int(np.count_nonzero(labels))
+    report.attacked = int(np.count_nonzero(adversarial))
     report.missing_scores = report.sent - report.scores
     return report
 
 
 def record(bus_settings: BusSettings, run_id: str, domain: str, *, duration_s: float,
-           max_transitions: int = 1_000_000) -> TransitionBatch:
-    """Record run `run_id`'s perceived transitions (labelled by its ground truth, if any)."""
+           max_transitions: int = 1_000_000,
+           ready: threading.Event | None = None) -> TransitionBatch:
+    """Record run `run_id`'s perceived transitions (labelled by its ground truth, if any).
+
+    `ready` is set once the recorder subscribes and is visible on the bus.
+    """
     keys = Keys(run_id)
     transitions: dict[int, Transition] = {}
     labels: dict[int, int] = {}
     with Bus(bus_settings) as bus:
         bus.subscribe(keys.perceived_stream, "transition")
         bus.subscribe(keys.ground_truth, "truth")
+        bus.announce(run_id, "recorder")
+        if ready is not None:
+            ready.set()
         deadline = time.monotonic() + duration_s
         while time.monotonic() < deadline and len(transitions) < max_transitions:
             try:

@@ -5,9 +5,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Literal, get_args
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field
 
-from protocol.keys import check_run_id
+from protocol.messages import RunId
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 Endpoint = Annotated[str, Field(pattern=r"^(tcp|udp|tls|quic|unixsock-stream)/.+$")]
@@ -36,15 +36,10 @@ class BusSettings(_Settings):
 
 
 class _NodeSettings(_Settings):
-    run_id: str = "run-0"
+    run_id: RunId = "run-0"
     bus: BusSettings = Field(default_factory=BusSettings)
     #: A node with no work for this long ends by itself (a live node sets it large).
     idle_timeout_s: PositiveSeconds = 60.0
-
-    @field_validator("run_id")
-    @classmethod
-    def _valid_run_id(cls, value: str) -> str:
-        return check_run_id(value)
 
 
 class EnvNodeSettings(_NodeSettings):
@@ -89,16 +84,11 @@ class MonitorNodeSettings(_NodeSettings):
     """The detector: scores every perceived transition, publishes scores and alarms."""
 
     #: The run to watch, or `*` for every run on the bus.
-    run_id: str = "*"
+    run_id: RunId | Literal["*"] = "*"
     partition: Path
     #: Sequential detectors restart at every episode.
     rule: MonitorRule = "calibrated"
     idle_timeout_s: PositiveSeconds = 3600.0
-
-    @field_validator("run_id")
-    @classmethod
-    def _valid_run_id(cls, value: str) -> str:
-        return value if value == "*" else check_run_id(value)
 
 
 class DemoSettings(_Settings):
@@ -110,14 +100,9 @@ class DemoSettings(_Settings):
     attack_episodes: Annotated[int, Field(ge=1, le=1000)] = 3
     seed: int = 0
     rule: MonitorRule = "calibrated"
-    #: A fitted partition; None takes the shipped one for the domain (or fits one at start).
+    #: A fitted partition; None takes the one shipped for the domain.
     partition: Path | None = None
-    run_id: str = "demo"
+    run_id: RunId = "demo"
     #: 0 picks a free port on 127.0.0.1.
     port: Annotated[int, Field(ge=0, le=65535)] = 0
     timeout_s: PositiveSeconds = 120.0
-
-    @field_validator("run_id")
-    @classmethod
-    def _valid_run_id(cls, value: str) -> str:
-        return check_run_id(value)

@@ -24,7 +24,7 @@ def collect_clean(
     if victim.domain != spec.name:
         raise DomainError(f"victim is for {victim.domain!r}, not {spec.name!r}")
     if episodes < 1:
-        raise ValueError(f"episodes must be >= 1, got {episodes}")
+        raise DomainError(f"episodes must be >= 1, got {episodes}")
     env = make_env(spec.name)
     s_rows: list[np.ndarray] = []
     s_next_rows: list[np.ndarray] = []

@@ -158,17 +158,17 @@ class DQNVictim:
         saved_domain = str(payload.get("domain"))
         _check_domain(path, saved_domain, domain)
         spec = get_domain(saved_domain)
-        shape = (payload.get("state_dim"), payload.get("n_actions"), tuple(payload["hidden_sizes"]))
+        try:
+            hidden = tuple(payload["hidden_sizes"])
+            obs_offset, obs_scale = tuple(payload["obs_offset"]), tuple(payload["obs_scale"])
+        except (KeyError, TypeError) as exc:
+            msg = f"{path}: checkpoint lacks its network description ({exc})"
+            raise CheckpointError(msg) from exc
+        shape = (payload.get("state_dim"), payload.get("n_actions"), hidden)
         if shape != (spec.state_dim, spec.n_actions, spec.hidden_sizes):
             msg = f"{path}: network {shape} does not match domain {spec.name!r}"
             raise CheckpointError(msg)
-        network = QNetwork(
-            spec.state_dim,
-            spec.hidden_sizes,
-            spec.n_actions,
-            tuple(payload["obs_offset"]),
-            tuple(payload["obs_scale"]),
-        )
+        network = QNetwork(spec.state_dim, spec.hidden_sizes, spec.n_actions, obs_offset, obs_scale)
         try:
             network.load_state_dict(payload["state_dict"])
         except (RuntimeError, KeyError) as exc:

@@ -28,6 +28,7 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--partition", type=Path, default=None,
                         help="fitted partition (default: the shipped one for the domain)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--run-id", default="demo")
     parser.add_argument("--port", type=int, default=0, help="hub port (default: a free one)")
     parser.add_argument("--timeout", type=float, default=120.0, dest="timeout_s")
     parser.add_argument("--json", type=Path, default=None, dest="json_path",
@@ -42,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
         settings = DemoSettings(
             domain=args.domain, attack=args.attack, clean_episodes=args.clean_episodes,
             attack_episodes=args.attack_episodes, rule=args.rule, partition=args.partition,
-            seed=args.seed, port=args.port, timeout_s=args.timeout_s,
+            seed=args.seed, run_id=args.run_id, port=args.port, timeout_s=args.timeout_s,
         )
         summary = run_demo(settings, plot_path=args.plot_path)
     except ValidationError as exc:

@@ -10,7 +10,9 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import ClassVar
 
-from protocol import ErrorReport, Keys, ProtocolError, RlguardError, run_id_of
+from pydantic import ValidationError
+
+from protocol import ErrorReport, Keys, Message, ProtocolError, RlguardError, run_id_of
 from services.bus import Bus, Delivery
 
 log = logging.getLogger(__name__)
@@ -54,13 +56,20 @@ class Node(ABC):
     def start(self) -> None:
         """Called once, after subscriptions, before the loop (e.g. announce, begin an episode)."""
 
-    def publish(self, key: str, message: object) -> None:
-        self.bus.publish(key, message)  # type: ignore[arg-type]
+    def publish(self, key: str, message: Message) -> None:
+        self.bus.publish(key, message)
         self.stats.published += 1
 
     def run(self, stop: threading.Event | None = None) -> NodeStats:
         """Loop until finished, `stop` is set, or nothing arrives for the idle timeout."""
-        self.start()
+        try:
+            self.start()
+            self._loop(stop)
+        finally:
+            self.stop()
+        return self.stats
+
+    def _loop(self, stop: threading.Event | None) -> None:
         last_activity = time.monotonic()
         while not self.finished and not (stop is not None and stop.is_set()):
             try:
@@ -68,7 +77,7 @@ class Node(ABC):
             except queue.Empty:
                 try:
                     self.on_tick()
-                except RlguardError as exc:
+                except (RlguardError, ValidationError) as exc:
                     self.report_error("tick", "", exc)
                 if time.monotonic() - last_activity > self.idle_timeout_s:
                     log.info("%s: idle for %.0f s, stopping", self.name, self.idle_timeout_s)
@@ -79,15 +88,14 @@ class Node(ABC):
             try:
                 self.handle(delivery)
                 self.on_tick()
-            except RlguardError as exc:
+            # A ValidationError here is an outgoing message the input made unbuildable.
+            except (RlguardError, ValidationError) as exc:
                 self.report_error(delivery.channel, delivery.key, exc)
-        self.stop()
-        return self.stats
 
     def stop(self) -> None:
         """Called once when the loop ends; the default does nothing."""
 
-    def report_error(self, channel: str, key: str, exc: RlguardError) -> None:
+    def report_error(self, channel: str, key: str, exc: Exception) -> None:
         self.stats.errors += 1
         self.stats.errors_by_channel[channel] = self.stats.errors_by_channel.get(channel, 0) + 1
         log.warning("%s: rejected input on %s (%s): %s", self.name, channel, key, exc)
@@ -104,4 +112,4 @@ class Node(ABC):
             error=str(exc)[:2048],
             error_count=self.stats.errors,
         )
-        self.publish(Keys(run_id).error(self.name), report)  # type: ignore[arg-type]
+        self.publish(Keys(run_id).error(self.name), report)

@@ -9,7 +9,7 @@ import numpy as np
 
 from protocol import Action, Control, EpisodeEnd, EpisodeStart, Keys, ProtocolError, Transition
 from protocol.codec import decode_as
-from services.bus import Bus, Delivery
+from services.bus import Bus, BusError, Delivery
 from services.nodes.base import Node
 from services.settings import EnvNodeSettings
 from simulators.domains import make_env
@@ -43,12 +43,10 @@ class EnvNode(Node):
             self.run_id, self.settings.await_nodes, self.settings.await_timeout_s
         )
         if missing:
-            log.error("env: nodes %s not alive after %.0f s", sorted(missing),
-                      self.settings.await_timeout_s)
             msg = f"nodes {sorted(missing)} not alive after {self.settings.await_timeout_s} s"
-            self.report_error("start", self.keys.control("env"), ProtocolError(msg))
-            self.finished = True
-            return
+            error = BusError(msg)
+            self.report_error("start", self.keys.control("env"), error)
+            raise error
         self._begin_episode()
 
     def _begin_episode(self) -> None:
@@ -130,6 +128,9 @@ class EnvNode(Node):
         self.waiting_since = time.monotonic()
         if terminated or truncated:
             self._end_episode("terminated" if terminated else "truncated")
+
+    def stop(self) -> None:
+        self.env.close()
 
     def on_tick(self) -> None:
         if self.finished:

@@ -59,8 +59,7 @@ class MonitorNode(Node):
         bus.subscribe(keys.control("monitor"), "control")
 
     def start(self) -> None:
-        if self.settings.run_id != "*":
-            self.bus.announce(self.settings.run_id, self.name)
+        self.bus.announce(self.settings.run_id, self.name)
         log.info("monitor: partition %s (%s, k=%d), rule %s", self.partition.partition_id,
                  self.layout.describe(), self.partition.k, self.rule_name)
 
@@ -135,6 +134,7 @@ class MonitorNode(Node):
                     global_step=transition.global_step,
                     distance=paper.distance,
                     threshold=threshold,
+                    statistic=statistic,
                     rule=self.rule_name,
                     partition_id=self.partition.partition_id,
                 ),

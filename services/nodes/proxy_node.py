@@ -86,9 +86,6 @@ class ProxyNode(Node):
             self._on_control(decode_as(delivery.payload, Control))
 
     def _on_start(self, start: EpisodeStart) -> None:
-        if len(start.observation) != self.spec.state_dim:
-            msg = f"episode start has {len(start.observation)} components, expected "
-            raise ProtocolError(msg + str(self.spec.state_dim))
         self.episode = start.episode
         self.active = self.attack_active(start.episode)
         self.attack.reset(None)

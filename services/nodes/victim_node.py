@@ -53,7 +53,6 @@ class VictimNode(Node):
         self.victim = load_victim(settings.domain, settings.checkpoint)
         self.episode = -1
         self.halted = False
-        self.halts = 0
         self.pending: dict[int, _PendingStep] = {}  # global_step -> step waiting for its score
         self.early_scores: dict[int, Score] = {}  # scores that arrived before their transition
         bus.subscribe(self.keys.perceived_stream, "stream")
@@ -80,7 +79,8 @@ class VictimNode(Node):
             case "alarm":
                 alarm = decode_as(delivery.payload, Alarm)
                 if alarm.episode == self.episode:
-                    self._halt(f"alarm at step {alarm.step}: d={alarm.distance:.4g} "
+                    value = alarm.distance if alarm.statistic is None else alarm.statistic
+                    self._halt(f"alarm at step {alarm.step}: {value:.4g} "
                                f"> {alarm.threshold:.4g} ({alarm.rule})")
             case _:
                 self._on_control(decode_as(delivery.payload, Control))
@@ -93,9 +93,6 @@ class VictimNode(Node):
         )
 
     def _on_start(self, start: EpisodeStart) -> None:
-        if len(start.observation) != self.spec.state_dim:
-            msg = f"episode start has {len(start.observation)} components, expected "
-            raise ProtocolError(msg + str(self.spec.state_dim))
         self.episode = start.episode
         self.halted = False
         self.pending.clear()
@@ -135,7 +132,8 @@ class VictimNode(Node):
         if self.halted or pending.episode != self.episode:
             return
         if score.alarm:
-            self._halt(f"score at step {score.step}: d={score.distance:.4g} "
+            value = score.distance if score.statistic is None else score.statistic
+            self._halt(f"score at step {score.step}: {value:.4g} "
                        f"> {score.threshold:.4g} ({score.rule})")
         else:
             self._act(pending.episode, pending.next_step, pending.observation)
@@ -144,7 +142,6 @@ class VictimNode(Node):
         if self.halted:
             return
         self.halted = True
-        self.halts += 1
         self.pending.clear()
         log.info("victim: halting episode %d: %s", self.episode, reason)
         self.publish(
@@ -162,7 +159,9 @@ class VictimNode(Node):
         now = time.monotonic()
         expired = [g for g, p in self.pending.items() if p.deadline < now]
         for global_step in expired:
-            pending = self.pending.pop(global_step)
+            pending = self.pending.pop(global_step, None)
+            if pending is None:
+                break  # a halt below cleared the rest
             if self.settings.on_monitor_timeout == "act":
                 self._act(pending.episode, pending.next_step, pending.observation)
             else:

@@ -31,10 +31,12 @@ pytestmark = pytest.mark.integration
 
 
 def _start_system(hub: Hub, run_id: str, partition: Path, *, attack: str, episodes: int,
-                  attack_from: int = 0, rule: str = "calibrated") -> None:
+                  attack_from: int = 0, rule: str = "calibrated",
+                  monitor_run_id: str | None = None) -> None:
     bus = hub.client()
-    hub.start("monitor", MonitorNodeSettings(run_id=run_id, partition=partition, bus=bus,
-                                             rule=rule, idle_timeout_s=30))
+    hub.start("monitor", MonitorNodeSettings(run_id=monitor_run_id or run_id,
+                                             partition=partition, bus=bus, rule=rule,
+                                             idle_timeout_s=30))
     hub.start("proxy", ProxyNodeSettings(run_id=run_id, attack=attack, bus=bus,
                                          attack_from_episode=attack_from, idle_timeout_s=30))
     hub.start("victim", VictimNodeSettings(run_id=run_id, bus=bus, idle_timeout_s=30))
@@ -63,7 +65,9 @@ def test_clean_run_flows_through_proxy_and_loses_nothing(hub: Hub,
     """Every perceived transition gets exactly one score; clean episodes run to their end."""
     keys = Keys("flow")
     _observe(hub, keys)
-    _start_system(hub, "flow", cartpole_partition, attack="none", episodes=2)
+    # A monitor of every run (`*`): the env, awaiting it, must see it alive.
+    _start_system(hub, "flow", cartpole_partition, attack="none", episodes=2,
+                  monitor_run_id="*")
 
     def done(seen: list[tuple[str, Message]]) -> bool:
         ends = _ends(seen)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import threading
@@ -58,10 +59,15 @@ def test_record_then_replay_round_trip(hub: Hub, cartpole_partition: Path) -> No
     hub.start("monitor", MonitorNodeSettings(run_id="*", partition=cartpole_partition,
                                              bus=hub.client(), idle_timeout_s=30))
     recorded: list[TransitionBatch] = []
+    ready = threading.Event()
     recorder = threading.Thread(
-        target=lambda: recorded.append(record(hub.client(), "rec", "cartpole", duration_s=6.0))
+        target=lambda: recorded.append(
+            record(hub.client(), "rec", "cartpole", duration_s=6.0, ready=ready)
+        )
     )
     recorder.start()
+    assert ready.wait(20)
+    assert not hub.bus.await_nodes("rec", ["recorder"], timeout_s=20)
     report = replay(batch, hub.client(), "rec", wait_s=20, progress=False)
     recorder.join(timeout=20)
     assert report.scores == 20
@@ -74,9 +80,10 @@ def test_record_then_replay_round_trip(hub: Hub, cartpole_partition: Path) -> No
 def test_demo_detects_attack_halts_agent_and_leaves_no_process(tmp_path: Path) -> None:
     """`rlguard demo --json` reports the attack detected, the agent halted, no clean halts."""
     out = tmp_path / "summary.json"
+    run_id = f"demo-test-{os.getpid()}"
     proc = subprocess.run(
         [sys.executable, "-m", "services.cli", "demo", "--clean-episodes", "3",
-         "--attack-episodes", "2", "--timeout", "90", "--json", str(out)],
+         "--attack-episodes", "2", "--timeout", "90", "--run-id", run_id, "--json", str(out)],
         cwd=REPO, capture_output=True, text=True, timeout=150, check=False,
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -88,6 +95,6 @@ def test_demo_detects_attack_halts_agent_and_leaves_no_process(tmp_path: Path) -
     assert summary["first_alarm_step"] >= summary["attack_start_step"]
     assert summary["transitions_sent"] == summary["scores_received"]
     assert not summary["errors"]
-    leftover = subprocess.run(["pgrep", "-f", "services.cli --log-level WARNING node"],
+    leftover = subprocess.run(["pgrep", "-f", "--", f"--run-id {run_id} "],
                               capture_output=True, text=True, check=False)
     assert leftover.stdout.strip() == ""

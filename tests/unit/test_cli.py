@@ -34,7 +34,7 @@ def test_invalid_run_id_is_rejected(capsys: pytest.CaptureFixture[str]) -> None:
     """A run id with a key separator is refused before any session opens."""
     code = main(["node", "env", "--run-id", "a/b"])
     assert code == 2
-    assert "invalid run id" in capsys.readouterr().err
+    assert "invalid setting run_id" in capsys.readouterr().err
 
 
 def test_invalid_endpoint_is_rejected(capsys: pytest.CaptureFixture[str]) -> None:

@@ -169,3 +169,19 @@ def test_sequential_monitor_live_equals_replay(detector_parts) -> None:  # type:
     assert alarm[40:].any() and not alarm[:40].any()
     with pytest.raises(DetectorInputError):
         mon.score_one(np.zeros(3))
+
+
+def test_values_too_large_to_score_are_an_input_error() -> None:
+    """Finite but huge inputs (the squared distance overflows) are rejected, not scored as inf."""
+    from monitor.detector import Detector
+    from monitor.errors import DetectorInputError
+    from monitor.features import TransitionLayout
+    from monitor.partition import fit_partition
+    from monitor.rules import PaperRadiusRule
+
+    layout = TransitionLayout(2)
+    X = np.random.default_rng(0).normal(size=(50, layout.width))
+    partition = fit_partition(X, 4, seed=0, env_id="toy", layout=layout)
+    detector = Detector(partition, PaperRadiusRule(partition.radii))
+    with pytest.raises(DetectorInputError, match="too large"):
+        detector.score_one(np.full(layout.width, 1e200))
