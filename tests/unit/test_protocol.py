@@ -60,80 +60,84 @@ def transitions(draw: st.DrawFn) -> Transition:
     )
 
 
-messages = st.one_of(
-    transitions(),
-    st.builds(
-        EpisodeStart,
-        run_id=run_ids,
-        episode=counts,
-        global_step=counts,
-        domain=names,
-        observation=st.lists(finite, min_size=1, max_size=8),
-    ),
-    st.builds(Action, run_id=run_ids, episode=counts, step=counts, action=counts),
-    st.builds(
-        GroundTruth,
-        run_id=run_ids,
-        episode=counts,
-        step=counts,
-        global_step=counts,
-        attacked=st.booleans(),
-        index=st.integers(-1, 6),
-        delta=st.lists(finite, min_size=1, max_size=8),
-        target=st.sampled_from(["state", "action", "reward"]),
-        strategy=names,
-    ),
-    st.builds(
-        Score,
-        run_id=run_ids,
-        episode=counts,
-        step=counts,
-        global_step=counts,
-        distance=finite,
-        nearest_cluster=counts,
-        threshold=finite,
-        alarm=st.booleans(),
-        rule=names,
-        paper_threshold=finite,
-        paper_alarm=st.booleans(),
-        partition_id=names,
-    ),
-    st.builds(
-        Alarm,
-        run_id=run_ids,
-        episode=counts,
-        step=counts,
-        global_step=counts,
-        distance=finite,
-        threshold=finite,
-        rule=names,
-        partition_id=names,
-    ),
-    st.builds(
-        Control,
-        run_id=run_ids,
-        command=st.sampled_from(["halt", "resume", "attack_on", "attack_off", "stop"]),
-        episode=st.none() | counts,
-        reason=st.text(max_size=40),
-    ),
-    st.builds(
-        EpisodeEnd,
-        run_id=run_ids,
-        episode=counts,
-        steps=counts,
-        global_step=counts,
-        episode_return=finite,
-        outcome=st.sampled_from(["terminated", "truncated", "halted"]),
-    ),
-    st.builds(
-        ErrorReport,
-        run_id=run_ids,
-        node=names,
-        key=st.text(max_size=40),
-        error=st.text(max_size=80),
-        error_count=counts,
-    ),
-)
+STRATEGIES: dict[str, st.SearchStrategy[object]] = {
+    "transition": transitions(),
+    "episode_start": st.builds(
+            EpisodeStart,
+            run_id=run_ids,
+            episode=counts,
+            global_step=counts,
+            domain=names,
+            observation=st.lists(finite, min_size=1, max_size=8),
+        ),
+    "action": st.builds(Action, run_id=run_ids, episode=counts, step=counts, action=counts),
+    "ground_truth": st.builds(
+            GroundTruth,
+            run_id=run_ids,
+            episode=counts,
+            step=counts,
+            global_step=counts,
+            attacked=st.booleans(),
+            s_attacked=st.booleans(),
+            index=st.integers(-1, 6),
+            delta=st.lists(finite, min_size=1, max_size=8),
+            target=st.sampled_from(["state", "action", "reward"]),
+            strategy=names,
+        ),
+    "score": st.builds(
+            Score,
+            run_id=run_ids,
+            episode=counts,
+            step=counts,
+            global_step=counts,
+            distance=finite,
+            nearest_cluster=counts,
+            threshold=finite,
+            alarm=st.booleans(),
+            rule=names,
+            paper_threshold=finite,
+            paper_alarm=st.booleans(),
+            partition_id=names,
+            statistic=st.none() | finite,
+        ),
+    "alarm": st.builds(
+            Alarm,
+            run_id=run_ids,
+            episode=counts,
+            step=counts,
+            global_step=counts,
+            distance=finite,
+            threshold=finite,
+            statistic=st.none() | finite,
+            rule=names,
+            partition_id=names,
+        ),
+    "control": st.builds(
+            Control,
+            run_id=run_ids,
+            command=st.sampled_from(["halt", "resume", "attack_on", "attack_off", "stop"]),
+            episode=st.none() | counts,
+            reason=st.text(max_size=40),
+        ),
+    "episode_end": st.builds(
+            EpisodeEnd,
+            run_id=run_ids,
+            episode=counts,
+            steps=counts,
+            global_step=counts,
+            episode_return=finite,
+            outcome=st.sampled_from(["terminated", "truncated", "halted"]),
+        ),
+    "error": st.builds(
+            ErrorReport,
+            run_id=run_ids,
+            node=names,
+            key=st.text(max_size=40),
+            error=st.text(max_size=80),
+            error_count=counts,
+        ),
+}
+messages = st.one_of(*STRATEGIES.values())
 
 
 def _transition(**overrides: object) -> dict[str, object]:
@@ -167,19 +171,51 @@ def test_round_trip_every_kind(message: object) -> None:
     assert decode(encode(message)) == message  # type: ignore[arg-type]
 
 
-def test_strategy_covers_every_kind() -> None:
-    """The property test draws from every registered message kind."""
-    assert set(MESSAGE_TYPES) == {
-        "episode_start",
-        "transition",
-        "action",
-        "ground_truth",
-        "score",
-        "alarm",
-        "control",
-        "episode_end",
-        "error",
-    }
+@pytest.mark.parametrize("kind", sorted(MESSAGE_TYPES))
+@settings(max_examples=5, deadline=None)
+@given(data=st.data())
+def test_strategy_draws_every_kind(kind: str, data: st.DataObject) -> None:
+    """The round-trip property draws every registered kind (a new kind needs a strategy)."""
+    assert set(STRATEGIES) == set(MESSAGE_TYPES)
+    assert isinstance(data.draw(STRATEGIES[kind]), MESSAGE_TYPES[kind])
+
+
+FIELD_NAMES = sorted({f for m in MESSAGE_TYPES.values() for f in m.model_fields} - {"kind", "v"})
+wire_values = st.one_of(
+    st.none(), st.booleans(), st.integers(-(2**40), 2**40), st.floats(), st.text(max_size=8),
+    st.lists(st.floats(), max_size=5), st.lists(st.text(max_size=3), max_size=3),
+    st.dictionaries(st.text(max_size=3), st.integers(-(2**40), 2**40), max_size=2),
+)
+
+
+@settings(max_examples=400, deadline=None)
+@given(
+    kind=st.sampled_from(sorted(MESSAGE_TYPES)),
+    fields=st.dictionaries(
+        st.sampled_from([*FIELD_NAMES, "junk"]),
+        wire_values,
+        max_size=14,
+    ),
+)
+def test_well_formed_maps_with_random_fields_raise_protocol_error_only(
+    kind: str, fields: dict[str, object]
+) -> None:
+    """Past msgpack, any field values either validate or raise ProtocolError, nothing else."""
+    payload = msgpack.packb({"kind": kind, "v": 1, **fields}, use_bin_type=True)
+    try:
+        message = decode(payload)
+    except ProtocolError:
+        return
+    assert message.kind == kind
+
+
+def test_wrong_field_types_are_rejected_not_coerced() -> None:
+    """Strings for numbers and booleans for counts are errors, not quietly converted."""
+    for bad in ({"a": "1"}, {"s": ["0.1", "0.2"]}, {"r": "1e3"}, {"episode": True}):
+        with pytest.raises(ProtocolError):
+            decode(_packed(_transition(**bad)))
+    with pytest.raises(ProtocolError, match="schema version True"):
+        decode(_packed(_transition(v=True)))
 
 
 @settings(max_examples=300, deadline=None)
