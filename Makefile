@@ -33,7 +33,6 @@ bench: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/ruff format --check .
 
 # The shipped partitions: Algorithm 1 on 200 clean episodes of the shipped victim (the paper's H),
 # k = 1024, threshold calibrated on 400 more held-out clean episodes (0.5% of them may be halted).

@@ -9,18 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from protocol.errors import RlguardError
-
-
-def _ints(text: str) -> tuple[int, ...]:
-    try:
-        values = tuple(int(v) for v in text.split(",") if v.strip())
-    except ValueError as exc:
-        msg = f"expected comma-separated integers, got {text!r}"
-        raise argparse.ArgumentTypeError(msg) from exc
-    if not values or min(values) < 1:
-        msg = f"expected positive integers, got {text!r}"
-        raise argparse.ArgumentTypeError(msg)
-    return values
+from services.arguments import positive_ints
 
 
 def register(subparsers: Any) -> None:
@@ -34,7 +23,7 @@ def register(subparsers: Any) -> None:
         ),
     )
     p.add_argument("data", type=Path, help="clean transitions: batch .npz or authors' .txt")
-    p.add_argument("--ks", type=_ints, default=(8, 16, 32, 64, 128, 256, 512, 1024))
+    p.add_argument("--ks", type=positive_ints, default=(8, 16, 32, 64, 128, 256, 512, 1024))
     p.add_argument("--runs", type=int, default=10, help="random initialisations per k")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-iter", type=int, default=300)

@@ -31,18 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from protocol.errors import RlguardError
-
-
-def _ints(text: str) -> tuple[int, ...]:
-    try:
-        values = tuple(int(v) for v in text.split(",") if v.strip())
-    except ValueError as exc:
-        msg = f"expected comma-separated integers, got {text!r}"
-        raise argparse.ArgumentTypeError(msg) from exc
-    if not values or min(values) < 1:
-        msg = f"expected positive integers, got {text!r}"
-        raise argparse.ArgumentTypeError(msg)
-    return values
+from services.arguments import positive_ints
 
 
 def _names(text: str) -> tuple[str, ...]:
@@ -60,7 +49,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--json", required=True, type=Path, help="flat list of records (JSON)")
     p.add_argument("--plots", type=Path, default=None, help="folder for ROC/elbow/Gamma PNGs")
     p.add_argument(
-        "--ks", type=_ints, default=(64, 256, 1024), help="k values (default 64,256,1024)"
+        "--ks", type=positive_ints, default=(64, 256, 1024), help="k values (default 64,256,1024)"
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-iter", type=int, default=100, help="k-means iterations (n_init=1)")
@@ -85,7 +74,7 @@ def register(subparsers: Any) -> None:
         default=1.0,
         help="false halts per 100 clean episodes targeted by the episode-level rules",
     )
-    p.add_argument("--elbow-ks", type=_ints, default=(8, 16, 32, 64, 128, 256, 512, 1024))
+    p.add_argument("--elbow-ks", type=positive_ints, default=(8, 16, 32, 64, 128, 256, 512, 1024))
     p.add_argument(
         "--elbow-runs",
         type=int,
