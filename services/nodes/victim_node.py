@@ -52,7 +52,9 @@ class VictimNode(Node):
         self.spec = get_domain(settings.domain)
         self.victim = load_victim(settings.domain, settings.checkpoint)
         self.episode = -1
-        self.halted = False
+        self.halted = False  # this episode: stopped by an alarm or a halt
+        self.suspended = False  # the whole agent: halted by an operator until `resume`
+        self.waiting_start: EpisodeStart | None = None  # an episode start seen while suspended
         self.pending: dict[int, _PendingStep] = {}  # global_step -> step waiting for its score
         self.early_scores: dict[int, Score] = {}  # scores that arrived before their transition
         bus.subscribe(self.keys.perceived_stream, "stream")
@@ -93,6 +95,9 @@ class VictimNode(Node):
         )
 
     def _on_start(self, start: EpisodeStart) -> None:
+        if self.suspended:
+            self.waiting_start = start
+            return
         self.episode = start.episode
         self.halted = False
         self.pending.clear()
@@ -150,8 +155,17 @@ class VictimNode(Node):
         )
 
     def _on_control(self, control: Control) -> None:
+        """`halt` with an episode halts that episode; without one, the agent until `resume`."""
         if control.command == "halt":
-            self._halt(control.reason or "halt requested")
+            if control.episode is None:
+                self.suspended = True
+            if control.episode in (None, self.episode):
+                self._halt(control.reason or "halt requested")
+        elif control.command == "resume":
+            self.suspended = False
+            start, self.waiting_start = self.waiting_start, None
+            if start is not None:
+                self._on_start(start)
         elif control.command == "stop":
             self.finished = True
 
