@@ -31,6 +31,7 @@ the maximum of its statistic exceeds h, so h is an order statistic of the per-ep
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -62,35 +63,51 @@ def reference_stats(clean_distances: ArrayLike) -> tuple[float, float]:
 
 
 @dataclass
-class SequentialDetector:
-    """Common part: score transform, threshold, per-episode reset, stream = batch."""
+class SequentialDetector(ABC):
+    """Common part: score transform, threshold, per-episode reset, stream = batch.
 
-    reference: NDArray[np.float64]
+    The clean reference is either the distances themselves (`reference`) or, for z-scores,
+    only their mean and std (`reference_mean`, `reference_std`: what a partition file stores).
+    """
+
+    reference: NDArray[np.float64] | None = None
     score: Score = "zscore"
     threshold: float = math.inf
     name: str = "sequential"
+    reference_mean: float | None = None
+    reference_std: float | None = None
     statistic: float = field(default=0.0, init=False)
     mu0: float = field(default=0.0, init=False)
     sigma0: float = field(default=1.0, init=False)
     mean0: float = field(default=0.0, init=False)
 
     def __post_init__(self) -> None:
-        ref = np.sort(np.asarray(self.reference, dtype=np.float64).ravel())
-        if ref.size == 0 or not np.isfinite(ref).all():
-            raise MonitorError("the clean reference must be non-empty and finite")
         if self.score not in ("pvalue", "zscore"):
             msg = f"score must be 'pvalue' or 'zscore', got {self.score!r}"
             raise MonitorError(msg)
-        self.reference = ref
-        self.mu0, self.sigma0 = reference_stats(ref)
-        self.mean0 = 0.0
-        self.mean0 = float(np.mean([self.transform(v) for v in ref.tolist()]))
+        if self.reference is not None:
+            ref = np.sort(np.asarray(self.reference, dtype=np.float64).ravel())
+            if ref.size == 0 or not np.isfinite(ref).all():
+                raise MonitorError("the clean reference must be non-empty and finite")
+            self.reference = ref
+            self.mu0, self.sigma0 = reference_stats(ref)
+            self.mean0 = 0.0
+            self.mean0 = float(np.mean([self.transform(v) for v in ref.tolist()]))
+        elif self.score == "zscore" and None not in (self.reference_mean, self.reference_std):
+            self.mu0 = float(self.reference_mean)  # type: ignore[arg-type]
+            self.sigma0 = max(float(self.reference_std), _SIGMA_FLOOR)  # type: ignore[arg-type]
+            self.mean0 = 0.0  # the z-scores of the reference average to 0 by construction
+        else:
+            msg = ("a detector needs the clean reference distances, or for z-scores their mean "
+                   "and std")
+            raise MonitorError(msg)
         self.reset()
 
     def transform(self, d: float) -> float:
         """The score x of one distance."""
         if self.score == "zscore":
             return (float(d) - self.mu0) / self.sigma0
+        assert self.reference is not None  # p-values always keep their reference
         n = self.reference.size
         at_least = n - int(np.searchsorted(self.reference, d, side="left"))
         return -math.log((1 + at_least) / (n + 1))
@@ -98,8 +115,9 @@ class SequentialDetector:
     def reset(self) -> None:
         self.statistic = 0.0
 
+    @abstractmethod
     def _step(self, x: float) -> float:
-        raise NotImplementedError
+        """The statistic after one more score x (the detector's recursion)."""
 
     def update(self, d: float) -> bool:
         """Feed one distance; True when the statistic crosses the threshold (alarm)."""
@@ -228,22 +246,11 @@ def zscore_detector(
     threshold: float = math.inf,
     prior_weight: float = 20.0,
 ) -> SequentialDetector:
-    """A z-score detector from its clean reference statistics alone (what a partition stores).
-
-    Its clean mean score is exactly 0, so a detector rebuilt from the same numbers is the one
-    that was calibrated, bit for bit.
-    """
-    reference = np.array([mu0])
-    det: SequentialDetector
+    """A z-score detector from the clean reference's mean and std (what a partition stores)."""
+    stats = {"reference_mean": mu0, "reference_std": sigma0, "threshold": threshold}
     if name == "cusum":
-        det = CusumDetector(reference=reference, drift=allowance, threshold=threshold)
-    elif name == "page-hinkley":
-        det = PageHinkleyDetector(
-            reference=reference, delta=allowance, prior_weight=prior_weight, threshold=threshold
-        )
-    else:
-        msg = f"unknown sequential detector {name!r}: choose one of {', '.join(SEQUENTIAL_NAMES)}"
-        raise MonitorError(msg)
-    det.mu0, det.sigma0, det.mean0 = float(mu0), max(float(sigma0), _SIGMA_FLOOR), 0.0
-    det.reset()
-    return det
+        return CusumDetector(drift=allowance, **stats)
+    if name == "page-hinkley":
+        return PageHinkleyDetector(delta=allowance, prior_weight=prior_weight, **stats)
+    msg = f"unknown sequential detector {name!r}: choose one of {', '.join(SEQUENTIAL_NAMES)}"
+    raise MonitorError(msg)
