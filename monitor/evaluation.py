@@ -40,6 +40,7 @@ from monitor.rules import (
     per_cluster_quantile_rule,
 )
 from monitor.sequential import CusumDetector, PageHinkleyDetector, SequentialDetector
+from monitor.splits import episode_masks
 from protocol.batch import TransitionBatch
 
 __all__ = [
@@ -215,33 +216,10 @@ class CleanSplit:
     note: str = ""
 
 
-def _subset(batch: TransitionBatch, mask: NDArray[np.bool_]) -> TransitionBatch:
-    return TransitionBatch(
-        domain=batch.domain,
-        **{
-            name: getattr(batch, name)[mask]
-            for name in (
-                "s",
-                "a",
-                "s_next",
-                "r",
-                "episode",
-                "step",
-                "terminated",
-                "truncated",
-                "label",
-            )
-        },
-    )
-
-
 def _split_by_episode(
     batch: TransitionBatch, fractions: Sequence[float], seed: int
 ) -> list[TransitionBatch]:
-    ids = np.random.default_rng(seed).permutation(np.unique(batch.episode))
-    cuts = np.round(np.cumsum(fractions)[:-1] * len(ids)).astype(int)
-    parts = np.split(ids, cuts)
-    return [_subset(batch, np.isin(batch.episode, p)) for p in parts]
+    return [batch.subset(mask) for mask in episode_masks(batch.episode, fractions, seed)]
 
 
 def clean_split(folder: PaperFolder, config: EvalConfig) -> CleanSplit:

@@ -63,6 +63,11 @@ class TransitionBatch:
     def n_episodes(self) -> int:
         return len(np.unique(self.episode))
 
+    def subset(self, mask: NDArray[np.bool_]) -> TransitionBatch:
+        """The rows where `mask` holds, in order."""
+        return TransitionBatch(domain=self.domain,
+                               **{name: getattr(self, name)[mask] for name in _ARRAYS})
+
     def save(self, path: str | Path) -> Path:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)

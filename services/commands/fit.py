@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 from pathlib import Path
@@ -63,22 +62,10 @@ def register(subparsers: Any) -> None:
     p.set_defaults(func=run)
 
 
-def split_episodes(
-    episodes: np.ndarray, holdout_fraction: float, seed: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """Boolean row masks (fit, holdout): whole episodes go to one side or the other."""
-    ids = np.unique(episodes)
-    n_hold = math.ceil(holdout_fraction * len(ids)) if holdout_fraction > 0 else 0
-    n_hold = min(n_hold, len(ids) - 1)  # keep at least one episode to fit on
-    rng = np.random.default_rng(seed)
-    held = rng.permutation(ids)[:n_hold]
-    hold_mask = np.isin(episodes, held)
-    return ~hold_mask, hold_mask
-
-
 def run(args: argparse.Namespace) -> int:
     from monitor.features import TransitionLayout
     from monitor.partition import fit_partition
+    from monitor.splits import episode_masks
 
     try:
         if not 0.0 <= args.holdout_fraction < 1.0:
@@ -91,7 +78,9 @@ def run(args: argparse.Namespace) -> int:
             raise RlguardError(msg)
         layout = TransitionLayout(batch.state_dim, include_reward=not args.no_reward)
         X = layout.from_batch(batch)
-        fit_mask, hold_mask = split_episodes(batch.episode, args.holdout_fraction, args.seed)
+        fit_mask, hold_mask = episode_masks(
+            batch.episode, (1 - args.holdout_fraction, args.holdout_fraction), args.seed
+        )
         print(
             f"rlguard fit: k-means k={args.k} on {int(fit_mask.sum())} transitions ...",
             file=sys.stderr,

@@ -10,6 +10,7 @@ import pytest
 
 from monitor.features import TransitionLayout
 from monitor.partition import Partition
+from monitor.splits import episode_masks
 from protocol.batch import TransitionBatch
 from services.commands import fit
 
@@ -93,6 +94,6 @@ def test_fit_reports_unreadable_data(tmp_path: Path, capsys: pytest.CaptureFixtu
 def test_split_is_by_episode() -> None:
     """No episode is split between fit and holdout."""
     ep = np.repeat(np.arange(20), 5)
-    fit_mask, hold_mask = fit.split_episodes(ep, 0.25, seed=1)
+    fit_mask, hold_mask = episode_masks(ep, (0.75, 0.25), seed=1)
     assert not set(ep[fit_mask]) & set(ep[hold_mask])
     assert len(set(ep[hold_mask])) == 5
