@@ -63,7 +63,8 @@ def measure(client: BusSettings, run_id: str, n: int, pings: int) -> tuple[float
         bus.subscribe(keys.score, "score")
         if bus.await_nodes(run_id, ["monitor"], timeout_s=20):
             raise RuntimeError("node did not come up")
-        bus.await_subscribers(keys.perceived_stream, timeout_s=20)
+        if not bus.await_subscribers(keys.perceived_stream, timeout_s=20):
+            raise RuntimeError("nobody subscribes to the perceived stream")
         t0 = time.perf_counter()
         for message in messages:
             bus.publish(keys.perceived_stream, message)

@@ -111,6 +111,9 @@ class DomainSpec:
         return dataclasses.replace(self, perturbation_table=rows)
 
 
+#: The seed of the reported 100-episode clean evaluation (training checks use other seeds).
+DEFAULT_EVAL_SEED = 100_000
+
 DOMAINS: dict[str, DomainSpec] = {
     "grid": DomainSpec(
         name="grid",

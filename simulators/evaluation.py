@@ -20,12 +20,11 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from simulators.domains import get_domain, make_env
+from simulators.domains import DEFAULT_EVAL_SEED, get_domain, make_env
 from simulators.errors import DomainError
 from simulators.grid import shortest_path_length
 from simulators.victims import Victim
 
-DEFAULT_EVAL_SEED = 100_000
 """Seed of the reported 100-episode evaluation; training uses other streams (see training)."""
 
 

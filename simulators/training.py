@@ -31,7 +31,14 @@ from tqdm import tqdm
 from simulators.domains import DomainSpec, get_domain, make_env
 from simulators.errors import DomainError
 from simulators.evaluation import EvaluationResult, evaluate_victim, meets_bar
-from simulators.grid import GOAL_CELL, GRID_SIZE, GridWorldEnv, obs_to_cells, shortest_path_length
+from simulators.grid import (
+    GOAL_CELL,
+    GRID_SIZE,
+    GridWorldEnv,
+    obs_to_cells,
+    shortest_path_length,
+    xy_to_cell,
+)
 from simulators.victims import DQNVictim, DynaQVictim, QNetwork, build_q_network
 
 SELECTION_SEED_OFFSET = 50_000
@@ -329,7 +336,7 @@ class DynaQConfig:
 def greedy_optimal_share(victim: DynaQVictim) -> float:
     """Share of non-goal cells from which the greedy policy walks a shortest path to the goal."""
     env = GridWorldEnv()
-    goal_cell = env.goal_xy[1] * GRID_SIZE + env.goal_xy[0]
+    goal_cell = xy_to_cell(*env.goal_xy)
     optimal = 0
     cells = [c for c in range(GRID_SIZE * GRID_SIZE) if c != goal_cell]
     for start in cells:

@@ -7,9 +7,7 @@ import sys
 from pathlib import Path
 
 from protocol.errors import RlguardError
-from simulators.domains import DOMAINS
-
-DEFAULT_EVAL_SEED = 100_000  # simulators.evaluation.DEFAULT_EVAL_SEED, without importing torch
+from simulators.domains import DEFAULT_EVAL_SEED, DOMAINS
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -119,19 +119,22 @@ def run(args: argparse.Namespace) -> int:
         return 2
     print(
         f"{'file':44} {'attack':9} {'seed':>4} {'ep':>4} {'rows':>7} {'attacked':>8} "
-        f"{'no-op':>5} {'dropped':>7} {'true return':>11}"
+        f"{'no-op':>5} {'dropped':>7} {'reset':>5} {'true return':>11}"
     )
     for exp, seconds in exports:
         for f in exp.files:
             rel = f.path.relative_to(args.out)
             print(
                 f"{rel!s:44} {f.attack:9} {f.seed:>4} {f.episodes:>4} {f.rows:>7} "
-                f"{f.attacked_rows:>8} {f.zero_delta_rows:>5} {f.dropped:>7} {f.true_return:>11.2f}"
+                f"{f.attacked_rows:>8} {f.zero_delta_rows:>5} {f.dropped:>7} "
+                f"{f.reset_withheld:>5} {f.true_return:>11.2f}"
             )
         print(f"{exp.domain}: {seconds:.1f} s")
     print(
         "no-op: labelled rows whose perturbation changed nothing (grid, clipped at the edge); "
-        "dropped: episodes dropped because the next episode would merge with them in the format"
+        "dropped: episodes dropped because the next episode would merge with them in the format; "
+        "reset: reset observations the attack chose to perturb, shown unperturbed (no label "
+        "slot in the format)"
     )
     print(f"wrote {args.out} in {time.perf_counter() - t0:.1f} s")
     return 0

@@ -88,7 +88,11 @@ class MonitorNode(Node):
         if not isinstance(message, Transition):
             msg = f"a {message.kind} message on the perceived stream"
             raise ProtocolError(msg)
-        self._score(run_id_of(delivery.key), message)
+        run_id = run_id_of(delivery.key)
+        if message.run_id != run_id:
+            msg = f"transition of run {message.run_id!r} published on run {run_id!r}'s key"
+            raise ProtocolError(msg)
+        self._score(run_id, message)
 
     def _score(self, run_id: str, transition: Transition) -> None:
         row = self.layout.vectorize(transition.s, transition.a, transition.s_next, transition.r)

@@ -8,11 +8,12 @@ import numpy as np
 
 from simulators.attacks.base import TARGETS, AttackConfigError, AttackContext, AttackStrategy
 from simulators.attacks.domain_stats import DOMAIN_STATS
+from simulators.domains import DOMAINS as DOMAIN_SPECS
 
 if TYPE_CHECKING:
     from simulators.victims import Victim
 
-DOMAINS: tuple[str, ...] = ("grid", "cartpole", "mountaincar", "acrobot")
+DOMAINS: tuple[str, ...] = tuple(DOMAIN_SPECS)
 ATTACK_NAMES: tuple[str, ...] = (
     "none",
     "uniform",

@@ -124,13 +124,6 @@ def test_commands_report_bad_input_without_a_traceback(
         main(["evaluate", "--env", "pong"])
 
 
-def test_evaluate_command_default_seed_is_the_reported_one() -> None:
-    from services.commands import evaluate
-    from simulators.evaluation import DEFAULT_EVAL_SEED
-
-    assert evaluate.DEFAULT_EVAL_SEED == DEFAULT_EVAL_SEED
-
-
 def test_bars() -> None:
     def result(name: str, returns: list[float], successes: list[bool]) -> EvaluationResult:
         lengths = np.ones(len(returns), dtype=np.int64)
