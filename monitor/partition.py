@@ -172,19 +172,24 @@ def nearest_centroid(
         return np.array([d_one]), np.array([j_one], dtype=np.int64)
     dist = np.empty(n_rows, dtype=np.float64)
     nearest = np.empty(n_rows, dtype=np.int64)
+    neg2_ct = -2.0 * centroids.T  # scaling by -2 is exact: the same products as -2 (z @ c)
     for start in range(0, n_rows, _CHUNK_ROWS):
         z = Z[start : start + _CHUNK_ROWS]
         # |z|^2 is the same for every centroid of a row, so it is left out of the ranking.
-        approx = z @ centroids.T
-        approx *= -2.0
+        approx = z @ neg2_ct
         approx += c_norm2
         best = approx.argmin(axis=1)
         rows = np.arange(len(z))
         tol = _REL_TOL * (np.einsum("ij,ij->i", z, z) + c_max) + _ABS_TOL
-        mask = approx <= (approx[rows, best] + tol)[:, None]
-        ambiguous = np.flatnonzero(mask.sum(axis=1) > 1)
+        best_val = approx[rows, best]
+        # A row is ambiguous when its runner-up is within tol: found with one more min pass.
+        approx[rows, best] = np.inf
+        runner_up = approx.min(axis=1)
+        approx[rows, best] = best_val
+        ambiguous = np.flatnonzero(runner_up <= best_val + tol)
         if ambiguous.size:
-            r, c = np.nonzero(mask[ambiguous])
+            mask = approx[ambiguous] <= (best_val[ambiguous] + tol[ambiguous])[:, None]
+            r, c = np.nonzero(mask)
             d2 = _exact_sq(z[ambiguous[r]], centroids[c])
             order = np.lexsort((c, d2, r))  # by row, then distance, then centroid index
             first = np.unique(r[order], return_index=True)[1]
