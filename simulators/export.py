@@ -26,13 +26,22 @@ domain's set; only the set-based attacks are exported, so labels are 0..6). Fiel
 `repr(float)`, which round-trips exactly, so within an episode each row's s is bit-for-bit the
 previous row's s' and the reader's chaining never splits an episode.
 
+The reset observation is shown to the victim unperturbed. The format has a label for every
+row's s' but none for the first row's s (the reset observation is no row's s'), so a perturbed
+reset observation could not be told apart from a clean one: the first row of an episode would
+carry a perturbed s under label 0 and count as a clean transition. The strategy still decides
+on the reset observation (`UnperturbedReset` calls it and discards the decision), so its RNG
+stream and the MO attacker's step counter run exactly as in `AttackedEnv` with the bare
+strategy; only that one perturbation per episode is withheld (`FileExport.reset_withheld`
+counts them). `unperturbed_reset=False` keeps it (and its ground truth is then lost).
+
 Episode boundaries are not marked in the format: the reader starts an episode wherever s differs
 from the previous row's s'. Two consecutive episodes would merge if the next episode's first
 (perceived) s equalled the previous episode's last (perceived) s'. With continuous states that
-does not happen; on the grid it could: an attacked episode truncated at K on a cell that the next
-start (cell 41, perturbed or not) is perceived as. Re-running the next episode would not help
-there (the unperturbed start is always the same cell), so the PREVIOUS episode, the one ending on
-that cell, is dropped, and the episode count made up with further episodes (the env and attack
+does not happen; on the grid it could: an attacked episode truncated at K with its last s'
+perceived as cell 41, the next episode's (unperturbed) start. Re-running the next episode would
+not help there (the start is always that cell), so the PREVIOUS episode, the one ending on that
+cell, is dropped, and the episode count made up with further episodes (the env and attack
 streams continue, so the file stays deterministic). `FileExport.dropped` counts them (0 in every
 file of the default export); what the reader recovers is then exactly what was written.
 
@@ -51,7 +60,7 @@ import numpy as np
 
 from protocol.batch import TransitionBatch
 from simulators.attacks import make_attack
-from simulators.attacks.base import AttackStrategy
+from simulators.attacks.base import AttackDecision, AttackStrategy, no_attack
 from simulators.attacks.wrappers import AttackedEnv
 from simulators.domains import get_domain, make_env
 from simulators.errors import DomainError
@@ -68,6 +77,7 @@ __all__ = [
     "Collected",
     "DomainExport",
     "FileExport",
+    "UnperturbedReset",
     "collect_episodes",
     "export_domain",
     "format_rows",
@@ -110,6 +120,34 @@ class Collected:
     s_next_true: np.ndarray
     r_true: np.ndarray
     dropped: int  # episodes dropped because the next one would have merged with them
+    reset_withheld: int = 0  # reset observations the strategy attacked, shown unperturbed
+
+
+class UnperturbedReset(AttackStrategy):
+    """`inner`, except that the decision on each episode's reset observation is discarded.
+
+    `inner.decide` is still called on it (same RNG draws, same step counter), its decision
+    replaced by no attack; `withheld` counts the discarded decisions that were attacks.
+    """
+
+    def __init__(self, inner: AttackStrategy) -> None:
+        super().__init__(inner.ctx, seed=None)
+        self.inner = inner
+        self.name = inner.name
+        self.withheld = 0
+        self._at_reset = True
+
+    def reset(self, seed: int | None = None) -> None:
+        self.inner.reset(seed)
+        self._at_reset = True
+
+    def decide(self, obs_true: np.ndarray, victim: Victim) -> AttackDecision:
+        decision = self.inner.decide(obs_true, victim)
+        if self._at_reset:
+            self._at_reset = False
+            self.withheld += int(decision.attacked)
+            return no_attack(self.ctx.state_dim)
+        return decision
 
 
 def collect_episodes(
@@ -119,6 +157,7 @@ def collect_episodes(
     episodes: int,
     seed: int,
     *,
+    unperturbed_reset: bool = True,
     tick: Tick | None = None,
 ) -> Collected:
     """`episodes` episodes of `victim` under `strategy`, as the victim perceives them.
@@ -133,6 +172,8 @@ def collect_episodes(
         raise DomainError(f"victim is for {victim.domain!r}, not {spec.name!r}")
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if unperturbed_reset:
+        strategy = UnperturbedReset(strategy)
     strategy.reset(seed)
     env = AttackedEnv(make_env(spec.name, seed=seed), strategy, victim)
     kept: list[dict[str, np.ndarray]] = []
@@ -170,6 +211,7 @@ def collect_episodes(
         s_next_true=np.vstack([ep["s_next_true"] for ep in kept]),
         r_true=np.concatenate([ep["r_true"] for ep in kept]),
         dropped=dropped,
+        reset_withheld=strategy.withheld if isinstance(strategy, UnperturbedReset) else 0,
     )
 
 
@@ -245,6 +287,7 @@ class FileExport:
     attacked_rows: int  # label != 0
     zero_delta_rows: int  # label != 0 but the (grid-clipped) perturbation changed nothing
     dropped: int
+    reset_withheld: int  # reset observations the attack would have perturbed (shown clean)
     true_return: float  # mean over episodes of the env's true reward
 
 
@@ -305,6 +348,7 @@ def export_domain(
             attacked_rows=int(attacked.sum()),
             zero_delta_rows=int((attacked & ~moved).sum()),
             dropped=got.dropped,
+            reset_withheld=got.reset_withheld,
             true_return=float(got.r_true.sum() / batch.n_episodes),
         )
         result.files.append(rec)
@@ -324,5 +368,8 @@ def export_domain(
             copies += [rec.path for rec in timed]
         for src in copies:
             shutil.copyfile(src, d / src.name)
+        if not timed_in_every_folder:  # no stale copies from an earlier run with them
+            for stem in ATTACK_FILES:
+                (d / f"{stem}.txt").unlink(missing_ok=True)
         one("multiobj", MO_FOLDERS[d.name], attack_episodes, d, "multiobj.txt")
     return result

@@ -90,8 +90,31 @@ def test_labels_and_episodes_match_what_was_run(tmp_path: Path, domain: str, att
     # chaining: within an episode s is the previous row's perceived s'
     same = b.episode[1:] == b.episode[:-1]
     np.testing.assert_array_equal(b.s[1:][same], b.s_next[:-1][same])
+    # the reset observation is shown unperturbed (the format has no label for it)
+    if domain == "grid":
+        start = np.asarray(cell_to_xy(START_CELL), dtype=np.float64)
+        np.testing.assert_array_equal(b.s[b.step == 0], np.tile(start, (3, 1)))
     # the victim acted on what it perceived
     assert all(victim.act(s) == a for s, a in zip(b.s, b.a, strict=True))
+
+
+def test_reset_observation_is_unperturbed_and_counted() -> None:
+    victim = load_victim("cartpole")
+    got = collect_episodes(victim, "cartpole", make_attack("uniform", "cartpole", seed=0), 3, 0)
+    assert got.reset_withheld == 3  # uniform attacks every observation, the reset ones too
+    assert np.all(got.batch.label != 0)  # every s' is still perturbed
+    bare = collect_episodes(
+        victim,
+        "cartpole",
+        make_attack("uniform", "cartpole", seed=0),
+        3,
+        0,
+        unperturbed_reset=False,
+    )
+    assert bare.reset_withheld == 0
+    # the same env stream: the true reset states agree, only their perception differs
+    first = got.batch.step == 0
+    assert not np.array_equal(got.batch.s[first], bare.batch.s[bare.batch.step == 0])
 
 
 def test_deterministic_for_a_seed(tmp_path: Path) -> None:
