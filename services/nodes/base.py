@@ -12,11 +12,30 @@ from typing import ClassVar
 
 from pydantic import ValidationError
 
-from protocol import ErrorReport, Keys, Message, ProtocolError, RlguardError, run_id_of
+from protocol import (
+    EpisodeStart,
+    ErrorReport,
+    Keys,
+    Message,
+    ProtocolError,
+    RlguardError,
+    Transition,
+    decode,
+    run_id_of,
+)
 from services.bus import Bus, Delivery
 
 log = logging.getLogger(__name__)
 _POLL_S = 0.02
+
+
+def decode_stream(payload: bytes, state_dim: int) -> EpisodeStart | Transition:
+    """A message of an episode stream key: an episode start or a transition, nothing else."""
+    message = decode(payload, state_dim=state_dim)
+    if not isinstance(message, EpisodeStart | Transition):
+        msg = f"a {message.kind} message on an episode stream"
+        raise ProtocolError(msg)
+    return message
 
 
 @dataclass

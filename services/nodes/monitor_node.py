@@ -25,9 +25,9 @@ from protocol import (
     Transition,
     run_id_of,
 )
-from protocol.codec import decode, decode_as
+from protocol.codec import decode_as
 from services.bus import Bus, Delivery
-from services.nodes.base import Node
+from services.nodes.base import Node, decode_stream
 from services.settings import MonitorNodeSettings
 
 log = logging.getLogger(__name__)
@@ -81,13 +81,10 @@ class MonitorNode(Node):
             if decode_as(delivery.payload, Control).command == "stop":
                 self.finished = True
             return
-        message = decode(delivery.payload, state_dim=self.layout.state_dim)
+        message = decode_stream(delivery.payload, self.layout.state_dim)
         if isinstance(message, EpisodeStart):
             self.sequential.pop(run_id_of(delivery.key), None)  # a new episode starts afresh
             return
-        if not isinstance(message, Transition):
-            msg = f"a {message.kind} message on the perceived stream"
-            raise ProtocolError(msg)
         run_id = run_id_of(delivery.key)
         if message.run_id != run_id:
             msg = f"transition of run {message.run_id!r} published on run {run_id!r}'s key"

@@ -18,9 +18,9 @@ from protocol import (
     ProtocolError,
     Transition,
 )
-from protocol.codec import decode, decode_as
+from protocol.codec import decode_as
 from services.bus import Bus, Delivery
-from services.nodes.base import Node
+from services.nodes.base import Node, decode_stream
 from services.settings import ProxyNodeSettings
 from simulators.attacks import (
     AttackDecision,
@@ -72,14 +72,11 @@ class ProxyNode(Node):
 
     def handle(self, delivery: Delivery) -> None:
         if delivery.channel == "stream":
-            message = decode(delivery.payload, state_dim=self.spec.state_dim)
+            message = decode_stream(delivery.payload, self.spec.state_dim)
             if isinstance(message, EpisodeStart):
                 self._on_start(message)
-            elif isinstance(message, Transition):
-                self._on_transition(message)
             else:
-                msg = f"a {message.kind} message on the env stream"
-                raise ProtocolError(msg)
+                self._on_transition(message)
         elif delivery.channel == "action":
             self._on_action(decode_as(delivery.payload, Action))
         else:

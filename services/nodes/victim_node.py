@@ -22,9 +22,9 @@ from protocol import (
     Score,
     Transition,
 )
-from protocol.codec import decode, decode_as
+from protocol.codec import decode_as
 from services.bus import Bus, Delivery
-from services.nodes.base import Node
+from services.nodes.base import Node, decode_stream
 from services.settings import VictimNodeSettings
 from simulators.domains import get_domain
 from simulators.victims import load_victim
@@ -68,14 +68,11 @@ class VictimNode(Node):
     def handle(self, delivery: Delivery) -> None:
         match delivery.channel:
             case "stream":
-                message = decode(delivery.payload, state_dim=self.spec.state_dim)
+                message = decode_stream(delivery.payload, self.spec.state_dim)
                 if isinstance(message, EpisodeStart):
                     self._on_start(message)
-                elif isinstance(message, Transition):
-                    self._on_transition(message)
                 else:
-                    msg = f"a {message.kind} message on the perceived stream"
-                    raise ProtocolError(msg)
+                    self._on_transition(message)
             case "score":
                 self._on_score(decode_as(delivery.payload, Score))
             case "alarm":
