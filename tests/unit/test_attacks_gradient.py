@@ -68,9 +68,9 @@ def test_pgd_at_least_as_strong_as_fgsm_on_linear_q() -> None:
 
 
 def test_victim_without_network_is_refused() -> None:
-    stub = FunctionVictim("cartpole", 2, lambda obs: [0.0, 1.0])
+    no_gradient = FunctionVictim("cartpole", 2, lambda obs: [0.0, 1.0])
     with pytest.raises(AttackConfigError, match="network"):
-        make_attack("pgd", "cartpole", victim=stub, epsilon=0.1, state_std=STD)
+        make_attack("pgd", "cartpole", victim=no_gradient, epsilon=0.1, state_std=STD)
 
 
 def test_mismatched_differentiable_path_is_refused() -> None:

@@ -129,7 +129,7 @@ def test_deterministic_for_a_seed(tmp_path: Path) -> None:
 
 
 class _EndOnStart(AttackStrategy):
-    """Grid stub: in every other episode, the goal observation is perceived as the start cell,
+    """Grid attack: every other episode, the goal observation is perceived as the start cell,
     so the next episode (starting there, unperturbed) would merge with it in the text format."""
 
     name = "end-on-start"
