@@ -52,6 +52,7 @@ class MonitorNode(Node):
         else:
             self.rule = rule_from_partition(partition, settings.rule)
         self.sequential: dict[str, tuple[int, SequentialDetector]] = {}
+        self.run_keys: dict[str, Keys] = {}
         self.scored: Counter[str] = Counter()
         self.alarms: Counter[str] = Counter()
         keys = Keys(settings.run_id)
@@ -104,39 +105,33 @@ class MonitorNode(Node):
                 np.array([paper.distance]), np.array([paper.nearest])
             )
             threshold, alarm = float(thresholds[0]), bool(alarms[0])
-        keys = Keys(run_id)
-        self.publish(
-            keys.score,
-            Score(
-                run_id=run_id,
-                episode=transition.episode,
-                step=transition.step,
-                global_step=transition.global_step,
-                distance=paper.distance,
-                nearest_cluster=paper.nearest,
-                threshold=threshold,
-                alarm=alarm,
-                rule=self.rule_name,
-                paper_threshold=paper.threshold,
-                paper_alarm=paper.alarm,
-                partition_id=self.partition.partition_id,
-                statistic=statistic,
-            ),
+        keys = self._keys(run_id)
+        score = Score(
+            run_id=run_id,
+            episode=transition.episode,
+            step=transition.step,
+            global_step=transition.global_step,
+            distance=paper.distance,
+            nearest_cluster=paper.nearest,
+            threshold=threshold,
+            alarm=alarm,
+            rule=self.rule_name,
+            paper_threshold=paper.threshold,
+            paper_alarm=paper.alarm,
+            partition_id=self.partition.partition_id,
+            statistic=statistic,
         )
+        self.publish(keys.score, score)
         self.scored[run_id] += 1
         if alarm:
             self.alarms[run_id] += 1
-            self.publish(
-                keys.alarm,
-                Alarm(
-                    run_id=run_id,
-                    episode=transition.episode,
-                    step=transition.step,
-                    global_step=transition.global_step,
-                    distance=paper.distance,
-                    threshold=threshold,
-                    statistic=statistic,
-                    rule=self.rule_name,
-                    partition_id=self.partition.partition_id,
-                ),
-            )
+            fields = {name: getattr(score, name) for name in Alarm.model_fields
+                      if name not in ("kind", "timestamp")}
+            self.publish(keys.alarm, Alarm(**fields))
+
+    def _keys(self, run_id: str) -> Keys:
+        """The run's keys, built once per run (not once per transition)."""
+        keys = self.run_keys.get(run_id)
+        if keys is None:
+            keys = self.run_keys[run_id] = Keys(run_id)
+        return keys

@@ -9,6 +9,7 @@ import msgpack
 import pytest
 
 from protocol import (
+    Alarm,
     Control,
     EpisodeEnd,
     ErrorReport,
@@ -103,7 +104,8 @@ def test_alarm_halts_the_victim(hub: Hub, cartpole_partition: Path, rule: str) -
     _observe(hub, keys)
     _start_system(hub, "halt", cartpole_partition, attack="uniform", episodes=2, attack_from=1,
                   rule=rule)
-    seen = hub.collect(lambda s: len(_ends(s)) == 2)
+    seen = hub.collect(lambda s: len(_ends(s)) == 2
+                       and len(_of(s, Alarm)) >= sum(x.alarm for x in _of(s, Score)))
     clean, attacked = _ends(seen)
     assert clean.outcome != "halted"
     assert attacked.outcome == "halted"
@@ -112,6 +114,12 @@ def test_alarm_halts_the_victim(hub: Hub, cartpole_partition: Path, rule: str) -
     assert all((s.statistic is not None) == (rule != "calibrated") for s in scores)
     alarm_steps = [s.step for s in scores if s.episode == 1 and s.alarm]
     assert alarm_steps, "no alarm in the attacked episode"
+    # Every alarming score has its alarm message, with the same verdict.
+    alarms = {a.global_step: a for a in _of(seen, Alarm)}
+    for s in (s for s in scores if s.alarm):
+        a = alarms[s.global_step]
+        assert (a.distance, a.threshold, a.statistic, a.rule) == (
+            s.distance, s.threshold, s.statistic, s.rule)
     # Gated on the monitor, the victim takes no action after the first alarm.
     assert attacked.steps == alarm_steps[0] + 1
 
