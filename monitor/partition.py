@@ -254,6 +254,8 @@ class Partition:
     calibration: Calibration | None = None
     radii_std: NDArray[np.float64] | None = None
     sequential: tuple[SequentialCalibration, ...] = ()
+    #: What the partition was fitted on and for (spaces, policies): JSON, checksummed.
+    meta: dict[str, Any] = field(default_factory=dict)
     _c_norm2: NDArray[np.float64] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -406,6 +408,7 @@ class Partition:
             "calibration": None if self.calibration is None else self.calibration.to_dict(),
             "sequential": [cal.to_dict() for cal in self.sequential],
             "fit_stats": self.fit_stats.to_dict(),
+            "meta": self.meta,
         }
 
     @cached_property
@@ -492,6 +495,7 @@ class Partition:
                 radii_std=None if np.isnan(std).all() else std.astype(np.float64),
                 sequential=tuple(SequentialCalibration.from_dict(c)
                                  for c in meta.get("sequential", [])),
+                meta=dict(meta.get("meta", {})),
             )
         except (KeyError, TypeError, ValueError) as exc:
             msg = f"{path}: inconsistent partition metadata ({exc!r})"
@@ -579,6 +583,7 @@ def fit_partition(
     scaling: Scaling | str | None = None,
     n_init: int = 1,
     max_iter: int = 300,
+    meta: dict[str, Any] | None = None,
 ) -> Partition:
     """Algorithm 1, line 11: k-means over clean transitions, radii by eq. 6.
 
@@ -626,4 +631,5 @@ def fit_partition(
         fit_stats=stats,
         scaling=sc,
         radii_std=radii_std,
+        meta=dict(meta or {}),
     )
