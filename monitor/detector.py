@@ -1,70 +1,193 @@
-"""`Detector`: a partition plus an alarm rule, for a live stream or a recorded batch alike.
+"""`Detector`: a partition, one score and one rule, for a live stream and a recording alike.
 
-`score_one` and `score_batch` share one code path, so the same rows give identical verdicts.
+A detector is named `<score>/<rule>`, e.g. `combined/window-8` or `centroid/paper`. Its per-step
+evidence is e = -log p, p the score's split-conformal p-value against clean calibration
+scores (`monitor.conformal`); `combined` pools the base scores' p-values with Bonferroni,
+p = min(1, m * min_i p_i), so a transition surprising to any of them is surprising. The rule
+turns evidence into a statistic; the partition stores each detector's threshold, calibrated on
+clean episodes for a false-halt rate.
+
+`stream()` gives the online form (`reset` per episode, `score_one` per step, one per run);
+`score_episodes` the batch form. Both run the same arithmetic, so a recording scored offline
+reproduces the live verdicts bit for bit.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from monitor.errors import DetectorInputError
-from monitor.partition import Partition
-from monitor.rules import AlarmRule
-from monitor.sequential import SequentialDetector
+from monitor.errors import DetectorInputError, PartitionError
+from monitor.rules import Rule, make_rule
+from monitor.scores import BASE_SCORES, SCORE_NAMES, ScoringBatch
+
+if TYPE_CHECKING:
+    from monitor.partition import Partition
 
 __all__ = [
     "BatchVerdict",
     "Detector",
     "DetectorInputError",
-    "SequentialMonitor",
-    "SequentialVerdict",
+    "DetectorSpec",
+    "DetectorStream",
+    "StepScores",
     "Verdict",
+    "step_scores",
 ]
 
 
 @dataclass(frozen=True)
+class DetectorSpec:
+    """Which score and which rule: the name `<score>/<rule label>`."""
+
+    score: str
+    rule: str
+
+    def __post_init__(self) -> None:
+        if self.score not in SCORE_NAMES:
+            msg = f"unknown score {self.score!r}: scores are {', '.join(SCORE_NAMES)}"
+            raise PartitionError(msg)
+        rule = make_rule(self.rule)  # validates the label
+        if rule.label != self.rule:
+            object.__setattr__(self, "rule", rule.label)
+        if not rule.reads_evidence and self.score != "centroid":
+            msg = "the paper's rule reads the centroid distance: use 'centroid/paper'"
+            raise PartitionError(msg)
+
+    @property
+    def name(self) -> str:
+        return f"{self.score}/{self.rule}"
+
+    @classmethod
+    def parse(cls, name: str) -> DetectorSpec:
+        score, sep, rule = name.partition("/")
+        if not sep:
+            msg = f"a detector is named <score>/<rule>, e.g. combined/window-8; got {name!r}"
+            raise PartitionError(msg)
+        return cls(score, rule)
+
+    def make_rule(self) -> Rule:
+        return make_rule(self.rule)
+
+    @property
+    def uses(self) -> tuple[str, ...]:
+        """The base scores this detector needs computed."""
+        return BASE_SCORES if self.score == "combined" else (self.score,)
+
+
+@dataclass(frozen=True)
 class Verdict:
-    """One transition's score: distance to the nearest centroid, its threshold, the alarm."""
+    """One transition: the paper's distance and radius, the detector's evidence and alarm."""
 
     distance: float
     nearest: int
+    radius: float
+    paper_alarm: bool
+    score: float
+    p_value: float
+    statistic: float
     threshold: float
     alarm: bool
 
 
 @dataclass(frozen=True, eq=False)
-class BatchVerdict:
-    """The same four fields as arrays, one entry per row."""
+class StepScores:
+    """Per-row values before any rule: distance, nearest, radius, the score and its evidence."""
 
     distance: NDArray[np.float64]
     nearest: NDArray[np.int64]
-    threshold: NDArray[np.float64]
+    radius: NDArray[np.float64]
+    score: NDArray[np.float64]
+    p_value: NDArray[np.float64]
+
+    @property
+    def evidence(self) -> NDArray[np.float64]:
+        return -np.log(self.p_value)
+
+    def rule_input(self, rule: Rule) -> NDArray[np.float64]:
+        return self.evidence if rule.reads_evidence else self.distance - self.radius
+
+
+@dataclass(frozen=True, eq=False)
+class BatchVerdict:
+    """The fields of `Verdict` as arrays, one entry per row."""
+
+    steps: StepScores
+    statistic: NDArray[np.float64]
+    threshold: float
     alarm: NDArray[np.bool_]
 
     def __len__(self) -> int:
-        return len(self.distance)
+        return len(self.statistic)
 
     def __getitem__(self, i: int) -> Verdict:
+        s = self.steps
         return Verdict(
-            float(self.distance[i]),
-            int(self.nearest[i]),
-            float(self.threshold[i]),
-            bool(self.alarm[i]),
+            float(s.distance[i]), int(s.nearest[i]), float(s.radius[i]),
+            bool(s.distance[i] > s.radius[i]), float(s.score[i]), float(s.p_value[i]),
+            float(self.statistic[i]), self.threshold, bool(self.alarm[i]),
         )
 
 
+def step_scores(
+    partition: Partition, X: NDArray[np.float64], scores: tuple[str, ...]
+) -> dict[str, StepScores]:
+    """Per-step values of checked rows under each named score, every base score computed once.
+
+    The one path from rows to p-values: the live detector, the calibration and the evaluation
+    all go through it.
+    """
+    p = partition
+    needed = sorted({b for s in scores for b in (BASE_SCORES if s == "combined" else (s,))},
+                    key=BASE_SCORES.index)
+    missing = [s for s in needed if s not in p.score_models or s not in p.references]
+    if missing:
+        msg = f"partition {p.partition_id} has no fitted and referenced {', '.join(missing)} score"
+        raise PartitionError(msg)
+    with np.errstate(over="ignore", invalid="ignore"):
+        Z = p.transform(X)
+        dist, nearest = p.nearest(Z)
+        batch = ScoringBatch(X, Z, dist, nearest, p.centroids, p.layout)
+        values = {s: p.score_models[s].score(batch) for s in needed}
+    for s, v in values.items():
+        if not np.isfinite(v).all():
+            row = int(np.argmax(~np.isfinite(v)))
+            msg = f"{s} score overflows for row {row}: its values are too large to score"
+            raise DetectorInputError(msg)
+    pvals = {s: p.references[s].p_values(v, dist) for s, v in values.items()}
+    radius = p.radii[nearest]
+    out = {}
+    for s in scores:
+        if s == "combined":
+            p_value = np.minimum(1.0, len(pvals) * np.minimum.reduce(list(pvals.values())))
+            out[s] = StepScores(dist, nearest, radius, -np.log(p_value), p_value)
+        else:
+            out[s] = StepScores(dist, nearest, radius, values[s], pvals[s])
+    return out
+
+
 class Detector:
-    """Scores transitions (feature rows in the partition's layout) against a partition."""
+    """Scores feature rows (in the partition's layout) with one calibrated detector."""
 
-    def __init__(self, partition: Partition, rule: AlarmRule) -> None:
+    def __init__(self, partition: Partition, name: str | None = None) -> None:
         self.partition = partition
-        self.rule = rule
         self.width = partition.layout.width
+        chosen = name or partition.deployed
+        if chosen is None:
+            msg = (f"partition {partition.partition_id} deploys no detector; name one "
+                   f"(it has: {', '.join(partition.detector_names) or 'none'})")
+            raise PartitionError(msg)
+        self.spec = DetectorSpec.parse(chosen)
+        self.name = self.spec.name
+        self.threshold = partition.threshold_of(self.name)
 
-    def _check(self, X: ArrayLike, ndim: int) -> NDArray[np.float64]:
+    # -- per-row values -------------------------------------------------------------------
+
+    def check(self, X: ArrayLike, ndim: int) -> NDArray[np.float64]:
+        """Rows as a float array of the right shape, or a `DetectorInputError` saying why."""
         try:
             arr = np.asarray(X, dtype=np.float64)
         except (TypeError, ValueError) as exc:
@@ -80,79 +203,45 @@ class Detector:
             raise DetectorInputError(msg)
         return arr
 
-    def _nearest(self, arr: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-        with np.errstate(over="ignore"):
-            dist, nearest = self.partition.score_batch(arr)
-        if not np.isfinite(dist).all():
-            row = int(np.argmax(~np.isfinite(dist)))
-            msg = f"distance overflows for row {row}: its values are too large to score"
-            raise DetectorInputError(msg)
-        return dist, nearest
+    def step_scores(self, X: NDArray[np.float64]) -> StepScores:
+        """Distance, radius, score and p-value of checked rows (no rule, no state)."""
+        return step_scores(self.partition, X, (self.spec.score,))[self.spec.score]
 
-    def score_batch(self, X: ArrayLike) -> BatchVerdict:
-        dist, nearest = self._nearest(self._check(X, 2))
-        thr, alarm = self.rule.apply(dist, nearest)
-        return BatchVerdict(dist, nearest, thr, alarm)
+    # -- batch and stream -------------------------------------------------------------------
 
-    def score_one(self, x: ArrayLike) -> Verdict:
-        dist, nearest = self._nearest(self._check(x, 1)[None, :])
-        thr, alarm = self.rule.apply(dist, nearest)
-        return Verdict(float(dist[0]), int(nearest[0]), float(thr[0]), bool(alarm[0]))
+    def score_episodes(self, X: ArrayLike, episodes: ArrayLike) -> BatchVerdict:
+        """Verdicts for a recorded stream, the rule reset at each new episode."""
+        arr = self.check(X, 2)
+        steps = self.step_scores(arr)
+        rule = self.spec.make_rule()
+        stat = rule.run(steps.rule_input(rule), episodes)
+        return BatchVerdict(steps, stat, self.threshold, stat > self.threshold)
 
+    def stream(self) -> DetectorStream:
+        """The online form: one per run, `reset()` at every episode start."""
+        return DetectorStream(self)
 
-@dataclass(frozen=True)
-class SequentialVerdict:
-    """One transition under a sequential detector: its distance and the detector's statistic."""
-
-    distance: float
-    nearest: int
-    statistic: float
-    threshold: float
-    alarm: bool
+    def describe(self) -> dict[str, Any]:
+        return {"detector": self.name, "threshold": self.threshold,
+                "partition_id": self.partition.partition_id}
 
 
-class SequentialMonitor:
-    """A partition plus a sequential detector (CUSUM, Page-Hinkley) over Gamma^C.
+class DetectorStream:
+    """One run's detector state: the rule's statistic within the current episode."""
 
-    `score_one` feeds one transition of the current episode (call `reset` at each new
-    episode); `score_episodes` replays a recorded stream with the same arithmetic.
-    """
-
-    def __init__(self, partition: Partition, detector: SequentialDetector) -> None:
-        self._check = Detector(partition, _NoRule())._check
-        self.partition = partition
+    def __init__(self, detector: Detector) -> None:
         self.detector = detector
+        self.rule = detector.spec.make_rule()
 
     def reset(self) -> None:
-        self.detector.reset()
+        self.rule.reset()
 
-    def score_one(self, x: ArrayLike) -> SequentialVerdict:
-        arr = self._check(x, 1)
-        dist, nearest = self.partition.score_batch(arr[None, :])
-        alarm = self.detector.update(float(dist[0]))
-        return SequentialVerdict(
-            float(dist[0]),
-            int(nearest[0]),
-            self.detector.statistic,
-            self.detector.threshold,
-            alarm,
+    def score_one(self, x: ArrayLike) -> Verdict:
+        d = self.detector
+        steps = d.step_scores(d.check(x, 1)[None, :])
+        stat = self.rule.update(float(steps.rule_input(self.rule)[0]))
+        return Verdict(
+            float(steps.distance[0]), int(steps.nearest[0]), float(steps.radius[0]),
+            bool(steps.distance[0] > steps.radius[0]), float(steps.score[0]),
+            float(steps.p_value[0]), stat, d.threshold, stat > d.threshold,
         )
-
-    def score_episodes(
-        self, X: ArrayLike, episodes: ArrayLike
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
-        """(distance, statistic, alarm) per row, the detector reset at each new episode."""
-        arr = self._check(X, 2)
-        dist, _ = self.partition.score_batch(arr)
-        stat, alarm = self.detector.run(dist, episodes)
-        return dist, stat, alarm
-
-
-class _NoRule:
-    name = "none"
-
-    def apply(
-        self, distance: NDArray[np.float64], nearest: NDArray[np.int64]
-    ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
-        d = np.asarray(distance)
-        return np.full(d.shape, np.inf), np.zeros(d.shape, dtype=bool)

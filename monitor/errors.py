@@ -15,7 +15,3 @@ class PartitionError(MonitorError):
 
 class DetectorInputError(MonitorError):
     """A transition handed to a detector with the wrong width, NaN or inf."""
-
-
-class PaperDataError(MonitorError):
-    """A file in the authors' text format that cannot be read (the message names file and line)."""

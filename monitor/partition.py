@@ -14,24 +14,22 @@ import json
 import math
 import warnings
 import zipfile
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from monitor.errors import PartitionError
+from monitor.conformal import Reference
+from monitor.errors import MonitorError, PartitionError
 from monitor.features import Scaling, TransitionLayout, resolve_scaling
-
-if TYPE_CHECKING:
-    from monitor.sequential import SequentialDetector
-from monitor.rules import calibrate_episode_threshold, calibrate_global_threshold
+from monitor.scores import CentroidScore, MahalanobisScore, ScoreModel, score_model_from_file
 
 __all__ = [
     "PARTITION_FORMAT_VERSION",
-    "Calibration",
+    "CalibratedDetector",
     "FitStats",
     "Partition",
     "PartitionError",
@@ -39,84 +37,51 @@ __all__ = [
     "nearest_centroid",
 ]
 
-PARTITION_FORMAT_VERSION = 1
+PARTITION_FORMAT_VERSION = 2
 _FORMAT_NAME = "rlguard-partition"
 # Candidate tolerance on squared distance: ~1e5 times the rounding of the expanded form.
 _REL_TOL = 1e-9
 _ABS_TOL = 1e-300
 _CHUNK_ROWS = 4096  # bounds the (rows x k) work matrix to ~32 MB at k = 1024
-_ARRAY_NAMES = ("centroids", "radii", "radii_std", "member_counts", "scaling_mean", "scaling_std")
+_BASE_ARRAYS = ("centroids", "radii", "radii_std", "member_counts", "scaling_mean", "scaling_std")
+_SEP = "__"
 
 
 @dataclass(frozen=True)
-class Calibration:
-    """A global threshold set on held-out clean transitions.
+class CalibratedDetector:
+    """A detector's threshold, set on `episodes` clean calibration episodes for `target_rate`.
 
-    `unit="step"`: at most `target_fpr` of clean transitions exceed it (per-step FPR).
-    `unit="episode"`: at most `target_fpr` of clean episodes contain a transition above it.
-    """
-
-    threshold: float
-    target_fpr: float
-    holdout_size: int
-    achieved_fpr: float
-    unit: str = "step"
-    holdout_episodes: int = 0
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "threshold": float(self.threshold),
-            "target_fpr": float(self.target_fpr),
-            "holdout_size": int(self.holdout_size),
-            "achieved_fpr": float(self.achieved_fpr),
-            "unit": self.unit,
-            "holdout_episodes": int(self.holdout_episodes),
-        }
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> Calibration:
-        return cls(
-            threshold=float(data["threshold"]),
-            target_fpr=float(data["target_fpr"]),
-            holdout_size=int(data["holdout_size"]),
-            achieved_fpr=float(data["achieved_fpr"]),
-            unit=str(data.get("unit", "step")),
-            holdout_episodes=int(data.get("holdout_episodes", 0)),
-        )
-
-
-@dataclass(frozen=True)
-class SequentialCalibration:
-    """A sequential detector over Gamma^C (z-scores), calibrated on held-out clean episodes.
-
-    `mu0`/`sigma0` are the clean reference statistics; at most `target_rate` of the
-    `holdout_episodes` clean episodes reach `threshold`.
+    `resolved` is False when there were too few episodes to resolve the rate (the threshold is
+    then the largest clean statistic); `halted` counts calibration episodes above it.
     """
 
     name: str
-    mu0: float
-    sigma0: float
-    allowance: float
     threshold: float
     target_rate: float
-    holdout_episodes: int
-    prior_weight: float = 20.0
+    episodes: int
+    resolved: bool
+    halted: int
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "name": self.name,
-            "mu0": float(self.mu0),
-            "sigma0": float(self.sigma0),
-            "allowance": float(self.allowance),
             "threshold": float(self.threshold),
             "target_rate": float(self.target_rate),
-            "holdout_episodes": int(self.holdout_episodes),
-            "prior_weight": float(self.prior_weight),
+            "episodes": int(self.episodes),
+            "resolved": bool(self.resolved),
+            "halted": int(self.halted),
         }
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> SequentialCalibration:
-        return cls(**{k: data[k] for k in cls.__dataclass_fields__})
+    def from_dict(cls, data: dict[str, Any]) -> CalibratedDetector:
+        return cls(
+            name=str(data["name"]),
+            threshold=float(data["threshold"]),
+            target_rate=float(data["target_rate"]),
+            episodes=int(data["episodes"]),
+            resolved=bool(data["resolved"]),
+            halted=int(data["halted"]),
+        )
 
 
 @dataclass(frozen=True)
@@ -240,9 +205,19 @@ def _exact_sq(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.floa
     return acc
 
 
+def _centroid_only() -> dict[str, ScoreModel]:
+    return {"centroid": CentroidScore()}
+
+
 @dataclass(frozen=True, eq=False)
 class Partition:
-    """A fitted partition C with its radii beta (eq. 6); centroids live in the scaled space."""
+    """A fitted partition C with its radii beta (eq. 6), its scores and calibrated detectors.
+
+    Centroids live in the scaled space. `score_models` are the per-step scores fitted on the
+    same rows (`monitor.scores`), `references` their clean calibration scores (p-values),
+    `detectors` the calibrated thresholds, and `deployed` the detector a monitor serves by
+    default, chosen without attack data (`monitor.fitting`).
+    """
 
     centroids: NDArray[np.float64]
     radii: NDArray[np.float64]
@@ -251,9 +226,13 @@ class Partition:
     env_id: str
     fit_stats: FitStats
     scaling: Scaling | None = None
-    calibration: Calibration | None = None
     radii_std: NDArray[np.float64] | None = None
-    sequential: tuple[SequentialCalibration, ...] = ()
+    score_models: dict[str, ScoreModel] = field(default_factory=_centroid_only)
+    references: dict[str, Reference] = field(default_factory=dict)
+    detectors: tuple[CalibratedDetector, ...] = ()
+    deployed: str | None = None
+    #: How the deployed detector was chosen (candidates and their synthetic detection rates).
+    selection: dict[str, Any] = field(default_factory=dict)
     #: What the partition was fitted on and for (spaces, policies): JSON, checksummed.
     meta: dict[str, Any] = field(default_factory=dict)
     _c_norm2: NDArray[np.float64] = field(init=False, repr=False, compare=False)
@@ -276,6 +255,16 @@ class Partition:
         if self.scaling is not None and self.scaling.mean.shape != (c.shape[1],):
             msg = f"scaling has {self.scaling.mean.shape[0]} dims, layout has {c.shape[1]}"
             raise PartitionError(msg)
+        maha = self.score_models.get("mahalanobis")
+        if isinstance(maha, MahalanobisScore) and maha.means.shape != c.shape:
+            msg = f"mahalanobis model has {maha.means.shape[0]} clusters, partition has {k}"
+            raise PartitionError(msg)
+        names = [d.name for d in self.detectors]
+        if len(set(names)) != len(names):
+            raise PartitionError("a detector is calibrated twice")
+        if self.deployed is not None and self.deployed not in names:
+            msg = f"deployed detector {self.deployed!r} is not among the calibrated ones"
+            raise PartitionError(msg)
         object.__setattr__(self, "_c_norm2", np.einsum("ij,ij->i", c, c))
 
     @property
@@ -285,6 +274,24 @@ class Partition:
     @property
     def scaling_name(self) -> str:
         return "raw" if self.scaling is None else "standard"
+
+    @property
+    def detector_names(self) -> tuple[str, ...]:
+        return ("centroid/paper", *(d.name for d in self.detectors))
+
+    def calibrated(self, name: str) -> CalibratedDetector | None:
+        return next((d for d in self.detectors if d.name == name), None)
+
+    def threshold_of(self, name: str) -> float:
+        """A detector's threshold: 0 for the paper's rule (d - beta_j > 0), else calibrated."""
+        if name == "centroid/paper":
+            return 0.0
+        cal = self.calibrated(name)
+        if cal is None:
+            msg = (f"partition {self.partition_id} has no calibrated detector {name!r} "
+                   f"(it has: {', '.join(self.detector_names)}); refit with `rlguard fit`")
+            raise PartitionError(msg)
+        return cal.threshold
 
     def transform(self, X: ArrayLike) -> NDArray[np.float64]:
         """Raw feature rows -> the space the centroids live in (2-D)."""
@@ -296,100 +303,20 @@ class Partition:
             raise PartitionError(msg)
         return X2 if self.scaling is None else self.scaling.apply(X2)
 
-    def score(
-        self, X: ArrayLike
-    ) -> tuple[NDArray[np.float64], NDArray[np.int64]] | tuple[float, int]:
-        """(distance, nearest) for a batch (2-D -> arrays) or one row (1-D -> float, int)."""
-        arr = np.asarray(X, dtype=np.float64)
-        dist, nearest = nearest_centroid(self.transform(arr), self.centroids, self._c_norm2)
-        if arr.ndim == 1:
-            return float(dist[0]), int(nearest[0])
-        return dist, nearest
+    def nearest(self, Z: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+        """(distance, index) of the nearest centroid for scaled rows (exact, batch-independent)."""
+        return nearest_centroid(Z, self.centroids, self._c_norm2)
 
     def score_batch(self, X: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-        """(distance, nearest) arrays for a 2-D batch (the typed form of `score`)."""
-        dist, nearest = nearest_centroid(self.transform(X), self.centroids, self._c_norm2)
-        return dist, nearest
-
-    def with_calibration(
-        self,
-        clean_holdout_X: ArrayLike,
-        target_fpr: float,
-        *,
-        episodes: ArrayLike | None = None,
-    ) -> Partition:
-        """A copy carrying a global threshold calibrated on held-out clean rows.
-
-        Without `episodes` the target is the per-step FPR; with the episode index of each row it
-        is the fraction of clean episodes that would be halted.
-        """
-        dist, _ = self.score_batch(clean_holdout_X)
-        if episodes is None:
-            threshold = calibrate_global_threshold(dist, target_fpr)
-            achieved = float(np.mean(dist > threshold))
-            unit, n_ep = "step", 0
-        else:
-            ep = np.asarray(episodes)
-            threshold = calibrate_episode_threshold(dist, ep, target_fpr)
-            halted = {int(e) for e in np.unique(ep[dist > threshold])}
-            n_ep = len(np.unique(ep))
-            achieved = len(halted) / n_ep
-            unit = "episode"
-        cal = Calibration(
-            threshold=float(threshold),
-            target_fpr=float(target_fpr),
-            holdout_size=len(dist),
-            achieved_fpr=achieved,
-            unit=unit,
-            holdout_episodes=n_ep,
-        )
-        return replace(self, calibration=cal)
-
-    def with_sequential(
-        self,
-        clean_holdout_X: ArrayLike,
-        episodes: ArrayLike,
-        target_rate: float,
-        *,
-        names: tuple[str, ...] = ("cusum", "page-hinkley"),
-        allowance: float = 5.0,
-    ) -> Partition:
-        """A copy carrying CUSUM / Page-Hinkley calibrated on held-out clean episodes."""
-        from monitor.sequential import reference_stats, zscore_detector
-
-        dist, _ = self.score_batch(clean_holdout_X)
-        ep = np.asarray(episodes)
-        mu0, sigma0 = reference_stats(dist)
-        found = []
-        for name in names:
-            det = zscore_detector(name, mu0, sigma0, allowance)
-            det.calibrate(dist, ep, target_rate)
-            found.append(SequentialCalibration(
-                name=name, mu0=mu0, sigma0=det.sigma0, allowance=allowance,
-                threshold=float(det.threshold), target_rate=float(target_rate),
-                holdout_episodes=len(np.unique(ep)),
-            ))
-        return replace(self, sequential=tuple(found))
-
-    def sequential_detector(self, name: str) -> SequentialDetector:
-        """A fresh detector `name` with the calibration this partition carries."""
-        from monitor.sequential import zscore_detector
-
-        for cal in self.sequential:
-            if cal.name == name:
-                return zscore_detector(cal.name, cal.mu0, cal.sigma0, cal.allowance,
-                                       threshold=cal.threshold, prior_weight=cal.prior_weight)
-        have = ", ".join(c.name for c in self.sequential) or "none"
-        msg = (f"partition {self.partition_id} carries no calibrated {name!r} detector "
-               f"(it has: {have}); refit with `rlguard fit` and a clean holdout")
-        raise PartitionError(msg)
+        """(distance, nearest) arrays for raw rows: the paper's Gamma^C."""
+        return self.nearest(self.transform(X))
 
     # -- file format ---------------------------------------------------------------------
 
     def _arrays(self) -> dict[str, NDArray[Any]]:
         empty = np.zeros(0, dtype=np.float64)
         std = self.radii_std if self.radii_std is not None else np.full(self.k, np.nan)
-        return {
+        out: dict[str, NDArray[Any]] = {
             "centroids": np.ascontiguousarray(self.centroids, dtype=np.float64),
             "radii": np.ascontiguousarray(self.radii, dtype=np.float64),
             "radii_std": np.ascontiguousarray(std, dtype=np.float64),
@@ -397,6 +324,13 @@ class Partition:
             "scaling_mean": empty if self.scaling is None else self.scaling.mean,
             "scaling_std": empty if self.scaling is None else self.scaling.std,
         }
+        for name, model in self.score_models.items():
+            for arr_name, arr in model.arrays().items():
+                out[f"score{_SEP}{name}{_SEP}{arr_name}"] = np.ascontiguousarray(arr)
+        for name, ref in self.references.items():
+            for i, part in enumerate(ref.parts):
+                out[f"reference{_SEP}{name}{_SEP}{i}"] = part.sorted_scores
+        return out
 
     def _metadata(self) -> dict[str, Any]:
         return {
@@ -405,9 +339,12 @@ class Partition:
             "env_id": self.env_id,
             "layout": self.layout.to_dict(),
             "scaling": self.scaling_name,
-            "calibration": None if self.calibration is None else self.calibration.to_dict(),
-            "sequential": [cal.to_dict() for cal in self.sequential],
             "fit_stats": self.fit_stats.to_dict(),
+            "scores": {name: m.params() for name, m in self.score_models.items()},
+            "references": {name: r.to_dict() for name, r in self.references.items()},
+            "detectors": [d.to_dict() for d in self.detectors],
+            "deployed": self.deployed,
+            "selection": self.selection,
             "meta": self.meta,
         }
 
@@ -426,7 +363,7 @@ class Partition:
         meta = json.dumps(self._metadata(), sort_keys=True)
         arrays = self._arrays()
         with path.open("wb") as f:
-            np.savez(
+            np.savez_compressed(
                 f,
                 metadata=np.array(meta),
                 checksum=np.array(_checksum(arrays, meta)),
@@ -447,7 +384,8 @@ class Partition:
             with np.load(path, allow_pickle=False) as data:
                 meta_text = str(data["metadata"])
                 stored_sum = str(data["checksum"])
-                arrays = {name: np.array(data[name]) for name in _ARRAY_NAMES}
+                arrays = {name: np.array(data[name]) for name in data.files
+                          if name not in ("metadata", "checksum")}
         except FileNotFoundError as exc:
             msg = f"{path}: no such partition file"
             raise PartitionError(msg) from exc
@@ -466,8 +404,13 @@ class Partition:
         if version != PARTITION_FORMAT_VERSION:
             msg = (
                 f"{path}: partition format version {version!r}, "
-                f"this rlguard reads version {PARTITION_FORMAT_VERSION}"
+                f"this rlguard reads version {PARTITION_FORMAT_VERSION}: refit it with "
+                "`rlguard fit`"
             )
+            raise PartitionError(msg)
+        missing = [n for n in _BASE_ARRAYS if n not in arrays]
+        if missing:
+            msg = f"{path}: not a readable partition file (missing {', '.join(missing)})"
             raise PartitionError(msg)
         actual_sum = _checksum(arrays, meta_text)
         if actual_sum != stored_sum:
@@ -481,8 +424,17 @@ class Partition:
             scaling = None
             if meta["scaling"] == "standard":
                 scaling = Scaling(mean=arrays["scaling_mean"], std=arrays["scaling_std"])
-            cal = meta["calibration"]
             std = arrays["radii_std"]
+            models: dict[str, ScoreModel] = {}
+            for name, params in meta["scores"].items():
+                prefix = f"score{_SEP}{name}{_SEP}"
+                own = {k[len(prefix):]: v for k, v in arrays.items() if k.startswith(prefix)}
+                models[name] = score_model_from_file(name, params, own)
+            references = {
+                name: Reference.from_dict(rd, [arrays[f"reference{_SEP}{name}{_SEP}{i}"]
+                                               for i in range(len(rd["parts"]))])
+                for name, rd in meta["references"].items()
+            }
             partition = cls(
                 centroids=arrays["centroids"].astype(np.float64),
                 radii=arrays["radii"].astype(np.float64),
@@ -491,16 +443,18 @@ class Partition:
                 env_id=str(meta["env_id"]),
                 fit_stats=FitStats.from_dict(meta["fit_stats"]),
                 scaling=scaling,
-                calibration=None if cal is None else Calibration.from_dict(cal),
                 radii_std=None if np.isnan(std).all() else std.astype(np.float64),
-                sequential=tuple(SequentialCalibration.from_dict(c)
-                                 for c in meta.get("sequential", [])),
+                score_models=models,
+                references=references,
+                detectors=tuple(CalibratedDetector.from_dict(d) for d in meta["detectors"]),
+                deployed=meta["deployed"],
+                selection=dict(meta.get("selection", {})),
                 meta=dict(meta.get("meta", {})),
             )
-        except (KeyError, TypeError, ValueError) as exc:
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
             msg = f"{path}: inconsistent partition metadata ({exc!r})"
             raise PartitionError(msg) from exc
-        except PartitionError as exc:
+        except (PartitionError, MonitorError) as exc:
             msg = f"{path}: {exc}"
             raise PartitionError(msg) from exc
         if expected_layout is not None and layout != expected_layout:
@@ -517,7 +471,7 @@ class Partition:
 
 def _checksum(arrays: dict[str, NDArray[Any]], meta_text: str) -> str:
     h = hashlib.sha256()
-    for name in _ARRAY_NAMES:
+    for name in sorted(arrays):
         arr = np.ascontiguousarray(arrays[name])
         h.update(f"{name}|{arr.dtype.str}|{arr.shape}|".encode())
         h.update(arr.tobytes())

@@ -1,199 +1,230 @@
-"""Alarm rules: map (distance, nearest cluster) to (threshold, alarm), alarm = distance > threshold.
+"""Alarm rules: per-step evidence e_t = -log p_t in, one statistic per step out.
 
-`paper` is eq. 6 (the nearest cluster's mean member distance, Algorithm 2 line 9); `calibrated`
-is one global threshold set on held-out clean data for a target false-alarm rate. The
-per-cluster quantile and mean + c * std rules are fitted on clean (distance, nearest) pairs.
+Every rule has one online interface, `reset()` at an episode start and `update(e) -> statistic`
+per step, and a batch form `run(e, episodes)` that gives bit-identical statistics (it either
+calls `update` or repeats its arithmetic in the same order). An episode halts at the first
+step whose statistic exceeds the rule's calibrated threshold.
+
+On clean data e is about Exp(1) (mean 1), whatever the score, so one allowance fits every score:
+
+- `step`: e_t itself; one surprising transition halts (a single-step p-value threshold). With
+  the centroid score this is the global threshold on Gamma^C calibrated per clean episode.
+- `window`: the mean of e over the last `window` steps, the missing steps at an episode start
+  counted at the clean mean 1. Subtle but persistent perturbations add up.
+- `cusum`: S_t = max(0, S_{t-1} + e_t - 1 - allowance) (Page 1954).
+- `page-hinkley`: m_t = m_{t-1} + e_t - ebar_t - allowance with ebar_t the episode's running
+  mean started from 1 with `prior_weight` pseudo-steps; statistic m_t - min(m).
+- `paper`: eq. 6 on the centroid distance, d - beta_j (threshold 0, not calibrated); it sees
+  the distance and the nearest cluster's radius, not evidence. The paper's rule, a baseline.
 """
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol
+from abc import ABC, abstractmethod
+from collections import deque
+from typing import Any, ClassVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from monitor.errors import PartitionError
-
-if TYPE_CHECKING:
-    from monitor.partition import Partition
+from monitor.errors import MonitorError
 
 __all__ = [
-    "RULE_NAMES",
-    "AlarmRule",
-    "GlobalThresholdRule",
-    "PaperRadiusRule",
-    "PerClusterRule",
-    "calibrate_episode_threshold",
-    "calibrate_global_threshold",
-    "mean_std_rule",
-    "per_cluster_quantile_rule",
-    "rule_from_partition",
+    "RULES",
+    "CusumRule",
+    "PageHinkleyRule",
+    "PaperRule",
+    "Rule",
+    "StepRule",
+    "WindowRule",
+    "make_rule",
 ]
 
-RULE_NAMES = ("paper", "calibrated", "mean-std")
+_CLEAN_MEAN = 1.0  # E[-log p] for a continuous p-value under the clean distribution
 
 
-class AlarmRule(Protocol):
-    """What a detector needs from a rule."""
+class Rule(ABC):
+    """An online statistic over one episode's per-step values."""
 
-    name: str
+    name: ClassVar[str]
+    #: Whether the rule reads evidence (-log p) or the paper's d - beta_j.
+    reads_evidence: ClassVar[bool] = True
 
-    def apply(
-        self, distance: NDArray[np.float64], nearest: NDArray[np.int64]
-    ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]: ...
+    def __init__(self) -> None:
+        self.statistic = 0.0
+        self.reset()
 
+    @abstractmethod
+    def reset(self) -> None: ...
 
-@dataclass(frozen=True, eq=False)
-class PerClusterRule:
-    """A threshold per cluster: alarm when d > thresholds[nearest]."""
+    @abstractmethod
+    def update(self, value: float) -> float: ...
 
-    thresholds: NDArray[np.float64]
-    name: str = "per-cluster"
+    def params(self) -> dict[str, Any]:
+        return {}
 
-    def apply(
-        self, distance: NDArray[np.float64], nearest: NDArray[np.int64]
-    ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
-        thr = self.thresholds[np.asarray(nearest, dtype=np.int64)]
-        return thr, np.asarray(distance) > thr
+    @property
+    def label(self) -> str:
+        """The rule with its parameters, as in a detector name (`window-8`)."""
+        values = list(self.params().values())
+        return self.name if not values else f"{self.name}-{'-'.join(f'{v:g}' for v in values)}"
 
-
-@dataclass(frozen=True, eq=False)
-class PaperRadiusRule:
-    """Eq. 6 / Algorithm 2: alarm when d > beta_j, the mean member distance of cluster j."""
-
-    radii: NDArray[np.float64]
-    name: str = "paper"
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "radii", np.asarray(self.radii, dtype=np.float64))
-
-    def apply(
-        self, distance: NDArray[np.float64], nearest: NDArray[np.int64]
-    ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
-        thr = self.radii[np.asarray(nearest, dtype=np.int64)]
-        return thr, np.asarray(distance) > thr
-
-
-@dataclass(frozen=True)
-class GlobalThresholdRule:
-    """One threshold for every cluster (the ROC sweep of Section 6.4 varies exactly this)."""
-
-    threshold: float
-    name: str = "calibrated"
-
-    def apply(
-        self, distance: NDArray[np.float64], nearest: NDArray[np.int64]
-    ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
-        d = np.asarray(distance, dtype=np.float64)
-        thr = np.full(d.shape, self.threshold, dtype=np.float64)
-        return thr, d > thr
+    def run(self, values: ArrayLike, episodes: ArrayLike) -> NDArray[np.float64]:
+        """The statistic at every row of a recorded stream, reset at each new episode."""
+        v = np.asarray(values, dtype=np.float64).ravel()
+        ep = np.asarray(episodes).ravel()
+        if ep.shape != v.shape:
+            msg = f"{v.size} values but {ep.size} episode indices"
+            raise MonitorError(msg)
+        out = np.empty(v.size, dtype=np.float64)
+        prev = None
+        for i, (vi, ei) in enumerate(zip(v.tolist(), ep.tolist(), strict=True)):
+            if ei != prev:
+                self.reset()
+                prev = ei
+            out[i] = self.update(vi)
+        self.reset()
+        return out
 
 
-def _check_rate(target: float) -> float:
-    t = float(target)
-    if not (0.0 <= t < 1.0) or math.isnan(t):
-        msg = f"target false-alarm rate must be in [0, 1), got {target}"
-        raise PartitionError(msg)
-    return t
+class StepRule(Rule):
+    name = "step"
+
+    def reset(self) -> None:
+        self.statistic = 0.0
+
+    def update(self, value: float) -> float:
+        self.statistic = value
+        return value
+
+    def run(self, values: ArrayLike, episodes: ArrayLike) -> NDArray[np.float64]:
+        v = np.asarray(values, dtype=np.float64).ravel()
+        if np.asarray(episodes).ravel().shape != v.shape:
+            msg = f"{v.size} values but {np.asarray(episodes).size} episode indices"
+            raise MonitorError(msg)
+        return v.copy()
 
 
-def calibrate_global_threshold(clean_distances: ArrayLike, target_fpr: float) -> float:
-    """Smallest order statistic t of the clean distances with mean(d > t) <= target_fpr.
+class WindowRule(Rule):
+    name = "window"
 
-    With n clean values at most floor(target * n) may exceed t; below 1/n the threshold is the
-    clean maximum (the holdout cannot resolve a smaller rate).
-    """
-    t = _check_rate(target_fpr)
-    d = np.sort(np.asarray(clean_distances, dtype=np.float64).ravel())
-    if d.size == 0:
-        raise PartitionError("cannot calibrate a threshold on zero clean distances")
-    if not np.isfinite(d).all():
-        raise PartitionError("clean distances contain NaN or inf")
-    allowed = math.floor(t * d.size + 1e-9)
-    return float(d[d.size - 1 - allowed])
+    def __init__(self, window: int = 8) -> None:
+        if int(window) < 1:
+            msg = f"window must be >= 1, got {window}"
+            raise MonitorError(msg)
+        self.window = int(window)
+        super().__init__()
 
+    def params(self) -> dict[str, Any]:
+        return {"window": self.window}
 
-def calibrate_episode_threshold(
-    clean_distances: ArrayLike, episodes: ArrayLike, target_rate: float
-) -> float:
-    """Threshold such that at most `target_rate` of clean episodes hold a distance above it.
+    def reset(self) -> None:
+        self._recent: deque[float] = deque([_CLEAN_MEAN] * self.window, maxlen=self.window)
+        self.statistic = 0.0
 
-    An episode is halted iff its maximum exceeds the threshold, so this is the global rule
-    calibrated on per-episode maxima.
-    """
-    d = np.asarray(clean_distances, dtype=np.float64).ravel()
-    ep = np.asarray(episodes).ravel()
-    if ep.shape != d.shape:
-        msg = f"{d.size} distances but {ep.size} episode indices"
-        raise PartitionError(msg)
-    return calibrate_global_threshold(episode_maxima(d, ep), target_rate)
+    def update(self, value: float) -> float:
+        self._recent.append(value)
+        acc = 0.0
+        for x in self._recent:  # oldest first: the batch form sums in the same order
+            acc += x
+        self.statistic = acc / self.window
+        return self.statistic
 
-
-def episode_maxima(values: NDArray[np.float64], episodes: ArrayLike) -> NDArray[np.float64]:
-    """Maximum of `values` within each episode (episodes in order of first appearance)."""
-    ep = np.asarray(episodes).ravel()
-    if values.size == 0:
-        return np.zeros(0)
-    _, first, inverse = np.unique(ep, return_index=True, return_inverse=True)
-    out = np.full(len(first), -np.inf)
-    np.maximum.at(out, inverse, values)
-    return out[np.argsort(np.argsort(first))]
-
-
-def per_cluster_quantile_rule(
-    clean_distances: ArrayLike,
-    clean_nearest: ArrayLike,
-    n_clusters: int,
-    q: float,
-    *,
-    fallback: float | None = None,
-) -> PerClusterRule:
-    """Threshold of cluster j = the q-quantile of the clean distances assigned to j.
-
-    Clusters with no clean member get `fallback` (default: the global q-quantile).
-    """
-    if not 0.0 < q <= 1.0:
-        msg = f"quantile must be in (0, 1], got {q}"
-        raise PartitionError(msg)
-    d = np.asarray(clean_distances, dtype=np.float64).ravel()
-    j = np.asarray(clean_nearest, dtype=np.int64).ravel()
-    glob = float(np.quantile(d, q)) if fallback is None else float(fallback)
-    thr = np.full(int(n_clusters), glob, dtype=np.float64)
-    order = np.argsort(j, kind="stable")
-    js, ds = j[order], d[order]
-    bounds = np.searchsorted(js, np.arange(int(n_clusters) + 1))
-    for c in range(int(n_clusters)):
-        lo, hi = bounds[c], bounds[c + 1]
-        if hi > lo:
-            thr[c] = float(np.quantile(ds[lo:hi], q))
-    return PerClusterRule(thresholds=thr, name=f"quantile-{q:g}")
+    def run(self, values: ArrayLike, episodes: ArrayLike) -> NDArray[np.float64]:
+        v = np.asarray(values, dtype=np.float64).ravel()
+        ep = np.asarray(episodes).ravel()
+        if ep.shape != v.shape:
+            msg = f"{v.size} values but {ep.size} episode indices"
+            raise MonitorError(msg)
+        n = v.size
+        if n == 0:
+            return np.zeros(0)
+        starts = np.flatnonzero(np.r_[True, ep[1:] != ep[:-1]])
+        position = np.arange(n) - np.repeat(starts, np.diff(np.r_[starts, n]))
+        acc = np.zeros(n)
+        for lag in range(self.window - 1, -1, -1):  # oldest first, like the deque
+            shifted = np.full(n, _CLEAN_MEAN)
+            if lag < n:
+                shifted[lag:] = v[: n - lag]
+            acc = acc + np.where(position >= lag, shifted, _CLEAN_MEAN)
+        return acc / self.window
 
 
-def mean_std_rule(partition: Partition, c: float = 3.0) -> PerClusterRule:
-    """Threshold of cluster j = beta_j + c * std_j of its members' distances."""
-    if partition.radii_std is None:
-        raise PartitionError("this partition carries no per-cluster std of member distances")
-    thr = partition.radii + float(c) * partition.radii_std
-    return PerClusterRule(thresholds=thr, name=f"mean+{c:g}std")
+class CusumRule(Rule):
+    name = "cusum"
+
+    def __init__(self, allowance: float = 1.0) -> None:
+        self.allowance = float(allowance)
+        super().__init__()
+
+    def params(self) -> dict[str, Any]:
+        return {"allowance": self.allowance}
+
+    def reset(self) -> None:
+        self.statistic = 0.0
+
+    def update(self, value: float) -> float:
+        self.statistic = max(0.0, self.statistic + value - _CLEAN_MEAN - self.allowance)
+        return self.statistic
 
 
-def rule_from_partition(
-    partition: Partition, name: str
-) -> PaperRadiusRule | PerClusterRule | GlobalThresholdRule:
-    """The rule a partition file fully determines: `paper`, `calibrated` or `mean-std`."""
-    if name == "paper":
-        return PaperRadiusRule(partition.radii)
-    if name == "calibrated":
-        if partition.calibration is None:
-            msg = (
-                f"partition {partition.partition_id} has no calibrated threshold; "
-                "refit with a clean holdout (rlguard fit --holdout-fraction) or use rule 'paper'"
-            )
-            raise PartitionError(msg)
-        return GlobalThresholdRule(partition.calibration.threshold, name="calibrated")
-    if name == "mean-std":
-        return mean_std_rule(partition)
-    msg = f"unknown rule {name!r}: choose one of {', '.join(RULE_NAMES)}"
-    raise PartitionError(msg)
+class PageHinkleyRule(Rule):
+    name = "page-hinkley"
+
+    def __init__(self, allowance: float = 1.0, prior_weight: float = 20.0) -> None:
+        self.allowance = float(allowance)
+        self.prior_weight = float(prior_weight)
+        super().__init__()
+
+    def params(self) -> dict[str, Any]:
+        return {"allowance": self.allowance}
+
+    def reset(self) -> None:
+        self.statistic = 0.0
+        self._n = 0
+        self._sum = 0.0
+        self._m = 0.0
+        self._min_m = 0.0
+
+    def update(self, value: float) -> float:
+        self._n += 1
+        self._sum += value
+        mean = (self.prior_weight * _CLEAN_MEAN + self._sum) / (self.prior_weight + self._n)
+        self._m += value - mean - self.allowance
+        self._min_m = min(self._min_m, self._m)
+        self.statistic = self._m - self._min_m
+        return self.statistic
+
+
+class PaperRule(StepRule):
+    """Eq. 6: the value fed is d - beta_j; the threshold is 0."""
+
+    name = "paper"
+    reads_evidence = False
+
+
+RULES: dict[str, type[Rule]] = {
+    cls.name: cls for cls in (StepRule, WindowRule, CusumRule, PageHinkleyRule, PaperRule)
+}
+
+
+def make_rule(label: str) -> Rule:
+    """A rule from its label: `step`, `window-8`, `cusum-1`, `page-hinkley-1`, `paper`."""
+    for name in sorted(RULES, key=len, reverse=True):
+        if label == name or label.startswith(name + "-"):
+            rest = label[len(name) + 1 :]
+            cls = RULES[name]
+            try:
+                if not rest:
+                    return cls()
+                if cls is WindowRule:
+                    return WindowRule(int(rest))
+                if cls in (CusumRule, PageHinkleyRule):
+                    return cls(float(rest))
+            except ValueError:
+                break
+            break
+    known = ", ".join(["step", "window-<steps>", "cusum-<allowance>",
+                       "page-hinkley-<allowance>", "paper"])
+    msg = f"unknown rule {label!r}: rules are {known}"
+    raise MonitorError(msg)

@@ -113,8 +113,11 @@ class Score(_Message):
     paper_threshold: FiniteFloat
     paper_alarm: StrictBool
     partition_id: Annotated[str, Field(min_length=1, max_length=64)]
-    #: A sequential rule's statistic (compared with `threshold` instead of the distance).
+    #: The detector's statistic, compared with `threshold` (for `centroid/paper`: d - beta_j).
     statistic: FiniteFloat | None = None
+    #: The detector's per-step score and its conformal p-value against clean transitions.
+    score: FiniteFloat | None = None
+    p_value: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] | None = None
 
 
 class Alarm(_Message):
@@ -126,7 +129,7 @@ class Alarm(_Message):
     global_step: Count
     distance: FiniteFloat
     threshold: FiniteFloat
-    #: A sequential rule's statistic: the value that crossed `threshold` (else the distance did).
+    #: The detector's statistic: the value that crossed `threshold`.
     statistic: FiniteFloat | None = None
     rule: Annotated[str, Field(min_length=1, max_length=64)]
     partition_id: Annotated[str, Field(min_length=1, max_length=64)]

@@ -16,3 +16,23 @@ def positive_ints(text: str) -> tuple[int, ...]:
         msg = f"expected positive integers, got {text!r}"
         raise argparse.ArgumentTypeError(msg)
     return values
+
+
+def detector_name(text: str) -> str:
+    """A detector `<score>/<rule>` checked against the score and rule registries."""
+    from monitor.detector import DetectorSpec
+    from monitor.errors import MonitorError
+
+    try:
+        return DetectorSpec.parse(text).name
+    except MonitorError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from exc
+
+
+def detector_help() -> str:
+    from monitor.rules import RULES
+    from monitor.scores import SCORE_NAMES
+
+    return (f"detector <score>/<rule>: scores {', '.join(SCORE_NAMES)}; rules "
+            f"{', '.join(RULES)} (window-<steps>, cusum-<allowance>, page-hinkley-<allowance>);"
+            " default: the one the partition deploys")

@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import math
 import queue
 import signal
 import socket
@@ -84,8 +85,11 @@ class Observer:
     transitions: int = 0
     scores: int = 0
     printed: set[int] = field(default_factory=set)
-    #: (global step, distance, threshold, paper threshold, alarm) of every score, for the plot.
-    stream: list[tuple[int, float, float, float, bool]] = field(default_factory=list)
+    #: Per score: (global step, distance, radius, evidence, statistic, threshold, alarm).
+    stream: list[tuple[int, float, float, float, float, float, bool]] = field(
+        default_factory=list)
+    #: Global steps whose transition was adversarial (from the ground truth).
+    attacked_steps: set[int] = field(default_factory=set)
 
     def record(self, episode: int) -> EpisodeRecord:
         if episode not in self.episodes:
@@ -101,8 +105,10 @@ class Observer:
             return
         if isinstance(message, Score):
             self.scores += 1
-            self.stream.append((message.global_step, message.distance, message.threshold,
-                                message.paper_threshold, message.alarm))
+            evidence = -math.log(message.p_value) if message.p_value else 0.0
+            self.stream.append((message.global_step, message.distance, message.paper_threshold,
+                                evidence, message.statistic or 0.0, message.threshold,
+                                message.alarm))
             rec = self.record(message.episode)
             rec.scores += 1
             rec.alarms += int(message.alarm)
@@ -113,6 +119,7 @@ class Observer:
             self.transitions += 1
             rec = self.record(message.episode)
             if message.attacked or message.s_attacked:
+                self.attacked_steps.add(message.global_step)
                 rec.attacked_steps += 1
                 if rec.first_attacked_step is None:
                     rec.first_attacked_step = message.global_step
@@ -139,12 +146,13 @@ class Observer:
         return out
 
 
-def _node_command(kind: str, settings: DemoSettings, port: int, partition: Path) -> list[str]:
+def _node_command(kind: str, settings: DemoSettings, port: int, partition: Path,
+                  detector: str) -> list[str]:
     base = [sys.executable, "-m", "services.cli", "--log-level", "WARNING", "node", kind,
             "--run-id", settings.run_id, "--connect", f"tcp/127.0.0.1:{port}",
             "--idle-timeout", str(settings.timeout_s)]
     if kind == "monitor":
-        return [*base, "--partition", str(partition), "--rule", settings.rule]
+        return [*base, "--partition", str(partition), "--detector", detector]
     if kind == "proxy":
         return [*base, "--domain", settings.domain, "--attack", settings.attack,
                 "--seed", str(settings.seed),
@@ -169,7 +177,7 @@ def resolve_partition(settings: DemoSettings) -> Path:
 
 
 def summarize(observer: Observer, settings: DemoSettings, partition_id: str,
-              timings: dict[str, float]) -> dict[str, Any]:
+              timings: dict[str, float], detector: str) -> dict[str, Any]:
     episodes = [observer.episodes[e] for e in sorted(observer.episodes)]
     clean = [e for e in episodes if e.phase == "clean"]
     attacked = [e for e in episodes if e.phase == "attack"]
@@ -184,7 +192,7 @@ def summarize(observer: Observer, settings: DemoSettings, partition_id: str,
     return {
         "domain": settings.domain,
         "attack": settings.attack,
-        "rule": settings.rule,
+        "rule": detector,
         "partition_id": partition_id,
         "clean_episodes": len(clean),
         "attack_episodes": len(attacked),
@@ -216,11 +224,13 @@ def _raise_on_sigterm(signum: int, frame: FrameType | None) -> None:
 def run_demo(settings: DemoSettings, out: TextIO = sys.stdout,
              plot_path: Path | None = None) -> dict[str, Any]:
     """Run the whole system once and return the summary; never leaves a child running."""
+    from monitor.detector import Detector
     from monitor.partition import Partition
 
     t0 = time.monotonic()
     partition_path = resolve_partition(settings)
     partition = Partition.load(partition_path, expected_env_id=settings.domain)
+    detector = Detector(partition, settings.detector).name  # fails here, not in a child
     port = settings.port or free_port()
     keys = Keys(settings.run_id)
     observer = Observer(settings.clean_episodes)
@@ -233,13 +243,13 @@ def run_demo(settings: DemoSettings, out: TextIO = sys.stdout,
                                  ("truth", keys.ground_truth), ("error", keys.error("*"))):
                 bus.subscribe(key, channel)
             print(f"rlguard demo: {settings.domain}, attack {settings.attack} from episode "
-                  f"{settings.clean_episodes}, rule {settings.rule}, partition "
+                  f"{settings.clean_episodes}, detector {detector}, partition "
                   f"{partition.partition_id} (k={partition.k}), bus tcp/127.0.0.1:{port}",
                   file=out)
             for kind in ("monitor", "proxy", "victim"):
                 # Children's stdout (their counters) would interleave with the live lines.
                 children[kind] = subprocess.Popen(
-                    _node_command(kind, settings, port, partition_path),
+                    _node_command(kind, settings, port, partition_path, detector),
                     stdout=subprocess.DEVNULL)
             missing = bus.await_nodes(settings.run_id, ("monitor", "proxy", "victim"),
                                       timeout_s=min(60.0, settings.timeout_s))
@@ -248,7 +258,8 @@ def run_demo(settings: DemoSettings, out: TextIO = sys.stdout,
                 raise DemoError(msg)
             t_ready = time.monotonic()
             children["env"] = subprocess.Popen(
-                _node_command("env", settings, port, partition_path), stdout=subprocess.DEVNULL)
+                _node_command("env", settings, port, partition_path, detector),
+                stdout=subprocess.DEVNULL)
             deadline = t_ready + settings.timeout_s
             while time.monotonic() < deadline:
                 with contextlib.suppress(queue.Empty):
@@ -288,7 +299,7 @@ def run_demo(settings: DemoSettings, out: TextIO = sys.stdout,
         "total": round(time.monotonic() - t0, 3),
         "steps_per_s": round(steps / max(t_done - t_ready, 1e-9), 1),
     }
-    summary = summarize(observer, settings, partition.partition_id, timings)
+    summary = summarize(observer, settings, partition.partition_id, timings, detector)
     if plot_path is not None:
         plot_run(observer, summary, plot_path)
     return summary
@@ -327,7 +338,7 @@ def print_summary(summary: dict[str, Any], out: TextIO = sys.stdout) -> None:
     print("\nsummary", file=out)
     print(f"  clean episodes            {summary['clean_episodes']} "
           f"(mean return {show(summary['clean_mean_return'])})", file=out)
-    print(f"  clean episodes halted     {summary['clean_false_alarms']} with rule "
+    print(f"  clean episodes halted     {summary['clean_false_alarms']} with "
           f"{summary['rule']} ({summary['clean_false_alarm_steps']} alarms in "
           f"{summary['clean_steps']} steps)", file=out)
     print(f"  ... under the paper rule  {summary['clean_false_alarms_paper_rule']} "
@@ -349,20 +360,24 @@ def print_summary(summary: dict[str, Any], out: TextIO = sys.stdout) -> None:
 
 
 def plot_run(observer: Observer, summary: dict[str, Any], path: Path) -> Path:
-    """The run's distance stream with the rule's and the paper's thresholds, as a PNG."""
+    """The run's scores: the paper's distance and radius, the detector's evidence, as a PNG."""
     import numpy as np
 
-    from monitor.plots import plot_distance_stream
+    from evaluation.plots import plot_detector_stream
 
     rows = sorted(observer.stream)
     if not rows:
         msg = "no scores were received: nothing to plot"
         raise DemoError(msg)
-    steps, dist, thr, paper, alarm = (np.array(col) for col in zip(*rows, strict=True))
-    title = (f"{summary['domain']}, attack {summary['attack']}, rule {summary['rule']} "
+    cols = [np.array(col) for col in zip(*rows, strict=True)]
+    steps = cols[0].astype(np.int64)
+    names = ("distance", "radius", "evidence", "statistic", "threshold")
+    columns = dict(zip(names, cols[1:6], strict=True))
+    attacked = np.isin(steps, sorted(observer.attacked_steps))
+    title = (f"{summary['domain']}, attack {summary['attack']} "
              f"(partition {summary['partition_id']})")
-    return plot_distance_stream(path, title, steps, dist, thr, alarm.astype(bool),
-                                attack_start=summary["attack_start_step"], paper_thresholds=paper)
+    return plot_detector_stream(path, title, steps, columns, cols[6].astype(bool), attacked,
+                                detector=summary["rule"])
 
 
 def write_summary(summary: dict[str, Any], path: Path) -> None:

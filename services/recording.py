@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from tqdm import tqdm
 
-from monitor.metrics import adversarial_mask
+from evaluation.metrics import adversarial_mask
 from protocol import GroundTruth, Keys, ProtocolError, RlguardError, Score, Transition
 from protocol.batch import TransitionBatch
 from protocol.codec import decode, decode_as

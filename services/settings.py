@@ -3,19 +3,32 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Literal, get_args
+from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
 from protocol.messages import RunId
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 Endpoint = Annotated[str, Field(pattern=r"^(tcp|udp|tls|quic|unixsock-stream)/.+$")]
 PositiveSeconds = Annotated[float, Field(gt=0, le=3600)]
-#: The monitor's alarm rules: `calibrated` (one global threshold set on clean episodes), `paper`
-#: (eq. 6), `mean-std` (beta_j + 3 std_j), or a sequential detector over the distance stream.
-MonitorRule = Literal["calibrated", "paper", "mean-std", "cusum", "page-hinkley"]
-MONITOR_RULES: tuple[str, ...] = get_args(MonitorRule)
+
+
+def _detector_name(name: str | None) -> str | None:
+    """A detector `<score>/<rule>` from the registries (`monitor.detector`), or None."""
+    if name is None:
+        return None
+    from monitor.detector import DetectorSpec
+    from monitor.errors import MonitorError
+
+    try:
+        return DetectorSpec.parse(name).name
+    except MonitorError as exc:
+        raise ValueError(str(exc)) from exc
+
+
+#: A detector named `<score>/<rule>`; None serves the one the partition deploys.
+DetectorName = Annotated[str | None, AfterValidator(_detector_name)]
 
 
 class _Settings(BaseModel):
@@ -86,8 +99,10 @@ class MonitorNodeSettings(_NodeSettings):
     #: The run to watch, or `*` for every run on the bus.
     run_id: RunId | Literal["*"] = "*"
     partition: Path
-    #: Sequential detectors restart at every episode.
-    rule: MonitorRule = "calibrated"
+    #: Evidence restarts at every episode.
+    detector: DetectorName = None
+    #: Runs whose detector state is kept at once (least recently active forgotten first).
+    max_runs: Annotated[int, Field(ge=1, le=1_000_000)] = 4096
     idle_timeout_s: PositiveSeconds = 3600.0
 
 
@@ -99,7 +114,7 @@ class DemoSettings(_Settings):
     clean_episodes: Annotated[int, Field(ge=1, le=1000)] = 5
     attack_episodes: Annotated[int, Field(ge=1, le=1000)] = 3
     seed: int = 0
-    rule: MonitorRule = "calibrated"
+    detector: DetectorName = None
     #: A fitted partition; None takes the one shipped for the domain.
     partition: Path | None = None
     run_id: RunId = "demo"

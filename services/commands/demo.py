@@ -10,9 +10,10 @@ from typing import Any
 from pydantic import ValidationError
 
 from protocol import RlguardError
+from services.arguments import detector_help, detector_name
 from services.commands.node import settings_error
 from services.demo import print_summary, run_demo, write_summary
-from services.settings import MONITOR_RULES, DemoSettings
+from services.settings import DemoSettings
 
 
 def register(subparsers: Any) -> None:
@@ -23,8 +24,7 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--attack", default="uniform")
     parser.add_argument("--clean-episodes", type=int, default=5)
     parser.add_argument("--attack-episodes", type=int, default=3)
-    parser.add_argument("--rule", choices=MONITOR_RULES,
-                        default="calibrated")
+    parser.add_argument("--detector", type=detector_name, default=None, help=detector_help())
     parser.add_argument("--partition", type=Path, default=None,
                         help="fitted partition (default: the shipped one for the domain)")
     parser.add_argument("--seed", type=int, default=0)
@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         settings = DemoSettings(
             domain=args.domain, attack=args.attack, clean_episodes=args.clean_episodes,
-            attack_episodes=args.attack_episodes, rule=args.rule, partition=args.partition,
+            attack_episodes=args.attack_episodes, detector=args.detector, partition=args.partition,
             seed=args.seed, run_id=args.run_id, port=args.port, timeout_s=args.timeout_s,
         )
         summary = run_demo(settings, plot_path=args.plot_path)

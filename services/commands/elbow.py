@@ -38,10 +38,10 @@ def register(subparsers: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from monitor.elbow import elbow
-    from monitor.evaluation import PAPER_TABLE4, paper_domain
+    from evaluation.elbow import elbow
+    from evaluation.harness import PAPER_TABLE4, paper_domain
+    from evaluation.paper_data import read_paper_file
     from monitor.features import Scaling, TransitionLayout
-    from monitor.paper_data import read_paper_file
     from protocol.batch import TransitionBatch
 
     try:
@@ -71,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
             args.json.parent.mkdir(parents=True, exist_ok=True)
             args.json.write_text(json.dumps([pt.to_dict() for pt in points], indent=1))
         if args.plot is not None:
-            from monitor.plots import plot_elbow
+            from evaluation.plots import plot_elbow
 
             plot_elbow(args.plot, f"Elbow {args.data}", points)
     except (RlguardError, OSError) as exc:

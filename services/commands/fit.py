@@ -1,4 +1,4 @@
-"""`rlguard fit`: Algorithm 1 on recorded clean episodes, plus a calibrated global threshold."""
+"""`rlguard fit`: Algorithm 1 on recorded clean episodes, its scores, calibrated detectors."""
 
 from __future__ import annotations
 
@@ -14,49 +14,59 @@ from protocol.batch import TransitionBatch
 from protocol.errors import RlguardError
 
 
+def _rules(text: str) -> tuple[str, ...]:
+    from monitor.errors import MonitorError
+    from monitor.rules import make_rule
+
+    names = tuple(v.strip() for v in text.split(",") if v.strip())
+    if not names:
+        raise argparse.ArgumentTypeError("expected comma-separated rule labels")
+    try:
+        return tuple(make_rule(n).label for n in names)
+    except MonitorError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from exc
+
+
 def register(subparsers: Any) -> None:
+    from monitor.fitting import DEFAULT_RULES, FitConfig
+    from services.arguments import detector_name
+
+    defaults = FitConfig()
     p = subparsers.add_parser(
         "fit",
-        help="fit a transition-space partition (Algorithm 1) on clean episodes",
+        help="fit a partition (Algorithm 1), its scores and calibrated detectors on clean episodes",
         description=(
-            "Fit k-means over clean transitions <s, a, s', r>, compute the radii of eq. 6, and "
-            "calibrate one global threshold on held-out clean episodes (split by episode)."
+            "Fit k-means over clean transitions <s, a, s', r> with the radii of eq. 6, the "
+            "cluster-shape and dynamics scores on the same rows; on held-out clean episodes "
+            "(split by episode) set each score's clean reference and each detector's threshold "
+            "for a false-halt rate per episode, and choose the deployed detector on synthetic "
+            "perturbations of clean episodes."
         ),
     )
     p.add_argument("--data", required=True, type=Path, help="clean transition batch (.npz)")
-    p.add_argument("--k", required=True, type=int, help="number of clusters")
-    p.add_argument("--seed", type=int, default=0, help="k-means and split seed")
+    p.add_argument("--k", type=int, default=defaults.k, help=f"clusters (default {defaults.k})")
+    p.add_argument("--seed", type=int, default=defaults.seed, help="k-means and split seed")
     p.add_argument(
         "--holdout-fraction",
         type=float,
-        default=0.2,
-        help="fraction of clean EPISODES held out for calibration (0 = no calibration)",
+        default=0.5,
+        help="fraction of clean EPISODES held out for references and thresholds (default 0.5)",
     )
     p.add_argument(
-        "--target-fpr",
+        "--target-rate",
         type=float,
-        default=0.001,
-        help="target false-alarm rate of the calibrated threshold",
+        default=defaults.target_rate,
+        help=f"false halts per clean episode to calibrate for (default {defaults.target_rate})",
     )
-    p.add_argument(
-        "--calibrate-per",
-        choices=("step", "episode"),
-        default="step",
-        help="target-fpr is per transition (step) or per clean episode (false halts)",
-    )
-    p.add_argument(
-        "--sequential-target",
-        type=float,
-        default=0.005,
-        help="calibrate CUSUM and Page-Hinkley for this fraction of clean episodes halted",
-    )
-    p.add_argument(
-        "--no-sequential", action="store_true", help="do not calibrate sequential detectors"
-    )
+    p.add_argument("--rules", type=_rules, default=DEFAULT_RULES,
+                   help=f"candidate rules (default {','.join(DEFAULT_RULES)})")
+    p.add_argument("--deploy", type=detector_name, default=None,
+                   help="deploy this detector instead of choosing one on synthetic perturbations")
     p.add_argument("--no-reward", action="store_true", help="leave the reward column out")
-    p.add_argument("--scaling", choices=("raw", "standard"), default="raw")
-    p.add_argument("--n-init", type=int, default=1, help="k-means restarts")
-    p.add_argument("--max-iter", type=int, default=300, help="k-means iterations per restart")
+    p.add_argument("--scaling", choices=("raw", "standard"), default=defaults.scaling)
+    p.add_argument("--n-init", type=int, default=defaults.n_init, help="k-means restarts")
+    p.add_argument("--max-iter", type=int, default=defaults.max_iter,
+                   help="k-means iterations per restart")
     p.add_argument("--env-id", default=None, help="env id to record (default: the batch's domain)")
     p.add_argument("--out", required=True, type=Path, help="partition file to write (.npz)")
     p.set_defaults(func=run)
@@ -64,12 +74,18 @@ def register(subparsers: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from monitor.features import TransitionLayout
-    from monitor.partition import fit_partition
+    from monitor.fitting import FitConfig, fit_monitor
     from monitor.splits import episode_masks
 
     try:
-        if not 0.0 <= args.holdout_fraction < 1.0:
-            msg = f"--holdout-fraction must be in [0, 1), got {args.holdout_fraction}"
+        if not 0.0 < args.holdout_fraction < 1.0:
+            msg = f"--holdout-fraction must be in (0, 1), got {args.holdout_fraction}"
+            raise RlguardError(msg)
+        if not 0.0 < args.target_rate < 1.0:
+            msg = f"--target-rate must be in (0, 1), got {args.target_rate}"
+            raise RlguardError(msg)
+        if args.k < 1:
+            msg = f"--k must be >= 1, got {args.k}"
             raise RlguardError(msg)
         batch = TransitionBatch.load(args.data)
         attacked = int(np.count_nonzero(batch.label))
@@ -81,68 +97,50 @@ def run(args: argparse.Namespace) -> int:
         fit_mask, hold_mask = episode_masks(
             batch.episode, (1 - args.holdout_fraction, args.holdout_fraction), args.seed
         )
-        print(
-            f"rlguard fit: k-means k={args.k} on {int(fit_mask.sum())} transitions ...",
-            file=sys.stderr,
-            flush=True,
-        )
+        config = FitConfig(k=args.k, seed=args.seed, scaling=args.scaling, n_init=args.n_init,
+                           max_iter=args.max_iter, target_rate=args.target_rate,
+                           rules=args.rules, deploy=args.deploy)
         t0 = time.perf_counter()
-        partition = fit_partition(
-            X[fit_mask],
-            args.k,
-            seed=args.seed,
-            env_id=args.env_id or batch.domain,
-            layout=layout,
-            scaling=args.scaling,
-            n_init=args.n_init,
-            max_iter=args.max_iter,
+        partition = fit_monitor(
+            X[fit_mask], batch.episode[fit_mask], X[hold_mask], batch.episode[hold_mask],
+            layout=layout, env_id=args.env_id or batch.domain, config=config,
+            meta={"data": args.data.name, "episodes": int(batch.n_episodes)},
+            progress=lambda m: print(f"rlguard fit: {m} ...", file=sys.stderr, flush=True),
         )
-        fit_s = time.perf_counter() - t0
-        if hold_mask.any():
-            episodes = batch.episode[hold_mask] if args.calibrate_per == "episode" else None
-            partition = partition.with_calibration(X[hold_mask], args.target_fpr, episodes=episodes)
-            if not args.no_sequential:
-                partition = partition.with_sequential(
-                    X[hold_mask], batch.episode[hold_mask], args.sequential_target
-                )
+        seconds = time.perf_counter() - t0
         partition.save(args.out)
     except RlguardError as exc:
         print(f"rlguard fit: error: {exc}", file=sys.stderr)
         return 2
+    _report(partition, args, layout, fit_mask, hold_mask, batch, seconds)
+    return 0
+
+
+def _report(partition: Any, args: argparse.Namespace, layout: Any, fit_mask: Any,
+            hold_mask: Any, batch: TransitionBatch, seconds: float) -> None:
     st = partition.fit_stats
     n_fit_ep = len(np.unique(batch.episode[fit_mask]))
-    print(f"partition {partition.partition_id} -> {args.out}")
+    print(f"partition {partition.partition_id} -> {args.out}  ({seconds:.1f} s)")
     print(f"  env {partition.env_id}, layout {layout.describe()}, scaling {args.scaling}")
-    print(
-        f"  fit on {st.n_train} transitions ({n_fit_ep} episodes, {st.n_distinct} distinct) "
-        f"in {fit_s:.1f} s"
-    )
+    print(f"  fit on {st.n_train} transitions ({n_fit_ep} episodes, {st.n_distinct} distinct)")
     capped = " (capped: k exceeds the distinct rows)" if st.capped else ""
     print(f"  k requested {st.k_requested}, used {st.k_used}{capped}; inertia {st.inertia:.4g}")
-    radii = partition.radii
-    print(
-        f"  radii (eq. 6): median {np.median(radii):.4g}, max {radii.max():.4g}, "
-        f"zero {int((radii == 0).sum())}/{len(radii)}"
-    )
-    cal = partition.calibration
-    if cal is None:
-        print("  no calibration (no held-out episodes): only rule 'paper' is available")
-    else:
-        n_hold_ep = len(np.unique(batch.episode[hold_mask]))
-        print(
-            f"  calibrated threshold {cal.threshold:.6g} on {cal.holdout_size} held-out "
-            f"transitions ({n_hold_ep} episodes): target {cal.target_fpr:g} per {cal.unit}, "
-            f"achieved {cal.achieved_fpr:.4g}"
-        )
-        for seq in partition.sequential:
-            print(
-                f"  {seq.name}: allowance {seq.allowance:g} clean std, threshold "
-                f"{seq.threshold:.6g}, target {seq.target_rate:g} of clean episodes halted"
-            )
-        n_units = n_hold_ep if cal.unit == "episode" else cal.holdout_size
-        if cal.target_fpr * n_units < 1:
-            print(
-                "  note: the holdout is too small to resolve the target rate; "
-                "the threshold is the held-out maximum"
-            )
-    return 0
+    sel = partition.selection
+    print(f"  held out {len(np.unique(batch.episode[hold_mask]))} episodes: "
+          f"{sel.get('reference_episodes', '-')} for the scores' references, "
+          f"{sel.get('threshold_episodes', '-')} for thresholds at {args.target_rate:g} false "
+          "halts per episode")
+    cands = sel.get("candidates", {})
+    print(f"  {'detector':28} {'threshold':>10} {'resolved':>8} {'synthetic det':>13} "
+          f"{'delay':>6}")
+    for cal in partition.detectors:
+        row = cands.get(cal.name, {})
+        det = row.get("mean_detection")
+        delay = row.get("mean_delay")
+        mark = " <- deployed" if cal.name == partition.deployed else ""
+        print(f"  {cal.name:28} {cal.threshold:10.4g} {cal.resolved!s:>8} "
+              f"{'-' if det is None else f'{det:.3f}':>13} "
+              f"{'-' if delay is None else f'{delay:.1f}':>6}{mark}")
+    if not all(c.resolved for c in partition.detectors):
+        print("  note: too few held-out episodes to resolve the target rate; unresolved "
+              "thresholds are the largest clean statistic")

@@ -10,10 +10,10 @@ from typing import Any
 from pydantic import ValidationError
 
 from protocol import RlguardError
+from services.arguments import detector_help, detector_name
 from services.runner import run_node
 from services.settings import (
     DEFAULT_ENDPOINT,
-    MONITOR_RULES,
     BusSettings,
     EnvNodeSettings,
     MonitorNodeSettings,
@@ -74,8 +74,7 @@ def register(subparsers: Any) -> None:
 
     monitor = kinds.add_parser("monitor", help="the detector: scores, alarms")
     monitor.add_argument("--partition", type=Path, required=True)
-    monitor.add_argument("--rule", choices=MONITOR_RULES,
-                         default="calibrated")
+    monitor.add_argument("--detector", type=detector_name, default=None, help=detector_help())
 
     for sub in (env, proxy, victim, monitor):
         sub.add_argument("--run-id", default="*" if sub is monitor else "run-0")
@@ -101,7 +100,7 @@ def _settings(args: argparse.Namespace) -> Any:
                                   gate_on_monitor=args.gate_on_monitor,
                                   monitor_timeout_s=args.monitor_timeout_s,
                                   on_monitor_timeout=args.on_monitor_timeout, **common)
-    return MonitorNodeSettings(partition=args.partition, rule=args.rule, **common)
+    return MonitorNodeSettings(partition=args.partition, detector=args.detector, **common)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -48,12 +48,10 @@ def register(subparsers: Any) -> None:
     p.add_argument("root", type=Path, help="folder tree in the authors' text format")
     p.add_argument("--json", required=True, type=Path, help="flat list of records (JSON)")
     p.add_argument("--plots", type=Path, default=None, help="folder for ROC/elbow/Gamma PNGs")
-    p.add_argument(
-        "--ks", type=positive_ints, default=(64, 256, 1024), help="k values (default 64,256,1024)"
-    )
+    p.add_argument("--ks", type=positive_ints, default=(1024,), help="k values (default 1024)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-iter", type=int, default=100, help="k-means iterations (n_init=1)")
-    p.add_argument("--scalings", type=_names, default=("raw", "standard"))
+    p.add_argument("--scalings", type=_names, default=("standard", "raw"))
     p.add_argument(
         "--reward",
         choices=("both", "with", "without"),
@@ -67,12 +65,11 @@ def register(subparsers: Any) -> None:
         default=0.5,
         help="share of validation episodes used to calibrate (the rest: clean test)",
     )
-    p.add_argument("--target-fpr", type=float, default=0.001, help="per-step target, 'calibrated'")
     p.add_argument(
         "--target-false-halts",
         type=float,
-        default=1.0,
-        help="false halts per 100 clean episodes targeted by the episode-level rules",
+        default=0.5,
+        help="false halts per 100 clean episodes every detector is calibrated for (default 0.5)",
     )
     p.add_argument("--elbow-ks", type=positive_ints, default=(8, 16, 32, 64, 128, 256, 512, 1024))
     p.add_argument(
@@ -103,90 +100,71 @@ def _fmt(x: float | None, spec: str = ".3f") -> str:
 
 
 def _table(results: list[Any], k: int) -> list[str]:
-    from monitor.evaluation import (
-        DEPLOYABLE_RULES,
-        PAPER_AUC_FLOOR,
-        PAPER_TABLE3,
-        best_deployable,
-        closest_deployable,
-        paper_attack_column,
-        paper_domain,
-    )
+    from evaluation.harness import PAPER_TABLE3, oracle_best, paper_attack_column, paper_domain
 
     lines = [
-        f"Detection at k = {k}. variant: reward column yes/no, raw/standardised features.",
-        "AUC: one global threshold swept over the attack file's transitions (paper Fig. 5: "
-        "> 0.8 for grid and CartPole; '!' marks a miss); AUCst: the state-only baseline (6.2).",
-        "paper rule (eq. 6): TPR and accuracy on the attack file, FH = false halts per 100 clean "
-        "test episodes; T3 = Table 3's accuracy.",
-        "best: the deployable rule (calibrated / sequential) with FH <= 1 and the highest episode "
-        "detection rate (det); FHp = false halts per 100 over clean test + unattacked episodes of "
-        "the attack files; med / p90 = detection delay in steps; '*': no rule met FH <= 1, the "
-        "one with the fewest false halts is shown.",
+        f"Detection at k = {k}. det = attacked episodes detected, FH = false halts per 100 clean "
+        "test episodes [95% CI], med = median delay in steps (attacked steps in brackets).",
+        "deployed: the one configuration per folder chosen on clean data and synthetic "
+        "perturbations (no attack file read); oracle: the best calibrated detector with FH <= 1 "
+        "for this attack file, with hindsight; paper: eq. 6 (accuracy beside Table 3's, T3).",
         "",
-        f"{'domain/folder':26} {'attack':9} {'variant':17} {'AUC':>6} {'AUCst':>6} "
-        f"{'TPR':>5} {'acc':>5} {'FH':>4} {'T3':>4} | {'best':14} {'det':>5} {'FH':>4} "
-        f"{'FHp':>5} {'med':>3} {'p90':>4} {'clean':>5}",
+        f"{'domain/folder':24} {'attack':9} | {'deployed':30} {'det':>5} {'FH':>13} {'med':>7} | "
+        f"{'oracle':30} {'det':>5} | {'paper acc':>9} {'T3':>4} {'FH':>4}",
     ]
     for res in results:
         f = res.folder
         dom = paper_domain(f.domain)
-        recs = [r for r in res.records if r["k"] == k]
-        attacks = list(dict.fromkeys(r["attack"] for r in recs))
-        for a in attacks:
-            for reward in (True, False):
-                for scaling in ("raw", "standard"):
-                    sel = [
-                        r
-                        for r in recs
-                        if r["attack"] == a
-                        and r["features"] == "transition"
-                        and r["reward_column"] == reward
-                        and r["scaling"] == scaling
-                    ]
-                    if not sel:
-                        continue
-                    paper = next((r for r in sel if r["rule"] == "paper"), sel[0])
-                    state = [
-                        r
-                        for r in recs
-                        if r["attack"] == a and r["features"] == "state" and r["scaling"] == scaling
-                    ]
-                    t3 = PAPER_TABLE3.get(dom or "", {}).get(paper_attack_column(a, f.folder) or "")
-                    deployable = [r for r in sel if r["rule"] in DEPLOYABLE_RULES]
-                    best = best_deployable(deployable)
-                    mark = ""
-                    if best is None:  # nothing within budget: show the closest, marked '*'
-                        best, mark = closest_deployable(deployable), "*"
-                    floor = PAPER_AUC_FLOOR.get(dom or "")
-                    auc_txt = _fmt(paper["auc"])
-                    if floor is not None and paper["auc"] is not None and paper["auc"] < floor:
-                        auc_txt += "!"
-                    if best:
-                        fh_pool = best["false_halts_per_100_clean_and_unattacked_episodes"]
-                        det = _fmt(best["episode_detection_rate"])[:5]
-                        best_txt = (
-                            f"{best['rule'] + mark:14} {det:>5} "
-                            f"{_fmt(best['false_halts_per_100_clean_episodes'], '.0f'):>4} "
-                            f"{_fmt(fh_pool, '.1f'):>5} "
-                            f"{_fmt(best['median_delay_steps'], '.0f'):>3} "
-                            f"{_fmt(best['p90_delay_steps'], '.0f'):>4}"
-                        )
-                    else:
-                        best_txt = f"{'(no detection)':14} {'':>5} {'':>4} {'':>5} {'':>3} {'':>4}"
-                    variant = f"{'reward' if reward else 'no-reward'}/{scaling}"
-                    lines.append(
-                        f"{f.domain + '/' + f.folder:26} {a:9} {variant:17} {auc_txt:>6} "
-                        f"{_fmt(state[0]['auc'] if state else None):>6} "
-                        f"{_fmt(paper['tpr'])[:5]:>5} {_fmt(paper['accuracy'])[:5]:>5} "
-                        f"{_fmt(paper['false_halts_per_100_clean_episodes'], '.0f'):>4} "
-                        f"{_fmt(t3, '.2f'):>4} | {best_txt} {paper['clean_test_episodes']:>5}"
-                    )
+        recs = [r for r in res.records if r["k"] == k or r["deployed"]]
+        for a in dict.fromkeys(r["attack"] for r in recs):
+            mine = [r for r in recs if r["attack"] == a]
+            dep = next((r for r in mine if r["deployed"]), None)
+            best = oracle_best(mine)
+            paper = next((r for r in mine if r["rule"] == "centroid/paper"
+                          and r["features"] == "transition"), None)
+            t3 = PAPER_TABLE3.get(dom or "", {}).get(paper_attack_column(a, f.folder) or "")
+
+            def cell(r: dict[str, Any] | None) -> str:
+                if r is None:
+                    return f"{'-':30} {'-':>5}"
+                where = f"{r['rule']} {'r' if r['reward_column'] else 'nr'}-{r['scaling'][:3]}"
+                return f"{where:30} {_fmt(r['episode_detection_rate'], '.2f'):>5}"
+
+            if dep is not None:
+                lo, hi = dep["false_halts_ci95_per_100"]
+                fh = (f"{_fmt(dep['false_halts_per_100_clean_episodes'], '.1f')} "
+                      f"[{lo:.1f},{hi:.1f}]")
+                med = (f"{_fmt(dep['median_delay_steps'], '.0f')}"
+                       f"({_fmt(dep['median_delay_attacked_steps'], '.0f')})")
+            else:
+                fh, med = "-", "-"
+            lines.append(
+                f"{f.domain + '/' + f.folder:24} {a:9} | {cell(dep)} {fh:>13} {med:>7} | "
+                f"{cell(best)} | {_fmt(paper['accuracy'] if paper else None, '.3f'):>9} "
+                f"{_fmt(t3, '.2f'):>4} "
+                f"{_fmt(paper['false_halts_per_100_clean_episodes'] if paper else None, '.0f'):>4}"
+            )
+    lines += ["", "Per-step AUC of each score against the clean test transitions, same rows "
+              "(deployed variant):",
+              f"{'domain/folder':24} {'attack':9} {'centroid':>9} {'mahalanob':>9} "
+              f"{'dynamics':>9} {'combined':>9}"]
+    for res in results:
+        f = res.folder
+        dep = next((r for r in res.records if r["deployed"]), None)
+        if dep is None:
+            continue
+        same = [r for r in res.records if r["k"] == dep["k"] and r["scaling"] == dep["scaling"]
+                and r["reward_column"] == dep["reward_column"] and r["features"] == "transition"]
+        for a in dict.fromkeys(r["attack"] for r in same):
+            by_score = {r["score"]: r["auc_vs_clean"] for r in same if r["attack"] == a}
+            lines.append(f"{f.domain + '/' + f.folder:24} {a:9} " + " ".join(
+                f"{_fmt(by_score.get(s), '.3f'):>9}"
+                for s in ("centroid", "mahalanobis", "dynamics", "combined")))
     return lines
 
 
 def _elbow_table(results: list[Any]) -> list[str]:
-    from monitor.evaluation import PAPER_TABLE4, paper_domain
+    from evaluation.harness import PAPER_TABLE4, paper_domain
 
     lines = ["", "Elbow (distortion = k-means inertia, mean +- std) beside Table 4:"]
     for res in results:
@@ -206,7 +184,7 @@ def _elbow_table(results: list[Any]) -> list[str]:
 
 
 def _plots(results: list[Any], out: Path, window: int) -> list[Path]:
-    from monitor.plots import plot_elbow, plot_gamma, plot_roc
+    from evaluation.plots import plot_elbow, plot_gamma, plot_roc
 
     written = []
     for res in results:
@@ -246,19 +224,22 @@ def _plots(results: list[Any], out: Path, window: int) -> list[Path]:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from monitor.evaluation import (
+    from evaluation.harness import (
         EvalConfig,
         default_variants,
         evaluate_folder,
         units_of_work,
     )
-    from monitor.paper_data import discover_folders
+    from evaluation.paper_data import discover_folders
 
     rewards = {"both": (True, False), "with": (True,), "without": (False,)}[args.reward]
     try:
         bad = [s for s in args.scalings if s not in ("raw", "standard")]
         if bad:
             msg = f"unknown scaling {bad[0]!r}: use raw and/or standard"
+            raise RlguardError(msg)
+        if not 0.0 < args.target_false_halts < 100.0:
+            msg = f"--target-false-halts must be in (0, 100), got {args.target_false_halts}"
             raise RlguardError(msg)
         if not 0.0 < args.calibration_fraction < 1.0:
             msg = f"--calibration-fraction must be in (0, 1), got {args.calibration_fraction}"
@@ -269,8 +250,7 @@ def run(args: argparse.Namespace) -> int:
             seed=args.seed,
             max_iter=args.max_iter,
             calibration_fraction=args.calibration_fraction,
-            target_fpr=args.target_fpr,
-            target_false_halt_rate=args.target_false_halts / 100.0,
+            target_rate=args.target_false_halts / 100.0,
             elbow_ks=args.elbow_ks if args.elbow_runs > 0 else (),
             elbow_runs=max(args.elbow_runs, 0),
         )

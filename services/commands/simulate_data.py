@@ -20,7 +20,7 @@ from protocol.errors import RlguardError
 
 
 def _domains(text: str) -> tuple[str, ...]:
-    from simulators.export import DOMAIN_ORDER
+    from evaluation.export import DOMAIN_ORDER
 
     names = tuple(v.strip() for v in text.split(",") if v.strip())
     if not names:
@@ -33,7 +33,7 @@ def _domains(text: str) -> tuple[str, ...]:
 
 
 def register(subparsers: Any) -> None:
-    from simulators.export import DEFAULT_ATTACK_EPISODES, DOMAIN_ORDER
+    from evaluation.export import DEFAULT_ATTACK_EPISODES, DOMAIN_ORDER
 
     p = subparsers.add_parser(
         "simulate-data",
@@ -70,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
     from tqdm import tqdm
 
-    from simulators.export import MO_FOLDERS, export_domain
+    from evaluation.export import MO_FOLDERS, export_domain
 
     torch.set_num_threads(1)
     for name in ("attack_episodes", "clean_episodes", "validation_episodes"):

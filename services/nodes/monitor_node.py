@@ -1,20 +1,18 @@
 """The monitor node: scores every perceived transition against a fitted partition.
 
-One score message per transition (nothing skipped), and an alarm message when the rule fires.
-It watches one run or, with run id `*`, every run on the bus.
+One score message per transition (nothing skipped), and an alarm message when the detector
+fires. It watches one run or, with run id `*`, every run on the bus; each run has its own
+detector state, reset at its episode starts, and the state of at most `max_runs` runs is kept
+(the least recently active run is forgotten first, so many short runs cannot exhaust memory).
 """
 
 from __future__ import annotations
 
 import logging
-from collections import Counter
+from collections import Counter, OrderedDict
 
-import numpy as np
-
-from monitor.detector import Detector
+from monitor.detector import Detector, DetectorStream
 from monitor.partition import Partition
-from monitor.rules import AlarmRule, PaperRadiusRule, rule_from_partition
-from monitor.sequential import SEQUENTIAL_NAMES, SequentialDetector
 from protocol import (
     Alarm,
     Control,
@@ -34,7 +32,7 @@ log = logging.getLogger(__name__)
 
 
 class MonitorNode(Node):
-    """Algorithm 2 on the bus: d(tau, nearest centroid) against the rule's threshold."""
+    """Algorithm 2 on the bus, with the partition's deployed (or the named) detector."""
 
     name = "monitor"
 
@@ -43,34 +41,32 @@ class MonitorNode(Node):
         self.settings = settings
         self.partition = partition
         self.layout = partition.layout
-        # The paper rule's detector gives distance and nearest cluster for every rule.
-        self.detector = Detector(partition, PaperRadiusRule(partition.radii))
-        self.rule_name = settings.rule
-        self.rule: AlarmRule | None = None
-        if settings.rule in SEQUENTIAL_NAMES:
-            partition.sequential_detector(settings.rule)  # fails now if not calibrated
-        else:
-            self.rule = rule_from_partition(partition, settings.rule)
-        self.sequential: dict[str, tuple[int, SequentialDetector]] = {}
-        self.run_keys: dict[str, Keys] = {}
+        self.detector = Detector(partition, settings.detector)  # fails now if not calibrated
+        self.streams: OrderedDict[str, DetectorStream] = OrderedDict()
+        self.run_keys: OrderedDict[str, Keys] = OrderedDict()
         self.scored: Counter[str] = Counter()
         self.alarms: Counter[str] = Counter()
+        self.forgotten_runs = 0
         keys = Keys(settings.run_id)
         bus.subscribe(keys.perceived_stream, "stream")
         bus.subscribe(keys.control("monitor"), "control")
 
     def start(self) -> None:
         self.bus.announce(self.settings.run_id, self.name)
-        log.info("monitor: partition %s (%s, k=%d), rule %s", self.partition.partition_id,
-                 self.layout.describe(), self.partition.k, self.rule_name)
+        log.info("monitor: partition %s (%s, k=%d), detector %s (threshold %.6g)",
+                 self.partition.partition_id, self.layout.describe(), self.partition.k,
+                 self.detector.name, self.detector.threshold)
 
-    def _sequential_for(self, run_id: str, episode: int) -> SequentialDetector:
-        """The run's detector for this episode: a fresh one when the episode changes."""
-        current = self.sequential.get(run_id)
-        if current is None or current[0] != episode:
-            current = (episode, self.partition.sequential_detector(self.rule_name))
-            self.sequential[run_id] = current
-        return current[1]
+    def _stream_for(self, run_id: str) -> DetectorStream:
+        stream = self.streams.get(run_id)
+        if stream is None:
+            stream = self.streams[run_id] = self.detector.stream()
+            if len(self.streams) > self.settings.max_runs:
+                self.streams.popitem(last=False)
+                self.forgotten_runs += 1
+        else:
+            self.streams.move_to_end(run_id)
+        return stream
 
     def stop(self) -> None:
         for run_id in sorted(self.scored):
@@ -83,47 +79,39 @@ class MonitorNode(Node):
                 self.finished = True
             return
         message = decode_stream(delivery.payload, self.layout.state_dim)
-        if isinstance(message, EpisodeStart):
-            self.sequential.pop(run_id_of(delivery.key), None)  # a new episode starts afresh
-            return
         run_id = run_id_of(delivery.key)
         if message.run_id != run_id:
-            msg = f"transition of run {message.run_id!r} published on run {run_id!r}'s key"
+            msg = f"{message.kind} of run {message.run_id!r} published on run {run_id!r}'s key"
             raise ProtocolError(msg)
+        if isinstance(message, EpisodeStart):
+            self._stream_for(run_id).reset()  # evidence does not carry across episodes
+            return
         self._score(run_id, message)
 
     def _score(self, run_id: str, transition: Transition) -> None:
         row = self.layout.vectorize(transition.s, transition.a, transition.s_next, transition.r)
-        paper = self.detector.score_one(row)
-        statistic = None
-        if self.rule is None:
-            sequential = self._sequential_for(run_id, transition.episode)
-            alarm = sequential.update(paper.distance)
-            threshold, statistic = sequential.threshold, sequential.statistic
-        else:
-            thresholds, alarms = self.rule.apply(
-                np.array([paper.distance]), np.array([paper.nearest])
-            )
-            threshold, alarm = float(thresholds[0]), bool(alarms[0])
+        verdict = self._stream_for(run_id).score_one(row)
         keys = self._keys(run_id)
         score = Score(
             run_id=run_id,
             episode=transition.episode,
             step=transition.step,
             global_step=transition.global_step,
-            distance=paper.distance,
-            nearest_cluster=paper.nearest,
-            threshold=threshold,
-            alarm=alarm,
-            rule=self.rule_name,
-            paper_threshold=paper.threshold,
-            paper_alarm=paper.alarm,
+            distance=verdict.distance,
+            nearest_cluster=verdict.nearest,
+            threshold=verdict.threshold,
+            alarm=verdict.alarm,
+            rule=self.detector.name,
+            paper_threshold=verdict.radius,
+            paper_alarm=verdict.paper_alarm,
             partition_id=self.partition.partition_id,
-            statistic=statistic,
+            statistic=verdict.statistic,
+            score=verdict.score,
+            p_value=verdict.p_value,
         )
         self.publish(keys.score, score)
         self.scored[run_id] += 1
-        if alarm:
+        if verdict.alarm:
             self.alarms[run_id] += 1
             fields = {name: getattr(score, name) for name in Alarm.model_fields
                       if name not in ("kind", "timestamp")}
@@ -134,4 +122,8 @@ class MonitorNode(Node):
         keys = self.run_keys.get(run_id)
         if keys is None:
             keys = self.run_keys[run_id] = Keys(run_id)
+            if len(self.run_keys) > self.settings.max_runs:
+                self.run_keys.popitem(last=False)
+        else:
+            self.run_keys.move_to_end(run_id)
         return keys

@@ -93,6 +93,8 @@ class EpisodeOutcome:
     unattacked_episodes: int
     unattacked_alarm_episodes: int
     delays: tuple[int, ...]
+    #: Attacked transitions seen before the first alarm (a sparse attack's delay in its steps).
+    attacked_delays: tuple[int, ...] = ()
 
     @property
     def detection_rate(self) -> float | None:
@@ -103,6 +105,10 @@ class EpisodeOutcome:
     @property
     def median_delay(self) -> float | None:
         return float(np.median(self.delays)) if self.delays else None
+
+    @property
+    def median_attacked_delay(self) -> float | None:
+        return float(np.median(self.attacked_delays)) if self.attacked_delays else None
 
     @property
     def p90_delay(self) -> float | None:
@@ -128,6 +134,7 @@ def episode_outcomes(alarm: ArrayLike, positive: ArrayLike, episode: ArrayLike) 
     ep = np.asarray(episode)
     attacked = detected = pre = unatt = unatt_alarm = 0
     delays: list[int] = []
+    attacked_delays: list[int] = []
     boundaries = np.flatnonzero(np.concatenate([[True], ep[1:] != ep[:-1], [True]]))
     for lo, hi in itertools.pairwise(boundaries.tolist()):
         a_idx = np.flatnonzero(al[lo:hi])
@@ -144,7 +151,9 @@ def episode_outcomes(alarm: ArrayLike, positive: ArrayLike, episode: ArrayLike) 
             continue
         detected += 1
         delays.append(int(a_idx[0] - p_idx[0]))
-    return EpisodeOutcome(attacked, detected, pre, unatt, unatt_alarm, tuple(delays))
+        attacked_delays.append(int(np.sum(p_idx < a_idx[0])))
+    return EpisodeOutcome(attacked, detected, pre, unatt, unatt_alarm, tuple(delays),
+                          tuple(attacked_delays))
 
 
 def false_halts_per_100(alarm: ArrayLike, episode: ArrayLike) -> float | None:

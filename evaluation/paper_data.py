@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from monitor.errors import PaperDataError
+from evaluation.errors import PaperDataError
 from protocol.batch import TransitionBatch
 
 __all__ = [

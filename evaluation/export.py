@@ -1,7 +1,7 @@
 """Our simulators' transitions in the authors' text format, for all four domains.
 
 `export_domain(domain, root)` writes, for one domain, the folder tree the authors published for
-the grid and CartPole (see /work/shared/paper-data/README.md and `monitor.paper_data`, the reader
+the grid and CartPole (see /work/shared/paper-data/README.md and `evaluation.paper_data`, the reader
 this writer is checked against), so `rlguard paper-data` runs unchanged on it:
 
     <root>/<domain>/w-0.7/standard_transitions.txt   H = 200 clean episodes (Algorithm 1)
@@ -88,7 +88,7 @@ DOMAIN_ORDER: tuple[str, ...] = ("grid", "cartpole", "mountaincar", "acrobot")
 CLEAN_EPISODES = 200  # H, Section 6.1
 VALIDATION_EPISODES = 100
 DEFAULT_ATTACK_EPISODES = 100
-CLEAN_FILE = "standard_transitions.txt"  # the names `monitor.paper_data` looks for
+CLEAN_FILE = "standard_transitions.txt"  # the names `evaluation.paper_data` looks for
 VALIDATION_FILE = "validation.txt"
 # file stem (authors' name) -> our attack name; the set-based attacks only (labels 1..6)
 ATTACK_FILES: dict[str, str] = {

@@ -4,14 +4,15 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from monitor.elbow import ElbowPoint
+from evaluation.elbow import ElbowPoint
 
 __all__ = [
-    "plot_distance_stream",
+    "plot_detector_stream",
     "plot_elbow",
     "plot_gamma",
     "plot_roc",
@@ -116,42 +117,58 @@ def plot_gamma(
     return path
 
 
-def plot_distance_stream(
+def plot_detector_stream(
     path: Path,
     title: str,
     steps: NDArray[np.int64],
-    distances: NDArray[np.float64],
-    thresholds: NDArray[np.float64],
+    columns: Mapping[str, NDArray[np.float64]],
     alarms: NDArray[np.bool_],
+    attacked: NDArray[np.bool_],
     *,
-    attack_start: int | None = None,
-    paper_thresholds: NDArray[np.float64] | None = None,
+    detector: str,
 ) -> Path:
-    """A live run's Gamma^C step by step: distance, the rule's threshold, alarms, attack start."""
+    """A live run step by step: the paper's view (distance vs eq. 6 radius) above, the
+    detector's per-step evidence and its statistic against the threshold below; attacked
+    steps shaded, alarms marked."""
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(8, 3.6))
-    # Log scale: distances span decades; exact zeros (the grid) sit on a floor below the rest.
-    positive = distances[distances > 0]
-    floor = float(positive.min()) / 10 if positive.size else 1e-9
-    distances = np.maximum(distances, floor)
-    thresholds = np.maximum(thresholds, floor)
-    if paper_thresholds is not None:
-        paper_thresholds = np.maximum(paper_thresholds, floor)
-    ax.plot(steps, distances, color="tab:blue", lw=0.8, label="distance to nearest centroid")
-    if paper_thresholds is not None:
-        ax.plot(steps, paper_thresholds, color="tab:orange", lw=0.6, alpha=0.7,
-                label="paper threshold (eq. 6 radius)")
-    ax.plot(steps, thresholds, color="tab:red", lw=1.0, ls="--", label="rule threshold")
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(9, 5.6), sharex=True)
+    for ax in (top, bottom):
+        _shade(ax, steps, attacked)
+    dist = columns["distance"]
+    positive = dist[dist > 0]
+    floor = float(positive.min()) / 10 if positive.size else 1e-9  # the grid's exact zeros
+    top.plot(steps, np.maximum(dist, floor), color="tab:blue", lw=0.7,
+             label="distance to nearest centroid")
+    top.plot(steps, np.maximum(columns["radius"], floor), color="tab:orange", lw=0.6, alpha=0.8,
+             label="eq. 6 radius (paper rule)")
+    top.set_yscale("log")
+    top.set(ylabel="d", title=title)
+    top.legend(fontsize=7, loc="upper left")
+    bottom.plot(steps, columns["evidence"], color="tab:grey", lw=0.5, alpha=0.8,
+                label="per-step evidence -log p")
+    bottom.plot(steps, columns["statistic"], color="tab:green", lw=1.0,
+                label=f"{detector} statistic")
+    bottom.plot(steps, columns["threshold"], color="tab:red", lw=1.0, ls="--",
+                label="calibrated threshold")
     if alarms.any():
-        ax.scatter(steps[alarms], distances[alarms], color="red", marker="x", zorder=3,
-                   label="alarm")
-    if attack_start is not None:
-        ax.axvline(attack_start, color="grey", ls=":", label="attack starts")
-    ax.set_yscale("log")
-    ax.set(xlabel="global step", ylabel="d", title=title)
-    ax.legend(fontsize=7, loc="upper left")
+        bottom.scatter(steps[alarms], columns["statistic"][alarms], color="red", marker="x",
+                       zorder=3, label="alarm (halt)")
+    high = max(float(np.max(columns["threshold"])) * 4, 1.0)
+    bottom.set_ylim(0, min(high, float(np.max(columns["statistic"])) * 1.1 + 1))
+    bottom.set(xlabel="global step", ylabel="evidence")
+    bottom.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def _shade(ax: Any, steps: NDArray[np.int64], attacked: NDArray[np.bool_]) -> None:
+    """Grey spans over runs of attacked steps (one legend entry)."""
+    if not attacked.any():
+        return
+    edges = np.flatnonzero(np.diff(np.r_[0, attacked.astype(np.int8), 0]))
+    for i, (lo, hi) in enumerate(zip(edges[::2], edges[1::2], strict=True)):
+        ax.axvspan(steps[lo] - 0.5, steps[hi - 1] + 0.5, color="0.85", lw=0,
+                   label="attacked steps" if i == 0 else None)

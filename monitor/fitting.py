@@ -1,0 +1,220 @@
+"""From clean episodes to a deployable monitor: fit, reference, calibrate, choose.
+
+1. Algorithm 1: k-means over the fit episodes' transitions, eq. 6 radii (`fit_partition`), and
+   every score's model on the same rows (`monitor.scores`).
+2. The calibration episodes are split by episode: the reference part gives each score's clean
+   distribution (its p-values), the threshold part sets each candidate detector's threshold
+   for the target false-halt rate per clean episode (`monitor.conformal`).
+3. The deployed detector is the candidate that detects most of the synthetic perturbations of
+   the threshold part's episodes (`monitor.synthetic`), then the one with the shorter delay,
+   then the earlier candidate (simpler scores and rules come first). No attack data is used.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from itertools import pairwise
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from monitor.conformal import DEFAULT_STRATA, Reference, conformal_threshold, episode_maxima
+from monitor.detector import DetectorSpec, StepScores, step_scores
+from monitor.errors import PartitionError
+from monitor.features import TransitionLayout
+from monitor.partition import CalibratedDetector, Partition, fit_partition
+from monitor.scores import (
+    BASE_SCORES,
+    SCORE_NAMES,
+    CentroidScore,
+    ScoreModel,
+    ScoringBatch,
+    action_columns,
+    fit_dynamics,
+    fit_mahalanobis,
+)
+from monitor.splits import episode_masks
+from monitor.synthetic import FAMILIES, perturb_episodes
+
+__all__ = ["DEFAULT_RULES", "FitConfig", "candidate_names", "fit_monitor"]
+
+DEFAULT_RULES = ("step", "window-4", "window-8", "window-16", "cusum-1", "page-hinkley-1")
+_TIE = 0.005  # detection rates this close are a tie, broken by delay
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Everything a fit depends on (recorded in the partition's fit statistics)."""
+
+    k: int = 1024
+    seed: int = 0
+    scaling: str = "standard"
+    n_init: int = 1
+    max_iter: int = 300
+    #: Per clean episode: the false-halt rate every detector is calibrated for.
+    target_rate: float = 0.005
+    #: Of the calibration episodes, the fraction that gives the scores' clean references.
+    reference_fraction: float = 0.5
+    scores: tuple[str, ...] = SCORE_NAMES
+    rules: tuple[str, ...] = DEFAULT_RULES
+    #: A detector name to deploy, or None to choose one on synthetic perturbations.
+    deploy: str | None = None
+    families: tuple[str, ...] = tuple(FAMILIES)
+    #: Centroid-distance quantiles that stratify the shape scores' references.
+    strata: tuple[float, ...] = DEFAULT_STRATA
+
+
+def candidate_names(scores: tuple[str, ...], rules: tuple[str, ...]) -> list[str]:
+    return [DetectorSpec(s, r).name for s in scores for r in rules]
+
+
+def fit_monitor(
+    X_fit: NDArray[np.float64],
+    ep_fit: NDArray[np.int64],
+    X_cal: NDArray[np.float64],
+    ep_cal: NDArray[np.int64],
+    *,
+    layout: TransitionLayout,
+    env_id: str,
+    config: FitConfig = FitConfig(),
+    meta: dict[str, Any] | None = None,
+    progress: Callable[[str], None] | None = None,
+    dynamics: ScoreModel | None = None,
+) -> Partition:
+    """A partition with its scores, references, calibrated detectors and the deployed one.
+
+    `dynamics`: a forward model already fitted on these fit rows (it does not depend on the
+    partition, so an evaluation over several k and scalings fits it once).
+    """
+    say = progress or (lambda _msg: None)
+    cal_ids = np.unique(ep_cal)
+    if cal_ids.size < 2:
+        msg = (f"calibration needs at least 2 held-out clean episodes, got {cal_ids.size}: "
+               "hold out more episodes")
+        raise PartitionError(msg)
+    scores = tuple(s for s in config.scores if s != "dynamics" or layout.kind == "transition")
+    say(f"k-means k={config.k} on {len(X_fit)} transitions")
+    base = fit_partition(X_fit, config.k, seed=config.seed, env_id=env_id, layout=layout,
+                         scaling=config.scaling, n_init=config.n_init, max_iter=config.max_iter,
+                         meta=meta)
+    models: dict[str, ScoreModel] = {"centroid": CentroidScore()}
+    Z_fit = base.transform(X_fit)
+    _, near_fit = base.nearest(Z_fit)
+    if "mahalanobis" in scores or "combined" in scores:
+        say("cluster shapes (mahalanobis)")
+        models["mahalanobis"] = fit_mahalanobis(Z_fit, near_fit, base.centroids)
+    if layout.kind == "transition" and ("dynamics" in scores or "combined" in scores):
+        if dynamics is None:
+            say("forward dynamics model (dynamics)")
+            dynamics = fit_dynamics(X_fit, ep_fit, layout, seed=config.seed)
+        models["dynamics"] = dynamics
+    ref_mask, thr_mask = episode_masks(
+        ep_cal, (config.reference_fraction, 1 - config.reference_fraction), config.seed + 1
+    )
+    if not thr_mask.any():
+        ref_mask, thr_mask = _halve(ep_cal)
+    say(f"clean references on {np.unique(ep_cal[ref_mask]).size} episodes")
+    X_ref = X_cal[ref_mask]
+    Z_ref = base.transform(X_ref)
+    d_ref, j_ref = base.nearest(Z_ref)
+    batch = ScoringBatch(X_ref, Z_ref, d_ref, j_ref, base.centroids, layout)
+    # Shape scores are referenced within strata of the centroid distance (monitor.conformal).
+    references = {
+        name: Reference.fit(m.score(batch), d_ref, () if name == "centroid" else config.strata)
+        for name, m in models.items()
+    }
+    available = tuple(s for s in scores if s in models or (
+        s == "combined" and all(b in models for b in BASE_SCORES)))
+    unfit = replace(base, score_models=models, references=references)
+
+    X_thr, ep_thr = X_cal[thr_mask], ep_cal[thr_mask]
+    names = candidate_names(available, config.rules)
+    say(f"{len(names)} candidate detectors calibrated on {np.unique(ep_thr).size} episodes")
+    clean = step_scores(unfit, X_thr, available)
+    detectors = [_calibrate(name, clean, ep_thr, config.target_rate) for name in names]
+    partition = replace(unfit, detectors=tuple(detectors))
+    if config.deploy is not None:
+        if config.deploy not in names:
+            msg = f"--deploy {config.deploy!r} is not a candidate ({', '.join(names)})"
+            raise PartitionError(msg)
+        selection = {"chosen_by": "given", "deployed": config.deploy}
+        return replace(partition, deployed=config.deploy, selection=selection)
+
+    n = layout.state_dim
+    states = np.vstack([X_fit[:, :n], X_fit[:, n + action_columns(layout):2 * n
+                                              + action_columns(layout)]]) if (
+        layout.kind == "transition") else X_fit
+    perturbed = perturb_episodes(X_thr, ep_thr, layout, states.std(axis=0), states.mean(axis=0),
+                                 seed=config.seed, families=config.families)
+    say(f"choosing among {len(names)} detectors on {len(perturbed)} synthetic perturbations")
+    table: dict[str, dict[str, Any]] = {name: {"per_family": {}} for name in names}
+    for ps in perturbed:
+        steps = step_scores(partition, ps.X, available)
+        for name in names:
+            spec = DetectorSpec.parse(name)
+            rule = spec.make_rule()
+            stat = rule.run(steps[spec.score].rule_input(rule), ps.episode)
+            table[name]["per_family"][ps.family] = _detection(
+                stat > partition.threshold_of(name), ps.episode, ps.attack_start)
+    for row in table.values():
+        fam = row["per_family"].values()
+        row["mean_detection"] = float(np.mean([f["detection"] for f in fam])) if fam else 0.0
+        delays = [f["median_delay"] for f in fam if f["median_delay"] is not None]
+        row["mean_delay"] = float(np.mean(delays)) if delays else None
+    chosen = _choose(names, table)
+    selection = {
+        "chosen_by": "synthetic perturbations of clean threshold-calibration episodes",
+        "deployed": chosen,
+        "families": [ps.family for ps in perturbed],
+        "target_rate": config.target_rate,
+        "reference_episodes": int(np.unique(ep_cal[ref_mask]).size),
+        "threshold_episodes": int(np.unique(ep_thr).size),
+        "candidates": table,
+    }
+    say(f"deployed {chosen} ({table[chosen]['mean_detection']:.3f} of synthetic episodes)")
+    return replace(partition, deployed=chosen, selection=selection)
+
+
+def _halve(ep: NDArray[np.int64]) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    ids = np.unique(ep)
+    first = np.isin(ep, ids[: len(ids) // 2])
+    return first, ~first
+
+
+def _calibrate(
+    name: str, clean: dict[str, StepScores], episodes: NDArray[np.int64], rate: float
+) -> CalibratedDetector:
+    spec = DetectorSpec.parse(name)
+    rule = spec.make_rule()
+    maxima = episode_maxima(rule.run(clean[spec.score].rule_input(rule), episodes), episodes)
+    threshold, resolved = conformal_threshold(maxima, rate)
+    return CalibratedDetector(name=name, threshold=threshold, target_rate=rate,
+                              episodes=int(maxima.size), resolved=resolved,
+                              halted=int(np.sum(maxima > threshold)))
+
+
+def _detection(
+    alarm: NDArray[np.bool_], episodes: NDArray[np.int64], start: dict[int, int]
+) -> dict[str, Any]:
+    """Share of episodes whose first alarm comes at or after the first perturbed row."""
+    detected, delays = 0, []
+    bounds = np.flatnonzero(np.r_[True, episodes[1:] != episodes[:-1], True])
+    for lo, hi in pairwise(bounds.tolist()):
+        e = int(episodes[lo])
+        hits = np.flatnonzero(alarm[lo:hi])
+        if hits.size and hits[0] >= start[e]:
+            detected += 1
+            delays.append(int(hits[0] - start[e]))
+    total = len(bounds) - 1
+    return {"detection": detected / total if total else 0.0,
+            "median_delay": float(np.median(delays)) if delays else None}
+
+
+def _choose(names: list[str], table: dict[str, dict[str, Any]]) -> str:
+    best = max(table[n]["mean_detection"] for n in names)
+    tied = [n for n in names if table[n]["mean_detection"] >= best - _TIE]
+    return min(tied, key=lambda n: (table[n]["mean_delay"] if table[n]["mean_delay"] is not None
+                                    else math.inf, names.index(n)))
