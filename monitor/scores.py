@@ -290,18 +290,20 @@ def fit_dynamics(
     xs = (inputs - in_mean) / in_std
     ys = (delta - out_mean) / out_std
 
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # a small MLP: threads only add contention
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
     net = torch.nn.Sequential(
         torch.nn.Linear(n_in, hidden), torch.nn.Tanh(),
         torch.nn.Linear(hidden, hidden), torch.nn.Tanh(),
         torch.nn.Linear(hidden, n),
-    ).double()
+    )
     opt = torch.optim.Adam(net.parameters(), lr=lr)
-    x_tr = torch.from_numpy(xs[~held])
-    y_tr = torch.from_numpy(ys[~held])
-    x_va = torch.from_numpy(xs[held])
-    y_va = torch.from_numpy(ys[held])
+    x_tr = torch.from_numpy(xs[~held].astype(np.float32))
+    y_tr = torch.from_numpy(ys[~held].astype(np.float32))
+    x_va = torch.from_numpy(xs[held].astype(np.float32))
+    y_va = torch.from_numpy(ys[held].astype(np.float32))
     best = (math.inf, [p.detach().clone() for p in net.parameters()])
     stale, epochs, t0 = 0, 0, time.perf_counter()
     for epochs in range(1, max_epochs + 1):  # noqa: B007 (epochs is reported)
@@ -325,9 +327,10 @@ def fit_dynamics(
     with torch.no_grad():
         for p, b in zip(net.parameters(), best[1], strict=True):
             p.copy_(b)
+    torch.set_num_threads(threads)
     linears = [m for m in net if isinstance(m, torch.nn.Linear)]
-    weights = [m.weight.detach().numpy().T.copy() for m in linears]
-    biases = [m.bias.detach().numpy().copy() for m in linears]
+    weights = [m.weight.detach().numpy().T.astype(np.float64) for m in linears]
+    biases = [m.bias.detach().numpy().astype(np.float64) for m in linears]
     model = DynamicsScore(weights, biases, in_mean, in_std, out_mean, out_std,
                           np.ones(n), n)
     resid = ys[held] - model.predict_scaled(inputs[held])
