@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/rlguard demo --json demo-summary.json --plot demo-distances.png
+	$(BIN)/rlguard demo --json demo-summary.json --plot demo-scores.png
 
 test: $(STAMP)
 	$(BIN)/ruff check .
@@ -34,15 +34,16 @@ bench: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
-# The shipped partitions: Algorithm 1 on 200 clean episodes of the shipped victim (the paper's H),
-# k = 1024, threshold calibrated on 400 more held-out clean episodes (0.5% of them may be halted).
+# The shipped partitions: Algorithm 1 (k = 1024) and its scores on 400 clean episodes of the
+# shipped victim, references on 300 more, every detector's threshold on another 300 for 0.5%
+# false halts per clean episode, the deployed one chosen on synthetic perturbations.
 DOMAINS ?= grid cartpole mountaincar acrobot
 partitions: $(STAMP)
 	mkdir -p out
 	for d in $(DOMAINS); do \
-	  $(BIN)/rlguard collect --env $$d --episodes 600 --seed 10000 --out out/$$d-clean.npz --no-progress && \
-	  $(BIN)/rlguard fit --data out/$$d-clean.npz --k 1024 --holdout-fraction 0.6667 \
-	    --calibrate-per episode --target-fpr 0.005 --out monitor/partitions/$$d.npz || exit 1; \
+	  $(BIN)/rlguard collect --env $$d --episodes 1000 --seed 10000 --out out/$$d-clean.npz --no-progress && \
+	  $(BIN)/rlguard fit --data out/$$d-clean.npz --k 1024 --holdout-fraction 0.6 \
+	    --target-rate 0.005 --out monitor/partitions/$$d.npz || exit 1; \
 	done
 
 clean:

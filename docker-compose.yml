@@ -17,7 +17,7 @@ services:
   monitor:
     <<: *node
     command: ["node", "monitor", "--run-id", "*", "--partition", "monitor/partitions/cartpole.npz",
-              "--rule", "calibrated", "--connect", "tcp/router:7447"]
+              "--connect", "tcp/router:7447"]
 
   proxy:
     <<: *node

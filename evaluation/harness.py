@@ -30,7 +30,7 @@ from evaluation.metrics import (
 )
 from evaluation.paper_data import PaperFolder, read_paper_file
 from monitor.conformal import clopper_pearson
-from monitor.detector import Detector
+from monitor.detector import Detector, DetectorSpec, step_scores
 from monitor.features import TransitionLayout
 from monitor.fitting import DEFAULT_RULES, FitConfig, fit_monitor
 from monitor.splits import episode_masks
@@ -299,16 +299,21 @@ def evaluate_folder(
                 dynamics = p.score_models.get("dynamics")
             X_test = layout.from_batch(split.test)
             X_att = {a: layout.from_batch(b) for a, b in attacks.items()}
+            # Every score's per-step values once per data set; each detector then only runs
+            # its rule over them (Detector.judge, the arithmetic of Detector.score_episodes).
+            present = tuple(dict.fromkeys(DetectorSpec.parse(n).score for n in p.detector_names))
+            test_steps = step_scores(p, X_test, present)
+            att_steps = {a: step_scores(p, X, present) for a, X in X_att.items()}
             group: list[dict[str, Any]] = []
             scored_scores: set[str] = set()
             for name in p.detector_names:
                 det = Detector(p, name)
-                clean_v = det.score_episodes(X_test, split.test.episode)
+                clean_v = det.judge(test_steps[det.spec.score], split.test.episode)
                 halted = int(np.unique(split.test.episode[clean_v.alarm]).size)
                 ci = clopper_pearson(halted, n_test)
                 for a, b in attacks.items():
                     pos = positives[a]
-                    v = det.score_episodes(X_att[a], b.episode)
+                    v = det.judge(att_steps[a][det.spec.score], b.episode)
                     score = v.steps.score
                     auc_file = auc(score, pos)
                     both = np.concatenate([score[pos], clean_v.steps.score])
@@ -370,9 +375,7 @@ def evaluate_folder(
                 if name == "centroid/paper" and k == k_max and variant.features == "transition":
                     gamma[variant.label] = (
                         clean_v.steps.distance,
-                        {a: Detector(p, name).score_episodes(X_att[a], attacks[a].episode
-                                                             ).steps.distance
-                         for a in attacks},
+                        {a: att_steps[a]["centroid"].distance for a in attacks},
                     )
             if variant.features == "transition" and p.deployed is not None:
                 row = p.selection["candidates"][p.deployed]

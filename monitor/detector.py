@@ -105,7 +105,7 @@ class StepScores:
 
     @property
     def evidence(self) -> NDArray[np.float64]:
-        return -np.log(self.p_value)
+        return 0.0 - np.log(self.p_value)  # 0.0 - x: p = 1 gives 0, not -0
 
     def rule_input(self, rule: Rule) -> NDArray[np.float64]:
         return self.evidence if rule.reads_evidence else self.distance - self.radius
@@ -163,7 +163,7 @@ def step_scores(
     for s in scores:
         if s == "combined":
             p_value = np.minimum(1.0, len(pvals) * np.minimum.reduce(list(pvals.values())))
-            out[s] = StepScores(dist, nearest, radius, -np.log(p_value), p_value)
+            out[s] = StepScores(dist, nearest, radius, 0.0 - np.log(p_value), p_value)
         else:
             out[s] = StepScores(dist, nearest, radius, values[s], pvals[s])
     return out
@@ -211,8 +211,10 @@ class Detector:
 
     def score_episodes(self, X: ArrayLike, episodes: ArrayLike) -> BatchVerdict:
         """Verdicts for a recorded stream, the rule reset at each new episode."""
-        arr = self.check(X, 2)
-        steps = self.step_scores(arr)
+        return self.judge(self.step_scores(self.check(X, 2)), episodes)
+
+    def judge(self, steps: StepScores, episodes: ArrayLike) -> BatchVerdict:
+        """The rule over per-step values already computed for this detector's score."""
         rule = self.spec.make_rule()
         stat = rule.run(steps.rule_input(rule), episodes)
         return BatchVerdict(steps, stat, self.threshold, stat > self.threshold)
@@ -232,9 +234,17 @@ class DetectorStream:
     def __init__(self, detector: Detector) -> None:
         self.detector = detector
         self.rule = detector.spec.make_rule()
+        #: The episode the statistic belongs to (None before the first).
+        self.episode: int | None = None
 
-    def reset(self) -> None:
+    def reset(self, episode: int | None = None) -> None:
         self.rule.reset()
+        self.episode = episode
+
+    def enter(self, episode: int) -> None:
+        """Reset when `episode` is not the current one (a stream whose start was not seen)."""
+        if episode != self.episode:
+            self.reset(episode)
 
     def score_one(self, x: ArrayLike) -> Verdict:
         d = self.detector

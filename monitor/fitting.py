@@ -6,8 +6,11 @@
    distribution (its p-values), the threshold part sets each candidate detector's threshold
    for the target false-halt rate per clean episode (`monitor.conformal`).
 3. The deployed detector is the candidate that detects most of the synthetic perturbations of
-   the threshold part's episodes (`monitor.synthetic`), then the one with the shorter delay,
-   then the earlier candidate (simpler scores and rules come first). No attack data is used.
+   the threshold part's episodes (`monitor.synthetic`). Among candidates within 1% of the best,
+   the one whose threshold holds best out of sample wins: the threshold part is halved at
+   random several times, each half calibrates and the other counts its false halts; then the
+   shorter delay, then the earlier candidate (simpler scores and rules first). No attack data is
+   used anywhere.
 """
 
 from __future__ import annotations
@@ -42,7 +45,8 @@ from monitor.synthetic import FAMILIES, perturb_episodes
 __all__ = ["DEFAULT_RULES", "FitConfig", "candidate_names", "fit_monitor"]
 
 DEFAULT_RULES = ("step", "window-4", "window-8", "window-16", "cusum-1", "page-hinkley-1")
-_TIE = 0.005  # detection rates this close are a tie, broken by delay
+_TIE = 0.01  # detection rates this close are a tie, broken by out-of-sample false halts
+_HALVINGS = 16
 
 
 @dataclass(frozen=True)
@@ -134,7 +138,8 @@ def fit_monitor(
     names = candidate_names(available, config.rules)
     say(f"{len(names)} candidate detectors calibrated on {np.unique(ep_thr).size} episodes")
     clean = step_scores(unfit, X_thr, available)
-    detectors = [_calibrate(name, clean, ep_thr, config.target_rate) for name in names]
+    maxima = {name: _clean_maxima(name, clean, ep_thr) for name in names}
+    detectors = [_calibrate(name, maxima[name], config.target_rate) for name in names]
     partition = replace(unfit, detectors=tuple(detectors))
     if config.deploy is not None:
         if config.deploy not in names:
@@ -150,7 +155,10 @@ def fit_monitor(
     perturbed = perturb_episodes(X_thr, ep_thr, layout, states.std(axis=0), states.mean(axis=0),
                                  seed=config.seed, families=config.families)
     say(f"choosing among {len(names)} detectors on {len(perturbed)} synthetic perturbations")
-    table: dict[str, dict[str, Any]] = {name: {"per_family": {}} for name in names}
+    table: dict[str, dict[str, Any]] = {
+        name: {"per_family": {}, "cv_false_halt_rate": _cross_false_halts(
+            maxima[name], config.target_rate, config.seed)} for name in names
+    }
     for ps in perturbed:
         steps = step_scores(partition, ps.X, available)
         for name in names:
@@ -184,12 +192,30 @@ def _halve(ep: NDArray[np.int64]) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]
     return first, ~first
 
 
-def _calibrate(
-    name: str, clean: dict[str, StepScores], episodes: NDArray[np.int64], rate: float
-) -> CalibratedDetector:
+def _clean_maxima(
+    name: str, clean: dict[str, StepScores], episodes: NDArray[np.int64]
+) -> NDArray[np.float64]:
     spec = DetectorSpec.parse(name)
     rule = spec.make_rule()
-    maxima = episode_maxima(rule.run(clean[spec.score].rule_input(rule), episodes), episodes)
+    return episode_maxima(rule.run(clean[spec.score].rule_input(rule), episodes), episodes)
+
+
+def _cross_false_halts(maxima: NDArray[np.float64], rate: float, seed: int) -> float:
+    """False halts of half the clean episodes under a threshold set on the other half."""
+    rng = np.random.default_rng(seed)
+    halted = total = 0
+    for _ in range(_HALVINGS):
+        order = rng.permutation(maxima.size)
+        a, b = maxima[order[: maxima.size // 2]], maxima[order[maxima.size // 2 :]]
+        for fit_half, test_half in ((a, b), (b, a)):
+            if fit_half.size and test_half.size:
+                threshold, _ = conformal_threshold(fit_half, rate)
+                halted += int(np.sum(test_half > threshold))
+                total += test_half.size
+    return halted / total if total else 0.0
+
+
+def _calibrate(name: str, maxima: NDArray[np.float64], rate: float) -> CalibratedDetector:
     threshold, resolved = conformal_threshold(maxima, rate)
     return CalibratedDetector(name=name, threshold=threshold, target_rate=rate,
                               episodes=int(maxima.size), resolved=resolved,
@@ -216,5 +242,10 @@ def _detection(
 def _choose(names: list[str], table: dict[str, dict[str, Any]]) -> str:
     best = max(table[n]["mean_detection"] for n in names)
     tied = [n for n in names if table[n]["mean_detection"] >= best - _TIE]
-    return min(tied, key=lambda n: (table[n]["mean_delay"] if table[n]["mean_delay"] is not None
-                                    else math.inf, names.index(n)))
+
+    def key(n: str) -> tuple[float, float, int]:
+        delay = table[n]["mean_delay"]
+        return (table[n]["cv_false_halt_rate"], delay if delay is not None else math.inf,
+                names.index(n))
+
+    return min(tied, key=key)

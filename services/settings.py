@@ -107,9 +107,13 @@ class MonitorNodeSettings(_NodeSettings):
 
 
 class DemoSettings(_Settings):
-    """The end-to-end demo: all nodes on loopback, clean episodes, then the attack."""
+    """The end-to-end demo: all nodes on loopback, clean episodes, then the attack.
 
-    domain: str = "cartpole"
+    The default is a hard case: Acrobot's uniform attack moves no transition far from the
+    clean centroids, only off the clean manifold.
+    """
+
+    domain: str = "acrobot"
     attack: str = "uniform"
     clean_episodes: Annotated[int, Field(ge=1, le=1000)] = 5
     attack_episodes: Annotated[int, Field(ge=1, le=1000)] = 3

@@ -20,8 +20,8 @@ def register(subparsers: Any) -> None:
     parser = subparsers.add_parser(
         "demo", help="run env, attacker-proxy, victim and monitor on loopback, then summarise"
     )
-    parser.add_argument("--domain", default="cartpole")
-    parser.add_argument("--attack", default="uniform")
+    parser.add_argument("--domain", default=DemoSettings.model_fields["domain"].default)
+    parser.add_argument("--attack", default=DemoSettings.model_fields["attack"].default)
     parser.add_argument("--clean-episodes", type=int, default=5)
     parser.add_argument("--attack-episodes", type=int, default=3)
     parser.add_argument("--detector", type=detector_name, default=None, help=detector_help())

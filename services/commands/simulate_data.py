@@ -1,7 +1,8 @@
 """`rlguard simulate-data --out DIR`: our simulators' transitions in the authors' text format.
 
 For each domain, `DIR/<domain>/w-0.7/` gets standard_transitions.txt (H = 200 clean episodes of
-the shipped victim), validation.txt (100 more, another seed), uniform.txt, strategic.txt,
+the shipped victim), validation.txt (800 more, another seed: 400 calibrate, 400 are clean test
+episodes, so that 1 false halt per 100 can be resolved), uniform.txt, strategic.txt,
 q_attack.txt (our qvalue attack) and multiobj.txt (mo-0.7), N attacked episodes each;
 `DIR/<domain>/w-0.2/` gets copies of the clean files and multiobj.txt (mo-0.2). Then
 `rlguard paper-data DIR --json OUT` runs the paper's evaluation on all of it. Seeded: the same
@@ -33,7 +34,7 @@ def _domains(text: str) -> tuple[str, ...]:
 
 
 def register(subparsers: Any) -> None:
-    from evaluation.export import DEFAULT_ATTACK_EPISODES, DOMAIN_ORDER
+    from evaluation.export import DEFAULT_ATTACK_EPISODES, DOMAIN_ORDER, VALIDATION_EPISODES
 
     p = subparsers.add_parser(
         "simulate-data",
@@ -55,7 +56,8 @@ def register(subparsers: Any) -> None:
         help=f"episodes per attack file (default {DEFAULT_ATTACK_EPISODES})",
     )
     p.add_argument("--clean-episodes", type=int, default=200, help="H (default the paper's 200)")
-    p.add_argument("--validation-episodes", type=int, default=100, help="default 100")
+    p.add_argument("--validation-episodes", type=int, default=VALIDATION_EPISODES,
+                   help=f"default {VALIDATION_EPISODES}")
     p.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
     p.add_argument(
         "--timed-in-every-folder",

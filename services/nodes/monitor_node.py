@@ -84,13 +84,15 @@ class MonitorNode(Node):
             msg = f"{message.kind} of run {message.run_id!r} published on run {run_id!r}'s key"
             raise ProtocolError(msg)
         if isinstance(message, EpisodeStart):
-            self._stream_for(run_id).reset()  # evidence does not carry across episodes
+            self._stream_for(run_id).reset(message.episode)  # evidence is per episode
             return
         self._score(run_id, message)
 
     def _score(self, run_id: str, transition: Transition) -> None:
         row = self.layout.vectorize(transition.s, transition.a, transition.s_next, transition.r)
-        verdict = self._stream_for(run_id).score_one(row)
+        stream = self._stream_for(run_id)
+        stream.enter(transition.episode)
+        verdict = stream.score_one(row)
         keys = self._keys(run_id)
         score = Score(
             run_id=run_id,

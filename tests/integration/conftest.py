@@ -6,22 +6,17 @@ import queue
 import threading
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import pytest
 
-from monitor.features import TransitionLayout
-from monitor.partition import fit_partition
 from protocol import Message, ProtocolError, decode
 from services.bus import Bus, Delivery
 from services.demo import free_port
 from services.nodes.base import NodeStats
 from services.runner import NodeSettings, run_node
 from services.settings import BusSettings
-from simulators.domains import make_env
-from simulators.victims import load_victim
 
 TEST_TIMEOUT_S = 60.0
 
@@ -80,27 +75,12 @@ def hub() -> Iterator[Hub]:
     assert not any(t.is_alive() for t in h.threads), "a node thread did not stop"
 
 
+SHIPPED = Path(__file__).resolve().parents[2] / "monitor" / "partitions"
+
+
 @pytest.fixture(scope="session")
-def cartpole_partition(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A small partition of clean CartPole transitions, calibrated to the clean maximum."""
-    victim = load_victim("cartpole")
-    env = make_env("cartpole", seed=500)
-    rows, episodes = [], []
-    for episode in range(12):
-        obs, _ = env.reset(seed=500 + episode)
-        done = False
-        while not done:
-            action = victim.act(obs)
-            nxt, reward, terminated, truncated, _ = env.step(action)
-            rows.append(np.concatenate([obs, [action], nxt, [reward]]))
-            episodes.append(episode)
-            obs, done = nxt, terminated or truncated
-    X = np.asarray(rows)
-    partition = fit_partition(X, 32, seed=0, env_id="cartpole", layout=TransitionLayout(4))
-    # Threshold well above the clean maximum: clean test episodes must not be halted.
-    partition = partition.with_calibration(X, 0.0).with_sequential(X, np.array(episodes), 0.0)
-    cal = partition.calibration
-    assert cal is not None
-    path = tmp_path_factory.mktemp("partition") / "cartpole.npz"
-    replace(partition, calibration=replace(cal, threshold=3.0 * cal.threshold)).save(path)
+def cartpole_partition() -> Path:
+    """The shipped CartPole partition, served with the thresholds it was calibrated with."""
+    path = SHIPPED / "cartpole.npz"
+    assert path.exists(), "run `make partitions` to fit the shipped partitions"
     return path

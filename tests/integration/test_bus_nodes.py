@@ -32,11 +32,11 @@ pytestmark = pytest.mark.integration
 
 
 def _start_system(hub: Hub, run_id: str, partition: Path, *, attack: str, episodes: int,
-                  attack_from: int = 0, rule: str = "calibrated",
+                  attack_from: int = 0, detector: str | None = None,
                   monitor_run_id: str | None = None) -> None:
     bus = hub.client()
     hub.start("monitor", MonitorNodeSettings(run_id=monitor_run_id or run_id,
-                                             partition=partition, bus=bus, rule=rule,
+                                             partition=partition, bus=bus, detector=detector,
                                              idle_timeout_s=30))
     hub.start("proxy", ProxyNodeSettings(run_id=run_id, attack=attack, bus=bus,
                                          attack_from_episode=attack_from, idle_timeout_s=30))
@@ -97,21 +97,32 @@ def test_clean_run_flows_through_proxy_and_loses_nothing(hub: Hub,
             assert cur.s == prev.s_next
 
 
-@pytest.mark.parametrize("rule", ["calibrated", "cusum", "page-hinkley"])
-def test_alarm_halts_the_victim(hub: Hub, cartpole_partition: Path, rule: str) -> None:
-    """Under the uniform attack the monitor alarms and the episode ends halted, at once."""
+@pytest.mark.parametrize("detector", [None, "centroid/step", "combined/window-8",
+                                      "mahalanobis/cusum-1"])
+def test_alarm_halts_the_victim(hub: Hub, cartpole_partition: Path, detector: str | None
+                                ) -> None:
+    """Under the uniform attack the monitor alarms and the episode ends halted, at once.
+
+    The shipped partition's own calibrated thresholds: None is the detector it deploys.
+    """
+    from monitor.partition import Partition
+
+    partition = Partition.load(cartpole_partition)
+    expected = detector or partition.deployed
     keys = Keys("halt")
     _observe(hub, keys)
     _start_system(hub, "halt", cartpole_partition, attack="uniform", episodes=2, attack_from=1,
-                  rule=rule)
+                  detector=detector)
     seen = hub.collect(lambda s: len(_ends(s)) == 2
                        and len(_of(s, Alarm)) >= sum(x.alarm for x in _of(s, Score)))
     clean, attacked = _ends(seen)
     assert clean.outcome != "halted"
     assert attacked.outcome == "halted"
     scores = _of(seen, Score)
-    assert {s.rule for s in scores} == {rule}
-    assert all((s.statistic is not None) == (rule != "calibrated") for s in scores)
+    assert {s.rule for s in scores} == {expected}
+    assert {s.threshold for s in scores} == {partition.threshold_of(expected)}
+    assert {s.partition_id for s in scores} == {partition.partition_id}
+    assert all(s.p_value is not None and 0 < s.p_value <= 1 for s in scores)
     alarm_steps = [s.step for s in scores if s.episode == 1 and s.alarm]
     assert alarm_steps, "no alarm in the attacked episode"
     # Every alarming score has its alarm message, with the same verdict.

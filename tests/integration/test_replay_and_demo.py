@@ -23,18 +23,22 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def _attacked_batch(partition: Partition) -> TransitionBatch:
-    """Clean-looking rows at the partition's own centroids, then five with a large s' shift."""
-    n = partition.layout.state_dim
-    rows = partition.centroids[:20]
-    s, a, s_next, r = rows[:, :n], rows[:, n], rows[:, n + 1: 2 * n + 1], rows[:, -1]
-    s_next = s_next.copy()
-    label = np.zeros(20, dtype=np.int64)
-    s_next[15:] += 5.0
-    label[15:] = 1
+    """One clean episode of the shipped victim (first 40 steps), then its s' shifted by +5 from
+    step 35 on, as a perceived stream would show it (the shift carries into the next s)."""
+    from simulators.collect import collect_clean
+    from simulators.victims import load_victim
+
+    clean = collect_clean(load_victim("cartpole"), "cartpole", 1, seed=777, progress=False)
+    keep = np.arange(40)
+    s, s_next = clean.s[keep].copy(), clean.s_next[keep].copy()
+    label = np.zeros(40, dtype=np.int64)
+    s_next[35:] += 5.0
+    s[36:] += 5.0
+    label[35:] = 1
     return TransitionBatch(
-        domain="cartpole", s=s, a=np.round(a).astype(np.int64), s_next=s_next, r=r,
-        episode=np.zeros(20, dtype=np.int64), step=np.arange(20),
-        terminated=np.zeros(20, dtype=bool), truncated=np.zeros(20, dtype=bool), label=label,
+        domain="cartpole", s=s, a=clean.a[keep], s_next=s_next, r=clean.r[keep],
+        episode=np.zeros(40, dtype=np.int64), step=np.arange(40),
+        terminated=np.zeros(40, dtype=bool), truncated=np.zeros(40, dtype=bool), label=label,
     )
 
 
@@ -45,9 +49,9 @@ def test_replayed_stream_is_scored_completely(hub: Hub, cartpole_partition: Path
                                              bus=hub.client(), idle_timeout_s=30))
     batch = _attacked_batch(partition)
     report = replay(batch, hub.client(), "replay-1", wait_s=20, progress=False)
-    assert report.sent == report.scores == 20
+    assert report.sent == report.scores == 40
     assert report.missing_scores == 0
-    assert report.first_alarm_step == 15
+    assert report.first_alarm_step == 35
     assert report.as_dict()["tpr"] == 1.0
     assert report.as_dict()["fpr"] == 0.0
 
@@ -70,9 +74,9 @@ def test_record_then_replay_round_trip(hub: Hub, cartpole_partition: Path) -> No
     assert not hub.bus.await_nodes("rec", ["recorder"], timeout_s=20)
     report = replay(batch, hub.client(), "rec", wait_s=20, progress=False)
     recorder.join(timeout=20)
-    assert report.scores == 20
+    assert report.scores == 40
     (got,) = recorded
-    assert len(got) == 20
+    assert len(got) == 40
     np.testing.assert_array_equal(got.s_next, batch.s_next)
     np.testing.assert_array_equal(got.a, batch.a)
 

@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from monitor.elbow import elbow
-from monitor.evaluation import best_deployable, paper_attack_column, paper_domain
-from monitor.metrics import adversarial_mask
-from monitor.paper_data import read_paper_file
+from evaluation.elbow import elbow
+from evaluation.harness import best_deployable, paper_attack_column, paper_domain
+from evaluation.metrics import adversarial_mask
+from evaluation.paper_data import read_paper_file
 from services.commands import elbow as elbow_cmd
 from services.commands import paper_data
 
