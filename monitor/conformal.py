@@ -19,8 +19,10 @@ the marginal one is too.
 Evidence is e = -log p (about Exp(1) on clean data). Episode-level thresholds are conformal
 order statistics of per-episode maxima: with n clean calibration episodes and target rate
 alpha, the ceil((1 - alpha)(n + 1))-th smallest maximum bounds the false-halt probability of a
-new clean episode by alpha (exchangeable episodes). Below the resolution (n + 1 < 1 / alpha)
-the largest maximum is used and the calibration says it cannot resolve the target.
+new clean episode by alpha (exchangeable episodes). Below that resolution (n + 1 < 1 / alpha)
+no order statistic will do; the threshold is then extrapolated from an exponential fitted to
+the excesses of the top fifth of the maxima (at least 5), and never below the largest one, and
+the calibration says it did not resolve the target.
 """
 
 from __future__ import annotations
@@ -188,6 +190,8 @@ class Reference:
             raise MonitorError("a stratified reference needs each row's centroid distance")
         which = np.searchsorted(self.edges, np.asarray(distances, dtype=np.float64),
                                 side="right")
+        if x.size == 1:  # the per-step path: one stratum, no masks
+            return self.parts[int(which.ravel()[0])].p_values(x)
         p = np.empty(x.shape, dtype=np.float64)
         for i, part in enumerate(self.parts):
             rows = which == i
@@ -232,7 +236,7 @@ def episode_maxima(values: ArrayLike, episodes: ArrayLike) -> NDArray[np.float64
 def conformal_threshold(maxima: ArrayLike, alpha: float) -> tuple[float, bool]:
     """(threshold, resolved): P(new clean maximum > threshold) <= alpha when resolved.
 
-    Unresolved (too few episodes for alpha) gives the largest maximum.
+    Unresolved (too few episodes for alpha): the tail-model extrapolation, at least the largest.
     """
     a = float(alpha)
     if not 0.0 < a < 1.0 or math.isnan(a):
@@ -245,8 +249,20 @@ def conformal_threshold(maxima: ArrayLike, alpha: float) -> tuple[float, bool]:
         raise MonitorError("clean statistics contain NaN or inf")
     rank = math.ceil((1.0 - a) * (m.size + 1))  # 1-based
     if rank > m.size:
-        return float(m[-1]), False
+        return _tail_threshold(m, a), False
     return float(m[rank - 1]), True
+
+
+def _tail_threshold(m: NDArray[np.float64], alpha: float) -> float:
+    """u + beta * log(k / (n alpha)): where an exponential tail above the k-th largest puts
+    the exceedance probability at alpha."""
+    n = m.size
+    k = min(n, max(5, n // 5))
+    if k < 2:
+        return float(m[-1])
+    u = float(m[n - k])
+    beta = float(np.mean(m[n - k :] - u))
+    return max(float(m[-1]), u + beta * math.log(k / (n * alpha)))
 
 
 def clopper_pearson(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:

@@ -117,12 +117,20 @@ class MahalanobisScore(ScoreModel):
         if self.candidates < 1:
             raise PartitionError("mahalanobis needs at least one candidate cluster")
 
+    def _candidate_search(self, centroids: NDArray[np.float64]
+                          ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(centroids^T, |c|^2), computed once per partition (the per-step path reuses them)."""
+        cached = getattr(self, "_search", None)
+        if cached is None or cached[0] is not centroids:
+            cached = (centroids, np.ascontiguousarray(centroids.T), _fixed_order_sq_norm(centroids))
+            self._search = cached
+        return cached[1], cached[2]
+
     def score(self, batch: ScoringBatch) -> NDArray[np.float64]:
         Z = batch.Z
         k = self.means.shape[0]
         m = min(self.candidates, k)
-        c_t = np.ascontiguousarray(batch.centroids.T)
-        c_norm2 = _fixed_order_sq_norm(batch.centroids)
+        c_t, c_norm2 = self._candidate_search(batch.centroids)
         out = np.empty(len(Z), dtype=np.float64)
         for start in range(0, len(Z), _CHUNK_ROWS):
             z = Z[start : start + _CHUNK_ROWS]
