@@ -13,6 +13,7 @@ from protocol.messages import (
     ErrorReport,
     GroundTruth,
     Message,
+    NodeState,
     Score,
     Transition,
 )
@@ -28,6 +29,7 @@ __all__ = [
     "GroundTruth",
     "Keys",
     "Message",
+    "NodeState",
     "ProtocolError",
     "RecordFileError",
     "RlguardError",

@@ -89,9 +89,24 @@ class Keys:
     def error(self, node: NodeName | Literal["*"]) -> str:
         return self._key("error", node)
 
-    def alive(self, node: NodeName | Literal["*"]) -> str:
-        """A node's liveliness token (a killed node's token vanishes at once)."""
-        return self._key("alive", node)
+    def alive(self, node: NodeName | Literal["*"], detail: str | None = None) -> str:
+        """A node's liveliness token (a killed node's token vanishes at once).
+
+        The monitor's token carries its partition id as `detail`
+        (`alive/monitor/<partition_id>`), so a victim knows whose verdicts it will get.
+        """
+        if detail is None:
+            return self._key("alive", node)
+        return self._key("alive", node, detail)
+
+    @property
+    def alive_all(self) -> str:
+        """Every liveliness token of the run, with or without a detail."""
+        return self._key("alive", "**")
+
+    def state(self, node: NodeName | Literal["*"]) -> str:
+        """A node's fail-safe state (`NodeState`), e.g. the victim going unguarded."""
+        return self._key("state", node)
 
 
 def run_id_of(key: str) -> str:

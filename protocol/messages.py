@@ -21,6 +21,9 @@ RunId = Annotated[str, Field(min_length=1, max_length=128, pattern=RUN_ID_PATTER
 Count = Annotated[int, Field(ge=0)]
 ControlCommand = Literal["halt", "resume", "attack_on", "attack_off", "stop"]
 AttackTarget = Literal["state", "action", "reward"]
+#: `guarded`: a monitor of the trusted partition is alive for the run; `unguarded`: none is.
+GuardState = Literal["guarded", "unguarded"]
+PartitionId = Annotated[str, Field(min_length=1, max_length=64)]
 
 
 def now() -> float:
@@ -141,6 +144,20 @@ class Control(_Message):
     reason: Annotated[str, Field(max_length=512)] = ""
 
 
+class NodeState(_Message):
+    """A node's fail-safe state: guarded or not, acting or suspended, verdicts it rejected."""
+
+    kind: Literal["node_state"] = "node_state"
+    node: Annotated[str, Field(min_length=1, max_length=64)]
+    state: GuardState
+    acting: StrictBool
+    #: The partition whose verdicts the node trusts (None: not pinned yet).
+    partition_id: PartitionId | None = None
+    #: Scores and alarms rejected so far because they came from another partition.
+    rejected_verdicts: Count = 0
+    reason: Annotated[str, Field(max_length=512)] = ""
+
+
 class EpisodeEnd(_Message):
     """An episode is over: by termination, truncation (K steps) or a halt."""
 
@@ -172,6 +189,7 @@ Message = (
     | Control
     | EpisodeEnd
     | ErrorReport
+    | NodeState
 )
 
 MESSAGE_TYPES: dict[str, type[_Message]] = {
@@ -186,5 +204,6 @@ MESSAGE_TYPES: dict[str, type[_Message]] = {
         Control,
         EpisodeEnd,
         ErrorReport,
+        NodeState,
     )
 }

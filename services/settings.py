@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Literal, get_args
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from protocol.messages import RunId
 
@@ -22,17 +22,59 @@ class _Settings(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
 
+#: `dev`: no authentication (loopback only). `secure`: the session authenticates (usrpwd and/or
+#: mTLS) to a router whose access control decides what each identity may put.
+BusProfile = Literal["dev", "secure"]
+
+
 class BusSettings(_Settings):
     """How a node joins the zenoh bus: explicit endpoints, no multicast scouting.
 
     Nodes are clients of one router (the demo hub, or `rlguard router`): the router knows every
     subscription, so a node that has seen its peers alive cannot publish into a void.
+    A `zenoh_config` file (json5, also readable by `zenohd -c`) is the base; the fields here are
+    merged over it.
     """
 
     mode: Literal["peer", "client", "router"] = "client"
     listen: list[Endpoint] = Field(default_factory=list)
     connect: list[Endpoint] = Field(default_factory=lambda: [DEFAULT_ENDPOINT])
     multicast_scouting: bool = False
+    profile: BusProfile = "dev"
+    zenoh_config: Path | None = None
+    #: usrpwd credentials: the user name is the identity the router's access control sees.
+    username: Annotated[str, Field(min_length=1, max_length=64)] | None = None
+    password_file: Path | None = None
+    #: mTLS on `tls/` endpoints: the certificate's common name is the identity.
+    tls_root_ca: Path | None = None
+    tls_certificate: Path | None = None
+    tls_private_key: Path | None = None
+    #: The session's lease: a frozen process (socket still open) is declared gone after about
+    #: 3/4 of it, and its liveliness tokens with it.
+    lease_ms: Annotated[int, Field(ge=100, le=60_000)] = 1000
+    #: How long a client waits for its router at start-up, retrying; bounded, then it fails.
+    connect_timeout_s: Annotated[float, Field(ge=0, le=3600)] = 30.0
+    retry_period_ms: Annotated[int, Field(ge=10, le=60_000)] = 200
+    #: Samples each stream publisher keeps so subscribers recover what a router outage lost.
+    stream_cache_samples: Annotated[int, Field(ge=1, le=1_000_000)] = 4096
+
+    @model_validator(mode="after")
+    def _profile_has_credentials(self) -> BusSettings:
+        tls = (self.tls_root_ca, self.tls_certificate, self.tls_private_key)
+        if any(tls) and not all(tls):
+            msg = "mTLS needs tls_root_ca, tls_certificate and tls_private_key together"
+            raise ValueError(msg)
+        if (self.username is None) != (self.password_file is None):
+            msg = "usrpwd needs both username and password_file"
+            raise ValueError(msg)
+        if self.profile == "secure" and self.mode != "router" and not (
+                self.username or all(tls)):
+            msg = "the secure profile needs credentials: username + password_file, or mTLS files"
+            raise ValueError(msg)
+        if self.profile == "secure" and self.mode == "router" and self.zenoh_config is None:
+            msg = "a secure router needs its zenoh_config (access control, users, certificates)"
+            raise ValueError(msg)
+        return self
 
 
 class _NodeSettings(_Settings):
@@ -78,6 +120,12 @@ class VictimNodeSettings(_NodeSettings):
     monitor_timeout_s: PositiveSeconds = 5.0
     #: What to do when the monitor's score does not come in time.
     on_monitor_timeout: Literal["halt", "act"] = "halt"
+    #: What to do while no monitor (of the expected partition) is alive for the run: `halt`
+    #: suspends the agent (and pauses the env) until one is back; `continue` acts unguarded and
+    #: says so loudly once per episode.
+    on_monitor_loss: Literal["halt", "continue"] = "halt"
+    #: The partition whose verdicts are trusted; None: the first monitor seen alive pins it.
+    expected_partition_id: Annotated[str, Field(pattern=r"^[0-9a-f]{12}$")] | None = None
 
 
 class MonitorNodeSettings(_NodeSettings):

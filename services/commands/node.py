@@ -22,6 +22,28 @@ from services.settings import (
 )
 
 
+def add_identity_arguments(parser: argparse.ArgumentParser) -> None:
+    """The zenoh config file, profile and credentials (nodes and `rlguard router`)."""
+    parser.add_argument("--profile", choices=["dev", "secure"], default="dev",
+                        help="dev: no authentication; secure: usrpwd and/or mTLS credentials"
+                        " checked by the router's access control")
+    parser.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE",
+                        help="zenoh json5 config to start from (the endpoints and credentials"
+                        " given here are merged over it)")
+    parser.add_argument("--user", default=None, dest="username",
+                        help="usrpwd user name: the identity the router's access control sees")
+    parser.add_argument("--password-file", type=Path, default=None,
+                        help="file holding the usrpwd password (kept out of argv)")
+    parser.add_argument("--tls-ca", type=Path, default=None, dest="tls_root_ca",
+                        help="mTLS: the CA certificate (PEM)")
+    parser.add_argument("--tls-cert", type=Path, default=None, dest="tls_certificate",
+                        help="mTLS: this node's certificate (PEM); its CN is its identity")
+    parser.add_argument("--tls-key", type=Path, default=None, dest="tls_private_key",
+                        help="mTLS: this node's private key (PEM)")
+    parser.add_argument("--lease-ms", type=int, default=None,
+                        help="session lease: a frozen node is declared gone after ~3/4 of it")
+
+
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     """The zenoh options every bus command shares."""
     parser.add_argument("--mode", choices=["peer", "client", "router"], default="client")
@@ -29,12 +51,28 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
                         help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
     parser.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                         help=f"endpoint to connect to (repeatable; default {DEFAULT_ENDPOINT})")
+    parser.add_argument("--connect-timeout", type=float, default=None, dest="connect_timeout_s",
+                        help="seconds to wait for the router at start-up (retrying)")
+    add_identity_arguments(parser)
+
+
+def identity_settings(args: argparse.Namespace) -> dict[str, Any]:
+    """The BusSettings fields of `add_identity_arguments` (unset ones keep their defaults)."""
+    fields = {name: getattr(args, name) for name in (
+        "profile", "zenoh_config", "username", "password_file", "tls_root_ca",
+        "tls_certificate", "tls_private_key")}
+    if args.lease_ms is not None:
+        fields["lease_ms"] = args.lease_ms
+    return fields
 
 
 def bus_settings(args: argparse.Namespace) -> BusSettings:
     connect = args.connect if args.connect is not None else ([] if args.listen else
                                                              [DEFAULT_ENDPOINT])
-    return BusSettings(mode=args.mode, listen=args.listen, connect=connect)
+    extra = identity_settings(args)
+    if args.connect_timeout_s is not None:
+        extra["connect_timeout_s"] = args.connect_timeout_s
+    return BusSettings(mode=args.mode, listen=args.listen, connect=connect, **extra)
 
 
 def settings_error(exc: ValidationError) -> str:
@@ -71,6 +109,12 @@ def register(subparsers: Any) -> None:
                         help="act without waiting for the monitor's score of each step")
     victim.add_argument("--monitor-timeout", type=float, default=5.0, dest="monitor_timeout_s")
     victim.add_argument("--on-monitor-timeout", choices=["halt", "act"], default="halt")
+    victim.add_argument("--on-monitor-loss", choices=["halt", "continue"], default="halt",
+                        help="no monitor of the trusted partition alive: suspend the agent and"
+                        " pause the env until one is back (halt), or act unguarded (continue)")
+    victim.add_argument("--expected-partition-id", default=None,
+                        help="trust only verdicts of this partition (default: the first"
+                        " monitor seen alive pins it)")
 
     monitor = kinds.add_parser("monitor", help="the detector: scores, alarms")
     monitor.add_argument("--partition", type=Path, required=True)
@@ -100,7 +144,9 @@ def _settings(args: argparse.Namespace) -> Any:
         return VictimNodeSettings(domain=args.domain, checkpoint=args.checkpoint,
                                   gate_on_monitor=args.gate_on_monitor,
                                   monitor_timeout_s=args.monitor_timeout_s,
-                                  on_monitor_timeout=args.on_monitor_timeout, **common)
+                                  on_monitor_timeout=args.on_monitor_timeout,
+                                  on_monitor_loss=args.on_monitor_loss,
+                                  expected_partition_id=args.expected_partition_id, **common)
     return MonitorNodeSettings(partition=args.partition, rule=args.rule, **common)
 
 

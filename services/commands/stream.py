@@ -1,12 +1,10 @@
-"""`rlguard router`, `rlguard replay`, `rlguard record`: the bus itself and recorded streams."""
+"""`rlguard replay`, `rlguard record`: recorded streams on the bus."""
 
 from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
-import threading
 from pathlib import Path
 from typing import Any
 
@@ -14,20 +12,11 @@ from pydantic import ValidationError
 
 from protocol import RlguardError
 from protocol.batch import TransitionBatch
-from services.bus import Bus
 from services.commands.node import add_bus_arguments, bus_settings, settings_error
 from services.recording import record, replay
-from services.settings import DEFAULT_ENDPOINT, BusSettings
 
 
 def register(subparsers: Any) -> None:
-    router = subparsers.add_parser("router", help="run the zenoh router every node connects to")
-    router.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
-                        help=f"endpoint to listen on (repeatable; default {DEFAULT_ENDPOINT})")
-    router.add_argument("--duration", type=float, default=None,
-                        help="stop after this many seconds (default: until SIGINT/SIGTERM)")
-    router.set_defaults(func=run_router)
-
     rep = subparsers.add_parser("replay", help="publish a recorded batch as a perceived stream")
     rep.add_argument("batch", type=Path, help="transition batch (.npz)")
     rep.add_argument("--run-id", default="replay")
@@ -44,22 +33,6 @@ def register(subparsers: Any) -> None:
     rec.add_argument("--out", type=Path, required=True)
     add_bus_arguments(rec)
     rec.set_defaults(func=run_record)
-
-
-def run_router(args: argparse.Namespace) -> int:
-    try:
-        settings = BusSettings(mode="router", listen=args.listen or [DEFAULT_ENDPOINT],
-                               connect=[])
-    except ValidationError as exc:
-        print(f"rlguard router: {settings_error(exc)}", file=sys.stderr)
-        return 2
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    with Bus(settings):
-        print(f"rlguard router listening on {', '.join(settings.listen)}", flush=True)
-        stop.wait(args.duration)
-    return 0
 
 
 def run_replay(args: argparse.Namespace) -> int:

@@ -46,6 +46,12 @@ class NodeStats:
     published: int = 0
     errors: int = 0
     errors_by_channel: dict[str, int] = field(default_factory=dict)
+    #: Samples the bus reported missed and unrecoverable (counted, also reported as errors).
+    lost: int = 0
+
+
+class SampleLossError(RlguardError):
+    """Samples a subscription missed and could not recover from the publisher's cache."""
 
 
 class Node(ABC):
@@ -88,9 +94,21 @@ class Node(ABC):
             self.stop()
         return self.stats
 
+    def _report_losses(self) -> None:
+        while True:
+            try:
+                loss = self.bus.losses.get_nowait()
+            except queue.Empty:
+                return
+            self.stats.lost += loss.count
+            error = SampleLossError(f"{loss.count} sample(s) from {loss.source} lost on "
+                                    f"{loss.channel} ({self.stats.lost} so far)")
+            self.report_error(loss.channel, f"{loss.channel}:{loss.source}", error)
+
     def _loop(self, stop: threading.Event | None) -> None:
         last_activity = time.monotonic()
         while not self.finished and not (stop is not None and stop.is_set()):
+            self._report_losses()
             try:
                 delivery = self.bus.inbox.get(timeout=_POLL_S)
             except queue.Empty:

@@ -34,6 +34,9 @@ class EnvNode(Node):
         self.episode_return = 0.0
         self.obs: np.ndarray = np.zeros(0)
         self.waiting_since = 0.0
+        #: Paused by a `halt` without an episode (the victim lost its monitor): no new episode
+        #: begins until `resume`.
+        self.paused = False
         bus.subscribe(self.keys.executed_action, "action")
         bus.subscribe(self.keys.control("env"), "control")
 
@@ -80,7 +83,7 @@ class EnvNode(Node):
         self.episode += 1
         if self.episode >= self.settings.episodes:
             self.finished = True
-        else:
+        elif not self.paused:
             self._begin_episode()
 
     def handle(self, delivery: Delivery) -> None:
@@ -93,9 +96,17 @@ class EnvNode(Node):
         if control.command == "stop":
             self.finished = True
         elif control.command == "halt" and control.episode in (None, self.episode):
-            log.info("env: episode %d halted at step %d (%s)", self.episode, self.step,
-                     control.reason)
+            if self.paused:
+                return
+            self.paused = control.episode is None
+            log.info("env: episode %d halted at step %d (%s)%s", self.episode, self.step,
+                     control.reason, "; paused until resume" if self.paused else "")
             self._end_episode("halted")
+        elif control.command == "resume" and self.paused:
+            log.info("env: resumed at episode %d", self.episode)
+            self.paused = False
+            if not self.finished:
+                self._begin_episode()
 
     def _on_action(self, action: Action) -> None:
         if (action.episode, action.step) != (self.episode, self.step):
@@ -133,7 +144,7 @@ class EnvNode(Node):
         self.env.close()
 
     def on_tick(self) -> None:
-        if self.finished:
+        if self.finished or self.paused:
             return
         if time.monotonic() - self.waiting_since > self.settings.action_timeout_s:
             msg = (f"no action for episode {self.episode} step {self.step} "

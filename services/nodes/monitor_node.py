@@ -60,7 +60,8 @@ class MonitorNode(Node):
         bus.subscribe(keys.control("monitor"), "control")
 
     def start(self) -> None:
-        self.bus.announce(self.settings.run_id, self.name)
+        # The token names the partition: victims trust only verdicts of the one they expect.
+        self.bus.announce(self.settings.run_id, self.name, self.partition.partition_id)
         log.info("monitor: partition %s (%s, k=%d), rule %s", self.partition.partition_id,
                  self.layout.describe(), self.partition.k, self.rule_name)
 
@@ -79,8 +80,7 @@ class MonitorNode(Node):
 
     def handle(self, delivery: Delivery) -> None:
         if delivery.channel == "control":
-            if decode_as(delivery.payload, Control).command == "stop":
-                self.finished = True
+            self._on_control(delivery.key, decode_as(delivery.payload, Control))
             return
         message = decode_stream(delivery.payload, self.layout.state_dim)
         if isinstance(message, EpisodeStart):
@@ -91,6 +91,19 @@ class MonitorNode(Node):
             msg = f"transition of run {message.run_id!r} published on run {run_id!r}'s key"
             raise ProtocolError(msg)
         self._score(run_id, message)
+
+    def _on_control(self, key: str, control: Control) -> None:
+        """`stop` ends the monitor only if addressed to all it watches.
+
+        A wildcard monitor serves every run: a stop on one run's control key must not end it
+        for the others, so it needs the wildcard key itself (`rlguard/*/control/monitor`).
+        """
+        if control.command != "stop":
+            return
+        if key != Keys(self.settings.run_id).control("monitor"):
+            msg = f"stop on {key} ignored: this monitor watches run {self.settings.run_id!r}"
+            raise ProtocolError(msg)
+        self.finished = True
 
     def _score(self, run_id: str, transition: Transition) -> None:
         row = self.layout.vectorize(transition.s, transition.a, transition.s_next, transition.r)

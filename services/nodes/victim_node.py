@@ -2,6 +2,13 @@
 
 With `gate_on_monitor`, the victim acts on a transition's s' only after the monitor has scored
 that transition: the monitor is inside the loop, and an alarm stops the very next action.
+
+The fail-safe latches: the victim watches the liveliness token of the monitors of its run
+(`alive/monitor/<partition_id>`). While none of the trusted partition is alive, it is
+`unguarded`: with `on_monitor_loss=halt` it suspends the agent and pauses the env (a `halt`
+without an episode) until such a monitor is back, then resumes both by itself; with `continue`
+it acts unguarded and logs it once per episode. Each change is published as a `NodeState` on
+`state/victim`. Scores and alarms of any other partition are rejected, counted and reported.
 """
 
 from __future__ import annotations
@@ -18,6 +25,7 @@ from protocol import (
     Control,
     EpisodeStart,
     Keys,
+    NodeState,
     ProtocolError,
     Score,
     Transition,
@@ -41,7 +49,7 @@ class _PendingStep:
 
 
 class VictimNode(Node):
-    """Chooses greedy actions from perceived observations, unless halted."""
+    """Chooses greedy actions from perceived observations, unless halted or unguarded."""
 
     name = "victim"
 
@@ -54,16 +62,45 @@ class VictimNode(Node):
         self.episode = -1
         self.halted = False  # this episode: stopped by an alarm or a halt
         self.suspended = False  # the whole agent: halted by an operator until `resume`
-        self.waiting_start: EpisodeStart | None = None  # an episode start seen while suspended
+        self.waiting_start: EpisodeStart | None = None  # an episode start seen while not acting
         self.pending: dict[int, _PendingStep] = {}  # global_step -> step waiting for its score
         self.early_scores: dict[int, Score] = {}  # scores that arrived before their transition
+        #: The partition whose verdicts are trusted (pinned by the first monitor if not set).
+        self.trusted_partition = settings.expected_partition_id
+        self.monitors: set[str] = set()  # liveliness keys of the trusted monitors alive now
+        self.env_paused = False  # this victim paused the env when its monitor went
+        self.rejected_verdicts = 0
+        self.warned_episode = -1  # the last episode logged as acting unguarded
         bus.subscribe(self.keys.perceived_stream, "stream")
         bus.subscribe(self.keys.score, "score")
         bus.subscribe(self.keys.alarm, "alarm")
         bus.subscribe(self.keys.control("victim"), "control")
+        bus.watch_liveliness(self.keys.alive("monitor", "*"), "monitor")
+
+    @property
+    def guarded(self) -> bool:
+        return bool(self.monitors)
 
     def start(self) -> None:
+        self._publish_state("no monitor seen yet")
         self.bus.announce(self.run_id, self.name)
+
+    def stop(self) -> None:
+        if self.rejected_verdicts:
+            log.warning("victim: rejected %d verdicts of partitions other than %s",
+                        self.rejected_verdicts, self.trusted_partition)
+
+    def _acting(self) -> bool:
+        if self.suspended:
+            return False
+        return self.guarded or self.settings.on_monitor_loss == "continue"
+
+    def _publish_state(self, reason: str) -> None:
+        self.publish(self.keys.state(self.name), NodeState(
+            run_id=self.run_id, node=self.name,
+            state="guarded" if self.guarded else "unguarded", acting=self._acting(),
+            partition_id=self.trusted_partition, rejected_verdicts=self.rejected_verdicts,
+            reason=reason[:512]))
 
     def handle(self, delivery: Delivery) -> None:
         match delivery.channel:
@@ -74,15 +111,86 @@ class VictimNode(Node):
                 else:
                     self._on_transition(message)
             case "score":
-                self._on_score(decode_as(delivery.payload, Score))
+                score = decode_as(delivery.payload, Score)
+                self._check_verdict(score.partition_id)
+                self._on_score(score)
             case "alarm":
                 alarm = decode_as(delivery.payload, Alarm)
+                self._check_verdict(alarm.partition_id)
                 if alarm.episode == self.episode:
                     value = alarm.distance if alarm.statistic is None else alarm.statistic
                     self._halt(f"alarm at step {alarm.step}: {value:.4g} "
                                f"> {alarm.threshold:.4g} ({alarm.rule})")
+            case "monitor":
+                self._on_monitor(delivery.key, gone=delivery.gone)
             case _:
                 self._on_control(decode_as(delivery.payload, Control))
+
+    def _check_verdict(self, partition_id: str) -> None:
+        """A verdict counts only if it comes from the trusted partition."""
+        if partition_id == self.trusted_partition:
+            return
+        self.rejected_verdicts += 1
+        trusted = self.trusted_partition or "none yet"
+        msg = (f"verdict of partition {partition_id!r} rejected (trusted: {trusted}; "
+               f"{self.rejected_verdicts} rejected)")
+        raise ProtocolError(msg)
+
+    def _on_monitor(self, key: str, *, gone: bool) -> None:
+        partition_id = key.rsplit("/", 1)[-1]
+        was_guarded = self.guarded
+        if gone:
+            self.monitors.discard(key)
+        elif self.trusted_partition is None:
+            self.trusted_partition = partition_id
+            log.info("victim: trusting the verdicts of partition %s", partition_id)
+            self.monitors.add(key)
+        elif partition_id == self.trusted_partition:
+            self.monitors.add(key)
+        else:
+            msg = (f"a monitor of partition {partition_id!r} is alive, but the victim trusts "
+                   f"{self.trusted_partition!r}: it does not guard this agent")
+            raise ProtocolError(msg)
+        if was_guarded and not self.guarded:
+            self._on_unguarded()
+        elif self.guarded and not was_guarded:
+            self._on_guarded()
+
+    def _on_unguarded(self) -> None:
+        reason = f"monitor of partition {self.trusted_partition} lost"
+        self._publish_state(reason)
+        if self.settings.on_monitor_loss == "continue":
+            self._warn_unguarded(self.episode)
+            pending = sorted(self.pending.items())
+            self.pending.clear()
+            for _, step in pending:
+                self._act(step.episode, step.next_step, step.observation)
+            return
+        log.warning("victim: %s: agent suspended, env paused until it is back", reason)
+        self.pending.clear()
+        self.halted = True
+        self.env_paused = True
+        self.publish(self.keys.control("env"),
+                     Control(run_id=self.run_id, command="halt", reason=reason))
+
+    def _on_guarded(self) -> None:
+        self._publish_state(f"monitor of partition {self.trusted_partition} alive")
+        if self.env_paused:
+            self.env_paused = False
+            log.info("victim: monitor back: resuming the env")
+            self.publish(self.keys.control("env"), Control(run_id=self.run_id, command="resume"))
+        self._take_waiting_start()
+
+    def _take_waiting_start(self) -> None:
+        start, self.waiting_start = self.waiting_start, None
+        if start is not None:
+            self._on_start(start)
+
+    def _warn_unguarded(self, episode: int) -> None:
+        if episode != self.warned_episode:
+            self.warned_episode = episode
+            log.warning("victim: ACTING UNGUARDED in episode %d: no monitor of partition %s "
+                        "is alive (--on-monitor-loss continue)", episode, self.trusted_partition)
 
     def _act(self, episode: int, step: int, observation: np.ndarray) -> None:
         action = self.victim.act(observation)
@@ -92,22 +200,24 @@ class VictimNode(Node):
         )
 
     def _on_start(self, start: EpisodeStart) -> None:
-        if self.suspended:
+        if not self._acting():
             self.waiting_start = start
             return
         self.episode = start.episode
         self.halted = False
         self.pending.clear()
         self.early_scores = {g: s for g, s in self.early_scores.items() if g >= start.global_step}
+        if not self.guarded:
+            self._warn_unguarded(start.episode)
         self._act(start.episode, 0, np.asarray(start.observation, dtype=np.float64))
 
     def _on_transition(self, transition: Transition) -> None:
-        if transition.episode != self.episode or self.halted:
+        if transition.episode != self.episode or self.halted or not self._acting():
             return
         if transition.terminated or transition.truncated:
             return  # the env ends the episode; nothing to act on
         observation = np.asarray(transition.s_next, dtype=np.float64)
-        if not self.settings.gate_on_monitor:
+        if not self.settings.gate_on_monitor or not self.guarded:
             self._act(transition.episode, transition.step + 1, observation)
             return
         pending = _PendingStep(
@@ -160,9 +270,8 @@ class VictimNode(Node):
                 self._halt(control.reason or "halt requested")
         elif control.command == "resume":
             self.suspended = False
-            start, self.waiting_start = self.waiting_start, None
-            if start is not None:
-                self._on_start(start)
+            if self._acting():
+                self._take_waiting_start()
         elif control.command == "stop":
             self.finished = True
 

@@ -180,8 +180,9 @@ def test_attack_on_control_switches_the_proxy(hub: Hub) -> None:
     bus = hub.client()
     hub.start("proxy", ProxyNodeSettings(run_id="toggle", attack="uniform", bus=bus,
                                          attack_from_episode=1000, idle_timeout_s=30))
+    # No monitor in this run: the victim acts unguarded by choice.
     hub.start("victim", VictimNodeSettings(run_id="toggle", gate_on_monitor=False, bus=bus,
-                                           idle_timeout_s=30))
+                                           on_monitor_loss="continue", idle_timeout_s=30))
     assert not hub.bus.await_nodes("toggle", ["proxy", "victim"], timeout_s=20)
     hub.bus.publish(keys.control("proxy"), Control(run_id="toggle", command="attack_on"))
     hub.start("env", EnvNodeSettings(run_id="toggle", episodes=1, seed=3, bus=bus,

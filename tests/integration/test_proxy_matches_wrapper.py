@@ -45,8 +45,9 @@ def test_proxy_node_and_wrapper_agree(hub: Hub, attack: str) -> None:
     bus = hub.client()
     hub.start("proxy", ProxyNodeSettings(run_id=run_id, attack=attack, seed=SEED, bus=bus,
                                          idle_timeout_s=30))
+    # No monitor in this run: the victim acts unguarded by choice.
     hub.start("victim", VictimNodeSettings(run_id=run_id, gate_on_monitor=False, bus=bus,
-                                           idle_timeout_s=30))
+                                           on_monitor_loss="continue", idle_timeout_s=30))
     hub.start("env", EnvNodeSettings(run_id=run_id, episodes=2, seed=SEED, bus=bus,
                                      await_nodes=["proxy", "victim"], idle_timeout_s=30))
 

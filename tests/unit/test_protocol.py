@@ -19,6 +19,7 @@ from protocol import (
     ErrorReport,
     GroundTruth,
     Keys,
+    NodeState,
     ProtocolError,
     Score,
     Transition,
@@ -135,6 +136,16 @@ STRATEGIES: dict[str, st.SearchStrategy[object]] = {
             key=st.text(max_size=40),
             error=st.text(max_size=80),
             error_count=counts,
+        ),
+    "node_state": st.builds(
+            NodeState,
+            run_id=run_ids,
+            node=names,
+            state=st.sampled_from(["guarded", "unguarded"]),
+            acting=st.booleans(),
+            partition_id=st.none() | names,
+            rejected_verdicts=counts,
+            reason=st.text(max_size=40),
         ),
 }
 messages = st.one_of(*STRATEGIES.values())

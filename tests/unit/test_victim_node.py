@@ -1,11 +1,28 @@
-"""The victim node's decisions, driven without a bus (a recording stand-in for it)."""
+"""The victim node's decisions, driven without a bus (a recording stand-in for it).
+
+Over a real bus, the same decisions are tested in tests/integration/test_failsafe.py.
+"""
 
 from __future__ import annotations
 
 import queue
 from dataclasses import dataclass, field
 
-from protocol import Action, Control, EpisodeStart, Keys, Message, Score, Transition, encode
+import pytest
+
+from protocol import (
+    Action,
+    Alarm,
+    Control,
+    EpisodeStart,
+    Keys,
+    Message,
+    NodeState,
+    ProtocolError,
+    Score,
+    Transition,
+    encode,
+)
 from services.bus import Delivery
 from services.nodes.victim_node import VictimNode
 from services.settings import VictimNodeSettings
@@ -24,16 +41,29 @@ class RecordingBus:
     def subscribe(self, key_expr: str, channel: str) -> None:
         pass
 
-    def announce(self, run_id: str, node: str) -> None:
+    def watch_liveliness(self, key_expr: str, channel: str) -> None:
+        pass
+
+    def announce(self, run_id: str, node: str, detail: str | None = None) -> None:
         pass
 
     def publish(self, key: str, message: Message) -> None:
         self.published.append((key, message))
 
 
-def _node() -> tuple[VictimNode, RecordingBus]:
+PARTITION = "0123456789ab"
+
+
+def _node(*, monitor: bool = True, **settings: object) -> tuple[VictimNode, RecordingBus]:
     bus = RecordingBus()
-    return VictimNode(VictimNodeSettings(run_id=RUN), bus), bus  # type: ignore[arg-type]
+    node = VictimNode(VictimNodeSettings(run_id=RUN, **settings), bus)  # type: ignore[arg-type]
+    if monitor:
+        _monitor(node, PARTITION)
+    return node, bus
+
+
+def _monitor(node: VictimNode, partition_id: str, *, gone: bool = False) -> None:
+    node.handle(Delivery("monitor", KEYS.alive("monitor", partition_id), b"", gone=gone))
 
 
 def _feed(node: VictimNode, channel: str, message: Message) -> None:
@@ -53,7 +83,7 @@ def _transition(step: int) -> Transition:
 def _score(step: int, alarm: bool) -> Score:
     return Score(run_id=RUN, episode=0, step=step, global_step=step, distance=0.1,
                  nearest_cluster=0, threshold=0.5, alarm=alarm, rule="calibrated",
-                 paper_threshold=0.05, paper_alarm=True, partition_id="p")
+                 paper_threshold=0.05, paper_alarm=True, partition_id=PARTITION)
 
 
 def _actions(bus: RecordingBus) -> list[Action]:
@@ -99,3 +129,83 @@ def test_operator_halt_suspends_until_resume() -> None:
     assert [a.episode for a in _actions(bus)] == [0]  # suspended: no action in episode 1
     _feed(node, "control", Control(run_id=RUN, command="resume"))
     assert [(a.episode, a.step) for a in _actions(bus)] == [(0, 0), (1, 0)]
+
+
+def _states(bus: RecordingBus) -> list[NodeState]:
+    return [m for _, m in bus.published if isinstance(m, NodeState)]
+
+
+def test_monitor_loss_suspends_pauses_the_env_and_resumes_when_it_is_back() -> None:
+    """Losing the monitor: one halt without episode (env paused), no action until it is back."""
+    node, bus = _node()
+    _feed(node, "stream", _start(0))
+    _feed(node, "stream", _transition(0))  # waiting for its score
+    _monitor(node, PARTITION, gone=True)
+    halts = _halts(bus)
+    lost = f"monitor of partition {PARTITION} lost"
+    assert [(h.episode, h.reason) for h in halts] == [(None, lost)]
+    assert [(s.state, s.acting) for s in _states(bus)][-1] == ("unguarded", False)
+    _feed(node, "score", _score(0, alarm=False))  # a late score acts no more
+    _feed(node, "stream", _start(1))
+    assert [a.step for a in _actions(bus)] == [0]
+    _monitor(node, PARTITION)
+    resumes = [m for k, m in bus.published if isinstance(m, Control) and m.command == "resume"]
+    assert len(resumes) == 1
+    assert [(s.state, s.acting) for s in _states(bus)][-1] == ("guarded", True)
+    assert [(a.episode, a.step) for a in _actions(bus)] == [(0, 0), (1, 0)]
+
+
+def test_no_monitor_yet_holds_the_episode_start() -> None:
+    """A victim started before its monitor does not act until the monitor is alive."""
+    node, bus = _node(monitor=False)
+    node.start()
+    _feed(node, "stream", _start(0))
+    assert not _actions(bus)
+    assert not _halts(bus)  # nothing to pause: the env waits for the first action
+    _monitor(node, PARTITION)
+    assert node.trusted_partition == PARTITION
+    assert [a.step for a in _actions(bus)] == [0]
+
+
+def test_continue_acts_unguarded_and_says_so_once_per_episode(
+        caplog: pytest.LogCaptureFixture) -> None:
+    node, bus = _node(on_monitor_loss="continue")
+    _feed(node, "stream", _start(0))
+    _feed(node, "stream", _transition(0))
+    _monitor(node, PARTITION, gone=True)
+    assert [a.step for a in _actions(bus)] == [0, 1]  # the pending step is released
+    for step in (1, 2, 3):
+        _feed(node, "stream", _transition(step))
+    assert [a.step for a in _actions(bus)] == [0, 1, 2, 3, 4]
+    assert not _halts(bus)
+    _feed(node, "stream", _start(1))
+    loud = [r for r in caplog.records if "ACTING UNGUARDED" in r.getMessage()]
+    assert [r.getMessage().split("episode ")[1][0] for r in loud] == ["0", "1"]
+    assert _states(bus)[-1].state == "unguarded"
+    assert _states(bus)[-1].acting
+
+
+def test_verdicts_of_another_partition_are_rejected_and_counted() -> None:
+    """A score or alarm of a partition other than the trusted one decides nothing."""
+    node, bus = _node()
+    _feed(node, "stream", _start(0))
+    _feed(node, "stream", _transition(0))
+    foreign = _score(0, alarm=True).model_copy(update={"partition_id": "ffffffffffff"})
+    with pytest.raises(ProtocolError, match="1 rejected"):
+        _feed(node, "score", foreign)
+    alarm = Alarm(run_id=RUN, episode=0, step=0, global_step=0, distance=9.0, threshold=0.5,
+                  rule="calibrated", partition_id="ffffffffffff")
+    with pytest.raises(ProtocolError, match="2 rejected"):
+        _feed(node, "alarm", alarm)
+    assert not _halts(bus)
+    _feed(node, "score", _score(0, alarm=False))
+    assert [a.step for a in _actions(bus)] == [0, 1]
+    assert node.rejected_verdicts == 2
+
+
+def test_a_monitor_of_another_partition_does_not_guard() -> None:
+    node, bus = _node(monitor=False, expected_partition_id=PARTITION)
+    with pytest.raises(ProtocolError, match="does not guard"):
+        _monitor(node, "ffffffffffff")
+    _feed(node, "stream", _start(0))
+    assert not _actions(bus)

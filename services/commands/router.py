@@ -1,0 +1,54 @@
+"""`rlguard router`: the zenoh router every node connects to (the same json5 as `zenohd -c`)."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+from typing import Any
+
+from pydantic import ValidationError
+
+from protocol import RlguardError
+from services.bus import Bus
+from services.commands.node import add_identity_arguments, identity_settings, settings_error
+from services.settings import DEFAULT_ENDPOINT, BusSettings
+
+
+def register(subparsers: Any) -> None:
+    router = subparsers.add_parser("router", help="run the zenoh router every node connects to")
+    router.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                        help=f"endpoint to listen on (repeatable; default {DEFAULT_ENDPOINT},"
+                        " or the config file's)")
+    router.add_argument("--duration", type=float, default=None,
+                        help="stop after this many seconds (default: until SIGINT/SIGTERM)")
+    add_identity_arguments(router)
+    router.set_defaults(func=run_router)
+
+
+def router_settings(args: argparse.Namespace) -> BusSettings:
+    """The router's bus settings; a config file's own endpoints stand unless --listen is given."""
+    listen = args.listen or ([] if args.zenoh_config is not None else [DEFAULT_ENDPOINT])
+    return BusSettings(mode="router", listen=listen, connect=[], **identity_settings(args))
+
+
+def run_router(args: argparse.Namespace) -> int:
+    try:
+        settings = router_settings(args)
+    except ValidationError as exc:
+        print(f"rlguard router: {settings_error(exc)}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        bus = Bus(settings)
+    except RlguardError as exc:
+        print(f"rlguard router: {exc}", file=sys.stderr)
+        return 2
+    with bus:
+        where = ", ".join(settings.listen) or f"the endpoints of {settings.zenoh_config}"
+        print(f"rlguard router listening on {where} (profile {settings.profile})", flush=True)
+        stop.wait(args.duration)
+    return 0
