@@ -85,6 +85,8 @@ def zenoh_config(settings: BusSettings) -> zenoh.Config:
         entries["transport/auth/usrpwd/user"] = settings.username
         entries["transport/auth/usrpwd/password"] = _read_secret(settings.password_file,
                                                                   "password")
+    if settings.usrpwd_dictionary is not None:
+        entries["transport/auth/usrpwd/dictionary_file"] = str(settings.usrpwd_dictionary)
     if settings.tls_root_ca is not None:
         side = "listen" if settings.mode == "router" else "connect"
         entries["transport/link/tls/root_ca_certificate"] = str(settings.tls_root_ca)

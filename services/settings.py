@@ -45,6 +45,8 @@ class BusSettings(_Settings):
     #: usrpwd credentials: the user name is the identity the router's access control sees.
     username: Annotated[str, Field(min_length=1, max_length=64)] | None = None
     password_file: Path | None = None
+    #: A router's usrpwd dictionary (`user:password` lines), over the config file's.
+    usrpwd_dictionary: Path | None = None
     #: mTLS on `tls/` endpoints: the certificate's common name is the identity.
     tls_root_ca: Path | None = None
     tls_certificate: Path | None = None

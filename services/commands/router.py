@@ -6,6 +6,7 @@ import argparse
 import signal
 import sys
 import threading
+from pathlib import Path
 from typing import Any
 
 from pydantic import ValidationError
@@ -23,6 +24,8 @@ def register(subparsers: Any) -> None:
                         " or the config file's)")
     router.add_argument("--duration", type=float, default=None,
                         help="stop after this many seconds (default: until SIGINT/SIGTERM)")
+    router.add_argument("--users", type=Path, default=None, dest="usrpwd_dictionary",
+                        help="usrpwd dictionary (user:password lines), over the config file's")
     add_identity_arguments(router)
     router.set_defaults(func=run_router)
 
@@ -30,7 +33,8 @@ def register(subparsers: Any) -> None:
 def router_settings(args: argparse.Namespace) -> BusSettings:
     """The router's bus settings; a config file's own endpoints stand unless --listen is given."""
     listen = args.listen or ([] if args.zenoh_config is not None else [DEFAULT_ENDPOINT])
-    return BusSettings(mode="router", listen=listen, connect=[], **identity_settings(args))
+    return BusSettings(mode="router", listen=listen, connect=[],
+                       usrpwd_dictionary=args.usrpwd_dictionary, **identity_settings(args))
 
 
 def run_router(args: argparse.Namespace) -> int:

@@ -1,0 +1,106 @@
+"""`rlguard certs --out DIR`: dev credentials for the secure profile (never for production).
+
+It writes a dev CA, a router certificate (SANs for the addresses nodes connect to), one client
+certificate per identity (the CN is the identity the router's access control matches), and
+usrpwd credentials: `users.txt` for the router and `<identity>.password` for each node.
+Made with the `openssl` command line tool.
+"""
+
+from __future__ import annotations
+
+import argparse
+import secrets
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+#: The identities of config/router-secure.json5.
+IDENTITIES = ("monitor", "env", "proxy", "victim", "operator", "observer")
+DEFAULT_HOSTS = ("localhost", "router", "127.0.0.1")
+
+
+class CertsError(Exception):
+    """openssl is missing or failed."""
+
+
+def register(subparsers: Any) -> None:
+    parser = subparsers.add_parser("certs", help="make dev credentials for the secure profile")
+    parser.add_argument("--out", type=Path, required=True, help="folder to write them into")
+    parser.add_argument("--host", action="append", default=None, dest="hosts",
+                        help="router address nodes connect to, for its certificate's SANs"
+                        f" (repeatable; default {', '.join(DEFAULT_HOSTS)})")
+    parser.add_argument("--days", type=int, default=365)
+    parser.add_argument("--force", action="store_true", help="overwrite existing files")
+    parser.set_defaults(func=run)
+
+
+def _openssl(*args: str) -> None:
+    result = subprocess.run(["openssl", *args], capture_output=True, text=True, check=False)
+    if result.returncode != 0:
+        msg = f"openssl {args[0]} failed: {result.stderr.strip()[-500:]}"
+        raise CertsError(msg)
+
+
+def _san(hosts: list[str]) -> str:
+    names = []
+    for host in hosts:
+        kind = "IP" if host.replace(".", "").isdigit() or ":" in host else "DNS"
+        names.append(f"{kind}:{host}")
+    return "subjectAltName=" + ",".join(names)
+
+
+def _signed(out: Path, name: str, days: int, extension: str | None) -> None:
+    key, csr, cert = out / f"{name}.key", out / f"{name}.csr", out / f"{name}.pem"
+    _openssl("req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes",
+             "-keyout", str(key), "-out", str(csr), "-subj", f"/CN={name}")
+    extra = ["-extfile", str(out / f"{name}.ext")] if extension else []
+    if extension:
+        (out / f"{name}.ext").write_text(extension + "\n")
+    _openssl("x509", "-req", "-in", str(csr), "-CA", str(out / "ca.pem"), "-CAkey",
+             str(out / "ca.key"), "-CAcreateserial", "-days", str(days), "-out", str(cert),
+             *extra)
+    csr.unlink()
+    if extension:
+        (out / f"{name}.ext").unlink()
+    key.chmod(0o600)
+
+
+def make_credentials(out: Path, hosts: list[str], days: int = 365) -> dict[str, str]:
+    """Write the CA, certificates and passwords into `out`; returns user -> password."""
+    if shutil.which("openssl") is None:
+        msg = "the openssl command is needed to make certificates"
+        raise CertsError(msg)
+    out.mkdir(parents=True, exist_ok=True)
+    _openssl("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1",
+             "-nodes", "-keyout", str(out / "ca.key"), "-out", str(out / "ca.pem"),
+             "-days", str(days), "-subj", "/CN=rlguard dev CA")
+    (out / "ca.key").chmod(0o600)
+    _signed(out, "router", days, _san(hosts))
+    passwords = {}
+    for identity in IDENTITIES:
+        _signed(out, identity, days, None)
+        passwords[identity] = secrets.token_urlsafe(18)
+        path = out / f"{identity}.password"
+        path.write_text(passwords[identity] + "\n")
+        path.chmod(0o600)
+    users = out / "users.txt"
+    users.write_text("".join(f"{user}:{password}\n" for user, password in passwords.items()))
+    users.chmod(0o600)
+    return passwords
+
+
+def run(args: argparse.Namespace) -> int:
+    if (args.out / "ca.pem").exists() and not args.force:
+        print(f"rlguard certs: {args.out} already holds credentials (--force overwrites)",
+              file=sys.stderr)
+        return 2
+    try:
+        make_credentials(args.out, args.hosts or list(DEFAULT_HOSTS), args.days)
+    except (CertsError, OSError) as exc:
+        print(f"rlguard certs: {exc}", file=sys.stderr)
+        return 2
+    print(f"dev CA, router and {len(IDENTITIES)} identity certificates, users.txt and "
+          f"password files written to {args.out} (dev only: keep them out of version control)")
+    return 0

@@ -1,0 +1,187 @@
+"""The secure profile over a real loopback bus: the router's access control, not the nodes,
+decides who may publish what. Forged alarms and controls are dropped under `secure` and
+delivered under `dev` (the same test, so it can fail either way)."""
+
+from __future__ import annotations
+
+import queue
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from protocol import Alarm, Control, EpisodeEnd, ErrorReport, Keys, Score, Transition, decode
+from services.bus import Bus, BusError
+from services.commands.certs import make_credentials
+from services.demo import free_port
+from services.settings import (
+    BusSettings,
+    EnvNodeSettings,
+    MonitorNodeSettings,
+    ProxyNodeSettings,
+    VictimNodeSettings,
+)
+
+from .conftest import Hub
+
+pytestmark = pytest.mark.integration
+REPO = Path(__file__).resolve().parents[2]
+SECURE_CONFIG = REPO / "config" / "router-secure.json5"
+RUN = "trust"
+
+
+@pytest.fixture(scope="session")
+def credentials(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("secrets")
+    make_credentials(out, ["127.0.0.1"])
+    return out
+
+
+def identity(credentials: Path, endpoint: str, user: str, **extra: object) -> BusSettings:
+    return BusSettings(profile="secure", connect=[endpoint], username=user,
+                       password_file=credentials / f"{user}.password", **extra)
+
+
+@pytest.fixture
+def secure_hub(credentials: Path) -> Iterator[Hub]:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    bus = Bus(BusSettings(mode="router", profile="secure", zenoh_config=SECURE_CONFIG,
+                          listen=[endpoint], connect=[],
+                          usrpwd_dictionary=credentials / "users.txt"))
+    h = Hub(bus, endpoint)
+    try:
+        yield h
+    finally:
+        h.stop.set()
+        for thread in h.threads:
+            thread.join(timeout=10)
+        bus.close()
+
+
+def _alarm(partition_id: str = "0123456789ab") -> Alarm:
+    return Alarm(run_id=RUN, episode=0, step=3, global_step=3, distance=9.0, threshold=1.0,
+                 rule="calibrated", partition_id=partition_id)
+
+
+def _received(bus: Bus, count: int, timeout_s: float) -> list[tuple[str, object]]:
+    got: list[tuple[str, object]] = []
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and len(got) < count:
+        try:
+            delivery = bus.inbox.get(timeout=0.05)
+        except queue.Empty:
+            continue
+        got.append((delivery.channel, decode(delivery.payload)))
+    return got
+
+
+def forged_deliveries(receiver: BusSettings, forger: BusSettings,
+                      authorised: dict[str, BusSettings], timeout_s: float = 2.0
+                      ) -> dict[str, int]:
+    """How many forged alarms / controls reach a subscriber, next to authorised ones.
+
+    The authorised publications are sent after the forged ones on the same keys: once they
+    have arrived, anything forged that was going to be delivered has been.
+    """
+    keys = Keys(RUN)
+    with Bus(receiver) as rx, Bus(forger) as fx:
+        rx.subscribe(keys.alarm, "alarm")
+        rx.subscribe(keys.control("monitor"), "control")
+        time.sleep(0.3)  # the subscriptions reach the router
+        forged_alarm = _alarm("forgedforged")
+        forged_control = Control(run_id=RUN, command="stop", reason="forged")
+        fx.publish(keys.alarm, forged_alarm)
+        fx.publish(keys.control("monitor"), forged_control)
+        with Bus(authorised["alarm"]) as monitor, Bus(authorised["control"]) as operator:
+            time.sleep(0.3)
+            monitor.publish(keys.alarm, _alarm())
+            operator.publish(keys.control("monitor"), Control(run_id=RUN, command="halt"))
+            got = _received(rx, 4, timeout_s)
+    alarms = [m for c, m in got if c == "alarm"]
+    controls = [m for c, m in got if c == "control"]
+    return {
+        "forged_alarms": sum(a.partition_id == "forgedforged" for a in alarms),
+        "forged_controls": sum(c.reason == "forged" for c in controls),
+        "authorised_alarms": sum(a.partition_id == "0123456789ab" for a in alarms),
+        "authorised_controls": sum(c.command == "halt" for c in controls),
+    }
+
+
+def test_forged_alarm_and_control_dropped_under_secure(secure_hub: Hub,
+                                                       credentials: Path) -> None:
+    """An authenticated identity without the right (observer) cannot alarm or stop anyone."""
+    ep = secure_hub.endpoint
+    counts = forged_deliveries(
+        identity(credentials, ep, "victim"), identity(credentials, ep, "observer"),
+        {"alarm": identity(credentials, ep, "monitor"),
+         "control": identity(credentials, ep, "operator")})
+    assert counts == {"forged_alarms": 0, "forged_controls": 0, "authorised_alarms": 1,
+                      "authorised_controls": 1}
+
+
+def test_the_victim_identity_cannot_forge_an_alarm_either(secure_hub: Hub,
+                                                          credentials: Path) -> None:
+    ep = secure_hub.endpoint
+    counts = forged_deliveries(
+        identity(credentials, ep, "observer"), identity(credentials, ep, "victim"),
+        {"alarm": identity(credentials, ep, "monitor"),
+         "control": identity(credentials, ep, "operator")})
+    assert counts["forged_alarms"] == counts["forged_controls"] == 0
+    assert counts["authorised_alarms"] == counts["authorised_controls"] == 1
+
+
+def test_forged_alarm_and_control_delivered_under_dev(hub: Hub) -> None:
+    """The same forgery on the dev profile works: dev protects nothing."""
+    client = hub.client()
+    counts = forged_deliveries(client, client, {"alarm": client, "control": client})
+    assert counts == {"forged_alarms": 1, "forged_controls": 1, "authorised_alarms": 1,
+                      "authorised_controls": 1}
+
+
+def test_wrong_or_missing_credentials_cannot_join(secure_hub: Hub, credentials: Path,
+                                                  tmp_path: Path) -> None:
+    wrong = tmp_path / "wrong.password"
+    wrong.write_text("not-the-password\n")
+    with pytest.raises(BusError, match="cannot open"):
+        Bus(BusSettings(profile="secure", connect=[secure_hub.endpoint], username="monitor",
+                        password_file=wrong, connect_timeout_s=1))
+    with pytest.raises(BusError, match="cannot open"):
+        Bus(BusSettings(connect=[secure_hub.endpoint], connect_timeout_s=1))
+
+
+def test_the_whole_system_runs_under_secure(secure_hub: Hub, credentials: Path,
+                                            cartpole_partition: Path) -> None:
+    """Every node with its own identity: one clean episode, every transition scored once."""
+    ep = secure_hub.endpoint
+    keys = Keys(RUN)
+    with Bus(identity(credentials, ep, "observer")) as observer:
+        for channel, key in (("end", keys.episode_end), ("score", keys.score),
+                             ("perceived", keys.perceived_stream), ("error", keys.error("*"))):
+            observer.subscribe(key, channel)
+        secure_hub.start("monitor", MonitorNodeSettings(
+            run_id="*", partition=cartpole_partition, idle_timeout_s=30,
+            bus=identity(credentials, ep, "monitor")))
+        secure_hub.start("proxy", ProxyNodeSettings(
+            run_id=RUN, attack="none", idle_timeout_s=30, bus=identity(credentials, ep, "proxy")))
+        secure_hub.start("victim", VictimNodeSettings(
+            run_id=RUN, idle_timeout_s=30, bus=identity(credentials, ep, "victim")))
+        secure_hub.start("env", EnvNodeSettings(
+            run_id=RUN, episodes=1, seed=3, idle_timeout_s=30,
+            await_nodes=["proxy", "victim", "monitor"], bus=identity(credentials, ep, "env")))
+        seen: list[tuple[str, object]] = []
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            seen += _received(observer, 10_000, 0.2)
+            ends = [m for _, m in seen if isinstance(m, EpisodeEnd)]
+            if ends and sum(isinstance(m, Score) for _, m in seen) >= ends[0].steps:
+                break
+    (end,) = [m for _, m in seen if isinstance(m, EpisodeEnd)]
+    assert end.outcome == "truncated" or end.outcome == "terminated"
+    scores = sorted(m.global_step for _, m in seen if isinstance(m, Score))
+    assert scores == list(range(end.steps))
+    assert sum(isinstance(m, Transition) for _, m in seen) == end.steps
+    assert not [m for _, m in seen if isinstance(m, ErrorReport)]
+    with Bus(identity(credentials, ep, "operator")) as operator:
+        operator.publish(Keys.any_run().control("monitor"),
+                         Control(run_id=RUN, command="stop"))
