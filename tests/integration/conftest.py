@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import threading
 import time
@@ -65,10 +66,11 @@ class Hub:
         return seen
 
 
-@pytest.fixture
-def hub() -> Iterator[Hub]:
+@contextlib.contextmanager
+def running_hub(**router: object) -> Iterator[Hub]:
+    """A router session on a free loopback port (extra router settings from `router`)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    bus = Bus(BusSettings(mode="router", listen=[endpoint], connect=[]))
+    bus = Bus(BusSettings(mode="router", listen=[endpoint], connect=[], **router))
     h = Hub(bus, endpoint)
     try:
         yield h
@@ -78,6 +80,12 @@ def hub() -> Iterator[Hub]:
             thread.join(timeout=10)
         bus.close()
     assert not any(t.is_alive() for t in h.threads), "a node thread did not stop"
+
+
+@pytest.fixture
+def hub() -> Iterator[Hub]:
+    with running_hub() as h:
+        yield h
 
 
 @pytest.fixture(scope="session")

@@ -14,7 +14,6 @@ import pytest
 from protocol import Alarm, Control, EpisodeEnd, ErrorReport, Keys, Score, Transition, decode
 from services.bus import Bus, BusError
 from services.commands.certs import make_credentials
-from services.demo import free_port
 from services.settings import (
     BusSettings,
     EnvNodeSettings,
@@ -23,7 +22,7 @@ from services.settings import (
     VictimNodeSettings,
 )
 
-from .conftest import Hub
+from .conftest import Hub, running_hub
 
 pytestmark = pytest.mark.integration
 REPO = Path(__file__).resolve().parents[2]
@@ -45,18 +44,9 @@ def identity(credentials: Path, endpoint: str, user: str, **extra: object) -> Bu
 
 @pytest.fixture
 def secure_hub(credentials: Path) -> Iterator[Hub]:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    bus = Bus(BusSettings(mode="router", profile="secure", zenoh_config=SECURE_CONFIG,
-                          listen=[endpoint], connect=[],
-                          usrpwd_dictionary=credentials / "users.txt"))
-    h = Hub(bus, endpoint)
-    try:
+    with running_hub(profile="secure", zenoh_config=SECURE_CONFIG,
+                     usrpwd_dictionary=credentials / "users.txt") as h:
         yield h
-    finally:
-        h.stop.set()
-        for thread in h.threads:
-            thread.join(timeout=10)
-        bus.close()
 
 
 def _alarm(partition_id: str = "0123456789ab") -> Alarm:
@@ -108,27 +98,18 @@ def forged_deliveries(receiver: BusSettings, forger: BusSettings,
     }
 
 
-def test_forged_alarm_and_control_dropped_under_secure(secure_hub: Hub,
-                                                       credentials: Path) -> None:
-    """An authenticated identity without the right (observer) cannot alarm or stop anyone."""
+@pytest.mark.parametrize(("receiver", "forger"), [("victim", "observer"),
+                                                   ("observer", "victim")])
+def test_forged_alarm_and_control_dropped_under_secure(secure_hub: Hub, credentials: Path,
+                                                       receiver: str, forger: str) -> None:
+    """An authenticated identity without the right cannot alarm or stop anyone."""
     ep = secure_hub.endpoint
     counts = forged_deliveries(
-        identity(credentials, ep, "victim"), identity(credentials, ep, "observer"),
+        identity(credentials, ep, receiver), identity(credentials, ep, forger),
         {"alarm": identity(credentials, ep, "monitor"),
          "control": identity(credentials, ep, "operator")})
     assert counts == {"forged_alarms": 0, "forged_controls": 0, "authorised_alarms": 1,
                       "authorised_controls": 1}
-
-
-def test_the_victim_identity_cannot_forge_an_alarm_either(secure_hub: Hub,
-                                                          credentials: Path) -> None:
-    ep = secure_hub.endpoint
-    counts = forged_deliveries(
-        identity(credentials, ep, "observer"), identity(credentials, ep, "victim"),
-        {"alarm": identity(credentials, ep, "monitor"),
-         "control": identity(credentials, ep, "operator")})
-    assert counts["forged_alarms"] == counts["forged_controls"] == 0
-    assert counts["authorised_alarms"] == counts["authorised_controls"] == 1
 
 
 def test_forged_alarm_and_control_delivered_under_dev(hub: Hub) -> None:
