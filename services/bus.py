@@ -214,6 +214,15 @@ class Bus:
     def publish_raw(self, key: str, payload: bytes) -> None:
         self._publisher(key).put(payload)
 
+    def prepare(self, *keys: str) -> None:
+        """Declare the publishers of `keys` now, not at their first put.
+
+        A publisher first declared while the router is down is unknown to the subscribers, so
+        what it puts then cannot be recovered; one declared beforehand is.
+        """
+        for key in keys:
+            self._publisher(key)
+
     def _publisher(self, key: str) -> zenoh.ext.AdvancedPublisher:
         publisher = self._publishers.get(key)
         if publisher is None:

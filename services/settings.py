@@ -53,7 +53,7 @@ class BusSettings(_Settings):
     tls_private_key: Path | None = None
     #: The session's lease: a frozen process (socket still open) is declared gone after about
     #: 3/4 of it, and its liveliness tokens with it.
-    lease_ms: Annotated[int, Field(ge=100, le=60_000)] = 1000
+    lease_ms: Annotated[int, Field(ge=100, le=60_000)] = 500
     #: How long a client waits for its router at start-up, retrying; bounded, then it fails.
     connect_timeout_s: Annotated[float, Field(ge=0, le=3600)] = 30.0
     retry_period_ms: Annotated[int, Field(ge=10, le=60_000)] = 200

@@ -37,6 +37,7 @@ class EnvNode(Node):
         #: Paused by a `halt` without an episode (the victim lost its monitor): no new episode
         #: begins until `resume`.
         self.paused = False
+        bus.prepare(self.keys.true_stream, self.keys.episode_end, self.keys.error(self.name))
         bus.subscribe(self.keys.executed_action, "action")
         bus.subscribe(self.keys.control("env"), "control")
 

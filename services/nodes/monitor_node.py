@@ -56,6 +56,8 @@ class MonitorNode(Node):
         self.scored: Counter[str] = Counter()
         self.alarms: Counter[str] = Counter()
         keys = Keys(settings.run_id)
+        if settings.run_id != "*":  # a wildcard monitor's keys are known run by run
+            bus.prepare(keys.score, keys.alarm, keys.error(self.name))
         bus.subscribe(keys.perceived_stream, "stream")
         bus.subscribe(keys.control("monitor"), "control")
 

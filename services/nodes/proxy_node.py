@@ -54,6 +54,8 @@ class ProxyNode(Node):
         self.perceived_obs: np.ndarray = np.zeros(self.spec.state_dim)
         self.decision: AttackDecision | None = None
         self.victim_actions: dict[tuple[int, int], int] = {}
+        bus.prepare(self.keys.perceived_stream, self.keys.ground_truth,
+                    self.keys.executed_action, self.keys.error(self.name))
         bus.subscribe(self.keys.true_stream, "stream")
         bus.subscribe(self.keys.action, "action")
         bus.subscribe(self.keys.control("proxy"), "control")

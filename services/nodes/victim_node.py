@@ -71,6 +71,8 @@ class VictimNode(Node):
         self.env_paused = False  # this victim paused the env when its monitor went
         self.rejected_verdicts = 0
         self.warned_episode = -1  # the last episode logged as acting unguarded
+        bus.prepare(self.keys.action, self.keys.control("env"), self.keys.state(self.name),
+                    self.keys.error(self.name))
         bus.subscribe(self.keys.perceived_stream, "stream")
         bus.subscribe(self.keys.score, "score")
         bus.subscribe(self.keys.alarm, "alarm")

@@ -11,9 +11,10 @@ from pathlib import Path
 
 import pytest
 
-from protocol import Alarm, Control, EpisodeEnd, ErrorReport, Keys, Score, Transition, decode
+from protocol import Control, EpisodeEnd, ErrorReport, Keys, Score, Transition, decode
 from services.bus import Bus, BusError
 from services.commands.certs import make_credentials
+from services.reliability import SECURE_CONFIG, forged_deliveries, secure_identity
 from services.settings import (
     BusSettings,
     EnvNodeSettings,
@@ -25,8 +26,6 @@ from services.settings import (
 from .conftest import Hub, running_hub
 
 pytestmark = pytest.mark.integration
-REPO = Path(__file__).resolve().parents[2]
-SECURE_CONFIG = REPO / "config" / "router-secure.json5"
 RUN = "trust"
 
 
@@ -37,9 +36,8 @@ def credentials(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-def identity(credentials: Path, endpoint: str, user: str, **extra: object) -> BusSettings:
-    return BusSettings(profile="secure", connect=[endpoint], username=user,
-                       password_file=credentials / f"{user}.password", **extra)
+def identity(credentials: Path, endpoint: str, user: str) -> BusSettings:
+    return secure_identity(credentials, endpoint, user)
 
 
 @pytest.fixture
@@ -47,11 +45,6 @@ def secure_hub(credentials: Path) -> Iterator[Hub]:
     with running_hub(profile="secure", zenoh_config=SECURE_CONFIG,
                      usrpwd_dictionary=credentials / "users.txt") as h:
         yield h
-
-
-def _alarm(partition_id: str = "0123456789ab") -> Alarm:
-    return Alarm(run_id=RUN, episode=0, step=3, global_step=3, distance=9.0, threshold=1.0,
-                 rule="calibrated", partition_id=partition_id)
 
 
 def _received(bus: Bus, count: int, timeout_s: float) -> list[tuple[str, object]]:
@@ -64,38 +57,6 @@ def _received(bus: Bus, count: int, timeout_s: float) -> list[tuple[str, object]
             continue
         got.append((delivery.channel, decode(delivery.payload)))
     return got
-
-
-def forged_deliveries(receiver: BusSettings, forger: BusSettings,
-                      authorised: dict[str, BusSettings], timeout_s: float = 2.0
-                      ) -> dict[str, int]:
-    """How many forged alarms / controls reach a subscriber, next to authorised ones.
-
-    The authorised publications are sent after the forged ones on the same keys: once they
-    have arrived, anything forged that was going to be delivered has been.
-    """
-    keys = Keys(RUN)
-    with Bus(receiver) as rx, Bus(forger) as fx:
-        rx.subscribe(keys.alarm, "alarm")
-        rx.subscribe(keys.control("monitor"), "control")
-        time.sleep(0.3)  # the subscriptions reach the router
-        forged_alarm = _alarm("forgedforged")
-        forged_control = Control(run_id=RUN, command="stop", reason="forged")
-        fx.publish(keys.alarm, forged_alarm)
-        fx.publish(keys.control("monitor"), forged_control)
-        with Bus(authorised["alarm"]) as monitor, Bus(authorised["control"]) as operator:
-            time.sleep(0.3)
-            monitor.publish(keys.alarm, _alarm())
-            operator.publish(keys.control("monitor"), Control(run_id=RUN, command="halt"))
-            got = _received(rx, 4, timeout_s)
-    alarms = [m for c, m in got if c == "alarm"]
-    controls = [m for c, m in got if c == "control"]
-    return {
-        "forged_alarms": sum(a.partition_id == "forgedforged" for a in alarms),
-        "forged_controls": sum(c.reason == "forged" for c in controls),
-        "authorised_alarms": sum(a.partition_id == "0123456789ab" for a in alarms),
-        "authorised_controls": sum(c.command == "halt" for c in controls),
-    }
 
 
 @pytest.mark.parametrize(("receiver", "forger"), [("victim", "observer"),

@@ -44,6 +44,9 @@ class RecordingBus:
     def watch_liveliness(self, key_expr: str, channel: str) -> None:
         pass
 
+    def prepare(self, *keys: str) -> None:
+        pass
+
     def announce(self, run_id: str, node: str, detail: str | None = None) -> None:
         pass
 
