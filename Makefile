@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test test-all lint clean partitions bench
+.PHONY: setup demo test test-all test-chaos lint clean partitions bench reliability
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -25,6 +25,14 @@ test: $(STAMP)
 
 test-all: $(STAMP)
 	$(BIN)/python -m pytest -q -m ""
+
+# The fault scenarios alone (also in the default suite).
+test-chaos: $(STAMP)
+	$(BIN)/python -m pytest -q -m chaos
+
+# Reliability figures against their targets (see benchmarks/reliability.py).
+reliability: $(STAMP)
+	$(BIN)/python benchmarks/reliability.py --json reliability.json
 
 # Figures, not pass/fail: ratios against a baseline measured in the same run.
 bench: $(STAMP)

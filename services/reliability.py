@@ -333,11 +333,12 @@ unguarded, guarded = _state_is("unguarded"), _state_is("guarded")
 class MonitorLoss:
     """What the victim did when its monitor was killed (or frozen), then came back."""
 
-    suspend_ms: float  # fault -> the victim's `unguarded` state seen
+    suspend_ms: float  # fault -> the victim suspends the agent (its `unguarded` state)
     actions_after_suspend: int  # actions the victim sent after it said it was suspended
     episodes_ended_while_suspended: int  # 1: the halted one; more would be a loop of episodes
     resumed: bool  # a new monitor of the same partition brought the run back
     resume_ms: float | None  # new monitor started -> the victim's `guarded` state seen
+    step_ms: float  # mean time of one step of the run before the fault
 
 
 def monitor_loss(fault: signal.Signals, *, pause_s: float = 1.5,
@@ -355,13 +356,18 @@ def monitor_loss(fault: signal.Signals, *, pause_s: float = 1.5,
         if not observer.pump(lambda: len(observer.of(Score)) >= 50):
             msg = "the run did not start"
             raise ScenarioError(msg)
-        t_fault = time.monotonic()
+        score_times = [t for t, _, m in observer.seen if isinstance(m, Score)]
+        step_ms = (score_times[-1] - score_times[0]) * 1000 / (len(score_times) - 1)
+        t_fault, wall_fault = time.monotonic(), time.time()
         os.kill(monitor.pid, fault)
         observer.pump(lambda: observer.first(unguarded, t_fault) is not None, 30)
         t_suspend = observer.first(unguarded, t_fault)
         if t_suspend is None:
             msg = f"the victim did not go unguarded within 30 s of {fault.name}"
             raise ScenarioError(msg)
+        # When the victim suspended the agent: the timestamp of its `unguarded` state (same
+        # host, same clock), not when the observer heard of it one hop later.
+        (state,) = [m for m in observer.of(NodeState, since=t_fault) if unguarded(m)][:1]
         observer.pump(lambda: False, pause_s)  # suspended: nothing should move
         t_pause_end = time.monotonic()
         actions_after = len(observer.of(Action, since=t_suspend + 0.05))
@@ -376,11 +382,12 @@ def monitor_loss(fault: signal.Signals, *, pause_s: float = 1.5,
         for node in ("env", "proxy", "victim"):
             hub.publish(keys.control(node), Control(run_id=run_id, command="stop"))
     return MonitorLoss(
-        suspend_ms=(t_suspend - t_fault) * 1000,
+        suspend_ms=(state.timestamp - wall_fault) * 1000,
         actions_after_suspend=actions_after,
         episodes_ended_while_suspended=ended,
         resumed=resumed and t_guarded is not None,
         resume_ms=None if t_guarded is None else (t_guarded - t_restart) * 1000,
+        step_ms=step_ms,
     )
 
 

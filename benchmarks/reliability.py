@@ -1,0 +1,161 @@
+"""Reliability figures against their targets, over a real zenoh bus on 127.0.0.1.
+
+Forged alarms and controls under the secure and dev profiles; the monitor SIGKILLed and
+SIGSTOPped (time until the victim is suspended, against the lease plus one step of the same
+run); the router SIGKILLed and restarted mid-run (transitions lost or scored twice); fuzzed
+payloads on every key each node subscribes to while a valid run flows; concurrent runs at full
+publish rate under one wildcard monitor (published vs scored, the monitor's RSS).
+
+Run: `.venv/bin/python benchmarks/reliability.py --json reliability.json [--fuzz 100000]`.
+Writes a flat list of {name, value, unit, target, met}; `target` is an upper bound for faults
+and times, the expected count for counts (see `comparison`). Exit code 1 if a target is missed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from services import reliability
+from services.bus import Bus
+from services.commands.certs import make_credentials
+from services.demo import free_port
+from services.settings import BusSettings
+
+
+def record(name: str, value: float, unit: str, target: float | None,
+           comparison: str = "<=") -> dict[str, Any]:
+    """One figure; `comparison` says how value must relate to target (`<=`, `==`, `>=`)."""
+    if target is None:
+        met = None
+    elif comparison == "<=":
+        met = value <= target
+    elif comparison == ">=":
+        met = value >= target
+    else:
+        met = value == target
+    return {"name": name, "value": value, "unit": unit, "target": target,
+            "comparison": comparison, "met": met}
+
+
+def forged() -> list[dict[str, Any]]:
+    with tempfile.TemporaryDirectory() as tmp:
+        credentials = Path(tmp)
+        make_credentials(credentials, ["127.0.0.1"])
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        with Bus(reliability.secure_router(credentials, endpoint)):
+            def who(user: str) -> BusSettings:
+                return reliability.secure_identity(credentials, endpoint, user)
+
+            secure = reliability.forged_deliveries(
+                who("victim"), who("observer"),
+                {"alarm": who("monitor"), "control": who("operator")})
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with Bus(BusSettings(mode="router", listen=[endpoint], connect=[])):
+        dev_client = BusSettings(connect=[endpoint])
+        dev = reliability.forged_deliveries(dev_client, dev_client,
+                                            {"alarm": dev_client, "control": dev_client})
+    return [
+        record("forged_alarms_delivered_secure", secure["forged_alarms"], "messages", 0),
+        record("forged_controls_delivered_secure", secure["forged_controls"], "messages", 0),
+        record("authorised_alarms_delivered_secure", secure["authorised_alarms"], "messages", 1,
+               "=="),
+        record("authorised_controls_delivered_secure", secure["authorised_controls"],
+               "messages", 1, "=="),
+        record("forged_alarms_delivered_dev", dev["forged_alarms"], "messages", None),
+        record("forged_controls_delivered_dev", dev["forged_controls"], "messages", None),
+    ]
+
+
+def monitor_faults() -> list[dict[str, Any]]:
+    lease = BusSettings().lease_ms
+    out = []
+    for fault, name in ((signal.SIGKILL, "kill"), (signal.SIGSTOP, "stop")):
+        result = reliability.monitor_loss(fault)
+        out += [
+            record(f"monitor_{name}_to_suspend_ms", round(result.suspend_ms, 1), "ms",
+                   round(lease + result.step_ms, 1)),
+            record(f"monitor_{name}_step_ms", round(result.step_ms, 2), "ms", None),
+            record(f"monitor_{name}_actions_after_suspend", result.actions_after_suspend,
+                   "actions", 0),
+            record(f"monitor_{name}_episodes_ended_while_suspended",
+                   result.episodes_ended_while_suspended, "episodes", 1, "=="),
+            record(f"monitor_{name}_resumed", int(result.resumed), "bool", 1, "=="),
+            record(f"monitor_{name}_new_monitor_to_guarded_ms",
+                   round(result.resume_ms or -1, 1), "ms", None),
+        ]
+    out.append(record("lease_ms", lease, "ms", None))
+    return out
+
+
+def router_faults() -> list[dict[str, Any]]:
+    result = reliability.router_restart(episodes=4, kill_after_scores=300, outage_s=1.0)
+    return [
+        record("router_restart_transitions", result.transitions, "transitions", None),
+        record("router_restart_outage_ms", round(result.outage_ms, 1), "ms", None),
+        record("router_restart_lost", result.lost, "transitions", 0),
+        record("router_restart_duplicated", result.duplicated, "transitions", 0),
+        record("router_restart_reported_losses", result.reported_losses, "samples", None),
+    ]
+
+
+def fuzzing(payloads: int) -> list[dict[str, Any]]:
+    t0 = time.monotonic()
+    result = reliability.fuzz(payloads, min_valid=500)
+    seconds = time.monotonic() - t0
+    return [
+        record("fuzz_payloads", result.payloads, "payloads", payloads, ">="),
+        record("fuzz_crashes", result.crashes, "nodes", 0),
+        record("fuzz_expected_rejections", result.expected_rejections, "payloads", None),
+        record("fuzz_counted_rejections", result.counted_rejections, "payloads",
+               result.expected_rejections, "=="),
+        record("fuzz_valid_transitions", result.valid_transitions, "transitions", None),
+        record("fuzz_valid_lost", result.valid_lost, "transitions", 0),
+        record("fuzz_valid_duplicated", result.valid_duplicated, "transitions", 0),
+        record("fuzz_seconds", round(seconds, 1), "s", None),
+    ]
+
+
+def loading(runs: int, per_run: int) -> list[dict[str, Any]]:
+    result = reliability.load(runs=runs, per_run=per_run)
+    return [
+        record("load_runs", result.runs, "runs", runs, "=="),
+        record("load_published", result.published, "transitions", None),
+        record("load_scored", result.scored, "transitions", result.published, "=="),
+        record("load_rate", round(result.scored / result.seconds), "transitions/s", None),
+        record("load_monitor_rss_before", result.monitor_rss_before_kib, "KiB", None),
+        record("load_monitor_rss_after", result.monitor_rss_after_kib, "KiB", None),
+    ]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", type=Path, default=None, dest="json_path")
+    parser.add_argument("--fuzz", type=int, default=100_000, help="fuzzed payloads")
+    parser.add_argument("--runs", type=int, default=8)
+    parser.add_argument("--per-run", type=int, default=2000, help="transitions per run")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.ERROR)
+    records: list[dict[str, Any]] = []
+    for part in (forged, monitor_faults, router_faults,
+                 lambda: fuzzing(args.fuzz), lambda: loading(args.runs, args.per_run)):
+        records += part()
+    width = max(len(r["name"]) for r in records)
+    for r in records:
+        target = "" if r["target"] is None else f"{r['comparison']} {r['target']}"
+        verdict = {True: "ok", False: "MISSED", None: ""}[r["met"]]
+        print(f"{r['name']:<{width}}  {r['value']:>12} {r['unit']:<12} {target:<16} {verdict}")
+    if args.json_path is not None:
+        args.json_path.write_text(json.dumps(records, indent=2) + "\n")
+    return 1 if any(r["met"] is False for r in records) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
