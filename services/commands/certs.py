@@ -51,19 +51,21 @@ def _san(hosts: list[str]) -> str:
     return "subjectAltName=" + ",".join(names)
 
 
-def _signed(out: Path, name: str, days: int, extension: str | None) -> None:
+def _signed(out: Path, name: str, days: int, extensions: list[str]) -> None:
+    """A key and a CA-signed X.509 v3 certificate (TLS stacks refuse v1) with CN=`name`."""
     key, csr, cert = out / f"{name}.key", out / f"{name}.csr", out / f"{name}.pem"
+    ext = out / f"{name}.ext"
     _openssl("req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes",
              "-keyout", str(key), "-out", str(csr), "-subj", f"/CN={name}")
-    extra = ["-extfile", str(out / f"{name}.ext")] if extension else []
-    if extension:
-        (out / f"{name}.ext").write_text(extension + "\n")
-    _openssl("x509", "-req", "-in", str(csr), "-CA", str(out / "ca.pem"), "-CAkey",
-             str(out / "ca.key"), "-CAcreateserial", "-days", str(days), "-out", str(cert),
-             *extra)
-    csr.unlink()
-    if extension:
-        (out / f"{name}.ext").unlink()
+    ext.write_text("\n".join(["basicConstraints=critical,CA:FALSE",
+                              "keyUsage=critical,digitalSignature", *extensions]) + "\n")
+    try:
+        _openssl("x509", "-req", "-in", str(csr), "-CA", str(out / "ca.pem"), "-CAkey",
+                 str(out / "ca.key"), "-CAcreateserial", "-days", str(days), "-out", str(cert),
+                 "-extfile", str(ext))
+    finally:
+        csr.unlink(missing_ok=True)
+        ext.unlink(missing_ok=True)
     key.chmod(0o600)
 
 
@@ -77,10 +79,10 @@ def make_credentials(out: Path, hosts: list[str], days: int = 365) -> dict[str, 
              "-nodes", "-keyout", str(out / "ca.key"), "-out", str(out / "ca.pem"),
              "-days", str(days), "-subj", "/CN=rlguard dev CA")
     (out / "ca.key").chmod(0o600)
-    _signed(out, "router", days, _san(hosts))
+    _signed(out, "router", days, [_san(hosts), "extendedKeyUsage=serverAuth"])
     passwords = {}
     for identity in IDENTITIES:
-        _signed(out, identity, days, None)
+        _signed(out, identity, days, ["extendedKeyUsage=clientAuth"])
         passwords[identity] = secrets.token_urlsafe(18)
         path = out / f"{identity}.password"
         path.write_text(passwords[identity] + "\n")

@@ -14,6 +14,7 @@ import pytest
 from protocol import Control, EpisodeEnd, ErrorReport, Keys, Score, Transition, decode
 from services.bus import Bus, BusError
 from services.commands.certs import make_credentials
+from services.demo import free_port
 from services.reliability import SECURE_CONFIG, forged_deliveries, secure_identity
 from services.settings import (
     BusSettings,
@@ -127,3 +128,31 @@ def test_the_whole_system_runs_under_secure(secure_hub: Hub, credentials: Path,
     with Bus(identity(credentials, ep, "operator")) as operator:
         operator.publish(Keys.any_run().control("monitor"),
                          Control(run_id=RUN, command="stop"))
+
+
+def test_forged_alarm_and_control_dropped_over_mtls(credentials: Path) -> None:
+    """The secure profile on a tls/ endpoint: mTLS (CA-signed client certificates) + usrpwd."""
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    tls = {"tls_root_ca": credentials / "ca.pem"}
+
+    def who(user: str) -> BusSettings:
+        return BusSettings(profile="secure", connect=[endpoint], username=user,
+                           password_file=credentials / f"{user}.password",
+                           tls_certificate=credentials / f"{user}.pem",
+                           tls_private_key=credentials / f"{user}.key", **tls)
+
+    router = BusSettings(mode="router", profile="secure", zenoh_config=SECURE_CONFIG,
+                         listen=[endpoint], connect=[],
+                         usrpwd_dictionary=credentials / "users.txt",
+                         tls_certificate=credentials / "router.pem",
+                         tls_private_key=credentials / "router.key", **tls)
+    with Bus(router):
+        counts = forged_deliveries(who("victim"), who("observer"),
+                                   {"alarm": who("monitor"), "control": who("operator")})
+        assert counts == {"forged_alarms": 0, "forged_controls": 0, "authorised_alarms": 1,
+                          "authorised_controls": 1}
+        # Right password, but no CA and no certificate: no session on the tls/ endpoint.
+        with pytest.raises(BusError, match="cannot open"):
+            Bus(BusSettings(profile="secure", connect=[endpoint], username="monitor",
+                            password_file=credentials / "monitor.password",
+                            connect_timeout_s=1))
