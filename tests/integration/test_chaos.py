@@ -7,6 +7,8 @@ larger, give the figures of `benchmarks/reliability.py`.
 
 from __future__ import annotations
 
+import contextlib
+import queue
 import signal
 import threading
 import time
@@ -88,3 +90,35 @@ def test_a_node_gives_up_on_a_router_that_never_comes_in_bounded_time() -> None:
     with pytest.raises(BusError, match="within 1 s"):
         Bus(BusSettings(connect=[f"tcp/127.0.0.1:{free_port()}"], connect_timeout_s=1))
     assert time.monotonic() - t0 < 5
+
+
+def test_what_an_outage_loses_beyond_the_cache_is_reported_not_silent() -> None:
+    """A publisher caching 2 samples, 10 puts while the router is down: the subscriber gets
+    the cached last ones back and is told how many it missed."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    router = BusSettings(mode="router", listen=[endpoint], connect=[])
+    key = "rlguard/outage/perceived/stream"
+    hub = Bus(router)
+    with Bus(BusSettings(connect=[endpoint], stream_cache_samples=2)) as pub, \
+            Bus(BusSettings(connect=[endpoint])) as sub:
+        sub.subscribe(key, "stream")
+        pub.prepare(key)
+        time.sleep(0.5)
+        pub.publish_raw(key, b"0")
+        assert sub.inbox.get(timeout=5).payload == b"0"
+        hub.close()
+        for i in range(1, 11):
+            pub.publish_raw(key, str(i).encode())
+        hub = Bus(router)
+        received: list[bytes] = []
+        missed = 0
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline and len(received) + missed < 10:
+            while not sub.losses.empty():
+                missed += sub.losses.get().count
+            with contextlib.suppress(queue.Empty):
+                received.append(sub.inbox.get(timeout=0.05).payload)
+        hub.close()
+    assert received == [b"9", b"10"]
+    assert missed == 8

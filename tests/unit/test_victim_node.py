@@ -15,6 +15,7 @@ from protocol import (
     Alarm,
     Control,
     EpisodeStart,
+    ErrorReport,
     Keys,
     Message,
     NodeState,
@@ -23,7 +24,7 @@ from protocol import (
     Transition,
     encode,
 )
-from services.bus import Delivery
+from services.bus import Delivery, SampleLoss
 from services.nodes.victim_node import VictimNode
 from services.settings import VictimNodeSettings
 
@@ -36,6 +37,7 @@ class RecordingBus:
     """Takes subscriptions and keeps what the node publishes."""
 
     inbox: queue.SimpleQueue[Delivery] = field(default_factory=queue.SimpleQueue)
+    losses: queue.SimpleQueue[SampleLoss] = field(default_factory=queue.SimpleQueue)
     published: list[tuple[str, Message]] = field(default_factory=list)
 
     def subscribe(self, key_expr: str, channel: str) -> None:
@@ -212,3 +214,15 @@ def test_a_monitor_of_another_partition_does_not_guard() -> None:
         _monitor(node, "ffffffffffff")
     _feed(node, "stream", _start(0))
     assert not _actions(bus)
+
+
+def test_samples_the_bus_could_not_recover_are_counted_and_reported() -> None:
+    node, bus = _node()
+    bus.losses.put(SampleLoss("stream", "publisher-1", 8))
+    bus.losses.put(SampleLoss("score", "publisher-2", 1))
+    node._report_losses()
+    reports = [m for _, m in bus.published if isinstance(m, ErrorReport)]
+    assert node.stats.lost == 9
+    assert [r.error_count for r in reports] == [1, 2]
+    assert "8 sample(s) from publisher-1 lost on stream (8 so far)" in reports[0].error
+    assert node.stats.errors_by_channel == {"stream": 1, "score": 1}
