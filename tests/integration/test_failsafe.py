@@ -18,6 +18,7 @@ from protocol import (
     NodeState,
     Score,
 )
+from services.cli import main
 from services.settings import (
     EnvNodeSettings,
     MonitorNodeSettings,
@@ -149,3 +150,12 @@ def test_a_wildcard_monitor_ignores_a_stop_for_one_run(hub: Hub,
     hub.bus.publish(Keys.any_run().control("monitor"), Control(run_id="one-run", command="stop"))
     hub.threads[-1].join(timeout=10)
     assert not hub.threads[-1].is_alive()
+
+
+def test_alive_command_tells_which_nodes_are_up(hub: Hub) -> None:
+    """`rlguard alive` (the compose healthcheck): 0 when all named nodes are up, else 1."""
+    hub.bus.announce("health", "monitor", SILENT_PARTITION)
+    hub.bus.announce("health", "proxy")
+    base = ["alive", "--run-id", "health", "--connect", hub.endpoint, "--timeout", "1"]
+    assert main([*base, "--nodes", "monitor,proxy"]) == 0
+    assert main([*base, "--nodes", "monitor,victim"]) == 1
