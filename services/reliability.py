@@ -176,15 +176,18 @@ def client(port: int, **extra: object) -> BusSettings:
 
 
 def start_run(nodes: NodeThreads, bus: BusSettings, run_id: str, *, episodes: int,
-              monitor: Path | None, attack: str = "none", idle_timeout_s: float = 60.0) -> None:
-    """Proxy, victim and env of one run as threads (and its monitor, if given a partition)."""
+              monitor: Path | None, attack: str = "none", victim: bool = True,
+              idle_timeout_s: float = 60.0) -> None:
+    """Proxy, victim (unless run elsewhere) and env of one run as threads, and its monitor if
+    given a partition."""
     if monitor is not None:
         nodes.start(f"monitor-{run_id}", MonitorNodeSettings(
             run_id=run_id, partition=monitor, bus=bus, idle_timeout_s=idle_timeout_s))
     nodes.start(f"proxy-{run_id}", ProxyNodeSettings(
         run_id=run_id, attack=attack, bus=bus, idle_timeout_s=idle_timeout_s))
-    nodes.start(f"victim-{run_id}", VictimNodeSettings(
-        run_id=run_id, bus=bus, idle_timeout_s=idle_timeout_s))
+    if victim:
+        nodes.start(f"victim-{run_id}", VictimNodeSettings(
+            run_id=run_id, bus=bus, idle_timeout_s=idle_timeout_s))
     nodes.start(f"env-{run_id}", EnvNodeSettings(
         run_id=run_id, episodes=episodes, seed=3, bus=bus, idle_timeout_s=idle_timeout_s,
         await_nodes=["proxy", "victim", "monitor"], await_timeout_s=WAIT_S))
@@ -352,7 +355,11 @@ def monitor_loss(fault: signal.Signals, *, pause_s: float = 1.5,
         observer = Observer(hub)
         observer.watch(keys, ("score", "end", "state", "action"))
         monitor = spawn_monitor(kids, port, run_id, partition)
-        start_run(nodes, client(port), run_id, episodes=1000, monitor=None)
+        # The victim in its own process, as deployed: its reaction is not slowed by this
+        # process's other threads.
+        kids.spawn("node", "victim", "--run-id", run_id, "--domain", "cartpole",
+                   "--connect", f"tcp/127.0.0.1:{port}", "--idle-timeout", "600")
+        start_run(nodes, client(port), run_id, episodes=1000, monitor=None, victim=False)
         if not observer.pump(lambda: len(observer.of(Score)) >= 50):
             msg = "the run did not start"
             raise ScenarioError(msg)
