@@ -97,7 +97,8 @@ def zenoh_config(settings: BusSettings) -> zenoh.Config:
         for key, value in entries.items():
             config.insert_json5(key, json.dumps(value))
     except zenoh.ZError as exc:
-        msg = f"invalid zenoh setting {key}={value!r}: {exc}"
+        shown = "***" if key.endswith("password") else repr(value)  # never log a secret
+        msg = f"invalid zenoh setting {key}={shown}: {exc}"
         raise BusError(msg) from exc
     return config
 

@@ -156,3 +156,17 @@ def test_forged_alarm_and_control_dropped_over_mtls(credentials: Path) -> None:
             Bus(BusSettings(profile="secure", connect=[endpoint], username="monitor",
                             password_file=credentials / "monitor.password",
                             connect_timeout_s=1))
+
+
+def test_only_the_monitor_identity_can_declare_a_monitor_token(secure_hub: Hub,
+                                                               credentials: Path) -> None:
+    """The fail-safe trusts `alive/monitor/<partition>`: a forged token must not be seen."""
+    ep = secure_hub.endpoint
+    with Bus(identity(credentials, ep, "victim")) as victim:
+        with Bus(identity(credentials, ep, "observer")) as forger:
+            forger.announce(RUN, "monitor", "0123456789ab")
+            time.sleep(0.5)
+            assert victim.alive_nodes(RUN) == set()
+        with Bus(identity(credentials, ep, "monitor")) as monitor:
+            monitor.announce(RUN, "monitor", "0123456789ab")
+            assert not victim.await_nodes(RUN, ["monitor"], timeout_s=5)
