@@ -226,3 +226,16 @@ def test_samples_the_bus_could_not_recover_are_counted_and_reported() -> None:
     assert [r.error_count for r in reports] == [1, 2]
     assert "8 sample(s) from publisher-1 lost on stream (8 so far)" in reports[0].error
     assert node.stats.errors_by_channel == {"stream": 1, "score": 1}
+
+
+def test_ungated_victim_also_suspends_when_its_monitor_goes() -> None:
+    """`--no-gate` does not wait for scores, but the fail-safe still holds it."""
+    node, bus = _node(gate_on_monitor=False)
+    _feed(node, "stream", _start(0))
+    _feed(node, "stream", _transition(0))
+    assert [a.step for a in _actions(bus)] == [0, 1]
+    _monitor(node, PARTITION, gone=True)
+    _feed(node, "stream", _transition(1))
+    _feed(node, "stream", _start(1))
+    assert [a.step for a in _actions(bus)] == [0, 1]
+    assert [h.episode for h in _halts(bus)] == [None]
