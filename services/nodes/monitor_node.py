@@ -48,11 +48,14 @@ class MonitorNode(Node):
         self.alarms: Counter[str] = Counter()
         self.forgotten_runs = 0
         keys = Keys(settings.run_id)
+        if settings.run_id != "*":  # a wildcard monitor's keys are known run by run
+            bus.prepare(keys.score, keys.alarm, keys.error(self.name))
         bus.subscribe(keys.perceived_stream, "stream")
         bus.subscribe(keys.control("monitor"), "control")
 
     def start(self) -> None:
-        self.bus.announce(self.settings.run_id, self.name)
+        # The token names the partition: victims trust only verdicts of the one they expect.
+        self.bus.announce(self.settings.run_id, self.name, self.partition.partition_id)
         log.info("monitor: partition %s (%s, k=%d), detector %s (threshold %.6g)",
                  self.partition.partition_id, self.layout.describe(), self.partition.k,
                  self.detector.name, self.detector.threshold)
@@ -75,8 +78,7 @@ class MonitorNode(Node):
 
     def handle(self, delivery: Delivery) -> None:
         if delivery.channel == "control":
-            if decode_as(delivery.payload, Control).command == "stop":
-                self.finished = True
+            self._on_control(delivery.key, decode_as(delivery.payload, Control))
             return
         message = decode_stream(delivery.payload, self.layout.state_dim)
         run_id = run_id_of(delivery.key)
@@ -87,6 +89,19 @@ class MonitorNode(Node):
             self._stream_for(run_id).reset(message.episode)  # evidence is per episode
             return
         self._score(run_id, message)
+
+    def _on_control(self, key: str, control: Control) -> None:
+        """`stop` ends the monitor only if addressed to all it watches.
+
+        A wildcard monitor serves every run: a stop on one run's control key must not end it
+        for the others, so it needs the wildcard key itself (`rlguard/*/control/monitor`).
+        """
+        if control.command != "stop":
+            return
+        if key != Keys(self.settings.run_id).control("monitor"):
+            msg = f"stop on {key} ignored: this monitor watches run {self.settings.run_id!r}"
+            raise ProtocolError(msg)
+        self.finished = True
 
     def _score(self, run_id: str, transition: Transition) -> None:
         row = self.layout.vectorize(transition.s, transition.a, transition.s_next, transition.r)
@@ -125,7 +140,8 @@ class MonitorNode(Node):
         if keys is None:
             keys = self.run_keys[run_id] = Keys(run_id)
             if len(self.run_keys) > self.settings.max_runs:
-                self.run_keys.popitem(last=False)
+                _, old = self.run_keys.popitem(last=False)
+                self.bus.release(old.score, old.alarm)  # publishers and caches are per run
         else:
             self.run_keys.move_to_end(run_id)
         return keys
