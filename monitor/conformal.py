@@ -226,7 +226,7 @@ def episode_maxima(values: ArrayLike, episodes: ArrayLike) -> NDArray[np.float64
     _, first, inverse = np.unique(ep, return_index=True, return_inverse=True)
     out = np.full(len(first), -np.inf)
     np.maximum.at(out, inverse, v)
-    return out[np.argsort(np.argsort(first))]
+    return out[np.argsort(first)]  # unique() sorts the ids; back to first appearance
 
 
 def conformal_threshold(maxima: ArrayLike, alpha: float) -> tuple[float, bool]:

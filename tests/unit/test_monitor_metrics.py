@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from monitor.metrics import (
+from evaluation.metrics import (
     adversarial_mask,
     auc,
     episode_outcomes,

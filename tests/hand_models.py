@@ -1,0 +1,68 @@
+"""A 2-D toy system and a least-squares forward model, for tests that must not train a network.
+
+The toy system is a damped noisy rotation with an additive push:
+s' = A s + b a + noise, A = 0.99 R(0.2), b = (0, 0.1), a in {0, 1} chosen by a fixed policy
+(push when s_0 < 0), reward r = s_0. Its forward model s' - s = (A - I) s + b a is linear, so a
+least-squares fit recovers it and gives a real `DynamicsScore` without torch.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from monitor.features import TransitionLayout
+from monitor.scores import DynamicsScore, action_columns
+
+LAYOUT = TransitionLayout(state_dim=2)  # columns s0, s1, a, s'0, s'1, r
+ANGLE = 0.2
+DAMPING = 0.99
+PUSH = np.array([0.0, 0.1])
+NOISE = 0.01
+A_MATRIX = DAMPING * np.array([[np.cos(ANGLE), -np.sin(ANGLE)], [np.sin(ANGLE), np.cos(ANGLE)]])
+
+
+def rotation_episodes(
+    n_episodes: int, length: int, seed: int, *, first_episode: int = 0
+) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """Clean rows (LAYOUT) and episode ids of `n_episodes` episodes of `length` steps."""
+    rng = np.random.default_rng(seed)
+    rows, episodes = [], []
+    for e in range(n_episodes):
+        phase = rng.uniform(0.0, 2 * np.pi)
+        s = rng.uniform(0.5, 1.5) * np.array([np.cos(phase), np.sin(phase)])
+        for _ in range(length):
+            a = 1.0 if s[0] < 0 else 0.0
+            s_next = A_MATRIX @ s + PUSH * a + rng.normal(0.0, NOISE, size=2)
+            rows.append([s[0], s[1], a, s_next[0], s_next[1], s[0]])
+            episodes.append(first_episode + e)
+            s = s_next
+    return np.asarray(rows), np.asarray(episodes, dtype=np.int64)
+
+
+def linear_dynamics(
+    X: NDArray[np.float64],
+    episodes: NDArray[np.int64] | None = None,
+    layout: TransitionLayout = LAYOUT,
+    *,
+    seed: int = 0,
+) -> DynamicsScore:
+    """A one-layer (linear) `DynamicsScore` fitted by least squares on the rows.
+
+    Same signature as `monitor.scores.fit_dynamics`, so a test can stand it in for the MLP.
+    """
+    del episodes, seed  # a closed-form fit uses every row and no randomness
+    n = layout.state_dim
+    n_in = n + action_columns(layout)
+    inputs = X[:, :n_in]
+    delta = X[:, n_in : n_in + n] - X[:, :n]
+    in_mean, in_std = inputs.mean(0), np.where(inputs.std(0) > 1e-12, inputs.std(0), 1.0)
+    out_mean, out_std = delta.mean(0), np.where(delta.std(0) > 1e-12, delta.std(0), 1.0)
+    xs = (inputs - in_mean) / in_std
+    ys = (delta - out_mean) / out_std
+    design = np.column_stack([xs, np.ones(len(xs))])
+    coef, *_ = np.linalg.lstsq(design, ys, rcond=None)
+    weights, bias = coef[:-1], coef[-1]
+    resid = ys - design @ coef
+    residual_std = np.maximum(np.sqrt(np.mean(resid * resid, axis=0)), 1e-3)
+    return DynamicsScore([weights], [bias], in_mean, in_std, out_mean, out_std, residual_std, n)
