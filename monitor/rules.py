@@ -20,6 +20,7 @@ On clean data e is about Exp(1) (mean 1), whatever the score, so one allowance f
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from collections import deque
 from typing import Any, ClassVar
@@ -41,6 +42,15 @@ __all__ = [
 ]
 
 _CLEAN_MEAN = 1.0  # E[-log p] for a continuous p-value under the clean distribution
+
+
+def _non_negative(value: float, what: str) -> float:
+    """A finite parameter >= 0: a NaN allowance would silently keep the statistic at 0."""
+    v = float(value)
+    if not (math.isfinite(v) and v >= 0.0):
+        msg = f"{what} must be finite and >= 0, got {value}"
+        raise MonitorError(msg)
+    return v
 
 
 class Rule(ABC):
@@ -154,7 +164,7 @@ class CusumRule(Rule):
     name = "cusum"
 
     def __init__(self, allowance: float = 1.0) -> None:
-        self.allowance = float(allowance)
+        self.allowance = _non_negative(allowance, "cusum allowance")
         super().__init__()
 
     def params(self) -> dict[str, Any]:
@@ -172,8 +182,8 @@ class PageHinkleyRule(Rule):
     name = "page-hinkley"
 
     def __init__(self, allowance: float = 1.0, prior_weight: float = 20.0) -> None:
-        self.allowance = float(allowance)
-        self.prior_weight = float(prior_weight)
+        self.allowance = _non_negative(allowance, "page-hinkley allowance")
+        self.prior_weight = _non_negative(prior_weight, "page-hinkley prior weight")
         super().__init__()
 
     def params(self) -> dict[str, Any]:
@@ -215,7 +225,7 @@ def make_rule(label: str) -> Rule:
             rest = label[len(name) + 1 :]
             cls = RULES[name]
             try:
-                if not rest:
+                if label == name:
                     return cls()
                 if cls is WindowRule:
                     return WindowRule(int(rest))
