@@ -8,13 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from evaluation.export import collect_episodes, export_domain, write_paper_file
 from evaluation.paper_data import discover_folders, read_paper_file
 from services.cli import main
 from simulators.attacks import make_attack
 from simulators.attacks.base import AttackDecision, AttackStrategy
 from simulators.attacks.factory import domain_context
 from simulators.domains import get_domain
-from evaluation.export import collect_episodes, export_domain, write_paper_file
 from simulators.grid import GOAL_CELL, START_CELL, cell_to_xy
 from simulators.victims import load_victim
 

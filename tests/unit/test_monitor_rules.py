@@ -139,7 +139,7 @@ def test_labels_round_trip() -> None:
 )
 def test_bad_labels_rejected(label: str) -> None:
     """Unknown names, unparsable or out-of-range parameters and a dangling dash."""
-    with pytest.raises(MonitorError, match="unknown rule|must be"):
+    with pytest.raises(MonitorError, match=r"unknown rule|must be"):
         make_rule(label)
 
 
