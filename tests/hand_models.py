@@ -8,10 +8,15 @@ least-squares fit recovers it and gives a real `DynamicsScore` without torch.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from functools import cache
+
 import numpy as np
 from numpy.typing import NDArray
 
 from monitor.features import TransitionLayout
+from monitor.fitting import FitConfig, fit_monitor
+from monitor.partition import Partition
 from monitor.scores import DynamicsScore, action_columns
 
 LAYOUT = TransitionLayout(state_dim=2)  # columns s0, s1, a, s'0, s'1, r
@@ -66,3 +71,30 @@ def linear_dynamics(
     resid = ys - design @ coef
     residual_std = np.maximum(np.sqrt(np.mean(resid * resid, axis=0)), 1e-3)
     return DynamicsScore([weights], [bias], in_mean, in_std, out_mean, out_std, residual_std, n)
+
+
+@dataclass(frozen=True, eq=False)
+class RotationMonitor:
+    """A monitor fitted on the toy system, with the clean episodes it was fitted on."""
+
+    partition: Partition
+    config: FitConfig
+    X_fit: NDArray[np.float64]
+    ep_fit: NDArray[np.int64]
+    X_cal: NDArray[np.float64]
+    ep_cal: NDArray[np.int64]
+
+
+ROTATION_CONFIG = FitConfig(k=12, seed=0, target_rate=0.1, scaling="standard")
+
+
+@cache
+def rotation_monitor() -> RotationMonitor:
+    """Every score (the linear forward model stands in for the MLP), every default rule:
+    12 fit episodes, 60 calibration episodes (30 reference, 30 threshold), 40 steps each."""
+    X_fit, ep_fit = rotation_episodes(12, 40, seed=10)
+    X_cal, ep_cal = rotation_episodes(60, 40, seed=11, first_episode=100)
+    partition = fit_monitor(X_fit, ep_fit, X_cal, ep_cal, layout=LAYOUT, env_id="rotation",
+                            config=ROTATION_CONFIG, meta={"system": "rotation"},
+                            dynamics=linear_dynamics(X_fit, ep_fit))
+    return RotationMonitor(partition, ROTATION_CONFIG, X_fit, ep_fit, X_cal, ep_cal)

@@ -1,0 +1,189 @@
+"""fit_monitor on the toy rotation: calibrated thresholds, the deployed choice, detection."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from monitor import fitting
+from monitor.conformal import conformal_threshold
+from monitor.detector import Detector
+from monitor.errors import PartitionError
+from monitor.features import TransitionLayout
+from monitor.fitting import DEFAULT_RULES, FitConfig, candidate_names, fit_monitor
+from monitor.splits import episode_masks
+from monitor.synthetic import FAMILIES, perturb_episodes
+from tests.hand_models import LAYOUT, ROTATION_CONFIG, rotation_episodes, rotation_monitor
+
+
+def _halted_episodes(det: Detector, X: np.ndarray, episodes: np.ndarray) -> int:
+    return int(np.unique(episodes[det.score_episodes(X, episodes).alarm]).size)
+
+
+def test_every_candidate_is_calibrated_on_the_threshold_episodes() -> None:
+    """Each detector's threshold is the conformal order statistic of its clean episode maxima
+    on the threshold part of the calibration episodes; served by `Detector`, it halts exactly
+    the recorded number of those episodes, at most target x episodes."""
+    m = rotation_monitor()
+    p = m.partition
+    names = candidate_names(("centroid", "mahalanobis", "dynamics", "combined"), DEFAULT_RULES)
+    assert [d.name for d in p.detectors] == names
+    _, thr_mask = episode_masks(m.ep_cal, (0.5, 0.5), m.config.seed + 1)
+    X_thr, ep_thr = m.X_cal[thr_mask], m.ep_cal[thr_mask]
+    n_thr = np.unique(ep_thr).size
+    assert n_thr == 30 and p.selection["threshold_episodes"] == 30
+    assert p.selection["reference_episodes"] == 30
+    for cal in p.detectors:
+        det = Detector(p, cal.name)
+        verdicts = det.score_episodes(X_thr, ep_thr)
+        maxima = [verdicts.statistic[ep_thr == e].max() for e in np.unique(ep_thr)]
+        assert (cal.threshold, cal.resolved) == conformal_threshold(maxima, 0.1), cal.name
+        halted = _halted_episodes(det, X_thr, ep_thr)
+        assert halted == cal.halted, cal.name
+        assert cal.resolved and cal.episodes == 30 and cal.target_rate == 0.1
+        assert halted <= 0.1 * n_thr, cal.name
+        assert halted >= 1, cal.name  # the order statistic is not the maximum at this rate
+
+
+def test_unresolved_target_takes_the_clean_maximum() -> None:
+    """30 threshold episodes cannot resolve 1 false halt in 100: every threshold is the largest
+    clean statistic and no calibration episode is halted."""
+    m = rotation_monitor()
+    config = FitConfig(k=12, seed=0, target_rate=0.01, scores=("centroid", "mahalanobis"),
+                       rules=("step", "cusum-1"), deploy="mahalanobis/step")
+    p = fit_monitor(m.X_fit, m.ep_fit, m.X_cal, m.ep_cal, layout=LAYOUT, env_id="rotation",
+                    config=config)
+    assert [d.name for d in p.detectors] == ["centroid/step", "centroid/cusum-1",
+                                             "mahalanobis/step", "mahalanobis/cusum-1"]
+    for cal in p.detectors:
+        assert not cal.resolved and cal.halted == 0
+
+
+def test_deployed_is_the_best_candidate_on_synthetic_perturbations() -> None:
+    """The deployed detector detects most synthetic episodes (within the tie margin) and, among
+    those tied, has the shortest delay; every family was tried on every candidate."""
+    p = rotation_monitor().partition
+    table = p.selection["candidates"]
+    assert p.deployed == p.selection["deployed"] and p.deployed in table
+    assert p.selection["families"] == list(FAMILIES)
+    assert all(set(row["per_family"]) == set(FAMILIES) for row in table.values())
+    best = max(row["mean_detection"] for row in table.values())
+    chosen = table[p.deployed]
+    assert chosen["mean_detection"] >= best - 0.005
+    tied = [n for n, row in table.items() if row["mean_detection"] >= best - 0.005]
+    assert chosen["mean_delay"] == min(table[n]["mean_delay"] for n in tied)
+    # The centroid distance alone misses most of these perturbations; the shape and
+    # physics scores catch them: the choice is not the paper's score here.
+    assert table["centroid/step"]["mean_detection"] < 0.3
+    assert chosen["mean_detection"] > 0.95
+    assert not p.deployed.startswith("centroid/")
+
+
+def test_deployed_detector_on_fresh_clean_and_perturbed_episodes() -> None:
+    """Fresh clean episodes: false halts near the 10 % target. The same episodes perceived
+    0.2 (20 noise sigmas) off in s_0 from o_11 on: every episode not already halted before the
+    push is halted at or after it."""
+    p = rotation_monitor().partition
+    det = Detector(p)
+    X, ep = rotation_episodes(100, 40, seed=12, first_episode=1000)
+    step = np.tile(np.arange(40), 100)
+    clean = det.score_episodes(X, ep)
+    early = {int(e) for e in np.unique(ep[clean.alarm & (step < 10)])}
+    assert _halted_episodes(det, X, ep) <= 20
+    attacked = X.copy()
+    attacked[step >= 10, 3] += 0.2  # s'_0 of rows 10.. is o_11..; s_0 of rows 11..
+    attacked[step >= 11, 0] += 0.2
+    v = det.score_episodes(attacked, ep)
+    np.testing.assert_array_equal(v.alarm[step < 10], clean.alarm[step < 10])  # causal
+    detected = 0
+    for e in np.unique(ep):
+        if int(e) in early:
+            continue
+        hits = np.flatnonzero(v.alarm[ep == e])
+        assert hits.size and hits[0] >= 10, int(e)
+        detected += 1
+    assert detected == 100 - len(early) >= 80
+
+
+def test_large_perturbation_detected_by_every_shape_and_physics_score() -> None:
+    """A teleport (s' off by 0.5 on one row per episode) raises every non-centroid step
+    detector at that row in every episode."""
+    p = rotation_monitor().partition
+    X, ep = rotation_episodes(20, 40, seed=13, first_episode=2000)
+    X[np.tile(np.arange(40), 20) == 25, 4] += 0.5
+    at = np.tile(np.arange(40), 20) == 25
+    for score in ("mahalanobis", "dynamics", "combined"):
+        v = Detector(p, f"{score}/step").score_episodes(X, ep)
+        assert v.alarm[at].all(), score
+
+
+def test_given_deploy_and_unknown_deploy() -> None:
+    m = rotation_monitor()
+    config = FitConfig(k=12, seed=0, target_rate=0.1, scores=("centroid",), rules=("step",),
+                       deploy="centroid/step")
+    p = fit_monitor(m.X_fit, m.ep_fit, m.X_cal, m.ep_cal, layout=LAYOUT, env_id="rotation",
+                    config=config)
+    assert p.deployed == "centroid/step"
+    assert p.selection == {"chosen_by": "given", "deployed": "centroid/step"}
+    assert set(p.score_models) == {"centroid"} and set(p.references) == {"centroid"}
+    bad = FitConfig(k=12, seed=0, scores=("centroid",), rules=("step",), deploy="centroid/cusum-1")
+    with pytest.raises(PartitionError, match="not a candidate"):
+        fit_monitor(m.X_fit, m.ep_fit, m.X_cal, m.ep_cal, layout=LAYOUT, env_id="rotation",
+                    config=bad)
+
+
+def _no_training(*_args: object, **_kwargs: object) -> None:
+    raise AssertionError("fit_monitor trained a dynamics model it was not asked for")
+
+
+def test_scores_without_dynamics_train_no_network(monkeypatch: pytest.MonkeyPatch) -> None:
+    """centroid + mahalanobis: no forward model is fitted and `combined` (which needs all
+    three base scores) is not a candidate; a state-only layout drops dynamics by itself."""
+    monkeypatch.setattr(fitting, "fit_dynamics", _no_training)
+    m = rotation_monitor()
+    config = FitConfig(k=12, seed=0, target_rate=0.1, scores=("centroid", "mahalanobis"))
+    p = fit_monitor(m.X_fit, m.ep_fit, m.X_cal, m.ep_cal, layout=LAYOUT, env_id="rotation",
+                    config=config)
+    assert set(p.score_models) == {"centroid", "mahalanobis"}
+    assert {d.name.split("/")[0] for d in p.detectors} == {"centroid", "mahalanobis"}
+    assert p.deployed is not None and p.deployed.startswith("mahalanobis/")
+    state = TransitionLayout(2, kind="state")
+    Xs_fit, Xs_cal = m.X_fit[:, 3:5], m.X_cal[:, 3:5]
+    q = fit_monitor(Xs_fit, m.ep_fit, Xs_cal, m.ep_cal, layout=state, env_id="rotation",
+                    config=FitConfig(k=12, seed=0, target_rate=0.1))
+    assert set(q.score_models) == {"centroid", "mahalanobis"}
+    assert {d.name.split("/")[0] for d in q.detectors} == {"centroid", "mahalanobis"}
+    # No synthetic perturbations for state rows: the first candidate is deployed.
+    assert q.selection["families"] == [] and q.deployed == "centroid/step"
+
+
+def test_calibration_needs_two_episodes() -> None:
+    m = rotation_monitor()
+    one = m.ep_cal == m.ep_cal[0]
+    with pytest.raises(PartitionError, match="at least 2 held-out clean episodes, got 1"):
+        fit_monitor(m.X_fit, m.ep_fit, m.X_cal[one], m.ep_cal[one], layout=LAYOUT,
+                    env_id="rotation", config=ROTATION_CONFIG)
+
+
+def test_synthetic_families_perturb_from_their_start() -> None:
+    """Rows before a family's start are the clean rows, the first perturbed row differs in s'
+    (families that move every step), the chain s_t+1 = s'_t holds, and the action and reward
+    columns are never touched."""
+    m = rotation_monitor()
+    X, ep = m.X_cal[:400], m.ep_cal[:400]
+    std, mean = X[:, :2].std(0), X[:, :2].mean(0)
+    sets = perturb_episodes(X, ep, LAYOUT, std, mean, seed=0)
+    assert [s.family for s in sets] == list(FAMILIES)
+    for ps in sets:
+        np.testing.assert_array_equal(ps.episode, ep)
+        np.testing.assert_array_equal(ps.X[:, [2, 5]], X[:, [2, 5]])
+        for e, start in ps.attack_start.items():
+            rows = np.flatnonzero(ep == e)
+            np.testing.assert_array_equal(ps.X[rows[:start]], X[rows[:start]])
+            assert 0 <= start < 20
+            # Spikes hit a random 20 % of rows; scaling leaves a state at the mean put.
+            if not ps.family.startswith(("spikes", "scale")):
+                assert not np.array_equal(ps.X[rows[start], 3:5], X[rows[start], 3:5]), ps.family
+            # Chained: s of each row is s' of the row before.
+            np.testing.assert_array_equal(ps.X[rows[1:], :2], ps.X[rows[:-1], 3:5])
+        assert not np.array_equal(ps.X, X), ps.family
