@@ -157,6 +157,10 @@ def step_scores(
             row = int(np.argmax(~np.isfinite(v)))
             msg = f"{s} score overflows for row {row}: its values are too large to score"
             raise DetectorInputError(msg)
+    if not np.isfinite(dist).all():  # reported in every verdict, whichever score is used
+        row = int(np.argmax(~np.isfinite(dist)))
+        msg = f"centroid distance overflows for row {row}: its values are too large to score"
+        raise DetectorInputError(msg)
     pvals = {s: p.references[s].p_values(v, dist) for s, v in values.items()}
     radius = p.radii[nearest]
     out = {}
