@@ -4,22 +4,34 @@ from __future__ import annotations
 
 import json
 import zipfile
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from monitor.detector import Detector
 from monitor.features import Scaling, TransitionLayout
 from monitor.partition import (
     PARTITION_FORMAT_VERSION,
+    CalibratedDetector,
     FitStats,
     Partition,
     PartitionError,
+    _checksum,
     fit_partition,
 )
 from protocol.errors import RlguardError
+from tests.hand_models import LAYOUT as ROTATION_LAYOUT
+from tests.hand_models import rotation_episodes, rotation_monitor
 
 LAYOUT = TransitionLayout(state_dim=2)  # width 6
+
+
+def _one(p: Partition, row: np.ndarray) -> tuple[float, int]:
+    """One row scored alone (the one-row path of the nearest-centroid search)."""
+    d, j = p.score_batch(row[None, :])
+    return float(d[0]), int(j[0])
 
 
 def _brute_force(p: Partition, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -66,7 +78,7 @@ def test_single_and_batch_bit_identical(fitted: tuple[Partition, np.ndarray]) ->
     Y = np.vstack([X[:100], np.round(X[:100] * 2) / 2, p.centroids[:5]])
     d, j = p.score_batch(Y)
     for i, row in enumerate(Y):
-        d1, j1 = p.score(row)
+        d1, j1 = _one(p, row)
         assert (d1, j1) == (d[i], j[i])
 
 
@@ -76,7 +88,7 @@ def test_ties_go_to_lowest_index() -> None:
     X = np.array([[0.0, 0, 0]] * 3 + [[2.0, 0, 0]] * 3)
     p = fit_partition(X, 2, seed=0, env_id="toy", layout=layout)
     mid = np.array([1.0, 0, 0])
-    assert p.score(mid) == (1.0, 0)
+    assert _one(p, mid) == (1.0, 0)
     _, j = p.score_batch(np.vstack([mid, mid, [3.0, 0, 0]]))
     assert j.tolist() == [0, 0, int(np.argmax(p.centroids[:, 0]))]
 
@@ -119,9 +131,8 @@ def test_fit_rejects_bad_rows() -> None:
 
 
 def test_save_load_round_trip(tmp_path: Path, fitted: tuple[Partition, np.ndarray]) -> None:
-    """Everything survives a round trip, including calibration and scaling."""
+    """A bare partition survives a round trip, with and without scaling."""
     p, X = fitted
-    p = p.with_calibration(X[:200], 0.01)
     path = p.save(tmp_path / "p.npz")
     q = Partition.load(path, expected_layout=LAYOUT, expected_env_id="toy")
     np.testing.assert_array_equal(q.centroids, p.centroids)
@@ -129,9 +140,9 @@ def test_save_load_round_trip(tmp_path: Path, fitted: tuple[Partition, np.ndarra
     np.testing.assert_array_equal(q.member_counts, p.member_counts)
     assert q.radii_std is not None and p.radii_std is not None
     np.testing.assert_array_equal(q.radii_std, p.radii_std)
-    assert q.layout == p.layout and q.env_id == "toy"
-    assert q.calibration == p.calibration and q.fit_stats == p.fit_stats
+    assert q.layout == p.layout and q.env_id == "toy" and q.fit_stats == p.fit_stats
     assert q.partition_id == p.partition_id and len(q.partition_id) == 12
+    assert q.detectors == () and q.deployed is None and q.detector_names == ("centroid/paper",)
     np.testing.assert_array_equal(q.score_batch(X)[0], p.score_batch(X)[0])
     s = fit_partition(X, 4, seed=0, env_id="toy", layout=LAYOUT, scaling="standard")
     s2 = Partition.load(s.save(tmp_path / "s.npz"))
@@ -140,15 +151,48 @@ def test_save_load_round_trip(tmp_path: Path, fitted: tuple[Partition, np.ndarra
     np.testing.assert_array_equal(s2.score_batch(X)[0], s.score_batch(X)[0])
 
 
-def test_with_calibration_meets_target(fitted: tuple[Partition, np.ndarray]) -> None:
-    """The calibrated threshold lets at most target_fpr of the holdout through."""
-    p, X = fitted
-    q = p.with_calibration(X, 0.05)
-    assert q.calibration is not None and p.calibration is None
-    d, _ = p.score_batch(X)
-    assert np.mean(d > q.calibration.threshold) <= 0.05
-    assert q.calibration.holdout_size == len(X)
-    assert q.partition_id != p.partition_id
+def test_monitor_round_trip_keeps_everything(tmp_path: Path) -> None:
+    """Format 2 keeps every score model, reference stratum, calibrated detector, the deployed
+    one, the selection table and meta; every detector scores identically after loading."""
+    p = rotation_monitor().partition
+    q = Partition.load(p.save(tmp_path / "m.npz"), expected_layout=ROTATION_LAYOUT,
+                       expected_env_id="rotation")
+    assert q.partition_id == p.partition_id
+    assert set(q.score_models) == set(p.score_models) == {"centroid", "mahalanobis", "dynamics"}
+    for name, ref in p.references.items():
+        again = q.references[name]
+        np.testing.assert_array_equal(again.edges, ref.edges)
+        assert len(again.parts) == len(ref.parts)
+        for a, b in zip(again.parts, ref.parts, strict=True):
+            np.testing.assert_array_equal(a.sorted_scores, b.sorted_scores)
+            assert (a.n, a.tail_scale, a.tail_fraction) == (b.n, b.tail_scale, b.tail_fraction)
+    assert len(p.references["mahalanobis"].parts) == 3  # the stratified case is covered
+    assert q.detectors == p.detectors and len(q.detectors) == 24
+    assert q.deployed == p.deployed is not None
+    assert q.selection == p.selection and q.selection["candidates"]
+    assert q.meta == {"system": "rotation"} == p.meta
+    assert q.score_models["dynamics"].params() == p.score_models["dynamics"].params()
+    X, ep = rotation_episodes(6, 30, seed=31, first_episode=700)
+    X[ep == 702, 3] += 0.4
+    for name in p.detector_names:
+        a = Detector(p, name).score_episodes(X, ep)
+        b = Detector(q, name).score_episodes(X, ep)
+        for field in ("distance", "score", "p_value"):
+            assert getattr(a.steps, field).tobytes() == getattr(b.steps, field).tobytes(), name
+        assert a.statistic.tobytes() == b.statistic.tobytes() and a.threshold == b.threshold
+
+
+def test_partition_rejects_inconsistent_detectors() -> None:
+    """Deployed must be calibrated, a name calibrated once, shapes must match the centroids."""
+    p = rotation_monitor().partition
+    with pytest.raises(PartitionError, match="'centroid/window-3' is not among the calibrated"):
+        replace(p, deployed="centroid/window-3")
+    cal = CalibratedDetector("centroid/step", 1.0, 0.1, 30, True, 2)
+    with pytest.raises(PartitionError, match="calibrated twice"):
+        replace(p, detectors=(cal, cal), deployed=None)
+    with pytest.raises(PartitionError, match="mahalanobis model has 12 clusters, partition has 11"):
+        replace(p, centroids=p.centroids[:11], radii=p.radii[:11],
+                member_counts=p.member_counts[:11], radii_std=None)
 
 
 def _rewrite(src: Path, dst: Path, **changes: np.ndarray) -> None:
@@ -194,7 +238,7 @@ def test_corrupt_and_tampered_files_rejected(
     meta["env_id"] = "toy"
     meta["format_version"] = PARTITION_FORMAT_VERSION + 1
     _rewrite(good, tmp_path / "ver.npz", metadata=np.array(json.dumps(meta, sort_keys=True)))
-    with pytest.raises(PartitionError, match="format version 2"):
+    with pytest.raises(PartitionError, match="format version 3, this rlguard reads version 2"):
         Partition.load(tmp_path / "ver.npz")
 
     with zipfile.ZipFile(good) as zf:
@@ -203,6 +247,63 @@ def test_corrupt_and_tampered_files_rejected(
     _rewrite(good, tmp_path / "nojson.npz", metadata=np.array("{not json"))
     with pytest.raises(PartitionError, match="not valid JSON"):
         Partition.load(tmp_path / "nojson.npz")
+
+
+def _resealed(src: Path, dst: Path, meta: dict, **changes: np.ndarray) -> Path:
+    """A copy with changed metadata and arrays and a checksum that matches them again."""
+    with np.load(src, allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files if k not in ("metadata", "checksum")}
+    arrays.update(changes)
+    text = json.dumps(meta, sort_keys=True)
+    with dst.open("wb") as f:
+        np.savez(f, metadata=np.array(text), checksum=np.array(_checksum(arrays, text)), **arrays)
+    return dst
+
+
+def test_tampered_scores_references_and_detectors_rejected(tmp_path: Path) -> None:
+    """Every part of a format-2 file is under the checksum: a score model's array, a reference
+    stratum, a threshold, the deployed name, the meta dict."""
+    good = rotation_monitor().partition.save(tmp_path / "m.npz")
+    with np.load(good) as data:
+        whiten = data["score__mahalanobis__whiten"].copy()
+        ref = data["reference__dynamics__1"].copy()
+        meta = json.loads(str(data["metadata"]))
+    whiten[0, 0, 0] *= 1.0001
+    ref[-1] += 1e-6
+    for i, change in enumerate([{"score__mahalanobis__whiten": whiten},
+                                {"reference__dynamics__1": ref}]):
+        _rewrite(good, tmp_path / f"a{i}.npz", **change)
+        with pytest.raises(PartitionError, match="checksum mismatch"):
+            Partition.load(tmp_path / f"a{i}.npz")
+    edits = [("detectors", lambda m: m["detectors"][0].update(threshold=1e9)),
+             ("deployed", lambda m: m.update(deployed="centroid/step")),
+             ("meta", lambda m: m["meta"].update(system="other"))]
+    for what, edit in edits:
+        changed = json.loads(json.dumps(meta))
+        edit(changed)
+        _rewrite(good, tmp_path / f"{what}.npz",
+                 metadata=np.array(json.dumps(changed, sort_keys=True)))
+        with pytest.raises(PartitionError, match="checksum mismatch"):
+            Partition.load(tmp_path / f"{what}.npz")
+    # Resealed (checksum recomputed) but inconsistent: still a PartitionError naming the file.
+    broken = json.loads(json.dumps(meta))
+    broken["deployed"] = "centroid/window-3"
+    bad = _resealed(good, tmp_path / "resealed.npz", broken)
+    with pytest.raises(PartitionError, match=r"resealed\.npz: deployed detector"):
+        Partition.load(bad)
+
+
+def test_version_1_file_is_rejected_with_a_refit_message(tmp_path: Path) -> None:
+    """A format-1 file (intact, checksum valid) is refused before anything else is read,
+    and the message says how to get a readable one."""
+    good = rotation_monitor().partition.save(tmp_path / "m.npz")
+    with np.load(good) as data:
+        meta = json.loads(str(data["metadata"]))
+    meta["format_version"] = 1
+    old = _resealed(good, tmp_path / "v1.npz", meta)
+    with pytest.raises(PartitionError, match="format version 1, this rlguard reads version 2: "
+                       "refit it with `rlguard fit`"):
+        Partition.load(old)
 
 
 def test_layout_and_env_mismatch_rejected(
@@ -250,4 +351,4 @@ def test_exact_where_the_expanded_form_cancels() -> None:
     np.testing.assert_array_equal(j, j_ref)
     np.testing.assert_allclose(d, np.abs(Z[:, 0] - centroids[j_ref, 0]), atol=1e-7)
     for i in range(0, 400, 37):
-        assert p.score(Z[i]) == (d[i], j[i])
+        assert _one(p, Z[i]) == (d[i], j[i])
