@@ -1,4 +1,8 @@
-"""`rlguard fit`: fit on clean episodes, calibrate on held-out episodes, write a partition."""
+"""`rlguard fit`: fit on clean episodes, calibrate on held-out episodes, write a partition.
+
+The forward model is the least-squares one of `tests.hand_models` (no network is trained in a
+default test); everything else is what `rlguard fit` runs.
+"""
 
 from __future__ import annotations
 
@@ -8,11 +12,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from monitor import fitting
 from monitor.features import TransitionLayout
 from monitor.partition import Partition
 from monitor.splits import episode_masks
 from protocol.batch import TransitionBatch
 from services.commands import fit
+from tests.hand_models import linear_dynamics
+
+
+@pytest.fixture(autouse=True)
+def _least_squares_dynamics(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(fitting, "fit_dynamics", linear_dynamics)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -46,18 +57,51 @@ def _batch(n_episodes: int = 10, length: int = 7, labelled: bool = False) -> Tra
 def test_fit_writes_calibrated_partition(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """Holdout is whole episodes; the file carries layout, env and calibration."""
+    """Holdout is whole episodes, split again into reference and threshold episodes; the file
+    carries layout, env, every score, every candidate detector and the deployed one."""
     data = _batch().save(tmp_path / "clean.npz")
     out = tmp_path / "p.npz"
     args = _parser().parse_args(
-        ["fit", "--data", str(data), "--k", "5", "--holdout-fraction", "0.3", "--out", str(out)]
+        ["fit", "--data", str(data), "--k", "5", "--holdout-fraction", "0.3",
+         "--target-rate", "0.2", "--rules", "step,window-4", "--out", str(out)]
     )
     assert args.func(args) == 0
     p = Partition.load(out, expected_layout=TransitionLayout(2), expected_env_id="toy")
-    assert p.calibration is not None
-    assert p.calibration.holdout_size == 3 * 7  # ceil(0.3 * 10) episodes of 7 steps
-    assert p.fit_stats.n_train == 7 * 7
-    assert p.partition_id in capsys.readouterr().out
+    assert p.fit_stats.n_train == 7 * 7 and p.k == 5
+    assert set(p.score_models) == {"centroid", "mahalanobis", "dynamics"}
+    assert [d.name for d in p.detectors] == [f"{s}/{r}" for s in
+                                             ("centroid", "mahalanobis", "dynamics", "combined")
+                                             for r in ("step", "window-4")]
+    # ceil(0.3 * 10) = 3 held-out episodes: 2 give the references, 1 the thresholds.
+    assert (p.selection["reference_episodes"], p.selection["threshold_episodes"]) == (2, 1)
+    assert all(d.episodes == 1 and not d.resolved and d.target_rate == 0.2
+               for d in p.detectors)
+    assert p.deployed in {d.name for d in p.detectors}
+    assert p.meta == {"data": "clean.npz", "episodes": 10}
+    printed = capsys.readouterr().out
+    assert p.partition_id in printed and f"{p.deployed}" in printed and "<- deployed" in printed
+
+
+def test_fit_deploy_and_bad_arguments(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """--deploy names the served detector; a bad rule or detector is an argparse error, a bad
+    rate an error message and exit code 2."""
+    data = _batch().save(tmp_path / "clean.npz")
+    out = tmp_path / "p.npz"
+    argv = ["fit", "--data", str(data), "--k", "4", "--out", str(out)]
+    args = _parser().parse_args([*argv, "--rules", "cusum-0.5", "--deploy",
+                                 "mahalanobis/cusum-0.5"])
+    assert args.func(args) == 0
+    p = Partition.load(out)
+    assert p.deployed == "mahalanobis/cusum-0.5" and p.selection["chosen_by"] == "given"
+    for bad in (["--rules", "cusum-nan"], ["--rules", "nope"], ["--deploy", "centroid"]):
+        with pytest.raises(SystemExit):
+            _parser().parse_args([*argv, *bad])
+    args = _parser().parse_args([*argv, "--target-rate", "1.5"])
+    assert args.func(args) == 2
+    assert "--target-rate must be in (0, 1)" in capsys.readouterr().err
+    args = _parser().parse_args([*argv, "--deploy", "centroid/window-4", "--rules", "step"])
+    assert args.func(args) == 2
+    assert "is not a candidate" in capsys.readouterr().err
 
 
 def test_fit_no_reward_and_standard(tmp_path: Path) -> None:
