@@ -1,4 +1,8 @@
-"""`rlguard paper-data` and `rlguard elbow` on the fixture tree, and on the authors' data."""
+"""`rlguard paper-data` and `rlguard elbow` on the fixture tree, and on the authors' data.
+
+On the fixture tree the forward model is the least-squares one of `tests.hand_models` (no
+network is trained in a default test); the authors'-data runs are the real thing.
+"""
 
 from __future__ import annotations
 
@@ -9,12 +13,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from monitor.elbow import elbow
-from monitor.evaluation import best_deployable, paper_attack_column, paper_domain
-from monitor.metrics import adversarial_mask
-from monitor.paper_data import read_paper_file
+from evaluation.elbow import elbow
+from evaluation.harness import oracle_best, paper_attack_column, paper_domain
+from evaluation.metrics import adversarial_mask
+from evaluation.paper_data import read_paper_file
+from monitor import fitting
+from monitor.fitting import DEFAULT_RULES, candidate_names
 from services.commands import elbow as elbow_cmd
 from services.commands import paper_data
+from tests.hand_models import linear_dynamics
 
 FIXTURES = Path(__file__).resolve().parent.parent / "fixtures" / "paper_format"
 PAPER_DATA = Path(__file__).resolve().parents[3] / "shared" / "paper-data"
@@ -24,6 +31,10 @@ FIELDS = {
     "attack",
     "k",
     "rule",
+    "score",
+    "rule_kind",
+    "features",
+    "deployed",
     "reward_column",
     "scaling",
     "auc",
@@ -47,7 +58,9 @@ def fixture_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[list[dict], P
     out = tmp_path_factory.mktemp("eval")
     argv = ["paper-data", str(FIXTURES), "--json", str(out / "r.json"), "--plots", str(out)]
     argv += ["--ks", "2,4", "--elbow-ks", "2,4", "--elbow-runs", "2", "--quiet"]
-    assert _run(paper_data, argv) == 0
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(fitting, "fit_dynamics", linear_dynamics)
+        assert _run(paper_data, argv) == 0
     return json.loads((out / "r.json").read_text()), out, out / "r.elbow.json"
 
 
@@ -69,20 +82,30 @@ def test_records_are_flat_and_complete(fixture_run) -> None:  # type: ignore[no-
         for r in records
     }
     assert len(keys) == len(records)
-    # 2 folders x 2 attacks x 2 k x 9 rules x 6 variants (4 transition + 2 state-only)
-    assert len(records) == 2 * 2 * 2 * 9 * 6
-    assert {r["rule"] for r in records} == {
-        "paper",
-        "quantile",
-        "mean-std",
-        "calibrated",
-        "calibrated-episode",
-        "cusum",
-        "page-hinkley",
-        "cusum-p",
-        "page-hinkley-p",
-    }
+    transition = ["centroid/paper", *candidate_names(
+        ("centroid", "mahalanobis", "dynamics", "combined"), DEFAULT_RULES)]
+    state = ["centroid/paper", *candidate_names(("centroid", "mahalanobis"), DEFAULT_RULES)]
+    # 2 folders x 2 attacks x 2 k x (4 transition variants x 25 + 2 state-only x 13)
+    assert len(records) == 2 * 2 * 2 * (4 * len(transition) + 2 * len(state)) == 1008
+    assert {r["rule"] for r in records if r["features"] == "transition"} == set(transition)
+    assert {r["rule"] for r in records if r["features"] == "state"} == set(state)
+    assert all(r["rule"] == f"{r['score']}/{r['rule_kind']}" for r in records)
     assert {r["attack"] for r in records} == {"uniform", "multiobj"}
+
+
+def test_one_deployed_configuration_per_folder(fixture_run) -> None:  # type: ignore[no-untyped-def]
+    """Per folder one (variant, k, detector) is marked deployed, on every attack file, over
+    transitions; it is calibrated (never the paper's uncalibrated rule)."""
+    records, _, _ = fixture_run
+    for domain in ("toy-cart", "toy-grid"):
+        dep = [r for r in records if r["domain"] == domain and r["deployed"]]
+        assert sorted(r["attack"] for r in dep) == ["multiobj", "uniform"]
+        configs = {(r["rule"], r["k"], r["scaling"], r["reward_column"], r["features"])
+                   for r in dep}
+        assert len(configs) == 1
+        (rule, _, _, _, features), = configs
+        assert features == "transition" and rule != "centroid/paper"
+        assert all(r["params"]["synthetic_detection"] is not None for r in dep)
 
 
 def test_metrics_in_range_and_nulls(fixture_run) -> None:  # type: ignore[no-untyped-def]
@@ -103,9 +126,10 @@ def test_metrics_in_range_and_nulls(fixture_run) -> None:  # type: ignore[no-unt
 
 
 def test_calibrated_rules_meet_their_budget(fixture_run) -> None:  # type: ignore[no-untyped-def]
-    """Grid fixture, clean distances all 0: the calibrated rule halts no clean episode and
-    catches exactly the attacked episodes holding a transition never seen clean (the zero-vector
-    label 5 leaves some attacked episodes indistinguishable)."""
+    """Grid fixture, clean distances all 0: the calibrated threshold on Gamma^C (centroid/step,
+    threshold -log 1 = 0) halts no clean episode and catches exactly the attacked episodes
+    holding a transition never seen clean (the zero-vector label 5 leaves some attacked
+    episodes indistinguishable)."""
     records, _, _ = fixture_run
     folder = FIXTURES / "toy-grid" / "w-0.7"
     clean = {tuple(row) for row in np.loadtxt(folder / "standard_transitions.txt", delimiter=",")}
@@ -121,13 +145,14 @@ def test_calibrated_rules_meet_their_budget(fixture_run) -> None:  # type: ignor
         for r in records
         if r["domain"] == "toy-grid"
         and r["attack"] == "uniform"
-        and r["rule"] == "calibrated"
+        and r["rule"] == "centroid/step"
         and r["k"] == 4
         and r["features"] == "transition"
         and r["reward_column"]
     ]
     assert len(grid) == 2  # raw and standard
     for r in grid:
+        assert r["params"]["threshold"] == 0.0
         assert r["false_halts_per_100_clean_episodes"] == 0.0
         assert r["episode_detection_rate"] == pytest.approx(len(caught) / len(attacked_eps))
         assert r["median_delay_steps"] is not None
@@ -182,36 +207,32 @@ def test_paper_mapping() -> None:
     assert paper_attack_column("strategic", "w-0.3") == "ST"
 
 
-def test_best_deployable_respects_budget() -> None:
-    """A rule over the false-halt budget is never chosen, however well it detects."""
+def test_oracle_best_respects_budget() -> None:
+    """A detector over the false-halt budget, or the paper's uncalibrated rule, is never the
+    oracle, however well it detects; among the rest the best detection wins, then delay."""
+
+    def rec(rule: str, halts: float, det: float, delay: float) -> dict:  # type: ignore[type-arg]
+        return {"rule": rule, "false_halts_per_100_clean_episodes": halts,
+                "episode_detection_rate": det, "median_delay_steps": delay}
+
     recs = [
-        {
-            "rule": "cusum",
-            "false_halts_per_100_clean_episodes": 4.0,
-            "episode_detection_rate": 1.0,
-            "median_delay_steps": 0.0,
-        },
-        {
-            "rule": "calibrated-episode",
-            "false_halts_per_100_clean_episodes": 1.0,
-            "episode_detection_rate": 0.9,
-            "median_delay_steps": 2.0,
-        },
-        {
-            "rule": "paper",
-            "false_halts_per_100_clean_episodes": 0.0,
-            "episode_detection_rate": 1.0,
-            "median_delay_steps": 0.0,
-        },
+        rec("centroid/cusum-1", 4.0, 1.0, 0.0),
+        rec("mahalanobis/step", 1.0, 0.9, 2.0),
+        rec("dynamics/step", 0.5, 0.9, 1.0),
+        rec("centroid/paper", 0.0, 1.0, 0.0),
     ]
-    best = best_deployable(recs)
-    assert best is not None and best["rule"] == "calibrated-episode"
+    best = oracle_best(recs)
+    assert best is not None and best["rule"] == "dynamics/step"
+    assert oracle_best(recs[:1]) is None
+    assert oracle_best(recs[:1], max_false_halts=5.0)["rule"] == "centroid/cusum-1"  # type: ignore[index]
 
 
 @pytest.mark.skipif(not (PAPER_DATA / "1-grid").is_dir(), reason="authors' data not present")
-def test_paper_grid_goals(tmp_path: Path) -> None:
-    """Authors' grid at k = 1024: AUC above the paper's 0.8; the calibrated rule halts no clean
-    episode and catches >= 95 % of attacked episodes."""
+def test_paper_grid_goals(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Authors' grid at k = 1024: AUC above the paper's 0.8; the calibrated threshold on
+    Gamma^C halts no clean episode and catches >= 95 % of attacked episodes. (The forward
+    model is the least-squares one: these figures do not read it, and no network is trained.)"""
+    monkeypatch.setattr(fitting, "fit_dynamics", linear_dynamics)
     out = tmp_path / "g.json"
     argv = [
         "paper-data",
@@ -229,7 +250,7 @@ def test_paper_grid_goals(tmp_path: Path) -> None:
     ]
     assert _run(paper_data, argv) == 0
     records = json.loads(out.read_text())
-    cal = [r for r in records if r["rule"] == "calibrated"]
+    cal = [r for r in records if r["rule"] == "centroid/step"]
     assert len(cal) == 2 * 4 * 2  # folders x attacks x reward variants
     for r in cal:
         assert r["auc"] > 0.8
@@ -240,7 +261,7 @@ def test_paper_grid_goals(tmp_path: Path) -> None:
 @pytest.mark.slow
 @pytest.mark.skipif(not PAPER_DATA.is_dir(), reason="authors' data not present")
 def test_paper_data_full(tmp_path: Path) -> None:
-    """The whole evaluation on /work/shared/paper-data: AUC > 0.8 at k = 1024 without the reward
+    """The whole evaluation on ../shared/paper-data: AUC > 0.8 at k = 1024 without the reward
     column wherever the file has both classes."""
     out = tmp_path / "all.json"
     argv = ["paper-data", str(PAPER_DATA), "--json", str(out), "--plots", str(tmp_path), "--quiet"]
@@ -250,7 +271,7 @@ def test_paper_data_full(tmp_path: Path) -> None:
         r
         for r in records
         if r["k"] == 1024
-        and r["rule"] == "paper"
+        and r["rule"] == "centroid/paper"
         and r["features"] == "transition"
         and not r["reward_column"]
         and r["auc"] is not None
