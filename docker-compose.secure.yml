@@ -12,7 +12,7 @@ services:
   monitor:
     volumes: *secrets
     command: ["node", "monitor", "--run-id", "*", "--partition", "monitor/partitions/cartpole.npz",
-              "--rule", "calibrated", "--connect", "tcp/router:7447", "--profile", "secure",
+              "--connect", "tcp/router:7447", "--profile", "secure",
               "--user", "monitor", "--password-file", "/secrets/monitor.password"]
     healthcheck:
       test: ["CMD", "rlguard", "alive", "--run-id", "*", "--nodes", "monitor",
