@@ -149,12 +149,14 @@ def test_episode_maxima_in_order_of_first_appearance() -> None:
 
 
 def test_conformal_threshold_by_hand() -> None:
-    """10 maxima 1..10: rank ceil((1 - a)(n + 1)); 0.2 -> 9th, 0.1 -> 10th, 0.05 unresolved."""
+    """10 maxima 1..10: rank ceil((1 - a)(n + 1)); 0.2 -> 9th, 0.1 -> 10th; 0.05 is unresolved:
+    the exponential tail over the top 5 (u = 6, mean excess 2) gives 6 + 2 log(5 / 0.5)."""
     m = [5.0, 1.0, 9.0, 3.0, 7.0, 2.0, 8.0, 4.0, 6.0, 10.0]
     assert conformal_threshold(m, 0.2) == (9.0, True)
     assert conformal_threshold(m, 0.5) == (6.0, True)
     assert conformal_threshold(m, 0.1) == (10.0, True)
-    assert conformal_threshold(m, 0.05) == (10.0, False)
+    assert conformal_threshold(m, 0.05) == (6.0 + 2.0 * math.log(10.0), False)
+    assert conformal_threshold([3.0, 3.0, 3.0], 0.01) == (3.0, False)  # a flat tail: the max
     assert conformal_threshold(np.zeros(300), 0.01) == (0.0, True)
 
 
@@ -172,7 +174,7 @@ def test_conformal_threshold_is_valid_and_tight(n: int, alpha: float) -> None:
         assert exceed <= alpha + 1e-12
         assert rank == 1 or (n + 2 - rank) / (n + 1) > alpha - 1e-12
     else:
-        assert thr == n - 1 and 1 / (n + 1) > alpha - 1e-12
+        assert thr >= n - 1 and 1 / (n + 1) > alpha - 1e-12
 
 
 def test_conformal_threshold_rejects_bad_input() -> None:

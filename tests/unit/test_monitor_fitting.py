@@ -60,8 +60,9 @@ def test_unresolved_target_takes_the_clean_maximum() -> None:
 
 
 def test_deployed_is_the_best_candidate_on_synthetic_perturbations() -> None:
-    """The deployed detector detects most synthetic episodes (within the tie margin) and, among
-    those tied, has the shortest delay; every family was tried on every candidate."""
+    """The deployed detector detects most synthetic episodes (within the 1% tie margin) and,
+    among those tied, holds its threshold best out of sample (then the shortest delay); every
+    family was tried on every candidate."""
     p = rotation_monitor().partition
     table = p.selection["candidates"]
     assert p.deployed == p.selection["deployed"] and p.deployed in table
@@ -69,9 +70,12 @@ def test_deployed_is_the_best_candidate_on_synthetic_perturbations() -> None:
     assert all(set(row["per_family"]) == set(FAMILIES) for row in table.values())
     best = max(row["mean_detection"] for row in table.values())
     chosen = table[p.deployed]
-    assert chosen["mean_detection"] >= best - 0.005
-    tied = [n for n, row in table.items() if row["mean_detection"] >= best - 0.005]
-    assert chosen["mean_delay"] == min(table[n]["mean_delay"] for n in tied)
+    assert chosen["mean_detection"] >= best - 0.01
+    tied = [n for n, row in table.items() if row["mean_detection"] >= best - 0.01]
+    cv = min(table[n]["cv_false_halt_rate"] for n in tied)
+    assert chosen["cv_false_halt_rate"] == cv
+    assert chosen["mean_delay"] == min(table[n]["mean_delay"] for n in tied
+                                       if table[n]["cv_false_halt_rate"] == cv)
     # The centroid distance alone misses most of these perturbations; the shape and
     # physics scores catch them: the choice is not the paper's score here.
     assert table["centroid/step"]["mean_detection"] < 0.3
@@ -153,8 +157,12 @@ def test_scores_without_dynamics_train_no_network(monkeypatch: pytest.MonkeyPatc
                     config=FitConfig(k=12, seed=0, target_rate=0.1))
     assert set(q.score_models) == {"centroid", "mahalanobis"}
     assert {d.name.split("/")[0] for d in q.detectors} == {"centroid", "mahalanobis"}
-    # No synthetic perturbations for state rows: the first candidate is deployed.
-    assert q.selection["families"] == [] and q.deployed == "centroid/step"
+    # No synthetic perturbations for state rows: every candidate ties at 0, and the one whose
+    # threshold holds best out of sample is deployed (the first of those).
+    assert q.selection["families"] == []
+    rows = q.selection["candidates"]
+    best_cv = min(r["cv_false_halt_rate"] for r in rows.values())
+    assert q.deployed == next(n for n, r in rows.items() if r["cv_false_halt_rate"] == best_cv)
 
 
 def test_calibration_needs_two_episodes() -> None:
