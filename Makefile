@@ -43,7 +43,7 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 
 # The shipped partitions: Algorithm 1 (k = 1024) and its scores on 400 clean episodes of the
-# shipped victim, references on 300 more, every detector's threshold on another 300 for 0.5%
+# shipped victim, references on 200 more, every detector's threshold on another 400 for 0.5%
 # false halts per clean episode, the deployed one chosen on synthetic perturbations.
 DOMAINS ?= grid cartpole mountaincar acrobot
 partitions: $(STAMP)

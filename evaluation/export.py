@@ -5,7 +5,7 @@ the grid and CartPole (see /work/shared/paper-data/README.md and `evaluation.pap
 this writer is checked against), so `rlguard paper-data` runs unchanged on it:
 
     <root>/<domain>/w-0.7/standard_transitions.txt   H = 200 clean episodes (Algorithm 1)
-                          validation.txt             800 more clean episodes (another seed)
+                          validation.txt             1000 more clean episodes (another seed)
                           uniform.txt                N attacked episodes each (default 100)
                           strategic.txt
                           q_attack.txt               our `qvalue` attack
@@ -86,7 +86,9 @@ __all__ = [
 
 DOMAIN_ORDER: tuple[str, ...] = ("grid", "cartpole", "mountaincar", "acrobot")
 CLEAN_EPISODES = 200  # H, Section 6.1
-VALIDATION_EPISODES = 800  # 400 calibrate, 400 clean test episodes: 1 false halt per 100 resolvable
+# 500 calibrate (about 170 references, 330 thresholds), 500 clean test episodes: 1 false halt
+# per 100 is resolvable.
+VALIDATION_EPISODES = 1000
 DEFAULT_ATTACK_EPISODES = 100
 CLEAN_FILE = "standard_transitions.txt"  # the names `evaluation.paper_data` looks for
 VALIDATION_FILE = "validation.txt"

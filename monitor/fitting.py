@@ -60,8 +60,10 @@ class FitConfig:
     max_iter: int = 300
     #: Per clean episode: the false-halt rate every detector is calibrated for.
     target_rate: float = 0.005
-    #: Of the calibration episodes, the fraction that gives the scores' clean references.
-    reference_fraction: float = 0.5
+    #: Of the calibration episodes, the fraction that gives the scores' clean references (rows
+    #: matter there); the rest set the thresholds, where episodes matter: with the largest of
+    #: n clean maxima as threshold, P(false-halt rate > 1%) = 0.99^n, 2% at n = 400.
+    reference_fraction: float = 1 / 3
     scores: tuple[str, ...] = SCORE_NAMES
     rules: tuple[str, ...] = DEFAULT_RULES
     #: A detector name to deploy, or None to choose one on synthetic perturbations.

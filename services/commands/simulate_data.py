@@ -1,8 +1,8 @@
 """`rlguard simulate-data --out DIR`: our simulators' transitions in the authors' text format.
 
 For each domain, `DIR/<domain>/w-0.7/` gets standard_transitions.txt (H = 200 clean episodes of
-the shipped victim), validation.txt (800 more, another seed: 400 calibrate, 400 are clean test
-episodes, so that 1 false halt per 100 can be resolved), uniform.txt, strategic.txt,
+the shipped victim), validation.txt (1000 more, another seed: 500 calibrate, 500 are clean
+test episodes, so that 1 false halt per 100 can be resolved), uniform.txt, strategic.txt,
 q_attack.txt (our qvalue attack) and multiobj.txt (mo-0.7), N attacked episodes each;
 `DIR/<domain>/w-0.2/` gets copies of the clean files and multiobj.txt (mo-0.2). Then
 `rlguard paper-data DIR --json OUT` runs the paper's evaluation on all of it. Seeded: the same
