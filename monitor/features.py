@@ -1,4 +1,4 @@
-"""Transition features: the column layout `s..., a, s'..., r` and optional standardisation."""
+"""Transition features: the column layout `s..., a..., s'..., r` and optional standardisation."""
 
 from __future__ import annotations
 
@@ -20,17 +20,23 @@ FeatureKind = Literal["transition", "state"]
 class TransitionLayout:
     """Names the feature columns a partition was fitted on.
 
-    `kind="transition"` is the paper's detector: columns `s_0..s_{n-1}, a, s'_0..s'_{n-1}[, r]`.
+    `kind="transition"` is the paper's detector: columns
+    `s_0..s_{n-1}, a_0..a_{m-1}, s'_0..s'_{n-1}[, r]` with m = `action_dim` (1 for a discrete
+    action index, the components of a Box action otherwise).
     `kind="state"` is the state-only baseline of Section 6.2: the perceived state `s'` alone.
     """
 
     state_dim: int
     include_reward: bool = True
     kind: FeatureKind = "transition"
+    action_dim: int = 1
 
     def __post_init__(self) -> None:
         if int(self.state_dim) < 1:
             msg = f"state_dim must be >= 1, got {self.state_dim}"
+            raise PartitionError(msg)
+        if int(self.action_dim) < 1:
+            msg = f"action_dim must be >= 1, got {self.action_dim}"
             raise PartitionError(msg)
         if self.kind not in ("transition", "state"):
             msg = f"layout kind must be 'transition' or 'state', got {self.kind!r}"
@@ -40,12 +46,16 @@ class TransitionLayout:
     def width(self) -> int:
         if self.kind == "state":
             return self.state_dim
-        return 2 * self.state_dim + (2 if self.include_reward else 1)
+        return 2 * self.state_dim + self.action_dim + (1 if self.include_reward else 0)
 
     def vectorize(
         self, s: ArrayLike, a: ArrayLike, s_next: ArrayLike, r: ArrayLike
     ) -> NDArray[np.float64]:
-        """One transition (1-D `s`) -> a row; a batch (2-D `s`, shape (N, n)) -> (N, width)."""
+        """One transition (1-D `s`) -> a row; a batch (2-D `s`, shape (N, n)) -> (N, width).
+
+        `a` is a scalar or `action_dim` components for one transition, (N,) or (N, action_dim)
+        for a batch.
+        """
         s_arr = np.asarray(s, dtype=np.float64)
         single = s_arr.ndim <= 1
         s2 = np.atleast_2d(s_arr)
@@ -60,8 +70,12 @@ class TransitionLayout:
         if self.kind == "state":
             out = sn2.copy()
         else:
-            a_col = np.asarray(a, dtype=np.float64).reshape(-1, 1)
-            cols = [s2, np.broadcast_to(a_col, (n_rows, 1)), sn2]
+            a_arr = np.asarray(a, dtype=np.float64)
+            if a_arr.size != n_rows * self.action_dim:
+                msg = (f"actions of shape {a_arr.shape} do not match the layout's action_dim "
+                       f"{self.action_dim} for {n_rows} transition(s)")
+                raise PartitionError(msg)
+            cols = [s2, a_arr.reshape(n_rows, self.action_dim), sn2]
             if self.include_reward:
                 r_col = np.asarray(r, dtype=np.float64).reshape(-1, 1)
                 cols.append(np.broadcast_to(r_col, (n_rows, 1)))
@@ -77,6 +91,7 @@ class TransitionLayout:
             "state_dim": int(self.state_dim),
             "include_reward": bool(self.include_reward),
             "kind": self.kind,
+            "action_dim": int(self.action_dim),
         }
 
     @classmethod
@@ -86,6 +101,7 @@ class TransitionLayout:
                 state_dim=int(data["state_dim"]),
                 include_reward=bool(data["include_reward"]),
                 kind=data.get("kind", "transition"),
+                action_dim=int(data.get("action_dim", 1)),  # files before continuous actions
             )
         except (KeyError, TypeError, ValueError) as exc:
             msg = f"unreadable layout record {data!r} ({exc})"
@@ -95,7 +111,8 @@ class TransitionLayout:
         if self.kind == "state":
             return f"state-only n={self.state_dim} (width {self.width})"
         reward = "with reward" if self.include_reward else "without reward"
-        return f"transition n={self.state_dim} {reward} (width {self.width})"
+        action = "" if self.action_dim == 1 else f" m={self.action_dim}"
+        return f"transition n={self.state_dim}{action} {reward} (width {self.width})"
 
 
 @dataclass(frozen=True, eq=False)

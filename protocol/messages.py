@@ -19,6 +19,8 @@ FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 Vector = Annotated[list[FiniteFloat], Field(min_length=1, max_length=4096)]
 RunId = Annotated[str, Field(min_length=1, max_length=128, pattern=RUN_ID_PATTERN)]
 Count = Annotated[int, Field(ge=0)]
+#: An action as a transition carries it: a discrete index, or a Box action's flat components.
+ActionValue = Count | Vector
 ControlCommand = Literal["halt", "resume", "attack_on", "attack_off", "stop"]
 AttackTarget = Literal["state", "action", "reward"]
 
@@ -48,14 +50,17 @@ class EpisodeStart(_Message):
 
 
 class Transition(_Message):
-    """tau = <s, a, s', r> at `step` of `episode`; `global_step` counts across episodes."""
+    """tau = <s, a, s', r> at `step` of `episode`; `global_step` counts across episodes.
+
+    `a` is a discrete action's index or a continuous action's components.
+    """
 
     kind: Literal["transition"] = "transition"
     episode: Count
     step: Count
     global_step: Count
     s: Vector
-    a: Count
+    a: ActionValue
     s_next: Vector
     r: FiniteFloat
     terminated: StrictBool

@@ -20,6 +20,7 @@ from protocol.batch import TransitionBatch
 from protocol.codec import decode, decode_as
 from services.bus import Bus
 from services.settings import BusSettings
+from simulators.spaces import SPACES_KEY, is_discrete
 
 
 class ReplayError(RlguardError):
@@ -55,8 +56,16 @@ class ReplayReport:
         }
 
 
+def batch_actions(batch: TransitionBatch) -> list[int | list[float]]:
+    """The batch's actions as transitions carry them: indices, or components of a Box action."""
+    if is_discrete(batch.meta.get(SPACES_KEY, {}).get("action_space")):
+        return [int(a) for a in batch.a[:, 0]]
+    return batch.a.tolist()
+
+
 def batch_transitions(batch: TransitionBatch, run_id: str) -> list[Transition]:
     """The batch's rows as perceived-transition messages, global steps in row order."""
+    actions = batch_actions(batch)
     return [
         Transition(
             run_id=run_id,
@@ -64,7 +73,7 @@ def batch_transitions(batch: TransitionBatch, run_id: str) -> list[Transition]:
             step=int(batch.step[i]),
             global_step=i,
             s=batch.s[i].tolist(),
-            a=int(batch.a[i]),
+            a=actions[i],
             s_next=batch.s_next[i].tolist(),
             r=float(batch.r[i]),
             terminated=bool(batch.terminated[i]),
@@ -156,7 +165,7 @@ def record(bus_settings: BusSettings, run_id: str, domain: str, *, duration_s: f
     return TransitionBatch(
         domain=domain,
         s=np.array([t.s for t in rows], dtype=np.float64),
-        a=np.array([t.a for t in rows], dtype=np.int64),
+        a=np.array([np.atleast_1d(t.a) for t in rows], dtype=np.float64),
         s_next=np.array([t.s_next for t in rows], dtype=np.float64),
         r=np.array([t.r for t in rows], dtype=np.float64),
         episode=np.array([t.episode for t in rows], dtype=np.int64),

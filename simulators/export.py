@@ -254,7 +254,7 @@ def format_rows(batch: TransitionBatch, *, labelled: bool) -> str:
     lines = []
     for i in range(len(batch)):
         fields = [repr(float(v)) for v in batch.s[i]]
-        fields.append(str(int(batch.a[i])))
+        fields.append(str(int(batch.a[i, 0])))
         fields += [repr(float(v)) for v in batch.s_next[i]]
         fields.append(repr(float(batch.r[i])))
         if labelled:

@@ -66,6 +66,7 @@ def run(args: argparse.Namespace) -> int:
     from monitor.features import TransitionLayout
     from monitor.partition import fit_partition
     from monitor.splits import episode_masks
+    from simulators.spaces import SPACES_KEY
 
     try:
         if not 0.0 <= args.holdout_fraction < 1.0:
@@ -76,7 +77,8 @@ def run(args: argparse.Namespace) -> int:
         if attacked:
             msg = f"{args.data}: {attacked} rows carry a nonzero label; fit needs clean episodes"
             raise RlguardError(msg)
-        layout = TransitionLayout(batch.state_dim, include_reward=not args.no_reward)
+        layout = TransitionLayout(batch.state_dim, include_reward=not args.no_reward,
+                                  action_dim=batch.action_dim)
         X = layout.from_batch(batch)
         fit_mask, hold_mask = episode_masks(
             batch.episode, (1 - args.holdout_fraction, args.holdout_fraction), args.seed
@@ -96,6 +98,8 @@ def run(args: argparse.Namespace) -> int:
             scaling=args.scaling,
             n_init=args.n_init,
             max_iter=args.max_iter,
+            # The env's spaces, when the batch knows them: a client checks its env against them.
+            meta={key: batch.meta[key] for key in (SPACES_KEY,) if key in batch.meta},
         )
         fit_s = time.perf_counter() - t0
         if hold_mask.any():

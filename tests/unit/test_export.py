@@ -95,7 +95,7 @@ def test_labels_and_episodes_match_what_was_run(tmp_path: Path, domain: str, att
         start = np.asarray(cell_to_xy(START_CELL), dtype=np.float64)
         np.testing.assert_array_equal(b.s[b.step == 0], np.tile(start, (3, 1)))
     # the victim acted on what it perceived
-    assert all(victim.act(s) == a for s, a in zip(b.s, b.a, strict=True))
+    assert all(victim.act(s) == a for s, a in zip(b.s, b.a[:, 0], strict=True))
 
 
 def test_reset_observation_is_unperturbed_and_counted() -> None:

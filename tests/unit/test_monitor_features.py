@@ -80,5 +80,26 @@ def test_layout_dict_round_trip() -> None:
         TransitionLayout(4),
         TransitionLayout(1, False),
         TransitionLayout(3, kind="state"),
+        TransitionLayout(3, action_dim=2),
     ):
         assert TransitionLayout.from_dict(layout.to_dict()) == layout
+
+
+def test_continuous_action_columns() -> None:
+    """A Box action's components sit between s and s'; width 2n + m + 1."""
+    layout = TransitionLayout(2, action_dim=3)
+    assert layout.width == 8
+    row = layout.vectorize([1.0, 2.0], [0.1, 0.2, 0.3], [4.0, 5.0], -1.0)
+    np.testing.assert_array_equal(row, [1, 2, 0.1, 0.2, 0.3, 4, 5, -1])
+    batch = layout.vectorize(np.ones((2, 2)), [[0.1, 0.2, 0.3], [0.4, 0.5, 0.6]],
+                             np.zeros((2, 2)), [0.0, 1.0])
+    np.testing.assert_array_equal(batch[1], [1, 1, 0.4, 0.5, 0.6, 0, 0, 1])
+    with pytest.raises(PartitionError, match="action_dim 3"):
+        layout.vectorize([1.0, 2.0], [0.1, 0.2], [4.0, 5.0], -1.0)
+
+
+def test_layout_record_without_action_dim_is_one_column() -> None:
+    """A layout recorded before continuous actions reads back with one action column."""
+    old = {"state_dim": 4, "include_reward": True, "kind": "transition"}
+    assert TransitionLayout.from_dict(old) == TransitionLayout(4)
+    assert TransitionLayout.from_dict(old).width == 10

@@ -30,7 +30,7 @@ def test_grid_clean_rows(tmp_path: Path) -> None:
     assert (pf.state_dim, pf.labelled) == (1, False)
     b = pf.batch
     assert b.s[:, 0].tolist() == [41, 51, 52, 41, 51]
-    assert b.a.tolist() == [1, 3, 3, 1, 3]
+    assert b.a[:, 0].tolist() == [1, 3, 3, 1, 3]
     assert b.s_next[:, 0].tolist() == [51, 52, 53, 51, 52]
     assert b.r.tolist() == [0, 0, 10, 0, 10]
     assert b.episode.tolist() == [0, 0, 0, 1, 1]

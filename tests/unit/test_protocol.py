@@ -240,7 +240,7 @@ def test_garbage_bytes_raise_protocol_error_only(payload: bytes) -> None:
         (_packed(_transition(s_next=[0.1])), "s has 2 components but s_next has 1"),
         (_packed(_transition(s=[])), "s:"),
         (_packed(_transition(extra_field=1)), "extra_field"),
-        (_packed(_transition(a=-1)), "a:"),
+        (_packed(_transition(a=-1)), "a.constrained-int"),
         (_packed(_transition(terminated="yes")), "terminated"),
         (_packed(_transition(run_id="a/b")), "run_id"),
     ],

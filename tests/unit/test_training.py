@@ -60,7 +60,7 @@ def test_collect_clean_records_algorithm_1(name: str, episodes: int) -> None:
     batch = collect_clean(victim, name, episodes, seed=5, progress=False)
     _check_batch_is_consistent(batch, name, episodes)
     # the greedy victim's own actions are recorded
-    np.testing.assert_array_equal(batch.a, [victim.act(s) for s in batch.s])
+    np.testing.assert_array_equal(batch.a[:, 0], [victim.act(s) for s in batch.s])
 
 
 def test_collect_is_seeded() -> None:

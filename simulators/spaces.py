@@ -1,0 +1,83 @@
+"""Observation and action spaces as rlguard sees them: flat float vectors, described in JSON.
+
+A Box observation is its flattened components; a Discrete observation is one component (its
+index). A Discrete action is one feature (its index), a Box action its flattened components.
+`describe_spaces(env)` is what a batch and the partition fitted on it record, and
+`check_spaces(recorded, env)` is the one comparison that says which space differs.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from numpy.typing import NDArray
+
+from simulators.errors import DomainError
+
+#: The key under which a batch's or a partition's `meta` holds the spaces.
+SPACES_KEY = "spaces"
+
+
+class SpaceMismatchError(DomainError):
+    """An env whose spaces differ from those a partition (or batch) was made on."""
+
+
+def describe_space(space: gym.Space[Any]) -> dict[str, Any]:
+    """A Box or Discrete space as a JSON-able dict; any other space is an error."""
+    if isinstance(space, gym.spaces.Discrete):
+        return {"type": "Discrete", "n": int(space.n), "start": int(space.start)}
+    if isinstance(space, gym.spaces.Box):
+        return {
+            "type": "Box",
+            "shape": [int(d) for d in space.shape],
+            "low": np.asarray(space.low, dtype=np.float64).ravel().tolist(),
+            "high": np.asarray(space.high, dtype=np.float64).ravel().tolist(),
+        }
+    msg = f"unsupported space {space}: rlguard takes Box or Discrete spaces"
+    raise DomainError(msg)
+
+
+def space_dim(description: dict[str, Any]) -> int:
+    """How many features a described space contributes to a transition row."""
+    if description["type"] == "Discrete":
+        return 1
+    return int(np.prod(description["shape"], dtype=np.int64))
+
+
+def describe_spaces(env: gym.Env[Any, Any]) -> dict[str, Any]:
+    """The env's observation and action spaces, as recorded in a batch's and a partition's meta."""
+    return {
+        "observation_space": describe_space(env.observation_space),
+        "action_space": describe_space(env.action_space),
+    }
+
+
+def check_spaces(recorded: dict[str, Any], env: gym.Env[Any, Any], where: str) -> None:
+    """Raise `SpaceMismatchError` naming the space that differs from the recorded one."""
+    actual = describe_spaces(env)
+    for name in ("observation_space", "action_space"):
+        if name in recorded and recorded[name] != actual[name]:
+            msg = (f"{where} was made on {name} {recorded[name]}, but the env has "
+                   f"{actual[name]}")
+            raise SpaceMismatchError(msg)
+
+
+def is_discrete(description: dict[str, Any] | None) -> bool:
+    """A described action space is discrete (no description: one of our discrete domains)."""
+    return description is None or description["type"] == "Discrete"
+
+
+def flat_observation(space: gym.Space[Any], observation: Any) -> NDArray[np.float64]:
+    """An observation as the flat float vector a transition carries."""
+    if isinstance(space, gym.spaces.Discrete):
+        return np.array([float(observation)], dtype=np.float64)
+    return np.asarray(observation, dtype=np.float64).ravel()
+
+
+def action_value(space: gym.Space[Any], action: Any) -> int | list[float]:
+    """An action as a transition carries it: a Discrete index, or a Box's flat components."""
+    if isinstance(space, gym.spaces.Discrete):
+        return int(action)
+    return np.asarray(action, dtype=np.float64).ravel().tolist()
