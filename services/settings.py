@@ -91,6 +91,20 @@ class MonitorNodeSettings(_NodeSettings):
     idle_timeout_s: PositiveSeconds = 3600.0
 
 
+class GuardSettings(_Settings):
+    """A live agent guarded by the monitor (`services.client.Guard`, `MonitoredEnv`)."""
+
+    run_id: RunId = "run-0"
+    bus: BusSettings = Field(default_factory=BusSettings)
+    #: Seconds to wait for the monitor's liveliness and subscription when the guard opens.
+    await_monitor_s: PositiveSeconds = 30.0
+    #: Seconds a gated step waits for its score before the monitor counts as lost.
+    score_timeout_s: PositiveSeconds = 5.0
+    #: A lost monitor (no score in time, or its liveliness token gone): end the episode
+    #: (`halt`) or go on unguarded (`continue`), flagged in the step's info either way.
+    on_monitor_loss: Literal["halt", "continue"] = "halt"
+
+
 class DemoSettings(_Settings):
     """The end-to-end demo: all nodes on loopback, clean episodes, then the attack."""
 

@@ -1,0 +1,178 @@
+"""`MonitoredEnv` and `Guard` against a real loopback router and a real monitor node."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import re
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from monitor.partition import Partition
+from services.cli import main as rlguard
+from services.client import AttackDetected, GuardError, MonitoredEnv
+from services.runner import run_node
+from services.settings import MonitorNodeSettings
+from simulators.spaces import SpaceMismatchError
+
+from .conftest import Hub
+
+pytestmark = pytest.mark.integration
+REPO = Path(__file__).resolve().parents[2]
+NOISE_SIGMA = 0.3
+
+
+class NoisyObservation(gym.ObservationWrapper):
+    """The attack: Gaussian noise on every observation the agent perceives."""
+
+    def __init__(self, env: gym.Env, sigma: float, seed: int) -> None:
+        super().__init__(env)
+        self.sigma = sigma
+        self.rng = np.random.default_rng(seed)
+
+    def observation(self, observation: np.ndarray) -> np.ndarray:
+        noise = self.rng.normal(0.0, self.sigma, size=observation.shape)
+        return (observation + noise).astype(observation.dtype)
+
+
+@pytest.fixture(scope="module")
+def pendulum_partition(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """`rlguard collect` + `rlguard fit` on random Pendulum episodes, its calibrated rule."""
+    out = tmp_path_factory.mktemp("pendulum")
+    clean, partition = out / "clean.npz", out / "pendulum.npz"
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert rlguard(["collect", "--env", "Pendulum-v1", "--policy", "random",
+                        "--episodes", "100", "--seed", "1", "--out", str(clean),
+                        "--no-progress"]) == 0
+        assert rlguard(["fit", "--data", str(clean), "--k", "128", "--scaling", "standard",
+                        "--holdout-fraction", "0.5", "--calibrate-per", "episode",
+                        "--target-fpr", "0.01", "--no-sequential", "--out",
+                        str(partition)]) == 0
+    return partition
+
+
+@pytest.fixture
+def monitor(hub: Hub, pendulum_partition: Path) -> Iterator[threading.Event]:
+    """A monitor node for every run; setting the yielded event stops it (the monitor is lost)."""
+    stop = threading.Event()
+    settings = MonitorNodeSettings(run_id="*", partition=pendulum_partition, bus=hub.client(),
+                                   idle_timeout_s=60)
+    thread = threading.Thread(target=run_node, args=(settings, stop), daemon=True)
+    thread.start()
+    yield stop
+    stop.set()
+    thread.join(timeout=10)
+    assert not thread.is_alive()
+
+
+def _readme_snippet() -> str:
+    text = (REPO / "README.md").read_text()
+    match = re.search(r"<!-- client-snippet -->\n```python\n(.*?)```\n<!-- /client-snippet -->",
+                      text, re.DOTALL)
+    assert match is not None, "README lost its client snippet"
+    return match.group(1)
+
+
+def test_readme_snippet_runs_clean_without_alarm(hub: Hub, monitor: threading.Event) -> None:
+    """The README's snippet, as written (endpoint aside): 400 gated steps, no false alarm."""
+    snippet = _readme_snippet()
+    assert len(snippet.strip().splitlines()) < 15
+    code = snippet.replace("tcp/127.0.0.1:7447", hub.endpoint)
+    printed = io.StringIO()
+    namespace: dict[str, object] = {}
+    with contextlib.redirect_stdout(printed):
+        exec(compile(code, "README-snippet", "exec"), namespace)
+    assert namespace["t"] == 399
+    assert "attack detected" not in printed.getvalue()
+    # The last step ended episode 1 at its time limit: two whole episodes, none cut short.
+    assert namespace["info"] == {"rlguard": {"episode": 2}}
+
+
+def test_gated_scores_are_the_partitions_and_noise_is_caught(
+        hub: Hub, monitor: threading.Event, pendulum_partition: Path) -> None:
+    """Each step's info holds the partition's own distance of that transition; noise truncates."""
+    partition = Partition.load(pendulum_partition)
+    env = MonitoredEnv(gym.make("Pendulum-v1"), run_id="scored", connect=[hub.endpoint])
+    env.action_space.seed(5)
+    obs, _ = env.reset(seed=5)
+    for _ in range(30):
+        action = env.action_space.sample()
+        nxt, reward, _, truncated, info = env.step(action)
+        row = partition.layout.vectorize(obs, action, nxt, reward)
+        distance, nearest = partition.score_batch(row[None, :])
+        assert info["rlguard"]["distance"] == distance[0]
+        assert info["rlguard"]["nearest_cluster"] == nearest[0]
+        assert info["rlguard"]["alarm"] is False and truncated is False
+        obs = nxt
+    env.close()
+
+    attacked = MonitoredEnv(NoisyObservation(gym.make("Pendulum-v1"), NOISE_SIGMA, seed=7),
+                            run_id="attacked", connect=[hub.endpoint])
+    attacked.action_space.seed(7)
+    attacked.reset(seed=7)
+    steps = 0
+    terminated = truncated = False
+    while not (terminated or truncated) and steps < 200:
+        _, _, terminated, truncated, info = attacked.step(attacked.action_space.sample())
+        steps += 1
+    attacked.close()
+    assert truncated is True and steps < 200  # ended by the alarm, not by the time limit
+    assert info["rlguard"]["alarm"] is True
+    assert info["rlguard"]["distance"] > info["rlguard"]["threshold"]
+
+
+def test_on_alarm_raise(hub: Hub, monitor: threading.Event) -> None:
+    """`on_alarm="raise"` raises AttackDetected carrying the alarming score."""
+    env = MonitoredEnv(NoisyObservation(gym.make("Pendulum-v1"), NOISE_SIGMA, seed=8),
+                       run_id="raising", connect=[hub.endpoint], on_alarm="raise")
+    env.action_space.seed(8)
+    env.reset(seed=8)
+    with pytest.raises(AttackDetected) as caught:
+        for _ in range(200):
+            env.step(env.action_space.sample())
+    env.close()
+    assert caught.value.score.alarm is True
+    assert caught.value.score.run_id == "raising"
+
+
+def test_lost_monitor_halts_or_continues(hub: Hub, monitor: threading.Event) -> None:
+    """With the monitor gone, `halt` truncates at once and `continue` goes on, both flagged."""
+    halting = MonitoredEnv(gym.make("Pendulum-v1"), run_id="halting", connect=[hub.endpoint])
+    going_on = MonitoredEnv(gym.make("Pendulum-v1"), run_id="going-on", connect=[hub.endpoint],
+                            on_monitor_loss="continue")
+    for env in (halting, going_on):
+        env.reset(seed=0)
+        _, _, _, truncated, info = env.step(env.action_space.sample())
+        assert info["rlguard"]["monitor_lost"] is False and truncated is False
+    monitor.set()  # the monitor node stops; its liveliness token goes with it
+    deadline = 100
+    while halting.guard.monitor_alive and deadline:
+        halting.guard.verdict(-1, timeout_s=0.05)
+        deadline -= 1
+    assert not halting.guard.monitor_alive
+    _, _, _, truncated, info = halting.step(halting.action_space.sample())
+    assert info["rlguard"]["monitor_lost"] is True and truncated is True
+    _, _, _, truncated, info = going_on.step(going_on.action_space.sample())
+    assert info["rlguard"]["monitor_lost"] is True and truncated is False
+    halting.close()
+    going_on.close()
+
+
+def test_space_mismatch_and_no_monitor_are_clear_errors(hub: Hub,
+                                                        pendulum_partition: Path) -> None:
+    """An env unlike the partition's is refused before publishing; no monitor fails to open."""
+    with pytest.raises(SpaceMismatchError, match=r"observation_space .*env has .*\[4\]"):
+        MonitoredEnv(gym.make("CartPole-v1"), run_id="wrong", connect=[hub.endpoint],
+                     partition=pendulum_partition)
+    rescaled = gym.wrappers.RescaleAction(gym.make("Pendulum-v1"), np.float32(-1), np.float32(1))
+    with pytest.raises(SpaceMismatchError, match=r"action_space .*'high': \[2.0\].*\[1.0\]"):
+        MonitoredEnv(rescaled, run_id="wrong", connect=[hub.endpoint],
+                     partition=pendulum_partition)
+    with pytest.raises(GuardError, match="no monitor for run 'alone'"):
+        MonitoredEnv(gym.make("Pendulum-v1"), run_id="alone", connect=[hub.endpoint],
+                     await_monitor_s=0.5)
