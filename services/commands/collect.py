@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -26,7 +27,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--policy", default=None,
         help="'victim' (the shipped agent; the default for our domains), 'random', or"
-        " 'module:callable' taking an observation and returning an action",
+        " 'module:callable' taking an observation and returning an action (importable from"
+        " the working directory)",
     )
     parser.add_argument(
         "--episodes", type=int, default=200, help="H, episodes (default: the paper's 200)"
@@ -43,7 +45,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def load_callable(spec: str) -> Any:
-    """`package.module:name` -> the object it names (a clear error if it is not there)."""
+    """`package.module:name` -> the object it names (a clear error if it is not there).
+
+    The working directory is importable, as with `python -m`, so a policy next to the user's
+    files is found.
+    """
+    if os.getcwd() not in sys.path:
+        sys.path.insert(0, os.getcwd())
     module_name, _, attr = spec.partition(":")
     if not module_name or not attr:
         msg = f"policy {spec!r}: use 'random', 'victim' or 'module:callable'"

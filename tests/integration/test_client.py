@@ -13,6 +13,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+from examples.pendulum.attack import NoisyObservation
 from monitor.partition import Partition
 from services.cli import main as rlguard
 from services.client import AttackDetected, GuardError, MonitoredEnv
@@ -25,19 +26,6 @@ from .conftest import Hub
 pytestmark = pytest.mark.integration
 REPO = Path(__file__).resolve().parents[2]
 NOISE_SIGMA = 0.3
-
-
-class NoisyObservation(gym.ObservationWrapper):
-    """The attack: Gaussian noise on every observation the agent perceives."""
-
-    def __init__(self, env: gym.Env, sigma: float, seed: int) -> None:
-        super().__init__(env)
-        self.sigma = sigma
-        self.rng = np.random.default_rng(seed)
-
-    def observation(self, observation: np.ndarray) -> np.ndarray:
-        noise = self.rng.normal(0.0, self.sigma, size=observation.shape)
-        return (observation + noise).astype(observation.dtype)
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,1 @@
+"""Worked examples of guarding an agent with rlguard."""
