@@ -45,6 +45,11 @@ class Keys:
     def _key(self, *parts: str) -> str:
         return "/".join((ROOT, self.run_id, *parts))
 
+    @property
+    def everything(self) -> str:
+        """Every key of the run (what a recorder subscribes to)."""
+        return self._key("**")
+
     # env -> proxy: what really happened. One key for episode starts and transitions, so
     # they arrive in the order they were published (zenoh orders per publisher, not across).
     @property

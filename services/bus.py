@@ -11,7 +11,7 @@ import logging
 import queue
 import time
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from types import TracebackType
 
 import zenoh
@@ -44,6 +44,8 @@ class Delivery:
     channel: str
     key: str
     payload: bytes
+    #: Wall-clock seconds when zenoh handed the sample over (a recording's log time).
+    received_at: float = field(default_factory=time.time)
 
 
 class Bus:

@@ -1,30 +1,43 @@
-"""Recorded streams: replay a transition batch onto the bus, and record a live run into one.
+"""Recorded streams on the bus: record every message of a run to MCAP, replay a perceived stream.
 
-Both use the one recorded format, `protocol.batch.TransitionBatch`: a replayed stream joins the
-bus exactly like a live agent, by publishing perceived transitions on its run's key.
+A replayed stream joins the bus exactly like a live agent: episode starts and transitions on its
+run's perceived-stream key, in their recorded order. Its source is an MCAP recording
+(`services.mcap_log`) or a transition batch (`.npz`, whose episodes get their starts back).
 """
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import threading
 import time
-from dataclasses import dataclass
-
-import numpy as np
-from tqdm import tqdm
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
 
 from monitor.metrics import adversarial_mask
-from protocol import GroundTruth, Keys, ProtocolError, RlguardError, Score, Transition
+from protocol import EpisodeStart, Keys, ProtocolError, RlguardError, Score, Transition
 from protocol.batch import TransitionBatch
-from protocol.codec import decode, decode_as
+from protocol.codec import decode_as
 from services.bus import Bus
+from services.mcap_log import McapLog, Recording, is_mcap, read_log
 from services.settings import BusSettings
 from simulators.spaces import SPACES_KEY, is_discrete
 
 
 class ReplayError(RlguardError):
     """A replay or recording that could not be carried out."""
+
+
+@dataclass(frozen=True)
+class ReplayStep:
+    """One message of a perceived stream to replay; `label` is its ground truth, if known."""
+
+    message: EpisodeStart | Transition
+    log_time_ns: int | None = None
+    label: int = 0
+    adversarial: bool = False
 
 
 @dataclass
@@ -63,114 +76,178 @@ def batch_actions(batch: TransitionBatch) -> list[int | list[float]]:
     return batch.a.tolist()
 
 
-def batch_transitions(batch: TransitionBatch, run_id: str) -> list[Transition]:
-    """The batch's rows as perceived-transition messages, global steps in row order."""
+def batch_steps(batch: TransitionBatch, run_id: str) -> list[ReplayStep]:
+    """The batch's rows as a perceived stream: an episode start before each episode's rows."""
     actions = batch_actions(batch)
-    return [
-        Transition(
-            run_id=run_id,
-            episode=int(batch.episode[i]),
-            step=int(batch.step[i]),
-            global_step=i,
-            s=batch.s[i].tolist(),
-            a=actions[i],
-            s_next=batch.s_next[i].tolist(),
-            r=float(batch.r[i]),
-            terminated=bool(batch.terminated[i]),
-            truncated=bool(batch.truncated[i]),
-        )
-        for i in range(len(batch))
-    ]
+    adversarial = adversarial_mask(batch.label, batch.episode)
+    steps: list[ReplayStep] = []
+    for i in range(len(batch)):
+        if i == 0 or batch.episode[i] != batch.episode[i - 1]:
+            steps.append(ReplayStep(EpisodeStart(
+                run_id=run_id, episode=int(batch.episode[i]), global_step=i,
+                domain=batch.domain[:64] or "unknown", observation=batch.s[i].tolist())))
+        steps.append(ReplayStep(
+            Transition(
+                run_id=run_id, episode=int(batch.episode[i]), step=int(batch.step[i]),
+                global_step=i, s=batch.s[i].tolist(), a=actions[i],
+                s_next=batch.s_next[i].tolist(), r=float(batch.r[i]),
+                terminated=bool(batch.terminated[i]), truncated=bool(batch.truncated[i])),
+            label=int(batch.label[i]), adversarial=bool(adversarial[i])))
+    return steps
 
 
-def replay(batch: TransitionBatch, bus_settings: BusSettings, run_id: str, *,
-           rate_hz: float | None = None, wait_s: float = 10.0,
-           progress: bool = True) -> ReplayReport:
-    """Publish `batch` as run `run_id`'s perceived stream and gather the monitor's scores."""
+def recording_steps(recording: Recording, run_id: str) -> list[ReplayStep]:
+    """A recorded run's perceived stream with its ground truth, in receive order."""
+    batch = recording.batch(run_id)
+    adversarial = adversarial_mask(batch.label, batch.episode)
+    transitions = [m.message for m in recording.perceived(run_id)
+                   if isinstance(m.message, Transition)]
+    truth = {t.global_step: (int(batch.label[i]), bool(adversarial[i]))
+             for i, t in enumerate(transitions)}
+    steps = []
+    for logged in recording.perceived(run_id):
+        message = logged.message
+        assert isinstance(message, EpisodeStart | Transition)
+        label, attacked = (truth.get(message.global_step, (0, False))
+                           if isinstance(message, Transition) else (0, False))
+        steps.append(ReplayStep(message, logged.log_time_ns, label, attacked))
+    return steps
+
+
+def load_steps(path: Path, run_id: str | None) -> tuple[str, list[ReplayStep]]:
+    """The perceived stream of an MCAP recording (run `run_id` in it) or of an `.npz` batch."""
+    if is_mcap(path):
+        recording = read_log(path)
+        source = recording.run(run_id)
+        return source, recording_steps(recording, source)
+    source = run_id or "batch"
+    return source, batch_steps(TransitionBatch.load(path), source)
+
+
+def load_batch(path: Path, run_id: str | None = None) -> TransitionBatch:
+    """A transition batch from an `.npz` file or from a run of an MCAP recording."""
+    if is_mcap(path):
+        recording = read_log(path)
+        return recording.batch(recording.run(run_id))
+    return TransitionBatch.load(path)
+
+
+def replay(steps: list[ReplayStep], bus_settings: BusSettings, run_id: str, *,
+           speed: float | None = None, wait_s: float = 10.0,
+           on_score: Callable[[Score, ReplayStep], None] | None = None) -> ReplayReport:
+    """Publish `steps` as run `run_id`'s perceived stream and gather the monitor's scores.
+
+    `speed` None sends as fast as possible; 1.0 keeps the recorded timing, 2.0 twice as fast.
+    """
     keys = Keys(run_id)
     report = ReplayReport()
-    adversarial = adversarial_mask(batch.label, batch.episode)
+    by_step = {s.message.global_step: s for s in steps if isinstance(s.message, Transition)}
     scored: set[int] = set()
+
+    def take(score: Score) -> None:
+        step = by_step.get(score.global_step)
+        if step is None or score.global_step in scored:
+            return  # another publisher's step, or a duplicate
+        scored.add(score.global_step)
+        report.scores += 1
+        report.alarms += int(score.alarm)
+        report.paper_alarms += int(score.paper_alarm)
+        report.alarm_on_attacked += int(score.alarm and step.adversarial)
+        report.alarm_on_clean += int(score.alarm and not step.adversarial)
+        if score.alarm and (report.first_alarm_step is None
+                            or score.global_step < report.first_alarm_step):
+            report.first_alarm_step = score.global_step
+        if on_score is not None:
+            on_score(score, step)
+
+    def drain(bus: Bus, timeout_s: float) -> None:
+        try:
+            delivery = bus.inbox.get(timeout=timeout_s) if timeout_s else bus.inbox.get_nowait()
+        except queue.Empty:
+            return
+        # A bad score is not ours to judge: the replay counts only valid scores of its rows.
+        with contextlib.suppress(ProtocolError):
+            take(decode_as(delivery.payload, Score))
+
     with Bus(bus_settings) as bus:
         bus.subscribe(keys.score, "score")
         if not bus.await_subscribers(keys.perceived_stream, timeout_s=wait_s):
             msg = f"no monitor subscribes to {keys.perceived_stream} after {wait_s} s"
             raise ReplayError(msg)
-        period = 1.0 / rate_hz if rate_hz else 0.0
-        for message in tqdm(batch_transitions(batch, run_id), desc="replay", unit="tr",
-                            disable=not progress):
-            bus.publish(keys.perceived_stream, message)
-            report.sent += 1
-            if period:
-                time.sleep(period)
+        timed = [s.log_time_ns for s in steps if s.log_time_ns is not None]
+        origin_ns, started = (timed[0] if timed else 0), time.monotonic()
+        for step in steps:
+            if speed and step.log_time_ns is not None:
+                due = started + (step.log_time_ns - origin_ns) / 1e9 / speed
+                while time.monotonic() < due:
+                    drain(bus, min(0.05, max(0.0, due - time.monotonic())))
+            bus.publish(keys.perceived_stream, step.message.model_copy(update={"run_id": run_id}))
+            report.sent += int(isinstance(step.message, Transition))
+            while not bus.inbox.empty():
+                drain(bus, 0.0)
         deadline = time.monotonic() + wait_s
         while report.scores < report.sent and time.monotonic() < deadline:
-            try:
-                score = decode_as(bus.inbox.get(timeout=0.05).payload, Score)
-            except queue.Empty:
-                continue
-            except ProtocolError:
-                continue  # not ours to judge: the replay counts only valid scores of its rows
-            if not 0 <= score.global_step < len(batch) or score.global_step in scored:
-                continue  # another publisher's step, or a duplicate
-            scored.add(score.global_step)
-            report.scores += 1
-            attacked = bool(adversarial[score.global_step])
-            report.alarms += int(score.alarm)
-            report.paper_alarms += int(score.paper_alarm)
-            report.alarm_on_attacked += int(score.alarm and attacked)
-            report.alarm_on_clean += int(score.alarm and not attacked)
-            if score.alarm and (report.first_alarm_step is None
-                                or score.global_step < report.first_alarm_step):
-                report.first_alarm_step = score.global_step
-    report.attacked = int(np.count_nonzero(adversarial))
+            drain(bus, 0.05)
+    report.attacked = sum(s.adversarial for s in by_step.values())
     report.missing_scores = report.sent - report.scores
     return report
 
 
-def record(bus_settings: BusSettings, run_id: str, domain: str, *, duration_s: float,
-           max_transitions: int = 1_000_000,
-           ready: threading.Event | None = None) -> TransitionBatch:
-    """Record run `run_id`'s perceived transitions (labelled by its ground truth, if any).
+@dataclass
+class RecordReport:
+    """What a recorder wrote: messages by kind, and payloads it could not decode."""
+
+    path: Path
+    messages: int = 0
+    rejected: int = 0
+    by_kind: Counter[str] = field(default_factory=Counter)
+
+
+def record(bus_settings: BusSettings, run_id: str, out: Path, *,
+           duration_s: float | None = None, max_messages: int | None = None,
+           stop: threading.Event | None = None,
+           ready: threading.Event | None = None) -> RecordReport:
+    """Write every message under `rlguard/<run_id>/` to an MCAP file until time, count or `stop`.
 
     `ready` is set once the recorder subscribes and is visible on the bus.
     """
     keys = Keys(run_id)
-    transitions: dict[int, Transition] = {}
-    labels: dict[int, int] = {}
-    with Bus(bus_settings) as bus:
-        bus.subscribe(keys.perceived_stream, "transition")
-        bus.subscribe(keys.ground_truth, "truth")
-        bus.announce(run_id, "recorder")
-        if ready is not None:
-            ready.set()
-        deadline = time.monotonic() + duration_s
-        while time.monotonic() < deadline and len(transitions) < max_transitions:
-            try:
-                delivery = bus.inbox.get(timeout=0.05)
-            except queue.Empty:
-                continue
-            try:
-                message = decode(delivery.payload)
-            except ProtocolError:
-                continue  # the monitor reports bad input; a recorder keeps what is valid
-            if isinstance(message, Transition):
-                transitions[message.global_step] = message
-            elif isinstance(message, GroundTruth):
-                labels[message.global_step] = message.index if message.attacked else 0
-    if not transitions:
-        msg = f"no transitions recorded on {keys.perceived_stream} in {duration_s} s"
-        raise ReplayError(msg)
-    rows = [transitions[g] for g in sorted(transitions)]
-    return TransitionBatch(
-        domain=domain,
-        s=np.array([t.s for t in rows], dtype=np.float64),
-        a=np.array([np.atleast_1d(t.a) for t in rows], dtype=np.float64),
-        s_next=np.array([t.s_next for t in rows], dtype=np.float64),
-        r=np.array([t.r for t in rows], dtype=np.float64),
-        episode=np.array([t.episode for t in rows], dtype=np.int64),
-        step=np.array([t.step for t in rows], dtype=np.int64),
-        terminated=np.array([t.terminated for t in rows], dtype=bool),
-        truncated=np.array([t.truncated for t in rows], dtype=bool),
-        label=np.array([labels.get(t.global_step, 0) for t in rows], dtype=np.int64),
-    )
+    log = McapLog(out)
+    report = RecordReport(log.path)
+    try:
+        with Bus(bus_settings) as bus:
+            bus.subscribe(keys.everything, "any")
+            bus.announce(run_id, "recorder")
+            if ready is not None:
+                ready.set()
+            deadline = None if duration_s is None else time.monotonic() + duration_s
+            while not (stop is not None and stop.is_set()) and \
+                    (deadline is None or time.monotonic() < deadline) and \
+                    (max_messages is None or report.messages < max_messages):
+                try:
+                    delivery = bus.inbox.get(timeout=0.05)
+                except queue.Empty:
+                    log.flush()  # idle: what is recorded so far is on disk
+                    continue
+                message = log.write(delivery.key, delivery.payload, delivery.received_at)
+                if message is None:
+                    report.rejected += 1
+                else:
+                    report.messages += 1
+                    report.by_kind[message.kind] += 1
+                if bus.inbox.empty():
+                    log.flush()
+    finally:
+        log.close()
+    return report
+
+
+def score_line(score: Score, step: ReplayStep | None = None) -> dict[str, object]:
+    """A score as one JSON line: the verdict's fields (not when it was sent), and the step's
+    ground truth if known. Live and offline scores of one stream give the same lines."""
+    line: dict[str, object] = score.model_dump(exclude={"kind", "v", "timestamp"})
+    if step is not None:
+        line["label"] = step.label
+        line["adversarial"] = step.adversarial
+    return line
+

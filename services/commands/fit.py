@@ -10,7 +10,6 @@ from typing import Any
 
 import numpy as np
 
-from protocol.batch import TransitionBatch
 from protocol.errors import RlguardError
 
 
@@ -23,7 +22,9 @@ def register(subparsers: Any) -> None:
             "calibrate one global threshold on held-out clean episodes (split by episode)."
         ),
     )
-    p.add_argument("--data", required=True, type=Path, help="clean transition batch (.npz)")
+    p.add_argument("--data", required=True, type=Path,
+                   help="clean transitions: a batch (.npz) or a recording (.mcap)")
+    p.add_argument("--run-id", default=None, help="the run to fit on, if the recording has several")
     p.add_argument("--k", required=True, type=int, help="number of clusters")
     p.add_argument("--seed", type=int, default=0, help="k-means and split seed")
     p.add_argument(
@@ -66,13 +67,14 @@ def run(args: argparse.Namespace) -> int:
     from monitor.features import TransitionLayout
     from monitor.partition import fit_partition
     from monitor.splits import episode_masks
+    from services.recording import load_batch
     from simulators.spaces import SPACES_KEY
 
     try:
         if not 0.0 <= args.holdout_fraction < 1.0:
             msg = f"--holdout-fraction must be in [0, 1), got {args.holdout_fraction}"
             raise RlguardError(msg)
-        batch = TransitionBatch.load(args.data)
+        batch = load_batch(args.data, args.run_id)
         attacked = int(np.count_nonzero(batch.label))
         if attacked:
             msg = f"{args.data}: {attacked} rows carry a nonzero label; fit needs clean episodes"

@@ -1,4 +1,4 @@
-"""`rlguard router`, `rlguard replay`, `rlguard record`: the bus itself and recorded streams."""
+"""`rlguard router`, `record`, `replay`, `score`: the bus itself, and recorded streams."""
 
 from __future__ import annotations
 
@@ -7,17 +7,19 @@ import json
 import signal
 import sys
 import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 from pydantic import ValidationError
 
-from protocol import RlguardError
-from protocol.batch import TransitionBatch
+from protocol import EpisodeStart, RlguardError, Score, Transition
 from services.bus import Bus
 from services.commands.node import add_bus_arguments, bus_settings, settings_error
-from services.recording import record, replay
-from services.settings import DEFAULT_ENDPOINT, BusSettings
+from services.demo import free_port
+from services.recording import ReplayStep, load_steps, record, replay, score_line
+from services.settings import DEFAULT_ENDPOINT, MONITOR_RULES, BusSettings, MonitorNodeSettings
 
 
 def register(subparsers: Any) -> None:
@@ -28,22 +30,52 @@ def register(subparsers: Any) -> None:
                         help="stop after this many seconds (default: until SIGINT/SIGTERM)")
     router.set_defaults(func=run_router)
 
-    rep = subparsers.add_parser("replay", help="publish a recorded batch as a perceived stream")
-    rep.add_argument("batch", type=Path, help="transition batch (.npz)")
-    rep.add_argument("--run-id", default="replay")
-    rep.add_argument("--rate", type=float, default=None, help="transitions per second")
+    rec = subparsers.add_parser(
+        "record", help="record every bus message of a run to an MCAP file",
+        description="Write every message under rlguard/<run>/ (episode starts, true and perceived"
+        " transitions, ground truth, scores, alarms, controls, errors) to an MCAP file: one"
+        " channel per key and message kind, log time = receive time, publish time = the"
+        " message's timestamp. Stops after --duration, or on SIGINT/SIGTERM.")
+    rec.add_argument("--run-id", required=True, help="the run to record ('*' for every run)")
+    rec.add_argument("--out", type=Path, required=True, help="the .mcap file to write")
+    rec.add_argument("--duration", type=float, default=None, help="seconds to record")
+    add_bus_arguments(rec)
+    rec.set_defaults(func=run_record)
+
+    rep = subparsers.add_parser(
+        "replay", help="replay a recorded perceived stream and print its scores as JSON lines",
+        description="Publish the perceived stream of an MCAP recording (or an .npz batch) in"
+        " order, and print each score the monitor returns as one JSON line (with the step's"
+        " ground-truth label). With --partition, runs its own monitor (and, without --connect,"
+        " its own loopback router). A summary goes to stderr.")
+    _add_source_arguments(rep, partition_help="start a monitor on this partition")
+    rep.add_argument("--as-run", default="replay", help="the run id to replay as")
+    rep.add_argument("--speed", type=float, default=None,
+                     help="1.0 keeps the recorded timing, 2.0 is twice as fast"
+                     " (default: as fast as possible)")
     rep.add_argument("--wait", type=float, default=10.0, help="seconds to wait for the monitor")
-    rep.add_argument("--json", type=Path, default=None, dest="json_path")
+    rep.add_argument("--json", type=Path, default=None, dest="json_path",
+                     help="also write the summary here")
     add_bus_arguments(rep)
     rep.set_defaults(func=run_replay)
 
-    rec = subparsers.add_parser("record", help="record a run's perceived stream to a batch")
-    rec.add_argument("--run-id", required=True)
-    rec.add_argument("--domain", required=True, help="domain name stored in the batch")
-    rec.add_argument("--duration", type=float, required=True, help="seconds to record")
-    rec.add_argument("--out", type=Path, required=True)
-    add_bus_arguments(rec)
-    rec.set_defaults(func=run_record)
+    score = subparsers.add_parser(
+        "score", help="score a recording offline (no bus), as the live monitor would",
+        description="Run the monitor's own scoring over a recording's perceived stream, without"
+        " a bus, and write one JSON line per score: the same scores, bit for bit, that a live"
+        " monitor with this partition and rule publishes.")
+    _add_source_arguments(score, partition_help="the partition to score with (required)")
+    score.add_argument("--out", type=Path, required=True, help="the .jsonl file to write")
+    score.set_defaults(func=run_score)
+
+
+def _add_source_arguments(parser: argparse.ArgumentParser, partition_help: str) -> None:
+    """The recording, the run in it, and the monitor's partition and rule."""
+    parser.add_argument("recording", type=Path, help="an .mcap recording or an .npz batch")
+    parser.add_argument("--run-id", default=None, help="the recorded run (if it holds several)")
+    parser.add_argument("--partition", type=Path, default=None, help=partition_help)
+    parser.add_argument("--rule", choices=MONITOR_RULES, default=None,
+                        help="alarm rule (default: the monitor settings')")
 
 
 def run_router(args: argparse.Namespace) -> int:
@@ -62,11 +94,84 @@ def run_router(args: argparse.Namespace) -> int:
     return 0
 
 
-def run_replay(args: argparse.Namespace) -> int:
+def run_record(args: argparse.Namespace) -> int:
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    ready = threading.Event()
+    threading.Thread(target=lambda: ready.wait() and print(
+        f"recording run {args.run_id} to {args.out}", file=sys.stderr, flush=True),
+        daemon=True).start()
     try:
-        batch = TransitionBatch.load(args.batch)
-        report = replay(batch, bus_settings(args), args.run_id, rate_hz=args.rate,
-                        wait_s=args.wait)
+        report = record(bus_settings(args), args.run_id, args.out, duration_s=args.duration,
+                        stop=stop, ready=ready)
+    except ValidationError as exc:
+        print(f"rlguard record: {settings_error(exc)}", file=sys.stderr)
+        return 2
+    except RlguardError as exc:
+        print(f"rlguard record: {exc}", file=sys.stderr)
+        return 2
+    kinds = ", ".join(f"{k}: {n}" for k, n in sorted(report.by_kind.items())) or "nothing"
+    print(f"recorded {report.messages} messages ({kinds}; {report.rejected} undecodable)"
+          f" -> {report.path}")
+    return 0
+
+
+def _monitor_settings(args: argparse.Namespace, run_id: str,
+                      bus: BusSettings) -> MonitorNodeSettings:
+    fields: dict[str, Any] = {"run_id": run_id, "partition": args.partition, "bus": bus}
+    if args.rule is not None:
+        fields["rule"] = args.rule
+    return MonitorNodeSettings(**fields)
+
+
+@contextmanager
+def _own_monitor(args: argparse.Namespace) -> Iterator[BusSettings]:
+    """The bus a replay publishes on: as given, or a private router with its own monitor."""
+    from services.runner import run_node
+
+    if args.partition is None:
+        yield bus_settings(args)
+        return
+    router: Bus | None = None
+    if args.connect is None and not args.listen:
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        router = Bus(BusSettings(mode="router", listen=[endpoint], connect=[]))
+        client = BusSettings(connect=[endpoint])
+    else:
+        client = bus_settings(args)
+    stop = threading.Event()
+    settings = _monitor_settings(args, args.as_run, client)
+    failure: list[BaseException] = []
+
+    def monitor() -> None:
+        try:
+            run_node(settings, stop)
+        except RlguardError as exc:
+            failure.append(exc)
+
+    thread = threading.Thread(target=monitor, name="replay-monitor", daemon=True)
+    thread.start()
+    try:
+        yield client
+    finally:
+        stop.set()
+        thread.join(timeout=10)
+        if router is not None:
+            router.close()
+    if failure:
+        raise failure[0]
+
+
+def run_replay(args: argparse.Namespace) -> int:
+    def emit(score: Score, step: ReplayStep) -> None:
+        print(json.dumps(score_line(score, step)), flush=True)
+
+    try:
+        _, steps = load_steps(args.recording, args.run_id)
+        with _own_monitor(args) as bus:
+            report = replay(steps, bus, args.as_run, speed=args.speed, wait_s=args.wait,
+                            on_score=emit)
     except ValidationError as exc:
         print(f"rlguard replay: {settings_error(exc)}", file=sys.stderr)
         return 2
@@ -74,23 +179,38 @@ def run_replay(args: argparse.Namespace) -> int:
         print(f"rlguard replay: {exc}", file=sys.stderr)
         return 2
     summary = report.as_dict()
-    print(json.dumps(summary, indent=2))
+    print(json.dumps(summary), file=sys.stderr)
     if args.json_path is not None:
         args.json_path.write_text(json.dumps(summary, indent=2) + "\n")
     return 0 if report.missing_scores == 0 else 1
 
 
-def run_record(args: argparse.Namespace) -> int:
+def run_score(args: argparse.Namespace) -> int:
+    from monitor.partition import Partition
+    from protocol import Keys
+    from services.offline import score_stream
+
+    if args.partition is None:
+        print("rlguard score: --partition is required", file=sys.stderr)
+        return 2
     try:
-        batch = record(bus_settings(args), args.run_id, args.domain, duration_s=args.duration)
-        batch.save(args.out)
+        source, steps = load_steps(args.recording, args.run_id)
+        partition = Partition.load(args.partition)
+        key = Keys(source).perceived_stream
+        stream: list[tuple[str, EpisodeStart | Transition]] = [(key, s.message) for s in steps]
+        result = score_stream(stream, partition,
+                              _monitor_settings(args, source, BusSettings()))
     except ValidationError as exc:
-        print(f"rlguard record: {settings_error(exc)}", file=sys.stderr)
+        print(f"rlguard score: {settings_error(exc)}", file=sys.stderr)
         return 2
     except RlguardError as exc:
-        print(f"rlguard record: {exc}", file=sys.stderr)
+        print(f"rlguard score: {exc}", file=sys.stderr)
         return 2
-    attacked = int((batch.label != 0).sum())
-    print(f"recorded {len(batch)} transitions ({batch.n_episodes} episodes, {attacked} attacked)"
-          f" -> {args.out}")
-    return 0
+    truth = {s.message.global_step: s for s in steps if isinstance(s.message, Transition)}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    with args.out.open("w") as f:
+        for score in result.scores:
+            f.write(json.dumps(score_line(score, truth.get(score.global_step))) + "\n")
+    print(f"scored {len(result.scores)} transitions of run {source}: {len(result.alarms)}"
+          f" alarms, {result.errors} rejected -> {args.out}")
+    return 0 if result.errors == 0 else 1

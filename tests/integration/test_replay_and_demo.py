@@ -4,22 +4,32 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
-import threading
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 
 from monitor.partition import Partition
+from protocol import GroundTruth, Keys, Score, encode
 from protocol.batch import TransitionBatch
-from services.recording import record, replay
-from services.settings import MonitorNodeSettings
+from services.mcap_log import McapLog, Recording, read_log
+from services.recording import batch_steps, recording_steps, replay, score_line
+from services.settings import (
+    EnvNodeSettings,
+    MonitorNodeSettings,
+    ProxyNodeSettings,
+    VictimNodeSettings,
+)
 from tests.integration.conftest import Hub
 
 pytestmark = pytest.mark.integration
 REPO = Path(__file__).resolve().parents[2]
+SHIPPED = REPO / "monitor" / "partitions" / "cartpole.npz"
 
 
 def _attacked_batch(partition: Partition) -> TransitionBatch:
@@ -38,13 +48,13 @@ def _attacked_batch(partition: Partition) -> TransitionBatch:
     )
 
 
-def test_replayed_stream_is_scored_completely(hub: Hub, cartpole_partition: Path) -> None:
+def test_replayed_stream_is_scored_completely(hub: Hub) -> None:
     """Every replayed row is scored; the shifted rows alarm and the others do not."""
-    partition = Partition.load(cartpole_partition)
-    hub.start("monitor", MonitorNodeSettings(run_id="*", partition=cartpole_partition,
+    partition = Partition.load(SHIPPED)
+    hub.start("monitor", MonitorNodeSettings(run_id="*", partition=SHIPPED,
                                              bus=hub.client(), idle_timeout_s=30))
     batch = _attacked_batch(partition)
-    report = replay(batch, hub.client(), "replay-1", wait_s=20, progress=False)
+    report = replay(batch_steps(batch, "replay-1"), hub.client(), "replay-1", wait_s=20)
     assert report.sent == report.scores == 20
     assert report.missing_scores == 0
     assert report.first_alarm_step == 15
@@ -52,29 +62,129 @@ def test_replayed_stream_is_scored_completely(hub: Hub, cartpole_partition: Path
     assert report.as_dict()["fpr"] == 0.0
 
 
-def test_record_then_replay_round_trip(hub: Hub, cartpole_partition: Path) -> None:
-    """A stream recorded off the bus equals the stream that was published."""
-    partition = Partition.load(cartpole_partition)
-    batch = _attacked_batch(partition)
-    hub.start("monitor", MonitorNodeSettings(run_id="*", partition=cartpole_partition,
+def test_replay_keeps_the_recorded_timing(hub: Hub, tmp_path: Path) -> None:
+    """`speed=1.0` spreads a recording made over 1 s over at least that long; 2.0 over half."""
+    partition = Partition.load(SHIPPED)
+    hub.start("monitor", MonitorNodeSettings(run_id="*", partition=SHIPPED,
                                              bus=hub.client(), idle_timeout_s=30))
-    recorded: list[TransitionBatch] = []
-    ready = threading.Event()
-    recorder = threading.Thread(
-        target=lambda: recorded.append(
-            record(hub.client(), "rec", "cartpole", duration_s=6.0, ready=ready)
-        )
-    )
-    recorder.start()
-    assert ready.wait(20)
-    assert not hub.bus.await_nodes("rec", ["recorder"], timeout_s=20)
-    report = replay(batch, hub.client(), "rec", wait_s=20, progress=False)
-    recorder.join(timeout=20)
-    assert report.scores == 20
-    (got,) = recorded
-    assert len(got) == 20
-    np.testing.assert_array_equal(got.s_next, batch.s_next)
-    np.testing.assert_array_equal(got.a, batch.a)
+    batch = _attacked_batch(partition)
+    path = tmp_path / "paced.mcap"
+    log = McapLog(path)
+    for i, step in enumerate(batch_steps(batch, "paced")[:11]):  # a start, ten transitions
+        log.write(Keys("paced").perceived_stream, encode(step.message), 50.0 + 0.1 * i)
+    log.close()
+    steps = recording_steps(read_log(path), "paced")
+    for speed, at_least in ((1.0, 0.95), (2.0, 0.47)):
+        started = time.monotonic()
+        report = replay(steps, hub.client(), f"paced-{int(speed)}", speed=speed, wait_s=20)
+        assert time.monotonic() - started >= at_least
+        assert report.sent == report.scores == 10
+
+
+def _cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=REPO,
+                          capture_output=True, text=True, timeout=timeout, check=False)
+
+
+def _live_lines(recording: Recording, run_id: str) -> dict[int, dict[str, object]]:
+    """The live monitor's scores in the recording, as score lines, by global step."""
+    return {m.message.global_step: score_line(m.message)
+            for m in recording.of_kind(run_id, Score) if isinstance(m.message, Score)}
+
+
+def test_record_score_replay_round_trip(hub: Hub, tmp_path: Path) -> None:
+    """A live attacked run recorded to MCAP by `rlguard record`; `rlguard score` reproduces its
+    live scores bit for bit; `rlguard replay` of the file gets the same scores and labels back;
+    a torn copy reads up to its last complete message."""
+    run, out = "recorded", tmp_path / "run.mcap"
+    recorder = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "record", "--run-id", run, "--out", str(out),
+         "--connect", hub.endpoint, "--duration", "120"],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert not hub.bus.await_nodes(run, ["recorder"], timeout_s=30)
+        hub.bus.subscribe(Keys(run).episode_end, "end")
+        bus = hub.client()
+        hub.start("monitor", MonitorNodeSettings(run_id=run, partition=SHIPPED, bus=bus,
+                                                 idle_timeout_s=30))
+        hub.start("proxy", ProxyNodeSettings(run_id=run, attack="uniform", bus=bus,
+                                             attack_from_episode=1, idle_timeout_s=30))
+        hub.start("victim", VictimNodeSettings(run_id=run, bus=bus, idle_timeout_s=30))
+        hub.start("env", EnvNodeSettings(run_id=run, episodes=2, seed=3, bus=bus,
+                                         await_nodes=["proxy", "victim", "monitor"],
+                                         idle_timeout_s=30))
+        ends = hub.collect(lambda seen: len(seen) == 2)
+        assert [m.episode for _, m in ends] == [0, 1]
+        time.sleep(1.0)  # the last scores reach the recorder too
+    finally:
+        recorder.send_signal(signal.SIGTERM)
+        stdout, stderr = recorder.communicate(timeout=30)
+    assert recorder.returncode == 0, stderr[-2000:]
+    assert f"-> {out}" in stdout
+
+    # A standard MCAP reader lists the channels and their message counts.
+    with out.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    counts = {(c.topic, summary.schemas[c.schema_id].name):
+              summary.statistics.channel_message_counts[c.id]
+              for c in summary.channels.values()}
+    keys = Keys(run)
+    n_steps = counts[(keys.perceived_stream, "rlguard.transition")]
+    assert n_steps > 20
+    assert counts[(keys.perceived_stream, "rlguard.episode_start")] == 2
+    assert counts[(keys.true_stream, "rlguard.transition")] == n_steps
+    assert counts[(keys.ground_truth, "rlguard.ground_truth")] == n_steps
+    assert counts[(keys.score, "rlguard.score")] == n_steps
+    assert counts[(keys.alarm, "rlguard.alarm")] >= 1  # the attacked episode was caught
+    assert counts[(keys.episode_end, "rlguard.episode_end")] == 2
+
+    recording = read_log(out)
+    assert not recording.truncated
+    live = _live_lines(recording, run)
+    assert sorted(live) == list(range(n_steps))
+    for logged in recording.messages:  # publish time is the message's own timestamp
+        assert logged.publish_time_ns == round(logged.message.timestamp * 1e9)
+        assert logged.log_time_ns >= logged.publish_time_ns - 5_000_000  # same clock, loopback
+
+    # Offline scoring reproduces the live scores bit for bit, with the ground-truth labels.
+    scores_path = tmp_path / "scores.jsonl"
+    proc = _cli("score", str(out), "--partition", str(SHIPPED), "--out", str(scores_path))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    offline = [json.loads(line) for line in scores_path.read_text().splitlines()]
+    assert len(offline) == n_steps
+    truth = {m.message.global_step: m.message for m in recording.of_kind(run, GroundTruth)}
+    attacked_steps = 0
+    for line in offline:
+        step = line["global_step"]
+        expected = dict(live[step])
+        assert {k: line[k] for k in expected} == expected
+        assert line["label"] == (truth[step].index if truth[step].attacked else 0)
+        attacked_steps += int(line["label"] != 0)
+    assert attacked_steps > 0
+
+    # The file replayed through the CLI, its own router and monitor: the same verdicts.
+    proc = _cli("replay", str(out), "--partition", str(SHIPPED), "--as-run", "again")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    replayed = [json.loads(line) for line in proc.stdout.splitlines()]
+    assert sorted(r["global_step"] for r in replayed) == list(range(n_steps))
+    for line in replayed:
+        expected = dict(live[line["global_step"]], run_id="again")
+        assert {k: line[k] for k in expected} == expected
+        assert line["label"] == offline[line["global_step"]]["label"]
+
+    # The recorder killed mid-write: everything up to the last complete message is readable.
+    torn = tmp_path / "torn.mcap"
+    data = out.read_bytes()
+    torn.write_bytes(data[: len(data) // 2])
+    partial = read_log(torn)
+    assert partial.truncated
+    assert 0 < len(partial.messages) < len(recording.messages)
+    assert [m.message for m in partial.messages] == \
+        [m.message for m in recording.messages[: len(partial.messages)]]
+    # ... and a clean-data fit refuses the attacked rows it carries (the labels came along).
+    proc = _cli("fit", "--data", str(out), "--k", "8", "--out", str(tmp_path / "p.npz"))
+    assert proc.returncode == 2 and "nonzero label" in proc.stderr
 
 
 def test_demo_detects_attack_halts_agent_and_leaves_no_process(tmp_path: Path) -> None:

@@ -1,0 +1,66 @@
+"""Scoring without a bus: the monitor node itself, fed from a recording, publishing to a list.
+
+`score_stream` runs the very code the live monitor runs (`MonitorNode.handle`), so its scores
+are the live ones, bit for bit, for the same partition, rule and stream.
+"""
+
+from __future__ import annotations
+
+import queue
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+from pydantic import ValidationError
+
+from monitor.partition import Partition
+from protocol import Alarm, EpisodeStart, Message, RlguardError, Score, Transition, encode
+from services.bus import Delivery
+from services.nodes.monitor_node import MonitorNode
+from services.settings import MonitorNodeSettings
+
+
+@dataclass
+class OfflineBus:
+    """Stands in for `services.bus.Bus`: takes subscriptions, keeps what is published."""
+
+    inbox: queue.SimpleQueue[Delivery] = field(default_factory=queue.SimpleQueue)
+    published: list[tuple[str, Message]] = field(default_factory=list)
+
+    def subscribe(self, key_expr: str, channel: str) -> None:
+        """Nothing to subscribe to: deliveries are handed to the node directly."""
+
+    def announce(self, run_id: str, node: str) -> None:
+        """No liveliness without a bus."""
+
+    def publish(self, key: str, message: Message) -> None:
+        self.published.append((key, message))
+
+
+@dataclass
+class OfflineScores:
+    """What the monitor published for the stream, and the inputs it rejected."""
+
+    scores: list[Score]
+    alarms: list[Alarm]
+    errors: int
+
+
+def score_stream(stream: Iterable[tuple[str, EpisodeStart | Transition]], partition: Partition,
+                 settings: MonitorNodeSettings) -> OfflineScores:
+    """Score `(key, message)` pairs of perceived streams in order, as the monitor node does."""
+    bus = OfflineBus()
+    node = MonitorNode(settings, bus, partition)  # type: ignore[arg-type]
+    node.start()
+    for key, message in stream:
+        delivery = Delivery("stream", key, encode(message))
+        try:
+            node.handle(delivery)
+        except (RlguardError, ValidationError) as exc:  # the node loop's rule: count, go on
+            node.report_error(delivery.channel, delivery.key, exc)
+    node.stop()
+    return OfflineScores(
+        scores=[m for _, m in bus.published if isinstance(m, Score)],
+        alarms=[m for _, m in bus.published if isinstance(m, Alarm)],
+        errors=node.stats.errors,
+    )
+
