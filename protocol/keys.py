@@ -17,7 +17,9 @@ ANY_RUN = "*"
 #: What a run id may be: one key chunk, no wildcards or separators (also the messages' rule).
 RUN_ID_PATTERN = r"^[A-Za-z0-9_.\-]{1,128}$"
 _RUN_ID = re.compile(RUN_ID_PATTERN)
-NodeName = Literal["env", "victim", "proxy", "monitor", "demo", "recorder", "agent"]
+NodeName = Literal[
+    "env", "victim", "proxy", "monitor", "demo", "recorder", "agent", "alarms", "watch"
+]
 
 
 def check_run_id(run_id: str) -> str:

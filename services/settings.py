@@ -1,12 +1,35 @@
-"""The settings objects, one per node: the only place configuration is defined and checked."""
+"""The settings objects, one per node: the only place configuration is defined and checked.
+
+Every node's settings are a `pydantic-settings` model read, highest priority first, from:
+explicit values (the CLI's flags), environment variables `RLGUARD_<FIELD>` (nested with `__`,
+e.g. `RLGUARD_BUS__CONNECT='["tcp/10.0.0.1:7447"]'`), and a TOML file (`--config FILE`,
+through `load_settings`). In the file, top-level keys are shared by every node that has the
+field, and a table named after the node (`[env]`, `[proxy]`, `[victim]`, `[monitor]`,
+`[demo]`, `[agent]`) holds that node's own values:
+
+    run_id = "lab-1"
+    domain = "acrobot"
+    [bus]
+    connect = ["tcp/10.0.0.1:7447"]
+    [monitor]
+    partition = "monitor/partitions/acrobot.npz"
+    rule = "cusum"
+"""
 
 from __future__ import annotations
 
+import tomllib
+from collections.abc import Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
 from pathlib import Path
-from typing import Annotated, Literal, get_args
+from typing import Annotated, Any, ClassVar, Literal, TypeVar, get_args
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+from pydantic.fields import FieldInfo
+from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
+from protocol.errors import RlguardError
 from protocol.messages import RunId
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -16,10 +39,118 @@ PositiveSeconds = Annotated[float, Field(gt=0, le=3600)]
 #: (eq. 6), `mean-std` (beta_j + 3 std_j), or a sequential detector over the distance stream.
 MonitorRule = Literal["calibrated", "paper", "mean-std", "cusum", "page-hinkley"]
 MONITOR_RULES: tuple[str, ...] = get_args(MonitorRule)
+ENV_PREFIX = "RLGUARD_"
+
+
+class ConfigFileError(RlguardError):
+    """A `--config` file that cannot be read, or that names a setting no node has."""
+
+
+def _known_domain(name: str) -> str:
+    from simulators.domains import DOMAINS
+
+    if name not in DOMAINS:
+        msg = f"unknown domain {name!r}; known: {', '.join(sorted(DOMAINS))}"
+        raise ValueError(msg)
+    return name
+
+
+def _known_attack(name: str) -> str:
+    from simulators.attacks import ATTACK_NAMES
+
+    if name not in ATTACK_NAMES:
+        msg = f"unknown attack {name!r}; known: {', '.join(ATTACK_NAMES)}"
+        raise ValueError(msg)
+    return name
+
+
+#: A domain of `simulators.domains`, an attack of `simulators.attacks` (their registries).
+DomainName = Annotated[str, AfterValidator(_known_domain)]
+AttackName = Annotated[str, AfterValidator(_known_attack)]
 
 
 class _Settings(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+_CONFIG_FILE: ContextVar[Path | None] = ContextVar("rlguard_config_file", default=None)
+
+
+class _TomlFile(PydanticBaseSettingsSource):
+    """The `--config` TOML file: shared top-level keys, then the node's own table."""
+
+    def __init__(self, settings_cls: type[BaseSettings], path: Path | None) -> None:
+        super().__init__(settings_cls)
+        self.path = path
+
+    def get_field_value(self, field: FieldInfo, field_name: str) -> tuple[Any, str, bool]:
+        return None, field_name, False  # the whole file is read in __call__
+
+    def __call__(self) -> dict[str, Any]:
+        if self.path is None:
+            return {}
+        try:
+            with self.path.open("rb") as f:
+                data = tomllib.load(f)
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            msg = f"config file {self.path}: {exc}"
+            raise ConfigFileError(msg) from exc
+        sections = {cls.section for cls in _SETTINGS_CLASSES}
+        known = {name for cls in _SETTINGS_CLASSES for name in cls.model_fields}
+        unknown = sorted(set(data) - sections - known)
+        if unknown:
+            msg = f"config file {self.path}: no node has the setting(s) {unknown}"
+            raise ConfigFileError(msg)
+        fields = self.settings_cls.model_fields
+        values = {k: v for k, v in data.items() if k in fields and k not in sections}
+        own = data.get(getattr(self.settings_cls, "section", ""), {})
+        if not isinstance(own, dict):
+            msg = f"config file {self.path}: [{self.settings_cls.section}] must be a table"  # type: ignore[attr-defined]
+            raise ConfigFileError(msg)
+        for key, value in own.items():
+            if isinstance(value, dict) and isinstance(values.get(key), dict):
+                values[key] = {**values[key], **value}
+            else:
+                values[key] = value
+        return values
+
+
+class _LayeredSettings(BaseSettings):
+    """Explicit values, then `RLGUARD_...` environment variables, then the `--config` file."""
+
+    model_config = SettingsConfigDict(frozen=True, extra="forbid", env_prefix=ENV_PREFIX,
+                                      env_nested_delimiter="__", env_ignore_empty=True)
+    #: The table of this node's own values in a config file.
+    section: ClassVar[str]
+
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        return init_settings, env_settings, _TomlFile(settings_cls, _CONFIG_FILE.get())
+
+
+_S = TypeVar("_S", bound=_LayeredSettings)
+
+
+@contextmanager
+def _config_file(path: Path | None) -> Iterator[None]:
+    token = _CONFIG_FILE.set(path)
+    try:
+        yield
+    finally:
+        _CONFIG_FILE.reset(token)
+
+
+def load_settings(cls: type[_S], config: Path | None = None, **overrides: Any) -> _S:
+    """`cls` from `overrides` (e.g. CLI flags), the environment and the `config` TOML file."""
+    with _config_file(config):
+        return cls(**overrides)
 
 
 class BusSettings(_Settings):
@@ -35,7 +166,7 @@ class BusSettings(_Settings):
     multicast_scouting: bool = False
 
 
-class _NodeSettings(_Settings):
+class _NodeSettings(_LayeredSettings):
     run_id: RunId = "run-0"
     bus: BusSettings = Field(default_factory=BusSettings)
     #: A node with no work for this long ends by itself (a live node sets it large).
@@ -45,7 +176,8 @@ class _NodeSettings(_Settings):
 class EnvNodeSettings(_NodeSettings):
     """The simulator: steps the domain on the victim's actions and publishes true transitions."""
 
-    domain: str = "cartpole"
+    section = "env"
+    domain: DomainName = "cartpole"
     episodes: Annotated[int, Field(ge=1, le=100_000)] = 10
     seed: int = 0
     #: Nodes whose liveliness must be seen before the first episode starts.
@@ -60,8 +192,9 @@ class EnvNodeSettings(_NodeSettings):
 class ProxyNodeSettings(_NodeSettings):
     """The attacker-proxy: perturbs what the victim perceives, publishes perceived transitions."""
 
-    domain: str = "cartpole"
-    attack: str = "uniform"
+    section = "proxy"
+    domain: DomainName = "cartpole"
+    attack: AttackName = "uniform"
     seed: int = 0
     #: Episodes before this index are relayed clean; from it on the attack is active.
     attack_from_episode: Annotated[int, Field(ge=0)] = 0
@@ -71,7 +204,8 @@ class ProxyNodeSettings(_NodeSettings):
 class VictimNodeSettings(_NodeSettings):
     """The trained agent: acts on perceived observations, stops on an alarm."""
 
-    domain: str = "cartpole"
+    section = "victim"
+    domain: DomainName = "cartpole"
     checkpoint: Path | None = None
     #: Wait for the monitor's score of each transition before acting on it (monitor in the loop).
     gate_on_monitor: bool = True
@@ -83,6 +217,7 @@ class VictimNodeSettings(_NodeSettings):
 class MonitorNodeSettings(_NodeSettings):
     """The detector: scores every perceived transition, publishes scores and alarms."""
 
+    section = "monitor"
     #: The run to watch, or `*` for every run on the bus.
     run_id: RunId | Literal["*"] = "*"
     partition: Path
@@ -91,9 +226,10 @@ class MonitorNodeSettings(_NodeSettings):
     idle_timeout_s: PositiveSeconds = 3600.0
 
 
-class GuardSettings(_Settings):
+class GuardSettings(_LayeredSettings):
     """A live agent guarded by the monitor (`services.client.Guard`, `MonitoredEnv`)."""
 
+    section = "agent"
     run_id: RunId = "run-0"
     bus: BusSettings = Field(default_factory=BusSettings)
     #: Seconds to wait for the monitor's liveliness and subscription when the guard opens.
@@ -105,11 +241,12 @@ class GuardSettings(_Settings):
     on_monitor_loss: Literal["halt", "continue"] = "halt"
 
 
-class DemoSettings(_Settings):
+class DemoSettings(_LayeredSettings):
     """The end-to-end demo: all nodes on loopback, clean episodes, then the attack."""
 
-    domain: str = "cartpole"
-    attack: str = "uniform"
+    section = "demo"
+    domain: DomainName = "cartpole"
+    attack: AttackName = "uniform"
     clean_episodes: Annotated[int, Field(ge=1, le=1000)] = 5
     attack_episodes: Annotated[int, Field(ge=1, le=1000)] = 3
     seed: int = 0
@@ -120,3 +257,9 @@ class DemoSettings(_Settings):
     #: 0 picks a free port on 127.0.0.1.
     port: Annotated[int, Field(ge=0, le=65535)] = 0
     timeout_s: PositiveSeconds = 120.0
+
+
+_SETTINGS_CLASSES: tuple[type[_LayeredSettings], ...] = (
+    EnvNodeSettings, ProxyNodeSettings, VictimNodeSettings, MonitorNodeSettings, GuardSettings,
+    DemoSettings,
+)

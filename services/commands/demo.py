@@ -4,33 +4,41 @@ from __future__ import annotations
 
 import argparse
 import sys
+from argparse import SUPPRESS
 from pathlib import Path
 from typing import Any
 
 from pydantic import ValidationError
 
 from protocol import RlguardError
-from services.commands.node import settings_error
+from services.commands.node import default_help, settings_error
 from services.demo import print_summary, run_demo, write_summary
-from services.settings import MONITOR_RULES, DemoSettings
+from services.settings import MONITOR_RULES, DemoSettings, load_settings
 
 
 def register(subparsers: Any) -> None:
     parser = subparsers.add_parser(
         "demo", help="run env, attacker-proxy, victim and monitor on loopback, then summarise"
     )
-    parser.add_argument("--domain", default="cartpole")
-    parser.add_argument("--attack", default="uniform")
-    parser.add_argument("--clean-episodes", type=int, default=5)
-    parser.add_argument("--attack-episodes", type=int, default=3)
-    parser.add_argument("--rule", choices=MONITOR_RULES,
-                        default="calibrated")
-    parser.add_argument("--partition", type=Path, default=None,
+    d = DemoSettings
+    parser.add_argument("--config", type=Path, default=None,
+                        help="TOML settings file (top-level keys and a [demo] table)")
+    parser.add_argument("--domain", default=SUPPRESS, help=f"domain {default_help(d, 'domain')}")
+    parser.add_argument("--attack", default=SUPPRESS, help=f"attack {default_help(d, 'attack')}")
+    parser.add_argument("--clean-episodes", type=int, default=SUPPRESS,
+                        help=default_help(d, "clean_episodes"))
+    parser.add_argument("--attack-episodes", type=int, default=SUPPRESS,
+                        help=default_help(d, "attack_episodes"))
+    parser.add_argument("--rule", choices=MONITOR_RULES, default=SUPPRESS,
+                        help=default_help(d, "rule"))
+    parser.add_argument("--partition", type=Path, default=SUPPRESS,
                         help="fitted partition (default: the shipped one for the domain)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--run-id", default="demo")
-    parser.add_argument("--port", type=int, default=0, help="hub port (default: a free one)")
-    parser.add_argument("--timeout", type=float, default=120.0, dest="timeout_s")
+    parser.add_argument("--seed", type=int, default=SUPPRESS, help=default_help(d, "seed"))
+    parser.add_argument("--run-id", default=SUPPRESS, help=default_help(d, "run_id"))
+    parser.add_argument("--port", type=int, default=SUPPRESS,
+                        help="hub port (default: 0, a free one)")
+    parser.add_argument("--timeout", type=float, default=SUPPRESS, dest="timeout_s",
+                        help=default_help(d, "timeout_s"))
     parser.add_argument("--json", type=Path, default=None, dest="json_path",
                         help="write the summary as JSON here")
     parser.add_argument("--plot", type=Path, default=None, dest="plot_path",
@@ -40,11 +48,9 @@ def register(subparsers: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     try:
-        settings = DemoSettings(
-            domain=args.domain, attack=args.attack, clean_episodes=args.clean_episodes,
-            attack_episodes=args.attack_episodes, rule=args.rule, partition=args.partition,
-            seed=args.seed, run_id=args.run_id, port=args.port, timeout_s=args.timeout_s,
-        )
+        given = {name: getattr(args, name) for name in DemoSettings.model_fields
+                 if hasattr(args, name)}
+        settings = load_settings(DemoSettings, args.config, **given)
         summary = run_demo(settings, plot_path=args.plot_path)
     except ValidationError as exc:
         print(f"rlguard demo: {settings_error(exc)}", file=sys.stderr)

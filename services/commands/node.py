@@ -8,33 +8,34 @@ from pathlib import Path
 from typing import Any
 
 from pydantic import ValidationError
+from pydantic_core import PydanticUndefined
 
 from protocol import RlguardError
 from services.runner import run_node
 from services.settings import (
-    DEFAULT_ENDPOINT,
     MONITOR_RULES,
     BusSettings,
     EnvNodeSettings,
     MonitorNodeSettings,
     ProxyNodeSettings,
     VictimNodeSettings,
+    load_settings,
 )
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
-    """The zenoh options every bus command shares."""
-    parser.add_argument("--mode", choices=["peer", "client", "router"], default="client")
-    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+    """The zenoh options every bus command shares (unset: the bus settings' defaults)."""
+    parser.add_argument("--mode", choices=["peer", "client", "router"], default=None,
+                        help=f"zenoh mode {default_help(BusSettings, 'mode')}")
+    parser.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
                         help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
     parser.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
-                        help=f"endpoint to connect to (repeatable; default {DEFAULT_ENDPOINT})")
+                        help="endpoint to connect to (repeatable) "
+                        + default_help(BusSettings, "connect"))
 
 
 def bus_settings(args: argparse.Namespace) -> BusSettings:
-    connect = args.connect if args.connect is not None else ([] if args.listen else
-                                                             [DEFAULT_ENDPOINT])
-    return BusSettings(mode=args.mode, listen=args.listen, connect=connect)
+    return BusSettings(**bus_overrides(args))
 
 
 def settings_error(exc: ValidationError) -> str:
@@ -43,65 +44,113 @@ def settings_error(exc: ValidationError) -> str:
     return f"invalid setting {where}: {first['msg']}"
 
 
+def default_help(cls: type[Any], name: str) -> str:
+    """A field's default as help text: read from the settings, never restated here."""
+    field = cls.model_fields[name]
+    value = field.default_factory() if field.default_factory is not None else field.default
+    return f"(default: {value})" if value is not PydanticUndefined else "(required)"
+
+
+def bus_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The bus flags that were given, as nested settings values (the rest come from elsewhere)."""
+    given: dict[str, Any] = {}
+    if getattr(args, "mode", None) is not None:
+        given["mode"] = args.mode
+    if getattr(args, "listen", None):
+        given["listen"] = args.listen
+        if getattr(args, "connect", None) is None:
+            given["connect"] = []  # a node that listens connects nowhere unless told
+    if getattr(args, "connect", None) is not None:
+        given["connect"] = args.connect
+    return given
+
+
+#: CLI flag dest -> settings field, per node (flags left out fall back to env, file, defaults).
+_FIELDS: dict[str, tuple[str, ...]] = {
+    "env": ("domain", "episodes", "seed", "await_nodes", "await_timeout_s", "action_timeout_s"),
+    "proxy": ("domain", "attack", "seed", "attack_from_episode", "victim_checkpoint"),
+    "victim": ("domain", "checkpoint", "gate_on_monitor", "monitor_timeout_s",
+               "on_monitor_timeout"),
+    "monitor": ("partition", "rule"),
+}
+_CLASSES: dict[str, type[Any]] = {"env": EnvNodeSettings, "proxy": ProxyNodeSettings,
+                                  "victim": VictimNodeSettings, "monitor": MonitorNodeSettings}
+
+
 def register(subparsers: Any) -> None:
-    parser = subparsers.add_parser("node", help="run one node (env, proxy, victim, monitor)")
+    parser = subparsers.add_parser(
+        "node", help="run one node (env, proxy, victim, monitor)",
+        description="Run one node. Its settings come from the flags given, then RLGUARD_..."
+        " environment variables (nested with __), then --config FILE (TOML), then defaults.")
     kinds = parser.add_subparsers(dest="node", metavar="NODE", required=True)
+    suppress = {"argument_default": argparse.SUPPRESS}
 
-    env = kinds.add_parser("env", help="the simulator: steps the domain, publishes transitions")
-    env.add_argument("--domain", default="cartpole")
-    env.add_argument("--episodes", type=int, default=10)
-    env.add_argument("--seed", type=int, default=0)
-    env.add_argument("--await", dest="await_nodes", default="proxy,victim",
-                     help="comma-separated nodes that must be alive first ('' for none)")
+    env = kinds.add_parser("env", help="the simulator: steps the domain, publishes transitions",
+                           **suppress)
+    e = EnvNodeSettings
+    env.add_argument("--domain", help=f"domain name {default_help(e, 'domain')}")
+    env.add_argument("--episodes", type=int, help=f"episodes to run {default_help(e, 'episodes')}")
+    env.add_argument("--seed", type=int, help=f"env seed {default_help(e, 'seed')}")
+    env.add_argument("--await", dest="await_nodes", type=lambda s: [n for n in s.split(",") if n],
+                     help="comma-separated nodes that must be alive first ('' for none) "
+                     + default_help(e, "await_nodes"))
+    env.add_argument("--await-timeout", dest="await_timeout_s", type=float,
+                     help=f"seconds to wait for them {default_help(e, 'await_timeout_s')}")
+    env.add_argument("--action-timeout", dest="action_timeout_s", type=float,
+                     help=f"seconds without an action {default_help(e, 'action_timeout_s')}")
 
-    proxy = kinds.add_parser("proxy", help="the attacker-proxy between env and victim")
-    proxy.add_argument("--domain", default="cartpole")
-    proxy.add_argument("--attack", default="uniform",
-                       help="none, uniform, strategic, qvalue, mo-0.2, mo-0.7, fgsm, pgd")
-    proxy.add_argument("--seed", type=int, default=0)
-    proxy.add_argument("--attack-from-episode", type=int, default=0,
+    proxy = kinds.add_parser("proxy", help="the attacker-proxy between env and victim",
+                             **suppress)
+    p = ProxyNodeSettings
+    proxy.add_argument("--domain", help=f"domain name {default_help(p, 'domain')}")
+    proxy.add_argument("--attack", help="none, uniform, strategic, qvalue, mo-0.2, mo-0.7, fgsm,"
+                       f" pgd {default_help(p, 'attack')}")
+    proxy.add_argument("--seed", type=int, help=f"attack seed {default_help(p, 'seed')}")
+    proxy.add_argument("--attack-from-episode", type=int,
                        help="relay clean before this episode (attack_on/attack_off controls"
-                       " switch it at the next episode start)")
-    proxy.add_argument("--victim-checkpoint", type=Path, default=None)
+                       " switch it at the next episode start) "
+                       + default_help(p, "attack_from_episode"))
+    proxy.add_argument("--victim-checkpoint", type=Path,
+                       help=f"the victim the attack targets {default_help(p, 'victim_checkpoint')}")
 
-    victim = kinds.add_parser("victim", help="the trained agent")
-    victim.add_argument("--domain", default="cartpole")
-    victim.add_argument("--checkpoint", type=Path, default=None)
+    victim = kinds.add_parser("victim", help="the trained agent", **suppress)
+    v = VictimNodeSettings
+    victim.add_argument("--domain", help=f"domain name {default_help(v, 'domain')}")
+    victim.add_argument("--checkpoint", type=Path,
+                        help=f"victim checkpoint {default_help(v, 'checkpoint')}")
     victim.add_argument("--no-gate", dest="gate_on_monitor", action="store_false",
                         help="act without waiting for the monitor's score of each step")
-    victim.add_argument("--monitor-timeout", type=float, default=5.0, dest="monitor_timeout_s")
-    victim.add_argument("--on-monitor-timeout", choices=["halt", "act"], default="halt")
+    victim.add_argument("--monitor-timeout", type=float, dest="monitor_timeout_s",
+                        help=f"seconds to wait for a score {default_help(v, 'monitor_timeout_s')}")
+    victim.add_argument("--on-monitor-timeout", choices=["halt", "act"],
+                        help=f"when no score comes {default_help(v, 'on_monitor_timeout')}")
 
-    monitor = kinds.add_parser("monitor", help="the detector: scores, alarms")
-    monitor.add_argument("--partition", type=Path, required=True)
+    monitor = kinds.add_parser("monitor", help="the detector: scores, alarms", **suppress)
+    m = MonitorNodeSettings
+    monitor.add_argument("--partition", type=Path,
+                         help=f"partition file {default_help(m, 'partition')}")
     monitor.add_argument("--rule", choices=MONITOR_RULES,
-                         default="calibrated")
+                         help=f"alarm rule {default_help(m, 'rule')}")
 
     for sub in (env, proxy, victim, monitor):
-        sub.add_argument("--run-id", default="*" if sub is monitor else "run-0")
-        sub.add_argument("--idle-timeout", type=float, default=None, dest="idle_timeout_s")
+        cls = _CLASSES[sub.prog.rsplit(" ", 1)[-1]]
+        sub.add_argument("--config", type=Path, default=None,
+                         help="TOML settings file (top-level keys and a [node] table)")
+        sub.add_argument("--run-id", dest="run_id", help=f"run id {default_help(cls, 'run_id')}")
+        sub.add_argument("--idle-timeout", type=float, dest="idle_timeout_s",
+                         help="seconds without work before stopping "
+                         + default_help(cls, "idle_timeout_s"))
         add_bus_arguments(sub)
         sub.set_defaults(func=run)
 
 
 def _settings(args: argparse.Namespace) -> Any:
-    common: dict[str, Any] = {"run_id": args.run_id, "bus": bus_settings(args)}
-    if args.idle_timeout_s is not None:
-        common["idle_timeout_s"] = args.idle_timeout_s
-    if args.node == "env":
-        awaited = [n for n in args.await_nodes.split(",") if n]
-        return EnvNodeSettings(domain=args.domain, episodes=args.episodes, seed=args.seed,
-                               await_nodes=awaited, **common)
-    if args.node == "proxy":
-        return ProxyNodeSettings(domain=args.domain, attack=args.attack, seed=args.seed,
-                                 attack_from_episode=args.attack_from_episode,
-                                 victim_checkpoint=args.victim_checkpoint, **common)
-    if args.node == "victim":
-        return VictimNodeSettings(domain=args.domain, checkpoint=args.checkpoint,
-                                  gate_on_monitor=args.gate_on_monitor,
-                                  monitor_timeout_s=args.monitor_timeout_s,
-                                  on_monitor_timeout=args.on_monitor_timeout, **common)
-    return MonitorNodeSettings(partition=args.partition, rule=args.rule, **common)
+    given = {name: getattr(args, name) for name in (*_FIELDS[args.node], "run_id",
+                                                      "idle_timeout_s") if hasattr(args, name)}
+    bus = bus_overrides(args)
+    if bus:
+        given["bus"] = bus
+    return load_settings(_CLASSES[args.node], args.config, **given)
 
 
 def run(args: argparse.Namespace) -> int:

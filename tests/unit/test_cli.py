@@ -41,7 +41,7 @@ def test_invalid_endpoint_is_rejected(capsys: pytest.CaptureFixture[str]) -> Non
     """A malformed endpoint is a settings error, not a zenoh crash."""
     code = main(["node", "victim", "--connect", "127.0.0.1:7447"])
     assert code == 2
-    assert "invalid setting connect.0" in capsys.readouterr().err
+    assert "invalid setting bus.connect.0" in capsys.readouterr().err
 
 
 def test_demo_with_missing_partition(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -56,3 +56,15 @@ def test_no_router_is_a_clear_error(capsys: pytest.CaptureFixture[str]) -> None:
     code = main(["node", "victim", "--connect", "tcp/127.0.0.1:1"])
     assert code == 2
     assert "Is a router running" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command", ["collect", "fit", "record", "replay", "score", "control",
+                                     "alarms", "watch", "router", "demo"])
+def test_every_command_has_help(command: str, capsys: pytest.CaptureFixture[str]) -> None:
+    """`rlguard COMMAND --help` exits 0 and describes the command's options."""
+    with pytest.raises(SystemExit) as info:
+        main([command, "--help"])
+    assert info.value.code == 0
+    text = capsys.readouterr().out
+    assert text.startswith(f"usage: rlguard {command}")
+    assert "options:" in text and "--" in text.split("options:", 1)[1]
