@@ -22,6 +22,7 @@ from types import TracebackType
 from typing import Any, Literal, SupportsFloat
 
 import gymnasium as gym
+import numpy as np
 import zenoh
 
 from protocol import (
@@ -215,6 +216,17 @@ class Guard:
             raise GuardError(msg)
 
 
+def check_partition_spaces(partition: str | Path, env: Any) -> None:
+    """Raise unless `env`'s spaces are those the partition was fitted on."""
+    from monitor.partition import Partition
+
+    recorded = Partition.load(partition).meta.get(SPACES_KEY)
+    if recorded is None:
+        msg = f"{partition}: the partition records no spaces to check the env against"
+        raise GuardError(msg)
+    check_spaces(recorded, env, f"partition {partition}")
+
+
 class MonitoredEnv(gym.Wrapper):
     """Any Box/Discrete-observation env with a Discrete or Box action, guarded by the monitor.
 
@@ -232,13 +244,7 @@ class MonitoredEnv(gym.Wrapper):
             msg = f"on_alarm must be truncate, raise or warn, got {on_alarm!r}"
             raise GuardError(msg)
         if partition is not None:
-            from monitor.partition import Partition
-
-            recorded = Partition.load(partition).meta.get(SPACES_KEY)
-            if recorded is None:
-                msg = f"{partition}: the partition records no spaces to check the env against"
-                raise GuardError(msg)
-            check_spaces(recorded, env, f"partition {partition}")
+            check_partition_spaces(partition, env)
         flat_observation(env.observation_space, env.observation_space.sample())
         action_value(env.action_space, env.action_space.sample())
         self.on_alarm = on_alarm
@@ -297,3 +303,132 @@ class MonitoredEnv(gym.Wrapper):
     def close(self) -> None:
         self.guard.close()
         super().close()
+
+
+class MonitoredVectorEnv(gym.vector.VectorWrapper):
+    """A vector env guarded sub-env by sub-env: each step publishes one batch of transitions.
+
+    Sub-env i is its own run, `<run_id>.<i>` (a monitor of `*` watches them all), so each keeps
+    its own ordered stream and episodes; a step publishes the N messages first, then (gated)
+    waits for the N scores. Needs the vector env's default autoreset mode (next step): the step
+    after a sub-env's episode ends publishes that sub-env's new episode start. An alarm under
+    `on_alarm="truncate"` resets that sub-env at once (its `truncated` is True and its
+    observation is the new episode's first). `infos["rlguard"]` is one report per sub-env.
+    """
+
+    def __init__(self, env: gym.vector.VectorEnv, *, run_id: str = "run-0",
+                 connect: list[str] | None = None, on_alarm: OnAlarm = "truncate",
+                 gate: bool = True, partition: str | Path | None = None,
+                 **options: Any) -> None:
+        super().__init__(env)
+        mode = env.metadata.get("autoreset_mode", gym.vector.AutoresetMode.NEXT_STEP)
+        if mode != gym.vector.AutoresetMode.NEXT_STEP:
+            msg = f"MonitoredVectorEnv needs autoreset mode next-step, the env has {mode}"
+            raise GuardError(msg)
+        if on_alarm not in ("truncate", "raise", "warn"):
+            msg = f"on_alarm must be truncate, raise or warn, got {on_alarm!r}"
+            raise GuardError(msg)
+        if partition is not None:
+            check_partition_spaces(partition, _SingleSpaces(env))
+        self.on_alarm = on_alarm
+        self.gate = gate
+        self.guards = [Guard(run_id=f"{run_id}.{i}", connect=connect, **options)
+                       for i in range(env.num_envs)]
+        try:
+            for guard in self.guards:
+                guard.open()
+        except BaseException:
+            for guard in self.guards:
+                guard.close()
+            raise
+        self._obs: list[list[float]] = []
+        self._restart = np.zeros(env.num_envs, dtype=bool)
+        self._domain = env.spec.id if env.spec is not None else type(env).__name__
+
+    def _flat(self, observations: Any, i: int) -> list[float]:
+        return flat_observation(self.env.single_observation_space, observations[i]).tolist()
+
+    def reset(self, *, seed: int | list[int] | None = None,
+              options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        obs, infos = self.env.reset(seed=seed, options=options)
+        self._obs = [self._flat(obs, i) for i in range(self.num_envs)]
+        self._restart[:] = False
+        for guard, first in zip(self.guards, self._obs, strict=True):
+            guard.poll()
+            guard.start_episode(first, self._domain)
+        infos["rlguard"] = [{"episode": g.episode} for g in self.guards]
+        return obs, infos
+
+    def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
+        obs, rewards, terminated, truncated, infos = self.env.step(actions)
+        truncated = np.array(truncated, dtype=bool)
+        published: dict[int, int] = {}  # sub-env -> global step of its transition
+        for i, guard in enumerate(self.guards):
+            s_next = self._flat(obs, i)
+            if self._restart[i]:  # the vector env reset this sub-env on this step
+                guard.start_episode(s_next, self._domain)
+            else:
+                published[i] = guard.publish(
+                    self._obs[i], action_value(self.env.single_action_space, actions[i]),
+                    s_next, float(rewards[i]), bool(terminated[i]), bool(truncated[i]))
+            self._obs[i] = s_next
+        reports: list[dict[str, Any]] = []
+        alarmed: list[int] = []
+        for i, guard in enumerate(self.guards):
+            report: dict[str, Any] = {"episode": guard.episode, "monitor_lost": False,
+                                      "alarm": False}
+            if i in published:
+                report["global_step"] = published[i]
+                if self.gate:
+                    score = guard.verdict(published[i])
+                    scores = [] if score is None else [score]
+                    report["monitor_lost"] = score is None
+                else:
+                    scores = guard.poll()
+                if scores:
+                    report.update(scores[-1].model_dump(
+                        exclude={"kind", "v", "run_id", "timestamp"}))
+                alarm = next((s for s in scores if s.alarm and s.episode == guard.episode),
+                             None)
+                report["alarm"] = alarm is not None
+                if alarm is not None:
+                    if self.on_alarm == "raise":
+                        raise AttackDetected(alarm)
+                    if self.on_alarm == "warn":
+                        warnings.warn(str(AttackDetected(alarm)), stacklevel=2)
+                    elif not (terminated[i] or truncated[i]):
+                        alarmed.append(i)
+                if report["monitor_lost"] and guard.settings.on_monitor_loss == "halt" \
+                        and not (terminated[i] or truncated[i]):
+                    alarmed.append(i)
+            reports.append(report)
+        self._restart = np.logical_or(terminated, truncated)
+        if alarmed:
+            obs = self._restart_now(obs, alarmed)
+            truncated[alarmed] = True
+        infos["rlguard"] = reports
+        return obs, rewards, terminated, truncated, infos
+
+    def _restart_now(self, obs: Any, indices: list[int]) -> Any:
+        """Reset the alarmed sub-envs now; their next episode starts on this step."""
+        mask = np.zeros(self.num_envs, dtype=bool)
+        mask[indices] = True
+        obs, _ = self.env.reset(options={"reset_mask": mask})
+        for i in indices:
+            self._obs[i] = self._flat(obs, i)
+            self.guards[i].start_episode(self._obs[i], self._domain)
+            self._restart[i] = False
+        return obs
+
+    def close(self, **kwargs: Any) -> None:
+        for guard in self.guards:
+            guard.close()
+        super().close(**kwargs)
+
+
+class _SingleSpaces:
+    """A vector env's single-env spaces, for the space check."""
+
+    def __init__(self, env: gym.vector.VectorEnv) -> None:
+        self.observation_space = env.single_observation_space
+        self.action_space = env.single_action_space

@@ -16,7 +16,7 @@ import pytest
 from examples.pendulum.attack import NoisyObservation
 from monitor.partition import Partition
 from services.cli import main as rlguard
-from services.client import AttackDetected, GuardError, MonitoredEnv
+from services.client import AttackDetected, GuardError, MonitoredEnv, MonitoredVectorEnv
 from services.runner import run_node
 from services.settings import MonitorNodeSettings
 from simulators.spaces import SpaceMismatchError
@@ -164,3 +164,36 @@ def test_space_mismatch_and_no_monitor_are_clear_errors(hub: Hub,
     with pytest.raises(GuardError, match="no monitor for run 'alone'"):
         MonitoredEnv(gym.make("Pendulum-v1"), run_id="alone", connect=[hub.endpoint],
                      await_monitor_s=0.5)
+
+
+def test_vector_env_guards_each_sub_env(hub: Hub, monitor: threading.Event,
+                                        pendulum_partition: Path) -> None:
+    """Two sub-envs, one under noise: only that one alarms and restarts; the clean one runs
+    its 200 steps, ends by its time limit and starts its next episode on the next step."""
+    envs = gym.vector.SyncVectorEnv([
+        lambda: gym.make("Pendulum-v1"),
+        lambda: NoisyObservation(gym.make("Pendulum-v1"), NOISE_SIGMA, seed=9),
+    ])
+    env = MonitoredVectorEnv(envs, run_id="vec", connect=[hub.endpoint],
+                             partition=pendulum_partition)
+    env.action_space.seed(9)
+    env.reset(seed=9)
+    alarm_steps, clean_ends = [], []
+    partition = Partition.load(pendulum_partition)
+    for t in range(202):
+        _, _, _, truncated, infos = env.step(env.action_space.sample())
+        clean, noisy = infos["rlguard"]
+        assert clean["alarm"] is False and clean["monitor_lost"] is False
+        if noisy["alarm"]:
+            alarm_steps.append(t)
+            assert truncated[1] and noisy["distance"] > noisy["threshold"]
+        if truncated[0]:
+            clean_ends.append(t)
+        if t == 200:  # the step after the time limit: a new episode, no transition yet
+            assert clean == {"episode": 1, "monitor_lost": False, "alarm": False}
+        else:
+            assert clean["threshold"] == partition.calibration.threshold
+            assert clean["episode"] == (1 if t > 200 else 0)
+    env.close()
+    assert clean_ends == [199]
+    assert alarm_steps and alarm_steps[0] < 199
