@@ -36,7 +36,7 @@ from protocol import (
     decode,
 )
 from services.bus import Bus
-from services.settings import BusSettings, GuardSettings
+from services.settings import GuardSettings
 from simulators.spaces import SPACES_KEY, action_value, check_spaces, flat_observation
 
 log = logging.getLogger(__name__)
@@ -72,7 +72,7 @@ class Guard:
             if run_id is not None:
                 fields["run_id"] = run_id
             if connect is not None:
-                fields["bus"] = BusSettings(connect=connect)
+                fields["bus"] = {"connect": connect}  # merged with RLGUARD_BUS__... values
             settings = GuardSettings(**fields)
         elif run_id is not None or connect is not None or options:
             raise GuardError("give either settings or run_id/connect/options, not both")
@@ -235,7 +235,7 @@ class MonitoredEnv(gym.Wrapper):
     checked against those the partition was fitted on before anything is published.
     """
 
-    def __init__(self, env: gym.Env[Any, Any], *, run_id: str = "run-0",
+    def __init__(self, env: gym.Env[Any, Any], *, run_id: str | None = None,
                  connect: list[str] | None = None, on_alarm: OnAlarm = "truncate",
                  gate: bool = True, partition: str | Path | None = None,
                  guard: Guard | None = None, **options: Any) -> None:
@@ -316,7 +316,7 @@ class MonitoredVectorEnv(gym.vector.VectorWrapper):
     observation is the new episode's first). `infos["rlguard"]` is one report per sub-env.
     """
 
-    def __init__(self, env: gym.vector.VectorEnv, *, run_id: str = "run-0",
+    def __init__(self, env: gym.vector.VectorEnv, *, run_id: str | None = None,
                  connect: list[str] | None = None, on_alarm: OnAlarm = "truncate",
                  gate: bool = True, partition: str | Path | None = None,
                  **options: Any) -> None:
@@ -332,7 +332,8 @@ class MonitoredVectorEnv(gym.vector.VectorWrapper):
             check_partition_spaces(partition, _SingleSpaces(env))
         self.on_alarm = on_alarm
         self.gate = gate
-        self.guards = [Guard(run_id=f"{run_id}.{i}", connect=connect, **options)
+        base = run_id if run_id is not None else GuardSettings(**options).run_id
+        self.guards = [Guard(run_id=f"{base}.{i}", connect=connect, **options)
                        for i in range(env.num_envs)]
         try:
             for guard in self.guards:

@@ -96,3 +96,19 @@ def test_registries_and_unknown_keys_are_clear_errors(config: Path, tmp_path: Pa
         load_settings(EnvNodeSettings, broken)
     with pytest.raises(ValidationError, match="episodes"):
         load_settings(EnvNodeSettings, None, episodes=0)
+
+
+def test_guard_settings_come_from_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A guarded agent's settings: explicit arguments over RLGUARD_ variables over defaults."""
+    from services.client import Guard
+
+    monkeypatch.setenv("RLGUARD_SCORE_TIMEOUT_S", "0.75")
+    monkeypatch.setenv("RLGUARD_RUN_ID", "from-env")
+    monkeypatch.setenv("RLGUARD_BUS__MODE", "peer")
+    guard = Guard(connect=["tcp/10.0.0.9:7447"], on_monitor_loss="continue")
+    settings = guard.settings
+    assert settings.score_timeout_s == 0.75 and settings.run_id == "from-env"
+    assert settings.bus.mode == "peer" and settings.bus.connect == ["tcp/10.0.0.9:7447"]
+    assert settings.on_monitor_loss == "continue"
+    assert Guard(run_id="explicit").settings.run_id == "explicit"
+    assert guard.bus is None  # nothing opened before open() / `with`
