@@ -208,3 +208,25 @@ def test_demo_detects_attack_halts_agent_and_leaves_no_process(tmp_path: Path) -
     leftover = subprocess.run(["pgrep", "-f", "--", f"--run-id {run_id} "],
                               capture_output=True, text=True, check=False)
     assert leftover.stdout.strip() == ""
+
+
+def test_killed_recorder_leaves_a_readable_file(hub: Hub, tmp_path: Path) -> None:
+    """`rlguard record` SIGKILLed mid-run: its file reads back every message it had received."""
+    run, out = "killed", tmp_path / "killed.mcap"
+    recorder = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "record", "--run-id", run, "--out", str(out),
+         "--connect", hub.endpoint], cwd=REPO, stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE, text=True)
+    try:
+        assert not hub.bus.await_nodes(run, ["recorder"], timeout_s=30)
+        batch = _attacked_batch(Partition.load(SHIPPED))
+        sent = [step.message for step in batch_steps(batch, run)]
+        for message in sent:
+            hub.bus.publish(Keys(run).perceived_stream, message)
+        time.sleep(2.0)  # received and flushed: the recorder flushes whenever it is idle
+    finally:
+        recorder.kill()
+        recorder.communicate(timeout=30)
+    recording = read_log(out)
+    assert recording.truncated  # no summary, no footer: the writer never finished
+    assert [m.message for m in recording.messages] == sent
