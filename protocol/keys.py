@@ -17,7 +17,9 @@ ANY_RUN = "*"
 #: What a run id may be: one key chunk, no wildcards or separators (also the messages' rule).
 RUN_ID_PATTERN = r"^[A-Za-z0-9_.\-]{1,128}$"
 _RUN_ID = re.compile(RUN_ID_PATTERN)
-NodeName = Literal["env", "victim", "proxy", "monitor", "demo", "recorder"]
+NodeName = Literal[
+    "env", "victim", "proxy", "monitor", "demo", "recorder", "agent", "alarms", "watch"
+]
 
 
 def check_run_id(run_id: str) -> str:
@@ -44,6 +46,11 @@ class Keys:
 
     def _key(self, *parts: str) -> str:
         return "/".join((ROOT, self.run_id, *parts))
+
+    @property
+    def everything(self) -> str:
+        """Every key of the run (what a recorder subscribes to)."""
+        return self._key("**")
 
     # env -> proxy: what really happened. One key for episode starts and transitions, so
     # they arrive in the order they were published (zenoh orders per publisher, not across).

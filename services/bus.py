@@ -16,7 +16,7 @@ import logging
 import queue
 import time
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
 
@@ -114,6 +114,8 @@ class Delivery:
     key: str
     payload: bytes
     gone: bool = False
+    #: Wall-clock seconds when zenoh handed the sample over (a recording's log time).
+    received_at: float = field(default_factory=time.time)
 
 
 @dataclass(frozen=True)

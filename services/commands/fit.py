@@ -43,7 +43,9 @@ def register(subparsers: Any) -> None:
             "perturbations of clean episodes."
         ),
     )
-    p.add_argument("--data", required=True, type=Path, help="clean transition batch (.npz)")
+    p.add_argument("--data", required=True, type=Path,
+                   help="clean transitions: a batch (.npz) or a recording (.mcap)")
+    p.add_argument("--run-id", default=None, help="the run to fit on, if the recording has several")
     p.add_argument("--k", type=int, default=defaults.k, help=f"clusters (default {defaults.k})")
     p.add_argument("--seed", type=int, default=defaults.seed, help="k-means and split seed")
     p.add_argument(
@@ -76,6 +78,8 @@ def run(args: argparse.Namespace) -> int:
     from monitor.features import TransitionLayout
     from monitor.fitting import FitConfig, fit_monitor
     from monitor.splits import episode_masks
+    from services.recording import load_batch
+    from simulators.spaces import SPACES_KEY
 
     try:
         if not 0.0 < args.holdout_fraction < 1.0:
@@ -87,12 +91,13 @@ def run(args: argparse.Namespace) -> int:
         if args.k < 1:
             msg = f"--k must be >= 1, got {args.k}"
             raise RlguardError(msg)
-        batch = TransitionBatch.load(args.data)
+        batch = load_batch(args.data, args.run_id)
         attacked = int(np.count_nonzero(batch.label))
         if attacked:
             msg = f"{args.data}: {attacked} rows carry a nonzero label; fit needs clean episodes"
             raise RlguardError(msg)
-        layout = TransitionLayout(batch.state_dim, include_reward=not args.no_reward)
+        layout = TransitionLayout(batch.state_dim, include_reward=not args.no_reward,
+                                  action_dim=batch.action_dim)
         X = layout.from_batch(batch)
         fit_mask, hold_mask = episode_masks(
             batch.episode, (1 - args.holdout_fraction, args.holdout_fraction), args.seed
@@ -101,10 +106,12 @@ def run(args: argparse.Namespace) -> int:
                            max_iter=args.max_iter, target_rate=args.target_rate,
                            rules=args.rules, deploy=args.deploy)
         t0 = time.perf_counter()
+        # The env's spaces, when the batch knows them: a client checks its env against them.
+        meta = {key: batch.meta[key] for key in (SPACES_KEY,) if key in batch.meta}
+        meta.update({"data": args.data.name, "episodes": int(batch.n_episodes)})
         partition = fit_monitor(
             X[fit_mask], batch.episode[fit_mask], X[hold_mask], batch.episode[hold_mask],
-            layout=layout, env_id=args.env_id or batch.domain, config=config,
-            meta={"data": args.data.name, "episodes": int(batch.n_episodes)},
+            layout=layout, env_id=args.env_id or batch.domain, config=config, meta=meta,
             progress=lambda m: print(f"rlguard fit: {m} ...", file=sys.stderr, flush=True),
         )
         seconds = time.perf_counter() - t0
