@@ -27,6 +27,17 @@ def _rules(text: str) -> tuple[str, ...]:
         raise argparse.ArgumentTypeError(str(exc)) from exc
 
 
+def _scores(text: str) -> tuple[str, ...]:
+    from monitor.scores import SCORE_NAMES
+
+    names = tuple(dict.fromkeys(v.strip() for v in text.split(",") if v.strip()))
+    bad = [n for n in names if n not in SCORE_NAMES]
+    if not names or bad:
+        msg = f"expected comma-separated scores among {', '.join(SCORE_NAMES)}, got {text!r}"
+        raise argparse.ArgumentTypeError(msg)
+    return names
+
+
 def register(subparsers: Any) -> None:
     from monitor.fitting import DEFAULT_RULES, FitConfig
     from services.arguments import detector_name
@@ -60,6 +71,9 @@ def register(subparsers: Any) -> None:
         default=defaults.target_rate,
         help=f"false halts per clean episode to calibrate for (default {defaults.target_rate})",
     )
+    p.add_argument("--scores", type=_scores, default=defaults.scores,
+                   help=f"candidate scores (default {','.join(defaults.scores)}; `combined` "
+                   "needs the three others)")
     p.add_argument("--rules", type=_rules, default=DEFAULT_RULES,
                    help=f"candidate rules (default {','.join(DEFAULT_RULES)})")
     p.add_argument("--deploy", type=detector_name, default=None,
@@ -104,7 +118,7 @@ def run(args: argparse.Namespace) -> int:
         )
         config = FitConfig(k=args.k, seed=args.seed, scaling=args.scaling, n_init=args.n_init,
                            max_iter=args.max_iter, target_rate=args.target_rate,
-                           rules=args.rules, deploy=args.deploy)
+                           scores=args.scores, rules=args.rules, deploy=args.deploy)
         t0 = time.perf_counter()
         # The env's spaces, when the batch knows them: a client checks its env against them.
         meta = {key: batch.meta[key] for key in (SPACES_KEY,) if key in batch.meta}

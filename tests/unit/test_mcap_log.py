@@ -19,8 +19,8 @@ RUN = "logged"
 KEYS = Keys(RUN)
 
 
-def _write(path: Path, episodes: int = 3, steps: int = 40) -> None:
-    """Perceived episodes with a two-component action, and ground truth attacking episode 2."""
+def _write(path: Path, episodes: int = 3, steps: int = 40, attacked: int = 2) -> None:
+    """Perceived episodes with a two-component action, and ground truth attacking one."""
     rng = np.random.default_rng(0)
     log = McapLog(path)
     g = 0
@@ -36,8 +36,8 @@ def _write(path: Path, episodes: int = 3, steps: int = 40) -> None:
                 terminated=False, truncated=step == steps - 1, timestamp=100.0 + g)),
                 receive_time_s=100.0 + g + 0.002)
             log.write(KEYS.ground_truth, encode(GroundTruth(
-                run_id=RUN, episode=episode, step=step, global_step=g, attacked=episode == 2,
-                index=1 if episode == 2 else 0, delta=[0.0, 0.0], strategy="toy",
+                run_id=RUN, episode=episode, step=step, global_step=g,
+                attacked=episode == attacked, index=1 if episode == attacked else 0, delta=[0.0, 0.0], strategy="toy",
                 timestamp=100.0 + g)), receive_time_s=100.0 + g + 0.003)
             g += 1
     assert log.write(KEYS.perceived_stream, b"\xc1", 999.0) is None  # undecodable: left out
@@ -76,12 +76,13 @@ def test_batch_from_recording_and_fit_on_it(tmp_path: Path) -> None:
     assert batch.label.tolist() == [0] * 80 + [1] * 40
     # fit refuses the attacked episode, and fits on the clean ones
     clean = tmp_path / "clean.mcap"
-    _write(clean, episodes=2)
+    _write(clean, episodes=6, attacked=-1)
     out = tmp_path / "p.npz"
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
         assert rlguard(["fit", "--data", str(path), "--k", "4", "--out", str(out)]) == 2
+        # No dynamics score: a default test trains no network.
         assert rlguard(["fit", "--data", str(clean), "--k", "4", "--holdout-fraction", "0.5",
-                        "--out", str(out)]) == 0
+                        "--scores", "centroid,mahalanobis", "--out", str(out)]) == 0
     partition = Partition.load(out)
     assert partition.layout.action_dim == 2 and partition.layout.width == 7
     assert partition.env_id == "toy"

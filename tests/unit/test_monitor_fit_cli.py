@@ -72,9 +72,9 @@ def test_fit_writes_calibrated_partition(
     assert [d.name for d in p.detectors] == [f"{s}/{r}" for s in
                                              ("centroid", "mahalanobis", "dynamics", "combined")
                                              for r in ("step", "window-4")]
-    # ceil(0.3 * 10) = 3 held-out episodes: 2 give the references, 1 the thresholds.
-    assert (p.selection["reference_episodes"], p.selection["threshold_episodes"]) == (2, 1)
-    assert all(d.episodes == 1 and not d.resolved and d.target_rate == 0.2
+    # ceil(0.3 * 10) = 3 held-out episodes: a third (1) gives the references, 2 the thresholds.
+    assert (p.selection["reference_episodes"], p.selection["threshold_episodes"]) == (1, 2)
+    assert all(d.episodes == 2 and not d.resolved and d.target_rate == 0.2
                for d in p.detectors)
     assert p.deployed in {d.name for d in p.detectors}
     assert p.meta == {"data": "clean.npz", "episodes": 10}

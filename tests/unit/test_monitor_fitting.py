@@ -28,11 +28,12 @@ def test_every_candidate_is_calibrated_on_the_threshold_episodes() -> None:
     p = m.partition
     names = candidate_names(("centroid", "mahalanobis", "dynamics", "combined"), DEFAULT_RULES)
     assert [d.name for d in p.detectors] == names
-    _, thr_mask = episode_masks(m.ep_cal, (0.5, 0.5), m.config.seed + 1)
+    rf = m.config.reference_fraction
+    _, thr_mask = episode_masks(m.ep_cal, (rf, 1 - rf), m.config.seed + 1)
     X_thr, ep_thr = m.X_cal[thr_mask], m.ep_cal[thr_mask]
     n_thr = np.unique(ep_thr).size
-    assert n_thr == 30 and p.selection["threshold_episodes"] == 30
-    assert p.selection["reference_episodes"] == 30
+    assert n_thr == 40 and p.selection["threshold_episodes"] == 40
+    assert p.selection["reference_episodes"] == 20
     for cal in p.detectors:
         det = Detector(p, cal.name)
         verdicts = det.score_episodes(X_thr, ep_thr)

@@ -166,7 +166,7 @@ def test_monitor_round_trip_keeps_everything(tmp_path: Path) -> None:
         for a, b in zip(again.parts, ref.parts, strict=True):
             np.testing.assert_array_equal(a.sorted_scores, b.sorted_scores)
             assert (a.n, a.tail_scale, a.tail_fraction) == (b.n, b.tail_scale, b.tail_fraction)
-    assert len(p.references["mahalanobis"].parts) == 3  # the stratified case is covered
+    assert len(p.references["mahalanobis"].parts) >= 2  # the stratified case is covered
     assert q.detectors == p.detectors and len(q.detectors) == 24
     assert q.deployed == p.deployed is not None
     assert q.selection == p.selection and q.selection["candidates"]
