@@ -187,3 +187,26 @@ def test_synthetic_families_perturb_from_their_start() -> None:
             # Chained: s of each row is s' of the row before.
             np.testing.assert_array_equal(ps.X[rows[1:], :2], ps.X[rows[:-1], 3:5])
         assert not np.array_equal(ps.X, X), ps.family
+
+
+@pytest.mark.slow
+def test_fit_monitor_with_the_mlp_end_to_end(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """The real thing: every score with the torch forward model; saved and loaded, the
+    deployed detector halts at most ~target of fresh clean episodes and catches a push."""
+    import torch
+
+    from monitor.partition import Partition
+
+    torch.set_num_threads(1)
+    m = rotation_monitor()
+    p = fit_monitor(m.X_fit, m.ep_fit, m.X_cal, m.ep_cal, layout=LAYOUT, env_id="rotation",
+                    config=ROTATION_CONFIG)
+    assert p.score_models["dynamics"].params()["fit"]["epochs"] >= 1
+    q = Partition.load(p.save(tmp_path / "mlp.npz"))
+    det = Detector(q)
+    X, ep = rotation_episodes(100, 40, seed=14, first_episode=3000)
+    assert _halted_episodes(det, X, ep) <= 25
+    X[np.tile(np.arange(40), 100) == 20, 4] += 0.5
+    v = det.score_episodes(X, ep)
+    halted_by_20 = [v.alarm[ep == e][:21].any() for e in np.unique(ep)]
+    assert np.mean(halted_by_20) >= 0.95
