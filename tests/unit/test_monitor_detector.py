@@ -97,6 +97,10 @@ def test_combined_is_bonferroni_of_the_base_p_values() -> None:
 
 def test_detector_needs_a_deployed_or_named_calibrated_detector() -> None:
     p = rotation_monitor().partition
+    # An equivalent spelling finds the calibrated detector under its one name.
+    det = Detector(p, "mahalanobis/window-04")
+    assert det.name == "mahalanobis/window-4"
+    assert det.threshold == p.calibrated("mahalanobis/window-4").threshold  # type: ignore[union-attr]
     with pytest.raises(PartitionError, match="no calibrated detector 'centroid/window-5'"):
         Detector(p, "centroid/window-5")
     with pytest.raises(PartitionError, match="deploys no detector"):
