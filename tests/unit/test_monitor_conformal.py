@@ -149,12 +149,18 @@ def test_episode_maxima_in_order_of_first_appearance() -> None:
 
 
 def test_conformal_threshold_by_hand() -> None:
-    """10 maxima 1..10: rank ceil((1 - a)(n + 1)); 0.2 -> 9th, 0.1 -> 10th, 0.05 unresolved."""
+    """10 maxima 1..10: rank ceil((1 - a)(n + 1)); 0.2 -> 9th, 0.1 -> 10th. At 0.05 no order
+    statistic will do: an exponential over the top k = 5 (u = 6, mean excess 2) puts the
+    exceedance at alpha at u + 2 log(k / (n alpha)) = 6 + 2 log 10."""
     m = [5.0, 1.0, 9.0, 3.0, 7.0, 2.0, 8.0, 4.0, 6.0, 10.0]
     assert conformal_threshold(m, 0.2) == (9.0, True)
     assert conformal_threshold(m, 0.5) == (6.0, True)
     assert conformal_threshold(m, 0.1) == (10.0, True)
-    assert conformal_threshold(m, 0.05) == (10.0, False)
+    thr, resolved = conformal_threshold(m, 0.05)
+    assert not resolved and thr == pytest.approx(6.0 + 2.0 * math.log(10.0))
+    # Never below the largest maximum; one episode has no tail to fit.
+    assert conformal_threshold([1.0, 1.0, 1.0, 1.0, 1.0, 9.0], 0.01) == (9.0, False)
+    assert conformal_threshold([3.0], 0.1) == (3.0, False)
     assert conformal_threshold(np.zeros(300), 0.01) == (0.0, True)
 
 
@@ -163,7 +169,8 @@ def test_conformal_threshold_by_hand() -> None:
 def test_conformal_threshold_is_valid_and_tight(n: int, alpha: float) -> None:
     """Distinct exchangeable maxima: a new one exceeds the r-th smallest with probability
     (n + 1 - r) / (n + 1). That is <= alpha when resolved, and the next lower order statistic
-    would break it (the threshold is the smallest valid one)."""
+    would break it (the threshold is the smallest valid one). Unresolved: the tail model over
+    the top k = min(n, max(5, n // 5)) maxima, never below the largest."""
     m = np.random.default_rng(n).permutation(n).astype(float)
     thr, resolved = conformal_threshold(m, alpha)
     rank = int(np.sum(m <= thr))
@@ -172,7 +179,10 @@ def test_conformal_threshold_is_valid_and_tight(n: int, alpha: float) -> None:
         assert exceed <= alpha + 1e-12
         assert rank == 1 or (n + 2 - rank) / (n + 1) > alpha - 1e-12
     else:
-        assert thr == n - 1 and 1 / (n + 1) > alpha - 1e-12
+        assert 1 / (n + 1) > alpha - 1e-12
+        k = min(n, max(5, n // 5))
+        tail = (n - k) + (k - 1) / 2 * math.log(k / (n * alpha)) if k >= 2 else -math.inf
+        assert thr == pytest.approx(max(n - 1.0, tail), rel=1e-12, abs=1e-12)
 
 
 def test_conformal_threshold_rejects_bad_input() -> None:

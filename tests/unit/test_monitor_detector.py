@@ -60,6 +60,25 @@ def test_score_episodes_equals_score_one_for_every_detector() -> None:
     assert alarms > 0  # the comparison covers alarms too
 
 
+def test_enter_resets_only_on_a_new_episode() -> None:
+    """`enter(e)` per transition (a stream whose episode starts may be missed) gives the same
+    verdicts as a reset at each start; re-entering the current episode keeps the evidence."""
+    det = Detector(rotation_monitor().partition, "combined/cusum-1")
+    X, ep = _stream_with_attack()
+    batch = det.score_episodes(X, ep)
+    stream = det.stream()
+    assert stream.episode is None
+    out = []
+    for row, e in zip(X, ep.tolist(), strict=True):
+        stream.enter(e)
+        assert stream.episode == e
+        out.append(stream.score_one(row))
+    assert out == [batch[i] for i in range(len(X))]
+    assert batch.statistic.max() > 0  # evidence accumulated within episodes
+    stream.enter(int(ep[-1]))  # the same episode again: nothing reset
+    assert stream.rule.statistic == batch.statistic[-1]
+
+
 def test_verdict_fields() -> None:
     """Threshold from the partition; alarm = statistic > threshold; the paper's alarm is
     d > beta_j whatever the detector."""

@@ -45,9 +45,10 @@ def test_every_candidate_is_calibrated_on_the_threshold_episodes() -> None:
         assert halted >= 1, cal.name  # the order statistic is not the maximum at this rate
 
 
-def test_unresolved_target_takes_the_clean_maximum() -> None:
-    """30 threshold episodes cannot resolve 1 false halt in 100: every threshold is the largest
-    clean statistic and no calibration episode is halted."""
+def test_unresolved_target_is_above_the_clean_maximum() -> None:
+    """30 threshold episodes cannot resolve 1 false halt in 100: every threshold is marked
+    unresolved, lies at or above the largest clean statistic, and halts no calibration
+    episode."""
     m = rotation_monitor()
     config = FitConfig(k=12, seed=0, target_rate=0.01, scores=("centroid", "mahalanobis"),
                        rules=("step", "cusum-1"), deploy="mahalanobis/step")
@@ -55,27 +56,42 @@ def test_unresolved_target_takes_the_clean_maximum() -> None:
                     config=config)
     assert [d.name for d in p.detectors] == ["centroid/step", "centroid/cusum-1",
                                              "mahalanobis/step", "mahalanobis/cusum-1"]
+    _, thr_mask = episode_masks(m.ep_cal, (0.5, 0.5), config.seed + 1)
+    X_thr, ep_thr = m.X_cal[thr_mask], m.ep_cal[thr_mask]
     for cal in p.detectors:
         assert not cal.resolved and cal.halted == 0
+        stat = Detector(p, cal.name).score_episodes(X_thr, ep_thr).statistic
+        assert cal.threshold >= stat.max()
+        assert _halted_episodes(Detector(p, cal.name), X_thr, ep_thr) == 0
+
+
+def _expected_choice(table: dict) -> str:  # type: ignore[type-arg]
+    """By the documented order: detection within the tie margin of the best, then the lowest
+    out-of-sample false-halt rate, then the shorter delay, then the earlier candidate."""
+    names = list(table)
+    best = max(row["mean_detection"] for row in table.values())
+    tied = [n for n in names if table[n]["mean_detection"] >= best - fitting._TIE]
+    return min(tied, key=lambda n: (
+        table[n]["cv_false_halt_rate"],
+        table[n]["mean_delay"] if table[n]["mean_delay"] is not None else float("inf"),
+        names.index(n)))
 
 
 def test_deployed_is_the_best_candidate_on_synthetic_perturbations() -> None:
-    """The deployed detector detects most synthetic episodes (within the tie margin) and, among
-    those tied, has the shortest delay; every family was tried on every candidate."""
+    """Every family was tried on every candidate; the deployed detector is the documented
+    choice among them and detects most synthetic episodes."""
     p = rotation_monitor().partition
     table = p.selection["candidates"]
     assert p.deployed == p.selection["deployed"] and p.deployed in table
+    assert list(table) == [d.name for d in p.detectors]
     assert p.selection["families"] == list(FAMILIES)
     assert all(set(row["per_family"]) == set(FAMILIES) for row in table.values())
-    best = max(row["mean_detection"] for row in table.values())
-    chosen = table[p.deployed]
-    assert chosen["mean_detection"] >= best - 0.005
-    tied = [n for n, row in table.items() if row["mean_detection"] >= best - 0.005]
-    assert chosen["mean_delay"] == min(table[n]["mean_delay"] for n in tied)
+    assert all(0.0 <= row["cv_false_halt_rate"] <= 1.0 for row in table.values())
+    assert p.deployed == _expected_choice(table)
     # The centroid distance alone misses most of these perturbations; the shape and
     # physics scores catch them: the choice is not the paper's score here.
     assert table["centroid/step"]["mean_detection"] < 0.3
-    assert chosen["mean_detection"] > 0.95
+    assert table[p.deployed]["mean_detection"] > 0.95
     assert not p.deployed.startswith("centroid/")
 
 
@@ -153,8 +169,11 @@ def test_scores_without_dynamics_train_no_network(monkeypatch: pytest.MonkeyPatc
                     config=FitConfig(k=12, seed=0, target_rate=0.1))
     assert set(q.score_models) == {"centroid", "mahalanobis"}
     assert {d.name.split("/")[0] for d in q.detectors} == {"centroid", "mahalanobis"}
-    # No synthetic perturbations for state rows: the first candidate is deployed.
-    assert q.selection["families"] == [] and q.deployed == "centroid/step"
+    # No synthetic perturbations for state rows: every candidate ties at 0 detection and the
+    # out-of-sample false halts decide.
+    assert q.selection["families"] == []
+    assert all(row["mean_detection"] == 0.0 for row in q.selection["candidates"].values())
+    assert q.deployed == _expected_choice(q.selection["candidates"])
 
 
 def test_calibration_needs_two_episodes() -> None:
