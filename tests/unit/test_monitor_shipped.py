@@ -1,0 +1,67 @@
+"""The shipped partitions, at their calibrated thresholds, on fresh clean episodes of the
+shipped victims, and on the same episodes perceived one clean std off in one state dimension."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from monitor.detector import Detector
+from monitor.features import TransitionLayout
+from monitor.partition import Partition
+from simulators.collect import collect_clean
+from simulators.domains import get_domain
+from simulators.victims import load_victim
+
+PARTITIONS = Path(__file__).resolve().parents[2] / "monitor" / "partitions"
+DOMAINS = ("cartpole", "grid", "mountaincar", "acrobot")
+FRESH_SEED = 424242  # no fit or calibration run used it
+EPISODES = 20
+PUSH_STEP = 10
+
+
+def _load(domain: str) -> Partition:
+    layout = TransitionLayout(get_domain(domain).state_dim)
+    return Partition.load(PARTITIONS / f"{domain}.npz", expected_layout=layout,
+                          expected_env_id=domain)
+
+
+@pytest.mark.parametrize("domain", DOMAINS)
+def test_shipped_partition_deploys_a_resolved_detector(domain: str) -> None:
+    """Every score is fitted and referenced; the deployed detector is calibrated for its target
+    on enough clean episodes to resolve it, and halted at most target x episodes of them."""
+    p = _load(domain)
+    assert p.deployed is not None and p.deployed in p.selection["candidates"]
+    cal = p.calibrated(p.deployed)
+    assert cal is not None and cal.resolved
+    assert cal.halted <= cal.target_rate * cal.episodes
+    assert set(p.score_models) == set(p.references) == {"centroid", "mahalanobis", "dynamics"}
+    assert Detector(p).threshold == cal.threshold
+
+
+@pytest.mark.parametrize("domain", DOMAINS)
+def test_shipped_detector_on_fresh_clean_and_offset_episodes(domain: str) -> None:
+    """20 fresh clean episodes: at most one halted (the target is 0.5 per 100). The same
+    episodes perceived 1 clean std off in s_0 from o_(PUSH_STEP + 1) on: every episode not
+    already halted before the push is halted at or after it."""
+    p = _load(domain)
+    det = Detector(p)
+    batch = collect_clean(load_victim(domain), domain, EPISODES, seed=FRESH_SEED, progress=False)
+    X, ep, step = p.layout.from_batch(batch), batch.episode, batch.step
+    clean = det.score_episodes(X, ep)
+    halted = set(np.unique(ep[clean.alarm]).tolist())
+    assert len(halted) <= 1, sorted(halted)
+    n = p.layout.state_dim
+    offset = X[:, 0].std()
+    attacked = X.copy()
+    attacked[step >= PUSH_STEP, n + 1] += offset  # s'_0 of row t is o_(t+1)
+    attacked[step >= PUSH_STEP + 1, 0] += offset
+    v = det.score_episodes(attacked, ep)
+    early = set(np.unique(ep[clean.alarm & (step < PUSH_STEP)]).tolist())
+    for e in np.unique(ep).tolist():
+        rows = (ep == e) & (step >= PUSH_STEP)
+        if e in early or not rows.any():
+            continue
+        assert v.alarm[rows].any(), (domain, e)
