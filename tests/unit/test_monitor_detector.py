@@ -60,6 +60,25 @@ def test_score_episodes_equals_score_one_for_every_detector() -> None:
     assert alarms > 0  # the comparison covers alarms too
 
 
+def test_enter_resets_only_on_a_new_episode() -> None:
+    """`enter(e)` per transition (a stream whose episode starts may be missed) gives the same
+    verdicts as a reset at each start; re-entering the current episode keeps the evidence."""
+    det = Detector(rotation_monitor().partition, "combined/cusum-1")
+    X, ep = _stream_with_attack()
+    batch = det.score_episodes(X, ep)
+    stream = det.stream()
+    assert stream.episode is None
+    out = []
+    for row, e in zip(X, ep.tolist(), strict=True):
+        stream.enter(e)
+        assert stream.episode == e
+        out.append(stream.score_one(row))
+    assert out == [batch[i] for i in range(len(X))]
+    assert batch.statistic.max() > 0  # evidence accumulated within episodes
+    stream.enter(int(ep[-1]))  # the same episode again: nothing reset
+    assert stream.rule.statistic == batch.statistic[-1]
+
+
 def test_verdict_fields() -> None:
     """Threshold from the partition; alarm = statistic > threshold; the paper's alarm is
     d > beta_j whatever the detector."""
@@ -97,6 +116,10 @@ def test_combined_is_bonferroni_of_the_base_p_values() -> None:
 
 def test_detector_needs_a_deployed_or_named_calibrated_detector() -> None:
     p = rotation_monitor().partition
+    # An equivalent spelling finds the calibrated detector under its one name.
+    det = Detector(p, "mahalanobis/window-04")
+    assert det.name == "mahalanobis/window-4"
+    assert det.threshold == p.calibrated("mahalanobis/window-4").threshold  # type: ignore[union-attr]
     with pytest.raises(PartitionError, match="no calibrated detector 'centroid/window-5'"):
         Detector(p, "centroid/window-5")
     with pytest.raises(PartitionError, match="deploys no detector"):

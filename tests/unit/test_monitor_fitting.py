@@ -41,14 +41,15 @@ def test_every_candidate_is_calibrated_on_the_threshold_episodes() -> None:
         assert (cal.threshold, cal.resolved) == conformal_threshold(maxima, 0.1), cal.name
         halted = _halted_episodes(det, X_thr, ep_thr)
         assert halted == cal.halted, cal.name
-        assert cal.resolved and cal.episodes == 30 and cal.target_rate == 0.1
+        assert cal.resolved and cal.episodes == 40 and cal.target_rate == 0.1
         assert halted <= 0.1 * n_thr, cal.name
         assert halted >= 1, cal.name  # the order statistic is not the maximum at this rate
 
 
-def test_unresolved_target_takes_the_clean_maximum() -> None:
-    """30 threshold episodes cannot resolve 1 false halt in 100: every threshold is the largest
-    clean statistic and no calibration episode is halted."""
+def test_unresolved_target_is_above_the_clean_maximum() -> None:
+    """40 threshold episodes cannot resolve 1 false halt in 100: every threshold is marked
+    unresolved, lies at or above the largest clean statistic, and halts no calibration
+    episode."""
     m = rotation_monitor()
     config = FitConfig(k=12, seed=0, target_rate=0.01, scores=("centroid", "mahalanobis"),
                        rules=("step", "cusum-1"), deploy="mahalanobis/step")
@@ -56,31 +57,43 @@ def test_unresolved_target_takes_the_clean_maximum() -> None:
                     config=config)
     assert [d.name for d in p.detectors] == ["centroid/step", "centroid/cusum-1",
                                              "mahalanobis/step", "mahalanobis/cusum-1"]
+    rf = config.reference_fraction
+    _, thr_mask = episode_masks(m.ep_cal, (rf, 1 - rf), config.seed + 1)
+    X_thr, ep_thr = m.X_cal[thr_mask], m.ep_cal[thr_mask]
     for cal in p.detectors:
         assert not cal.resolved and cal.halted == 0
+        stat = Detector(p, cal.name).score_episodes(X_thr, ep_thr).statistic
+        assert cal.threshold >= stat.max()
+        assert _halted_episodes(Detector(p, cal.name), X_thr, ep_thr) == 0
+
+
+def _expected_choice(table: dict) -> str:  # type: ignore[type-arg]
+    """By the documented order: detection within the tie margin of the best, then the lowest
+    out-of-sample false-halt rate, then the shorter delay, then the earlier candidate."""
+    names = list(table)
+    best = max(row["mean_detection"] for row in table.values())
+    tied = [n for n in names if table[n]["mean_detection"] >= best - fitting._TIE]
+    return min(tied, key=lambda n: (
+        table[n]["cv_false_halt_rate"],
+        table[n]["mean_delay"] if table[n]["mean_delay"] is not None else float("inf"),
+        names.index(n)))
 
 
 def test_deployed_is_the_best_candidate_on_synthetic_perturbations() -> None:
-    """The deployed detector detects most synthetic episodes (within the 1% tie margin) and,
-    among those tied, holds its threshold best out of sample (then the shortest delay); every
-    family was tried on every candidate."""
+    """Every family was tried on every candidate; the deployed detector is the documented
+    choice among them and detects most synthetic episodes."""
     p = rotation_monitor().partition
     table = p.selection["candidates"]
     assert p.deployed == p.selection["deployed"] and p.deployed in table
+    assert list(table) == [d.name for d in p.detectors]
     assert p.selection["families"] == list(FAMILIES)
     assert all(set(row["per_family"]) == set(FAMILIES) for row in table.values())
-    best = max(row["mean_detection"] for row in table.values())
-    chosen = table[p.deployed]
-    assert chosen["mean_detection"] >= best - 0.01
-    tied = [n for n, row in table.items() if row["mean_detection"] >= best - 0.01]
-    cv = min(table[n]["cv_false_halt_rate"] for n in tied)
-    assert chosen["cv_false_halt_rate"] == cv
-    assert chosen["mean_delay"] == min(table[n]["mean_delay"] for n in tied
-                                       if table[n]["cv_false_halt_rate"] == cv)
+    assert all(0.0 <= row["cv_false_halt_rate"] <= 1.0 for row in table.values())
+    assert p.deployed == _expected_choice(table)
     # The centroid distance alone misses most of these perturbations; the shape and
     # physics scores catch them: the choice is not the paper's score here.
     assert table["centroid/step"]["mean_detection"] < 0.3
-    assert chosen["mean_detection"] > 0.95
+    assert table[p.deployed]["mean_detection"] > 0.95
     assert not p.deployed.startswith("centroid/")
 
 
@@ -158,12 +171,11 @@ def test_scores_without_dynamics_train_no_network(monkeypatch: pytest.MonkeyPatc
                     config=FitConfig(k=12, seed=0, target_rate=0.1))
     assert set(q.score_models) == {"centroid", "mahalanobis"}
     assert {d.name.split("/")[0] for d in q.detectors} == {"centroid", "mahalanobis"}
-    # No synthetic perturbations for state rows: every candidate ties at 0, and the one whose
-    # threshold holds best out of sample is deployed (the first of those).
+    # No synthetic perturbations for state rows: every candidate ties at 0 detection and the
+    # out-of-sample false halts decide.
     assert q.selection["families"] == []
-    rows = q.selection["candidates"]
-    best_cv = min(r["cv_false_halt_rate"] for r in rows.values())
-    assert q.deployed == next(n for n, r in rows.items() if r["cv_false_halt_rate"] == best_cv)
+    assert all(row["mean_detection"] == 0.0 for row in q.selection["candidates"].values())
+    assert q.deployed == _expected_choice(q.selection["candidates"])
 
 
 def test_calibration_needs_two_episodes() -> None:
@@ -196,3 +208,26 @@ def test_synthetic_families_perturb_from_their_start() -> None:
             # Chained: s of each row is s' of the row before.
             np.testing.assert_array_equal(ps.X[rows[1:], :2], ps.X[rows[:-1], 3:5])
         assert not np.array_equal(ps.X, X), ps.family
+
+
+@pytest.mark.slow
+def test_fit_monitor_with_the_mlp_end_to_end(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """The real thing: every score with the torch forward model; saved and loaded, the
+    deployed detector halts at most ~target of fresh clean episodes and catches a push."""
+    import torch
+
+    from monitor.partition import Partition
+
+    torch.set_num_threads(1)
+    m = rotation_monitor()
+    p = fit_monitor(m.X_fit, m.ep_fit, m.X_cal, m.ep_cal, layout=LAYOUT, env_id="rotation",
+                    config=ROTATION_CONFIG)
+    assert p.score_models["dynamics"].params()["fit"]["epochs"] >= 1
+    q = Partition.load(p.save(tmp_path / "mlp.npz"))
+    det = Detector(q)
+    X, ep = rotation_episodes(100, 40, seed=14, first_episode=3000)
+    assert _halted_episodes(det, X, ep) <= 25
+    X[np.tile(np.arange(40), 100) == 20, 4] += 0.5
+    v = det.score_episodes(X, ep)
+    halted_by_20 = [v.alarm[ep == e][:21].any() for e in np.unique(ep)]
+    assert np.mean(halted_by_20) >= 0.95
