@@ -37,7 +37,8 @@ def _write(path: Path, episodes: int = 3, steps: int = 40, attacked: int = 2) ->
                 receive_time_s=100.0 + g + 0.002)
             log.write(KEYS.ground_truth, encode(GroundTruth(
                 run_id=RUN, episode=episode, step=step, global_step=g,
-                attacked=episode == attacked, index=1 if episode == attacked else 0, delta=[0.0, 0.0], strategy="toy",
+                attacked=episode == attacked, index=1 if episode == attacked else 0,
+                delta=[0.0, 0.0], strategy="toy",
                 timestamp=100.0 + g)), receive_time_s=100.0 + g + 0.003)
             g += 1
     assert log.write(KEYS.perceived_stream, b"\xc1", 999.0) is None  # undecodable: left out

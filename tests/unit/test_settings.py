@@ -51,7 +51,8 @@ def test_file_shared_keys_and_node_tables(config: Path) -> None:
     assert (env.run_id, env.domain, env.seed, env.episodes) == ("lab-1", "acrobot", 4, 3)
     assert env.bus.mode == "peer" and env.bus.connect == ["tcp/10.0.0.1:7447"]
     monitor = load_settings(MonitorNodeSettings, config)
-    assert monitor.detector == "mahalanobis/cusum-1" and monitor.partition == Path("monitor/partitions/acrobot.npz")
+    assert monitor.detector == "mahalanobis/cusum-1"
+    assert monitor.partition == Path("monitor/partitions/acrobot.npz")
     assert monitor.run_id == "lab-1"  # not the monitor's default '*'
     proxy = load_settings(ProxyNodeSettings, config)
     assert proxy.attack == "uniform"  # the default: the file does not say
