@@ -1,11 +1,17 @@
-"""rlguard monitor: the clustering-based detector, pure (numpy, scikit-learn, matplotlib).
+"""rlguard monitor: the online detector, pure (numpy; scikit-learn and torch for fitting only).
 
-- `features`: the column layout `s..., a, s'..., r` (`TransitionLayout`), optional `Scaling`.
-- `partition`: Algorithm 1 (`fit_partition`), eq. 6 radii, exact scoring, the partition file.
-- `rules`: alarm rules (`paper` = eq. 6, `calibrated` global threshold, quantile, mean + c*std).
-- `detector`: `Detector(partition, rule)`: `score_one` for a live stream, `score_batch` for a file.
-- `sequential`: CUSUM and Page-Hinkley over Gamma^C (eq. 7), calibrated for false halts.
-- `metrics`: per-step TPR/FPR, AUC, ROC, per-episode detection, false halts, delay.
-- `paper_data`: the authors' text format; `evaluation`: the `rlguard paper-data` run.
-- `elbow`: distortion vs k (Section 6.5); `plots`: ROC, elbow and Gamma^C figures.
+- `features`: the column layout `s..., a..., s'..., r` (`TransitionLayout`), optional `Scaling`.
+- `partition`: Algorithm 1's k-means partition, eq. 6 radii, exact nearest-centroid search, and
+  the one checksummed partition file (scores, references, calibrated detectors, `meta`).
+- `scores`: per-step scores fitted on the partition's rows: `centroid` (the paper's distance),
+  `mahalanobis` (each cluster's own shape), `dynamics` (a forward-model residual).
+- `conformal`: clean references (split-conformal p-values, stratified by centroid distance),
+  episode thresholds for a false-halt rate, Clopper-Pearson intervals.
+- `rules`: the rule registry (`step`, `window-N`, `cusum-A`, `page-hinkley-A`, `paper`), online
+  and batch with identical results.
+- `detector`: `Detector(partition, "<score>/<rule>")`: `stream()` for a live run,
+  `score_episodes` for a recording; the same arithmetic.
+- `fitting`: `fit_monitor`, what `rlguard fit` runs: fit, reference, calibrate, and choose the
+  deployed detector on `synthetic` perturbations of clean episodes.
+- `splits`: clean data split by whole episodes.
 """

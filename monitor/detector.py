@@ -219,6 +219,10 @@ class Detector:
 
     def judge(self, steps: StepScores, episodes: ArrayLike) -> BatchVerdict:
         """The rule over per-step values already computed for this detector's score."""
+        ep = np.asarray(episodes)
+        if ep.shape != steps.distance.shape:
+            msg = f"{steps.distance.size} rows but {ep.size} episode indices"
+            raise DetectorInputError(msg)
         rule = self.spec.make_rule()
         stat = rule.run(steps.rule_input(rule), episodes)
         return BatchVerdict(steps, stat, self.threshold, stat > self.threshold)

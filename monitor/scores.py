@@ -4,9 +4,11 @@
 - `mahalanobis`: the distance to a cluster in its own shape. Clean transitions lie on a thin
   manifold (s' is a function of (s, a); cos/sin pairs lie on circles), so a perturbation that
   leaves it but stays within a centroid's spacing is invisible to the centroid distance and
-  large here. Cluster j's covariance is shrunk towards the pooled within-cluster covariance,
-  S_j' = (n_j S_j + n0 S_pool) / (n_j + n0) with n0 = the feature width, so small clusters
-  borrow the shape of the others; a singleton has S_j = 0 and is scored with S_pool alone.
+  large here. Cluster j's covariance is shrunk towards the pooled covariance of its
+  neighbourhood (its 8 nearest clusters, itself included), S_j' = (n_j S_j + n0 T_j) /
+  (n_j + n0) with n0 = the feature width: neighbours on the same manifold share its thin
+  directions, which a global pool would blur. A singleton (S_j = 0) is scored in the shape of
+  n0 / (n0 + 1) T_j; a neighbourhood of singletons only falls back to the global pool.
   Eigenvalues are floored at 1e-6 of the mean feature variance so that a direction no clean
   row ever varies in stays finite. The score is the smallest distance over the `candidates`
   Euclidean-nearest clusters, so a row near a cluster boundary is judged by the cluster whose
@@ -175,6 +177,7 @@ def fit_mahalanobis(
     q = min(neighbours, k)
     c2 = _fixed_order_sq_norm(centroids)
     d2 = c2[:, None] + c2[None, :] - 2.0 * centroids @ centroids.T
+    np.fill_diagonal(d2, -np.inf)  # a cluster is always in its own neighbourhood
     near = np.argsort(d2, axis=1, kind="stable")[:, :q]
     target = scatter[near].sum(axis=1) / np.maximum(counts[near].sum(axis=1), 1.0)[:, None, None]
     pooled = scatter.sum(axis=0) / n
