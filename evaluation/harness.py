@@ -280,7 +280,7 @@ def evaluate_folder(
     gamma: dict[str, tuple[np.ndarray, dict[str, np.ndarray]]] = {}
     k_max = max(config.ks)
     dynamics = None
-    deploy_candidates: list[tuple[tuple[float, float, int, int], dict[str, Any]]] = []
+    deploy_candidates: list[dict[str, Any]] = []
     n_test = int(np.unique(split.test.episode).size)
     for variant in config.variants:
         layout = variant.layout(state_dim)
@@ -311,6 +311,8 @@ def evaluate_folder(
                 clean_v = det.judge(test_steps[det.spec.score], split.test.episode)
                 halted = int(np.unique(split.test.episode[clean_v.alarm]).size)
                 ci = clopper_pearson(halted, n_test)
+                first = len(group)
+                pooled = [halted, n_test]  # + the unattacked episodes of every attack file
                 for a, b in attacks.items():
                     pos = positives[a]
                     v = det.judge(att_steps[a][det.spec.score], b.episode)
@@ -327,6 +329,8 @@ def evaluate_folder(
                     tpr, fpr_file = step_rates(v.alarm, pos)
                     _, fpr_clean = step_rates(clean_v.alarm, np.zeros(len(clean_v), bool))
                     out = episode_outcomes(v.alarm, pos, b.episode)
+                    pooled[0] += out.unattacked_alarm_episodes
+                    pooled[1] += out.unattacked_episodes
                     cal = p.calibrated(name)
                     group.append({
                         "domain": folder.domain,
@@ -371,6 +375,10 @@ def evaluate_folder(
                                 name, {}).get("mean_detection"),
                         },
                     })
+                for rec in group[first:]:
+                    rec["false_halts_per_100_clean_and_unattacked_episodes"] = (
+                        100.0 * pooled[0] / pooled[1])
+                    rec["clean_and_unattacked_episodes"] = pooled[1]
                 scored_scores.add(det.spec.score)
                 if name == "centroid/paper" and k == k_max and variant.features == "transition":
                     gamma[variant.label] = (
@@ -380,14 +388,19 @@ def evaluate_folder(
             if variant.features == "transition" and p.deployed is not None:
                 row = p.selection["candidates"][p.deployed]
                 delay = row["mean_delay"] if row["mean_delay"] is not None else math.inf
-                key = (-row["mean_detection"], delay, _variant_rank(variant), -k)
-                deploy_candidates.append((key, {"variant": variant.label, "k": k,
-                                                "rule": p.deployed, "group": group}))
+                deploy_candidates.append({
+                    "detection": row["mean_detection"], "variant": variant.label, "k": k,
+                    "tie_break": (row["cv_false_halt_rate"], delay, _variant_rank(variant), -k),
+                    "rule": p.deployed, "group": group})
             records.extend(group)
             if tick is not None:
                 tick(1)
     if deploy_candidates:
-        _, chosen = min(deploy_candidates, key=lambda c: c[0])
+        # As within one fit (monitor.fitting): the best synthetic detection up to 1%, then the
+        # threshold that holds best out of sample, the shorter delay, fewer features, larger k.
+        best = max(c["detection"] for c in deploy_candidates)
+        chosen = min((c for c in deploy_candidates if c["detection"] >= best - 0.01),
+                     key=lambda c: c["tie_break"])
         for rec in chosen["group"]:
             if rec["rule"] == chosen["rule"]:
                 rec["deployed"] = True
