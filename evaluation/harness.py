@@ -32,7 +32,7 @@ from evaluation.paper_data import PaperFolder, read_paper_file
 from monitor.conformal import clopper_pearson
 from monitor.detector import Detector, DetectorSpec, step_scores
 from monitor.features import TransitionLayout
-from monitor.fitting import DEFAULT_RULES, FitConfig, fit_monitor
+from monitor.fitting import DEFAULT_RULES, FitConfig, choice_key, fit_monitor
 from monitor.splits import episode_masks
 from protocol.batch import TransitionBatch
 
@@ -387,17 +387,17 @@ def evaluate_folder(
                     )
             if variant.features == "transition" and p.deployed is not None:
                 row = p.selection["candidates"][p.deployed]
-                delay = row["mean_delay"] if row["mean_delay"] is not None else math.inf
                 deploy_candidates.append({
                     "detection": row["mean_detection"], "variant": variant.label, "k": k,
-                    "tie_break": (row["cv_false_halt_rate"], delay, _variant_rank(variant), -k),
+                    "tie_break": (*choice_key(row, config.target_rate), _variant_rank(variant),
+                                  -k),
                     "rule": p.deployed, "group": group})
             records.extend(group)
             if tick is not None:
                 tick(1)
     if deploy_candidates:
-        # As within one fit (monitor.fitting): the best synthetic detection up to 1%, then the
-        # threshold that holds best out of sample, the shorter delay, fewer features, larger k.
+        # As within one fit (monitor.fitting.choice_key): the best synthetic detection up to 1%,
+        # a threshold that holds out of sample, the shorter delay, fewer features, larger k.
         best = max(c["detection"] for c in deploy_candidates)
         chosen = min((c for c in deploy_candidates if c["detection"] >= best - 0.01),
                      key=lambda c: c["tie_break"])

@@ -7,10 +7,10 @@
    for the target false-halt rate per clean episode (`monitor.conformal`).
 3. The deployed detector is the candidate that detects most of the synthetic perturbations of
    the threshold part's episodes (`monitor.synthetic`). Among candidates within 1% of the best,
-   the one whose threshold holds best out of sample wins: the threshold part is halved at
-   random several times, each half calibrates and the other counts its false halts; then the
-   shorter delay, then the earlier candidate (simpler scores and rules first). No attack data is
-   used anywhere.
+   those whose threshold holds out of sample are kept (the threshold part is halved at random
+   several times, each half calibrates and the other counts its false halts: at most twice the
+   target rate), and of those the shortest delay wins, then the lower out-of-sample rate, then
+   the earlier candidate (simpler scores and rules first). No attack data is used anywhere.
 """
 
 from __future__ import annotations
@@ -174,7 +174,7 @@ def fit_monitor(
         row["mean_detection"] = float(np.mean([f["detection"] for f in fam])) if fam else 0.0
         delays = [f["median_delay"] for f in fam if f["median_delay"] is not None]
         row["mean_delay"] = float(np.mean(delays)) if delays else None
-    chosen = _choose(names, table)
+    chosen = _choose(names, table, config.target_rate)
     selection = {
         "chosen_by": "synthetic perturbations of clean threshold-calibration episodes",
         "deployed": chosen,
@@ -241,13 +241,14 @@ def _detection(
             "median_delay": float(np.median(delays)) if delays else None}
 
 
-def _choose(names: list[str], table: dict[str, dict[str, Any]]) -> str:
+def choice_key(row: dict[str, Any], target_rate: float) -> tuple[bool, float, float]:
+    """Among equally detecting candidates: holds out of sample, shorter delay, lower rate."""
+    delay = row["mean_delay"] if row["mean_delay"] is not None else math.inf
+    cv = row["cv_false_halt_rate"]
+    return (cv > 2.0 * target_rate, delay, cv)
+
+
+def _choose(names: list[str], table: dict[str, dict[str, Any]], target_rate: float) -> str:
     best = max(table[n]["mean_detection"] for n in names)
     tied = [n for n in names if table[n]["mean_detection"] >= best - _TIE]
-
-    def key(n: str) -> tuple[float, float, int]:
-        delay = table[n]["mean_delay"]
-        return (table[n]["cv_false_halt_rate"], delay if delay is not None else math.inf,
-                names.index(n))
-
-    return min(tied, key=key)
+    return min(tied, key=lambda n: (*choice_key(table[n], target_rate), names.index(n)))

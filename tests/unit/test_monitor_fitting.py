@@ -67,15 +67,17 @@ def test_unresolved_target_is_above_the_clean_maximum() -> None:
         assert _halted_episodes(Detector(p, cal.name), X_thr, ep_thr) == 0
 
 
-def _expected_choice(table: dict) -> str:  # type: ignore[type-arg]
-    """By the documented order: detection within the tie margin of the best, then the lowest
-    out-of-sample false-halt rate, then the shorter delay, then the earlier candidate."""
+def _expected_choice(table: dict, target_rate: float) -> str:  # type: ignore[type-arg]
+    """By the documented order: detection within the tie margin of the best; then a threshold
+    that holds out of sample (at most twice the target), the shorter delay, the lower
+    out-of-sample rate, the earlier candidate."""
     names = list(table)
     best = max(row["mean_detection"] for row in table.values())
     tied = [n for n in names if table[n]["mean_detection"] >= best - fitting._TIE]
     return min(tied, key=lambda n: (
-        table[n]["cv_false_halt_rate"],
+        table[n]["cv_false_halt_rate"] > 2 * target_rate,
         table[n]["mean_delay"] if table[n]["mean_delay"] is not None else float("inf"),
+        table[n]["cv_false_halt_rate"],
         names.index(n)))
 
 
@@ -89,7 +91,7 @@ def test_deployed_is_the_best_candidate_on_synthetic_perturbations() -> None:
     assert p.selection["families"] == list(FAMILIES)
     assert all(set(row["per_family"]) == set(FAMILIES) for row in table.values())
     assert all(0.0 <= row["cv_false_halt_rate"] <= 1.0 for row in table.values())
-    assert p.deployed == _expected_choice(table)
+    assert p.deployed == _expected_choice(table, p.selection["target_rate"])
     # The centroid distance alone misses most of these perturbations; the shape and
     # physics scores catch them: the choice is not the paper's score here.
     assert table["centroid/step"]["mean_detection"] < 0.3
@@ -175,7 +177,7 @@ def test_scores_without_dynamics_train_no_network(monkeypatch: pytest.MonkeyPatc
     # out-of-sample false halts decide.
     assert q.selection["families"] == []
     assert all(row["mean_detection"] == 0.0 for row in q.selection["candidates"].values())
-    assert q.deployed == _expected_choice(q.selection["candidates"])
+    assert q.deployed == _expected_choice(q.selection["candidates"], q.selection["target_rate"])
 
 
 def test_calibration_needs_two_episodes() -> None:
