@@ -6,7 +6,7 @@ or not. `MonitoredEnv` wraps any gymnasium env with Box or Discrete spaces: each
 the transition the agent perceives and, when gated, waits for its score; an alarm ends the
 episode (`truncated=True`), raises `AttackDetected` or only warns.
 
-The fail-safe watches the monitor's liveliness token (`rlguard/<run>/alive/monitor`) itself:
+The fail-safe watches the monitor's liveliness token (`rlguard/<run>/alive/monitor/<partition>`):
 a gated step whose monitor is gone, or whose score does not come within `score_timeout_s`,
 halts the episode or goes on unguarded, as `GuardSettings.on_monitor_loss` says.
 """
@@ -112,8 +112,9 @@ class Guard:
                 else:
                     monitors.discard(str(sample.key_expr))
 
+            # The monitor's token names its partition: alive/monitor/<partition_id>.
             self._liveliness = bus.session.liveliness().declare_subscriber(
-                self.keys.alive("monitor"), on_token, history=True)
+                self.keys.alive("monitor", "*"), on_token, history=True)
             wait_s = self.settings.await_monitor_s
             if bus.await_nodes(self.settings.run_id, ["monitor"], wait_s) or \
                     not bus.await_subscribers(self.keys.perceived_stream, wait_s):

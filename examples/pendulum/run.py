@@ -3,7 +3,8 @@
     python -m examples.pendulum.run --workdir out/pendulum
 
 1. `rlguard collect` records clean episodes of the scripted agent (`policy.swing_up`);
-2. `rlguard fit` fits the partition and calibrates its threshold on held-out clean episodes;
+2. `rlguard fit` fits the partition and its scores, calibrates every detector on held-out
+   clean episodes and deploys one chosen on synthetic perturbations;
 3. `rlguard router` and `rlguard node monitor` run as their own processes;
 4. the agent runs clean episodes in `MonitoredEnv` (none may be halted), then episodes under
    the observation-noise attack (`attack.NoisyObservation`), which the monitor must catch.
@@ -63,6 +64,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--attack-episodes", type=int, default=5)
     parser.add_argument("--sigma", type=float, default=0.2, help="observation noise std")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--scores", default=None,
+                        help="candidate scores passed to `rlguard fit` (default: all of them)")
     parser.add_argument("--json", type=Path, default=None, dest="json_path")
     args = parser.parse_args(argv)
 
@@ -71,8 +74,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     _rlguard("collect", "--env", ENV_ID, "--policy", POLICY, "--episodes",
              str(args.fit_episodes), "--seed", str(args.seed), "--out", str(clean),
              "--no-progress")
+    scores = ["--scores", args.scores] if args.scores else []
     _rlguard("fit", "--data", str(clean), "--k", str(args.k), "--scaling", "standard",
-             "--holdout-fraction", "0.5", "--calibrate-per", "episode", "--target-fpr", "0.01",
+             "--holdout-fraction", "0.5", "--target-rate", "0.01", *scores,
              "--out", str(partition))
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"

@@ -38,9 +38,9 @@ def pendulum_partition(tmp_path_factory: pytest.TempPathFactory) -> Path:
                         "--episodes", "100", "--seed", "1", "--out", str(clean),
                         "--no-progress"]) == 0
         assert rlguard(["fit", "--data", str(clean), "--k", "128", "--scaling", "standard",
-                        "--holdout-fraction", "0.5", "--calibrate-per", "episode",
-                        "--target-fpr", "0.01", "--no-sequential", "--out",
-                        str(partition)]) == 0
+                        "--holdout-fraction", "0.5", "--target-rate", "0.01",
+                        # No dynamics score: a default test trains no network.
+                        "--scores", "centroid,mahalanobis", "--out", str(partition)]) == 0
     return partition
 
 
@@ -111,7 +111,7 @@ def test_gated_scores_are_the_partitions_and_noise_is_caught(
     attacked.close()
     assert truncated is True and steps < 200  # ended by the alarm, not by the time limit
     assert info["rlguard"]["alarm"] is True
-    assert info["rlguard"]["distance"] > info["rlguard"]["threshold"]
+    assert info["rlguard"]["statistic"] > info["rlguard"]["threshold"]
 
 
 def test_on_alarm_raise(hub: Hub, monitor: threading.Event) -> None:
@@ -186,7 +186,7 @@ def test_vector_env_guards_each_sub_env(hub: Hub, monitor: threading.Event,
         assert clean["alarm"] is False and clean["monitor_lost"] is False
         if noisy["alarm"]:
             alarm_steps.append(t)
-            assert truncated[1] and noisy["distance"] > noisy["threshold"]
+            assert truncated[1] and noisy["statistic"] > noisy["threshold"]
         if truncated[0]:
             clean_ends.append(t)
         if t == 200:  # the step after the time limit: a new episode, no transition yet

@@ -19,7 +19,8 @@ def test_pendulum_example_guards_clean_and_catches_noise(tmp_path: Path) -> None
     proc = subprocess.run(
         [sys.executable, "-m", "examples.pendulum.run", "--workdir", str(tmp_path),
          "--fit-episodes", "100", "--clean-episodes", "3", "--attack-episodes", "2",
-         "--json", str(out)],
+         # No dynamics score: a default test trains no network.
+         "--scores", "centroid,mahalanobis", "--json", str(out)],
         cwd=REPO, capture_output=True, text=True, timeout=240, check=False,
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
