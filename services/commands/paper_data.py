@@ -48,6 +48,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("root", type=Path, help="folder tree in the authors' text format")
     p.add_argument("--json", required=True, type=Path, help="flat list of records (JSON)")
     p.add_argument("--plots", type=Path, default=None, help="folder for ROC/elbow/Gamma PNGs")
+    p.add_argument("--markdown", type=Path, default=None,
+                   help="also write the deployed / oracle / paper and per-score AUC tables here")
     p.add_argument("--ks", type=positive_ints, default=(1024,), help="k values (default 1024)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-iter", type=int, default=100, help="k-means iterations (n_init=1)")
@@ -278,6 +280,11 @@ def run(args: argparse.Namespace) -> int:
         ]
         elbow_path.write_text(json.dumps(_json_safe(points), indent=1, allow_nan=False))
         plots = _plots(results, args.plots, config.sma_window) if args.plots else []
+        if args.markdown is not None:
+            from evaluation.report import markdown_tables
+
+            args.markdown.parent.mkdir(parents=True, exist_ok=True)
+            args.markdown.write_text(markdown_tables(_json_safe(records)))
     except (RlguardError, OSError) as exc:
         print(f"rlguard paper-data: error: {exc}", file=sys.stderr)
         return 2
