@@ -29,8 +29,14 @@ class OfflineBus:
     def subscribe(self, key_expr: str, channel: str) -> None:
         """Nothing to subscribe to: deliveries are handed to the node directly."""
 
-    def announce(self, run_id: str, node: str) -> None:
+    def announce(self, run_id: str, node: str, detail: str | None = None) -> None:
         """No liveliness without a bus."""
+
+    def prepare(self, *keys: str) -> None:
+        """No publishers to declare."""
+
+    def release(self, *keys: str) -> None:
+        """No publishers to undeclare."""
 
     def publish(self, key: str, message: Message) -> None:
         self.published.append((key, message))

@@ -192,7 +192,7 @@ def test_vector_env_guards_each_sub_env(hub: Hub, monitor: threading.Event,
         if t == 200:  # the step after the time limit: a new episode, no transition yet
             assert clean == {"episode": 1, "monitor_lost": False, "alarm": False}
         else:
-            assert clean["threshold"] == partition.calibration.threshold
+            assert clean["threshold"] == partition.threshold_of(partition.deployed)
             assert clean["episode"] == (1 if t > 200 else 0)
     env.close()
     assert clean_ends == [199]

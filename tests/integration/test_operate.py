@@ -47,7 +47,9 @@ def test_control_halts_the_victims_episode(hub: Hub) -> None:
     run = "ctl"
     keys = Keys(run)
     hub.bus.subscribe(keys.control("env"), "env-control")
-    hub.start("victim", VictimNodeSettings(run_id=run, bus=hub.client(), idle_timeout_s=30))
+    # No monitor in this run: the victim must not suspend itself for want of one.
+    hub.start("victim", VictimNodeSettings(run_id=run, bus=hub.client(), idle_timeout_s=30,
+                                           on_monitor_loss="continue"))
     assert not hub.bus.await_nodes(run, ["victim"], timeout_s=30)
     hub.bus.publish(keys.perceived_stream, EpisodeStart(
         run_id=run, episode=0, global_step=0, domain="cartpole",
