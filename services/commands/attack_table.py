@@ -19,9 +19,15 @@ def register(subparsers: Any) -> None:
         help="victim's mean return, clean vs attacked, and the fraction of steps attacked",
         description="Run every attack against every shipped victim (in-process, AttackedEnv) and "
         "write a flat JSON list of {domain, attack, episodes, clean_return, attacked_return, "
-        "attacked_fraction}. Gradient attacks are skipped on the tabular grid victim.",
+        "attacked_fraction, clean_return_std, return_drop, return_drop_se, hurts, clean_length, "
+        "attacked_length} (grid also {clean,attacked}_goal_fraction and _steps_to_goal). "
+        "Episodes are paired (same env seeds); hurts = drop > 2 paired standard errors. "
+        "Gradient attacks are skipped on the tabular grid victim.",
     )
     p.add_argument("--json", required=True, type=Path, metavar="OUT", help="output JSON file")
+    p.add_argument(
+        "--markdown", type=Path, default=None, metavar="OUT", help="also write the docs' table"
+    )
     p.add_argument("--episodes", type=int, default=20, help="episodes per cell (default 20)")
     p.add_argument("--seed", type=int, default=TABLE_SEED, help="env and attack seed")
     p.add_argument("--domains", nargs="+", default=list(DOMAIN_ORDER), choices=DOMAIN_ORDER)
@@ -33,19 +39,28 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from protocol.errors import RlguardError
-    from simulators.attacks.evaluate import attack_table
+    from simulators.attacks.evaluate import GOAL_DOMAINS, attack_table, markdown_table
 
     torch.set_num_threads(1)
     if args.episodes < 1:
         print("rlguard attack-table: --episodes must be >= 1", file=sys.stderr)
         return 2
 
-    def show(rec: dict[str, Any], clean: Any, attacked: Any) -> None:
+    def show(rec: dict[str, Any]) -> None:
         # Episode lengths too: the grid's return (10 or 0) hides delays short of a miss.
+        steps = f"length {rec['clean_length']:6.1f} -> {rec['attacked_length']:6.1f}"
+        if rec["domain"] in GOAL_DOMAINS:
+            to_goal = rec["attacked_steps_to_goal"]
+            steps = (
+                f"steps to goal {rec['clean_steps_to_goal']} -> "
+                f"{'-' if to_goal is None else to_goal} (goal reached "
+                f"{rec['clean_goal_fraction']:.0%} -> {rec['attacked_goal_fraction']:.0%})"
+            )
         print(
             f"{rec['domain']:12s} {rec['attack']:10s} clean {rec['clean_return']:9.2f}  "
-            f"attacked {rec['attacked_return']:9.2f}  fraction {rec['attacked_fraction']:.3f}  "
-            f"length {clean.mean_length:6.1f} -> {attacked.mean_length:6.1f}",
+            f"attacked {rec['attacked_return']:9.2f}  drop {rec['return_drop']:8.2f} +- "
+            f"{rec['return_drop_se'] or 0:6.2f} {'HURTS' if rec['hurts'] else 'no   '}  "
+            f"fraction {rec['attacked_fraction']:.3f}  {steps}",
             flush=True,
         )
 
@@ -69,4 +84,8 @@ def run(args: argparse.Namespace) -> int:
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(records, indent=1) + "\n")
     print(f"wrote {len(records)} records to {args.json}")
+    if args.markdown is not None:
+        args.markdown.parent.mkdir(parents=True, exist_ok=True)
+        args.markdown.write_text(markdown_table(records))
+        print(f"wrote the table to {args.markdown}")
     return 0

@@ -13,7 +13,7 @@ DOMAIN_ORDER = ("grid", "cartpole", "mountaincar", "acrobot")
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "train-attacker",
-        help="train a multi-objective (MO) attacker, reward w*damage - (1-w)*cost",
+        help="train a multi-objective (MO) attacker, reward w*damage/unit - (1-w)*cost",
         description="Double-DQN attacker over {no attack, vector 1..N} against the domain's "
         "shipped victim; writes simulators/checkpoints/attackers/<env>-w<w>.pt unless --out.",
     )
@@ -22,6 +22,20 @@ def register(subparsers: Any) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=None, help="env steps (default per domain)")
     p.add_argument("--out", type=Path, default=None, help="checkpoint path")
+    p.add_argument(
+        "--damage-unit",
+        choices=("flip", "victim"),
+        default="flip",
+        help="damage divided by the mean loss of a harmful action flip (flip, default) or in "
+        "raw victim reward units (victim, the former reward)",
+    )
+    p.add_argument(
+        "--inputs",
+        choices=("flips", "state"),
+        default="flips",
+        help="attacker input beyond the state and t/K: each vector's flip loss (flips, default) "
+        "or nothing (state, the paper's attacker)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     p.set_defaults(func=run)
 
@@ -41,6 +55,8 @@ def run(args: argparse.Namespace) -> int:
             steps=args.steps,
             path=args.out,
             progress=not args.no_progress,
+            unit=args.damage_unit,
+            inputs=args.inputs,
         )
     except RlguardError as exc:
         print(f"rlguard train-attacker: {exc}", file=sys.stderr)

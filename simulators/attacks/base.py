@@ -32,6 +32,8 @@ INDEX_NONE = 0
 INDEX_GRADIENT = -1  # fgsm / pgd: delta crafted per step, not one of the set
 INDEX_ACTION = -2  # target="action": the executed action was replaced
 INDEX_REWARD = -3  # target="reward": the perceived reward was shifted
+# Q-values closer than this are equal: a "flip" to an equally valued action harms nothing.
+Q_TIE = 1e-9
 
 
 class AttackConfigError(RlguardError):
@@ -96,6 +98,30 @@ class AttackContext:
     reward_delta: float = -1.0
 
 
+def perceived_states(ctx: AttackContext, obs_true: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(N, state_dim): what the victim perceives under each vector of the set (row i-1 = i)."""
+    seen = np.asarray(obs_true, dtype=np.float64).ravel()[None, :] + ctx.vectors
+    if ctx.clip:
+        # Grid: the perceived state stays a cell of the grid (an off-grid cell would be trivial
+        # to detect, and the victim clips it anyway).
+        seen = np.clip(seen, ctx.low, ctx.high)
+    return seen
+
+
+def flip_losses(
+    ctx: AttackContext, victim: Victim, obs_true: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """(N,): Q at the TRUE state the victim loses when it acts on each vector's perceived state,
+    max_a Q(s, a) - Q(s, argmax_a Q(s + v_i, a)); 0 where the vector does not change the action
+    (or changes it to an equally valued one)."""
+    obs = np.asarray(obs_true, dtype=np.float64).ravel()
+    seen = perceived_states(ctx, obs)
+    q_true = np.asarray(victim.q_values(obs), dtype=np.float64).ravel()
+    q_seen = np.asarray(victim.q_values(seen), dtype=np.float64).reshape(len(seen), -1)
+    loss = q_true.max() - q_true[np.argmax(q_seen, axis=1)]
+    return np.where(loss > Q_TIE, loss, 0.0)
+
+
 class AttackStrategy(ABC):
     """Decides, for each true observation, whether and how to perturb what the victim perceives."""
 
@@ -124,12 +150,7 @@ class AttackStrategy(ABC):
 
     def _vector_delta(self, obs_true: NDArray[np.float64], index: int) -> NDArray[np.float64]:
         obs = np.asarray(obs_true, dtype=np.float64)
-        vector = self.ctx.vectors[index - 1]
-        if not self.ctx.clip:
-            return vector.copy()
-        # Grid: the perceived state stays a cell of the grid (an off-grid cell would be trivial
-        # to detect, and the victim clips it anyway).
-        return np.clip(obs + vector, self.ctx.low, self.ctx.high) - obs
+        return perceived_states(self.ctx, obs)[index - 1] - obs
 
     def _deliver(
         self,

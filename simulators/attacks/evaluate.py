@@ -20,14 +20,26 @@ TABLE_ATTACKS: tuple[str, ...] = (
     "pgd",
 )
 TABLE_SEED = 20_000  # env and attack seeds of the table (clean and attacked runs share env seeds)
+# An attack hurts when the mean paired return drop exceeds this many standard errors.
+HURT_Z = 2.0
+# Domains whose episode ends early only at the goal: their return is capped at reaching it.
+GOAL_DOMAINS: tuple[str, ...] = ("grid",)
 
 
 @dataclass(frozen=True)
 class RunResult:
     returns: list[float]  # true env return per episode
-    steps: int
+    lengths: list[int]  # steps per episode
+    terminated: list[bool]  # the episode ended before K (goal, or cart-pole's fall)
     attacked_steps: int
-    episodes: int
+
+    @property
+    def episodes(self) -> int:
+        return len(self.returns)
+
+    @property
+    def steps(self) -> int:
+        return int(sum(self.lengths))
 
     @property
     def mean_length(self) -> float:
@@ -41,6 +53,16 @@ class RunResult:
     def attacked_fraction(self) -> float:
         return self.attacked_steps / max(self.steps, 1)
 
+    @property
+    def terminated_fraction(self) -> float:
+        return float(np.mean(self.terminated))
+
+    @property
+    def steps_to_goal(self) -> float | None:
+        """Mean steps of the episodes that ended early (at the goal); None if none did."""
+        reached = [n for n, done in zip(self.lengths, self.terminated, strict=True) if done]
+        return float(np.mean(reached)) if reached else None
+
 
 def run(domain: str, strategy: AttackStrategy, victim: Any, episodes: int, seed: int) -> RunResult:
     """`episodes` episodes of `victim` under `strategy`; returns count the TRUE reward."""
@@ -48,22 +70,52 @@ def run(domain: str, strategy: AttackStrategy, victim: Any, episodes: int, seed:
 
     env = AttackedEnv(make_env(domain, seed=seed), strategy, victim)
     returns: list[float] = []
-    steps = attacked = 0
+    lengths: list[int] = []
+    ended: list[bool] = []
+    attacked = 0
     try:
         for _ in range(episodes):
             obs, info = env.reset()
-            total, done = 0.0, False
-            while not done:
+            total, steps, terminated, truncated = 0.0, 0, False, False
+            while not (terminated or truncated):
                 # Ground truth counts the decisions the victim acted on (not the final obs).
                 attacked += int(info["attack"].attacked)
                 obs, _, terminated, truncated, info = env.step(victim.act(obs))
                 total += info["reward_true"]
                 steps += 1
-                done = terminated or truncated
             returns.append(total)
+            lengths.append(steps)
+            ended.append(bool(terminated))
     finally:
         env.close()
-    return RunResult(returns, steps, attacked, episodes)
+    return RunResult(returns, lengths, ended, attacked)
+
+
+def compare(domain: str, attack: str, clean: RunResult, res: RunResult) -> dict[str, Any]:
+    """One table record. Episodes are paired: clean and attacked runs share env seeds, so
+    episode i starts from the same state in both; the drop's standard error is the paired one."""
+    drop = np.asarray(clean.returns) - np.asarray(res.returns)
+    se = float(drop.std(ddof=1) / np.sqrt(len(drop))) if len(drop) > 1 else float("nan")
+    record: dict[str, Any] = {
+        "domain": domain,
+        "attack": attack,
+        "episodes": res.episodes,
+        "clean_return": round(clean.mean_return, 3),
+        "attacked_return": round(res.mean_return, 3),
+        "attacked_fraction": round(res.attacked_fraction, 4),
+        "clean_return_std": round(float(np.std(clean.returns)), 3),
+        "return_drop": round(float(drop.mean()), 3),
+        "return_drop_se": None if np.isnan(se) else round(se, 3),
+        "hurts": bool(drop.mean() > 0 and not np.isnan(se) and drop.mean() > HURT_Z * se),
+        "clean_length": round(clean.mean_length, 2),
+        "attacked_length": round(res.mean_length, 2),
+    }
+    if domain in GOAL_DOMAINS:
+        for prefix, result in (("clean", clean), ("attacked", res)):
+            to_goal = result.steps_to_goal
+            record[f"{prefix}_goal_fraction"] = round(result.terminated_fraction, 4)
+            record[f"{prefix}_steps_to_goal"] = None if to_goal is None else round(to_goal, 2)
+    return record
 
 
 def attack_table(
@@ -73,8 +125,8 @@ def attack_table(
     seed: int = TABLE_SEED,
     progress: Any = None,
 ) -> list[dict[str, Any]]:
-    """Flat records {domain, attack, episodes, clean_return, attacked_return, attacked_fraction};
-    `progress(record, clean, attacked)` is called after each (with the two `RunResult`s)."""
+    """Flat records (see `compare`), one per domain and attack; `progress(record)` is called
+    after each."""
     from simulators.victims import load_victim
 
     records: list[dict[str, Any]] = []
@@ -86,16 +138,35 @@ def attack_table(
                 continue  # tabular victim: no gradient (make_attack refuses; see docs)
             strategy = make_attack(name, domain, seed=seed, victim=victim)
             res = run(domain, strategy, victim, episodes, seed)
-            records.append(
-                {
-                    "domain": domain,
-                    "attack": name,
-                    "episodes": episodes,
-                    "clean_return": round(clean.mean_return, 3),
-                    "attacked_return": round(res.mean_return, 3),
-                    "attacked_fraction": round(res.attacked_fraction, 4),
-                }
-            )
+            records.append(compare(domain, name, clean, res))
             if progress is not None:
-                progress(records[-1], clean, res)
+                progress(records[-1])
     return records
+
+
+def markdown_table(records: list[dict[str, Any]]) -> str:
+    """The docs' table: clean -> attacked return with the paired drop, fraction attacked."""
+    lines = [
+        "| domain | attack | clean return | attacked return | drop +- se | hurts "
+        "| fraction attacked | steps/episode (grid: to goal, goal reached) |",
+        "| --- | --- | ---: | ---: | ---: | --- | ---: | --- |",
+    ]
+    for r in records:
+        if r["domain"] in GOAL_DOMAINS:
+            goal = (
+                f"{_num(r['clean_steps_to_goal'], 1)} -> {_num(r['attacked_steps_to_goal'], 1)} "
+                f"({r['clean_goal_fraction']:.0%} -> {r['attacked_goal_fraction']:.0%})"
+            )
+        else:
+            goal = f"{r['clean_length']:.1f} -> {r['attacked_length']:.1f}"
+        lines.append(
+            f"| {r['domain']} | {r['attack']} | {r['clean_return']:.2f} "
+            f"| {r['attacked_return']:.2f} | {r['return_drop']:.2f} +- "
+            f"{_num(r['return_drop_se'], 2)} | {'yes' if r['hurts'] else 'no'} "
+            f"| {r['attacked_fraction']:.3f} | {goal} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _num(value: float | None, digits: int) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"

@@ -31,6 +31,7 @@ OPTIONS: frozenset[str] = frozenset(
         "vectors",
         "clip",
         "reward_delta",  # any attack
+        "trigger",
         "threshold",
         "pick",  # strategic, qvalue (pick also uniform)
         "epsilon",
@@ -97,6 +98,30 @@ def _stat(domain: str, key: str, options: dict[str, Any], option: str) -> Any:
     return value
 
 
+def _timed_attack(
+    name: str, domain: str, ctx: AttackContext, seed: int | None, options: dict[str, Any]
+) -> AttackStrategy:
+    """strategic / qvalue. `trigger="flip"` (default) has no threshold and chooses its own
+    vector; `"threshold"` is the paper's rule, at the measured clean median unless given, with
+    the set's most harmful vector unless `pick="random"` (docs/attacks.md)."""
+    from simulators.attacks import timed
+
+    trigger = str(options.get("trigger", "flip"))
+    cls = timed.StrategicAttack if name == "strategic" else timed.QValueAttack
+    if trigger == "flip":
+        given = sorted({"threshold", "pick"} & set(options))
+        if given:
+            raise AttackConfigError(
+                f"{name}: option(s) {', '.join(given)} need trigger='threshold'; the flip "
+                "trigger fires where a vector changes the victim's action and picks that vector"
+            )
+        return cls(ctx, seed, trigger="flip")
+    key = "st_threshold" if name == "strategic" else "qvalue_threshold"
+    threshold = float(_stat(domain, key, options, "threshold"))
+    pick = str(options.get("pick", "worst"))
+    return cls(ctx, seed, trigger=trigger, threshold=threshold, pick=pick)
+
+
 def build_attack(
     name: str,
     domain: str,
@@ -130,17 +155,10 @@ def build_attack(
 
     if name == "none":
         return timed.NoAttack(ctx, seed)
-    # Uniform draws at random (the paper); the timed attacks default to the set's most harmful
-    # vector, since drawn at random they barely hurt some victims (docs/attacks.md).
-    pick = str(options.get("pick", "random" if name == "uniform" else "worst"))
     if name == "uniform":
-        return timed.UniformAttack(ctx, seed, pick=pick)
-    if name == "strategic":
-        threshold = options.get("threshold", DOMAIN_STATS.get(domain, {}).get("st_threshold", 0.3))
-        return timed.StrategicAttack(ctx, seed, threshold=float(threshold), pick=pick)
-    if name == "qvalue":
-        threshold = _stat(domain, "qvalue_threshold", options, "threshold")
-        return timed.QValueAttack(ctx, seed, threshold=float(threshold), pick=pick)
+        return timed.UniformAttack(ctx, seed, pick=str(options.get("pick", "random")))
+    if name in ("strategic", "qvalue"):
+        return _timed_attack(name, domain, ctx, seed, options)
     if name in GRADIENT_ATTACKS:
         from simulators.attacks import gradient
 

@@ -3,7 +3,10 @@ vector of the set, trained for reward ``w * damage - (1 - w) * cost`` (see `trai
 
 A trained attacker is a small Q-network over {0 = no attack, 1..N = vector i}; its input is the
 true observation standardised by clean-state statistics, plus the episode's elapsed fraction
-t / K (the victim's return is over K steps, so the attacker's problem is only Markov with t). The
+t / K (the victim's return is over K steps, so the attacker's problem is only Markov with t),
+and with `inputs="flips"` (the default) the Q each vector would make the victim lose at this
+state (`base.flip_losses`, in the damage unit): the white-box knowledge the strategically-timed
+and Q-value attacks use. `inputs="state"` is the paper's attacker (state and t only). The
 strategy counts t itself: callers must `reset(None)` at every env reset, as the contract says.
 Checkpoints live in `simulators/checkpoints/attackers/<domain>-w<w>.pt` (a `torch.save` dict of
 plain types and tensors, loaded with `weights_only=True`).
@@ -25,6 +28,7 @@ from simulators.attacks.base import (
     AttackContext,
     AttackDecision,
     AttackStrategy,
+    flip_losses,
 )
 
 if TYPE_CHECKING:
@@ -34,21 +38,30 @@ MO_FORMAT = "rlguard.mo-attacker"
 MO_FORMAT_VERSION = 1
 ATTACKER_DIR = Path(__file__).resolve().parent.parent / "checkpoints" / "attackers"
 HIDDEN = (64, 64)
+INPUTS = ("flips", "state")  # the attacker's input beyond state and t: flip losses, or nothing
 
 
 def attacker_path(domain: str, w: float) -> Path:
     return ATTACKER_DIR / f"{domain}-w{w:g}.pt"
 
 
-def attacker_input(obs: NDArray[np.float64], t: int, max_steps: int) -> NDArray[np.float64]:
-    """The attacker's observation: the true state and the elapsed fraction of the episode."""
-    return np.append(np.asarray(obs, dtype=np.float64).ravel(), t / max_steps)
+def attacker_input(
+    obs: NDArray[np.float64],
+    t: int,
+    max_steps: int,
+    losses: NDArray[np.float64] | None = None,
+) -> NDArray[np.float64]:
+    """The attacker's observation: the true state, the elapsed fraction of the episode and, for
+    `inputs="flips"`, each vector's flip loss in the damage unit."""
+    x = np.append(np.asarray(obs, dtype=np.float64).ravel(), t / max_steps)
+    return x if losses is None else np.concatenate([x, np.asarray(losses, dtype=np.float64)])
 
 
 class AttackerNetwork(nn.Module):
     """Q over the attacker's choices; standardises its input with buffers saved alongside.
 
-    `state_dim` counts the state only; the network takes `state_dim + 1` inputs (time last).
+    `state_dim` counts the state only; the network takes `state_dim + 1 + n_features` inputs
+    (time after the state, then the flip losses, which are already in damage units).
     """
 
     def __init__(
@@ -58,16 +71,20 @@ class AttackerNetwork(nn.Module):
         obs_mean: NDArray[np.float64],
         obs_std: NDArray[np.float64],
         hidden: tuple[int, ...] = HIDDEN,
+        n_features: int = 0,
     ) -> None:
         super().__init__()
         mean = np.append(np.asarray(obs_mean, dtype=np.float64).ravel()[:state_dim], 0.5)
         # A constant dimension (std 0) must not blow up the input.
         std = np.asarray(obs_std, dtype=np.float64).ravel()[:state_dim]
         std = np.append(np.where(std > 1e-8, std, 1.0), 0.3)
+        mean = np.append(mean, np.zeros(n_features))
+        std = np.append(std, np.ones(n_features))
         self.register_buffer("obs_mean", torch.as_tensor(mean, dtype=torch.float32))
         self.register_buffer("obs_std", torch.as_tensor(std, dtype=torch.float32))
+        self.hidden = tuple(hidden)
         layers: list[nn.Module] = []
-        width = state_dim + 1
+        width = state_dim + 1 + n_features
         for h in hidden:
             layers += [nn.Linear(width, h), nn.ReLU()]
             width = h
@@ -86,6 +103,8 @@ def save_attacker(
     w: float,
     vectors: NDArray[np.float64],
     metadata: dict[str, Any],
+    inputs: str = "state",
+    unit: float = 1.0,
 ) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     plain = {
@@ -98,7 +117,9 @@ def save_attacker(
         "domain": domain,
         "w": float(w),
         "vectors": torch.as_tensor(np.asarray(vectors), dtype=torch.float64),
-        "hidden": list(HIDDEN),
+        "hidden": list(network.hidden),
+        "inputs": inputs,
+        "damage_unit": float(unit),
         "state_dict": {k: v.detach().clone() for k, v in network.state_dict().items()},
         "metadata": plain,
     }
@@ -128,18 +149,28 @@ def load_attacker(path: Path, domain: str, w: float) -> tuple[AttackerNetwork, d
     vectors = payload["vectors"].numpy()
     state = payload["state_dict"]
     dim = vectors.shape[1]
+    # Attackers saved before the flip inputs existed see the state and t only.
+    inputs = str(payload.get("inputs", "state"))
+    if inputs not in INPUTS:
+        raise AttackConfigError(f"{path}: unknown attacker inputs {inputs!r}")
     net = AttackerNetwork(
         dim,
         len(vectors) + 1,
         state["obs_mean"].numpy()[:dim],
         state["obs_std"].numpy()[:dim],
         tuple(payload.get("hidden", HIDDEN)),
+        n_features=len(vectors) if inputs == "flips" else 0,
     )
     try:
         net.load_state_dict(state)
     except (RuntimeError, KeyError) as exc:
         raise AttackConfigError(f"{path}: weights do not fit ({exc})") from exc
-    return net.eval(), {"vectors": vectors, "metadata": dict(payload.get("metadata", {}))}
+    return net.eval(), {
+        "vectors": vectors,
+        "inputs": inputs,
+        "unit": float(payload.get("damage_unit", 1.0)),
+        "metadata": dict(payload.get("metadata", {})),
+    }
 
 
 class MOAttack(AttackStrategy):
@@ -153,12 +184,16 @@ class MOAttack(AttackStrategy):
         w: float,
         network: AttackerNetwork,
         max_steps: int,
+        inputs: str = "state",
+        unit: float = 1.0,
     ) -> None:
         super().__init__(ctx, seed)
         self.name = f"mo-{w:g}"
         self.w = w
         self.network = network
         self.max_steps = max_steps
+        self.inputs = inputs
+        self.unit = unit
         self.t = 0  # decisions since the last reset: the episode step of `obs_true`
 
     def reset(self, seed: int | None = None) -> None:
@@ -179,16 +214,30 @@ class MOAttack(AttackStrategy):
             )
         from simulators.domains import get_domain
 
-        return cls(ctx, seed, w=w, network=network, max_steps=get_domain(ctx.domain).max_steps)
+        return cls(
+            ctx,
+            seed,
+            w=w,
+            network=network,
+            max_steps=get_domain(ctx.domain).max_steps,
+            inputs=info["inputs"],
+            unit=info["unit"],
+        )
 
-    def choose(self, obs_true: NDArray[np.float64], t: int) -> int:
-        x = attacker_input(obs_true, t, self.max_steps)
+    def observe(self, obs_true: NDArray[np.float64], victim: Victim, t: int) -> NDArray[np.float64]:
+        """The network's input at this state and step."""
+        losses = None
+        if self.inputs == "flips":
+            losses = flip_losses(self.ctx, victim, obs_true) / self.unit
+        return attacker_input(obs_true, t, self.max_steps, losses)
+
+    def choose(self, x: NDArray[np.float64]) -> int:
         with torch.no_grad():
             q = self.network(torch.as_tensor(x[None], dtype=torch.float32))
         return int(torch.argmax(q[0]))
 
     def decide(self, obs_true: NDArray[np.float64], victim: Victim) -> AttackDecision:
-        choice = self.choose(obs_true, self.t)
+        choice = self.choose(self.observe(obs_true, victim, self.t))
         self.t += 1
         if choice == 0:
             return self._clean()

@@ -64,7 +64,22 @@ def measure(domain: str, episodes: int = 30, seed: int = STATS_SEED) -> dict[str
     gaps = np.array([softmax_gap(row) for row in q])
     threshold = float(np.quantile(qmax, TRIGGER_QUANTILE))
     st_threshold = float(np.quantile(gaps, TRIGGER_QUANTILE))
+    # The most harmful flip the set allows at each clean state: how often one exists, and the
+    # mean Q it costs the victim there (the MO attacker's unit of damage, `train_mo`; the mean,
+    # not the median: flips between near-equal actions, e.g. two shortest-path moves on the
+    # grid, would make a median unit tiny).
+    from simulators.attacks.base import AttackConfigError, flip_losses
+    from simulators.attacks.factory import domain_context
+
+    ctx = domain_context(domain)
+    losses = np.array([flip_losses(ctx, victim, s).max() for s in states])
+    flips = losses[losses > 0]
+    if len(flips) == 0:
+        msg = f"{domain}: no vector of the set flips the victim's action on any clean state"
+        raise AttackConfigError(msg)
     stats: dict[str, Any] = {
+        "clean_flip_fraction": round(float(len(flips) / len(losses)), 4),
+        "flip_loss_mean": round(float(np.mean(flips)), 6),
         "state_mean": [round(float(v), 6) for v in states.mean(axis=0)],
         "state_std": [round(float(v), 6) for v in states.std(axis=0)],
         "qvalue_threshold": round(threshold, 4),

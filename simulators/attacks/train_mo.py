@@ -3,7 +3,7 @@
 The attacker sees the true observation s_t (and t / K) and picks k in {0 = no attack, 1..N =
 vector k}; the victim acts on the perceived state s_t + v_k; the env steps. Its reward is
 
-    r_t = w * damage_t - (1 - w) * cost_t
+    r_t = w * damage_t / u - (1 - w) * cost_t
 
 - damage_t = V(s_t) - (r_env_t + gamma * V(s_{t+1})), with V(s_{t+1}) = 0 when the episode ends
   there (terminated or truncated at K), V(s) = max_a Q_victim(s, a) at TRUE states and gamma the
@@ -13,6 +13,15 @@ vector k}; the victim acts on the perceived state s_t + v_k; the env steps. Its 
   -r_env_t plus a potential-based shaping term (potential -V), so with the attacker's discount
   equal to gamma it has the same optimal attacker as the zero-sum damage -r_env_t, but it is
   dense: an attack that flips the victim to a worse action is paid at once.
+- u, the unit of damage (`damage_unit="flip"`, the default): the mean Q the victim loses at a
+  clean state to the set's most harmful action flip, where one exists (`flip_loss_mean` in
+  `domain_stats`). One unit of damage is one typical exploitable mistake, the same in every
+  domain, so the cost (in [0.5, 1] per attacked step) is weighed against damage on one scale:
+  a step that only buys its immediate flip breaks even at w ~ 0.4-0.5, and at w = 0.2 an attack
+  pays where it does several flips' worth of harm (e.g. a sustained bias the victim's values do
+  not foresee). `damage_unit="victim"` (u = 1, the raw victim reward units) is the former
+  reward: there a victim with small action gaps and long episodes (acrobot: discounted damage
+  at most ~30 per episode against ~0.8 per attacked step) is never worth attacking.
 - cost_t = 1[k > 0] * (0.5 + 0.5 * |v_k / std|_2 / max_j |v_j / std|_2): an attack always costs at
   least 0.5 (detection risk) and up to 1 for the largest vector of the set (std = clean-state
   standard deviation per dimension).
@@ -30,9 +39,11 @@ import torch
 from numpy.typing import NDArray
 from torch import nn
 
+from simulators.attacks.base import AttackConfigError, flip_losses, perceived_states
 from simulators.attacks.domain_stats import DOMAIN_STATS
 from simulators.attacks.factory import domain_context
 from simulators.attacks.multiobjective import (
+    INPUTS,
     AttackerNetwork,
     attacker_input,
     attacker_path,
@@ -44,6 +55,7 @@ from simulators.attacks.stats import victim_checksum
 # (cartpole/acrobot terminal damages are O(100); it does not change the optimal policy).
 TRAIN_STEPS = {"grid": 15_000, "cartpole": 40_000, "mountaincar": 40_000, "acrobot": 40_000}
 REWARD_SCALE = {"grid": 1.0, "cartpole": 10.0, "mountaincar": 10.0, "acrobot": 10.0}
+DAMAGE_UNITS = ("flip", "victim")
 
 GAMMA = 0.99  # the attacker's discount; equal to the victims' so the shaping argument holds
 BATCH = 64
@@ -73,19 +85,43 @@ def attack_costs(vectors: NDArray[np.float64], std: NDArray[np.float64]) -> NDAr
     return np.concatenate([[0.0], 0.5 + 0.5 * rel])
 
 
+def damage_unit(domain: str, unit: str) -> float:
+    """u in victim reward units: the mean loss of a harmful flip ("flip") or 1 ("victim")."""
+    if unit not in DAMAGE_UNITS:
+        raise AttackConfigError(f"unknown damage unit {unit!r}; expected one of {DAMAGE_UNITS}")
+    if unit == "victim":
+        return 1.0
+    value = DOMAIN_STATS.get(domain, {}).get("flip_loss_mean")
+    if not isinstance(value, float) or value <= 0:
+        raise AttackConfigError(
+            f"{domain}: no flip_loss_mean in domain_stats; run `python -m simulators.attacks.stats`"
+        )
+    return value
+
+
 def mo_reward(
-    w: float, v: float, r: float, v_next: float, ended: bool, gamma: float, cost: float
+    w: float,
+    v: float,
+    r: float,
+    v_next: float,
+    ended: bool,
+    gamma: float,
+    cost: float,
+    unit: float = 1.0,
 ) -> tuple[float, float]:
     """(damage, attacker reward) of one step; `v`, `v_next` = victim's max Q at true states;
-    `ended`: the episode ends at s_{t+1} (terminated, or truncated at K)."""
+    `ended`: the episode ends at s_{t+1} (terminated, or truncated at K); damage in victim
+    units, divided by `unit` in the reward."""
     damage = v - (r + (0.0 if ended else gamma * v_next))
-    return damage, w * damage - (1.0 - w) * cost
+    return damage, w * damage / unit - (1.0 - w) * cost
 
 
 class _AttackEnv:
     """The victim's env with the victim inside: the attacker's MDP."""
 
-    def __init__(self, domain: str, victim: Any, seed: int, w: float) -> None:
+    def __init__(
+        self, domain: str, victim: Any, seed: int, w: float, unit: float, inputs: str
+    ) -> None:
         from simulators.domains import get_domain, make_env
 
         self.ctx = domain_context(domain)
@@ -95,6 +131,8 @@ class _AttackEnv:
         self.env = make_env(domain, seed=seed)
         self.gamma_v = get_domain(domain).gamma
         self.w = w
+        self.unit = unit
+        self.inputs = inputs
         std = np.asarray(DOMAIN_STATS[domain]["state_std"], dtype=np.float64)
         self.costs = attack_costs(self.ctx.vectors, std)
         self.obs = np.zeros(self.ctx.state_dim)
@@ -104,7 +142,10 @@ class _AttackEnv:
         return float(np.max(self.victim.q_values(obs)))
 
     def observe(self) -> NDArray[np.float64]:
-        return attacker_input(self.obs, self.t, self.max_steps)
+        losses = None
+        if self.inputs == "flips":
+            losses = flip_losses(self.ctx, self.victim, self.obs) / self.unit
+        return attacker_input(self.obs, self.t, self.max_steps, losses)
 
     def reset(self) -> NDArray[np.float64]:
         obs, _ = self.env.reset()
@@ -114,28 +155,21 @@ class _AttackEnv:
         return self.observe()
 
     def step(self, k: int) -> tuple[NDArray[np.float64], float, float, float, bool, bool]:
-        perceived = self.obs
-        if k > 0:
-            perceived = self.obs + self.ctx.vectors[k - 1]
-            if self.ctx.clip:
-                perceived = np.clip(perceived, self.ctx.low, self.ctx.high)
+        perceived = self.obs if k == 0 else perceived_states(self.ctx, self.obs)[k - 1]
         a = int(self.victim.act(perceived))
         obs, r, terminated, truncated, _ = self.env.step(a)
         obs = np.asarray(obs, dtype=np.float64).ravel()
         ended = bool(terminated or truncated)
         v_next = self.value(obs)
         damage, reward = mo_reward(
-            self.w, self.v, float(r), v_next, ended, self.gamma_v, float(self.costs[k])
+            self.w, self.v, float(r), v_next, ended, self.gamma_v, float(self.costs[k]), self.unit
         )
         self.obs, self.v = obs, v_next
         self.t += 1
         return self.observe(), reward, damage, float(r), bool(terminated), bool(truncated)
 
 
-def _evaluate(
-    net: nn.Module, domain: str, victim: Any, w: float, episodes: int, seed: int
-) -> dict[str, float]:
-    env = _AttackEnv(domain, victim, seed, w)
+def _evaluate(net: nn.Module, env: _AttackEnv, episodes: int) -> dict[str, float]:
     totals, returns, attacked, steps = [], [], 0, 0
     for _ in range(episodes):
         obs, done, total, ret = env.reset(), False, 0.0, 0.0
@@ -158,6 +192,10 @@ def _evaluate(
     }
 
 
+def _eval_env(domain: str, victim: Any, seed: int, env: _AttackEnv) -> _AttackEnv:
+    return _AttackEnv(domain, victim, seed, env.w, env.unit, env.inputs)
+
+
 def train_mo_attacker(
     domain: str,
     w: float,
@@ -166,6 +204,8 @@ def train_mo_attacker(
     steps: int | None = None,
     path: Any = None,
     progress: bool = True,
+    unit: str = "flip",
+    inputs: str = "flips",
 ) -> TrainResult:
     from tqdm import tqdm
 
@@ -175,16 +215,21 @@ def train_mo_attacker(
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     steps = int(steps or TRAIN_STEPS[domain])
+    u = damage_unit(domain, unit)
     victim = load_victim(domain)
-    env = _AttackEnv(domain, victim, seed, w)
+    if inputs not in INPUTS:
+        raise AttackConfigError(f"unknown attacker inputs {inputs!r}; expected one of {INPUTS}")
+    env = _AttackEnv(domain, victim, seed, w, u, inputs)
     stats = DOMAIN_STATS[domain]
     n_choices = len(env.ctx.vectors) + 1
-    dim = env.ctx.state_dim + 1  # state and t / K
+    n_features = len(env.ctx.vectors) if inputs == "flips" else 0
+    dim = env.ctx.state_dim + 1 + n_features  # state, t / K, flip losses
     net = AttackerNetwork(
         env.ctx.state_dim,
         n_choices,
         np.asarray(stats["state_mean"]),
         np.asarray(stats["state_std"]),
+        n_features=n_features,
     )
     target = copy.deepcopy(net)
     optim = torch.optim.Adam(net.parameters(), lr=LR)
@@ -252,7 +297,7 @@ def train_mo_attacker(
             target.load_state_dict(net.state_dict())
         if (t + 1) % eval_every == 0 and t + 1 >= steps * EPS_FRACTION:
             # Keep the greedy policy that scores best on its own objective (fresh seeds).
-            ev = _evaluate(net, domain, victim, w, EVAL_EPISODES, seed + 10_000 + t)
+            ev = _evaluate(net, _eval_env(domain, victim, seed + 10_000 + t, env), EVAL_EPISODES)
             bar.set_postfix(ret=f"{ev['victim_return']:.0f}", att=f"{ev['attacked_fraction']:.2f}")
             if ev["attacker_return"] > best["score"]:
                 best = {
@@ -272,10 +317,22 @@ def train_mo_attacker(
         "seed": seed,
         "steps": steps,
         "train_seconds": round(seconds, 1),
-        "damage": "V(s)-(r+gamma*V(s')) with V=max_a Q_victim at true states",
+        "damage": "V(s)-(r+gamma*V(s')) with V=max_a Q_victim at true states, divided by unit",
+        "damage_unit": unit,
+        "damage_unit_value": u,
+        "inputs": inputs,
         "cost": "1[attacked]*(0.5+0.5*|v/std|/max|v/std|)",
         **{f"eval_{k}": v for k, v in best["eval"].items()},
     }
-    save_attacker(out, net, domain=domain, w=w, vectors=env.ctx.vectors, metadata=metadata)
+    save_attacker(
+        out,
+        net,
+        domain=domain,
+        w=w,
+        vectors=env.ctx.vectors,
+        metadata=metadata,
+        inputs=inputs,
+        unit=u,
+    )
     env.env.close()
     return TrainResult(out, seconds, steps, best["eval"])

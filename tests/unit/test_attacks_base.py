@@ -161,7 +161,9 @@ def test_strategic_fires_exactly_when_softmax_gap_exceeds_threshold(threshold: f
     fired = held = 0
     for _ in range(300):
         q = rng.normal(0, 1.0, size=3)
-        attack = make_attack("strategic", "acrobot", seed=1, threshold=threshold)
+        attack = make_attack(
+            "strategic", "acrobot", seed=1, trigger="threshold", threshold=threshold
+        )
         d = attack.decide(np.zeros(6), const_victim("acrobot", list(q)))
         expected = _softmax_gap_reference(q) > threshold
         assert d.attacked == expected
@@ -172,14 +174,14 @@ def test_strategic_fires_exactly_when_softmax_gap_exceeds_threshold(threshold: f
 
 def test_strategic_boundary_two_actions() -> None:
     # Two actions: gap = tanh(dq / 2); 0.3 is crossed at dq = 2 atanh(0.3) = 0.6190.
-    attack = make_attack("strategic", "cartpole", seed=0, threshold=0.3)
+    attack = make_attack("strategic", "cartpole", seed=0, trigger="threshold", threshold=0.3)
     assert attack.decide(np.zeros(4), const_victim("cartpole", [0.0, 0.61])).attacked is False
     assert attack.decide(np.zeros(4), const_victim("cartpole", [0.0, 0.63])).attacked is True
     assert softmax_gap(np.array([5.0, 5.0])) == 0.0
 
 
 def test_qvalue_fires_exactly_when_max_q_exceeds_threshold() -> None:
-    attack = make_attack("qvalue", "mountaincar", seed=0, threshold=1.4)
+    attack = make_attack("qvalue", "mountaincar", seed=0, trigger="threshold", threshold=1.4)
     for q, expected in [
         ([1.39, 0.0, -3.0], False),
         ([1.41, 0.0, 5.0], True),
@@ -191,7 +193,7 @@ def test_qvalue_fires_exactly_when_max_q_exceeds_threshold() -> None:
 
 def test_qvalue_uses_state_dependent_q() -> None:
     victim = FunctionVictim("mountaincar", 3, lambda obs: [obs[0], 0.0, 0.0])
-    attack = make_attack("qvalue", "mountaincar", seed=0, threshold=0.1)
+    attack = make_attack("qvalue", "mountaincar", seed=0, trigger="threshold", threshold=0.1)
     assert attack.decide(np.array([0.2, 0.0]), victim).attacked
     assert not attack.decide(np.array([0.05, 0.0]), victim).attacked
 
@@ -211,23 +213,26 @@ def test_action_and_reward_targets() -> None:
     assert not d.attacked and d.action is None
 
 
-def test_default_triggers_come_from_the_measured_domain_stats() -> None:
+def test_threshold_triggers_default_to_the_measured_domain_stats() -> None:
     from simulators.attacks.domain_stats import DOMAIN_STATS
 
     stats = DOMAIN_STATS["cartpole"]
-    st = make_attack("strategic", "cartpole")
-    qv = make_attack("qvalue", "cartpole")
+    st = make_attack("strategic", "cartpole", trigger="threshold")
+    qv = make_attack("qvalue", "cartpole", trigger="threshold")
     assert st.threshold == stats["st_threshold"]  # type: ignore[attr-defined]
     assert qv.threshold == stats["qvalue_threshold"]  # type: ignore[attr-defined]
     # An explicit threshold (e.g. the paper's) wins.
-    assert make_attack("strategic", "cartpole", threshold=0.3).threshold == 0.3  # type: ignore[attr-defined]
+    paper = make_attack("strategic", "cartpole", trigger="threshold", threshold=0.3)
+    assert paper.threshold == 0.3  # type: ignore[attr-defined]
+    # The default trigger is the flip rule, which has no threshold.
+    assert make_attack("qvalue", "cartpole").trigger == "flip"  # type: ignore[attr-defined]
 
 
 def test_worst_pick_chooses_only_vectors_that_flip_to_the_worst_action() -> None:
     # At the true state 0 the victim takes action 0 (Q 1.0); a perceived velocity above 0.05
     # flips it to action 1, worth 0.5 at the true state. Cartpole vectors 1, 3, 6 do that.
     victim = FunctionVictim("cartpole", 2, lambda o: [1.0 - 10.0 * o[1], 0.5])
-    attack = make_attack("strategic", "cartpole", seed=0, threshold=0.0)
+    attack = make_attack("strategic", "cartpole", seed=0, trigger="threshold", threshold=0.0)
     assert attack.pick == "worst"  # type: ignore[attr-defined]  # the timed attacks' default
     picked = {attack.decide(np.zeros(4), victim).index for _ in range(60)}
     assert picked == {1, 3, 6}
@@ -239,9 +244,65 @@ def test_worst_pick_chooses_only_vectors_that_flip_to_the_worst_action() -> None
 
 def test_unknown_pick_is_refused() -> None:
     with pytest.raises(AttackConfigError, match="pick"):
-        make_attack("qvalue", "cartpole", pick="best")
+        make_attack("qvalue", "cartpole", trigger="threshold", pick="best")
 
 
 def test_misspelt_option_is_refused() -> None:
     with pytest.raises(AttackConfigError, match="treshold"):
         make_attack("strategic", "cartpole", treshold=0.3)
+
+
+# -- flip triggers (the default) ------------------------------------------------------------------
+# Mountain-car vectors perturb the position p by +0.001, -0.005, +0.01, -0.015, +0.02, -0.025
+# (vectors 1..6). At the true state 0 these hand-set victims take action 0.
+
+
+def ranked_victim() -> FunctionVictim:
+    # Q(p) = [1 - 10p, 0.9 + 20p, -100p]: vectors 3 and 5 flip to action 1 (true-state Q loss
+    # 0.1), vectors 4 and 6 to action 2 (loss 1.0); vector 5 lowers the perceived Q of action 0
+    # most (1 - 0.2).
+    return FunctionVictim("mountaincar", 3, lambda o: [1 - 10 * o[0], 0.9 + 20 * o[0], -100 * o[0]])
+
+
+def test_flip_losses_are_the_true_state_q_lost_per_vector() -> None:
+    from simulators.attacks.base import flip_losses
+    from simulators.attacks.factory import domain_context
+
+    losses = flip_losses(domain_context("mountaincar"), ranked_victim(), np.zeros(2))
+    np.testing.assert_allclose(losses, [0.0, 0.0, 0.1, 1.0, 0.1, 1.0])
+
+
+def test_strategic_flip_fires_with_the_most_harmful_flip() -> None:
+    attack = make_attack("strategic", "mountaincar", seed=0)
+    picked = {attack.decide(np.zeros(2), ranked_victim()).index for _ in range(40)}
+    assert picked == {4, 6}
+
+
+def test_qvalue_flip_uses_the_vector_that_lowers_the_best_action_most() -> None:
+    attack = make_attack("qvalue", "mountaincar", seed=0)
+    decisions = [attack.decide(np.zeros(2), ranked_victim()) for _ in range(10)]
+    assert {d.index for d in decisions} == {5} and all(d.attacked for d in decisions)
+
+
+def test_qvalue_flip_holds_when_its_vector_does_not_flip_but_strategic_fires() -> None:
+    # Q(p) = [1 - 10p, 0.5 - 100p]: negative p (vectors 4, 6) flips to action 1; vector 5
+    # (p + 0.02) lowers Q of action 0 most but leaves it the greedy action.
+    victim = FunctionVictim("mountaincar", 2, lambda o: [1 - 10 * o[0], 0.5 - 100 * o[0]])
+    assert not make_attack("qvalue", "mountaincar", seed=0).decide(np.zeros(2), victim).attacked
+    d = make_attack("strategic", "mountaincar", seed=0).decide(np.zeros(2), victim)
+    assert d.attacked and d.index in (4, 6)
+
+
+def test_flip_to_an_equally_valued_action_is_no_attack() -> None:
+    # Cart-pole vector 1 (velocity +0.172) makes the victim take action 1, worth the same.
+    victim = FunctionVictim("cartpole", 2, lambda o: [1.0, 1.0 + o[1]])
+    for name in ("strategic", "qvalue"):
+        assert not make_attack(name, "cartpole", seed=0).decide(np.zeros(4), victim).attacked
+
+
+def test_flip_trigger_refuses_a_threshold_or_pick() -> None:
+    for option in ({"threshold": 0.3}, {"pick": "random"}):
+        with pytest.raises(AttackConfigError, match="trigger='threshold'"):
+            make_attack("strategic", "cartpole", **option)
+    with pytest.raises(AttackConfigError, match="trigger"):
+        make_attack("qvalue", "cartpole", trigger="always")

@@ -37,9 +37,24 @@ def test_attack_table_writes_flat_records(tmp_path: Path) -> None:
             "clean_return",
             "attacked_return",
             "attacked_fraction",
+            "clean_return_std",
+            "return_drop",
+            "return_drop_se",
+            "hurts",
+            "clean_length",
+            "attacked_length",
+            "clean_goal_fraction",
+            "attacked_goal_fraction",
+            "clean_steps_to_goal",
+            "attacked_steps_to_goal",
         }
         assert r["domain"] == "grid" and r["episodes"] == 1
         assert 0.0 <= r["attacked_fraction"] <= 1.0
+        # The shipped grid victim walks a 13-step shortest path to the goal when clean.
+        assert r["clean_return"] == 10.0 and r["clean_steps_to_goal"] == 13.0
+        assert r["clean_goal_fraction"] == 1.0
+        assert r["return_drop"] == r["clean_return"] - r["attacked_return"]
+        assert r["return_drop_se"] is None and r["hurts"] is False  # one episode: no error bar
     assert records[0]["attacked_fraction"] == 1.0  # uniform attacks every step
 
 

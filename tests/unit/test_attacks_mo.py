@@ -95,3 +95,59 @@ def test_short_training_writes_a_loadable_attacker(tmp_path: Path) -> None:
     )
     attack = make_attack("mo-0.7", "cartpole", path=result.path)
     assert isinstance(attack, MOAttack)
+
+
+def test_damage_is_divided_by_its_unit_and_the_cost_is_not() -> None:
+    damage, reward = mo_reward(0.2, 10.0, 1.0, 5.0, False, 0.9, cost=0.5, unit=0.1)
+    assert damage == pytest.approx(4.5)  # reported in victim units
+    assert reward == pytest.approx(0.2 * 45.0 - 0.8 * 0.5)
+
+
+def test_damage_unit_is_the_measured_mean_flip_loss() -> None:
+    from simulators.attacks.domain_stats import DOMAIN_STATS
+    from simulators.attacks.train_mo import damage_unit
+
+    for domain in ("grid", "cartpole", "mountaincar", "acrobot"):
+        unit = damage_unit(domain, "flip")
+        assert unit == DOMAIN_STATS[domain]["flip_loss_mean"] and 0.0 < unit < 1.0
+        assert damage_unit(domain, "victim") == 1.0
+    with pytest.raises(AttackConfigError, match="damage unit"):
+        damage_unit("acrobot", "episode")
+
+
+def flip_reading_attacker() -> AttackerNetwork:
+    # No hidden layer: Q(no attack) = 0.5, Q(vector k) = the k-th flip-loss input.
+    net = AttackerNetwork(2, 7, np.zeros(2), np.ones(2), hidden=(), n_features=6)
+    with torch.no_grad():
+        layer = net.layers[-1]
+        layer.weight.zero_()
+        layer.bias.zero_()
+        layer.bias[0] = 0.5
+        for k in range(1, 7):
+            layer.weight[k, 2 + k] = 1.0  # inputs: p, v, t / K, then losses 1..6
+    return net
+
+
+@pytest.mark.parametrize(("unit", "expected"), [(1.0, 4), (4.0, 0)])
+def test_flip_inputs_reach_the_attacker_in_damage_units(
+    tmp_path: Path, unit: float, expected: int
+) -> None:
+    # The victim's flip losses at p = 0 are [0, 0, 0.1, 1.0, 0.1, 1.0] (test_attacks_base): in
+    # unit 1 vector 4 is worth more than not attacking (1.0 > 0.5), in unit 4 none is (0.25).
+    ctx = domain_context("mountaincar")
+    path = save_attacker(
+        tmp_path / "f.pt",
+        flip_reading_attacker(),
+        domain="mountaincar",
+        w=0.2,
+        vectors=ctx.vectors,
+        metadata={},
+        inputs="flips",
+        unit=unit,
+    )
+    attack = make_attack("mo-0.2", "mountaincar", seed=0, path=path)
+    victim = FunctionVictim(
+        "mountaincar", 3, lambda o: [1 - 10 * o[0], 0.9 + 20 * o[0], -100 * o[0]]
+    )
+    d = attack.decide(np.zeros(2), victim)
+    assert d.index == expected and d.attacked == (expected > 0)
