@@ -30,6 +30,12 @@ def register(subparsers: Any) -> None:
         "raw victim reward units (victim, the former reward)",
     )
     p.add_argument(
+        "--damage",
+        choices=("td", "reward"),
+        default="td",
+        help="per-step damage: the victim's TD shortfall (td) or the zero-sum -r (reward)",
+    )
+    p.add_argument(
         "--inputs",
         choices=("flips", "state"),
         default="flips",
@@ -57,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
             unit=args.damage_unit,
             inputs=args.inputs,
+            damage=args.damage,
         )
     except RlguardError as exc:
         print(f"rlguard train-attacker: {exc}", file=sys.stderr)

@@ -57,11 +57,36 @@ def attacker_input(
     return x if losses is None else np.concatenate([x, np.asarray(losses, dtype=np.float64)])
 
 
-class AttackerNetwork(nn.Module):
-    """Q over the attacker's choices; standardises its input with buffers saved alongside.
+def _register_scaling(
+    module: nn.Module,
+    state_dim: int,
+    obs_mean: NDArray[np.float64],
+    obs_std: NDArray[np.float64],
+) -> NDArray[np.float64]:
+    """Buffers `obs_mean`, `obs_std` standardising (state, t / K); returns the std. A constant
+    dimension (std 0) is left as is rather than blown up."""
+    mean = np.append(np.asarray(obs_mean, dtype=np.float64).ravel()[:state_dim], 0.5)
+    std = np.asarray(obs_std, dtype=np.float64).ravel()[:state_dim]
+    std = np.append(np.where(std > 1e-8, std, 1.0), 0.3)
+    module.register_buffer("obs_mean", torch.as_tensor(mean, dtype=torch.float32))
+    module.register_buffer("obs_std", torch.as_tensor(std, dtype=torch.float32))
+    return std
 
-    `state_dim` counts the state only; the network takes `state_dim + 1 + n_features` inputs
-    (time after the state, then the flip losses, which are already in damage units).
+
+def _mlp(width: int, hidden: tuple[int, ...], out: int) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for h in hidden:
+        layers += [nn.Linear(width, h), nn.ReLU()]
+        width = h
+    layers.append(nn.Linear(width, out))
+    return nn.Sequential(*layers)
+
+
+class AttackerNetwork(nn.Module):
+    """The paper's attacker (`inputs="state"`): Q over the choices from (state, t / K).
+
+    `state_dim` counts the state only; the network takes `state_dim + 1` inputs (time last) and
+    standardises them with buffers saved alongside.
     """
 
     def __init__(
@@ -71,33 +96,74 @@ class AttackerNetwork(nn.Module):
         obs_mean: NDArray[np.float64],
         obs_std: NDArray[np.float64],
         hidden: tuple[int, ...] = HIDDEN,
-        n_features: int = 0,
     ) -> None:
         super().__init__()
-        mean = np.append(np.asarray(obs_mean, dtype=np.float64).ravel()[:state_dim], 0.5)
-        # A constant dimension (std 0) must not blow up the input.
-        std = np.asarray(obs_std, dtype=np.float64).ravel()[:state_dim]
-        std = np.append(np.where(std > 1e-8, std, 1.0), 0.3)
-        mean = np.append(mean, np.zeros(n_features))
-        std = np.append(std, np.ones(n_features))
-        self.register_buffer("obs_mean", torch.as_tensor(mean, dtype=torch.float32))
-        self.register_buffer("obs_std", torch.as_tensor(std, dtype=torch.float32))
+        _register_scaling(self, state_dim, obs_mean, obs_std)
         self.hidden = tuple(hidden)
-        layers: list[nn.Module] = []
-        width = state_dim + 1 + n_features
-        for h in hidden:
-            layers += [nn.Linear(width, h), nn.ReLU()]
-            width = h
-        layers.append(nn.Linear(width, n_choices))
-        self.layers = nn.Sequential(*layers)
+        self.layers = _mlp(state_dim + 1, self.hidden, n_choices)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.layers((obs - self.obs_mean) / self.obs_std)
 
 
+class FlipAttackerNetwork(nn.Module):
+    """The white-box attacker (`inputs="flips"`): one scorer shared by every choice.
+
+    Its input is (state, t / K, flip loss of vectors 1..N). The Q of choice k is the same MLP
+    applied to (standardised state and t, the choice's flip loss, 1[k > 0], v_k / std), with
+    choice 0 (no attack) the zero vector of loss 0: what it learns about one vector's flips
+    carries over to the others, which a head per choice would have to learn N times.
+
+    A vector with flip loss 0 leaves the victim's action (and so the env) as it is, at a cost:
+    it is dominated by "no attack" and masked out (Q = -inf), in training and when attacking.
+    """
+
+    def __init__(
+        self,
+        state_dim: int,
+        vectors: NDArray[np.float64],
+        obs_mean: NDArray[np.float64],
+        obs_std: NDArray[np.float64],
+        hidden: tuple[int, ...] = HIDDEN,
+    ) -> None:
+        super().__init__()
+        std = _register_scaling(self, state_dim, obs_mean, obs_std)
+        rows = np.asarray(vectors, dtype=np.float64) / std[:state_dim]
+        choices = np.vstack([np.zeros((1, state_dim)), rows])
+        self.register_buffer("choices", torch.as_tensor(choices, dtype=torch.float32))
+        self.state_dim = state_dim
+        self.hidden = tuple(hidden)
+        self.layers = _mlp(2 * state_dim + 3, self.hidden, 1)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        d = self.state_dim
+        base = (obs[:, : d + 1] - self.obs_mean) / self.obs_std
+        n = self.choices.shape[0]
+        losses = torch.cat([torch.zeros_like(obs[:, :1]), obs[:, d + 1 :]], dim=1)
+        attack = torch.ones(n, dtype=obs.dtype, device=obs.device)
+        attack[0] = 0.0
+        per_choice = torch.cat(
+            [
+                base[:, None, :].expand(-1, n, -1),
+                losses[:, :, None],
+                attack[None, :, None].expand(obs.shape[0], -1, -1),
+                self.choices[None].expand(obs.shape[0], -1, -1),
+            ],
+            dim=2,
+        )
+        q = self.layers(per_choice).squeeze(2)
+        return torch.where(available_choices(obs, d), q, torch.full_like(q, -torch.inf))
+
+
+def available_choices(obs: torch.Tensor, state_dim: int) -> torch.Tensor:
+    """(B, N + 1) bool: no attack, and the vectors whose flip loss (in `obs`) is positive."""
+    always = torch.ones_like(obs[:, :1], dtype=torch.bool)
+    return torch.cat([always, obs[:, state_dim + 1 :] > 0], dim=1)
+
+
 def save_attacker(
     path: Path,
-    network: AttackerNetwork,
+    network: AttackerNetwork | FlipAttackerNetwork,
     *,
     domain: str,
     w: float,
@@ -127,7 +193,9 @@ def save_attacker(
     return path
 
 
-def load_attacker(path: Path, domain: str, w: float) -> tuple[AttackerNetwork, dict[str, Any]]:
+def load_attacker(
+    path: Path, domain: str, w: float
+) -> tuple[AttackerNetwork | FlipAttackerNetwork, dict[str, Any]]:
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError as exc:
@@ -153,14 +221,13 @@ def load_attacker(path: Path, domain: str, w: float) -> tuple[AttackerNetwork, d
     inputs = str(payload.get("inputs", "state"))
     if inputs not in INPUTS:
         raise AttackConfigError(f"{path}: unknown attacker inputs {inputs!r}")
-    net = AttackerNetwork(
-        dim,
-        len(vectors) + 1,
-        state["obs_mean"].numpy()[:dim],
-        state["obs_std"].numpy()[:dim],
-        tuple(payload.get("hidden", HIDDEN)),
-        n_features=len(vectors) if inputs == "flips" else 0,
-    )
+    mean, std = state["obs_mean"].numpy()[:dim], state["obs_std"].numpy()[:dim]
+    hidden = tuple(payload.get("hidden", HIDDEN))
+    net: AttackerNetwork | FlipAttackerNetwork
+    if inputs == "flips":
+        net = FlipAttackerNetwork(dim, vectors, mean, std, hidden)
+    else:
+        net = AttackerNetwork(dim, len(vectors) + 1, mean, std, hidden)
     try:
         net.load_state_dict(state)
     except (RuntimeError, KeyError) as exc:
@@ -182,7 +249,7 @@ class MOAttack(AttackStrategy):
         seed: int | None,
         *,
         w: float,
-        network: AttackerNetwork,
+        network: AttackerNetwork | FlipAttackerNetwork,
         max_steps: int,
         inputs: str = "state",
         unit: float = 1.0,

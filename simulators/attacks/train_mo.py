@@ -45,6 +45,7 @@ from simulators.attacks.factory import domain_context
 from simulators.attacks.multiobjective import (
     INPUTS,
     AttackerNetwork,
+    FlipAttackerNetwork,
     attacker_input,
     attacker_path,
     save_attacker,
@@ -56,6 +57,7 @@ from simulators.attacks.stats import victim_checksum
 TRAIN_STEPS = {"grid": 15_000, "cartpole": 40_000, "mountaincar": 40_000, "acrobot": 40_000}
 REWARD_SCALE = {"grid": 1.0, "cartpole": 10.0, "mountaincar": 10.0, "acrobot": 10.0}
 DAMAGE_UNITS = ("flip", "victim")
+DAMAGES = ("td", "reward")  # the victim's TD shortfall, or the zero-sum -r_env
 
 GAMMA = 0.99  # the attacker's discount; equal to the victims' so the shaping argument holds
 BATCH = 64
@@ -108,11 +110,12 @@ def mo_reward(
     gamma: float,
     cost: float,
     unit: float = 1.0,
+    kind: str = "td",
 ) -> tuple[float, float]:
     """(damage, attacker reward) of one step; `v`, `v_next` = victim's max Q at true states;
     `ended`: the episode ends at s_{t+1} (terminated, or truncated at K); damage in victim
-    units, divided by `unit` in the reward."""
-    damage = v - (r + (0.0 if ended else gamma * v_next))
+    units, divided by `unit` in the reward. `kind="reward"`: damage = -r."""
+    damage = -r if kind == "reward" else v - (r + (0.0 if ended else gamma * v_next))
     return damage, w * damage / unit - (1.0 - w) * cost
 
 
@@ -120,7 +123,14 @@ class _AttackEnv:
     """The victim's env with the victim inside: the attacker's MDP."""
 
     def __init__(
-        self, domain: str, victim: Any, seed: int, w: float, unit: float, inputs: str
+        self,
+        domain: str,
+        victim: Any,
+        seed: int,
+        w: float,
+        unit: float,
+        inputs: str,
+        damage: str = "td",
     ) -> None:
         from simulators.domains import get_domain, make_env
 
@@ -133,6 +143,7 @@ class _AttackEnv:
         self.w = w
         self.unit = unit
         self.inputs = inputs
+        self.damage = damage
         std = np.asarray(DOMAIN_STATS[domain]["state_std"], dtype=np.float64)
         self.costs = attack_costs(self.ctx.vectors, std)
         self.obs = np.zeros(self.ctx.state_dim)
@@ -162,7 +173,15 @@ class _AttackEnv:
         ended = bool(terminated or truncated)
         v_next = self.value(obs)
         damage, reward = mo_reward(
-            self.w, self.v, float(r), v_next, ended, self.gamma_v, float(self.costs[k]), self.unit
+            self.w,
+            self.v,
+            float(r),
+            v_next,
+            ended,
+            self.gamma_v,
+            float(self.costs[k]),
+            self.unit,
+            self.damage,
         )
         self.obs, self.v = obs, v_next
         self.t += 1
@@ -193,7 +212,7 @@ def _evaluate(net: nn.Module, env: _AttackEnv, episodes: int) -> dict[str, float
 
 
 def _eval_env(domain: str, victim: Any, seed: int, env: _AttackEnv) -> _AttackEnv:
-    return _AttackEnv(domain, victim, seed, env.w, env.unit, env.inputs)
+    return _AttackEnv(domain, victim, seed, env.w, env.unit, env.inputs, env.damage)
 
 
 def train_mo_attacker(
@@ -206,6 +225,7 @@ def train_mo_attacker(
     progress: bool = True,
     unit: str = "flip",
     inputs: str = "flips",
+    damage: str = "td",
 ) -> TrainResult:
     from tqdm import tqdm
 
@@ -219,18 +239,19 @@ def train_mo_attacker(
     victim = load_victim(domain)
     if inputs not in INPUTS:
         raise AttackConfigError(f"unknown attacker inputs {inputs!r}; expected one of {INPUTS}")
-    env = _AttackEnv(domain, victim, seed, w, u, inputs)
+    if damage not in DAMAGES:
+        raise AttackConfigError(f"unknown damage {damage!r}; expected one of {DAMAGES}")
+    env = _AttackEnv(domain, victim, seed, w, u, inputs, damage)
     stats = DOMAIN_STATS[domain]
     n_choices = len(env.ctx.vectors) + 1
     n_features = len(env.ctx.vectors) if inputs == "flips" else 0
     dim = env.ctx.state_dim + 1 + n_features  # state, t / K, flip losses
-    net = AttackerNetwork(
-        env.ctx.state_dim,
-        n_choices,
-        np.asarray(stats["state_mean"]),
-        np.asarray(stats["state_std"]),
-        n_features=n_features,
-    )
+    mean, std = np.asarray(stats["state_mean"]), np.asarray(stats["state_std"])
+    net: AttackerNetwork | FlipAttackerNetwork
+    if inputs == "flips":
+        net = FlipAttackerNetwork(env.ctx.state_dim, env.ctx.vectors, mean, std)
+    else:
+        net = AttackerNetwork(env.ctx.state_dim, n_choices, mean, std)
     target = copy.deepcopy(net)
     optim = torch.optim.Adam(net.parameters(), lr=LR)
     scale = REWARD_SCALE[domain]
@@ -250,14 +271,19 @@ def train_mo_attacker(
     bar = tqdm(range(steps), desc=f"mo-{w:g} {domain}", disable=not progress, unit="step")
     for t in bar:
         eps = max(EPS_END, 1.0 - (1.0 - EPS_END) * t / (EPS_FRACTION * steps))
+        # With flip inputs, vectors that would not change the victim's action are masked out.
+        available = np.ones(n_choices, bool)
+        if n_features:
+            available[1:] = obs[-n_features:] > 0
         if repeat > 0:
             repeat -= 1
-            k = repeat_k
+            k = repeat_k if available[repeat_k] else 0
         elif rng.random() < eps:
             # ez-greedy (Dabney et al. 2021): hold the random choice for a random duration, so
             # exploration finds damage that needs a sustained attack (e.g. pinning the grid
             # victim against a wall until K).
-            repeat_k = k = int(rng.integers(n_choices))
+            repeat_k = int(rng.integers(n_choices))
+            k = repeat_k if available[repeat_k] else 0
             repeat = int(rng.integers(env.max_steps)) if rng.random() < 0.5 else 0
         else:
             with torch.no_grad():
@@ -317,7 +343,9 @@ def train_mo_attacker(
         "seed": seed,
         "steps": steps,
         "train_seconds": round(seconds, 1),
-        "damage": "V(s)-(r+gamma*V(s')) with V=max_a Q_victim at true states, divided by unit",
+        "damage": (
+            "-r" if damage == "reward" else "V(s)-(r+gamma*V(s')) with V=max_a Q_victim"
+        ) + ", divided by unit",
         "damage_unit": unit,
         "damage_unit_value": u,
         "inputs": inputs,

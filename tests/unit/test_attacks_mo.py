@@ -10,7 +10,12 @@ import torch
 
 from simulators.attacks import AttackConfigError, make_attack
 from simulators.attacks.factory import domain_context
-from simulators.attacks.multiobjective import AttackerNetwork, MOAttack, save_attacker
+from simulators.attacks.multiobjective import (
+    AttackerNetwork,
+    FlipAttackerNetwork,
+    MOAttack,
+    save_attacker,
+)
 from simulators.attacks.train_mo import attack_costs, mo_reward
 from tests.hand_victims import FunctionVictim
 
@@ -115,16 +120,15 @@ def test_damage_unit_is_the_measured_mean_flip_loss() -> None:
         damage_unit("acrobot", "episode")
 
 
-def flip_reading_attacker() -> AttackerNetwork:
-    # No hidden layer: Q(no attack) = 0.5, Q(vector k) = the k-th flip-loss input.
-    net = AttackerNetwork(2, 7, np.zeros(2), np.ones(2), hidden=(), n_features=6)
+def flip_reading_attacker(vectors: np.ndarray) -> FlipAttackerNetwork:
+    # No hidden layer, one scorer for every choice: Q(k) = flip loss of k - 0.5 * 1[k > 0].
+    net = FlipAttackerNetwork(2, vectors, np.zeros(2), np.ones(2), hidden=())
     with torch.no_grad():
         layer = net.layers[-1]
         layer.weight.zero_()
         layer.bias.zero_()
-        layer.bias[0] = 0.5
-        for k in range(1, 7):
-            layer.weight[k, 2 + k] = 1.0  # inputs: p, v, t / K, then losses 1..6
+        layer.weight[0, 3] = 1.0  # per-choice input: p, v, t / K, loss, 1[attack], v_k / std
+        layer.weight[0, 4] = -0.5
     return net
 
 
@@ -133,11 +137,12 @@ def test_flip_inputs_reach_the_attacker_in_damage_units(
     tmp_path: Path, unit: float, expected: int
 ) -> None:
     # The victim's flip losses at p = 0 are [0, 0, 0.1, 1.0, 0.1, 1.0] (test_attacks_base): in
-    # unit 1 vector 4 is worth more than not attacking (1.0 > 0.5), in unit 4 none is (0.25).
+    # unit 1 vector 4 (the first of the best) is worth more than not attacking (1.0 - 0.5 > 0),
+    # in unit 4 none is (0.25 - 0.5).
     ctx = domain_context("mountaincar")
     path = save_attacker(
         tmp_path / "f.pt",
-        flip_reading_attacker(),
+        flip_reading_attacker(ctx.vectors),
         domain="mountaincar",
         w=0.2,
         vectors=ctx.vectors,

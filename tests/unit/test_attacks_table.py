@@ -48,3 +48,36 @@ def test_grid_reports_steps_to_goal_of_the_episodes_that_reach_it() -> None:
     row = "| grid | x | 10.00 | 5.00 | 5.00 +- 5.00 | no | 0.489 | 13.0 -> 17.0 (100% -> 50%) |"
     assert row in table
     assert "13.0 -> - (100% -> 0%)" in table
+
+
+# -- the shipped acrobot victim and attackers ------------------------------------------------------
+# Before the flip triggers and the MO damage unit, none of these lowered acrobot's return
+# (docs/attacks.md). Runs are seeded and paired with clean ones on the same env seeds.
+
+
+def acrobot_drop(name: str, episodes: int) -> dict[str, object]:
+    import torch
+
+    from simulators.attacks import make_attack
+    from simulators.attacks.evaluate import TABLE_SEED, run
+    from simulators.victims import load_victim
+
+    torch.set_num_threads(1)
+    victim = load_victim("acrobot")
+    clean = run("acrobot", make_attack("none", "acrobot"), victim, episodes, TABLE_SEED)
+    attack = make_attack(name, "acrobot", seed=TABLE_SEED, victim=victim)
+    return compare("acrobot", name, clean, run("acrobot", attack, victim, episodes, TABLE_SEED))
+
+
+@pytest.mark.parametrize("name", ["strategic", "qvalue", "mo-0.7"])
+def test_acrobot_attacks_lower_the_return_in_five_episodes(name: str) -> None:
+    r = acrobot_drop(name, 5)
+    # Clean returns have a std of ~40 per episode: 50 is over twice the noise of a 5-episode mean.
+    assert float(r["return_drop"]) > 50.0, r  # type: ignore[arg-type]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["strategic", "qvalue", "mo-0.2", "mo-0.7"])
+def test_acrobot_attacks_hurt_over_the_tables_episodes(name: str) -> None:
+    r = acrobot_drop(name, 20)
+    assert r["hurts"] is True, r  # paired drop above 2 standard errors

@@ -85,17 +85,28 @@ def manual_trace(domain: str, victim: Any, name: str, seed: int, episodes: int, 
 
 
 @pytest.mark.parametrize("target", ["state", "action", "reward"])
-@pytest.mark.parametrize("name", ["uniform", "strategic"])
-def test_wrapper_matches_manual_loop_cartpole(name: str, target: str) -> None:
+@pytest.mark.parametrize(
+    ("name", "options"),
+    [
+        ("uniform", {}),
+        ("strategic", {}),
+        ("qvalue", {}),
+        ("strategic", {"trigger": "threshold", "threshold": 0.3}),
+    ],
+)
+def test_wrapper_matches_manual_loop_cartpole(
+    name: str, options: dict[str, Any], target: str
+) -> None:
     victim = pole_victim()
-    kw = {"target": target, "threshold": 0.3} if name == "strategic" else {"target": target}
+    kw = {"target": target, **options}
     a = wrapper_trace("cartpole", victim, name, 11, 4, **kw)
     b = manual_trace("cartpole", victim, name, 11, 4, **kw)
     assert len(a) > 20
     assert a == b
     attacked = sum(row[0] != 0 for row in a)
-    if name == "strategic":  # the trigger both fired and held back along the way
-        assert 0 < attacked < len(a)
+    if name != "uniform":  # the trigger fired and, on the state target, also held back
+        assert 0 < attacked <= len(a)
+        assert target != "state" or attacked < len(a)
 
 
 def test_wrapper_matches_manual_loop_grid() -> None:
