@@ -195,7 +195,8 @@ def make_attack(
 
     Options: `target` ("state", "action", "reward"), `vectors` (override the domain's set),
     `clip` (keep perceived states in the observation space; default grid only), `reward_delta`
-    (target="reward"); `threshold`, `pick` ("random" or "worst"; strategic, qvalue, uniform);
+    (target="reward"); `trigger` ("flip", the default, or "threshold"; strategic, qvalue),
+    `threshold`, `pick` ("random" or "worst"; with trigger="threshold", `pick` also uniform);
     `epsilon`, `state_std`, `objective` ("q" or "margin"), `steps` (fgsm, pgd); `path` (mo-*:
     attacker checkpoint). `victim` is only checked (domain, `.network`); `decide` takes it.
     Raises `AttackConfigError` for an unknown name, domain, option, target, or an attack that

@@ -343,9 +343,8 @@ def train_mo_attacker(
         "seed": seed,
         "steps": steps,
         "train_seconds": round(seconds, 1),
-        "damage": (
-            "-r" if damage == "reward" else "V(s)-(r+gamma*V(s')) with V=max_a Q_victim"
-        ) + ", divided by unit",
+        "damage": ("-r" if damage == "reward" else "V(s)-(r+gamma*V(s')) with V=max_a Q_victim")
+        + ", divided by unit",
         "damage_unit": unit,
         "damage_unit_value": u,
         "inputs": inputs,
