@@ -110,7 +110,7 @@ class _TimedAttack(RandomVectorAttack):
         if trigger == "threshold" and threshold is None:
             raise AttackConfigError(f"{self.name}: trigger='threshold' needs a threshold")
         self.trigger = trigger
-        self.threshold = None if threshold is None else float(threshold)
+        self.threshold = float("nan") if threshold is None else float(threshold)
 
     def statistic(self, q: NDArray[np.float64]) -> float:
         raise NotImplementedError
@@ -120,8 +120,8 @@ class _TimedAttack(RandomVectorAttack):
         raise NotImplementedError
 
     def should_attack(self, obs_true: NDArray[np.float64], victim: Victim) -> bool:
-        # trigger="threshold" only (`decide` routes "flip" elsewhere), so threshold is set.
-        return self.statistic(_q(victim, obs_true)) > float(self.threshold or 0.0)
+        # trigger="threshold" only: `decide` routes "flip" to `flip_vector`.
+        return self.statistic(_q(victim, obs_true)) > self.threshold
 
     def decide(self, obs_true: NDArray[np.float64], victim: Victim) -> AttackDecision:
         if self.trigger == "threshold":

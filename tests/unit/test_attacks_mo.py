@@ -108,6 +108,13 @@ def test_damage_is_divided_by_its_unit_and_the_cost_is_not() -> None:
     assert reward == pytest.approx(0.2 * 45.0 - 0.8 * 0.5)
 
 
+def test_reward_damage_is_the_victims_lost_reward() -> None:
+    # Zero-sum: the victim's value estimates play no part.
+    damage, reward = mo_reward(0.7, 10.0, -1.0, 5.0, False, 0.9, cost=0.6, unit=0.5, kind="reward")
+    assert damage == pytest.approx(1.0)
+    assert reward == pytest.approx(0.7 * 2.0 - 0.3 * 0.6)
+
+
 def test_damage_unit_is_the_measured_mean_flip_loss() -> None:
     from simulators.attacks.domain_stats import DOMAIN_STATS
     from simulators.attacks.train_mo import damage_unit
