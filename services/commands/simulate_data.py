@@ -6,7 +6,7 @@ test episodes, so that 1 false halt per 100 can be resolved), uniform.txt, strat
 q_attack.txt (our qvalue attack) and multiobj.txt (mo-0.7), N attacked episodes each;
 `DIR/<domain>/w-0.2/` gets copies of the clean files and multiobj.txt (mo-0.2). Then
 `rlguard paper-data DIR --json OUT` runs the paper's evaluation on all of it. Seeded: the same
---seed writes byte-identical files (see simulators/export.py).
+--seed writes byte-identical files (see evaluation/export.py).
 """
 
 from __future__ import annotations
