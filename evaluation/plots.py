@@ -150,11 +150,12 @@ def plot_detector_stream(
                 label=f"{detector} statistic")
     bottom.plot(steps, columns["threshold"], color="tab:red", lw=1.0, ls="--",
                 label="calibrated threshold")
-    if alarms.any():
-        bottom.scatter(steps[alarms], columns["statistic"][alarms], color="red", marker="x",
-                       zorder=3, label="alarm (halt)")
     high = max(float(np.max(columns["threshold"])) * 4, 1.0)
-    bottom.set_ylim(0, min(high, float(np.max(columns["statistic"])) * 1.1 + 1))
+    top_y = min(high, float(np.max(columns["statistic"])) * 1.1 + 1)
+    if alarms.any():  # an alarm far above the threshold is drawn at the top edge
+        bottom.scatter(steps[alarms], np.minimum(columns["statistic"][alarms], 0.97 * top_y),
+                       color="red", marker="x", zorder=3, label="alarm (halt)")
+    bottom.set_ylim(0, top_y)
     bottom.set(xlabel="global step", ylabel="evidence")
     bottom.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
