@@ -36,8 +36,7 @@ reliability: $(STAMP)
 
 # Figures, not pass/fail: ratios against a baseline measured in the same run.
 bench: $(STAMP)
-	$(BIN)/python benchmarks/bench_scoring.py
-	$(BIN)/python benchmarks/bench_bus.py
+	$(BIN)/python benchmarks/run.py --json bench.json
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -1,0 +1,322 @@
+"""Every performance figure in one run, each next to its baseline measured in the same run.
+
+Scoring (the shipped Acrobot partition, k = 1024, width 14) against scikit-learn's
+`KMeans.predict`; k-means fitting (k = 1024 on 25k x 14) against scikit-learn's float64 fit;
+the bus on loopback: a raw echo (bytes republished undecoded, the bus's limit in Python), the
+monitor one message per transition, the monitor on batches of transitions in one and two
+processes; the gated demo. `lost` is published minus scored over every throughput run.
+
+Run: `.venv/bin/python benchmarks/run.py --json bench.json [--transitions 5000]`.
+Writes a flat list of {name, value, unit} and prints the ratios the targets are stated in.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import os
+import queue
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from monitor.detector import Detector
+from monitor.partition import Partition, _exact_sq, run_kmeans
+from protocol import Control, Keys, Transition, encode
+from services.bus import Bus
+from services.demo import free_port, shipped_partition
+from services.settings import BusSettings, DemoSettings, MonitorNodeSettings
+
+DOMAIN = "acrobot"
+Record = dict[str, Any]
+
+
+def record(records: list[Record], name: str, value: float, unit: str) -> float:
+    records.append({"name": name, "value": float(value), "unit": unit})
+    return float(value)
+
+
+def best_time(fn: Callable[[], object], repeats: int = 3) -> float:
+    """The least disturbed of `repeats` runs (the machine is shared)."""
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def clean_like_rows(partition: Partition, n: int, seed: int) -> np.ndarray:
+    """Raw rows near the partition's clean transitions: centroids plus a little noise."""
+    rng = np.random.default_rng(seed)
+    pick = rng.integers(0, partition.k, n)
+    Z = partition.centroids[pick] + 0.05 * rng.normal(size=(n, partition.layout.width))
+    if partition.scaling is None:
+        return Z
+    return Z * partition.scaling.std + partition.scaling.mean
+
+
+# -- scoring ----------------------------------------------------------------------------------
+
+def bench_scoring(records: list[Record], rows: int, single: int) -> None:
+    from sklearn.cluster import KMeans
+
+    partition = Partition.load(shipped_partition(DOMAIN))
+    X = clean_like_rows(partition, rows, seed=0)
+    Z = partition.transform(X)
+    kmeans = KMeans(n_clusters=partition.k, n_init=1, max_iter=1).fit(partition.centroids)
+    kmeans.cluster_centers_ = partition.centroids.copy()
+
+    t_sk = best_time(lambda: kmeans.predict(Z))
+    t_ours = best_time(lambda: partition.nearest(Z))
+    record(records, "sklearn_predict_batch_per_s", rows / t_sk, "rows/s")
+    record(records, "score_batch_per_s", rows / t_ours, "rows/s")
+    # Exactness: the brute-force argmin of the direct distance, lowest index on ties.
+    check = Z[:2000]
+    d2 = np.stack([_exact_sq(check, np.broadcast_to(c, check.shape)) for c in
+                   partition.centroids], axis=1)
+    brute = d2.argmin(axis=1)
+    dist, nearest = partition.nearest(check)
+    mismatched = int(np.sum(nearest != brute)) + int(np.sum(dist != np.sqrt(d2.min(axis=1))))
+    record(records, "score_batch_mismatches_vs_brute_force", mismatched, "rows")
+    one_by_one = np.array([partition.nearest(z[None, :])[1][0] for z in check[:500]])
+    record(records, "score_one_mismatches_vs_batch", int(np.sum(one_by_one != nearest[:500])),
+           "rows")
+
+    few_z = Z[:single]
+    t_sk_one = best_time(lambda: [kmeans.predict(z[None, :]) for z in few_z])
+    record(records, "sklearn_predict_one_us", t_sk_one / single * 1e6, "us")
+    paper = Detector(partition, "centroid/paper").stream()
+    paper.reset(0)
+    few_x = X[:single]
+    t_one = best_time(lambda: [paper.score_one(x) for x in few_x])
+    record(records, "score_one_us", t_one / single * 1e6, "us")
+    for domain in (DOMAIN, "cartpole"):
+        part = partition if domain == DOMAIN else Partition.load(shipped_partition(domain))
+        stream = Detector(part).stream()
+        stream.reset(0)
+        xs = clean_like_rows(part, single, seed=1)
+        t_det = best_time(lambda s=stream, xs=xs: [s.score_one(x) for x in xs])
+        suffix = "" if domain == DOMAIN else f"_{domain}"
+        record(records, f"detector_score_one_us{suffix}", t_det / single * 1e6, "us")
+        det = Detector(part)
+        batch = clean_like_rows(part, rows, seed=2)
+        episodes = np.repeat(np.arange(rows // 500 + 1), 500)[:rows]
+        t_det_batch = best_time(lambda d=det, b=batch, e=episodes: d.score_episodes(b, e),
+                                repeats=2)
+        record(records, f"detector_score_batch_per_s{suffix}", rows / t_det_batch, "rows/s")
+
+
+def bench_fit(records: list[Record], rows: int, k: int, max_iter: int) -> None:
+    from sklearn.cluster import KMeans
+
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(rows, 14))
+    t0 = time.perf_counter()
+    km = KMeans(n_clusters=k, n_init=1, max_iter=max_iter, random_state=0,
+                algorithm="lloyd").fit(X)
+    record(records, "sklearn_fit_s", time.perf_counter() - t0, "s")
+    record(records, "sklearn_fit_inertia", km.inertia_, "")
+    t0 = time.perf_counter()
+    _, _, inertia = run_kmeans(X, k, seed=0, max_iter=max_iter)
+    record(records, "fit_s", time.perf_counter() - t0, "s")
+    record(records, "fit_inertia", inertia, "")
+
+
+# -- the bus ----------------------------------------------------------------------------------
+
+def _raw_echo(endpoint: str, run_id: str) -> None:
+    """Republish every perceived payload on the score key, undecoded (the bus's own cost)."""
+    keys = Keys(run_id)
+    with Bus(BusSettings(mode="client", connect=[endpoint])) as bus:
+        bus.prepare(keys.score)
+        bus.subscribe(keys.perceived_stream, "stream")
+        bus.subscribe(keys.control("monitor"), "control")
+        bus.announce(run_id, "monitor")
+        while True:
+            delivery = bus.inbox.get()
+            if delivery.channel == "control":
+                return
+            bus.publish_raw(keys.score, delivery.payload)
+
+
+def _monitor(endpoint: str, run_id: str, partition: str) -> None:
+    from services.runner import run_node
+
+    run_node(MonitorNodeSettings(run_id=run_id, partition=Path(partition),
+                                 bus=BusSettings(mode="client", connect=[endpoint]),
+                                 idle_timeout_s=120))
+
+
+class Served:
+    """A node in its own process (as deployed), stopped through the bus."""
+
+    def __init__(self, target: Callable[..., None], *args: str) -> None:
+        ctx = multiprocessing.get_context("spawn")
+        self.process = ctx.Process(target=target, args=args, daemon=True)
+        self.process.start()
+
+    def stop(self, bus: Bus, run_id: str) -> None:
+        bus.publish(Keys(run_id).control("monitor"), Control(run_id=_concrete(run_id),
+                                                             command="stop"))
+        self.process.join(timeout=10)
+        if self.process.is_alive():
+            self.process.terminate()
+            self.process.join(timeout=5)
+
+
+def _concrete(run_id: str) -> str:
+    return "bench" if run_id == "*" else run_id
+
+
+def stream_payloads(partition: Partition, run_id: str, n: int) -> list[bytes]:
+    X = clean_like_rows(partition, n, seed=4)
+    sd = partition.layout.state_dim
+    return [encode(Transition(run_id=run_id, episode=0, step=i, global_step=i,
+                              s=x[:sd].tolist(), a=max(round(x[sd]), 0),
+                              s_next=x[sd + 1 : 2 * sd + 1].tolist(), r=-1.0,
+                              terminated=False, truncated=False))
+            for i, x in enumerate(X)]
+
+
+def drain(bus: Bus, expected: int, timeout_s: float) -> int:
+    """Replies received, waiting at most `timeout_s` after the last one."""
+    got = 0
+    while got < expected:
+        try:
+            bus.inbox.get(timeout=timeout_s)
+        except queue.Empty:
+            break
+        got += 1
+    return got
+
+
+def throughput_and_rtt(bus: Bus, key: str, payloads: list[bytes], pings: int
+                       ) -> tuple[float, np.ndarray, int]:
+    """(replies/s over a burst, round trips in us one at a time, lost)."""
+    t0 = time.perf_counter()
+    for payload in payloads:
+        bus.publish_raw(key, payload)
+    got = drain(bus, len(payloads), timeout_s=10)
+    rate = got / (time.perf_counter() - t0)
+    lost = len(payloads) - got
+    rtts = []
+    for payload in payloads[:pings]:
+        t1 = time.perf_counter()
+        bus.publish_raw(key, payload)
+        if drain(bus, 1, timeout_s=10) != 1:
+            lost += 1
+            continue
+        rtts.append((time.perf_counter() - t1) * 1e6)
+    return rate, np.asarray(rtts), lost
+
+
+def bench_bus(records: list[Record], n: int, pings: int) -> int:
+    partition = Partition.load(shipped_partition(DOMAIN))
+    path = str(shipped_partition(DOMAIN))
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    client = BusSettings(mode="client", connect=[endpoint])
+    lost_total = 0
+    with Bus(BusSettings(mode="router", listen=[endpoint], connect=[])), Bus(client) as bus:
+        for label, target in (("raw_echo", _raw_echo), ("monitor", _monitor)):
+            run_id = f"bench-{label.replace('_', '-')}"
+            keys = Keys(run_id)
+            args = (endpoint, run_id) if target is _raw_echo else (endpoint, run_id, path)
+            node = Served(target, *args)
+            bus.subscribe(keys.score, label)
+            bus.prepare(keys.perceived_stream, keys.control("monitor"))
+            if bus.await_nodes(run_id, ["monitor"], timeout_s=60):
+                msg = f"{label}: the node did not come up"
+                raise RuntimeError(msg)
+            bus.await_subscribers(keys.perceived_stream, timeout_s=20)
+            payloads = stream_payloads(partition, run_id, n)
+            try:
+                rate, rtts, lost = throughput_and_rtt(bus, keys.perceived_stream, payloads,
+                                                      pings)
+            finally:
+                node.stop(bus, run_id)
+            lost_total += lost
+            record(records, f"{label}_per_s", rate, "transitions/s")
+            record(records, f"{label}_rtt_p50_us", float(np.median(rtts)), "us")
+            record(records, f"{label}_rtt_p99_us", float(np.percentile(rtts, 99)), "us")
+    return lost_total
+
+
+def bench_demo(records: list[Record]) -> None:
+    import io
+
+    from services.demo import run_demo
+
+    summary = run_demo(DemoSettings(domain=DOMAIN, clean_episodes=2, attack_episodes=1),
+                       out=io.StringIO())
+    record(records, "demo_steps_per_s", summary["timings_s"]["steps_per_s"], "steps/s")
+
+
+# -- report -----------------------------------------------------------------------------------
+
+RATIOS = (
+    ("monitor_per_s", "raw_echo_per_s", ">=", 0.5),
+    ("monitor_rtt_p99_us", "raw_echo_rtt_p99_us", "<=", 1.5),
+    ("monitor_batched_per_s", "raw_echo_per_s", ">=", 5.0),
+    ("monitor_2proc_batched_per_s", "monitor_batched_per_s", ">=", 1.0),
+    ("score_batch_per_s", "sklearn_predict_batch_per_s", ">=", 2.0),
+    ("fit_s", "sklearn_fit_s", "<=", 1.0),
+    ("fit_inertia", "sklearn_fit_inertia", "<=", 1.01),
+)
+ABSOLUTE = (("score_one_us", "<=", 15.0), ("demo_steps_per_s", ">=", 1000.0), ("lost", "<=", 0))
+
+
+def report(records: list[Record]) -> None:
+    values = {r["name"]: r["value"] for r in records}
+    for r in records:
+        print(f"{r['name']:44s} {r['value']:14,.2f} {r['unit']}")
+    print()
+    for name, base, op, target in RATIOS:
+        if name in values and base in values and values[base]:
+            ratio = values[name] / values[base]
+            met = ratio >= target if op == ">=" else ratio <= target
+            print(f"{name} / {base} = {ratio:.2f}  (target {op} {target})  "
+                  f"{'met' if met else 'MISSED'}")
+    for name, op, target in ABSOLUTE:
+        if name in values:
+            met = values[name] >= target if op == ">=" else values[name] <= target
+            print(f"{name} = {values[name]:,.2f}  (target {op} {target:g})  "
+                  f"{'met' if met else 'MISSED'}")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--json", type=Path, help="write the records here")
+    parser.add_argument("--transitions", type=int, default=5000)
+    parser.add_argument("--pings", type=int, default=500)
+    parser.add_argument("--rows", type=int, default=25_000)
+    parser.add_argument("--single", type=int, default=2000)
+    parser.add_argument("--fit-iter", type=int, default=100)
+    parser.add_argument("--skip", nargs="*", default=[],
+                        choices=["scoring", "fit", "bus", "demo"])
+    args = parser.parse_args()
+    os.environ.setdefault("RUST_LOG", "error")
+    records: list[Record] = []
+    record(records, "cpu_count", os.cpu_count() or 0, "cores")
+    record(records, "load_average_1min", os.getloadavg()[0], "")
+    if "scoring" not in args.skip:
+        bench_scoring(records, args.rows, args.single)
+    if "fit" not in args.skip:
+        bench_fit(records, args.rows, 1024, args.fit_iter)
+    if "bus" not in args.skip:
+        record(records, "lost", bench_bus(records, args.transitions, args.pings), "transitions")
+    if "demo" not in args.skip:
+        bench_demo(records)
+    report(records)
+    if args.json is not None:
+        args.json.write_text(json.dumps(records, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
