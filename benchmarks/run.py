@@ -26,7 +26,8 @@ from typing import Any
 import numpy as np
 
 from monitor.detector import Detector
-from monitor.partition import Partition, _exact_sq, run_kmeans
+from monitor.nearest import exact_sq
+from monitor.partition import Partition, run_kmeans
 from protocol import Control, Keys, Transition, encode
 from services.bus import Bus
 from services.demo import free_port, shipped_partition
@@ -65,7 +66,14 @@ def clean_like_rows(partition: Partition, n: int, seed: int) -> np.ndarray:
 
 def bench_scoring(records: list[Record], rows: int, single: int) -> None:
     from sklearn.cluster import KMeans
+    from threadpoolctl import threadpool_limits
 
+    # One BLAS thread for both, as the monitor node runs (threads only spin on a shared box).
+    with threadpool_limits(limits=1, user_api="blas"):
+        _bench_scoring(records, rows, single, KMeans)
+
+
+def _bench_scoring(records: list[Record], rows: int, single: int, KMeans: type) -> None:
     partition = Partition.load(shipped_partition(DOMAIN))
     X = clean_like_rows(partition, rows, seed=0)
     Z = partition.transform(X)
@@ -78,7 +86,7 @@ def bench_scoring(records: list[Record], rows: int, single: int) -> None:
     record(records, "score_batch_per_s", rows / t_ours, "rows/s")
     # Exactness: the brute-force argmin of the direct distance, lowest index on ties.
     check = Z[:2000]
-    d2 = np.stack([_exact_sq(check, np.broadcast_to(c, check.shape)) for c in
+    d2 = np.stack([exact_sq(check, np.broadcast_to(c, check.shape)) for c in
                    partition.centroids], axis=1)
     brute = d2.argmin(axis=1)
     dist, nearest = partition.nearest(check)

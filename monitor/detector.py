@@ -14,6 +14,7 @@ reproduces the live verdicts bit for bit.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -147,10 +148,20 @@ def step_scores(
     if missing:
         msg = f"partition {p.partition_id} has no fitted and referenced {', '.join(missing)} score"
         raise PartitionError(msg)
+    maha = p.score_models.get("mahalanobis") if "mahalanobis" in needed else None
+    m = getattr(maha, "candidates", 1)
     with np.errstate(over="ignore", invalid="ignore"):
         Z = p.transform(X)
-        dist, nearest = p.nearest(Z)
-        batch = ScoringBatch(X, Z, dist, nearest, p.centroids, p.layout)
+        # One search serves the centroid distance and the Mahalanobis candidates.
+        if len(Z) == 1:
+            j, d2 = p.search.one(Z[0], m)
+            cand = np.array([j], dtype=np.int64)
+            dist = np.array([math.sqrt(d2[0])])
+        else:
+            cand, d2_all = p.search.many(Z, m)
+            dist = np.sqrt(d2_all[:, 0])
+        nearest = cand[:, 0]
+        batch = ScoringBatch(X, Z, dist, nearest, p.centroids, p.layout, candidates=cand)
         values = {s: p.score_models[s].score(batch) for s in needed}
     for s, v in values.items():
         if not np.isfinite(v).all():

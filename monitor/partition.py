@@ -1,10 +1,10 @@
 """The transition-space partition of Algorithm 1: k-means centroids, radii (eq. 6), scoring, file.
 
-Scoring is plain numpy: the per-step path is dominated by fixed per-call cost (scikit-learn's
-`predict` costs ~160 us a call, numpy ~10 us). Candidates come from the expanded form
-`|c|^2 - 2 z.c` with precomputed norms; every centroid within a rounding tolerance of the best
-is then re-checked with the direct `sqrt(sum((z - c)^2))`, summed column by column, so one row
-and the same row inside a batch give bit-identical results (those of a brute-force search).
+Scoring is plain numpy through `monitor.nearest.CentroidSearch`, built once per partition:
+candidates from the expanded form `|c|^2 - 2 z.c` (one float32 GEMM for a batch), every centroid
+within a proven rounding bound of the best re-checked with the direct `sqrt(sum((z - c)^2))`,
+summed column by column, so one row and the same row inside a batch give bit-identical results
+(those of a brute-force search).
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from numpy.typing import ArrayLike, NDArray
 from monitor.conformal import Reference
 from monitor.errors import MonitorError, PartitionError
 from monitor.features import Scaling, TransitionLayout, resolve_scaling
+from monitor.nearest import CentroidSearch, nearest_centroid
 from monitor.scores import CentroidScore, MahalanobisScore, ScoreModel, score_model_from_file
 
 __all__ = [
@@ -39,10 +40,6 @@ __all__ = [
 
 PARTITION_FORMAT_VERSION = 2
 _FORMAT_NAME = "rlguard-partition"
-# Candidate tolerance on squared distance: ~1e5 times the rounding of the expanded form.
-_REL_TOL = 1e-9
-_ABS_TOL = 1e-300
-_CHUNK_ROWS = 4096  # bounds the (rows x k) work matrix to ~32 MB at k = 1024
 _BASE_ARRAYS = ("centroids", "radii", "radii_std", "member_counts", "scaling_mean", "scaling_std")
 _SEP = "__"
 
@@ -120,91 +117,6 @@ class FitStats:
         return cls(**{k: data[k] for k in cls.__dataclass_fields__ if k in data})
 
 
-def nearest_centroid(
-    Z: NDArray[np.float64], centroids: NDArray[np.float64], c_norm2: NDArray[np.float64]
-) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-    """Distance to, and index of, the nearest centroid for each row of Z.
-
-    The result equals the brute-force argmin over all centroids of `_exact_sq` (ties to the
-    lowest index), so it does not depend on how rows are batched: the expanded form only
-    proposes candidates, and every row whose proposal is not unique within a tolerance far
-    above float64 rounding is settled exactly.
-    """
-    n_rows = Z.shape[0]
-    c_max = float(c_norm2.max())
-    if n_rows == 1:
-        d_one, j_one = _nearest_one(Z[0], centroids, c_norm2, c_max)
-        return np.array([d_one]), np.array([j_one], dtype=np.int64)
-    dist = np.empty(n_rows, dtype=np.float64)
-    nearest = np.empty(n_rows, dtype=np.int64)
-    neg2_ct = -2.0 * centroids.T  # scaling by -2 is exact: the same products as -2 (z @ c)
-    for start in range(0, n_rows, _CHUNK_ROWS):
-        z = Z[start : start + _CHUNK_ROWS]
-        # |z|^2 is the same for every centroid of a row, so it is left out of the ranking.
-        approx = z @ neg2_ct
-        approx += c_norm2
-        best = approx.argmin(axis=1)
-        rows = np.arange(len(z))
-        tol = _REL_TOL * (np.einsum("ij,ij->i", z, z) + c_max) + _ABS_TOL
-        best_val = approx[rows, best]
-        # A row is ambiguous when its runner-up is within tol: found with one more min pass.
-        approx[rows, best] = np.inf
-        runner_up = approx.min(axis=1)
-        approx[rows, best] = best_val
-        ambiguous = np.flatnonzero(runner_up <= best_val + tol)
-        if ambiguous.size:
-            mask = approx[ambiguous] <= (best_val[ambiguous] + tol[ambiguous])[:, None]
-            r, c = np.nonzero(mask)
-            d2 = _exact_sq(z[ambiguous[r]], centroids[c])
-            order = np.lexsort((c, d2, r))  # by row, then distance, then centroid index
-            first = np.unique(r[order], return_index=True)[1]
-            best[ambiguous] = c[order][first]
-        dist[start : start + len(z)] = np.sqrt(_exact_sq(z, centroids[best]))
-        nearest[start : start + len(z)] = best
-    return dist, nearest
-
-
-def _nearest_one(
-    z: NDArray[np.float64],
-    centroids: NDArray[np.float64],
-    c_norm2: NDArray[np.float64],
-    c_max: float,
-) -> tuple[float, int]:
-    """The one-row path of `nearest_centroid`: same answer, a fraction of the fixed cost."""
-    approx = centroids @ z
-    approx *= -2.0
-    approx += c_norm2
-    best = int(approx.argmin())
-    tol = _REL_TOL * (float(z @ z) + c_max) + _ABS_TOL
-    cand = np.flatnonzero(approx <= approx[best] + tol)
-    zl = z.tolist()
-    best_d2 = math.inf
-    for j in cand.tolist():  # usually one candidate; ascending, so ties keep the lowest index
-        d2 = _exact_sq_py(zl, centroids[j].tolist())
-        if d2 < best_d2:
-            best_d2, best = d2, j
-    return math.sqrt(best_d2), best
-
-
-def _exact_sq_py(a: list[float], b: list[float]) -> float:
-    """`_exact_sq` for one pair in plain floats: the same IEEE operations in the same order."""
-    diff = a[0] - b[0]
-    acc = diff * diff
-    for x, y in zip(a[1:], b[1:], strict=True):
-        diff = x - y
-        acc += diff * diff
-    return acc
-
-
-def _exact_sq(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Row-wise squared distance, summed column by column in a fixed order."""
-    diff = a - b
-    acc = diff[:, 0] * diff[:, 0]
-    for col in range(1, diff.shape[1]):
-        acc += diff[:, col] * diff[:, col]
-    return acc
-
-
 def _centroid_only() -> dict[str, ScoreModel]:
     return {"centroid": CentroidScore()}
 
@@ -235,7 +147,7 @@ class Partition:
     selection: dict[str, Any] = field(default_factory=dict)
     #: What the partition was fitted on and for (spaces, policies): JSON, checksummed.
     meta: dict[str, Any] = field(default_factory=dict)
-    _c_norm2: NDArray[np.float64] = field(init=False, repr=False, compare=False)
+    search: CentroidSearch = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         c = self.centroids
@@ -265,7 +177,7 @@ class Partition:
         if self.deployed is not None and self.deployed not in names:
             msg = f"deployed detector {self.deployed!r} is not among the calibrated ones"
             raise PartitionError(msg)
-        object.__setattr__(self, "_c_norm2", np.einsum("ij,ij->i", c, c))
+        object.__setattr__(self, "search", CentroidSearch(c))
 
     @property
     def k(self) -> int:
@@ -305,7 +217,11 @@ class Partition:
 
     def nearest(self, Z: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
         """(distance, index) of the nearest centroid for scaled rows (exact, batch-independent)."""
-        return nearest_centroid(Z, self.centroids, self._c_norm2)
+        if Z.shape[0] == 1:
+            j, d2 = self.search.one(Z[0])
+            return np.array([math.sqrt(d2[0])]), np.array(j, dtype=np.int64)
+        idx, d2 = self.search.many(Z)
+        return np.sqrt(d2[:, 0]), idx[:, 0]
 
     def score_batch(self, X: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
         """(distance, nearest) arrays for raw rows: the paper's Gamma^C."""

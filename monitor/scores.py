@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 
 from monitor.errors import PartitionError
 from monitor.features import TransitionLayout
+from monitor.nearest import CentroidSearch
 
 __all__ = [
     "BASE_SCORES",
@@ -61,6 +62,14 @@ def _fixed_order_sq_norm(v: NDArray[np.float64]) -> NDArray[np.float64]:
     return acc
 
 
+def _fixed_order_sq_norm_py(v: list[float]) -> float:
+    """`_fixed_order_sq_norm` of one vector in plain floats: the same operations, same order."""
+    acc = v[0] * v[0]
+    for x in v[1:]:
+        acc = acc + x * x
+    return acc
+
+
 @dataclass(eq=False)
 class ScoringBatch:
     """Rows being scored: raw features, the partition's scaled features, nearest centroid."""
@@ -72,6 +81,8 @@ class ScoringBatch:
     centroids: NDArray[np.float64]
     layout: TransitionLayout
     cache: dict[str, Any] = field(default_factory=dict)
+    #: The exact nearest centroids of each row, nearest first, (n, m), when already searched.
+    candidates: NDArray[np.int64] | None = None
 
 
 class ScoreModel(ABC):
@@ -117,30 +128,32 @@ class MahalanobisScore(ScoreModel):
         if self.candidates < 1:
             raise PartitionError("mahalanobis needs at least one candidate cluster")
 
-    def _candidate_search(self, centroids: NDArray[np.float64]
-                          ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """(centroids^T, |c|^2), computed once per partition (the per-step path reuses them)."""
-        cached = getattr(self, "_search", None)
-        if cached is None or cached[0] is not centroids:
-            cached = (centroids, np.ascontiguousarray(centroids.T), _fixed_order_sq_norm(centroids))
-            self._search = cached
-        return cached[1], cached[2]
+    def _candidates(self, batch: ScoringBatch, m: int) -> NDArray[np.int64]:
+        """The m Euclidean-nearest clusters of each row (exact, ties to the lowest index)."""
+        if batch.candidates is not None and batch.candidates.shape[1] >= m:
+            return batch.candidates[:, :m]
+        search = getattr(self, "_search", None)
+        if search is None or search.centroids is not batch.centroids:
+            search = self._search = CentroidSearch(batch.centroids)
+        if len(batch.Z) == 1:
+            return np.array([search.one(batch.Z[0], m)[0]], dtype=np.int64)
+        return search.many(batch.Z, m)[0]
 
     def score(self, batch: ScoringBatch) -> NDArray[np.float64]:
         Z = batch.Z
-        k = self.means.shape[0]
-        m = min(self.candidates, k)
-        c_t, c_norm2 = self._candidate_search(batch.centroids)
+        m = min(self.candidates, self.means.shape[0])
+        cand_all = self._candidates(batch, m)
         out = np.empty(len(Z), dtype=np.float64)
         for start in range(0, len(Z), _CHUNK_ROWS):
             z = Z[start : start + _CHUNK_ROWS]
-            # Stacked row-by-matrix products: each row's candidates do not depend on the batch.
-            approx = c_norm2 - 2.0 * (z[:, None, :] @ c_t)[:, 0, :]
-            cand = np.argpartition(approx, m - 1, axis=1)[:, :m] if m < k else (
-                np.broadcast_to(np.arange(k), (len(z), k)))
+            cand = cand_all[start : start + _CHUNK_ROWS]
             diff = z[:, None, :] - self.means[cand]  # (n, m, w)
+            # Stacked matrix-vector products: each row's values do not depend on the batch.
             y = (self.whiten[cand] @ diff[..., None])[..., 0]
-            out[start : start + len(z)] = np.sqrt(_fixed_order_sq_norm(y).min(axis=1))
+            if len(z) == 1:  # the per-step path: the same sums in plain floats
+                out[start] = math.sqrt(min(_fixed_order_sq_norm_py(v) for v in y[0].tolist()))
+            else:
+                out[start : start + len(z)] = np.sqrt(_fixed_order_sq_norm(y).min(axis=1))
         return out
 
     def params(self) -> dict[str, Any]:

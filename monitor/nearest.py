@@ -1,0 +1,204 @@
+"""Exact nearest centroids: cheap candidates from the expanded form, settled by the direct form.
+
+The answer is defined by the direct squared distance `_exact_sq(z, c) = sum((z - c)^2)`, summed
+column by column in float64: the m nearest centroids of a row are the m smallest of it, ties to
+the lowest index (what a brute-force search returns). That depends on nothing but the row, so
+one row and the same row inside any batch give bit-identical results.
+
+Candidates come from the expanded form `a_j = |c_j|^2 - 2 z.c_j` (|z|^2 is the same for every
+centroid of a row and is left out). With `T` a bound on |a_j + |z|^2 - _exact_sq(z, c_j)|, every
+one of the m nearest satisfies a_j <= a_(m) + 2 T (a_(m) the m-th smallest a), so only those are
+re-checked with the direct form. Batches compute `a` with one float32 GEMM, `[z, 1]` times
+`[[-2 c^T], [|c|^2]]` (half the memory traffic of float64, no pass for the norms); the bound for
+it is `_f32_tolerance` below. One row uses a float64 gemv.
+
+float32 bound, u = 2^-24, w = the width, |z| and |c| Euclidean norms: rounding z, -2c and |c|^2
+to float32 moves each of the w + 1 products by at most (2u + u^2) of its size; their sum, in any
+order, with or without FMA, errs by at most gamma_{w+1} (1 + u)^2 times the sum of their sizes,
+gamma_n = n u / (1 - n u), and that sum is at most 2|z||c| + |c|^2 <= |z|^2 + 2|c|^2. So
+|a_j - exact| < 1.01 (gamma_{w+1} + 6u)(|z|^2 + 2 max|c|^2), and the direct form's own float64
+rounding adds at most 2 (w + 2) 2^-53 times as much. Values beyond 1e15 could overflow float32:
+such rows go the float64 way; an absolute term covers products that underflow.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["CentroidSearch", "exact_sq", "nearest_centroid"]
+
+# float64 candidate tolerance on squared distance: ~1e5 times the rounding of the expanded form.
+_REL_TOL_F64 = 1e-9
+_ABS_TOL_F64 = 1e-300
+_U32 = 2.0**-24
+_U64 = 2.0**-53
+_F32_SAFE = 1e15  # |value| up to this: float32 products and sums of < 1e8 terms stay finite
+_CHUNK_ROWS = 512  # a (512 x 1024) float32 block is 2 MB: stays in cache between passes
+
+
+def _f32_tolerance(width: int) -> float:
+    """T / (|z|^2 + 2 max|c|^2) for the float32 expanded form (see the module docstring)."""
+    terms = width + 1
+    gamma = terms * _U32 / (1.0 - terms * _U32)
+    return 1.01 * (gamma + 6.0 * _U32) + 2.0 * (width + 2) * _U64
+
+
+def exact_sq(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Row-wise squared distance, summed column by column in a fixed order."""
+    diff = a - b
+    acc = diff[:, 0] * diff[:, 0]
+    for col in range(1, diff.shape[1]):
+        acc += diff[:, col] * diff[:, col]
+    return acc
+
+
+def _exact_sq_py(a: list[float], b: list[float]) -> float:
+    """`exact_sq` for one pair in plain floats: the same IEEE operations in the same order."""
+    diff = a[0] - b[0]
+    acc = diff * diff
+    for x, y in zip(a[1:], b[1:], strict=True):
+        diff = x - y
+        acc += diff * diff
+    return acc
+
+
+class CentroidSearch:
+    """The exact m nearest centroids of rows, with everything per-partition computed once."""
+
+    def __init__(self, centroids: NDArray[np.float64]) -> None:
+        self.centroids = np.ascontiguousarray(centroids, dtype=np.float64)
+        self.k, self.width = self.centroids.shape
+        self.c_norm2 = np.einsum("ij,ij->i", self.centroids, self.centroids)
+        self.c_max = float(self.c_norm2.max())
+        self.c_rows = [row.tolist() for row in self.centroids]
+        self._neg2_ct = -2.0 * self.centroids.T  # scaling by -2 is exact
+        self.f32 = bool(np.abs(self.centroids).max() <= _F32_SAFE)
+        # [z, 1] @ [[-2 c^T], [|c|^2]]: the norms ride in the GEMM, no extra pass over (n, k).
+        self._aug32 = np.vstack([self._neg2_ct, self.c_norm2[None, :]]).astype(np.float32)
+        self._tol32 = _f32_tolerance(self.width)
+        self._abs32 = (self.width + 4) * 1e-27
+
+    # -- one row ---------------------------------------------------------------------------
+
+    def one(self, z: NDArray[np.float64], m: int = 1) -> tuple[list[int], list[float]]:
+        """The m nearest of one row, nearest first, and their squared distances."""
+        approx = self.centroids @ z
+        approx *= -2.0
+        approx += self.c_norm2
+        tol = 2.0 * (_REL_TOL_F64 * (float(z @ z) + self.c_max) + _ABS_TOL_F64)
+        m = min(m, self.k)
+        if m == 1:
+            bound = float(approx.min()) + tol
+        else:
+            bound = float(np.partition(approx, m - 1)[m - 1]) + tol
+        cand = np.flatnonzero(approx <= bound).tolist()
+        if len(cand) < m:  # NaN from values that overflow: every centroid is a candidate
+            cand = list(range(self.k))
+        zl = z.tolist()
+        rows = self.c_rows
+        if m == 1 and len(cand) == 1:
+            j = cand[0]
+            return [j], [_exact_sq_py(zl, rows[j])]
+        ranked = sorted((_exact_sq_py(zl, rows[j]), j) for j in cand)[:m]
+        return [j for _, j in ranked], [d2 for d2, _ in ranked]
+
+    # -- batches ---------------------------------------------------------------------------
+
+    def many(self, Z: NDArray[np.float64], m: int = 1
+             ) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+        """(n, m) nearest indices, nearest first, and their (n, m) squared distances."""
+        n = Z.shape[0]
+        m = min(m, self.k)
+        idx = np.empty((n, m), dtype=np.int64)
+        d2 = np.empty((n, m), dtype=np.float64)
+        if n == 0:
+            return idx, d2
+        safe = np.abs(Z).max(axis=1) <= _F32_SAFE if self.f32 else np.zeros(n, dtype=bool)
+        for start in range(0, n, _CHUNK_ROWS):
+            stop = min(start + _CHUNK_ROWS, n)
+            z = Z[start:stop]
+            ok = safe[start:stop]
+            if ok.all():
+                self._chunk(z, m, True, idx[start:stop], d2[start:stop])
+                continue
+            for use32, rows in ((True, np.flatnonzero(ok)), (False, np.flatnonzero(~ok))):
+                if rows.size:
+                    i_part = np.empty((rows.size, m), dtype=np.int64)
+                    d_part = np.empty((rows.size, m), dtype=np.float64)
+                    self._chunk(z[rows], m, use32, i_part, d_part)
+                    idx[start + rows] = i_part
+                    d2[start + rows] = d_part
+        return idx, d2
+
+    def _chunk(self, z: NDArray[np.float64], m: int, use32: bool,
+               idx_out: NDArray[np.int64], d2_out: NDArray[np.float64]) -> None:
+        zz = np.einsum("ij,ij->i", z, z)
+        if use32:
+            z_aug = np.empty((len(z), self.width + 1), dtype=np.float32)
+            z_aug[:, :-1] = z
+            z_aug[:, -1] = 1.0
+            approx = z_aug @ self._aug32
+            tol = 2.0 * (self._tol32 * (zz + 2.0 * self.c_max) + self._abs32)
+        else:
+            approx = z @ self._neg2_ct
+            approx += self.c_norm2
+            tol = 2.0 * (_REL_TOL_F64 * (zz + self.c_max) + _ABS_TOL_F64)
+        rows = np.arange(len(z))
+        # The m smallest by repeated min passes (SIMD, no sort), then the runner-up after them.
+        picked = np.empty((len(z), m), dtype=np.int64)
+        values = np.empty((len(z), m), dtype=approx.dtype)
+        for i in range(m):
+            picked[:, i] = approx.argmin(axis=1)
+            values[:, i] = approx[rows, picked[:, i]]
+            approx[rows, picked[:, i]] = np.inf
+        runner_up = approx.min(axis=1) if m < self.k else np.full(len(z), np.inf)
+        bound = values[:, m - 1].astype(np.float64) + tol
+        # NaN (values that overflow) compares false: such rows are settled by brute force.
+        ambiguous = np.flatnonzero(~(runner_up.astype(np.float64) > bound))
+        d2 = exact_sq(np.repeat(z, m, axis=0), self.centroids[picked.ravel()]).reshape(-1, m)
+        if m > 1:  # the set is exact; its order is the direct distance, then the index
+            order = np.lexsort((picked, d2), axis=1)
+            picked = np.take_along_axis(picked, order, axis=1)
+            d2 = np.take_along_axis(d2, order, axis=1)
+        idx_out[:] = picked
+        d2_out[:] = d2
+        if not ambiguous.size:
+            return
+        for i in range(m):  # the values as they were, for the rows settled exactly
+            approx[ambiguous, picked[ambiguous, i]] = values[ambiguous, i]
+        if use32:  # rounded up to float32: the comparison stays in float32, never below bound
+            b = bound[ambiguous]
+            b32 = b.astype(np.float32)
+            b32 = np.where(b32.astype(np.float64) < b, np.nextafter(b32, np.float32(np.inf)), b32)
+            mask = approx[ambiguous] <= b32[:, None]
+        else:
+            mask = approx[ambiguous] <= bound[ambiguous][:, None]
+        short = np.count_nonzero(mask, axis=1) < m
+        mask[short] = True  # NaN rows: every centroid is a candidate
+        r, c = np.nonzero(mask)
+        d2 = exact_sq(z[ambiguous[r]], self.centroids[c])
+        order = np.lexsort((c, d2, r))  # by row, then distance, then centroid index
+        starts = np.r_[0, np.cumsum(np.bincount(r, minlength=len(ambiguous)))[:-1]]
+        take = (starts[:, None] + np.arange(m)).ravel()
+        idx_out[ambiguous] = c[order][take].reshape(-1, m)
+        d2_out[ambiguous] = d2[order][take].reshape(-1, m)
+
+
+def nearest_centroid(
+    Z: NDArray[np.float64], centroids: NDArray[np.float64], c_norm2: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """Distance to, and index of, the nearest centroid for each row of Z (exact, see above).
+
+    For a one-off search (fitting); a partition keeps its own `CentroidSearch`. `c_norm2` is
+    accepted for the callers' convenience and recomputed identically.
+    """
+    del c_norm2
+    search = CentroidSearch(centroids)
+    if Z.shape[0] == 1:
+        j, d2 = search.one(Z[0])
+        return np.array([math.sqrt(d2[0])]), np.array(j, dtype=np.int64)
+    idx, d2 = search.many(Z)
+    return np.sqrt(d2[:, 0]), idx[:, 0]
