@@ -27,8 +27,10 @@ the calibration says it did not resolve the target.
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -112,6 +114,21 @@ class TailReference:
                 tail = np.exp(-(x - self.maximum) / self.tail_scale) / (self.n + 1.0)
             p = np.where(beyond, tail, p)
         return np.clip(p, _P_FLOOR, 1.0)
+
+    @cached_property
+    def _sorted_list(self) -> list[float]:
+        return self.sorted_scores.tolist()
+
+    def p_value_one(self, score: float) -> float:
+        """`p_values` of one score in plain floats (the same operations; exp stays numpy's)."""
+        s = self._sorted_list
+        m = len(s)
+        if score > s[-1]:
+            tail = np.exp(np.array([-(score - s[-1]) / self.tail_scale]))[0] / (self.n + 1.0)
+            return min(max(float(tail), _P_FLOOR), 1.0)
+        at_least = (m - bisect.bisect_left(s, score)) / m
+        p = (1.0 + self.n * at_least) / (self.n + 1.0)
+        return min(max(p, _P_FLOOR), 1.0)
 
     def evidence(self, scores: ArrayLike) -> NDArray[np.float64]:
         """e = -log p: about Exp(1) on clean transitions, large on surprising ones."""
@@ -198,6 +215,14 @@ class Reference:
             if rows.any():
                 p[rows] = part.p_values(x[rows])
         return p
+
+    @cached_property
+    def _edge_list(self) -> list[float]:
+        return self.edges.tolist()
+
+    def p_value_one(self, score: float, distance: float) -> float:
+        """`p_values` of one row, in plain floats: its stratum's `p_value_one`."""
+        return self.parts[bisect.bisect_right(self._edge_list, distance)].p_value_one(score)
 
     def evidence(self, scores: ArrayLike, distances: ArrayLike | None = None
                  ) -> NDArray[np.float64]:

@@ -28,6 +28,11 @@ from monitor.scores import BASE_SCORES, SCORE_NAMES, ScoringBatch
 if TYPE_CHECKING:
     from monitor.partition import Partition
 
+#: Scores whose one-row path runs in plain floats (the others go through `step_scores`).
+_LEAN_SCORES = ("centroid", "mahalanobis")
+#: Rows with a larger value take the array path, where overflow is handled and reported.
+_LEAN_MAX = 1e100
+
 __all__ = [
     "BatchVerdict",
     "Detector",
@@ -198,6 +203,12 @@ class Detector:
         self.spec = DetectorSpec.parse(chosen)
         self.name = self.spec.name
         self.threshold = partition.threshold_of(self.name)
+        # The one-row path in plain floats serves scores that need only the centroid search.
+        self._lean = self.spec.score in _LEAN_SCORES
+        if self._lean:
+            step_scores(partition, partition.centroids[:1], (self.spec.score,))  # fails now
+        maha = partition.score_models.get("mahalanobis")
+        self._m = getattr(maha, "candidates", 1) if self.spec.score == "mahalanobis" else 1
 
     # -- per-row values -------------------------------------------------------------------
 
@@ -221,6 +232,26 @@ class Detector:
     def step_scores(self, X: NDArray[np.float64]) -> StepScores:
         """Distance, radius, score and p-value of checked rows (no rule, no state)."""
         return step_scores(self.partition, X, (self.spec.score,))[self.spec.score]
+
+    def step_one(self, x: NDArray[np.float64]) -> tuple[float, int, float, float, float]:
+        """(distance, nearest, radius, score, p-value) of one checked row: `step_scores`'s
+        values for it, bit for bit, without its per-call array work where plain floats do."""
+        p = self.partition
+        if self._lean and max(map(abs, x.tolist())) < _LEAN_MAX:
+            z = x if p.scaling is None else (x - p.scaling.mean) / p.scaling.std
+            js, d2s = p.search.one(z, self._m)
+            dist = math.sqrt(d2s[0])
+            if self.spec.score == "mahalanobis":
+                model = p.score_models["mahalanobis"]
+                value = model.score_one(z[None, :], np.array([js]))  # type: ignore[attr-defined]
+            else:
+                value = dist
+            if math.isfinite(value) and math.isfinite(dist):
+                p_value = p.references[self.spec.score].p_value_one(value, dist)
+                return dist, js[0], float(p.radii[js[0]]), value, p_value
+        steps = self.step_scores(x[None, :])  # raises on overflow, as for any batch
+        return (float(steps.distance[0]), int(steps.nearest[0]), float(steps.radius[0]),
+                float(steps.score[0]), float(steps.p_value[0]))
 
     # -- batch and stream -------------------------------------------------------------------
 
@@ -263,10 +294,11 @@ class DetectorStream:
 
     def score_one(self, x: ArrayLike) -> Verdict:
         d = self.detector
-        steps = d.step_scores(d.check(x, 1)[None, :])
-        stat = self.rule.update(float(steps.rule_input(self.rule)[0]))
-        return Verdict(
-            float(steps.distance[0]), int(steps.nearest[0]), float(steps.radius[0]),
-            bool(steps.distance[0] > steps.radius[0]), float(steps.score[0]),
-            float(steps.p_value[0]), stat, d.threshold, stat > d.threshold,
-        )
+        dist, nearest, radius, score, p_value = d.step_one(d.check(x, 1))
+        if self.rule.reads_evidence:
+            value = float(0.0 - np.log(np.array([p_value]))[0])  # as `StepScores.evidence`
+        else:
+            value = dist - radius
+        stat = self.rule.update(value)
+        return Verdict(dist, nearest, radius, dist > radius, score, p_value, stat, d.threshold,
+                       stat > d.threshold)

@@ -74,7 +74,8 @@ class CentroidSearch:
         self.c_norm2 = np.einsum("ij,ij->i", self.centroids, self.centroids)
         self.c_max = float(self.c_norm2.max())
         self.c_rows = [row.tolist() for row in self.centroids]
-        self._neg2_ct = -2.0 * self.centroids.T  # scaling by -2 is exact
+        self._neg2_c = -2.0 * self.centroids  # scaling by -2 is exact
+        self._neg2_ct = self._neg2_c.T
         self.f32 = bool(np.abs(self.centroids).max() <= _F32_SAFE)
         # [z, 1] @ [[-2 c^T], [|c|^2]]: the norms ride in the GEMM, no extra pass over (n, k).
         self._aug32 = np.vstack([self._neg2_ct, self.c_norm2[None, :]]).astype(np.float32)
@@ -85,23 +86,22 @@ class CentroidSearch:
 
     def one(self, z: NDArray[np.float64], m: int = 1) -> tuple[list[int], list[float]]:
         """The m nearest of one row, nearest first, and their squared distances."""
-        approx = self.centroids @ z
-        approx *= -2.0
+        approx = self._neg2_c @ z
         approx += self.c_norm2
         tol = 2.0 * (_REL_TOL_F64 * (float(z @ z) + self.c_max) + _ABS_TOL_F64)
+        zl = z.tolist()
+        rows = self.c_rows
         m = min(m, self.k)
         if m == 1:
-            bound = float(approx.min()) + tol
+            j = int(approx.argmin())
+            if np.count_nonzero(approx <= approx[j] + tol) == 1:
+                return [j], [_exact_sq_py(zl, rows[j])]
+            bound = float(approx[j]) + tol
         else:
             bound = float(np.partition(approx, m - 1)[m - 1]) + tol
         cand = np.flatnonzero(approx <= bound).tolist()
         if len(cand) < m:  # NaN from values that overflow: every centroid is a candidate
             cand = list(range(self.k))
-        zl = z.tolist()
-        rows = self.c_rows
-        if m == 1 and len(cand) == 1:
-            j = cand[0]
-            return [j], [_exact_sq_py(zl, rows[j])]
         ranked = sorted((_exact_sq_py(zl, rows[j]), j) for j in cand)[:m]
         return [j for _, j in ranked], [d2 for d2, _ in ranked]
 

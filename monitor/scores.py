@@ -139,22 +139,30 @@ class MahalanobisScore(ScoreModel):
             return np.array([search.one(batch.Z[0], m)[0]], dtype=np.int64)
         return search.many(batch.Z, m)[0]
 
+    def _whitened(self, z: NDArray[np.float64], cand: NDArray[np.int64]) -> NDArray[np.float64]:
+        """(n, m, w) residuals of rows z (n, w) to their candidates (n, m), each in its shape."""
+        diff = z[:, None, :] - self.means[cand]  # (n, m, w)
+        # Stacked matrix-vector products: each row's values do not depend on the batch.
+        return (self.whiten[cand] @ diff[..., None])[..., 0]
+
     def score(self, batch: ScoringBatch) -> NDArray[np.float64]:
         Z = batch.Z
         m = min(self.candidates, self.means.shape[0])
         cand_all = self._candidates(batch, m)
+        if len(Z) == 1:
+            return np.array([self.score_one(Z, cand_all)])
         out = np.empty(len(Z), dtype=np.float64)
         for start in range(0, len(Z), _CHUNK_ROWS):
-            z = Z[start : start + _CHUNK_ROWS]
-            cand = cand_all[start : start + _CHUNK_ROWS]
-            diff = z[:, None, :] - self.means[cand]  # (n, m, w)
-            # Stacked matrix-vector products: each row's values do not depend on the batch.
-            y = (self.whiten[cand] @ diff[..., None])[..., 0]
-            if len(z) == 1:  # the per-step path: the same sums in plain floats
-                out[start] = math.sqrt(min(_fixed_order_sq_norm_py(v) for v in y[0].tolist()))
-            else:
-                out[start : start + len(z)] = np.sqrt(_fixed_order_sq_norm(y).min(axis=1))
+            y = self._whitened(Z[start : start + _CHUNK_ROWS],
+                               cand_all[start : start + _CHUNK_ROWS])
+            out[start : start + len(y)] = np.sqrt(_fixed_order_sq_norm(y).min(axis=1))
         return out
+
+    def score_one(self, z: NDArray[np.float64], cand: NDArray[np.int64]) -> float:
+        """One row (1, w) with its (1, >= m) candidates: `score`'s value, in plain floats."""
+        m = min(self.candidates, self.means.shape[0])
+        y = self._whitened(z, cand[:, :m])
+        return math.sqrt(min(_fixed_order_sq_norm_py(v) for v in y[0].tolist()))
 
     def params(self) -> dict[str, Any]:
         return {"candidates": int(self.candidates)}
