@@ -28,7 +28,7 @@ import numpy as np
 from monitor.detector import Detector
 from monitor.nearest import exact_sq
 from monitor.partition import Partition, run_kmeans
-from protocol import Control, Keys, Transition, encode
+from protocol import Control, Keys, Transition, TransitionBlock, encode
 from services.bus import Bus
 from services.demo import free_port, shipped_partition
 from services.settings import BusSettings, DemoSettings, MonitorNodeSettings
@@ -192,15 +192,31 @@ def stream_payloads(partition: Partition, run_id: str, n: int) -> list[bytes]:
             for i, x in enumerate(X)]
 
 
-def drain(bus: Bus, expected: int, timeout_s: float) -> int:
-    """Replies received, waiting at most `timeout_s` after the last one."""
+def block_payloads(partition: Partition, run_id: str, n: int, lanes: int) -> list[bytes]:
+    """Blocks of `lanes` rows, one per lane: a vectorised env's steps, `n` rows in all."""
+    X = clean_like_rows(partition, n, seed=5)
+    sd = partition.layout.state_dim
+    out = []
+    for start in range(0, n - lanes + 1, lanes):
+        x = X[start : start + lanes]
+        step = start // lanes
+        out.append(encode(TransitionBlock.pack(
+            run_id, lane=np.arange(lanes), episode=np.zeros(lanes), step=np.full(lanes, step),
+            global_step=np.full(lanes, step), s=x[:, :sd], a=np.maximum(np.rint(x[:, sd]), 0),
+            s_next=x[:, sd + 1 : 2 * sd + 1], r=x[:, 2 * sd + 1],
+            terminated=np.zeros(lanes), truncated=np.zeros(lanes))))
+    return out
+
+
+def drain(bus: Bus, expected: int, timeout_s: float, rows: int = 1) -> int:
+    """Rows answered (`rows` per reply), waiting at most `timeout_s` after the last reply."""
     got = 0
     while got < expected:
         try:
             bus.inbox.get(timeout=timeout_s)
         except queue.Empty:
             break
-        got += 1
+        got += rows
     return got
 
 
@@ -224,7 +240,32 @@ def throughput_and_rtt(bus: Bus, key: str, payloads: list[bytes], pings: int
     return rate, np.asarray(rtts), lost
 
 
-def bench_bus(records: list[Record], n: int, pings: int) -> int:
+def bench_batched(records: list[Record], endpoint: str, bus: Bus, n: int, lanes: int) -> int:
+    """The monitor on blocks of `lanes` transitions: rows scored per second, rows lost."""
+    partition = Partition.load(shipped_partition(DOMAIN))
+    run_id = "bench-batched"
+    keys = Keys(run_id)
+    node = Served(_monitor, endpoint, run_id, str(shipped_partition(DOMAIN)))
+    bus.subscribe(keys.score, "batched")
+    bus.prepare(keys.perceived_stream, keys.control("monitor"))
+    if bus.await_nodes(run_id, ["monitor"], timeout_s=60):
+        raise RuntimeError("batched: the monitor did not come up")
+    bus.await_subscribers(keys.perceived_stream, timeout_s=20)
+    payloads = block_payloads(partition, run_id, n, lanes)
+    try:
+        t0 = time.perf_counter()
+        for payload in payloads:
+            bus.publish_raw(keys.perceived_stream, payload)
+        got = drain(bus, len(payloads) * lanes, timeout_s=10, rows=lanes)
+        rate = got / (time.perf_counter() - t0)
+    finally:
+        node.stop(bus, run_id)
+    record(records, "monitor_batched_per_s", rate, "transitions/s")
+    record(records, "monitor_batched_block_rows", lanes, "rows")
+    return len(payloads) * lanes - got
+
+
+def bench_bus(records: list[Record], n: int, pings: int, batched: int, lanes: int) -> int:
     partition = Partition.load(shipped_partition(DOMAIN))
     path = str(shipped_partition(DOMAIN))
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -252,6 +293,7 @@ def bench_bus(records: list[Record], n: int, pings: int) -> int:
             record(records, f"{label}_per_s", rate, "transitions/s")
             record(records, f"{label}_rtt_p50_us", float(np.median(rtts)), "us")
             record(records, f"{label}_rtt_p99_us", float(np.percentile(rtts, 99)), "us")
+        lost_total += bench_batched(records, endpoint, bus, batched, lanes)
     return lost_total
 
 
@@ -302,6 +344,8 @@ def main() -> int:
     parser.add_argument("--json", type=Path, help="write the records here")
     parser.add_argument("--transitions", type=int, default=5000)
     parser.add_argument("--pings", type=int, default=500)
+    parser.add_argument("--batched", type=int, default=64_000, help="rows sent in blocks")
+    parser.add_argument("--block-rows", type=int, default=64)
     parser.add_argument("--rows", type=int, default=25_000)
     parser.add_argument("--single", type=int, default=2000)
     parser.add_argument("--fit-iter", type=int, default=100)
@@ -317,7 +361,8 @@ def main() -> int:
     if "fit" not in args.skip:
         bench_fit(records, args.rows, 1024, args.fit_iter)
     if "bus" not in args.skip:
-        record(records, "lost", bench_bus(records, args.transitions, args.pings), "transitions")
+        lost = bench_bus(records, args.transitions, args.pings, args.batched, args.block_rows)
+        record(records, "lost", lost, "transitions")
     if "demo" not in args.skip:
         bench_demo(records)
     report(records)

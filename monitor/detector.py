@@ -207,6 +207,7 @@ class Detector:
         self._lean = self.spec.score in _LEAN_SCORES
         if self._lean:
             step_scores(partition, partition.centroids[:1], (self.spec.score,))  # fails now
+        self._rule_kind = self.spec.make_rule()
         maha = partition.score_models.get("mahalanobis")
         self._m = getattr(maha, "candidates", 1) if self.spec.score == "mahalanobis" else 1
 
@@ -269,6 +270,10 @@ class Detector:
         """The online form: one per run, `reset()` at every episode start."""
         return DetectorStream(self)
 
+    def rule_inputs(self, steps: StepScores) -> NDArray[np.float64]:
+        """What the rule reads for each row (evidence, or d - beta_j for the paper's rule)."""
+        return steps.rule_input(self._rule_kind)
+
     def describe(self) -> dict[str, Any]:
         return {"detector": self.name, "threshold": self.threshold,
                 "partition_id": self.partition.partition_id}
@@ -291,6 +296,10 @@ class DetectorStream:
         """Reset when `episode` is not the current one (a stream whose start was not seen)."""
         if episode != self.episode:
             self.reset(episode)
+
+    def update(self, value: float) -> float:
+        """The rule's statistic after one more row (its `Detector.rule_inputs` value)."""
+        return self.rule.update(value)
 
     def score_one(self, x: ArrayLike) -> Verdict:
         d = self.detector

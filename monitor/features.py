@@ -68,6 +68,18 @@ class TransitionLayout:
             out = np.hstack(cols)
         return out[0] if single else out
 
+    def row(self, s: list[float], a: float, s_next: list[float], r: float
+            ) -> NDArray[np.float64]:
+        """One transition's row from plain values: `vectorize`'s row, without its array work."""
+        if len(s) != self.state_dim or len(s_next) != self.state_dim:
+            msg = (f"states of {len(s)} and {len(s_next)} components do not match the "
+                   f"layout's state_dim {self.state_dim}")
+            raise PartitionError(msg)
+        if self.kind == "state":
+            return np.array(s_next, dtype=np.float64)
+        values = [*s, a, *s_next, r] if self.include_reward else [*s, a, *s_next]
+        return np.array(values, dtype=np.float64)
+
     def from_batch(self, batch: TransitionBatch) -> NDArray[np.float64]:
         """The (N, width) feature matrix of a recorded batch."""
         return self.vectorize(batch.s, batch.a, batch.s_next, batch.r)

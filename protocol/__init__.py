@@ -15,7 +15,9 @@ from protocol.messages import (
     Message,
     NodeState,
     Score,
+    ScoreBlock,
     Transition,
+    TransitionBlock,
 )
 
 __all__ = [
@@ -34,7 +36,9 @@ __all__ = [
     "RecordFileError",
     "RlguardError",
     "Score",
+    "ScoreBlock",
     "Transition",
+    "TransitionBlock",
     "decode",
     "decode_as",
     "encode",

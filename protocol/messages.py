@@ -2,14 +2,20 @@
 
 Vectors are lists of finite floats; NaN, inf, a wrong length or an unknown field is a
 validation error, which the codec turns into `ProtocolError`.
+
+`TransitionBlock` and `ScoreBlock` carry many rows as packed little-endian arrays (msgpack bin):
+the columns of `Transition` and `Score`, one entry per row. Each row belongs to a `lane` of the
+run (one env of a vectorised env, one robot of a fleet), whose episodes follow one another.
 """
 
 from __future__ import annotations
 
 import time
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StrictBool, model_validator
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictBytes, model_validator
 
 from protocol.keys import RUN_ID_PATTERN
 
@@ -182,6 +188,132 @@ class ErrorReport(_Message):
     error_count: Count
 
 
+#: Rows one block may carry; a block must also fit the codec's 1 MB (64 rows of width 64: 70 kB).
+MAX_BLOCK_ROWS = 4096
+_INT = np.dtype("<i8")
+_FLOAT = np.dtype("<f8")
+_FLAG = np.dtype("u1")
+Packed = StrictBytes
+
+
+def _column(data: bytes, dtype: np.dtype[Any], rows: int, name: str, width: int = 1
+            ) -> NDArray[Any]:
+    """A read-only view of a packed column, its size checked."""
+    want = rows * width * dtype.itemsize
+    if len(data) != want:
+        msg = f"{name} has {len(data)} bytes, {rows} rows of {width} {dtype.name} need {want}"
+        raise ValueError(msg)
+    arr = np.frombuffer(data, dtype=dtype)
+    return arr if width == 1 else arr.reshape(rows, width)
+
+
+def _checked(columns: dict[str, NDArray[Any]]) -> None:
+    for name, arr in columns.items():
+        if arr.dtype == _FLOAT and not np.isfinite(arr).all():
+            msg = f"{name} contains NaN or inf"
+            raise ValueError(msg)
+        if arr.dtype == _INT and arr.size and int(arr.min()) < 0:
+            msg = f"{name} contains a negative count"
+            raise ValueError(msg)
+        if arr.dtype == _FLAG and arr.size and int(arr.max()) > 1:
+            msg = f"{name} is a flag column but holds a value other than 0 and 1"
+            raise ValueError(msg)
+
+
+class TransitionBlock(_Message):
+    """`rows` transitions as packed columns (int64 counts, float64 values, uint8 flags)."""
+
+    kind: Literal["transition_block"] = "transition_block"
+    rows: Annotated[int, Field(ge=1, le=MAX_BLOCK_ROWS)]
+    state_dim: Annotated[int, Field(ge=1, le=4096)]
+    lane: Packed
+    episode: Packed
+    step: Packed
+    global_step: Packed
+    s: Packed
+    a: Packed
+    s_next: Packed
+    r: Packed
+    terminated: Packed
+    truncated: Packed
+
+    @model_validator(mode="after")
+    def _columns_fit(self) -> TransitionBlock:
+        _checked(self.columns())
+        return self
+
+    def columns(self) -> dict[str, NDArray[Any]]:
+        """Read-only numpy views of every column ((rows,), or (rows, state_dim) for states)."""
+        n, w = self.rows, self.state_dim
+        out = {name: _column(getattr(self, name), _INT, n, name)
+               for name in ("lane", "episode", "step", "global_step", "a")}
+        for name in ("s", "s_next"):
+            out[name] = _column(getattr(self, name), _FLOAT, n, name, w)
+        out["r"] = _column(self.r, _FLOAT, n, "r")
+        for name in ("terminated", "truncated"):
+            out[name] = _column(getattr(self, name), _FLAG, n, name)
+        return out
+
+    @classmethod
+    def pack(cls, run_id: str, *, lane: Any, episode: Any, step: Any, global_step: Any,
+             s: Any, a: Any, s_next: Any, r: Any, terminated: Any, truncated: Any
+             ) -> TransitionBlock:
+        """A block from array-likes of one row each (states (rows, state_dim))."""
+        s_arr = np.ascontiguousarray(s, dtype=_FLOAT)
+        if s_arr.ndim != 2:
+            msg = f"states of a block are (rows, state_dim), got shape {s_arr.shape}"
+            raise ValueError(msg)
+        ints = {name: np.ascontiguousarray(v, dtype=_INT).tobytes() for name, v in
+                (("lane", lane), ("episode", episode), ("step", step),
+                 ("global_step", global_step), ("a", a))}
+        flags = {name: np.ascontiguousarray(v, dtype=bool).astype(_FLAG).tobytes()
+                 for name, v in (("terminated", terminated), ("truncated", truncated))}
+        return cls(run_id=run_id, rows=s_arr.shape[0], state_dim=s_arr.shape[1],
+                   s=s_arr.tobytes(), s_next=np.ascontiguousarray(s_next, dtype=_FLOAT).tobytes(),
+                   r=np.ascontiguousarray(r, dtype=_FLOAT).tobytes(), **ints, **flags)
+
+
+class ScoreBlock(_Message):
+    """The monitor's verdicts on one `TransitionBlock`, row for row, as packed columns."""
+
+    kind: Literal["score_block"] = "score_block"
+    rows: Annotated[int, Field(ge=1, le=MAX_BLOCK_ROWS)]
+    rule: Annotated[str, Field(min_length=1, max_length=64)]
+    partition_id: Annotated[str, Field(min_length=1, max_length=64)]
+    threshold: FiniteFloat
+    lane: Packed
+    episode: Packed
+    step: Packed
+    global_step: Packed
+    nearest_cluster: Packed
+    distance: Packed
+    paper_threshold: Packed
+    statistic: Packed
+    score: Packed
+    p_value: Packed
+    alarm: Packed
+    paper_alarm: Packed
+
+    @model_validator(mode="after")
+    def _columns_fit(self) -> ScoreBlock:
+        cols = self.columns()
+        _checked(cols)
+        p = cols["p_value"]
+        if p.size and (p.min() < 0.0 or p.max() > 1.0):
+            raise ValueError("p_value outside [0, 1]")
+        return self
+
+    def columns(self) -> dict[str, NDArray[Any]]:
+        n = self.rows
+        out = {name: _column(getattr(self, name), _INT, n, name)
+               for name in ("lane", "episode", "step", "global_step", "nearest_cluster")}
+        for name in ("distance", "paper_threshold", "statistic", "score", "p_value"):
+            out[name] = _column(getattr(self, name), _FLOAT, n, name)
+        for name in ("alarm", "paper_alarm"):
+            out[name] = _column(getattr(self, name), _FLAG, n, name)
+        return out
+
+
 Message = (
     EpisodeStart
     | Transition
@@ -193,6 +325,8 @@ Message = (
     | EpisodeEnd
     | ErrorReport
     | NodeState
+    | TransitionBlock
+    | ScoreBlock
 )
 
 MESSAGE_TYPES: dict[str, type[_Message]] = {
@@ -208,5 +342,7 @@ MESSAGE_TYPES: dict[str, type[_Message]] = {
         EpisodeEnd,
         ErrorReport,
         NodeState,
+        TransitionBlock,
+        ScoreBlock,
     )
 }

@@ -20,6 +20,7 @@ from protocol import (
     ProtocolError,
     RlguardError,
     Transition,
+    TransitionBlock,
     decode,
     run_id_of,
 )
@@ -29,10 +30,13 @@ log = logging.getLogger(__name__)
 _POLL_S = 0.02
 
 
-def decode_stream(payload: bytes, state_dim: int) -> EpisodeStart | Transition:
-    """A message of an episode stream key: an episode start or a transition, nothing else."""
+def decode_stream(payload: bytes, state_dim: int, *, blocks: bool = False
+                  ) -> EpisodeStart | Transition | TransitionBlock:
+    """A message of an episode stream key: an episode start or a transition, nothing else
+    (and a block of transitions, for a node that takes them: `blocks`)."""
     message = decode(payload, state_dim=state_dim)
-    if not isinstance(message, EpisodeStart | Transition):
+    allowed = (EpisodeStart, Transition, TransitionBlock) if blocks else (EpisodeStart, Transition)
+    if not isinstance(message, allowed):
         msg = f"a {message.kind} message on an episode stream"
         raise ProtocolError(msg)
     return message

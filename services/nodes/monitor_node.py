@@ -4,12 +4,20 @@ One score message per transition (nothing skipped), and an alarm message when th
 fires. It watches one run or, with run id `*`, every run on the bus; each run has its own
 detector state, reset at its episode starts, and the state of at most `max_runs` runs is kept
 (the least recently active run is forgotten first, so many short runs cannot exhaust memory).
+
+A `TransitionBlock` (many rows of a run's lanes: a vectorised env) is scored in one call and
+answered with one `ScoreBlock`, plus an `Alarm` per row that fired; each lane of a run has its
+own detector state, updated row by row in order, so a row's verdict is the one it would get
+as a single `Transition` (lane 0 is the run's per-step stream).
 """
 
 from __future__ import annotations
 
 import logging
 from collections import Counter, OrderedDict
+
+import numpy as np
+from threadpoolctl import threadpool_limits
 
 from monitor.detector import Detector, DetectorStream
 from monitor.partition import Partition
@@ -20,7 +28,9 @@ from protocol import (
     Keys,
     ProtocolError,
     Score,
+    ScoreBlock,
     Transition,
+    TransitionBlock,
     run_id_of,
 )
 from protocol.codec import decode_as
@@ -42,7 +52,11 @@ class MonitorNode(Node):
         self.partition = partition
         self.layout = partition.layout
         self.detector = Detector(partition, settings.detector)  # fails now if not calibrated
-        self.streams: OrderedDict[str, DetectorStream] = OrderedDict()
+        # One BLAS thread: a (64 x 1024) product gains nothing from more, and idle BLAS threads
+        # spin against the node's own on a shared machine.
+        threadpool_limits(limits=1, user_api="blas")
+        #: Detector state per (run, lane); lane 0 is a run's per-step stream.
+        self.streams: OrderedDict[tuple[str, int], DetectorStream] = OrderedDict()
         self.run_keys: OrderedDict[str, Keys] = OrderedDict()
         self.scored: Counter[str] = Counter()
         self.alarms: Counter[str] = Counter()
@@ -60,15 +74,15 @@ class MonitorNode(Node):
                  self.partition.partition_id, self.layout.describe(), self.partition.k,
                  self.detector.name, self.detector.threshold)
 
-    def _stream_for(self, run_id: str) -> DetectorStream:
-        stream = self.streams.get(run_id)
+    def _stream_for(self, run_id: str, lane: int = 0) -> DetectorStream:
+        stream = self.streams.get((run_id, lane))
         if stream is None:
-            stream = self.streams[run_id] = self.detector.stream()
+            stream = self.streams[(run_id, lane)] = self.detector.stream()
             if len(self.streams) > self.settings.max_runs:
                 self.streams.popitem(last=False)
                 self.forgotten_runs += 1
         else:
-            self.streams.move_to_end(run_id)
+            self.streams.move_to_end((run_id, lane))
         return stream
 
     def stop(self) -> None:
@@ -80,13 +94,16 @@ class MonitorNode(Node):
         if delivery.channel == "control":
             self._on_control(delivery.key, decode_as(delivery.payload, Control))
             return
-        message = decode_stream(delivery.payload, self.layout.state_dim)
+        message = decode_stream(delivery.payload, self.layout.state_dim, blocks=True)
         run_id = run_id_of(delivery.key)
         if message.run_id != run_id:
             msg = f"{message.kind} of run {message.run_id!r} published on run {run_id!r}'s key"
             raise ProtocolError(msg)
         if isinstance(message, EpisodeStart):
             self._stream_for(run_id).reset(message.episode)  # evidence is per episode
+            return
+        if isinstance(message, TransitionBlock):
+            self._score_block(run_id, message)
             return
         self._score(run_id, message)
 
@@ -104,7 +121,7 @@ class MonitorNode(Node):
         self.finished = True
 
     def _score(self, run_id: str, transition: Transition) -> None:
-        row = self.layout.vectorize(transition.s, transition.a, transition.s_next, transition.r)
+        row = self.layout.row(transition.s, transition.a, transition.s_next, transition.r)
         stream = self._stream_for(run_id)
         stream.enter(transition.episode)
         verdict = stream.score_one(row)
@@ -133,6 +150,47 @@ class MonitorNode(Node):
             fields = {name: getattr(score, name) for name in Alarm.model_fields
                       if name not in ("kind", "timestamp")}
             self.publish(keys.alarm, Alarm(**fields))
+
+    def _score_block(self, run_id: str, block: TransitionBlock) -> None:
+        """Every row in one call; the rule row by row, in order, per lane."""
+        cols = block.columns()
+        if block.state_dim != self.layout.state_dim:
+            msg = (f"transition block states have {block.state_dim} components, "
+                   f"expected {self.layout.state_dim}")
+            raise ProtocolError(msg)
+        # Columns are validated finite; an overflowing row fails the block (DetectorInputError).
+        X = self.layout.vectorize(cols["s"], cols["a"], cols["s_next"], cols["r"])
+        steps = self.detector.step_scores(X)
+        values = self.detector.rule_inputs(steps).tolist()
+        threshold = self.detector.threshold
+        statistic = np.empty(block.rows)
+        for i, (lane, episode, value) in enumerate(zip(cols["lane"].tolist(),
+                                                       cols["episode"].tolist(), values,
+                                                       strict=True)):
+            stream = self._stream_for(run_id, lane)
+            stream.enter(episode)
+            statistic[i] = stream.update(value)
+        alarm = statistic > threshold
+        keys = self._keys(run_id)
+        pid = self.partition.partition_id
+        reply = ScoreBlock(
+            run_id=run_id, rows=block.rows, rule=self.detector.name, partition_id=pid,
+            threshold=threshold, lane=block.lane, episode=block.episode, step=block.step,
+            global_step=block.global_step, nearest_cluster=steps.nearest.tobytes(),
+            distance=steps.distance.tobytes(), paper_threshold=steps.radius.tobytes(),
+            statistic=statistic.tobytes(), score=steps.score.tobytes(),
+            p_value=steps.p_value.tobytes(), alarm=alarm.astype(np.uint8).tobytes(),
+            paper_alarm=(steps.distance > steps.radius).astype(np.uint8).tobytes(),
+        )
+        self.publish(keys.score, reply)
+        self.scored[run_id] += block.rows
+        for i in np.flatnonzero(alarm).tolist():
+            self.alarms[run_id] += 1
+            self.publish(keys.alarm, Alarm(
+                run_id=run_id, episode=int(cols["episode"][i]), step=int(cols["step"][i]),
+                global_step=int(cols["global_step"][i]), distance=float(steps.distance[i]),
+                threshold=threshold, statistic=float(statistic[i]), rule=self.detector.name,
+                partition_id=pid))
 
     def _keys(self, run_id: str) -> Keys:
         """The run's keys, built once per run (not once per transition)."""

@@ -6,6 +6,7 @@ import contextlib
 import math
 
 import msgpack
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -22,7 +23,9 @@ from protocol import (
     NodeState,
     ProtocolError,
     Score,
+    ScoreBlock,
     Transition,
+    TransitionBlock,
     decode,
     decode_as,
     encode,
@@ -41,6 +44,41 @@ def vectors_pair(draw: st.DrawFn) -> tuple[list[float], list[float]]:
     n = draw(st.integers(min_value=1, max_value=8))
     vec = st.lists(finite, min_size=n, max_size=n)
     return draw(vec), draw(vec)
+
+
+def _ints(draw: st.DrawFn, n: int) -> bytes:
+    return np.array(draw(st.lists(counts, min_size=n, max_size=n)), dtype="<i8").tobytes()
+
+
+def _floats(draw: st.DrawFn, n: int) -> bytes:
+    return np.array(draw(st.lists(finite, min_size=n, max_size=n)), dtype="<f8").tobytes()
+
+
+def _flags(draw: st.DrawFn, n: int) -> bytes:
+    return np.array(draw(st.lists(st.booleans(), min_size=n, max_size=n)), dtype="u1").tobytes()
+
+
+@st.composite
+def transition_blocks(draw: st.DrawFn) -> TransitionBlock:
+    n, w = draw(st.integers(1, 6)), draw(st.integers(1, 4))
+    return TransitionBlock(
+        run_id=draw(run_ids), rows=n, state_dim=w, lane=_ints(draw, n), episode=_ints(draw, n),
+        step=_ints(draw, n), global_step=_ints(draw, n), s=_floats(draw, n * w),
+        a=_ints(draw, n), s_next=_floats(draw, n * w), r=_floats(draw, n),
+        terminated=_flags(draw, n), truncated=_flags(draw, n))
+
+
+@st.composite
+def score_blocks(draw: st.DrawFn) -> ScoreBlock:
+    n = draw(st.integers(1, 6))
+    p = np.array(draw(st.lists(st.floats(0.0, 1.0), min_size=n, max_size=n)), dtype="<f8")
+    return ScoreBlock(
+        run_id=draw(run_ids), rows=n, rule=draw(names), partition_id=draw(names),
+        threshold=draw(finite), lane=_ints(draw, n), episode=_ints(draw, n),
+        step=_ints(draw, n), global_step=_ints(draw, n), nearest_cluster=_ints(draw, n),
+        distance=_floats(draw, n), paper_threshold=_floats(draw, n),
+        statistic=_floats(draw, n), score=_floats(draw, n), p_value=p.tobytes(),
+        alarm=_flags(draw, n), paper_alarm=_flags(draw, n))
 
 
 @st.composite
@@ -147,6 +185,8 @@ STRATEGIES: dict[str, st.SearchStrategy[object]] = {
             rejected_verdicts=counts,
             reason=st.text(max_size=40),
         ),
+    "transition_block": transition_blocks(),
+    "score_block": score_blocks(),
 }
 messages = st.one_of(*STRATEGIES.values())
 
@@ -302,3 +342,46 @@ def test_keys_carry_run_id_and_wildcard() -> None:
         Keys("a/b")
     with pytest.raises(ProtocolError, match="not an rlguard key"):
         run_id_of("other/x/y")
+
+
+def _block(**overrides: object) -> dict[str, object]:
+    rows, w = 3, 2
+    fields = TransitionBlock.pack(
+        "run1", lane=[0, 1, 2], episode=[0, 0, 1], step=[4, 4, 0], global_step=[4, 4, 9],
+        s=np.arange(rows * w, dtype=float).reshape(rows, w), a=[1, 0, 1],
+        s_next=np.ones((rows, w)), r=[1.0, -1.0, 0.5], terminated=[False, True, False],
+        truncated=[False, False, True]).model_dump(mode="python")
+    fields.update(overrides)
+    return fields
+
+
+def test_block_columns_are_views_of_the_packed_rows() -> None:
+    block = decode(_packed(_block()))
+    assert isinstance(block, TransitionBlock)
+    cols = block.columns()
+    np.testing.assert_array_equal(cols["s"], [[0.0, 1.0], [2.0, 3.0], [4.0, 5.0]])
+    np.testing.assert_array_equal(cols["lane"], [0, 1, 2])
+    np.testing.assert_array_equal(cols["episode"], [0, 0, 1])
+    np.testing.assert_array_equal(cols["terminated"], [0, 1, 0])
+    np.testing.assert_array_equal(cols["r"], [1.0, -1.0, 0.5])
+    assert not cols["s"].flags.writeable  # a view of the message's bytes, not a copy
+
+
+NAN = np.array([np.nan]).tobytes()
+
+
+@pytest.mark.parametrize(("overrides", "where"), [
+    ({"s": np.array([0.0, 1.0, 2.0, 3.0, 4.0, np.nan]).tobytes()}, "NaN"),
+    ({"r": np.array([1.0, np.inf, 0.0]).tobytes()}, "NaN or inf"),
+    ({"s_next": b"\x00" * 40}, "s_next has 40 bytes"),
+    ({"episode": np.array([0, -1, 0], dtype="<i8").tobytes()}, "negative"),
+    ({"terminated": bytes([0, 2, 0])}, "flag"),
+    ({"rows": 0}, "rows"),
+    ({"rows": 4097}, "rows"),
+    ({"a": [1, 0, 1]}, "a"),
+    ({"lane": "abc"}, "lane"),
+    ({"extra": b""}, "extra"),
+])
+def test_bad_blocks_are_rejected(overrides: dict[str, object], where: str) -> None:
+    with pytest.raises(ProtocolError, match=where):
+        decode(_packed(_block(**overrides)))

@@ -1,0 +1,109 @@
+"""Blocks of transitions over a real bus: one call, one reply, the verdicts of single steps."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from monitor.detector import Detector
+from monitor.partition import Partition
+from protocol import Alarm, Control, ErrorReport, Keys, ScoreBlock, TransitionBlock
+from services.settings import MonitorNodeSettings
+
+from .conftest import SHIPPED, Hub
+
+pytestmark = pytest.mark.integration
+LANES, STEPS = 4, 40
+
+
+def _lane_rows(p: Partition, rng: np.random.Generator) -> np.ndarray:
+    """(LANES, STEPS, width) raw rows near clean ones; lane 3 perturbed from step 20 on."""
+    pick = rng.integers(0, p.k, (LANES, STEPS))
+    Z = p.centroids[pick] + 0.002 * rng.normal(size=(LANES, STEPS, p.layout.width))
+    X = Z * p.scaling.std + p.scaling.mean if p.scaling is not None else Z
+    sd = p.layout.state_dim
+    X[3, 20:, sd + 1 : 2 * sd + 1] += rng.uniform(-0.3, 0.3, size=(STEPS - 20, sd))
+    X[:, :, sd] = np.clip(np.rint(X[:, :, sd]), 0, 2)  # actions are indices
+    return X
+
+
+def _start(hub: Hub, run_id: str, partition: Path) -> Keys:
+    keys = Keys(run_id)
+    for channel, key in (("score", keys.score), ("alarm", keys.alarm),
+                         ("error", keys.error("*"))):
+        hub.bus.subscribe(key, channel)
+    hub.start("monitor", MonitorNodeSettings(run_id=run_id, partition=partition,
+                                             bus=hub.client(), idle_timeout_s=30))
+    assert not hub.bus.await_nodes(run_id, ["monitor"], timeout_s=20)
+    assert hub.bus.await_subscribers(keys.perceived_stream, timeout_s=20)
+    return keys
+
+
+def test_blocks_get_the_verdicts_of_single_steps_and_one_reply_each(hub: Hub) -> None:
+    path = SHIPPED / "acrobot.npz"
+    p = Partition.load(path)
+    X = _lane_rows(p, np.random.default_rng(0))
+    keys = _start(hub, "blocks", path)
+    sd = p.layout.state_dim
+    for t in range(STEPS):  # one block per vector step: every lane's row of step t
+        x = X[:, t]
+        episode = np.where(np.arange(LANES) == 1, t // 20, 0)  # lane 1 starts a new episode
+        hub.bus.publish(keys.perceived_stream, TransitionBlock.pack(
+            "blocks", lane=np.arange(LANES), episode=episode, step=np.full(LANES, t % 20),
+            global_step=np.full(LANES, t), s=x[:, :sd], a=x[:, sd],
+            s_next=x[:, sd + 1 : 2 * sd + 1], r=x[:, 2 * sd + 1],
+            terminated=np.zeros(LANES), truncated=np.zeros(LANES)))
+    seen = hub.collect(lambda s: sum(isinstance(m, ScoreBlock) for _, m in s) >= STEPS)
+    blocks = [m for _, m in seen if isinstance(m, ScoreBlock)]
+    assert len(blocks) == STEPS
+    assert [int(b.columns()["global_step"][0]) for b in blocks] == list(range(STEPS))
+    cols = {name: np.stack([b.columns()[name] for b in blocks], axis=1)
+            for name in ("distance", "nearest_cluster", "statistic", "score", "p_value",
+                         "alarm")}  # (LANES, STEPS)
+    detector = Detector(p)
+    assert blocks[0].rule == detector.name and blocks[0].partition_id == p.partition_id
+    alarmed = 0
+    for lane in range(LANES):
+        episodes = np.where(lane == 1, np.arange(STEPS) // 20, 0)
+        want = detector.score_episodes(X[lane], episodes)
+        np.testing.assert_array_equal(cols["distance"][lane], want.steps.distance)
+        np.testing.assert_array_equal(cols["nearest_cluster"][lane], want.steps.nearest)
+        np.testing.assert_array_equal(cols["score"][lane], want.steps.score)
+        np.testing.assert_array_equal(cols["p_value"][lane], want.steps.p_value)
+        np.testing.assert_array_equal(cols["statistic"][lane], want.statistic)
+        np.testing.assert_array_equal(cols["alarm"][lane].astype(bool), want.alarm)
+        alarmed += int(want.alarm.sum())
+    assert cols["alarm"][3].any() and not cols["alarm"][0].any()  # the perturbed lane fires
+    seen += hub.collect(lambda s: len(s) >= alarmed, timeout_s=5)
+    assert sum(isinstance(m, Alarm) for _, m in seen) == alarmed
+    hub.bus.publish(keys.control("monitor"), Control(run_id="blocks", command="stop"))
+
+
+def test_a_bad_block_is_reported_and_leaves_the_lanes_alone(hub: Hub) -> None:
+    path = SHIPPED / "acrobot.npz"
+    p = Partition.load(path)
+    X = _lane_rows(p, np.random.default_rng(1))[:, :2]
+    keys = _start(hub, "badblock", path)
+    sd = p.layout.state_dim
+
+    def block(t: int, width: int = sd) -> TransitionBlock:
+        x = X[:, t]
+        return TransitionBlock.pack(
+            "badblock", lane=np.arange(LANES), episode=np.zeros(LANES), step=np.full(LANES, t),
+            global_step=np.full(LANES, t), s=x[:, :width], a=x[:, sd],
+            s_next=x[:, sd + 1 : sd + 1 + width], r=x[:, 2 * sd + 1],
+            terminated=np.zeros(LANES), truncated=np.zeros(LANES))
+
+    hub.bus.publish(keys.perceived_stream, block(0))
+    hub.bus.publish(keys.perceived_stream, block(1, width=sd - 1))  # wrong state width
+    hub.bus.publish(keys.perceived_stream, block(1))
+    seen = hub.collect(lambda s: sum(isinstance(m, ScoreBlock) for _, m in s) >= 2
+                       and any(isinstance(m, ErrorReport) for _, m in s))
+    errors = [m for _, m in seen if isinstance(m, ErrorReport)]
+    assert len(errors) == 1 and "expected 6" in errors[0].error
+    got = [m for _, m in seen if isinstance(m, ScoreBlock)]
+    want = Detector(p).score_episodes(X[0], np.zeros(2))
+    assert [float(b.columns()["statistic"][0]) for b in got] == want.statistic.tolist()
+    hub.bus.publish(keys.control("monitor"), Control(run_id="badblock", command="stop"))
