@@ -153,12 +153,12 @@ def _raw_echo(endpoint: str, run_id: str) -> None:
             bus.publish_raw(keys.score, delivery.payload)
 
 
-def _monitor(endpoint: str, run_id: str, partition: str) -> None:
+def _monitor(endpoint: str, run_id: str, partition: str, share: str = "") -> None:
     from services.runner import run_node
 
     run_node(MonitorNodeSettings(run_id=run_id, partition=Path(partition),
                                  bus=BusSettings(mode="client", connect=[endpoint]),
-                                 idle_timeout_s=120))
+                                 idle_timeout_s=120, share_runs=bool(share)))
 
 
 class Served:
@@ -170,12 +170,15 @@ class Served:
         self.process.start()
 
     def stop(self, bus: Bus, run_id: str) -> None:
-        bus.publish(Keys(run_id).control("monitor"), Control(run_id=_concrete(run_id),
-                                                             command="stop"))
+        key = Keys(run_id).control("monitor")
+        bus.publish(key, Control(run_id=_concrete(run_id), command="stop"))
         self.process.join(timeout=10)
         if self.process.is_alive():
             self.process.terminate()
             self.process.join(timeout=5)
+        # A subscriber that joins later fetches a publisher's cache (heartbeat recovery of a
+        # publisher it has never seen): the next monitor would replay this stop.
+        bus.release(key)
 
 
 def _concrete(run_id: str) -> str:
@@ -208,32 +211,35 @@ def block_payloads(partition: Partition, run_id: str, n: int, lanes: int) -> lis
     return out
 
 
-def drain(bus: Bus, expected: int, timeout_s: float, rows: int = 1) -> int:
-    """Rows answered (`rows` per reply), waiting at most `timeout_s` after the last reply."""
+def drain(bus: Bus, expected: int, timeout_s: float, channel: str, rows: int = 1) -> int:
+    """Rows answered on `channel` (`rows` per reply), waiting at most `timeout_s` after the
+    last reply. Replies on the bench's other subscriptions are not counted: a monitor that
+    joins late replays publishers' caches (see the report), and scores them again."""
     got = 0
     while got < expected:
         try:
-            bus.inbox.get(timeout=timeout_s)
+            delivery = bus.inbox.get(timeout=timeout_s)
         except queue.Empty:
             break
-        got += rows
+        if delivery.channel == channel:
+            got += rows
     return got
 
 
-def throughput_and_rtt(bus: Bus, key: str, payloads: list[bytes], pings: int
+def throughput_and_rtt(bus: Bus, key: str, payloads: list[bytes], pings: int, channel: str
                        ) -> tuple[float, np.ndarray, int]:
     """(replies/s over a burst, round trips in us one at a time, lost)."""
     t0 = time.perf_counter()
     for payload in payloads:
         bus.publish_raw(key, payload)
-    got = drain(bus, len(payloads), timeout_s=10)
+    got = drain(bus, len(payloads), timeout_s=10, channel=channel)
     rate = got / (time.perf_counter() - t0)
     lost = len(payloads) - got
     rtts = []
     for payload in payloads[:pings]:
         t1 = time.perf_counter()
         bus.publish_raw(key, payload)
-        if drain(bus, 1, timeout_s=10) != 1:
+        if drain(bus, 1, timeout_s=10, channel=channel) != 1:
             lost += 1
             continue
         rtts.append((time.perf_counter() - t1) * 1e6)
@@ -256,13 +262,63 @@ def bench_batched(records: list[Record], endpoint: str, bus: Bus, n: int, lanes:
         t0 = time.perf_counter()
         for payload in payloads:
             bus.publish_raw(keys.perceived_stream, payload)
-        got = drain(bus, len(payloads) * lanes, timeout_s=10, rows=lanes)
+        got = drain(bus, len(payloads) * lanes, timeout_s=10, channel="batched", rows=lanes)
         rate = got / (time.perf_counter() - t0)
     finally:
         node.stop(bus, run_id)
+        bus.release(keys.perceived_stream)
     record(records, "monitor_batched_per_s", rate, "transitions/s")
     record(records, "monitor_batched_block_rows", lanes, "rows")
     return len(payloads) * lanes - got
+
+
+def bench_scaleout(records: list[Record], endpoint: str, bus: Bus, n: int, lanes: int,
+                   runs: int) -> int:
+    """Sharing wildcard monitors (1, then 2 processes) behind a mesh of two routers: rows/s.
+
+    Monitor i connects to router i % 2 (the second router connects to the first), the client
+    to the first; `runs` runs send blocks in turn, each run scored by one monitor.
+    """
+    partition = Partition.load(shipped_partition(DOMAIN))
+    path = str(shipped_partition(DOMAIN))
+    second = f"tcp/127.0.0.1:{free_port()}"
+    lost = 0
+    with Bus(BusSettings(mode="router", listen=[second], connect=[endpoint])):
+        for procs in (1, 2):
+            run_ids = [f"fleet{procs}-{i}" for i in range(runs)]
+            nodes = [Served(_monitor, (endpoint, second)[i % 2], "*", path, "share")
+                     for i in range(procs)]
+            member_key = Keys.any_run().member("monitor", "*")
+            deadline = time.monotonic() + 60
+            # Exactly these members: a stopped one still counted would keep its runs unscored.
+            while len(list(bus.session.liveliness().get(member_key, timeout=1))) != procs:
+                if time.monotonic() > deadline:
+                    codes = [node.process.exitcode for node in nodes]
+                    msg = f"scale-out: the monitors did not come up (exit codes {codes})"
+                    raise RuntimeError(msg)
+            for run_id in run_ids:
+                bus.subscribe(Keys(run_id).score, f"fleet{procs}")
+                bus.prepare(Keys(run_id).perceived_stream)
+                bus.await_subscribers(Keys(run_id).perceived_stream, timeout_s=20)
+            time.sleep(1.0)  # every member has seen the others' tokens
+            per_run = max(lanes, n // runs)
+            payloads = {r: block_payloads(partition, r, per_run, lanes) for r in run_ids}
+            sent = sum(len(p) for p in payloads.values()) * lanes
+            try:
+                t0 = time.perf_counter()
+                for i in range(max(len(p) for p in payloads.values())):
+                    for run_id in run_ids:
+                        bus.publish_raw(Keys(run_id).perceived_stream, payloads[run_id][i])
+                got = drain(bus, sent, timeout_s=10, channel=f"fleet{procs}", rows=lanes)
+                rate = got / (time.perf_counter() - t0)
+            finally:
+                for node in nodes:
+                    node.stop(bus, "*")
+                bus.release(*(Keys(r).perceived_stream for r in run_ids))
+            lost += sent - got
+            name = "monitor_2proc_batched_per_s" if procs == 2 else "monitor_mesh_batched_per_s"
+            record(records, name, rate, "transitions/s")
+    return lost
 
 
 def bench_bus(records: list[Record], n: int, pings: int, batched: int, lanes: int) -> int:
@@ -286,14 +342,16 @@ def bench_bus(records: list[Record], n: int, pings: int, batched: int, lanes: in
             payloads = stream_payloads(partition, run_id, n)
             try:
                 rate, rtts, lost = throughput_and_rtt(bus, keys.perceived_stream, payloads,
-                                                      pings)
+                                                      pings, label)
             finally:
                 node.stop(bus, run_id)
+                bus.release(keys.perceived_stream)
             lost_total += lost
             record(records, f"{label}_per_s", rate, "transitions/s")
             record(records, f"{label}_rtt_p50_us", float(np.median(rtts)), "us")
             record(records, f"{label}_rtt_p99_us", float(np.percentile(rtts, 99)), "us")
         lost_total += bench_batched(records, endpoint, bus, batched, lanes)
+        lost_total += bench_scaleout(records, endpoint, bus, batched, lanes, runs=8)
     return lost_total
 
 
@@ -313,7 +371,7 @@ RATIOS = (
     ("monitor_per_s", "raw_echo_per_s", ">=", 0.5),
     ("monitor_rtt_p99_us", "raw_echo_rtt_p99_us", "<=", 1.5),
     ("monitor_batched_per_s", "raw_echo_per_s", ">=", 5.0),
-    ("monitor_2proc_batched_per_s", "monitor_batched_per_s", ">=", 1.0),
+    ("monitor_2proc_batched_per_s", "monitor_mesh_batched_per_s", ">=", 1.0),
     ("score_batch_per_s", "sklearn_predict_batch_per_s", ">=", 2.0),
     ("fit_s", "sklearn_fit_s", "<=", 1.0),
     ("fit_inertia", "sklearn_fit_inertia", "<=", 1.01),

@@ -104,6 +104,10 @@ class Keys:
         """Every liveliness token of the run, with or without a detail."""
         return self._key("alive", "**")
 
+    def member(self, node: NodeName, member_id: str) -> str:
+        """A liveliness token naming one of several nodes sharing a wildcard's runs."""
+        return self._key("member", node, member_id)
+
     def state(self, node: NodeName | Literal["*"]) -> str:
         """A node's fail-safe state (`NodeState`), e.g. the victim going unguarded."""
         return self._key("state", node)

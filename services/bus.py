@@ -266,6 +266,10 @@ class Bus:
         key = Keys(run_id).alive(node, detail)  # type: ignore[arg-type]
         self._tokens.append(self.session.liveliness().declare_token(key))
 
+    def declare_token(self, key: str) -> None:
+        """A liveliness token on `key`, gone when this session ends."""
+        self._tokens.append(self.session.liveliness().declare_token(key))
+
     def alive_nodes(self, run_id: str, timeout_s: float = 1.0) -> set[str]:
         """The nodes whose liveliness token for `run_id` is visible now."""
         replies = self.session.liveliness().get(Keys(run_id).alive_all, timeout=timeout_s)

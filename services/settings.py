@@ -154,6 +154,15 @@ class MonitorNodeSettings(_NodeSettings):
     #: Runs whose detector state is kept at once (least recently active forgotten first).
     max_runs: Annotated[int, Field(ge=1, le=1_000_000)] = 4096
     idle_timeout_s: PositiveSeconds = 3600.0
+    #: Share the runs of the wildcard with the other sharing monitors alive (liveliness): each
+    #: run is scored by one of them (rendezvous hashing on the run id), and moves when it dies.
+    share_runs: bool = False
+
+    @model_validator(mode="after")
+    def _shares_a_wildcard(self) -> MonitorNodeSettings:
+        if self.share_runs and self.run_id != "*":
+            raise ValueError("share_runs needs the wildcard run id '*'")
+        return self
 
 
 class DemoSettings(_Settings):

@@ -9,11 +9,19 @@ A `TransitionBlock` (many rows of a run's lanes: a vectorised env) is scored in 
 answered with one `ScoreBlock`, plus an `Alarm` per row that fired; each lane of a run has its
 own detector state, updated row by row in order, so a row's verdict is the one it would get
 as a single `Transition` (lane 0 is the run's per-step stream).
+
+With `share_runs`, several wildcard monitors split the runs: each declares a member token
+(`rlguard/*/member/monitor/<id>`), watches the others', and scores a run only when it has the
+highest rendezvous hash with the run id among the members alive. When a member dies its token
+goes (within the session lease) and its runs fall to the others, whose evidence for them starts
+afresh; while members join or leave, a run's samples may briefly reach two or none.
 """
 
 from __future__ import annotations
 
+import hashlib
 import logging
+import uuid
 from collections import Counter, OrderedDict
 
 import numpy as np
@@ -41,6 +49,11 @@ from services.settings import MonitorNodeSettings
 log = logging.getLogger(__name__)
 
 
+def _rendezvous(member_id: str, run_id: str) -> int:
+    return int.from_bytes(hashlib.blake2b(f"{member_id}/{run_id}".encode(),
+                                          digest_size=8).digest(), "big")
+
+
 class MonitorNode(Node):
     """Algorithm 2 on the bus, with the partition's deployed (or the named) detector."""
 
@@ -66,8 +79,17 @@ class MonitorNode(Node):
             bus.prepare(keys.score, keys.alarm, keys.error(self.name))
         bus.subscribe(keys.perceived_stream, "stream")
         bus.subscribe(keys.control("monitor"), "control")
+        #: Sharing monitors alive (this one included), and which runs are this one's.
+        self.member_id = uuid.uuid4().hex[:12]
+        self.members = {self.member_id}
+        self._owned: dict[str, bool] = {}
+        self.not_owned = 0
+        if settings.share_runs:
+            bus.watch_liveliness(Keys.any_run().member(self.name, "*"), "members")
 
     def start(self) -> None:
+        if self.settings.share_runs:
+            self.bus.declare_token(Keys.any_run().member(self.name, self.member_id))
         # The token names the partition: victims trust only verdicts of the one they expect.
         self.bus.announce(self.settings.run_id, self.name, self.partition.partition_id)
         log.info("monitor: partition %s (%s, k=%d), detector %s (threshold %.6g)",
@@ -94,8 +116,14 @@ class MonitorNode(Node):
         if delivery.channel == "control":
             self._on_control(delivery.key, decode_as(delivery.payload, Control))
             return
-        message = decode_stream(delivery.payload, self.layout.state_dim, blocks=True)
+        if delivery.channel == "members":
+            self._on_member(delivery.key.rsplit("/", 1)[-1], gone=delivery.gone)
+            return
         run_id = run_id_of(delivery.key)
+        if self.settings.share_runs and not self._owns(run_id):
+            self.not_owned += 1
+            return
+        message = decode_stream(delivery.payload, self.layout.state_dim, blocks=True)
         if message.run_id != run_id:
             msg = f"{message.kind} of run {message.run_id!r} published on run {run_id!r}'s key"
             raise ProtocolError(msg)
@@ -106,6 +134,27 @@ class MonitorNode(Node):
             self._score_block(run_id, message)
             return
         self._score(run_id, message)
+
+    def _on_member(self, member_id: str, *, gone: bool) -> None:
+        """A sharing monitor came or went: runs are re-dealt; state of runs that left goes."""
+        if gone and member_id != self.member_id:
+            self.members.discard(member_id)
+        elif not gone:
+            self.members.add(member_id)
+        self._owned.clear()
+        for key in [k for k in self.streams if not self._owns(k[0])]:
+            del self.streams[key]
+        log.info("monitor %s: %d sharing monitor(s) alive", self.member_id, len(self.members))
+
+    def _owns(self, run_id: str) -> bool:
+        """Rendezvous hashing: the run is scored by the member with the highest hash with it."""
+        owned = self._owned.get(run_id)
+        if owned is None:
+            owner = max(self.members, key=lambda m: (_rendezvous(m, run_id), m))
+            owned = self._owned[run_id] = owner == self.member_id
+            if len(self._owned) > self.settings.max_runs:
+                self._owned.clear()
+        return owned
 
     def _on_control(self, key: str, control: Control) -> None:
         """`stop` ends the monitor only if addressed to all it watches.

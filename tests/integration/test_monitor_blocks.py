@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -9,7 +11,17 @@ import pytest
 
 from monitor.detector import Detector
 from monitor.partition import Partition
-from protocol import Alarm, Control, ErrorReport, Keys, ScoreBlock, TransitionBlock
+from protocol import (
+    Alarm,
+    Control,
+    ErrorReport,
+    Keys,
+    Score,
+    ScoreBlock,
+    Transition,
+    TransitionBlock,
+)
+from services.runner import run_node
 from services.settings import MonitorNodeSettings
 
 from .conftest import SHIPPED, Hub
@@ -107,3 +119,59 @@ def test_a_bad_block_is_reported_and_leaves_the_lanes_alone(hub: Hub) -> None:
     want = Detector(p).score_episodes(X[0], np.zeros(2))
     assert [float(b.columns()["statistic"][0]) for b in got] == want.statistic.tolist()
     hub.bus.publish(keys.control("monitor"), Control(run_id="badblock", command="stop"))
+
+
+def test_sharing_monitors_score_each_run_once_and_take_over_a_dead_ones_runs(hub: Hub) -> None:
+    path = SHIPPED / "acrobot.npz"
+    p = Partition.load(path)
+    runs = [f"fleet-{i}" for i in range(8)]
+    hub.bus.subscribe(Keys.any_run().score, "score")
+    sharing = {"run_id": "*", "partition": path, "bus": hub.client(), "idle_timeout_s": 30,
+               "share_runs": True}
+    hub.start("monitor-a", MonitorNodeSettings(**sharing))
+    stop_b = threading.Event()
+    b = threading.Thread(target=run_node, args=(MonitorNodeSettings(**sharing), stop_b),
+                         daemon=True)
+    b.start()
+    member_key = Keys.any_run().member("monitor", "*")
+    deadline = time.monotonic() + 20
+    while len(list(hub.bus.session.liveliness().get(member_key, timeout=1))) < 2:
+        assert time.monotonic() < deadline, "the two sharing monitors did not come up"
+    time.sleep(0.5)  # each has seen the other's token
+    X = _lane_rows(p, np.random.default_rng(2))
+    sd = p.layout.state_dim
+
+    def send(step: int) -> None:
+        for i, run in enumerate(runs):
+            x = X[i % LANES, step]
+            hub.bus.publish(Keys(run).perceived_stream, Transition(
+                run_id=run, episode=0, step=step, global_step=step, s=x[:sd].tolist(),
+                a=int(x[sd]), s_next=x[sd + 1 : 2 * sd + 1].tolist(), r=float(x[2 * sd + 1]),
+                terminated=False, truncated=False))
+
+    def scores_per_run(seen: list) -> dict[str, int]:  # type: ignore[type-arg]
+        out: dict[str, int] = {}
+        for _, m in seen:
+            if isinstance(m, Score):
+                out[m.run_id] = out.get(m.run_id, 0) + 1
+        return out
+
+    for step in range(5):
+        send(step)
+    seen = hub.collect(lambda s: sum(scores_per_run(s).values()) >= 5 * len(runs))
+    time.sleep(0.5)
+    seen += hub.collect(lambda s: False, timeout_s=0.5)  # anything scored twice shows up
+    assert scores_per_run(seen) == dict.fromkeys(runs, 5)
+    stop_b.set()  # monitor b leaves: its runs fall to a
+    b.join(timeout=10)
+    deadline = time.monotonic() + 20
+    while len(list(hub.bus.session.liveliness().get(member_key, timeout=1))) > 1:
+        assert time.monotonic() < deadline, "monitor b's member token did not go"
+    time.sleep(0.5)
+    for step in range(5, 10):
+        send(step)
+    seen = hub.collect(lambda s: sum(scores_per_run(s).values()) >= 5 * len(runs))
+    time.sleep(0.5)
+    seen += hub.collect(lambda s: False, timeout_s=0.5)
+    assert scores_per_run(seen) == dict.fromkeys(runs, 5)
+    hub.bus.publish(Keys.any_run().control("monitor"), Control(run_id="fleet-0", command="stop"))
