@@ -53,13 +53,23 @@ def best_time(fn: Callable[[], object], repeats: int = 3) -> float:
 
 
 def clean_like_rows(partition: Partition, n: int, seed: int) -> np.ndarray:
-    """Raw rows near the partition's clean transitions: centroids plus a little noise."""
+    """Raw rows close to clean ones: centroids of clusters of one action, a little noise.
+
+    The Acrobot detector raises no alarm on them (a bench of alarms would time publishing);
+    the action stays an index, as on the wire.
+    """
     rng = np.random.default_rng(seed)
-    pick = rng.integers(0, partition.k, n)
-    Z = partition.centroids[pick] + 0.05 * rng.normal(size=(n, partition.layout.width))
-    if partition.scaling is None:
-        return Z
-    return Z * partition.scaling.std + partition.scaling.mean
+    c = partition.centroids
+    X = c if partition.scaling is None else c * partition.scaling.std + partition.scaling.mean
+    sd = partition.layout.state_dim
+    actions = X[:, sd] if partition.layout.kind == "transition" else np.zeros(len(X))
+    pure = np.flatnonzero(np.abs(actions - np.rint(actions)) < 1e-6)
+    pick = rng.choice(pure if pure.size else np.arange(len(X)), n)
+    spread = 1.0 if partition.scaling is None else partition.scaling.std
+    rows = X[pick] + 0.002 * spread * rng.normal(size=(n, X.shape[1]))
+    if partition.layout.kind == "transition":
+        rows[:, sd] = np.rint(X[pick, sd])
+    return rows
 
 
 # -- scoring ----------------------------------------------------------------------------------
@@ -189,7 +199,7 @@ def stream_payloads(partition: Partition, run_id: str, n: int) -> list[bytes]:
     X = clean_like_rows(partition, n, seed=4)
     sd = partition.layout.state_dim
     return [encode(Transition(run_id=run_id, episode=0, step=i, global_step=i,
-                              s=x[:sd].tolist(), a=max(round(x[sd]), 0),
+                              s=x[:sd].tolist(), a=round(x[sd]),
                               s_next=x[sd + 1 : 2 * sd + 1].tolist(), r=-1.0,
                               terminated=False, truncated=False))
             for i, x in enumerate(X)]
@@ -205,7 +215,7 @@ def block_payloads(partition: Partition, run_id: str, n: int, lanes: int) -> lis
         step = start // lanes
         out.append(encode(TransitionBlock.pack(
             run_id, lane=np.arange(lanes), episode=np.zeros(lanes), step=np.full(lanes, step),
-            global_step=np.full(lanes, step), s=x[:, :sd], a=np.maximum(np.rint(x[:, sd]), 0),
+            global_step=np.full(lanes, step), s=x[:, :sd], a=x[:, sd],
             s_next=x[:, sd + 1 : 2 * sd + 1], r=x[:, 2 * sd + 1],
             terminated=np.zeros(lanes), truncated=np.zeros(lanes))))
     return out
