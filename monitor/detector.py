@@ -204,9 +204,10 @@ class Detector:
         self.name = self.spec.name
         self.threshold = partition.threshold_of(self.name)
         # The one-row path in plain floats serves scores that need only the centroid search.
-        self._lean = self.spec.score in _LEAN_SCORES
-        if self._lean:
-            step_scores(partition, partition.centroids[:1], (self.spec.score,))  # fails now
+        score = self.spec.score
+        # (Without its model or reference the array path raises the usual error.)
+        self._lean = (score in _LEAN_SCORES and score in partition.score_models
+                      and score in partition.references)
         self._rule_kind = self.spec.make_rule()
         maha = partition.score_models.get("mahalanobis")
         self._m = getattr(maha, "candidates", 1) if self.spec.score == "mahalanobis" else 1
