@@ -14,6 +14,7 @@ reproduces the live verdicts bit for bit.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -26,6 +27,11 @@ from monitor.scores import BASE_SCORES, SCORE_NAMES, ScoringBatch
 
 if TYPE_CHECKING:
     from monitor.partition import Partition
+
+#: Scores whose one-row path runs in plain floats (the others go through `step_scores`).
+_LEAN_SCORES = ("centroid", "mahalanobis")
+#: Rows with a larger value take the array path, where overflow is handled and reported.
+_LEAN_MAX = 1e100
 
 __all__ = [
     "BatchVerdict",
@@ -147,10 +153,20 @@ def step_scores(
     if missing:
         msg = f"partition {p.partition_id} has no fitted and referenced {', '.join(missing)} score"
         raise PartitionError(msg)
+    maha = p.score_models.get("mahalanobis") if "mahalanobis" in needed else None
+    m = getattr(maha, "candidates", 1)
     with np.errstate(over="ignore", invalid="ignore"):
         Z = p.transform(X)
-        dist, nearest = p.nearest(Z)
-        batch = ScoringBatch(X, Z, dist, nearest, p.centroids, p.layout)
+        # One search serves the centroid distance and the Mahalanobis candidates.
+        if len(Z) == 1:
+            j, d2 = p.search.one(Z[0], m)
+            cand = np.array([j], dtype=np.int64)
+            dist = np.array([math.sqrt(d2[0])])
+        else:
+            cand, d2_all = p.search.many(Z, m)
+            dist = np.sqrt(d2_all[:, 0])
+        nearest = cand[:, 0]
+        batch = ScoringBatch(X, Z, dist, nearest, p.centroids, p.layout, candidates=cand)
         values = {s: p.score_models[s].score(batch) for s in needed}
     for s, v in values.items():
         if not np.isfinite(v).all():
@@ -187,6 +203,14 @@ class Detector:
         self.spec = DetectorSpec.parse(chosen)
         self.name = self.spec.name
         self.threshold = partition.threshold_of(self.name)
+        # The one-row path in plain floats serves scores that need only the centroid search.
+        score = self.spec.score
+        # (Without its model or reference the array path raises the usual error.)
+        self._lean = (score in _LEAN_SCORES and score in partition.score_models
+                      and score in partition.references)
+        self._rule_kind = self.spec.make_rule()
+        maha = partition.score_models.get("mahalanobis")
+        self._m = getattr(maha, "candidates", 1) if self.spec.score == "mahalanobis" else 1
 
     # -- per-row values -------------------------------------------------------------------
 
@@ -211,6 +235,26 @@ class Detector:
         """Distance, radius, score and p-value of checked rows (no rule, no state)."""
         return step_scores(self.partition, X, (self.spec.score,))[self.spec.score]
 
+    def step_one(self, x: NDArray[np.float64]) -> tuple[float, int, float, float, float]:
+        """(distance, nearest, radius, score, p-value) of one checked row: `step_scores`'s
+        values for it, bit for bit, without its per-call array work where plain floats do."""
+        p = self.partition
+        if self._lean and max(map(abs, x.tolist())) < _LEAN_MAX:
+            z = x if p.scaling is None else (x - p.scaling.mean) / p.scaling.std
+            js, d2s = p.search.one(z, self._m)
+            dist = math.sqrt(d2s[0])
+            if self.spec.score == "mahalanobis":
+                model = p.score_models["mahalanobis"]
+                value = model.score_one(z[None, :], np.array([js]))  # type: ignore[attr-defined]
+            else:
+                value = dist
+            if math.isfinite(value) and math.isfinite(dist):
+                p_value = p.references[self.spec.score].p_value_one(value, dist)
+                return dist, js[0], float(p.radii[js[0]]), value, p_value
+        steps = self.step_scores(x[None, :])  # raises on overflow, as for any batch
+        return (float(steps.distance[0]), int(steps.nearest[0]), float(steps.radius[0]),
+                float(steps.score[0]), float(steps.p_value[0]))
+
     # -- batch and stream -------------------------------------------------------------------
 
     def score_episodes(self, X: ArrayLike, episodes: ArrayLike) -> BatchVerdict:
@@ -230,6 +274,10 @@ class Detector:
     def stream(self) -> DetectorStream:
         """The online form: one per run, `reset()` at every episode start."""
         return DetectorStream(self)
+
+    def rule_inputs(self, steps: StepScores) -> NDArray[np.float64]:
+        """What the rule reads for each row (evidence, or d - beta_j for the paper's rule)."""
+        return steps.rule_input(self._rule_kind)
 
     def describe(self) -> dict[str, Any]:
         return {"detector": self.name, "threshold": self.threshold,
@@ -254,12 +302,17 @@ class DetectorStream:
         if episode != self.episode:
             self.reset(episode)
 
+    def update(self, value: float) -> float:
+        """The rule's statistic after one more row (its `Detector.rule_inputs` value)."""
+        return self.rule.update(value)
+
     def score_one(self, x: ArrayLike) -> Verdict:
         d = self.detector
-        steps = d.step_scores(d.check(x, 1)[None, :])
-        stat = self.rule.update(float(steps.rule_input(self.rule)[0]))
-        return Verdict(
-            float(steps.distance[0]), int(steps.nearest[0]), float(steps.radius[0]),
-            bool(steps.distance[0] > steps.radius[0]), float(steps.score[0]),
-            float(steps.p_value[0]), stat, d.threshold, stat > d.threshold,
-        )
+        dist, nearest, radius, score, p_value = d.step_one(d.check(x, 1))
+        if self.rule.reads_evidence:
+            value = float(0.0 - np.log(np.array([p_value]))[0])  # as `StepScores.evidence`
+        else:
+            value = dist - radius
+        stat = self.rule.update(value)
+        return Verdict(dist, nearest, radius, dist > radius, score, p_value, stat, d.threshold,
+                       stat > d.threshold)

@@ -4,12 +4,28 @@ One score message per transition (nothing skipped), and an alarm message when th
 fires. It watches one run or, with run id `*`, every run on the bus; each run has its own
 detector state, reset at its episode starts, and the state of at most `max_runs` runs is kept
 (the least recently active run is forgotten first, so many short runs cannot exhaust memory).
+
+A `TransitionBlock` (many rows of a run's lanes: a vectorised env) is scored in one call and
+answered with one `ScoreBlock`, plus an `Alarm` per row that fired; each lane of a run has its
+own detector state, updated row by row in order, so a row's verdict is the one it would get
+as a single `Transition` (lane 0 is the run's per-step stream).
+
+With `share_runs`, several wildcard monitors split the runs: each declares a member token
+(`rlguard/*/member/monitor/<id>`), watches the others', and scores a run only when it has the
+highest rendezvous hash with the run id among the members alive. When a member dies its token
+goes (within the session lease) and its runs fall to the others, whose evidence for them starts
+afresh; while members join or leave, a run's samples may briefly reach two or none.
 """
 
 from __future__ import annotations
 
+import hashlib
 import logging
+import uuid
 from collections import Counter, OrderedDict
+
+import numpy as np
+from threadpoolctl import threadpool_limits
 
 from monitor.detector import Detector, DetectorStream
 from monitor.partition import Partition
@@ -20,7 +36,9 @@ from protocol import (
     Keys,
     ProtocolError,
     Score,
+    ScoreBlock,
     Transition,
+    TransitionBlock,
     run_id_of,
 )
 from protocol.codec import decode_as
@@ -29,6 +47,11 @@ from services.nodes.base import Node, decode_stream
 from services.settings import MonitorNodeSettings
 
 log = logging.getLogger(__name__)
+
+
+def _rendezvous(member_id: str, run_id: str) -> int:
+    return int.from_bytes(hashlib.blake2b(f"{member_id}/{run_id}".encode(),
+                                          digest_size=8).digest(), "big")
 
 
 class MonitorNode(Node):
@@ -42,7 +65,11 @@ class MonitorNode(Node):
         self.partition = partition
         self.layout = partition.layout
         self.detector = Detector(partition, settings.detector)  # fails now if not calibrated
-        self.streams: OrderedDict[str, DetectorStream] = OrderedDict()
+        # One BLAS thread: a (64 x 1024) product gains nothing from more, and idle BLAS threads
+        # spin against the node's own on a shared machine.
+        threadpool_limits(limits=1, user_api="blas")
+        #: Detector state per (run, lane); lane 0 is a run's per-step stream.
+        self.streams: OrderedDict[tuple[str, int], DetectorStream] = OrderedDict()
         self.run_keys: OrderedDict[str, Keys] = OrderedDict()
         self.scored: Counter[str] = Counter()
         self.alarms: Counter[str] = Counter()
@@ -52,23 +79,32 @@ class MonitorNode(Node):
             bus.prepare(keys.score, keys.alarm, keys.error(self.name))
         bus.subscribe(keys.perceived_stream, "stream")
         bus.subscribe(keys.control("monitor"), "control")
+        #: Sharing monitors alive (this one included), and which runs are this one's.
+        self.member_id = uuid.uuid4().hex[:12]
+        self.members = {self.member_id}
+        self._owned: dict[str, bool] = {}
+        self.not_owned = 0
+        if settings.share_runs:
+            bus.watch_liveliness(Keys.any_run().member(self.name, "*"), "members")
 
     def start(self) -> None:
+        if self.settings.share_runs:
+            self.bus.declare_token(Keys.any_run().member(self.name, self.member_id))
         # The token names the partition: victims trust only verdicts of the one they expect.
         self.bus.announce(self.settings.run_id, self.name, self.partition.partition_id)
         log.info("monitor: partition %s (%s, k=%d), detector %s (threshold %.6g)",
                  self.partition.partition_id, self.layout.describe(), self.partition.k,
                  self.detector.name, self.detector.threshold)
 
-    def _stream_for(self, run_id: str) -> DetectorStream:
-        stream = self.streams.get(run_id)
+    def _stream_for(self, run_id: str, lane: int = 0) -> DetectorStream:
+        stream = self.streams.get((run_id, lane))
         if stream is None:
-            stream = self.streams[run_id] = self.detector.stream()
+            stream = self.streams[(run_id, lane)] = self.detector.stream()
             if len(self.streams) > self.settings.max_runs:
                 self.streams.popitem(last=False)
                 self.forgotten_runs += 1
         else:
-            self.streams.move_to_end(run_id)
+            self.streams.move_to_end((run_id, lane))
         return stream
 
     def stop(self) -> None:
@@ -80,15 +116,45 @@ class MonitorNode(Node):
         if delivery.channel == "control":
             self._on_control(delivery.key, decode_as(delivery.payload, Control))
             return
-        message = decode_stream(delivery.payload, self.layout.state_dim)
+        if delivery.channel == "members":
+            self._on_member(delivery.key.rsplit("/", 1)[-1], gone=delivery.gone)
+            return
         run_id = run_id_of(delivery.key)
+        if self.settings.share_runs and not self._owns(run_id):
+            self.not_owned += 1
+            return
+        message = decode_stream(delivery.payload, self.layout.state_dim, blocks=True)
         if message.run_id != run_id:
             msg = f"{message.kind} of run {message.run_id!r} published on run {run_id!r}'s key"
             raise ProtocolError(msg)
         if isinstance(message, EpisodeStart):
             self._stream_for(run_id).reset(message.episode)  # evidence is per episode
             return
+        if isinstance(message, TransitionBlock):
+            self._score_block(run_id, message)
+            return
         self._score(run_id, message)
+
+    def _on_member(self, member_id: str, *, gone: bool) -> None:
+        """A sharing monitor came or went: runs are re-dealt; state of runs that left goes."""
+        if gone and member_id != self.member_id:
+            self.members.discard(member_id)
+        elif not gone:
+            self.members.add(member_id)
+        self._owned.clear()
+        for key in [k for k in self.streams if not self._owns(k[0])]:
+            del self.streams[key]
+        log.info("monitor %s: %d sharing monitor(s) alive", self.member_id, len(self.members))
+
+    def _owns(self, run_id: str) -> bool:
+        """Rendezvous hashing: the run is scored by the member with the highest hash with it."""
+        owned = self._owned.get(run_id)
+        if owned is None:
+            owner = max(self.members, key=lambda m: (_rendezvous(m, run_id), m))
+            owned = self._owned[run_id] = owner == self.member_id
+            if len(self._owned) > self.settings.max_runs:
+                self._owned.clear()
+        return owned
 
     def _on_control(self, key: str, control: Control) -> None:
         """`stop` ends the monitor only if addressed to all it watches.
@@ -104,7 +170,7 @@ class MonitorNode(Node):
         self.finished = True
 
     def _score(self, run_id: str, transition: Transition) -> None:
-        row = self.layout.vectorize(transition.s, transition.a, transition.s_next, transition.r)
+        row = self.layout.row(transition.s, transition.a, transition.s_next, transition.r)
         stream = self._stream_for(run_id)
         stream.enter(transition.episode)
         verdict = stream.score_one(row)
@@ -133,6 +199,47 @@ class MonitorNode(Node):
             fields = {name: getattr(score, name) for name in Alarm.model_fields
                       if name not in ("kind", "timestamp")}
             self.publish(keys.alarm, Alarm(**fields))
+
+    def _score_block(self, run_id: str, block: TransitionBlock) -> None:
+        """Every row in one call; the rule row by row, in order, per lane."""
+        cols = block.columns()
+        if block.state_dim != self.layout.state_dim:
+            msg = (f"transition block states have {block.state_dim} components, "
+                   f"expected {self.layout.state_dim}")
+            raise ProtocolError(msg)
+        # Columns are validated finite; an overflowing row fails the block (DetectorInputError).
+        X = self.layout.vectorize(cols["s"], cols["a"], cols["s_next"], cols["r"])
+        steps = self.detector.step_scores(X)
+        values = self.detector.rule_inputs(steps).tolist()
+        threshold = self.detector.threshold
+        statistic = np.empty(block.rows)
+        for i, (lane, episode, value) in enumerate(zip(cols["lane"].tolist(),
+                                                       cols["episode"].tolist(), values,
+                                                       strict=True)):
+            stream = self._stream_for(run_id, lane)
+            stream.enter(episode)
+            statistic[i] = stream.update(value)
+        alarm = statistic > threshold
+        keys = self._keys(run_id)
+        pid = self.partition.partition_id
+        reply = ScoreBlock(
+            run_id=run_id, rows=block.rows, rule=self.detector.name, partition_id=pid,
+            threshold=threshold, lane=block.lane, episode=block.episode, step=block.step,
+            global_step=block.global_step, nearest_cluster=steps.nearest.tobytes(),
+            distance=steps.distance.tobytes(), paper_threshold=steps.radius.tobytes(),
+            statistic=statistic.tobytes(), score=steps.score.tobytes(),
+            p_value=steps.p_value.tobytes(), alarm=alarm.astype(np.uint8).tobytes(),
+            paper_alarm=(steps.distance > steps.radius).astype(np.uint8).tobytes(),
+        )
+        self.publish(keys.score, reply)
+        self.scored[run_id] += block.rows
+        for i in np.flatnonzero(alarm).tolist():
+            self.alarms[run_id] += 1
+            self.publish(keys.alarm, Alarm(
+                run_id=run_id, episode=int(cols["episode"][i]), step=int(cols["step"][i]),
+                global_step=int(cols["global_step"][i]), distance=float(steps.distance[i]),
+                threshold=threshold, statistic=float(statistic[i]), rule=self.detector.name,
+                partition_id=pid))
 
     def _keys(self, run_id: str) -> Keys:
         """The run's keys, built once per run (not once per transition)."""
