@@ -100,6 +100,9 @@ def fit_monitor(
                "hold out more episodes")
         raise PartitionError(msg)
     scores = tuple(s for s in config.scores if s != "dynamics" or layout.kind == "transition")
+    if not scores:
+        msg = f"no candidate score among {', '.join(config.scores)} fits layout {layout.kind}"
+        raise PartitionError(msg)
     say(f"k-means k={config.k} on {len(X_fit)} transitions")
     base = fit_partition(X_fit, config.k, seed=config.seed, env_id=env_id, layout=layout,
                          scaling=config.scaling, n_init=config.n_init, max_iter=config.max_iter,

@@ -24,6 +24,8 @@ class TransitionBatch:
     """Rows of transitions, episodes back to back, with their episode and step indices.
 
     `label` is ground truth for evaluation only: 0 = unperturbed, i > 0 = perturbation i.
+    `policies` names the policies that acted (checkpoint hashes or names a user gave), so a
+    partition fitted on the batch knows what it was fitted on; empty when unknown.
     """
 
     domain: str
@@ -36,6 +38,7 @@ class TransitionBatch:
     terminated: NDArray[np.bool_]  # (N,)
     truncated: NDArray[np.bool_]  # (N,)
     label: NDArray[np.int64]  # (N,)
+    policies: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         n_rows = len(self.a)
@@ -51,6 +54,8 @@ class TransitionBatch:
             raise RecordFileError("states contain NaN or inf")
         if not np.isfinite(self.r).all():
             raise RecordFileError("rewards contain NaN or inf")
+        if any(not isinstance(p, str) or not p for p in self.policies):
+            raise RecordFileError("policy identities must be non-empty strings")
 
     def __len__(self) -> int:
         return len(self.a)
@@ -65,8 +70,29 @@ class TransitionBatch:
 
     def subset(self, mask: NDArray[np.bool_]) -> TransitionBatch:
         """The rows where `mask` holds, in order."""
-        return TransitionBatch(domain=self.domain,
+        return TransitionBatch(domain=self.domain, policies=self.policies,
                                **{name: getattr(self, name)[mask] for name in _ARRAYS})
+
+    def renumbered(self, first_episode: int) -> TransitionBatch:
+        """The same rows with episodes numbered from `first_episode` on, in their order."""
+        _, index = np.unique(self.episode, return_inverse=True)
+        fields = {name: getattr(self, name) for name in _ARRAYS}
+        fields["episode"] = (index + first_episode).astype(np.int64)
+        return TransitionBatch(domain=self.domain, policies=self.policies, **fields)
+
+    @classmethod
+    def concatenate(cls, batches: list[TransitionBatch]) -> TransitionBatch:
+        """Rows of several batches of one domain, in order; their policies, each once."""
+        if not batches:
+            raise RecordFileError("nothing to concatenate")
+        domains = {b.domain for b in batches}
+        if len(domains) != 1:
+            msg = f"batches of several domains: {sorted(domains)}"
+            raise RecordFileError(msg)
+        policies = tuple(dict.fromkeys(p for b in batches for p in b.policies))
+        return cls(domain=batches[0].domain, policies=policies,
+                   **{name: np.concatenate([getattr(b, name) for b in batches])
+                      for name in _ARRAYS})
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)
@@ -76,6 +102,7 @@ class TransitionBatch:
                 f,
                 format_version=np.array(BATCH_FORMAT_VERSION),
                 domain=np.array(self.domain),
+                policies=np.array(self.policies, dtype=np.str_),
                 **{name: getattr(self, name) for name in _ARRAYS},
             )
         return path
@@ -91,6 +118,9 @@ class TransitionBatch:
                     raise RecordFileError(msg)
                 columns = {name: data[name] for name in _ARRAYS}
                 domain = str(data["domain"])
+                # Optional: files written before policies were recorded have none.
+                policies = (tuple(str(p) for p in data["policies"].tolist())
+                            if "policies" in data.files else ())
         except FileNotFoundError as exc:
             raise RecordFileError(f"{path}: no such file") from exc
         except (KeyError, ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
@@ -107,4 +137,5 @@ class TransitionBatch:
             terminated=columns["terminated"].astype(bool),
             truncated=columns["truncated"].astype(bool),
             label=columns["label"].astype(np.int64),
+            policies=policies,
         )

@@ -19,6 +19,7 @@ FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 Vector = Annotated[list[FiniteFloat], Field(min_length=1, max_length=4096)]
 RunId = Annotated[str, Field(min_length=1, max_length=128, pattern=RUN_ID_PATTERN)]
 Count = Annotated[int, Field(ge=0)]
+PolicyId = Annotated[str, Field(min_length=1, max_length=128)]
 ControlCommand = Literal["halt", "resume", "attack_on", "attack_off", "stop"]
 AttackTarget = Literal["state", "action", "reward"]
 
@@ -45,6 +46,8 @@ class EpisodeStart(_Message):
     global_step: Count
     domain: Annotated[str, Field(min_length=1, max_length=64)]
     observation: Vector
+    #: The acting policy's identity (a checkpoint's sha256, or a name its user gave), if declared.
+    policy: PolicyId | None = None
 
 
 class Transition(_Message):
@@ -118,6 +121,9 @@ class Score(_Message):
     #: The detector's per-step score and its conformal p-value against clean transitions.
     score: FiniteFloat | None = None
     p_value: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] | None = None
+    #: Set once per run on its first score when the verdicts deserve a caveat (e.g. the
+    #: partition was fitted on other policies than the one declared).
+    warning: Annotated[str, Field(min_length=1, max_length=512)] | None = None
 
 
 class Alarm(_Message):

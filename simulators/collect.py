@@ -1,9 +1,19 @@
-"""Algorithm 1's clean data collection: run the victim's greedy policy for H attack-free episodes
-and record every transition <s, a, s', r> (label 0) with its episode and step indices."""
+"""Algorithm 1's clean data collection: run a policy for H attack-free episodes and record every
+transition <s, a, s', r> (label 0) with its episode and step indices.
+
+`collect_clean` runs one policy (the victim's greedy one, as in the paper). `collect_mixture`
+runs several behaviours one after the other into one batch, e.g. the victim, an earlier
+checkpoint, and epsilon-greedy or random exploration around them: the clean data of a monitor
+meant for any policy of the domain, not for one policy's habits.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from dataclasses import dataclass
+
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
 from tqdm import tqdm
 
 from protocol.batch import TransitionBatch
@@ -11,14 +21,52 @@ from simulators.domains import get_domain, make_env
 from simulators.errors import DomainError
 from simulators.victims import Victim
 
+__all__ = ["Behaviour", "EpsilonGreedy", "collect_clean", "collect_mixture"]
+
+
+class EpsilonGreedy:
+    """A victim's greedy action, or with probability `epsilon` a uniformly random one."""
+
+    def __init__(self, victim: Victim, epsilon: float, seed: int) -> None:
+        if not 0.0 <= epsilon <= 1.0:
+            raise DomainError(f"epsilon must be in [0, 1], got {epsilon}")
+        self.victim = victim
+        self.domain = victim.domain
+        self.n_actions = victim.n_actions
+        self.epsilon = float(epsilon)
+        self.rng = np.random.default_rng(seed)
+
+    def act(self, obs: ArrayLike) -> int:
+        if self.epsilon > 0.0 and self.rng.random() < self.epsilon:
+            return int(self.rng.integers(self.n_actions))
+        return self.victim.act(obs)
+
+    def q_values(self, obs: ArrayLike) -> NDArray[np.float64]:
+        return self.victim.q_values(obs)
+
+
+@dataclass(frozen=True)
+class Behaviour:
+    """One part of a mixture: who acts, under which identity, for how many episodes."""
+
+    identity: str
+    policy: Victim
+    episodes: int
+
 
 def collect_clean(
-    victim: Victim, domain: str, episodes: int, seed: int, progress: bool = True
+    victim: Victim,
+    domain: str,
+    episodes: int,
+    seed: int,
+    progress: bool = True,
+    policy: str | None = None,
 ) -> TransitionBatch:
     """H = `episodes` clean episodes of at most K steps, one env seeded once with `seed`.
 
     Rewards are the env's true rewards. `s_next` of a truncated or terminal step is the env's
-    final observation (no auto-reset mixes in).
+    final observation (no auto-reset mixes in). `policy` is the acting policy's identity,
+    recorded in the batch.
     """
     spec = get_domain(domain)
     if victim.domain != spec.name:
@@ -66,4 +114,23 @@ def collect_clean(
         terminated=np.asarray(terminated_flags, dtype=bool),
         truncated=np.asarray(truncated_flags, dtype=bool),
         label=np.zeros(n_rows, dtype=np.int64),
+        policies=() if policy is None else (policy,),
     )
+
+
+def collect_mixture(
+    behaviours: Sequence[Behaviour], domain: str, seed: int, progress: bool = True
+) -> TransitionBatch:
+    """The behaviours' clean episodes back to back in one batch, episodes numbered on.
+
+    Part i's env is seeded with `seed + 100_003 * i`, so no two parts replay the same starts.
+    """
+    if not behaviours:
+        raise DomainError("a mixture needs at least one behaviour")
+    parts: list[TransitionBatch] = []
+    offset = 0
+    for i, b in enumerate(behaviours):
+        part = collect_clean(b.policy, domain, b.episodes, seed + 100_003 * i, progress, b.identity)
+        parts.append(part.renumbered(offset))
+        offset += b.episodes
+    return TransitionBatch.concatenate(parts)

@@ -91,6 +91,8 @@ class DQNConfig:
     """Stop once a selection evaluation passes the bar with margin (confirmed on 100 episodes)."""
     progress: bool = True
     """Show a tqdm progress bar."""
+    hidden_sizes: tuple[int, ...] | None = None
+    """Q-network hidden sizes; None is the domain's (Table 1). Other sizes make other agents."""
 
 
 def default_dqn_config(domain: str, **overrides: object) -> DQNConfig:
@@ -206,7 +208,7 @@ def train_dqn(config: DQNConfig) -> TrainingResult:
     env.action_space.seed(config.seed)
 
     # 2. online and target networks, optimiser, replay buffer
-    q_network: QNetwork = build_q_network(spec)
+    q_network: QNetwork = build_q_network(spec, config.hidden_sizes)
     target_network = copy.deepcopy(q_network)
     optimizer = torch.optim.Adam(q_network.parameters(), lr=config.learning_rate)
     buffer = ReplayBuffer(config.buffer_size, spec.state_dim, rng)
@@ -441,13 +443,29 @@ def train_dynaq(config: DynaQConfig) -> TrainingResult:
 
 
 def train_victim(
-    domain: str, *, seed: int = 0, episodes: int | None = None, progress: bool = True
+    domain: str,
+    *,
+    seed: int = 0,
+    episodes: int | None = None,
+    progress: bool = True,
+    hidden_sizes: tuple[int, ...] | None = None,
+    planning_steps: int | None = None,
 ) -> TrainingResult:
-    """Train `domain`'s victim with its tuned defaults (what `rlguard train` runs)."""
+    """Train `domain`'s victim with its tuned defaults (what `rlguard train` runs).
+
+    `hidden_sizes` (DQN) and `planning_steps` (Dyna-Q; 0 is plain Q-learning) make agents
+    other than the shipped kind, e.g. to test a monitor on a policy it was not fitted on.
+    """
     spec = get_domain(domain)
     budget = spec.train_episodes if episodes is None else episodes
     if spec.algorithm == "dynaq":
-        return train_dynaq(
-            DynaQConfig(domain=spec.name, seed=seed, episodes=budget, progress=progress)
-        )
-    return train_dqn(default_dqn_config(spec.name, seed=seed, episodes=budget, progress=progress))
+        if hidden_sizes is not None:
+            raise DomainError(f"{spec.name}: a tabular victim has no hidden sizes")
+        config = DynaQConfig(domain=spec.name, seed=seed, episodes=budget, progress=progress)
+        if planning_steps is not None:
+            config.planning_steps = planning_steps
+        return train_dynaq(config)
+    if planning_steps is not None:
+        raise DomainError(f"{spec.name}: a DQN victim has no planning steps")
+    return train_dqn(default_dqn_config(spec.name, seed=seed, episodes=budget, progress=progress,
+                                        hidden_sizes=hidden_sizes))

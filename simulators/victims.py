@@ -17,6 +17,7 @@ Checkpoint formats, one per victim kind, each carrying its domain and a format v
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import pickle
@@ -68,6 +69,7 @@ class QNetwork(nn.Module):
         obs_scale: tuple[float, ...] | None = None,
     ) -> None:
         super().__init__()
+        self.hidden_sizes = tuple(int(h) for h in hidden_sizes)
         offset = obs_offset if obs_offset is not None else (0.0,) * state_dim
         scale = obs_scale if obs_scale is not None else (1.0,) * state_dim
         self.register_buffer("obs_offset", torch.tensor(offset, dtype=torch.float32))
@@ -84,11 +86,10 @@ class QNetwork(nn.Module):
         return self.layers((obs - self.obs_offset) / self.obs_scale)
 
 
-def build_q_network(spec: DomainSpec) -> QNetwork:
-    """The paper's Q-network for `spec` (e.g. cartpole 4x24x48x2)."""
-    return QNetwork(
-        spec.state_dim, spec.hidden_sizes, spec.n_actions, spec.obs_offset, spec.obs_scale
-    )
+def build_q_network(spec: DomainSpec, hidden_sizes: tuple[int, ...] | None = None) -> QNetwork:
+    """The paper's Q-network for `spec` (e.g. cartpole 4x24x48x2), or other hidden sizes."""
+    hidden = spec.hidden_sizes if hidden_sizes is None else hidden_sizes
+    return QNetwork(spec.state_dim, hidden, spec.n_actions, spec.obs_offset, spec.obs_scale)
 
 
 class DQNVictim:
@@ -130,7 +131,7 @@ class DQNVictim:
             "gym_id": spec.gym_id,
             "state_dim": spec.state_dim,
             "n_actions": spec.n_actions,
-            "hidden_sizes": list(spec.hidden_sizes),
+            "hidden_sizes": list(self.network.hidden_sizes),
             "obs_offset": list(spec.obs_offset),
             "obs_scale": list(spec.obs_scale),
             "state_dict": {k: v.detach().clone() for k, v in self.network.state_dict().items()},
@@ -164,11 +165,12 @@ class DQNVictim:
         except (KeyError, TypeError) as exc:
             msg = f"{path}: checkpoint lacks its network description ({exc})"
             raise CheckpointError(msg) from exc
-        shape = (payload.get("state_dim"), payload.get("n_actions"), hidden)
-        if shape != (spec.state_dim, spec.n_actions, spec.hidden_sizes):
-            msg = f"{path}: network {shape} does not match domain {spec.name!r}"
+        # Hidden sizes are the checkpoint's own (a retrained agent may differ from Table 1).
+        shape = (payload.get("state_dim"), payload.get("n_actions"))
+        if shape != (spec.state_dim, spec.n_actions) or not hidden or min(hidden) < 1:
+            msg = f"{path}: network {(*shape, hidden)} does not match domain {spec.name!r}"
             raise CheckpointError(msg)
-        network = QNetwork(spec.state_dim, spec.hidden_sizes, spec.n_actions, obs_offset, obs_scale)
+        network = QNetwork(spec.state_dim, hidden, spec.n_actions, obs_offset, obs_scale)
         try:
             network.load_state_dict(payload["state_dict"])
         except (RuntimeError, KeyError) as exc:
@@ -273,6 +275,20 @@ def default_checkpoint_path(domain: str) -> Path:
     """Where the shipped checkpoint of `domain` lives."""
     spec = get_domain(domain)
     return CHECKPOINT_DIR / f"{spec.name}.{CHECKPOINT_EXTENSIONS[spec.algorithm]}"
+
+
+def policy_identity(domain: str, path: str | Path | None = None) -> str:
+    """A victim's identity on the bus and in partition files: its checkpoint's SHA-256.
+
+    Saving is byte-deterministic, so the same weights give the same identity wherever they lie.
+    """
+    spec = get_domain(domain)
+    checkpoint = Path(path) if path is not None else default_checkpoint_path(spec.name)
+    try:
+        digest = hashlib.sha256(checkpoint.read_bytes()).hexdigest()
+    except OSError as exc:
+        raise CheckpointError(f"{checkpoint}: cannot read the checkpoint ({exc})") from exc
+    return f"sha256:{digest}"
 
 
 def load_victim(domain: str, path: str | Path | None = None) -> DQNVictim | DynaQVictim:

@@ -27,6 +27,17 @@ def _rules(text: str) -> tuple[str, ...]:
         raise argparse.ArgumentTypeError(str(exc)) from exc
 
 
+def _scores(text: str) -> tuple[str, ...]:
+    from monitor.scores import SCORE_NAMES
+
+    names = tuple(dict.fromkeys(v.strip() for v in text.split(",") if v.strip()))
+    unknown = [n for n in names if n not in SCORE_NAMES]
+    if not names or unknown:
+        msg = f"expected comma-separated scores among {', '.join(SCORE_NAMES)}, got {text!r}"
+        raise argparse.ArgumentTypeError(msg)
+    return names
+
+
 def register(subparsers: Any) -> None:
     from monitor.fitting import DEFAULT_RULES, FitConfig
     from services.arguments import detector_name
@@ -60,6 +71,13 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--rules", type=_rules, default=DEFAULT_RULES,
                    help=f"candidate rules (default {','.join(DEFAULT_RULES)})")
+    p.add_argument("--scores", type=_scores, default=defaults.scores,
+                   help=f"candidate scores (default {','.join(defaults.scores)}); a partition "
+                        "for any policy uses the physics-testing ones, e.g. dynamics")
+    p.add_argument("--policy-independent", action="store_true",
+                   help="record that the partition serves any policy of the domain (fitted on "
+                        "a mixture of behaviours): a monitor then does not warn about a policy "
+                        "it was not fitted on")
     p.add_argument("--deploy", type=detector_name, default=None,
                    help="deploy this detector instead of choosing one on synthetic perturbations")
     p.add_argument("--no-reward", action="store_true", help="leave the reward column out")
@@ -99,12 +117,14 @@ def run(args: argparse.Namespace) -> int:
         )
         config = FitConfig(k=args.k, seed=args.seed, scaling=args.scaling, n_init=args.n_init,
                            max_iter=args.max_iter, target_rate=args.target_rate,
-                           rules=args.rules, deploy=args.deploy)
+                           rules=args.rules, scores=args.scores, deploy=args.deploy)
         t0 = time.perf_counter()
         partition = fit_monitor(
             X[fit_mask], batch.episode[fit_mask], X[hold_mask], batch.episode[hold_mask],
             layout=layout, env_id=args.env_id or batch.domain, config=config,
-            meta={"data": args.data.name, "episodes": int(batch.n_episodes)},
+            meta={"data": args.data.name, "episodes": int(batch.n_episodes),
+                  "policies": list(batch.policies),
+                  "policy_specific": not args.policy_independent},
             progress=lambda m: print(f"rlguard fit: {m} ...", file=sys.stderr, flush=True),
         )
         seconds = time.perf_counter() - t0
@@ -122,6 +142,9 @@ def _report(partition: Any, args: argparse.Namespace, layout: Any, fit_mask: Any
     n_fit_ep = len(np.unique(batch.episode[fit_mask]))
     print(f"partition {partition.partition_id} -> {args.out}  ({seconds:.1f} s)")
     print(f"  env {partition.env_id}, layout {layout.describe()}, scaling {args.scaling}")
+    kind = "specific to" if partition.meta["policy_specific"] else "independent of, fitted on"
+    print(f"  policy {kind} {len(batch.policies)} recorded polic"
+          f"{'y' if len(batch.policies) == 1 else 'ies'}")
     print(f"  fit on {st.n_train} transitions ({n_fit_ep} episodes, {st.n_distinct} distinct)")
     capped = " (capped: k exceeds the distinct rows)" if st.capped else ""
     print(f"  k requested {st.k_requested}, used {st.k_used}{capped}; inertia {st.inertia:.4g}")

@@ -28,8 +28,27 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         help="checkpoint path (default: the shipped one in simulators/checkpoints/)",
     )
+    parser.add_argument(
+        "--hidden-sizes", type=_sizes, default=None,
+        help="DQN hidden layer sizes, e.g. 64,64 (default: the domain's, Table 1)",
+    )
+    parser.add_argument(
+        "--planning-steps", type=int, default=None,
+        help="Dyna-Q planning updates per step (grid; 0 is plain Q-learning; default 20)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     parser.set_defaults(func=run)
+
+
+def _sizes(text: str) -> tuple[int, ...]:
+    try:
+        sizes = tuple(int(v) for v in text.split(","))
+    except ValueError as exc:
+        msg = f"expected comma-separated integers, got {text!r}"
+        raise argparse.ArgumentTypeError(msg) from exc
+    if not sizes or min(sizes) < 1:
+        raise argparse.ArgumentTypeError(f"hidden sizes must be >= 1, got {text!r}")
+    return sizes
 
 
 def run(args: argparse.Namespace) -> int:
@@ -38,12 +57,16 @@ def run(args: argparse.Namespace) -> int:
     from simulators.training import train_victim
     from simulators.victims import default_checkpoint_path
 
+    if args.planning_steps is not None and args.planning_steps < 0:
+        print("train: --planning-steps must be >= 0", file=sys.stderr)
+        return 2
     if args.episodes is not None and args.episodes < 1:
         print("train: --episodes must be >= 1", file=sys.stderr)
         return 2
     try:
         result = train_victim(
-            args.env, seed=args.seed, episodes=args.episodes, progress=not args.no_progress
+            args.env, seed=args.seed, episodes=args.episodes, progress=not args.no_progress,
+            hidden_sizes=args.hidden_sizes, planning_steps=args.planning_steps,
         )
         out = args.out if args.out is not None else default_checkpoint_path(args.env)
         result.victim.save(out)

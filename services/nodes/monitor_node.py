@@ -47,6 +47,11 @@ class MonitorNode(Node):
         self.scored: Counter[str] = Counter()
         self.alarms: Counter[str] = Counter()
         self.forgotten_runs = 0
+        # A partition fitted on given policies warns, once per run, when another one is served.
+        self.policies = frozenset(partition.meta.get("policies", ()))
+        self.policy_specific = bool(partition.meta.get("policy_specific", True)) and bool(
+            self.policies)
+        self.policy_warnings: OrderedDict[str, str | None] = OrderedDict()  # None: sent
         keys = Keys(settings.run_id)
         bus.subscribe(keys.perceived_stream, "stream")
         bus.subscribe(keys.control("monitor"), "control")
@@ -85,6 +90,7 @@ class MonitorNode(Node):
             raise ProtocolError(msg)
         if isinstance(message, EpisodeStart):
             self._stream_for(run_id).reset(message.episode)  # evidence is per episode
+            self._check_policy(run_id, message.policy)
             return
         self._score(run_id, message)
 
@@ -110,6 +116,7 @@ class MonitorNode(Node):
             statistic=verdict.statistic,
             score=verdict.score,
             p_value=verdict.p_value,
+            warning=self._pending_warning(run_id),
         )
         self.publish(keys.score, score)
         self.scored[run_id] += 1
@@ -118,6 +125,25 @@ class MonitorNode(Node):
             fields = {name: getattr(score, name) for name in Alarm.model_fields
                       if name not in ("kind", "timestamp")}
             self.publish(keys.alarm, Alarm(**fields))
+
+    def _check_policy(self, run_id: str, policy: str | None) -> None:
+        if (not self.policy_specific or policy is None or policy in self.policies
+                or run_id in self.policy_warnings):
+            return
+        warning = (f"partition {self.partition.partition_id} was fitted on other policies "
+                   f"than {policy[:80]}: expect false halts; use a policy-independent "
+                   "partition (<domain>-any.npz) or refit on this policy")
+        log.warning("monitor: run %s: %s", run_id, warning)
+        self.policy_warnings[run_id] = warning
+        if len(self.policy_warnings) > self.settings.max_runs:
+            self.policy_warnings.popitem(last=False)
+
+    def _pending_warning(self, run_id: str) -> str | None:
+        """The run's policy warning, on its first score after the mismatch only."""
+        warning = self.policy_warnings.get(run_id)
+        if warning is not None:
+            self.policy_warnings[run_id] = None
+        return warning
 
     def _keys(self, run_id: str) -> Keys:
         """The run's keys, built once per run (not once per transition)."""

@@ -30,7 +30,7 @@ from simulators.attacks import (
     perceived_reward,
 )
 from simulators.domains import get_domain
-from simulators.victims import load_victim
+from simulators.victims import load_victim, policy_identity
 
 
 class ProxyNode(Node):
@@ -44,6 +44,8 @@ class ProxyNode(Node):
         self.keys = Keys(settings.run_id)
         self.spec = get_domain(settings.domain)
         self.victim = load_victim(settings.domain, settings.victim_checkpoint)
+        # The perceived stream declares the policy that acts on it (the victim's checkpoint).
+        self.policy = policy_identity(settings.domain, settings.victim_checkpoint)
         self.attack = make_attack(
             settings.attack, settings.domain, seed=settings.seed, victim=self.victim
         )
@@ -92,8 +94,8 @@ class ProxyNode(Node):
         obs_true = np.asarray(start.observation, dtype=np.float64)
         self.decision = self._decide(obs_true)
         self.perceived_obs = perceive(obs_true, self.decision)
-        self.publish(self.keys.perceived_stream,
-                     start.model_copy(update={"observation": self.perceived_obs.tolist()}))
+        self.publish(self.keys.perceived_stream, start.model_copy(update={
+            "observation": self.perceived_obs.tolist(), "policy": start.policy or self.policy}))
 
     def _on_action(self, action: Action) -> None:
         self.victim_actions[(action.episode, action.step)] = action.action

@@ -1,0 +1,55 @@
+"""A policy-specific partition serving another policy says so once per run, and keeps scoring."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+
+from monitor.partition import Partition
+from protocol import Control, EpisodeStart, Keys, Message, Score, Transition
+from services.settings import MonitorNodeSettings
+
+from .conftest import Hub
+
+pytestmark = pytest.mark.integration
+
+
+def _episode(run_id: str, episode: int, policy: str | None, first: int) -> list[Message]:
+    start = EpisodeStart(run_id=run_id, episode=episode, global_step=first, domain="cartpole",
+                         observation=[0.0] * 4, policy=policy)
+    steps = [Transition(run_id=run_id, episode=episode, step=i, global_step=first + i,
+                        s=[0.0] * 4, a=i % 2, s_next=[0.01] * 4, r=1.0, terminated=False,
+                        truncated=False) for i in range(3)]
+    return [start, *steps]
+
+
+def test_other_policy_is_flagged_once_per_run(hub: Hub, cartpole_partition: Path,
+                                              tmp_path: Path) -> None:
+    shipped = Partition.load(cartpole_partition)  # its calibrated thresholds, its detector
+    specific = dataclasses.replace(shipped, meta={**shipped.meta, "policies": ["sha256:fitted"],
+                                                  "policy_specific": True})
+    path = specific.save(tmp_path / "specific.npz")
+    runs = {"other": "sha256:retrained", "same": "sha256:fitted", "silent": None}
+    for run_id in runs:
+        hub.bus.subscribe(Keys(run_id).score, "score")
+    hub.start("monitor", MonitorNodeSettings(run_id="*", partition=path, bus=hub.client(),
+                                             idle_timeout_s=30))
+    assert not hub.bus.await_nodes("*", ["monitor"], timeout_s=20)
+    for run_id, policy in runs.items():
+        assert hub.bus.await_subscribers(Keys(run_id).perceived_stream, timeout_s=20)
+        for message in _episode(run_id, 0, policy, 0) + _episode(run_id, 1, policy, 3):
+            hub.bus.publish(Keys(run_id).perceived_stream, message)
+    seen = hub.collect(lambda s: sum(isinstance(m, Score) for _, m in s) >= 18)
+    scores = [m for _, m in seen if isinstance(m, Score)]
+    assert len(scores) == 18
+    by_run = {r: sorted((s for s in scores if s.run_id == r), key=lambda s: s.global_step)
+              for r in runs}
+    warned = [s.global_step for s in by_run["other"] if s.warning is not None]
+    assert warned == [0]
+    assert "fitted on other policies than sha256:retrained" in str(by_run["other"][0].warning)
+    assert all(s.warning is None for r in ("same", "silent") for s in by_run[r])
+    # it keeps scoring, with the partition's own detector and threshold
+    assert {s.threshold for s in scores} == {shipped.threshold_of(shipped.deployed)}
+    hub.bus.publish(Keys("other").control("monitor"), Control(run_id="other", command="stop"))

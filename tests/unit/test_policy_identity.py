@@ -1,0 +1,97 @@
+"""What a batch and a partition know about the policies they were recorded and fitted on."""
+
+from __future__ import annotations
+
+import hashlib
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from monitor.partition import Partition
+from protocol.batch import TransitionBatch
+from protocol.errors import RecordFileError
+from simulators.collect import Behaviour, EpsilonGreedy, collect_clean, collect_mixture
+from simulators.victims import default_checkpoint_path, load_victim, policy_identity
+
+
+def test_policy_identity_is_the_checkpoint_sha256() -> None:
+    path = default_checkpoint_path("cartpole")
+    assert policy_identity("cartpole") == "sha256:" + hashlib.sha256(path.read_bytes()).hexdigest()
+    assert policy_identity("cartpole") != policy_identity("mountaincar")
+
+
+def test_a_retrained_copy_of_other_weights_has_another_identity(tmp_path: Path) -> None:
+    victim = load_victim("cartpole")
+    once = policy_identity("cartpole", victim.save(tmp_path / "once.pt"))
+    assert policy_identity("cartpole", victim.save(tmp_path / "again.pt")) == once
+    next(victim.network.parameters()).data[0, 0] += 1.0
+    assert policy_identity("cartpole", victim.save(tmp_path / "other.pt")) != once
+
+
+def test_epsilon_greedy_mixes_random_actions_at_its_rate() -> None:
+    victim = load_victim("cartpole")
+    obs = np.zeros(4)
+    greedy = victim.act(obs)
+    policy = EpsilonGreedy(victim, 0.3, seed=0)
+    actions = np.array([policy.act(obs) for _ in range(4000)])
+    # random half the time picks the greedy action too: 0.3 * 0.5 = 0.15 off-greedy
+    assert abs(np.mean(actions != greedy) - 0.15) < 0.03
+    assert all(EpsilonGreedy(victim, 0.0, seed=0).act(obs) == greedy for _ in range(50))
+
+
+def test_collect_records_the_policy_and_the_file_keeps_it(tmp_path: Path) -> None:
+    batch = collect_clean(load_victim("grid"), "grid", 2, seed=0, progress=False, policy="mine")
+    loaded = TransitionBatch.load(batch.save(tmp_path / "b.npz"))
+    assert loaded.policies == ("mine",)
+    assert loaded.subset(loaded.step == 0).policies == ("mine",)
+
+
+def test_a_batch_file_without_policies_loads_with_none(tmp_path: Path) -> None:
+    batch = collect_clean(load_victim("grid"), "grid", 1, seed=0, progress=False)
+    path = batch.save(tmp_path / "old.npz")
+    with np.load(path) as data:
+        arrays = {k: data[k] for k in data.files if k != "policies"}
+    np.savez_compressed(path, **arrays)
+    assert TransitionBatch.load(path).policies == ()
+
+
+def test_mixture_numbers_episodes_on_and_lists_each_policy_once() -> None:
+    victim = load_victim("cartpole")
+    batch = collect_mixture([Behaviour("a", victim, 2), Behaviour("b", EpsilonGreedy(
+        victim, 1.0, seed=1), 3), Behaviour("a", victim, 1)], "cartpole", seed=5, progress=False)
+    assert batch.policies == ("a", "b")
+    assert np.unique(batch.episode).tolist() == list(range(6))
+    starts = np.flatnonzero(batch.step == 0)
+    assert batch.episode[starts].tolist() == list(range(6))
+    # the random part falls over far sooner than the victim, which balances for 500 steps
+    lengths = np.bincount(batch.episode)
+    assert lengths[:2].min() > 100 and lengths[2:5].max() < 100
+
+
+def test_concatenate_refuses_two_domains() -> None:
+    a = collect_clean(load_victim("grid"), "grid", 1, seed=0, progress=False)
+    b = collect_clean(load_victim("cartpole"), "cartpole", 1, seed=0, progress=False)
+    with pytest.raises(RecordFileError, match="several domains"):
+        TransitionBatch.concatenate([a, b])
+
+
+def test_fit_writes_the_policies_and_whether_it_is_specific(tmp_path: Path) -> None:
+    """`rlguard collect` + `rlguard fit` on the shipped grid victim, at the shipped settings."""
+    data = tmp_path / "grid.npz"
+    cli = [sys.executable, "-m", "services.cli"]
+    subprocess.run([*cli, "collect", "--env", "grid", "--episodes", "40", "--no-progress",
+                    "--epsilon", "0", "--epsilon", "0.3", "--out", str(data)], check=True,
+                   capture_output=True)
+    assert TransitionBatch.load(data).policies == (
+        policy_identity("grid"), f"{policy_identity('grid')}@epsilon=0.3")
+    for extra, specific in (([], True), (["--policy-independent"], False)):
+        out = tmp_path / f"p{specific}.npz"
+        subprocess.run([*cli, "fit", "--data", str(data), "--k", "1024", "--scores",
+                        "dynamics", "--out", str(out), *extra], check=True, capture_output=True)
+        meta = Partition.load(out).meta
+        assert meta["policies"] == list(TransitionBatch.load(data).policies)
+        assert meta["policy_specific"] is specific
+        assert Partition.load(out).deployed.startswith("dynamics/")
