@@ -54,7 +54,9 @@ def register(subparsers: Any) -> None:
             "perturbations of clean episodes."
         ),
     )
-    p.add_argument("--data", required=True, type=Path, help="clean transition batch (.npz)")
+    p.add_argument("--data", required=True, type=Path, action="append",
+                   help="clean transition batch (.npz); repeatable: the batches are joined, "
+                        "episodes numbered on (e.g. a mixture of behaviours)")
     p.add_argument("--k", type=int, default=defaults.k, help=f"clusters (default {defaults.k})")
     p.add_argument("--seed", type=int, default=defaults.seed, help="k-means and split seed")
     p.add_argument(
@@ -105,11 +107,7 @@ def run(args: argparse.Namespace) -> int:
         if args.k < 1:
             msg = f"--k must be >= 1, got {args.k}"
             raise RlguardError(msg)
-        batch = TransitionBatch.load(args.data)
-        attacked = int(np.count_nonzero(batch.label))
-        if attacked:
-            msg = f"{args.data}: {attacked} rows carry a nonzero label; fit needs clean episodes"
-            raise RlguardError(msg)
+        batch = _load(args.data)
         layout = TransitionLayout(batch.state_dim, include_reward=not args.no_reward)
         X = layout.from_batch(batch)
         fit_mask, hold_mask = episode_masks(
@@ -122,7 +120,8 @@ def run(args: argparse.Namespace) -> int:
         partition = fit_monitor(
             X[fit_mask], batch.episode[fit_mask], X[hold_mask], batch.episode[hold_mask],
             layout=layout, env_id=args.env_id or batch.domain, config=config,
-            meta={"data": args.data.name, "episodes": int(batch.n_episodes),
+            meta={"data": ", ".join(p.name for p in args.data),
+                  "episodes": int(batch.n_episodes),
                   "policies": list(batch.policies),
                   "policy_specific": not args.policy_independent},
             progress=lambda m: print(f"rlguard fit: {m} ...", file=sys.stderr, flush=True),
@@ -134,6 +133,20 @@ def run(args: argparse.Namespace) -> int:
         return 2
     _report(partition, args, layout, fit_mask, hold_mask, batch, seconds)
     return 0
+
+
+def _load(paths: list[Path]) -> TransitionBatch:
+    """The clean batches joined in order, episodes numbered on."""
+    parts, first = [], 0
+    for path in paths:
+        part = TransitionBatch.load(path)
+        attacked = int(np.count_nonzero(part.label))
+        if attacked:
+            msg = f"{path}: {attacked} rows carry a nonzero label; fit needs clean episodes"
+            raise RlguardError(msg)
+        parts.append(part.renumbered(first))
+        first += part.n_episodes
+    return parts[0] if len(parts) == 1 else TransitionBatch.concatenate(parts)
 
 
 def _report(partition: Any, args: argparse.Namespace, layout: Any, fit_mask: Any,

@@ -1,0 +1,71 @@
+"""`rlguard transfer`: every domain partition against every victim, shipped and retrained."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+DOMAIN_ORDER = ("grid", "cartpole", "mountaincar", "acrobot")
+
+
+def register(subparsers: Any) -> None:
+    from evaluation.transfer import TransferConfig
+
+    defaults = TransferConfig()
+    p = subparsers.add_parser(
+        "transfer",
+        help="false halts and detection of each partition on victims it was not fitted on",
+        description="For every (partition, victim) pair of each domain (partitions "
+        "monitor/partitions/<domain>.npz and <domain>-any.npz; the shipped victim and those in "
+        "simulators/checkpoints/transfer/): clean false halts per 100 episodes with their "
+        "Clopper-Pearson 95%% interval, attacked-episode detection and median delay per attack, "
+        "scored with each partition's deployed detector. Writes JSON, prints a Markdown table.",
+    )
+    p.add_argument("--json", type=Path, default=None, metavar="OUT", help="output JSON file")
+    p.add_argument("--domains", nargs="+", default=list(DOMAIN_ORDER), choices=DOMAIN_ORDER)
+    p.add_argument("--attacks", nargs="+", default=list(defaults.attacks))
+    p.add_argument("--clean-episodes", type=int, default=defaults.clean_episodes,
+                   help=f"clean test episodes per victim (default {defaults.clean_episodes})")
+    p.add_argument("--attack-episodes", type=int, default=defaults.attack_episodes,
+                   help=f"episodes per attack and victim (default {defaults.attack_episodes})")
+    p.add_argument("--seed", type=int, default=defaults.seed, help="env and attack seed")
+    p.add_argument("--partition", type=Path, action="append", default=None,
+                   help="score with these partitions instead (one domain only; repeatable)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from evaluation.transfer import TransferConfig, evaluate_domain, format_table
+    from protocol.errors import RlguardError
+
+    torch.set_num_threads(1)
+    if args.clean_episodes < 1 or args.attack_episodes < 1:
+        print("rlguard transfer: episode counts must be >= 1", file=sys.stderr)
+        return 2
+    if args.partition and len(args.domains) != 1:
+        print("rlguard transfer: --partition needs exactly one --domains", file=sys.stderr)
+        return 2
+    config = TransferConfig(clean_episodes=args.clean_episodes,
+                            attack_episodes=args.attack_episodes, attacks=tuple(args.attacks),
+                            seed=args.seed)
+    records: list[dict[str, Any]] = []
+    try:
+        for domain in args.domains:
+            records += evaluate_domain(
+                domain, config, partitions=args.partition,
+                progress=lambda m: print(f"rlguard transfer: {m} ...", file=sys.stderr,
+                                         flush=True),
+            )
+    except (RlguardError, OSError) as exc:
+        print(f"rlguard transfer: error: {exc}", file=sys.stderr)
+        return 2
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(records, indent=1) + "\n")
+    print(format_table(records, config.attacks))
+    return 0
