@@ -155,9 +155,8 @@ def _report(partition: Any, args: argparse.Namespace, layout: Any, fit_mask: Any
     n_fit_ep = len(np.unique(batch.episode[fit_mask]))
     print(f"partition {partition.partition_id} -> {args.out}  ({seconds:.1f} s)")
     print(f"  env {partition.env_id}, layout {layout.describe()}, scaling {args.scaling}")
-    kind = "specific to" if partition.meta["policy_specific"] else "independent of, fitted on"
-    print(f"  policy {kind} {len(batch.policies)} recorded polic"
-          f"{'y' if len(batch.policies) == 1 else 'ies'}")
+    kind = "policy-specific" if partition.meta["policy_specific"] else "policy-independent"
+    print(f"  {kind}, fitted on {len(batch.policies)} recorded behaviour(s)")
     print(f"  fit on {st.n_train} transitions ({n_fit_ep} episodes, {st.n_distinct} distinct)")
     capped = " (capped: k exceeds the distinct rows)" if st.capped else ""
     print(f"  k requested {st.k_requested}, used {st.k_used}{capped}; inertia {st.inertia:.4g}")
