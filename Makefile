@@ -46,24 +46,29 @@ partitions: $(STAMP)
 	    --target-rate 0.005 --out monitor/partitions/$$d.npz || exit 1; \
 	done
 
-# Policy-independent partitions (docs/transfer.md): clean episodes of several behaviours of the
-# domain (the shipped victim greedy and epsilon-greedy, a partially trained victim in
-# simulators/checkpoints/partial/, random play), 1500 episodes in all, fitted with the physics
-# score only (dynamics), k = 1024, references on 450 held-out episodes, thresholds on 450 more.
+# Policy-independent partitions (docs/transfer.md): 1500 clean episodes of several behaviours of
+# the domain: the shipped victim greedy (400), epsilon-greedy at 0.1 and 0.3 (400), the same with
+# random actions held for 10 steps on average (300), a partially trained victim in
+# simulators/checkpoints/partial/ greedy and epsilon-greedy (200), random play with actions held
+# for 20 steps (200). Fitted with the physics score only (dynamics), k = 1024, references on 450
+# held-out episodes, thresholds on 450 more, for 0.5% false halts per clean episode.
 ANY_DIR := simulators/checkpoints/partial
+COLLECT := $(BIN)/rlguard collect --no-progress
 partitions-any: $(STAMP)
 	mkdir -p out
 	for d in $(DOMAINS); do \
 	  ext=$$(ls simulators/checkpoints/$$d.* | sed 's/.*\.//') && \
-	  $(BIN)/rlguard collect --env $$d --episodes 500 --seed 40000 --out out/$$d-any-victim.npz --no-progress && \
-	  $(BIN)/rlguard collect --env $$d --episodes 600 --seed 41000 --epsilon 0.1 --epsilon 0.3 \
-	    --out out/$$d-any-eps.npz --no-progress && \
-	  $(BIN)/rlguard collect --env $$d --episodes 300 --seed 42000 --checkpoint $(ANY_DIR)/$$d.$$ext \
-	    --epsilon 0 --epsilon 0.1 --epsilon 0.3 --out out/$$d-any-partial.npz --no-progress && \
-	  $(BIN)/rlguard collect --env $$d --episodes 100 --seed 43000 --epsilon 1 \
-	    --out out/$$d-any-random.npz --no-progress && \
-	  $(BIN)/rlguard fit --data out/$$d-any-victim.npz --data out/$$d-any-eps.npz \
-	    --data out/$$d-any-partial.npz --data out/$$d-any-random.npz --k 1024 \
+	  $(COLLECT) --env $$d --episodes 400 --seed 40000 --out out/$$d-any-1.npz && \
+	  $(COLLECT) --env $$d --episodes 400 --seed 41000 --epsilon 0.1 --epsilon 0.3 \
+	    --out out/$$d-any-2.npz && \
+	  $(COLLECT) --env $$d --episodes 300 --seed 42000 --epsilon 0.1 --epsilon 0.3 --hold 10 \
+	    --out out/$$d-any-3.npz && \
+	  $(COLLECT) --env $$d --episodes 200 --seed 43000 --checkpoint $(ANY_DIR)/$$d.$$ext \
+	    --epsilon 0 --epsilon 0.1 --epsilon 0.3 --out out/$$d-any-4.npz && \
+	  $(COLLECT) --env $$d --episodes 200 --seed 44000 --epsilon 1 --hold 20 \
+	    --out out/$$d-any-5.npz && \
+	  $(BIN)/rlguard fit --data out/$$d-any-1.npz --data out/$$d-any-2.npz \
+	    --data out/$$d-any-3.npz --data out/$$d-any-4.npz --data out/$$d-any-5.npz --k 1024 \
 	    --holdout-fraction 0.6 --target-rate 0.005 --scores dynamics --policy-independent \
 	    --out monitor/partitions/$$d-any.npz || exit 1; \
 	done

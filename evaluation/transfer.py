@@ -153,8 +153,10 @@ def evaluate_domain(
             say(f"{domain}: {ref.name}: {config.attack_episodes} episodes under {name}")
             seed = config.seed + 1000 * i
             strategy = make_attack(name, domain, seed=seed, victim=victim)
+            # The reset observation stays unperturbed: row labels describe each row's s', so a
+            # perturbed s_0 would make the first row adversarial without saying so.
             attacked[name] = collect_episodes(victim, domain, strategy, config.attack_episodes,
-                                              seed, unperturbed_reset=False)
+                                              seed)
         for path, detector in detectors:
             part = detector.partition
             record: dict[str, Any] = {

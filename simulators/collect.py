@@ -25,20 +25,35 @@ __all__ = ["Behaviour", "EpsilonGreedy", "collect_clean", "collect_mixture"]
 
 
 class EpsilonGreedy:
-    """A victim's greedy action, or with probability `epsilon` a uniformly random one."""
+    """A victim's greedy action, or with probability `epsilon` a uniformly random one.
 
-    def __init__(self, victim: Victim, epsilon: float, seed: int) -> None:
+    With `hold` > 1 a random action is kept for a geometric number of steps (mean `hold`):
+    persistent exploration that reaches the far ends of the state space (MountainCar's left
+    wall, Acrobot's high swings), where one-step dithering around a policy never goes.
+    """
+
+    def __init__(self, victim: Victim, epsilon: float, seed: int, hold: float = 1.0) -> None:
         if not 0.0 <= epsilon <= 1.0:
             raise DomainError(f"epsilon must be in [0, 1], got {epsilon}")
+        if hold < 1.0:
+            raise DomainError(f"hold must be >= 1 step, got {hold}")
         self.victim = victim
         self.domain = victim.domain
         self.n_actions = victim.n_actions
         self.epsilon = float(epsilon)
+        self.hold = float(hold)
         self.rng = np.random.default_rng(seed)
+        self._held = 0
+        self._left = 0
 
     def act(self, obs: ArrayLike) -> int:
+        if self._left > 0:
+            self._left -= 1
+            return self._held
         if self.epsilon > 0.0 and self.rng.random() < self.epsilon:
-            return int(self.rng.integers(self.n_actions))
+            self._held = int(self.rng.integers(self.n_actions))
+            self._left = int(self.rng.geometric(1.0 / self.hold)) - 1
+            return self._held
         return self.victim.act(obs)
 
     def q_values(self, obs: ArrayLike) -> NDArray[np.float64]:

@@ -39,6 +39,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="random-action probability around each checkpoint (repeatable; default 0)",
     )
     parser.add_argument(
+        "--hold", type=float, default=1.0,
+        help="mean steps a random action is held (default 1: plain epsilon-greedy)",
+    )
+    parser.add_argument(
         "--policy-name", default=None,
         help="the policy's identity to record instead of its checkpoint hash (one checkpoint)",
     )
@@ -64,8 +68,8 @@ def run(args: argparse.Namespace) -> int:
         print("collect: --policy-name names one policy: give one --checkpoint at most",
               file=sys.stderr)
         return 2
-    if any(not 0.0 <= e <= 1.0 for e in epsilons):
-        print("collect: --epsilon must be in [0, 1]", file=sys.stderr)
+    if any(not 0.0 <= e <= 1.0 for e in epsilons) or args.hold < 1.0:
+        print("collect: --epsilon must be in [0, 1] and --hold >= 1", file=sys.stderr)
         return 2
     try:
         behaviours = []
@@ -75,8 +79,10 @@ def run(args: argparse.Namespace) -> int:
             for eps in epsilons:
                 part = len(behaviours)
                 episodes = args.episodes // n_parts + (part < args.episodes % n_parts)
-                policy = victim if eps == 0.0 else EpsilonGreedy(victim, eps, args.seed + part)
-                identity = base if eps == 0.0 else f"{base}@epsilon={eps:g}"
+                policy = victim if eps == 0.0 else EpsilonGreedy(victim, eps, args.seed + part,
+                                                                 args.hold)
+                hold = f",hold={args.hold:g}" if args.hold != 1.0 else ""
+                identity = base if eps == 0.0 else f"{base}@epsilon={eps:g}{hold}"
                 behaviours.append(Behaviour(identity, policy, episodes))
         batch = collect_mixture(behaviours, args.env, args.seed, progress=not args.no_progress)
         out = batch.save(args.out)

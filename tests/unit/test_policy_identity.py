@@ -95,3 +95,15 @@ def test_fit_writes_the_policies_and_whether_it_is_specific(tmp_path: Path) -> N
         assert meta["policies"] == list(TransitionBatch.load(data).policies)
         assert meta["policy_specific"] is specific
         assert Partition.load(out).deployed.startswith("dynamics/")
+
+
+def test_held_random_actions_come_in_runs_of_the_mean_length() -> None:
+    victim = load_victim("mountaincar")
+    policy = EpsilonGreedy(victim, 1.0, seed=3, hold=20.0)
+    actions = np.array([policy.act(np.zeros(2)) for _ in range(20_000)])
+    # a run ends where a fresh draw differs; equal fresh draws (1/3) merge runs: mean 20 * 1.5
+    changes = np.count_nonzero(np.diff(actions))
+    assert 25.0 < len(actions) / changes < 35.0
+    plain = EpsilonGreedy(victim, 1.0, seed=3)
+    acts = np.array([plain.act(np.zeros(2)) for _ in range(20_000)])
+    assert 1.3 < len(acts) / np.count_nonzero(np.diff(acts)) < 1.7
