@@ -34,7 +34,18 @@ def register(subparsers: Any) -> None:
     p.add_argument("--seed", type=int, default=defaults.seed, help="env and attack seed")
     p.add_argument("--partition", type=Path, action="append", default=None,
                    help="score with these partitions instead (one domain only; repeatable)")
+    p.add_argument("--victim", type=Path, action="append", default=None,
+                   help="evaluate these victim checkpoints instead, e.g. one this repository "
+                        "does not contain (one domain only; repeatable)")
     p.set_defaults(func=run)
+
+
+def _victim(domain: str, path: Path) -> Any:
+    from evaluation.transfer import VictimRef
+    from simulators.victims import default_checkpoint_path
+
+    shipped = path.resolve() == default_checkpoint_path(domain).resolve()
+    return VictimRef("shipped" if shipped else path.stem, path)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -47,9 +58,11 @@ def run(args: argparse.Namespace) -> int:
     if args.clean_episodes < 1 or args.attack_episodes < 1:
         print("rlguard transfer: episode counts must be >= 1", file=sys.stderr)
         return 2
-    if args.partition and len(args.domains) != 1:
-        print("rlguard transfer: --partition needs exactly one --domains", file=sys.stderr)
+    if (args.partition or args.victim) and len(args.domains) != 1:
+        print("rlguard transfer: --partition and --victim need exactly one --domains",
+              file=sys.stderr)
         return 2
+    victims = None if args.victim is None else [_victim(args.domains[0], p) for p in args.victim]
     config = TransferConfig(clean_episodes=args.clean_episodes,
                             attack_episodes=args.attack_episodes, attacks=tuple(args.attacks),
                             seed=args.seed)
@@ -57,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         for domain in args.domains:
             records += evaluate_domain(
-                domain, config, partitions=args.partition,
+                domain, config, partitions=args.partition, victims=victims,
                 progress=lambda m: print(f"rlguard transfer: {m} ...", file=sys.stderr,
                                          flush=True),
             )
