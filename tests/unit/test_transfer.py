@@ -84,3 +84,16 @@ def test_cli_writes_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> 
     assert {r["victim"] for r in records} == {r.name for r in domain_victims("grid")}
     assert all(r["false_halts"] == 0 for r in records)
     assert "grid-any.npz" in capsys.readouterr().out
+
+
+def test_cli_evaluates_a_given_victim(tmp_path: Path) -> None:
+    out = tmp_path / "v.json"
+    code = main(["transfer", "--domains", "grid", "--clean-episodes", "3", "--attack-episodes",
+                 "2", "--attacks", "uniform", "--victim", str(default_checkpoint_path("grid")),
+                 "--victim", str(TRANSFER_DIR / "grid-dynaq5.npz"), "--json", str(out)])
+    assert code == 0
+    records = json.loads(out.read_text())
+    pairs = {(r["partition"], r["victim"]): r["false_halts"] for r in records}
+    assert pairs == {("grid.npz", "shipped"): 0, ("grid-any.npz", "shipped"): 0,
+                     ("grid.npz", "grid-dynaq5"): 3, ("grid-any.npz", "grid-dynaq5"): 0}
+    assert main(["transfer", "--victim", str(default_checkpoint_path("grid"))]) == 2
