@@ -53,3 +53,34 @@ def test_other_policy_is_flagged_once_per_run(hub: Hub, cartpole_partition: Path
     # it keeps scoring, with the partition's own detector and threshold
     assert {s.threshold for s in scores} == {shipped.threshold_of(shipped.deployed)}
     hub.bus.publish(Keys("other").control("monitor"), Control(run_id="other", command="stop"))
+
+
+def test_the_proxy_declares_the_victims_checkpoint(hub: Hub, cartpole_partition: Path,
+                                                  tmp_path: Path) -> None:
+    """Env, proxy, victim and a monitor whose partition was fitted on another policy."""
+    from protocol import EpisodeEnd
+    from services.settings import EnvNodeSettings, ProxyNodeSettings, VictimNodeSettings
+    from simulators.victims import policy_identity
+
+    shipped = Partition.load(cartpole_partition)
+    specific = dataclasses.replace(shipped, meta={**shipped.meta, "policies": ["sha256:other"],
+                                                  "policy_specific": True})
+    path = specific.save(tmp_path / "specific.npz")
+    keys = Keys("declared")
+    for channel, key in (("score", keys.score), ("perceived", keys.perceived_stream),
+                         ("end", keys.episode_end)):
+        hub.bus.subscribe(key, channel)
+    bus = hub.client()
+    hub.start("monitor", MonitorNodeSettings(run_id="declared", partition=path, bus=bus,
+                                             idle_timeout_s=30))
+    hub.start("proxy", ProxyNodeSettings(run_id="declared", attack="none", bus=bus,
+                                         idle_timeout_s=30))
+    hub.start("victim", VictimNodeSettings(run_id="declared", bus=bus, idle_timeout_s=30))
+    hub.start("env", EnvNodeSettings(run_id="declared", episodes=2, seed=3, bus=bus,
+                                     await_nodes=["proxy", "victim", "monitor"],
+                                     idle_timeout_s=30))
+    seen = hub.collect(lambda s: sum(isinstance(m, EpisodeEnd) for _, m in s) >= 2)
+    starts = [m for _, m in seen if isinstance(m, EpisodeStart)]
+    assert [s.policy for s in starts] == [policy_identity("cartpole")] * 2
+    scores = [m for _, m in seen if isinstance(m, Score)]
+    assert scores and [s.global_step for s in scores if s.warning is not None] == [0]
