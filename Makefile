@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test test-all test-chaos lint clean partitions bench reliability
+.PHONY: setup demo test test-all test-chaos lint clean partitions partitions-any transfer bench reliability
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -52,6 +52,37 @@ partitions: $(STAMP)
 	  $(BIN)/rlguard fit --data out/$$d-clean.npz --k 1024 --holdout-fraction 0.6 \
 	    --target-rate 0.005 --out monitor/partitions/$$d.npz || exit 1; \
 	done
+
+# Policy-independent partitions (docs/transfer.md): 1500 clean episodes of several behaviours of
+# the domain: the shipped victim greedy (400), epsilon-greedy at 0.1 and 0.3 (400), the same with
+# random actions held for 10 steps on average (300), a partially trained victim in
+# simulators/checkpoints/partial/ greedy and epsilon-greedy (200), random play with actions held
+# for 20 steps (200). Fitted with the physics score only (dynamics), k = 1024, references on 450
+# held-out episodes, thresholds on 450 more, for 0.5% false halts per clean episode.
+ANY_DIR := simulators/checkpoints/partial
+COLLECT := $(BIN)/rlguard collect --no-progress
+partitions-any: $(STAMP)
+	mkdir -p out
+	for d in $(DOMAINS); do \
+	  ext=$$(ls simulators/checkpoints/$$d.* | sed 's/.*\.//') && \
+	  $(COLLECT) --env $$d --episodes 400 --seed 40000 --out out/$$d-any-1.npz && \
+	  $(COLLECT) --env $$d --episodes 400 --seed 41000 --epsilon 0.1 --epsilon 0.3 \
+	    --out out/$$d-any-2.npz && \
+	  $(COLLECT) --env $$d --episodes 300 --seed 42000 --epsilon 0.1 --epsilon 0.3 --hold 10 \
+	    --out out/$$d-any-3.npz && \
+	  $(COLLECT) --env $$d --episodes 200 --seed 43000 --checkpoint $(ANY_DIR)/$$d.$$ext \
+	    --epsilon 0 --epsilon 0.1 --epsilon 0.3 --out out/$$d-any-4.npz && \
+	  $(COLLECT) --env $$d --episodes 200 --seed 44000 --epsilon 1 --hold 20 \
+	    --out out/$$d-any-5.npz && \
+	  $(BIN)/rlguard fit --data out/$$d-any-1.npz --data out/$$d-any-2.npz \
+	    --data out/$$d-any-3.npz --data out/$$d-any-4.npz --data out/$$d-any-5.npz --k 1024 \
+	    --holdout-fraction 0.6 --target-rate 0.005 --scores dynamics --policy-independent \
+	    --out monitor/partitions/$$d-any.npz || exit 1; \
+	done
+
+# Every partition against the shipped victim and the evaluation-only ones (docs/transfer.md).
+transfer: $(STAMP)
+	$(BIN)/rlguard transfer --json out/transfer.json
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -32,6 +32,8 @@ class TransitionBatch:
     `a` may be given as (N,) (one action column) and is kept as (N, action_dim) floats.
     `meta` is JSON-able information about the source (e.g. the env's observation and action
     spaces), carried into the partition fitted on the batch.
+    `policies` names the policies that acted (checkpoint hashes or names a user gave), so a
+    partition fitted on the batch knows what it was fitted on; empty when unknown.
     """
 
     domain: str
@@ -45,6 +47,7 @@ class TransitionBatch:
     truncated: NDArray[np.bool_]  # (N,)
     label: NDArray[np.int64]  # (N,)
     meta: dict[str, Any] = field(default_factory=dict)
+    policies: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         a = np.asarray(self.a, dtype=np.float64)
@@ -74,6 +77,8 @@ class TransitionBatch:
         except (TypeError, ValueError) as exc:
             msg = f"batch meta is not JSON-serialisable ({exc})"
             raise RecordFileError(msg) from exc
+        if any(not isinstance(p, str) or not p for p in self.policies):
+            raise RecordFileError("policy identities must be non-empty strings")
 
     def __len__(self) -> int:
         return len(self.a)
@@ -92,8 +97,30 @@ class TransitionBatch:
 
     def subset(self, mask: NDArray[np.bool_]) -> TransitionBatch:
         """The rows where `mask` holds, in order."""
-        return TransitionBatch(domain=self.domain, meta=self.meta,
+        return TransitionBatch(domain=self.domain, meta=self.meta, policies=self.policies,
                                **{name: getattr(self, name)[mask] for name in _ARRAYS})
+
+    def renumbered(self, first_episode: int) -> TransitionBatch:
+        """The same rows with episodes numbered from `first_episode` on, in their order."""
+        _, index = np.unique(self.episode, return_inverse=True)
+        fields = {name: getattr(self, name) for name in _ARRAYS}
+        fields["episode"] = (index + first_episode).astype(np.int64)
+        return TransitionBatch(domain=self.domain, meta=self.meta, policies=self.policies,
+                               **fields)
+
+    @classmethod
+    def concatenate(cls, batches: list[TransitionBatch]) -> TransitionBatch:
+        """Rows of several batches of one domain, in order; their policies, each once."""
+        if not batches:
+            raise RecordFileError("nothing to concatenate")
+        domains = {b.domain for b in batches}
+        if len(domains) != 1:
+            msg = f"batches of several domains: {sorted(domains)}"
+            raise RecordFileError(msg)
+        policies = tuple(dict.fromkeys(p for b in batches for p in b.policies))
+        return cls(domain=batches[0].domain, meta=batches[0].meta, policies=policies,
+                   **{name: np.concatenate([getattr(b, name) for b in batches])
+                      for name in _ARRAYS})
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)
@@ -104,6 +131,7 @@ class TransitionBatch:
                 format_version=np.array(BATCH_FORMAT_VERSION),
                 domain=np.array(self.domain),
                 meta=np.array(json.dumps(self.meta, sort_keys=True)),
+                policies=np.array(self.policies, dtype=np.str_),
                 **{name: getattr(self, name) for name in _ARRAYS},
             )
         return path
@@ -121,6 +149,9 @@ class TransitionBatch:
                 columns = {name: data[name] for name in _ARRAYS}
                 domain = str(data["domain"])
                 meta = json.loads(str(data["meta"])) if "meta" in data else {}
+                # Optional: files written before policies were recorded have none.
+                policies = (tuple(str(p) for p in data["policies"].tolist())
+                            if "policies" in data.files else ())
         except FileNotFoundError as exc:
             raise RecordFileError(f"{path}: no such file") from exc
         except (KeyError, ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
@@ -141,4 +172,5 @@ class TransitionBatch:
             terminated=columns["terminated"].astype(bool),
             truncated=columns["truncated"].astype(bool),
             label=columns["label"].astype(np.int64),
+            policies=policies,
         )

@@ -27,6 +27,7 @@ RunId = Annotated[str, Field(min_length=1, max_length=128, pattern=RUN_ID_PATTER
 Count = Annotated[int, Field(ge=0)]
 #: An action as a transition carries it: a discrete index, or a Box action's flat components.
 ActionValue = Count | Vector
+PolicyId = Annotated[str, Field(min_length=1, max_length=128)]
 ControlCommand = Literal["halt", "resume", "attack_on", "attack_off", "stop"]
 AttackTarget = Literal["state", "action", "reward"]
 #: `guarded`: a monitor of the trusted partition is alive for the run; `unguarded`: none is.
@@ -56,6 +57,8 @@ class EpisodeStart(_Message):
     global_step: Count
     domain: Annotated[str, Field(min_length=1, max_length=64)]
     observation: Vector
+    #: The acting policy's identity (a checkpoint's sha256, or a name its user gave), if declared.
+    policy: PolicyId | None = None
 
 
 class Transition(_Message):
@@ -132,6 +135,9 @@ class Score(_Message):
     #: The detector's per-step score and its conformal p-value against clean transitions.
     score: FiniteFloat | None = None
     p_value: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] | None = None
+    #: Set once per run on its first score when the verdicts deserve a caveat (e.g. the
+    #: partition was fitted on other policies than the one declared).
+    warning: Annotated[str, Field(min_length=1, max_length=512)] | None = None
 
 
 class Alarm(_Message):

@@ -3,15 +3,20 @@ transition <s, a, s', r> (label 0) with its episode and step indices.
 
 `collect_clean` runs the shipped victim of one of our domains; `collect_episodes` runs any
 policy on any gymnasium env with Box or Discrete spaces, and records the env's spaces.
+`collect_mixture` runs several behaviours of our domains (the victim, an earlier checkpoint,
+epsilon-greedy or random exploration around them) one after the other into one batch: the
+clean data of a monitor meant for any policy of the domain, not for one policy's habits.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
 from tqdm import tqdm
 
 from protocol.batch import TransitionBatch
@@ -20,17 +25,66 @@ from simulators.errors import DomainError
 from simulators.spaces import SPACES_KEY, action_value, describe_spaces, flat_observation
 from simulators.victims import Victim
 
+__all__ = ["Behaviour", "EpsilonGreedy", "collect_clean", "collect_mixture"]
+
+
+class EpsilonGreedy:
+    """A victim's greedy action, or with probability `epsilon` a uniformly random one.
+
+    With `hold` > 1 a random action is kept for a geometric number of steps (mean `hold`):
+    persistent exploration that reaches the far ends of the state space (MountainCar's left
+    wall, Acrobot's high swings), where one-step dithering around a policy never goes.
+    """
+
+    def __init__(self, victim: Victim, epsilon: float, seed: int, hold: float = 1.0) -> None:
+        if not 0.0 <= epsilon <= 1.0:
+            raise DomainError(f"epsilon must be in [0, 1], got {epsilon}")
+        if hold < 1.0:
+            raise DomainError(f"hold must be >= 1 step, got {hold}")
+        self.victim = victim
+        self.domain = victim.domain
+        self.n_actions = victim.n_actions
+        self.epsilon = float(epsilon)
+        self.hold = float(hold)
+        self.rng = np.random.default_rng(seed)
+        self._held = 0
+        self._left = 0
+
+    def act(self, obs: ArrayLike) -> int:
+        if self._left > 0:
+            self._left -= 1
+            return self._held
+        if self.epsilon > 0.0 and self.rng.random() < self.epsilon:
+            self._held = int(self.rng.integers(self.n_actions))
+            self._left = int(self.rng.geometric(1.0 / self.hold)) - 1
+            return self._held
+        return self.victim.act(obs)
+
+    def q_values(self, obs: ArrayLike) -> NDArray[np.float64]:
+        return self.victim.q_values(obs)
+
+
+@dataclass(frozen=True)
+class Behaviour:
+    """One part of a mixture: who acts, under which identity, for how many episodes."""
+
+    identity: str
+    policy: Victim
+    episodes: int
+
+
 Policy = Callable[[Any], Any]
 
 
 def collect_episodes(
     env: gym.Env[Any, Any], policy: Policy, episodes: int, seed: int, domain: str,
-    progress: bool = True,
+    progress: bool = True, identity: str | None = None,
 ) -> TransitionBatch:
     """H = `episodes` episodes of `policy(observation) -> action` on `env`, seeded once.
 
     Rewards are the env's true rewards. `s_next` of a truncated or terminal step is the env's
-    final observation (no auto-reset mixes in). The batch's meta records the env's spaces.
+    final observation (no auto-reset mixes in). The batch's meta records the env's spaces, and
+    `identity` (the acting policy's, if known) goes in its policies.
     """
     if episodes < 1:
         raise DomainError(f"episodes must be >= 1, got {episodes}")
@@ -74,11 +128,13 @@ def collect_episodes(
         truncated=np.asarray(truncated_flags, dtype=bool),
         label=np.zeros(n_rows, dtype=np.int64),
         meta={SPACES_KEY: spaces},
+        policies=() if identity is None else (identity,),
     )
 
 
 def collect_clean(
-    victim: Victim, domain: str, episodes: int, seed: int, progress: bool = True
+    victim: Victim, domain: str, episodes: int, seed: int, progress: bool = True,
+    policy: str | None = None,
 ) -> TransitionBatch:
     """H = `episodes` clean episodes of the victim's greedy policy on our domain `domain`."""
     spec = get_domain(domain)
@@ -86,7 +142,8 @@ def collect_clean(
         raise DomainError(f"victim is for {victim.domain!r}, not {spec.name!r}")
     env = make_env(spec.name)
     try:
-        return collect_episodes(env, victim.act, episodes, seed, spec.name, progress)
+        return collect_episodes(env, victim.act, episodes, seed, spec.name, progress,
+                                identity=policy)
     finally:
         env.close()
 
@@ -95,3 +152,21 @@ def random_policy(env: gym.Env[Any, Any], seed: int) -> Policy:
     """Uniform random actions from the env's action space, seeded."""
     env.action_space.seed(seed)
     return lambda _obs: env.action_space.sample()
+
+
+def collect_mixture(
+    behaviours: Sequence[Behaviour], domain: str, seed: int, progress: bool = True
+) -> TransitionBatch:
+    """The behaviours' clean episodes back to back in one batch, episodes numbered on.
+
+    Part i's env is seeded with `seed + 100_003 * i`, so no two parts replay the same starts.
+    """
+    if not behaviours:
+        raise DomainError("a mixture needs at least one behaviour")
+    parts: list[TransitionBatch] = []
+    offset = 0
+    for i, b in enumerate(behaviours):
+        part = collect_clean(b.policy, domain, b.episodes, seed + 100_003 * i, progress, b.identity)
+        parts.append(part.renumbered(offset))
+        offset += b.episodes
+    return TransitionBatch.concatenate(parts)

@@ -1,4 +1,9 @@
-"""`rlguard collect`: Algorithm 1's clean transitions of a policy, written as a batch file."""
+"""`rlguard collect`: Algorithm 1's clean transitions of a policy, written as a batch file.
+
+For our domains' victims, several checkpoints or epsilons record a mixture of behaviours
+(every checkpoint under every epsilon, the episodes split evenly): the clean data of a
+policy-independent partition. The batch records the identity of every policy that acted.
+"""
 
 from __future__ import annotations
 
@@ -19,8 +24,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="record clean transitions of a policy (Algorithm 1) to an .npz batch",
         description="Run a policy for H attack-free episodes and save every transition"
         " <s, a, s', r> (label 0) as a transition-batch .npz, with the env's observation and"
-        " action spaces. The env is one of our domains or any gymnasium id with Box or"
-        " Discrete spaces.",
+        " action spaces and the identity of the policy (the checkpoint's sha256, or --policy-name)."
+        " The env is one of our domains or any gymnasium id with Box or Discrete spaces. For our"
+        " victims, several --checkpoint or --epsilon values collect a mixture: each checkpoint"
+        " under each epsilon (1 is random play), the episodes split evenly.",
     )
     parser.add_argument("--env", required=True,
                         help=f"a domain ({', '.join(sorted(DOMAINS))}) or a gymnasium env id")
@@ -31,13 +38,26 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         " the working directory)",
     )
     parser.add_argument(
-        "--episodes", type=int, default=200, help="H, episodes (default: the paper's 200)"
+        "--episodes", type=int, default=200, help="H, episodes in all (default: the paper's 200)"
     )
     parser.add_argument("--seed", type=int, default=0, help="env seed (default 0)")
     parser.add_argument("--max-steps", type=int, default=None,
                         help="episode length for a gymnasium id (default: its registered limit)")
     parser.add_argument(
-        "--checkpoint", type=Path, default=None, help="victim checkpoint (default: shipped)"
+        "--checkpoint", type=Path, action="append", default=None,
+        help="victim checkpoint (repeatable; default: the shipped one)",
+    )
+    parser.add_argument(
+        "--epsilon", type=float, action="append", default=None,
+        help="random-action probability around each checkpoint (repeatable; default 0)",
+    )
+    parser.add_argument(
+        "--hold", type=float, default=1.0,
+        help="mean steps a random action is held (default 1: plain epsilon-greedy)",
+    )
+    parser.add_argument(
+        "--policy-name", default=None,
+        help="the policy's identity to record instead of its checkpoint hash (one checkpoint)",
     )
     parser.add_argument("--out", type=Path, required=True, help="output .npz path")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -70,9 +90,8 @@ def load_callable(spec: str) -> Any:
 def _collect(args: argparse.Namespace) -> Any:
     import gymnasium as gym
 
-    from simulators.collect import collect_clean, collect_episodes, random_policy
+    from simulators.collect import collect_episodes, random_policy
     from simulators.domains import get_domain, make_env
-    from simulators.victims import load_victim
 
     is_domain = args.env in DOMAINS
     policy = args.policy or ("victim" if is_domain else None)
@@ -83,9 +102,10 @@ def _collect(args: argparse.Namespace) -> Any:
         if not is_domain:
             msg = f"no shipped victim for {args.env!r}: use --policy random or module:callable"
             raise RlguardError(msg)
-        victim = load_victim(args.env, args.checkpoint)
-        return collect_clean(victim, args.env, args.episodes, args.seed,
-                             progress=not args.no_progress)
+        return _collect_victims(args)
+    if args.checkpoint or args.epsilon or args.hold != 1.0:
+        msg = "--checkpoint, --epsilon and --hold are for our domains' victims (--policy victim)"
+        raise RlguardError(msg)
     try:
         if is_domain:
             env = make_env(args.env) if args.max_steps is None else gym.make(
@@ -103,12 +123,47 @@ def _collect(args: argparse.Namespace) -> Any:
         env.close()
 
 
+def _collect_victims(args: argparse.Namespace) -> Any:
+    """Our victims: one checkpoint greedy, or a mixture over checkpoints and epsilons."""
+    from simulators.collect import Behaviour, EpsilonGreedy, collect_mixture
+    from simulators.victims import load_victim, policy_identity
+
+    behaviours = []
+    checkpoints, epsilons = _behaviour_axes(args)
+    n_parts = len(checkpoints) * len(epsilons)
+    for path in checkpoints:
+        victim = load_victim(args.env, path)
+        base = args.policy_name or policy_identity(args.env, path)
+        for eps in epsilons:
+            part = len(behaviours)
+            episodes = args.episodes // n_parts + (part < args.episodes % n_parts)
+            policy = victim if eps == 0.0 else EpsilonGreedy(victim, eps, args.seed + part,
+                                                             args.hold)
+            hold = f",hold={args.hold:g}" if args.hold != 1.0 else ""
+            identity = base if eps == 0.0 else f"{base}@epsilon={eps:g}{hold}"
+            behaviours.append(Behaviour(identity, policy, episodes))
+    return collect_mixture(behaviours, args.env, args.seed, progress=not args.no_progress)
+
+
+def _behaviour_axes(args: argparse.Namespace) -> tuple[list[Path | None], list[float]]:
+    return list(args.checkpoint or [None]), list(args.epsilon or [0.0])
+
+
 def run(args: argparse.Namespace) -> int:
     import torch
 
     torch.set_num_threads(1)
-    if args.episodes < 1:
-        print("collect: --episodes must be >= 1", file=sys.stderr)
+    checkpoints, epsilons = _behaviour_axes(args)
+    n_parts = len(checkpoints) * len(epsilons)
+    if args.episodes < n_parts:
+        print(f"collect: --episodes must be >= {n_parts} (one per behaviour)", file=sys.stderr)
+        return 2
+    if args.policy_name is not None and (len(checkpoints) > 1 or not args.policy_name.strip()):
+        print("collect: --policy-name names one policy: give one --checkpoint at most",
+              file=sys.stderr)
+        return 2
+    if any(not 0.0 <= e <= 1.0 for e in epsilons) or args.hold < 1.0:
+        print("collect: --epsilon must be in [0, 1] and --hold >= 1", file=sys.stderr)
         return 2
     try:
         batch = _collect(args)
@@ -117,4 +172,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"collect: {exc}", file=sys.stderr)
         return 2
     print(f"collected {len(batch)} clean transitions in {batch.n_episodes} episodes -> {out}")
+    for identity in batch.policies:
+        print(f"  policy {identity}")
     return 0

@@ -54,9 +54,10 @@ def register(subparsers: Any) -> None:
             "perturbations of clean episodes."
         ),
     )
-    p.add_argument("--data", required=True, type=Path,
-                   help="clean transitions: a batch (.npz) or a recording (.mcap)")
-    p.add_argument("--run-id", default=None, help="the run to fit on, if the recording has several")
+    p.add_argument("--data", required=True, type=Path, action="append",
+                   help="clean transitions: a batch (.npz) or a recording (.mcap); repeatable:"
+                   " the batches are joined, episodes numbered on (e.g. a mixture of behaviours)")
+    p.add_argument("--run-id", default=None, help="the run to fit on, if a recording has several")
     p.add_argument("--k", type=int, default=defaults.k, help=f"clusters (default {defaults.k})")
     p.add_argument("--seed", type=int, default=defaults.seed, help="k-means and split seed")
     p.add_argument(
@@ -76,6 +77,13 @@ def register(subparsers: Any) -> None:
                    "needs the three others)")
     p.add_argument("--rules", type=_rules, default=DEFAULT_RULES,
                    help=f"candidate rules (default {','.join(DEFAULT_RULES)})")
+    p.add_argument("--scores", type=_scores, default=defaults.scores,
+                   help=f"candidate scores (default {','.join(defaults.scores)}); a partition "
+                        "for any policy uses the physics-testing ones, e.g. dynamics")
+    p.add_argument("--policy-independent", action="store_true",
+                   help="record that the partition serves any policy of the domain (fitted on "
+                        "a mixture of behaviours): a monitor then does not warn about a policy "
+                        "it was not fitted on")
     p.add_argument("--deploy", type=detector_name, default=None,
                    help="deploy this detector instead of choosing one on synthetic perturbations")
     p.add_argument("--no-reward", action="store_true", help="leave the reward column out")
@@ -92,7 +100,6 @@ def run(args: argparse.Namespace) -> int:
     from monitor.features import TransitionLayout
     from monitor.fitting import FitConfig, fit_monitor
     from monitor.splits import episode_masks
-    from services.recording import load_batch
     from simulators.spaces import SPACES_KEY
 
     try:
@@ -105,11 +112,7 @@ def run(args: argparse.Namespace) -> int:
         if args.k < 1:
             msg = f"--k must be >= 1, got {args.k}"
             raise RlguardError(msg)
-        batch = load_batch(args.data, args.run_id)
-        attacked = int(np.count_nonzero(batch.label))
-        if attacked:
-            msg = f"{args.data}: {attacked} rows carry a nonzero label; fit needs clean episodes"
-            raise RlguardError(msg)
+        batch = _load(args.data, args.run_id)
         layout = TransitionLayout(batch.state_dim, include_reward=not args.no_reward,
                                   action_dim=batch.action_dim)
         X = layout.from_batch(batch)
@@ -122,7 +125,9 @@ def run(args: argparse.Namespace) -> int:
         t0 = time.perf_counter()
         # The env's spaces, when the batch knows them: a client checks its env against them.
         meta = {key: batch.meta[key] for key in (SPACES_KEY,) if key in batch.meta}
-        meta.update({"data": args.data.name, "episodes": int(batch.n_episodes)})
+        meta.update({"data": ", ".join(p.name for p in args.data),
+                     "episodes": int(batch.n_episodes), "policies": list(batch.policies),
+                     "policy_specific": not args.policy_independent})
         partition = fit_monitor(
             X[fit_mask], batch.episode[fit_mask], X[hold_mask], batch.episode[hold_mask],
             layout=layout, env_id=args.env_id or batch.domain, config=config, meta=meta,
@@ -137,12 +142,30 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _load(paths: list[Path], run_id: str | None) -> TransitionBatch:
+    """The clean batches (or recordings) joined in order, episodes numbered on."""
+    from services.recording import load_batch
+
+    parts, first = [], 0
+    for path in paths:
+        part = load_batch(path, run_id)
+        attacked = int(np.count_nonzero(part.label))
+        if attacked:
+            msg = f"{path}: {attacked} rows carry a nonzero label; fit needs clean episodes"
+            raise RlguardError(msg)
+        parts.append(part.renumbered(first))
+        first += part.n_episodes
+    return parts[0] if len(parts) == 1 else TransitionBatch.concatenate(parts)
+
+
 def _report(partition: Any, args: argparse.Namespace, layout: Any, fit_mask: Any,
             hold_mask: Any, batch: TransitionBatch, seconds: float) -> None:
     st = partition.fit_stats
     n_fit_ep = len(np.unique(batch.episode[fit_mask]))
     print(f"partition {partition.partition_id} -> {args.out}  ({seconds:.1f} s)")
     print(f"  env {partition.env_id}, layout {layout.describe()}, scaling {args.scaling}")
+    kind = "policy-specific" if partition.meta["policy_specific"] else "policy-independent"
+    print(f"  {kind}, fitted on {len(batch.policies)} recorded behaviour(s)")
     print(f"  fit on {st.n_train} transitions ({n_fit_ep} episodes, {st.n_distinct} distinct)")
     capped = " (capped: k exceeds the distinct rows)" if st.capped else ""
     print(f"  k requested {st.k_requested}, used {st.k_used}{capped}; inertia {st.inertia:.4g}")

@@ -74,6 +74,11 @@ class MonitorNode(Node):
         self.scored: Counter[str] = Counter()
         self.alarms: Counter[str] = Counter()
         self.forgotten_runs = 0
+        # A partition fitted on given policies warns, once per run, when another one is served.
+        self.policies = frozenset(partition.meta.get("policies", ()))
+        self.policy_specific = bool(partition.meta.get("policy_specific", True)) and bool(
+            self.policies)
+        self.policy_warnings: OrderedDict[str, str | None] = OrderedDict()  # None: sent
         keys = Keys(settings.run_id)
         if settings.run_id != "*":  # a wildcard monitor's keys are known run by run
             bus.prepare(keys.score, keys.alarm, keys.error(self.name))
@@ -129,6 +134,7 @@ class MonitorNode(Node):
             raise ProtocolError(msg)
         if isinstance(message, EpisodeStart):
             self._stream_for(run_id).reset(message.episode)  # evidence is per episode
+            self._check_policy(run_id, message.policy)
             return
         if isinstance(message, TransitionBlock):
             self._score_block(run_id, message)
@@ -191,6 +197,7 @@ class MonitorNode(Node):
             statistic=verdict.statistic,
             score=verdict.score,
             p_value=verdict.p_value,
+            warning=self._pending_warning(run_id),
         )
         self.publish(keys.score, score)
         self.scored[run_id] += 1
@@ -240,6 +247,25 @@ class MonitorNode(Node):
                 global_step=int(cols["global_step"][i]), distance=float(steps.distance[i]),
                 threshold=threshold, statistic=float(statistic[i]), rule=self.detector.name,
                 partition_id=pid))
+
+    def _check_policy(self, run_id: str, policy: str | None) -> None:
+        if (not self.policy_specific or policy is None or policy in self.policies
+                or run_id in self.policy_warnings):
+            return
+        warning = (f"partition {self.partition.partition_id} was fitted on other policies "
+                   f"than {policy[:80]}: expect false halts; use a policy-independent "
+                   "partition (<domain>-any.npz) or refit on this policy")
+        log.warning("monitor: run %s: %s", run_id, warning)
+        self.policy_warnings[run_id] = warning
+        if len(self.policy_warnings) > self.settings.max_runs:
+            self.policy_warnings.popitem(last=False)
+
+    def _pending_warning(self, run_id: str) -> str | None:
+        """The run's policy warning, on its first score after the mismatch only."""
+        warning = self.policy_warnings.get(run_id)
+        if warning is not None:
+            self.policy_warnings[run_id] = None
+        return warning
 
     def _keys(self, run_id: str) -> Keys:
         """The run's keys, built once per run (not once per transition)."""
