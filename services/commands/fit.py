@@ -72,14 +72,12 @@ def register(subparsers: Any) -> None:
         default=defaults.target_rate,
         help=f"false halts per clean episode to calibrate for (default {defaults.target_rate})",
     )
-    p.add_argument("--scores", type=_scores, default=defaults.scores,
-                   help=f"candidate scores (default {','.join(defaults.scores)}; `combined` "
-                   "needs the three others)")
     p.add_argument("--rules", type=_rules, default=DEFAULT_RULES,
                    help=f"candidate rules (default {','.join(DEFAULT_RULES)})")
     p.add_argument("--scores", type=_scores, default=defaults.scores,
-                   help=f"candidate scores (default {','.join(defaults.scores)}); a partition "
-                        "for any policy uses the physics-testing ones, e.g. dynamics")
+                   help=f"candidate scores (default {','.join(defaults.scores)}; `combined` "
+                        "needs the three others); a partition for any policy uses the "
+                        "physics-testing ones, e.g. dynamics")
     p.add_argument("--policy-independent", action="store_true",
                    help="record that the partition serves any policy of the domain (fitted on "
                         "a mixture of behaviours): a monitor then does not warn about a policy "

@@ -77,7 +77,7 @@ def test_fit_writes_calibrated_partition(
     assert all(d.episodes == 2 and not d.resolved and d.target_rate == 0.2
                for d in p.detectors)
     assert p.deployed in {d.name for d in p.detectors}
-    assert p.meta == {"data": "clean.npz", "episodes": 10}
+    assert p.meta == {"data": "clean.npz", "episodes": 10, "policies": [], "policy_specific": True}
     printed = capsys.readouterr().out
     assert p.partition_id in printed and f"{p.deployed}" in printed and "<- deployed" in printed
 
