@@ -82,16 +82,23 @@ class TransitionLayout:
             out = np.hstack(cols)
         return out[0] if single else out
 
-    def row(self, s: list[float], a: float, s_next: list[float], r: float
+    def row(self, s: list[float], a: float | list[float], s_next: list[float], r: float
             ) -> NDArray[np.float64]:
-        """One transition's row from plain values: `vectorize`'s row, without its array work."""
+        """One transition's row from plain values: `vectorize`'s row, without its array work.
+
+        `a` is a discrete index or a Box action's components (as many as `action_dim`).
+        """
         if len(s) != self.state_dim or len(s_next) != self.state_dim:
             msg = (f"states of {len(s)} and {len(s_next)} components do not match the "
                    f"layout's state_dim {self.state_dim}")
             raise PartitionError(msg)
         if self.kind == "state":
             return np.array(s_next, dtype=np.float64)
-        values = [*s, a, *s_next, r] if self.include_reward else [*s, a, *s_next]
+        action = list(a) if isinstance(a, list | tuple) else [a]
+        if len(action) != self.action_dim:
+            msg = f"an action of {len(action)} components, the layout has {self.action_dim}"
+            raise PartitionError(msg)
+        values = [*s, *action, *s_next, r] if self.include_reward else [*s, *action, *s_next]
         return np.array(values, dtype=np.float64)
 
     def from_batch(self, batch: TransitionBatch) -> NDArray[np.float64]:

@@ -31,13 +31,18 @@ LANES, STEPS = 4, 40
 
 
 def _lane_rows(p: Partition, rng: np.random.Generator) -> np.ndarray:
-    """(LANES, STEPS, width) raw rows near clean ones; lane 3 perturbed from step 20 on."""
-    pick = rng.integers(0, p.k, (LANES, STEPS))
-    Z = p.centroids[pick] + 0.002 * rng.normal(size=(LANES, STEPS, p.layout.width))
-    X = Z * p.scaling.std + p.scaling.mean if p.scaling is not None else Z
+    """(LANES, STEPS, width) rows of real clean episodes of the shipped victim (its first
+    STEPS steps); lane 3's perceived s' is perturbed from step 20 on."""
+    from simulators.collect import collect_clean
+    from simulators.victims import load_victim
+
+    clean = collect_clean(load_victim(p.env_id), p.env_id, 3 * LANES, seed=4242, progress=False)
+    X_all = p.layout.from_batch(clean)
+    long = [e for e in np.unique(clean.episode) if np.sum(clean.episode == e) >= STEPS][:LANES]
+    assert len(long) == LANES
+    X = np.stack([X_all[clean.episode == e][:STEPS] for e in long])
     sd = p.layout.state_dim
     X[3, 20:, sd + 1 : 2 * sd + 1] += rng.uniform(-0.3, 0.3, size=(STEPS - 20, sd))
-    X[:, :, sd] = np.clip(np.rint(X[:, :, sd]), 0, 2)  # actions are indices
     return X
 
 
