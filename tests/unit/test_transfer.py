@@ -70,7 +70,8 @@ def test_the_policy_independent_partition_serves_both_victims(grid_records: list
 def test_table_has_a_row_per_pair(grid_records: list[dict]) -> None:
     table = format_table(grid_records, SMALL.attacks).splitlines()
     assert len(table) == 2 + 4
-    assert table[4].startswith("| grid | grid.npz | `centroid/step` | grid-seed1 | ? | 100.0 [")
+    # The shipped partition records its policy: the retrained victim is not among them.
+    assert table[4].startswith("| grid | grid.npz | `centroid/step` | grid-seed1 | no | 100.0 [")
     assert table[5].startswith(
         "| grid | grid-any.npz | `dynamics/window-4` | grid-seed1 | no | 0.0")
 
