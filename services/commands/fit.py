@@ -185,4 +185,4 @@ def _report(partition: Any, args: argparse.Namespace, layout: Any, fit_mask: Any
               f"{'-' if delay is None else f'{delay:.1f}':>6}{mark}")
     if not all(c.resolved for c in partition.detectors):
         print("  note: too few held-out episodes to resolve the target rate; unresolved "
-              "thresholds are the largest clean statistic")
+              "thresholds come from a tail model of the clean maxima, at least the largest")
