@@ -1,7 +1,7 @@
 """Our simulators' transitions in the authors' text format, for all four domains.
 
 `export_domain(domain, root)` writes, for one domain, the folder tree the authors published for
-the grid and CartPole (see /work/shared/paper-data/README.md and `evaluation.paper_data`, the reader
+the grid and CartPole (see ../shared/paper-data/README.md and `evaluation.paper_data`, the reader
 this writer is checked against), so `rlguard paper-data` runs unchanged on it:
 
     <root>/<domain>/w-0.7/standard_transitions.txt   H = 200 clean episodes (Algorithm 1)

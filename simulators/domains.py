@@ -6,7 +6,7 @@ with exactly K = `spec.max_steps` steps per episode (a `TimeLimit` truncates at 
 Default perturbation vectors (six per domain, index i in 1..6 is row i-1 of `spec.perturbations`):
 
 - cartpole, mountaincar: exactly the vectors found in the authors' data (see
-  /work/shared/paper-data/README.md).
+  ../shared/paper-data/README.md).
 - acrobot (cos t1, sin t1, cos t2, sin t2, w1, w2): the authors publish none. Ours use the
   extent of Table 2's box (trigonometric components +-0.025, w1 +-0.31, w2 +-0.71), with the signs
   that hurt the shipped victim: every vector has w1 = -0.31 (a w1 bias held at every step is what

@@ -1,6 +1,6 @@
 """The paper's 10x10 grid world as a gymnasium env, registered as `rlguard/GridWorld-v0`.
 
-What the authors' clean data (/work/shared/paper-data/1-grid/*/standard_transitions.txt) shows,
+What the authors' clean data (../shared/paper-data/1-grid/*/standard_transitions.txt) shows,
 and what this env therefore does:
 
 - cell id = row * 10 + col, rows growing downwards; the start is cell 41 (row 4, col 1).
