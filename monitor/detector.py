@@ -45,6 +45,11 @@ __all__ = [
 ]
 
 
+def base_scores_of(score: str) -> tuple[str, ...]:
+    """The base scores a score needs computed (`combined` pools all of them)."""
+    return BASE_SCORES if score == "combined" else (score,)
+
+
 @dataclass(frozen=True)
 class DetectorSpec:
     """Which score and which rule: the name `<score>/<rule label>`."""
@@ -81,7 +86,7 @@ class DetectorSpec:
     @property
     def uses(self) -> tuple[str, ...]:
         """The base scores this detector needs computed."""
-        return BASE_SCORES if self.score == "combined" else (self.score,)
+        return base_scores_of(self.score)
 
 
 @dataclass(frozen=True)
@@ -147,8 +152,7 @@ def step_scores(
     all go through it.
     """
     p = partition
-    needed = sorted({b for s in scores for b in (BASE_SCORES if s == "combined" else (s,))},
-                    key=BASE_SCORES.index)
+    needed = sorted({b for s in scores for b in base_scores_of(s)}, key=BASE_SCORES.index)
     missing = [s for s in needed if s not in p.score_models or s not in p.references]
     if missing:
         msg = f"partition {p.partition_id} has no fitted and referenced {', '.join(missing)} score"
@@ -271,6 +275,10 @@ class Detector:
         stat = rule.run(steps.rule_input(rule), episodes)
         return BatchVerdict(steps, stat, self.threshold, stat > self.threshold)
 
+    def describe(self) -> dict[str, Any]:
+        return {"detector": self.name, "threshold": self.threshold,
+                "partition_id": self.partition.partition_id}
+
     def stream(self) -> DetectorStream:
         """The online form: one per run, `reset()` at every episode start."""
         return DetectorStream(self)
@@ -278,10 +286,6 @@ class Detector:
     def rule_inputs(self, steps: StepScores) -> NDArray[np.float64]:
         """What the rule reads for each row (evidence, or d - beta_j for the paper's rule)."""
         return steps.rule_input(self._rule_kind)
-
-    def describe(self) -> dict[str, Any]:
-        return {"detector": self.name, "threshold": self.threshold,
-                "partition_id": self.partition.partition_id}
 
 
 class DetectorStream:

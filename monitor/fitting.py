@@ -25,12 +25,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from monitor.conformal import DEFAULT_STRATA, Reference, conformal_threshold, episode_maxima
-from monitor.detector import DetectorSpec, StepScores, step_scores
+from monitor.detector import DetectorSpec, StepScores, base_scores_of, step_scores
 from monitor.errors import PartitionError
 from monitor.features import TransitionLayout
 from monitor.partition import CalibratedDetector, Partition, fit_partition
 from monitor.scores import (
-    BASE_SCORES,
     SCORE_NAMES,
     CentroidScore,
     ScoreModel,
@@ -135,8 +134,7 @@ def fit_monitor(
         name: Reference.fit(m.score(batch), d_ref, () if name == "centroid" else config.strata)
         for name, m in models.items()
     }
-    available = tuple(s for s in scores if s in models or (
-        s == "combined" and all(b in models for b in BASE_SCORES)))
+    available = tuple(s for s in scores if all(b in models for b in base_scores_of(s)))
     unfit = replace(base, score_models=models, references=references)
 
     X_thr, ep_thr = X_cal[thr_mask], ep_cal[thr_mask]
