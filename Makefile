@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test test-all test-chaos lint clean partitions partitions-any transfer bench reliability
+.PHONY: setup demo test test-all test-chaos lint clean partitions collect-any partitions-any transfer bench reliability
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -61,7 +61,7 @@ partitions: $(STAMP)
 # held-out episodes, thresholds on 450 more, for 0.5% false halts per clean episode.
 ANY_DIR := simulators/checkpoints/partial
 COLLECT := $(BIN)/rlguard collect --no-progress
-partitions-any: $(STAMP)
+collect-any: $(STAMP)
 	mkdir -p out
 	for d in $(DOMAINS); do \
 	  ext=$$(ls simulators/checkpoints/$$d.* | sed 's/.*\.//') && \
@@ -73,7 +73,11 @@ partitions-any: $(STAMP)
 	  $(COLLECT) --env $$d --episodes 200 --seed 43000 --checkpoint $(ANY_DIR)/$$d.$$ext \
 	    --epsilon 0 --epsilon 0.1 --epsilon 0.3 --out out/$$d-any-4.npz && \
 	  $(COLLECT) --env $$d --episodes 200 --seed 44000 --epsilon 1 --hold 20 \
-	    --out out/$$d-any-5.npz && \
+	    --out out/$$d-any-5.npz || exit 1; \
+	done
+
+partitions-any: collect-any
+	for d in $(DOMAINS); do \
 	  $(BIN)/rlguard fit --data out/$$d-any-1.npz --data out/$$d-any-2.npz \
 	    --data out/$$d-any-3.npz --data out/$$d-any-4.npz --data out/$$d-any-5.npz --k 1024 \
 	    --holdout-fraction 0.6 --target-rate 0.005 --scores dynamics --policy-independent \

@@ -32,6 +32,7 @@ from monitor.partition import CalibratedDetector, Partition, fit_partition
 from monitor.scores import (
     SCORE_NAMES,
     CentroidScore,
+    DynamicsScore,
     ScoreModel,
     ScoringBatch,
     action_columns,
@@ -118,6 +119,8 @@ def fit_monitor(
         if dynamics is None:
             say("forward dynamics model (dynamics)")
             dynamics = fit_dynamics(X_fit, ep_fit, layout, seed=config.seed)
+        if isinstance(dynamics, DynamicsScore):
+            dynamics = dynamics.localized(X_fit, near_fit, base.k)
         models["dynamics"] = dynamics
     ref_mask, thr_mask = episode_masks(
         ep_cal, (config.reference_fraction, 1 - config.reference_fraction), config.seed + 1

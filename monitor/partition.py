@@ -171,6 +171,11 @@ class Partition:
         if isinstance(maha, MahalanobisScore) and maha.means.shape != c.shape:
             msg = f"mahalanobis model has {maha.means.shape[0]} clusters, partition has {k}"
             raise PartitionError(msg)
+        dyn = self.score_models.get("dynamics")
+        scale = getattr(dyn, "cluster_scale", None)
+        if scale is not None and scale.shape[0] != k:
+            msg = f"dynamics model has scales for {scale.shape[0]} clusters, partition has {k}"
+            raise PartitionError(msg)
         names = [d.name for d in self.detectors]
         if len(set(names)) != len(names):
             raise PartitionError("a detector is calibrated twice")

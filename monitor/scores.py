@@ -27,7 +27,7 @@ from __future__ import annotations
 import math
 import time
 from abc import ABC, abstractmethod
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, ClassVar
 
 import numpy as np
@@ -54,6 +54,8 @@ __all__ = [
 BASE_SCORES = ("centroid", "mahalanobis", "dynamics")
 SCORE_NAMES = (*BASE_SCORES, "combined")
 _CHUNK_ROWS = 2048
+#: Weight of the global residual spread in a cluster's, in rows (`DynamicsScore.localized`).
+CLUSTER_PRIOR_ROWS = 10.0
 
 
 def _fixed_order_sq_norm(v: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -222,7 +224,13 @@ def _f32(a: NDArray[np.float64]) -> NDArray[np.float64]:
 
 @dataclass(eq=False)
 class DynamicsScore(ScoreModel):
-    """Residual of a forward model f(s, a) -> s' - s, in clean residual units per dimension."""
+    """Residual of a forward model f(s, a) -> s' - s, in clean residual units per dimension.
+
+    With `cluster_scale` (k, state_dim), each residual is also divided by the clean residual
+    spread of the row's nearest cluster: how well the model predicts varies across the state
+    space (contacts, walls, chaotic regions), and one global scale would let the hardest region
+    set the threshold everywhere.
+    """
 
     weights: list[NDArray[np.float64]]
     biases: list[NDArray[np.float64]]
@@ -234,12 +242,21 @@ class DynamicsScore(ScoreModel):
     state_dim: int
     name: ClassVar[str] = "dynamics"
     fit_info: dict[str, Any] = field(default_factory=dict)
+    cluster_scale: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
         if len(self.weights) != len(self.biases) or not self.weights:
             raise PartitionError("dynamics model needs as many weight matrices as biases")
         arrays = [*self.weights, *self.biases, self.in_mean, self.in_std, self.out_mean,
                   self.out_std, self.residual_std]
+        if self.cluster_scale is not None:
+            arrays.append(self.cluster_scale)
+            if self.cluster_scale.ndim != 2 or self.cluster_scale.shape[1] != self.state_dim:
+                msg = (f"dynamics cluster scales have shape {self.cluster_scale.shape}, "
+                       f"expected (k, {self.state_dim})")
+                raise PartitionError(msg)
+            if not (self.cluster_scale > 0).all():
+                raise PartitionError("dynamics cluster scales must be positive")
         if not all(np.isfinite(a).all() for a in arrays):
             raise PartitionError("dynamics model contains NaN or inf")
         if self.weights[-1].shape[1] != self.state_dim or self.residual_std.shape != (
@@ -263,21 +280,44 @@ class DynamicsScore(ScoreModel):
         return h[:, 0, :]
 
     def score(self, batch: ScoringBatch) -> NDArray[np.float64]:
-        X, n = batch.X, self.state_dim
-        n_in = self.n_inputs
-        target = (X[:, n_in : n_in + n] - X[:, :n] - self.out_mean) / self.out_std
-        resid = (target - self.predict_scaled(X[:, :n_in])) / self.residual_std
+        resid = self.residuals(batch.X)
+        if self.cluster_scale is not None:
+            resid = resid / self.cluster_scale[batch.nearest]
         return np.sqrt(_fixed_order_sq_norm(resid))
+
+    def residuals(self, X: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Residuals of rows in global residual units, (n, state_dim) (no cluster scale)."""
+        n, n_in = self.state_dim, self.n_inputs
+        target = (X[:, n_in : n_in + n] - X[:, :n] - self.out_mean) / self.out_std
+        return (target - self.predict_scaled(X[:, :n_in])) / self.residual_std
+
+    def localized(self, X: NDArray[np.float64], nearest: NDArray[np.int64], k: int,
+                  prior_rows: float = CLUSTER_PRIOR_ROWS) -> DynamicsScore:
+        """This model with per-cluster residual scales from clean rows and their clusters.
+
+        A cluster's mean squared residual per dimension is shrunk towards the global one as if
+        the global one were `prior_rows` more rows of the cluster, so a small or empty cluster
+        takes the global spread rather than a noisy one.
+        """
+        r2 = self.residuals(X) ** 2
+        total = np.zeros((k, self.state_dim))
+        np.add.at(total, nearest, r2)
+        counts = np.bincount(nearest, minlength=k).astype(np.float64)[:, None]
+        pooled = r2.mean(axis=0)
+        scale = np.sqrt((total + prior_rows * pooled) / (counts + prior_rows))
+        return replace(self, cluster_scale=np.maximum(scale, 1e-6))
 
     def params(self) -> dict[str, Any]:
         return {"layers": len(self.weights), "state_dim": int(self.state_dim),
-                "fit": self.fit_info}
+                "fit": self.fit_info, "cluster_scale": self.cluster_scale is not None}
 
     def arrays(self) -> dict[str, NDArray[Any]]:
         out: dict[str, NDArray[Any]] = {
             "in_mean": self.in_mean, "in_std": self.in_std, "out_mean": self.out_mean,
             "out_std": self.out_std, "residual_std": self.residual_std,
         }
+        if self.cluster_scale is not None:
+            out["cluster_scale"] = self.cluster_scale
         for i, (wt, b) in enumerate(zip(self.weights, self.biases, strict=True)):
             out[f"w{i}"] = wt
             out[f"b{i}"] = b
@@ -296,13 +336,19 @@ def fit_dynamics(
     *,
     seed: int,
     hidden: int = 64,
-    max_epochs: int = 60,
+    max_epochs: int = 200,
     batch_size: int = 256,
     lr: float = 2e-3,
-    patience: int = 6,
-    max_seconds: float = 120.0,
+    patience: int = 12,
+    lr_patience: int = 3,
+    max_seconds: float = 300.0,
 ) -> DynamicsScore:
-    """Fit f on 90% of the episodes; early stopping and residual spread on the other 10%."""
+    """Fit f on 90% of the episodes; early stopping and residual spread on the other 10%.
+
+    The learning rate drops (x0.3) when the held-out error stalls for `lr_patience` epochs: a
+    deterministic env's residual floor is the optimiser's noise at a fixed rate, and a tighter
+    floor is what lets the score see small perturbations.
+    """
     import torch  # only fitting needs torch; scoring is numpy
 
     if layout.kind != "transition":
@@ -332,6 +378,7 @@ def fit_dynamics(
         torch.nn.Linear(hidden, n),
     )
     opt = torch.optim.Adam(net.parameters(), lr=lr)
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.3, patience=lr_patience)
     x_tr = torch.from_numpy(xs[~held].astype(np.float32))
     y_tr = torch.from_numpy(ys[~held].astype(np.float32))
     x_va = torch.from_numpy(xs[held].astype(np.float32))
@@ -349,6 +396,7 @@ def fit_dynamics(
             opt.step()
         with torch.no_grad():
             val = float(torch.nn.functional.mse_loss(net(x_va), y_va))
+        sched.step(val)
         if val < best[0] * (1 - 1e-4):
             best = (val, [p.detach().clone() for p in net.parameters()])
             stale = 0
@@ -402,6 +450,8 @@ def score_model_from_file(
                 out_mean=arrays["out_mean"], out_std=arrays["out_std"],
                 residual_std=arrays["residual_std"], state_dim=int(params["state_dim"]),
                 fit_info=dict(params.get("fit", {})),
+                cluster_scale=(arrays["cluster_scale"].astype(np.float64)
+                               if params.get("cluster_scale") else None),
             )
     except (KeyError, TypeError, ValueError) as exc:
         msg = f"stored {name!r} score is incomplete ({exc!r})"

@@ -193,6 +193,11 @@ def test_partition_rejects_inconsistent_detectors() -> None:
     with pytest.raises(PartitionError, match="mahalanobis model has 12 clusters, partition has 11"):
         replace(p, centroids=p.centroids[:11], radii=p.radii[:11],
                 member_counts=p.member_counts[:11], radii_std=None)
+    dyn = p.score_models["dynamics"]
+    assert dyn.cluster_scale is not None and dyn.cluster_scale.shape == (p.k, 2)
+    short = replace(dyn, cluster_scale=dyn.cluster_scale[:-1])
+    with pytest.raises(PartitionError, match=f"scales for {p.k - 1} clusters, partition has {p.k}"):
+        replace(p, score_models={**p.score_models, "dynamics": short})
 
 
 def _rewrite(src: Path, dst: Path, **changes: np.ndarray) -> None:

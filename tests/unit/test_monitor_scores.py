@@ -270,3 +270,48 @@ def test_fit_dynamics_learns_the_rotation() -> None:
     attacked = model.score(_batch(pushed, np.zeros((1, 6)), pushed))
     assert np.median(clean) < 2.5
     assert np.median(attacked) > 4 * np.median(clean)
+
+
+def test_localized_scales_by_hand() -> None:
+    """Per cluster: sqrt((sum r^2 + n0 * pooled mean r^2) / (count + n0)), per dimension."""
+    X, _ = rotation_episodes(4, 30, seed=3)
+    m = _exact_model()
+    nearest = np.arange(len(X)) % 3  # cluster 3 of 4 stays empty
+    local = m.localized(X, nearest, 4, prior_rows=5.0)
+    r2 = m.residuals(X) ** 2
+    pooled = r2.mean(axis=0)
+    for j in range(3):
+        rows = r2[nearest == j]
+        expected = np.sqrt((rows.sum(axis=0) + 5.0 * pooled) / (len(rows) + 5.0))
+        np.testing.assert_allclose(local.cluster_scale[j], expected, rtol=1e-12)
+    np.testing.assert_allclose(local.cluster_scale[3], np.sqrt(pooled), rtol=1e-12)
+    assert m.cluster_scale is None  # localized returns a copy
+
+
+def test_localized_score_divides_by_the_nearest_clusters_scale() -> None:
+    """A cluster whose clean residuals are 10x larger scores the same residual 10x smaller,
+    and the scale survives params() + arrays() bit for bit."""
+    X, _ = rotation_episodes(3, 40, seed=5)
+    m = _exact_model()
+    noisy = X.copy()
+    noisy[::2, 3] += np.random.default_rng(0).normal(0, 10 * NOISE, len(X[::2]))
+    nearest = (np.arange(len(X)) % 2).astype(np.int64)  # cluster 0 holds the noisy rows
+    local = m.localized(noisy, nearest, 2, prior_rows=0.0)
+    assert local.cluster_scale[0, 0] > 5 * local.cluster_scale[1, 0]
+    row = X[1:2].copy()
+    row[0, 3] += 0.1
+    batch = _batch(row, np.zeros((2, 6)), row)
+    plain = m.score(batch)[0]
+    for j in (0, 1):
+        batch.nearest[:] = j
+        expected = np.linalg.norm(m.residuals(row)[0] / local.cluster_scale[j])
+        assert local.score(batch)[0] == pytest.approx(expected, rel=1e-12)
+    assert local.score(batch)[0] != pytest.approx(plain, rel=1e-3)
+    again = score_model_from_file("dynamics", local.params(), local.arrays())
+    assert again.cluster_scale.tobytes() == local.cluster_scale.tobytes()
+    assert again.score(batch).tobytes() == local.score(batch).tobytes()
+    args = (m.in_mean, m.in_std, m.out_mean, m.out_std, m.residual_std, 2)
+    with pytest.raises(PartitionError, match="cluster scales have shape"):
+        DynamicsScore(m.weights, m.biases, *args, cluster_scale=np.ones((2, 3)))
+    with pytest.raises(PartitionError, match="must be positive"):
+        DynamicsScore(m.weights, m.biases, *args, cluster_scale=np.zeros((2, 2)))
