@@ -29,6 +29,7 @@ from monitor.detector import Detector
 from monitor.partition import Partition
 from simulators.attacks import make_attack
 from simulators.domains import get_domain
+from simulators.heuristics import HEURISTIC
 from simulators.victims import CHECKPOINT_DIR, default_checkpoint_path, load_victim
 
 __all__ = [
@@ -66,11 +67,13 @@ class TransferConfig:
 
 
 def domain_victims(domain: str, transfer_dir: Path = TRANSFER_DIR) -> list[VictimRef]:
-    """The shipped victim, then the evaluation-only ones (`<domain>-*.pt|npz`), by name."""
+    """The shipped victim, the evaluation-only ones (`<domain>-*.pt|npz`) by name, then the
+    hand-written controller (`simulators.heuristics`), a victim of another kind altogether."""
     spec = get_domain(domain)
     shipped = default_checkpoint_path(spec.name)
     others = sorted(p for p in transfer_dir.glob(f"{spec.name}-*{shipped.suffix}"))
-    return [VictimRef("shipped", shipped), *(VictimRef(p.stem, p) for p in others)]
+    return [VictimRef("shipped", shipped), *(VictimRef(p.stem, p) for p in others),
+            VictimRef(HEURISTIC, Path(HEURISTIC))]
 
 
 def domain_partitions(domain: str, partition_dir: Path = PARTITION_DIR) -> list[Path]:

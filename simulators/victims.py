@@ -12,7 +12,8 @@ Checkpoint formats, one per victim kind, each carrying its domain and a format v
 - Dyna-Q: a NumPy `.npz` (`allow_pickle=False`): format, format_version, domain, q (cells x
   actions), grid_size, metadata_json.
 
-`load_victim(domain)` loads the shipped `simulators/checkpoints/<domain>.<pt|npz>`.
+`load_victim(domain)` loads the shipped `simulators/checkpoints/<domain>.<pt|npz>`;
+`load_victim(domain, "heuristic")` gives the hand-written controller (`simulators.heuristics`).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from torch import nn
 from simulators.domains import DomainSpec, get_domain
 from simulators.errors import CheckpointError
 from simulators.grid import GRID_SIZE, obs_to_cells
+from simulators.heuristics import HEURISTIC, HeuristicVictim, heuristic_identity, heuristic_victim
 
 DQN_FORMAT = "rlguard.dqn"
 DYNAQ_FORMAT = "rlguard.dynaq"
@@ -281,8 +283,11 @@ def policy_identity(domain: str, path: str | Path | None = None) -> str:
     """A victim's identity on the bus and in partition files: its checkpoint's SHA-256.
 
     Saving is byte-deterministic, so the same weights give the same identity wherever they lie.
+    The hand-written controller (`path` = "heuristic") is `heuristic:<domain>`.
     """
     spec = get_domain(domain)
+    if path is not None and str(path) == HEURISTIC:
+        return heuristic_identity(spec.name)
     checkpoint = Path(path) if path is not None else default_checkpoint_path(spec.name)
     try:
         digest = hashlib.sha256(checkpoint.read_bytes()).hexdigest()
@@ -291,12 +296,17 @@ def policy_identity(domain: str, path: str | Path | None = None) -> str:
     return f"sha256:{digest}"
 
 
-def load_victim(domain: str, path: str | Path | None = None) -> DQNVictim | DynaQVictim:
+def load_victim(
+    domain: str, path: str | Path | None = None
+) -> DQNVictim | DynaQVictim | HeuristicVictim:
     """Load `domain`'s victim from `path`, or the shipped checkpoint when `path` is None.
 
+    `path` = "heuristic" is the domain's hand-written controller (`simulators.heuristics`).
     A checkpoint of another domain or victim kind, or a corrupt file, is a `CheckpointError`.
     """
     spec = get_domain(domain)
+    if path is not None and str(path) == HEURISTIC:
+        return heuristic_victim(spec.name)
     checkpoint = Path(path) if path is not None else default_checkpoint_path(spec.name)
     if spec.algorithm == "dynaq":
         return DynaQVictim.load(checkpoint, domain=spec.name)

@@ -36,14 +36,18 @@ def register(subparsers: Any) -> None:
                    help="score with these partitions instead (one domain only; repeatable)")
     p.add_argument("--victim", type=Path, action="append", default=None,
                    help="evaluate these victim checkpoints instead, e.g. one this repository "
-                        "does not contain (one domain only; repeatable)")
+                        "does not contain, or 'heuristic' (the domain's hand-written "
+                        "controller); one domain only; repeatable")
     p.set_defaults(func=run)
 
 
 def _victim(domain: str, path: Path) -> Any:
     from evaluation.transfer import VictimRef
+    from simulators.heuristics import HEURISTIC
     from simulators.victims import default_checkpoint_path
 
+    if str(path) == HEURISTIC:
+        return VictimRef(HEURISTIC, path)
     shipped = path.resolve() == default_checkpoint_path(domain).resolve()
     return VictimRef("shipped" if shipped else path.stem, path)
 

@@ -27,8 +27,9 @@ SMALL = TransferConfig(clean_episodes=20, attack_episodes=10, attacks=("uniform"
 def test_victims_are_the_shipped_one_then_the_evaluation_only_ones() -> None:
     refs = domain_victims("grid")
     assert refs[0] == VictimRef("shipped", default_checkpoint_path("grid"))
-    assert [r.name for r in refs[1:]] == sorted(p.stem for p in TRANSFER_DIR.glob("grid-*.npz"))
-    assert len(refs) >= 3
+    assert [r.name for r in refs[1:-1]] == sorted(p.stem for p in TRANSFER_DIR.glob("grid-*.npz"))
+    assert refs[-1] == VictimRef("heuristic", Path("heuristic"))
+    assert len(refs) >= 4
     assert [p.name for p in domain_partitions("grid")] == ["grid.npz", "grid-any.npz"]
 
 
