@@ -157,8 +157,7 @@ def step_scores(
     if missing:
         msg = f"partition {p.partition_id} has no fitted and referenced {', '.join(missing)} score"
         raise PartitionError(msg)
-    maha = p.score_models.get("mahalanobis") if "mahalanobis" in needed else None
-    m = getattr(maha, "candidates", 1)
+    m = max(p.score_models[s].clusters_needed for s in needed)
     with np.errstate(over="ignore", invalid="ignore"):
         Z = p.transform(X)
         # One search serves the centroid distance and the Mahalanobis candidates.
@@ -213,8 +212,7 @@ class Detector:
         self._lean = (score in _LEAN_SCORES and score in partition.score_models
                       and score in partition.references)
         self._rule_kind = self.spec.make_rule()
-        maha = partition.score_models.get("mahalanobis")
-        self._m = getattr(maha, "candidates", 1) if self.spec.score == "mahalanobis" else 1
+        self._m = partition.score_models[score].clusters_needed if self._lean else 1
 
     # -- per-row values -------------------------------------------------------------------
 

@@ -56,6 +56,8 @@ SCORE_NAMES = (*BASE_SCORES, "combined")
 _CHUNK_ROWS = 2048
 #: Weight of the global residual spread in a cluster's, in rows (`DynamicsScore.localized`).
 CLUSTER_PRIOR_ROWS = 10.0
+#: Nearest clusters whose residual scales a row is judged by (the most lenient wins).
+CLUSTER_CANDIDATES = 3
 
 
 def _fixed_order_sq_norm(v: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -88,6 +90,20 @@ class ScoringBatch:
     #: The exact nearest centroids of each row, nearest first, (n, m), when already searched.
     candidates: NDArray[np.int64] | None = None
 
+    def nearest_clusters(self, m: int) -> NDArray[np.int64]:
+        """The m Euclidean-nearest clusters of each row (exact, ties to the lowest index)."""
+        if self.candidates is not None and self.candidates.shape[1] >= m:
+            return self.candidates[:, :m]
+        search = self.cache.get("search")
+        if search is None:
+            search = self.cache["search"] = CentroidSearch(self.centroids)
+        if len(self.Z) == 1:
+            found = np.array([search.one(self.Z[0], m)[0]], dtype=np.int64)
+        else:
+            found = search.many(self.Z, m)[0]
+        self.candidates = found
+        return found
+
 
 class ScoreModel(ABC):
     """A fitted per-step score: higher means less like clean transitions."""
@@ -96,6 +112,11 @@ class ScoreModel(ABC):
 
     @abstractmethod
     def score(self, batch: ScoringBatch) -> NDArray[np.float64]: ...
+
+    @property
+    def clusters_needed(self) -> int:
+        """How many nearest clusters of each row the score reads (`ScoringBatch.candidates`)."""
+        return 1
 
     def params(self) -> dict[str, Any]:
         return {}
@@ -132,16 +153,9 @@ class MahalanobisScore(ScoreModel):
         if self.candidates < 1:
             raise PartitionError("mahalanobis needs at least one candidate cluster")
 
-    def _candidates(self, batch: ScoringBatch, m: int) -> NDArray[np.int64]:
-        """The m Euclidean-nearest clusters of each row (exact, ties to the lowest index)."""
-        if batch.candidates is not None and batch.candidates.shape[1] >= m:
-            return batch.candidates[:, :m]
-        search = getattr(self, "_search", None)
-        if search is None or search.centroids is not batch.centroids:
-            search = self._search = CentroidSearch(batch.centroids)
-        if len(batch.Z) == 1:
-            return np.array([search.one(batch.Z[0], m)[0]], dtype=np.int64)
-        return search.many(batch.Z, m)[0]
+    @property
+    def clusters_needed(self) -> int:
+        return self.candidates
 
     def _whitened(self, z: NDArray[np.float64], cand: NDArray[np.int64]) -> NDArray[np.float64]:
         """(n, m, w) residuals of rows z (n, w) to their candidates (n, m), each in its shape."""
@@ -152,7 +166,7 @@ class MahalanobisScore(ScoreModel):
     def score(self, batch: ScoringBatch) -> NDArray[np.float64]:
         Z = batch.Z
         m = min(self.candidates, self.means.shape[0])
-        cand_all = self._candidates(batch, m)
+        cand_all = batch.nearest_clusters(m)
         if len(Z) == 1:
             return np.array([self.score_one(Z, cand_all)])
         out = np.empty(len(Z), dtype=np.float64)
@@ -227,9 +241,10 @@ class DynamicsScore(ScoreModel):
     """Residual of a forward model f(s, a) -> s' - s, in clean residual units per dimension.
 
     With `cluster_scale` (k, state_dim), each residual is also divided by the clean residual
-    spread of the row's nearest cluster: how well the model predicts varies across the state
-    space (contacts, walls, chaotic regions), and one global scale would let the hardest region
-    set the threshold everywhere.
+    spread of a nearby cluster: how well the model predicts varies across the state space
+    (contacts, walls, chaotic regions), and one global scale would let the hardest region set
+    the threshold everywhere. The score is the smallest over the row's `candidates` nearest
+    clusters, so a row on the border of a hard region is judged by the more lenient side.
     """
 
     weights: list[NDArray[np.float64]]
@@ -243,8 +258,11 @@ class DynamicsScore(ScoreModel):
     name: ClassVar[str] = "dynamics"
     fit_info: dict[str, Any] = field(default_factory=dict)
     cluster_scale: NDArray[np.float64] | None = None
+    candidates: int = 1
 
     def __post_init__(self) -> None:
+        if self.candidates < 1:
+            raise PartitionError("dynamics needs at least one candidate cluster")
         if len(self.weights) != len(self.biases) or not self.weights:
             raise PartitionError("dynamics model needs as many weight matrices as biases")
         arrays = [*self.weights, *self.biases, self.in_mean, self.in_std, self.out_mean,
@@ -266,6 +284,10 @@ class DynamicsScore(ScoreModel):
         self.weights = [np.ascontiguousarray(wt, dtype=np.float64) for wt in self.weights]
 
     @property
+    def clusters_needed(self) -> int:
+        return 1 if self.cluster_scale is None else self.candidates
+
+    @property
     def n_inputs(self) -> int:
         return int(self.weights[0].shape[0])
 
@@ -281,9 +303,12 @@ class DynamicsScore(ScoreModel):
 
     def score(self, batch: ScoringBatch) -> NDArray[np.float64]:
         resid = self.residuals(batch.X)
-        if self.cluster_scale is not None:
-            resid = resid / self.cluster_scale[batch.nearest]
-        return np.sqrt(_fixed_order_sq_norm(resid))
+        if self.cluster_scale is None:
+            return np.sqrt(_fixed_order_sq_norm(resid))
+        m = min(self.candidates, self.cluster_scale.shape[0])
+        cand = batch.nearest[:, None] if m == 1 else batch.nearest_clusters(m)
+        scaled = resid[:, None, :] / self.cluster_scale[cand]  # (n, m, state_dim)
+        return np.sqrt(_fixed_order_sq_norm(scaled).min(axis=1))
 
     def residuals(self, X: NDArray[np.float64]) -> NDArray[np.float64]:
         """Residuals of rows in global residual units, (n, state_dim) (no cluster scale)."""
@@ -292,7 +317,8 @@ class DynamicsScore(ScoreModel):
         return (target - self.predict_scaled(X[:, :n_in])) / self.residual_std
 
     def localized(self, X: NDArray[np.float64], nearest: NDArray[np.int64], k: int,
-                  prior_rows: float = CLUSTER_PRIOR_ROWS) -> DynamicsScore:
+                  prior_rows: float = CLUSTER_PRIOR_ROWS,
+                  candidates: int = CLUSTER_CANDIDATES) -> DynamicsScore:
         """This model with per-cluster residual scales from clean rows and their clusters.
 
         A cluster's mean squared residual per dimension is shrunk towards the global one as if
@@ -305,11 +331,12 @@ class DynamicsScore(ScoreModel):
         counts = np.bincount(nearest, minlength=k).astype(np.float64)[:, None]
         pooled = r2.mean(axis=0)
         scale = np.sqrt((total + prior_rows * pooled) / (counts + prior_rows))
-        return replace(self, cluster_scale=np.maximum(scale, 1e-6))
+        return replace(self, cluster_scale=np.maximum(scale, 1e-6), candidates=candidates)
 
     def params(self) -> dict[str, Any]:
         return {"layers": len(self.weights), "state_dim": int(self.state_dim),
-                "fit": self.fit_info, "cluster_scale": self.cluster_scale is not None}
+                "fit": self.fit_info, "cluster_scale": self.cluster_scale is not None,
+                "candidates": int(self.candidates)}
 
     def arrays(self) -> dict[str, NDArray[Any]]:
         out: dict[str, NDArray[Any]] = {
@@ -452,6 +479,7 @@ def score_model_from_file(
                 fit_info=dict(params.get("fit", {})),
                 cluster_scale=(arrays["cluster_scale"].astype(np.float64)
                                if params.get("cluster_scale") else None),
+                candidates=int(params.get("candidates", 1)),
             )
     except (KeyError, TypeError, ValueError) as exc:
         msg = f"stored {name!r} score is incomplete ({exc!r})"

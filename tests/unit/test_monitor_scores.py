@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -296,17 +298,25 @@ def test_localized_score_divides_by_the_nearest_clusters_scale() -> None:
     noisy = X.copy()
     noisy[::2, 3] += np.random.default_rng(0).normal(0, 10 * NOISE, len(X[::2]))
     nearest = (np.arange(len(X)) % 2).astype(np.int64)  # cluster 0 holds the noisy rows
-    local = m.localized(noisy, nearest, 2, prior_rows=0.0)
+    local = m.localized(noisy, nearest, 2, prior_rows=0.0, candidates=1)
     assert local.cluster_scale[0, 0] > 5 * local.cluster_scale[1, 0]
     row = X[1:2].copy()
     row[0, 3] += 0.1
     batch = _batch(row, np.zeros((2, 6)), row)
     plain = m.score(batch)[0]
+    by_cluster = [np.linalg.norm(m.residuals(row)[0] / local.cluster_scale[j]) for j in (0, 1)]
     for j in (0, 1):
         batch.nearest[:] = j
-        expected = np.linalg.norm(m.residuals(row)[0] / local.cluster_scale[j])
-        assert local.score(batch)[0] == pytest.approx(expected, rel=1e-12)
+        assert local.score(batch)[0] == pytest.approx(by_cluster[j], rel=1e-12)
     assert local.score(batch)[0] != pytest.approx(plain, rel=1e-3)
+    # With two candidates the row is judged by the more lenient (noisier) cluster, whichever
+    # is nearer: the batch's candidates are used as given.
+    both = replace(local, candidates=2)
+    assert both.clusters_needed == 2
+    for order in ([[0, 1]], [[1, 0]]):
+        batch.candidates = np.array(order)
+        batch.nearest[:] = order[0][0]
+        assert both.score(batch)[0] == pytest.approx(min(by_cluster), rel=1e-12)
     again = score_model_from_file("dynamics", local.params(), local.arrays())
     assert again.cluster_scale.tobytes() == local.cluster_scale.tobytes()
     assert again.score(batch).tobytes() == local.score(batch).tobytes()
