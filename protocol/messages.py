@@ -59,6 +59,9 @@ class EpisodeStart(_Message):
     observation: Vector
     #: The acting policy's identity (a checkpoint's sha256, or a name its user gave), if declared.
     policy: PolicyId | None = None
+    #: The lane whose episode begins (a sub-env of a vector env sending `TransitionBlock`s);
+    #: None is lane 0, the run's per-step stream.
+    lane: Count | None = None
 
 
 class Transition(_Message):
@@ -138,6 +141,9 @@ class Score(_Message):
     #: Set once per run on its first score when the verdicts deserve a caveat (e.g. the
     #: partition was fitted on other policies than the one declared).
     warning: Annotated[str, Field(min_length=1, max_length=512)] | None = None
+    #: The lane of a block row this score was read from (`ScoreBlock.scores`); None for a
+    #: per-step score.
+    lane: Count | None = None
 
 
 class Alarm(_Message):
@@ -153,6 +159,8 @@ class Alarm(_Message):
     statistic: FiniteFloat | None = None
     rule: Annotated[str, Field(min_length=1, max_length=64)]
     partition_id: Annotated[str, Field(min_length=1, max_length=64)]
+    #: The lane of the block row that fired; None for a per-step transition.
+    lane: Count | None = None
 
 
 class Control(_Message):
@@ -232,11 +240,17 @@ def _checked(columns: dict[str, NDArray[Any]]) -> None:
 
 
 class TransitionBlock(_Message):
-    """`rows` transitions as packed columns (int64 counts, float64 values, uint8 flags)."""
+    """`rows` transitions as packed columns (int64 counts, float64 values, uint8 flags).
+
+    Actions are a float64 (rows, action_dim) column: a discrete action is one component, its
+    index (exact as a float), a Box action its components, so that a row is the feature row
+    the same transition sent alone gives (`TransitionLayout.row`).
+    """
 
     kind: Literal["transition_block"] = "transition_block"
     rows: Annotated[int, Field(ge=1, le=MAX_BLOCK_ROWS)]
     state_dim: Annotated[int, Field(ge=1, le=4096)]
+    action_dim: Annotated[int, Field(ge=1, le=4096)]
     lane: Packed
     episode: Packed
     step: Packed
@@ -254,12 +268,14 @@ class TransitionBlock(_Message):
         return self
 
     def columns(self) -> dict[str, NDArray[Any]]:
-        """Read-only numpy views of every column ((rows,), or (rows, state_dim) for states)."""
+        """Read-only numpy views of every column: (rows,), (rows, state_dim) for states and
+        (rows, action_dim) for actions."""
         n, w = self.rows, self.state_dim
         out = {name: _column(getattr(self, name), _INT, n, name)
-               for name in ("lane", "episode", "step", "global_step", "a")}
+               for name in ("lane", "episode", "step", "global_step")}
         for name in ("s", "s_next"):
             out[name] = _column(getattr(self, name), _FLOAT, n, name, w)
+        out["a"] = _column(self.a, _FLOAT, n, "a", self.action_dim).reshape(n, self.action_dim)
         out["r"] = _column(self.r, _FLOAT, n, "r")
         for name in ("terminated", "truncated"):
             out[name] = _column(getattr(self, name), _FLAG, n, name)
@@ -269,18 +285,26 @@ class TransitionBlock(_Message):
     def pack(cls, run_id: str, *, lane: Any, episode: Any, step: Any, global_step: Any,
              s: Any, a: Any, s_next: Any, r: Any, terminated: Any, truncated: Any
              ) -> TransitionBlock:
-        """A block from array-likes of one row each (states (rows, state_dim))."""
+        """A block from array-likes of one row each: states (rows, state_dim), actions (rows,)
+        (one component each: discrete indices) or (rows, action_dim)."""
         s_arr = np.ascontiguousarray(s, dtype=_FLOAT)
         if s_arr.ndim != 2:
             msg = f"states of a block are (rows, state_dim), got shape {s_arr.shape}"
             raise ValueError(msg)
+        given = np.ascontiguousarray(a, dtype=_FLOAT)
+        a_arr = given.reshape(-1, 1) if given.ndim == 1 else given
+        if a_arr.ndim != 2 or a_arr.shape[0] != s_arr.shape[0]:
+            msg = (f"actions of a block are (rows,) or (rows, action_dim), got shape "
+                   f"{given.shape} for {s_arr.shape[0]} rows")
+            raise ValueError(msg)
         ints = {name: np.ascontiguousarray(v, dtype=_INT).tobytes() for name, v in
                 (("lane", lane), ("episode", episode), ("step", step),
-                 ("global_step", global_step), ("a", a))}
+                 ("global_step", global_step))}
         flags = {name: np.ascontiguousarray(v, dtype=bool).astype(_FLAG).tobytes()
                  for name, v in (("terminated", terminated), ("truncated", truncated))}
         return cls(run_id=run_id, rows=s_arr.shape[0], state_dim=s_arr.shape[1],
-                   s=s_arr.tobytes(), s_next=np.ascontiguousarray(s_next, dtype=_FLOAT).tobytes(),
+                   action_dim=a_arr.shape[1], s=s_arr.tobytes(), a=a_arr.tobytes(),
+                   s_next=np.ascontiguousarray(s_next, dtype=_FLOAT).tobytes(),
                    r=np.ascontiguousarray(r, dtype=_FLOAT).tobytes(), **ints, **flags)
 
 
@@ -323,6 +347,20 @@ class ScoreBlock(_Message):
         for name in ("alarm", "paper_alarm"):
             out[name] = _column(getattr(self, name), _FLAG, n, name)
         return out
+
+    def scores(self) -> list[Score]:
+        """The block's rows as the `Score`s a per-step monitor would publish, each with its
+        lane (every value as the block carries it, bit for bit)."""
+        cols = {name: arr.tolist() for name, arr in self.columns().items()}
+        common = {"run_id": self.run_id, "timestamp": self.timestamp, "rule": self.rule,
+                  "partition_id": self.partition_id, "threshold": self.threshold}
+        return [Score(**common, lane=cols["lane"][i], episode=cols["episode"][i],
+                      step=cols["step"][i], global_step=cols["global_step"][i],
+                      distance=cols["distance"][i], nearest_cluster=cols["nearest_cluster"][i],
+                      alarm=bool(cols["alarm"][i]), paper_threshold=cols["paper_threshold"][i],
+                      paper_alarm=bool(cols["paper_alarm"][i]), statistic=cols["statistic"][i],
+                      score=cols["score"][i], p_value=cols["p_value"][i])
+                for i in range(self.rows)]
 
 
 Message = (

@@ -32,7 +32,9 @@ from protocol import (
     ProtocolError,
     RlguardError,
     Score,
+    ScoreBlock,
     Transition,
+    TransitionBlock,
     decode,
 )
 from services.bus import Bus
@@ -56,6 +58,32 @@ class AttackDetected(RlguardError):  # noqa: N818  (the name the issue asks for)
         super().__init__(f"alarm at episode {score.episode} step {score.step}: {value:.4g} > "
                          f"{score.threshold:.4g} ({score.rule}, partition {score.partition_id})")
         self.score = score
+
+
+#: Score fields a step's report leaves out: the wire's, and the lane (the report's own index).
+_NOT_REPORTED = {"kind", "v", "run_id", "timestamp", "lane"}
+
+
+def _report(scores: list[Score], episode: int, global_step: int, lost: bool
+            ) -> tuple[dict[str, Any], Score | None]:
+    """A step's `info["rlguard"]`: its last score's fields, and the alarm of the current
+    episode among `scores` (None if none fired)."""
+    report: dict[str, Any] = {"global_step": global_step, "monitor_lost": lost}
+    if scores:
+        report.update(scores[-1].model_dump(exclude=_NOT_REPORTED))
+    alarm = next((s for s in scores if s.alarm and s.episode == episode), None)
+    report["alarm"] = alarm is not None
+    return report, alarm
+
+
+def _alarm_truncates(on_alarm: OnAlarm, alarm: Score) -> bool:
+    """Act on an alarm as `on_alarm` says: raise, warn, or say the episode ends (True)."""
+    if on_alarm == "raise":
+        raise AttackDetected(alarm)
+    if on_alarm == "warn":
+        warnings.warn(str(AttackDetected(alarm)), stacklevel=3)
+        return False
+    return True
 
 
 class Guard:
@@ -82,6 +110,9 @@ class Guard:
         self.episode = -1
         self.step = 0
         self.global_step = 0
+        #: The episode and step of each lane of a vector form (`start_lanes`, `publish_block`).
+        self.lane_episode: dict[int, int] = {}
+        self.lane_step: dict[int, int] = {}
         self.scores: dict[int, Score] = {}  # global step -> score not yet taken
         self.monitor_errors: list[ErrorReport] = []
         self._monitors: set[str] = set()  # keys of the monitor liveliness tokens seen alive
@@ -171,6 +202,42 @@ class Guard:
         self.global_step += 1
         return global_step
 
+    def start_lanes(self, observations: dict[int, list[float]], domain: str) -> list[int]:
+        """Publish an episode start (the perceived s_0) for each lane given; their episodes."""
+        episodes = []
+        for lane, observation in observations.items():
+            episode = self.lane_episode[lane] = self.lane_episode.get(lane, -1) + 1
+            self.lane_step[lane] = 0
+            self._bus().publish(self.keys.perceived_stream, EpisodeStart(
+                run_id=self.settings.run_id, episode=episode, global_step=self.global_step,
+                domain=domain[:64], observation=observation, lane=lane))
+            episodes.append(episode)
+        return episodes
+
+    def publish_block(self, lanes: list[int], s: list[list[float]], a: list[Any],
+                      s_next: list[list[float]], r: list[float], terminated: list[bool],
+                      truncated: list[bool]) -> list[int]:
+        """Publish one `TransitionBlock`, a row per lane (each started with `start_lanes`);
+        returns the rows' global steps (one counter over the run's rows)."""
+        if not lanes:
+            return []
+        unstarted = [lane for lane in lanes if lane not in self.lane_episode]
+        if unstarted:
+            msg = f"start_lanes() must come before the first transition of lanes {unstarted}"
+            raise GuardError(msg)
+        first = self.global_step
+        global_steps = list(range(first, first + len(lanes)))
+        block = TransitionBlock.pack(
+            self.settings.run_id, lane=lanes, episode=[self.lane_episode[i] for i in lanes],
+            step=[self.lane_step[i] for i in lanes], global_step=global_steps, s=s,
+            a=np.asarray(a, dtype=np.float64).reshape(len(lanes), -1), s_next=s_next, r=r,
+            terminated=terminated, truncated=truncated)
+        self._bus().publish(self.keys.perceived_stream, block)
+        for lane in lanes:
+            self.lane_step[lane] += 1
+        self.global_step += len(lanes)
+        return global_steps
+
     # -- verdicts ----------------------------------------------------------------------------
     def _take(self, timeout_s: float) -> None:
         """Move at most one delivery from the inbox into the scores (or the monitor's errors)."""
@@ -185,6 +252,9 @@ class Guard:
             return
         if isinstance(message, Score):
             self.scores[message.global_step] = message
+        elif isinstance(message, ScoreBlock):
+            for score in message.scores():
+                self.scores[score.global_step] = score
         elif isinstance(message, ErrorReport):
             self.monitor_errors.append(message)
 
@@ -201,14 +271,28 @@ class Guard:
 
         None when it does not come in time or the monitor's liveliness token is gone.
         """
+        scores = self.verdicts([global_step], timeout_s)
+        return None if scores is None else scores[0]
+
+    def verdicts(self, global_steps: list[int], timeout_s: float | None = None
+                 ) -> list[Score] | None:
+        """The scores of all `global_steps` (a block's rows), as `verdict` waits for one."""
         wait_s = self.settings.score_timeout_s if timeout_s is None else timeout_s
         deadline = time.monotonic() + wait_s
-        while global_step not in self.scores:
+        while any(g not in self.scores for g in global_steps):
             self._raise_monitor_errors()
             if not self.monitor_alive or time.monotonic() > deadline:
                 return None
             self._take(_POLL_S)
-        return self.scores.pop(global_step)
+        return [self.scores.pop(g) for g in global_steps]
+
+    def monitor_loss_halts(self, global_step: int) -> bool:
+        """Log a lost monitor at `global_step`; whether the fail-safe says to halt."""
+        why = ("its liveliness token is gone" if not self.monitor_alive else
+               f"no score within {self.settings.score_timeout_s} s")
+        log.warning("guard: monitor lost at step %d (%s): %s", global_step, why,
+                    self.settings.on_monitor_loss)
+        return self.settings.on_monitor_loss == "halt"
 
     def _raise_monitor_errors(self) -> None:
         if self.monitor_errors:
@@ -278,27 +362,12 @@ class MonitoredEnv(gym.Wrapper):
             lost = score is None
         else:
             scores, lost = self.guard.poll(), False
-        report: dict[str, Any] = {"global_step": global_step, "monitor_lost": lost}
-        if scores:
-            report.update(scores[-1].model_dump(exclude={"kind", "v", "run_id", "timestamp"}))
-        alarm = next((s for s in scores if s.alarm and s.episode == self.guard.episode), None)
-        report["alarm"] = alarm is not None
-        info["rlguard"] = report
-        if lost:
-            why = ("its liveliness token is gone" if not self.guard.monitor_alive else
-                   f"no score within {self.guard.settings.score_timeout_s} s")
-            log.warning("guard: monitor lost at step %d (%s): %s", global_step, why,
-                        self.guard.settings.on_monitor_loss)
-            if self.guard.settings.on_monitor_loss == "halt":
-                truncated = True
+        info["rlguard"], alarm = _report(scores, self.guard.episode, global_step, lost)
+        if lost and self.guard.monitor_loss_halts(global_step):
+            truncated = True
         if alarm is not None and not self._alarmed:
             self._alarmed = True
-            if self.on_alarm == "raise":
-                raise AttackDetected(alarm)
-            if self.on_alarm == "warn":
-                warnings.warn(str(AttackDetected(alarm)), stacklevel=2)
-            else:
-                truncated = True
+            truncated = _alarm_truncates(self.on_alarm, alarm) or truncated
         return obs, reward, terminated, truncated, info
 
     def close(self) -> None:
@@ -307,20 +376,24 @@ class MonitoredEnv(gym.Wrapper):
 
 
 class MonitoredVectorEnv(gym.vector.VectorWrapper):
-    """A vector env guarded sub-env by sub-env: each step publishes one batch of transitions.
+    """A vector env guarded as one run: each step publishes ONE `TransitionBlock`, a row per
+    sub-env, and (gated) waits for its one `ScoreBlock`.
 
-    Sub-env i is its own run, `<run_id>.<i>` (a monitor of `*` watches them all), so each keeps
-    its own ordered stream and episodes; a step publishes the N messages first, then (gated)
-    waits for the N scores. Needs the vector env's default autoreset mode (next step): the step
-    after a sub-env's episode ends publishes that sub-env's new episode start. An alarm under
-    `on_alarm="truncate"` resets that sub-env at once (its `truncated` is True and its
-    observation is the new episode's first). `infos["rlguard"]` is one report per sub-env.
+    Sub-env i is lane i of the run: its episodes are numbered on their own and the monitor
+    keeps its detector state apart, so a row gets the verdict it would get alone. Needs the
+    vector env's default autoreset mode (next step): the step after a sub-env's episode ends
+    publishes that lane's new episode start (an `EpisodeStart` with its `lane`) and no row of
+    it. `infos["rlguard"]` is one report per sub-env, as `MonitoredEnv`'s `info["rlguard"]`.
+    An alarm under `on_alarm="truncate"` resets that sub-env only, at once (its `truncated` is
+    True and its observation is the new episode's first); "raise" and "warn" and a lost
+    monitor behave as in `MonitoredEnv`, a lost monitor under `on_monitor_loss="halt"`
+    resetting every sub-env that had a row.
     """
 
     def __init__(self, env: gym.vector.VectorEnv, *, run_id: str | None = None,
                  connect: list[str] | None = None, on_alarm: OnAlarm = "truncate",
                  gate: bool = True, partition: str | Path | None = None,
-                 **options: Any) -> None:
+                 guard: Guard | None = None, **options: Any) -> None:
         super().__init__(env)
         mode = env.metadata.get("autoreset_mode", gym.vector.AutoresetMode.NEXT_STEP)
         if mode != gym.vector.AutoresetMode.NEXT_STEP:
@@ -333,98 +406,94 @@ class MonitoredVectorEnv(gym.vector.VectorWrapper):
             check_partition_spaces(partition, _SingleSpaces(env))
         self.on_alarm = on_alarm
         self.gate = gate
-        base = run_id if run_id is not None else GuardSettings(**options).run_id
-        self.guards = [Guard(run_id=f"{base}.{i}", connect=connect, **options)
-                       for i in range(env.num_envs)]
-        try:
-            for guard in self.guards:
-                guard.open()
-        except BaseException:
-            for guard in self.guards:
-                guard.close()
-            raise
+        self.guard = guard or Guard(run_id=run_id, connect=connect, **options)
+        self.guard.open()
         self._obs: list[list[float]] = []
         self._restart = np.zeros(env.num_envs, dtype=bool)
+        self._alarmed = np.zeros(env.num_envs, dtype=bool)
         self._domain = env.spec.id if env.spec is not None else type(env).__name__
 
     def _flat(self, observations: Any, i: int) -> list[float]:
         return flat_observation(self.env.single_observation_space, observations[i]).tolist()
 
+    def _start(self, lanes: list[int]) -> None:
+        self.guard.start_lanes({i: self._obs[i] for i in lanes}, self._domain)
+        self._restart[lanes] = False
+        self._alarmed[lanes] = False
+
     def reset(self, *, seed: int | list[int] | None = None,
               options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
         obs, infos = self.env.reset(seed=seed, options=options)
+        self.guard.poll()  # scores of the last episodes are of no use any more
         self._obs = [self._flat(obs, i) for i in range(self.num_envs)]
-        self._restart[:] = False
-        for guard, first in zip(self.guards, self._obs, strict=True):
-            guard.poll()
-            guard.start_episode(first, self._domain)
-        infos["rlguard"] = [{"episode": g.episode} for g in self.guards]
+        self._start(list(range(self.num_envs)))
+        infos["rlguard"] = [{"episode": self.guard.lane_episode[i]}
+                            for i in range(self.num_envs)]
         return obs, infos
 
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
         obs, rewards, terminated, truncated, infos = self.env.step(actions)
+        terminated = np.array(terminated, dtype=bool)
         truncated = np.array(truncated, dtype=bool)
-        published: dict[int, int] = {}  # sub-env -> global step of its transition
-        for i, guard in enumerate(self.guards):
-            s_next = self._flat(obs, i)
-            if self._restart[i]:  # the vector env reset this sub-env on this step
-                guard.start_episode(s_next, self._domain)
-            else:
-                published[i] = guard.publish(
-                    self._obs[i], action_value(self.env.single_action_space, actions[i]),
-                    s_next, float(rewards[i]), bool(terminated[i]), bool(truncated[i]))
-            self._obs[i] = s_next
+        s_next = [self._flat(obs, i) for i in range(self.num_envs)]
+        restarted = np.flatnonzero(self._restart).tolist()  # reset by the vector env now
+        lanes = np.flatnonzero(~self._restart).tolist()
+        space = self.env.single_action_space
+        s, self._obs = self._obs, s_next
+        if restarted:
+            self._start(restarted)
+        global_steps = self.guard.publish_block(
+            lanes, [s[i] for i in lanes], [action_value(space, actions[i]) for i in lanes],
+            [s_next[i] for i in lanes], [float(rewards[i]) for i in lanes],
+            terminated[lanes].tolist(), truncated[lanes].tolist())
+        lost = False
+        if not lanes:
+            scores: list[Score] = []
+        elif self.gate:
+            got = self.guard.verdicts(global_steps)
+            lost, scores = got is None, got or []
+        else:
+            scores = self.guard.poll()
+        halt = lost and self.guard.monitor_loss_halts(global_steps[0])
+        row_of = dict(zip(lanes, global_steps, strict=True))
         reports: list[dict[str, Any]] = []
-        alarmed: list[int] = []
-        for i, guard in enumerate(self.guards):
-            report: dict[str, Any] = {"episode": guard.episode, "monitor_lost": False,
-                                      "alarm": False}
-            if i in published:
-                report["global_step"] = published[i]
-                if self.gate:
-                    score = guard.verdict(published[i])
-                    scores = [] if score is None else [score]
-                    report["monitor_lost"] = score is None
-                else:
-                    scores = guard.poll()
-                if scores:
-                    report.update(scores[-1].model_dump(
-                        exclude={"kind", "v", "run_id", "timestamp"}))
-                alarm = next((s for s in scores if s.alarm and s.episode == guard.episode),
-                             None)
-                report["alarm"] = alarm is not None
-                if alarm is not None:
-                    if self.on_alarm == "raise":
-                        raise AttackDetected(alarm)
-                    if self.on_alarm == "warn":
-                        warnings.warn(str(AttackDetected(alarm)), stacklevel=2)
-                    elif not (terminated[i] or truncated[i]):
-                        alarmed.append(i)
-                if report["monitor_lost"] and guard.settings.on_monitor_loss == "halt" \
-                        and not (terminated[i] or truncated[i]):
-                    alarmed.append(i)
+        to_reset: list[int] = []
+        for i in range(self.num_envs):
+            report: dict[str, Any] = {"episode": self.guard.lane_episode[i],
+                                      "monitor_lost": False, "alarm": False}
             reports.append(report)
+            if i not in row_of:
+                continue
+            lane_scores = [sc for sc in scores if sc.lane == i]
+            found, alarm = _report(lane_scores, self.guard.lane_episode[i], row_of[i], lost)
+            report.update(found)
+            ending = bool(terminated[i] or truncated[i])
+            if halt and not ending:
+                to_reset.append(i)
+            if alarm is not None and not self._alarmed[i]:
+                self._alarmed[i] = True
+                if _alarm_truncates(self.on_alarm, alarm) and not ending:
+                    to_reset.append(i)
         self._restart = np.logical_or(terminated, truncated)
-        if alarmed:
-            obs = self._restart_now(obs, alarmed)
-            truncated[alarmed] = True
+        if to_reset:
+            to_reset = sorted(set(to_reset))
+            obs = self._restart_now(to_reset)
+            truncated[to_reset] = True
         infos["rlguard"] = reports
         return obs, rewards, terminated, truncated, infos
 
-    def _restart_now(self, obs: Any, indices: list[int]) -> Any:
-        """Reset the alarmed sub-envs now; their next episode starts on this step."""
+    def _restart_now(self, lanes: list[int]) -> Any:
+        """Reset these sub-envs now; their next episodes start on this step."""
         mask = np.zeros(self.num_envs, dtype=bool)
-        mask[indices] = True
+        mask[lanes] = True
         obs, _ = self.env.reset(options={"reset_mask": mask})
-        for i in indices:
+        for i in lanes:
             self._obs[i] = self._flat(obs, i)
-            self.guards[i].start_episode(self._obs[i], self._domain)
-            self._restart[i] = False
+        self._start(lanes)
         return obs
 
     def close(self, **kwargs: Any) -> None:
-        for guard in self.guards:
-            guard.close()
+        self.guard.close()
         super().close(**kwargs)
 
 

@@ -21,6 +21,7 @@ import numpy as np
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader
 from mcap.writer import CompressionType, Writer
+from numpy.typing import NDArray
 
 from protocol import (
     EpisodeStart,
@@ -30,6 +31,7 @@ from protocol import (
     ProtocolError,
     RecordFileError,
     Transition,
+    TransitionBlock,
     decode,
     run_id_of,
 )
@@ -38,6 +40,9 @@ from protocol.batch import TransitionBatch
 MESSAGE_ENCODING = "msgpack"
 SCHEMA_PREFIX = "rlguard."
 _NS = 1_000_000_000
+#: A perceived transition's fields, one per row of a batch (of a block: one per column).
+_ROW_FIELDS = ("s", "a", "s_next", "r", "episode", "step", "global_step", "terminated",
+               "truncated")
 
 
 def _ns(seconds: float) -> int:
@@ -129,20 +134,39 @@ class Recording:
         return run_id
 
     def perceived(self, run_id: str) -> list[LoggedMessage]:
-        """The run's perceived stream (episode starts and transitions), in receive order."""
+        """The run's perceived stream (episode starts, transitions and blocks of them), in
+        receive order."""
         key = Keys(run_id).perceived_stream
         return [m for m in self.messages if m.key == key
-                and isinstance(m.message, EpisodeStart | Transition)]
+                and isinstance(m.message, EpisodeStart | Transition | TransitionBlock)]
 
     def of_kind(self, run_id: str, kind: type[Message]) -> list[LoggedMessage]:
         return [m for m in self.messages
                 if isinstance(m.message, kind) and run_id_of(m.key) == run_id]
 
     def batch(self, run_id: str) -> TransitionBatch:
-        """The run's perceived transitions as a batch, labelled by the run's ground truth."""
-        transitions = [m.message for m in self.perceived(run_id)
-                       if isinstance(m.message, Transition)]
-        if not transitions:
+        """The run's perceived transitions as a batch, labelled by the run's ground truth.
+
+        A block's rows are the transitions of its lanes: each lane's episodes become episodes
+        of their own, back to back in the order they began, their steps in order.
+        """
+        return self.batch_and_steps(run_id)[0]
+
+    def batch_and_steps(self, run_id: str) -> tuple[TransitionBatch, NDArray[np.int64]]:
+        """`batch`, and the global step of each of its rows."""
+        rows: dict[str, list[object]] = {name: [] for name in (*_ROW_FIELDS, "lane")}
+        for logged in self.perceived(run_id):
+            message = logged.message
+            if isinstance(message, Transition):
+                for name in _ROW_FIELDS:
+                    value = getattr(message, name)
+                    rows[name].append(np.atleast_1d(value) if name == "a" else value)
+                rows["lane"].append(0)
+            elif isinstance(message, TransitionBlock):
+                cols = message.columns()
+                for name in (*_ROW_FIELDS, "lane"):
+                    rows[name].extend(cols[name])
+        if not rows["s"]:
             msg = f"run {run_id!r} has no perceived transitions in the recording"
             raise RecordFileError(msg)
         labels = {m.message.global_step: (m.message.index if m.message.attacked else 0)
@@ -150,18 +174,28 @@ class Recording:
                   if isinstance(m.message, GroundTruth)}
         starts = [m.message for m in self.perceived(run_id)
                   if isinstance(m.message, EpisodeStart)]
+        episode = np.array(rows["episode"], dtype=np.int64)
+        if any(rows["lane"]):  # one episode per (lane, episode), numbered as they began
+            first_seen: dict[tuple[int, int], int] = {}
+            episode = np.array([first_seen.setdefault((int(lane), int(ep)), len(first_seen))
+                                for lane, ep in zip(rows["lane"], episode, strict=True)],
+                               dtype=np.int64)
+        order = np.argsort(episode, kind="stable") if any(rows["lane"]) else \
+            np.arange(len(episode))
+        column = {name: np.asarray(rows[name])[order] for name in _ROW_FIELDS}
         return TransitionBatch(
             domain=starts[0].domain if starts else run_id,
-            s=np.array([t.s for t in transitions], dtype=np.float64),
-            a=np.array([np.atleast_1d(t.a) for t in transitions], dtype=np.float64),
-            s_next=np.array([t.s_next for t in transitions], dtype=np.float64),
-            r=np.array([t.r for t in transitions], dtype=np.float64),
-            episode=np.array([t.episode for t in transitions], dtype=np.int64),
-            step=np.array([t.step for t in transitions], dtype=np.int64),
-            terminated=np.array([t.terminated for t in transitions], dtype=bool),
-            truncated=np.array([t.truncated for t in transitions], dtype=bool),
-            label=np.array([labels.get(t.global_step, 0) for t in transitions], dtype=np.int64),
-        )
+            s=column["s"].astype(np.float64),
+            a=column["a"].astype(np.float64),
+            s_next=column["s_next"].astype(np.float64),
+            r=column["r"].astype(np.float64),
+            episode=episode[order],
+            step=column["step"].astype(np.int64),
+            terminated=column["terminated"].astype(bool),
+            truncated=column["truncated"].astype(bool),
+            label=np.array([labels.get(int(g), 0) for g in column["global_step"]],
+                           dtype=np.int64),
+        ), column["global_step"].astype(np.int64)
 
 
 def is_mcap(path: str | Path) -> bool:

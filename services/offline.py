@@ -13,9 +13,10 @@ from dataclasses import dataclass, field
 from pydantic import ValidationError
 
 from monitor.partition import Partition
-from protocol import Alarm, EpisodeStart, Message, RlguardError, Score, Transition, encode
+from protocol import Alarm, Message, RlguardError, Score, encode
 from services.bus import Delivery
 from services.nodes.monitor_node import MonitorNode
+from services.recording import StreamMessage, scores_of
 from services.settings import MonitorNodeSettings
 
 
@@ -51,9 +52,11 @@ class OfflineScores:
     errors: int
 
 
-def score_stream(stream: Iterable[tuple[str, EpisodeStart | Transition]], partition: Partition,
+def score_stream(stream: Iterable[tuple[str, StreamMessage]], partition: Partition,
                  settings: MonitorNodeSettings) -> OfflineScores:
-    """Score `(key, message)` pairs of perceived streams in order, as the monitor node does."""
+    """Score `(key, message)` pairs of perceived streams in order, as the monitor node does.
+
+    A block's scores are its `ScoreBlock`'s rows (`ScoreBlock.scores`)."""
     bus = OfflineBus()
     node = MonitorNode(settings, bus, partition)  # type: ignore[arg-type]
     node.start()
@@ -65,7 +68,7 @@ def score_stream(stream: Iterable[tuple[str, EpisodeStart | Transition]], partit
             node.report_error(delivery.channel, delivery.key, exc)
     node.stop()
     return OfflineScores(
-        scores=[m for _, m in bus.published if isinstance(m, Score)],
+        scores=[s for _, m in bus.published for s in scores_of(m)],
         alarms=[m for _, m in bus.published if isinstance(m, Alarm)],
         errors=node.stats.errors,
     )

@@ -1,7 +1,8 @@
 """Recorded streams on the bus: record every message of a run to MCAP, replay a perceived stream.
 
-A replayed stream joins the bus exactly like a live agent: episode starts and transitions on its
-run's perceived-stream key, in their recorded order. Its source is an MCAP recording
+A replayed stream joins the bus exactly like a live agent: episode starts and transitions (or
+blocks of them, as a vector env sent them) on its run's perceived-stream key, in their
+recorded order. Its source is an MCAP recording
 (`services.mcap_log`) or a transition batch (`.npz`, whose episodes get their starts back).
 """
 
@@ -13,13 +14,22 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from evaluation.metrics import adversarial_mask
-from protocol import EpisodeStart, Keys, ProtocolError, RlguardError, Score, Transition
+from protocol import (
+    EpisodeStart,
+    Keys,
+    ProtocolError,
+    RlguardError,
+    Score,
+    ScoreBlock,
+    Transition,
+    TransitionBlock,
+    decode,
+)
 from protocol.batch import TransitionBatch
-from protocol.codec import decode_as
 from services.bus import Bus
 from services.mcap_log import McapLog, Recording, is_mcap, read_log
 from services.settings import BusSettings
@@ -30,14 +40,43 @@ class ReplayError(RlguardError):
     """A replay or recording that could not be carried out."""
 
 
+StreamMessage = EpisodeStart | Transition | TransitionBlock
+
+
 @dataclass(frozen=True)
 class ReplayStep:
-    """One message of a perceived stream to replay; `label` is its ground truth, if known."""
+    """One message of a perceived stream to replay; `label` is its ground truth, if known.
 
-    message: EpisodeStart | Transition
+    A block's rows have their own: `row_truth`, (label, adversarial) row by row.
+    """
+
+    message: StreamMessage
     log_time_ns: int | None = None
     label: int = 0
     adversarial: bool = False
+    row_truth: tuple[tuple[int, bool], ...] = ()
+
+    def rows(self) -> dict[int, ReplayStep]:
+        """The step's transitions by global step, each with its own ground truth."""
+        message = self.message
+        if isinstance(message, Transition):
+            return {message.global_step: self}
+        if isinstance(message, TransitionBlock):
+            truth = self.row_truth or ((0, False),) * message.rows
+            return {g: replace(self, label=label, adversarial=adversarial,
+                                           row_truth=())
+                    for g, (label, adversarial) in zip(
+                        message.columns()["global_step"].tolist(), truth, strict=True)}
+        return {}
+
+
+def scores_of(message: object) -> list[Score]:
+    """The scores a monitor's reply carries: a `Score`, or each row of a `ScoreBlock`."""
+    if isinstance(message, Score):
+        return [message]
+    if isinstance(message, ScoreBlock):
+        return message.scores()
+    return []
 
 
 @dataclass
@@ -98,20 +137,30 @@ def batch_steps(batch: TransitionBatch, run_id: str) -> list[ReplayStep]:
 
 def recording_steps(recording: Recording, run_id: str) -> list[ReplayStep]:
     """A recorded run's perceived stream with its ground truth, in receive order."""
-    batch = recording.batch(run_id)
-    adversarial = adversarial_mask(batch.label, batch.episode)
-    transitions = [m.message for m in recording.perceived(run_id)
-                   if isinstance(m.message, Transition)]
-    truth = {t.global_step: (int(batch.label[i]), bool(adversarial[i]))
-             for i, t in enumerate(transitions)}
+    truth = {int(g): (int(label), bool(adversarial)) for g, label, adversarial in
+             _ground_truth(recording, run_id)}
     steps = []
     for logged in recording.perceived(run_id):
         message = logged.message
-        assert isinstance(message, EpisodeStart | Transition)
-        label, attacked = (truth.get(message.global_step, (0, False))
-                           if isinstance(message, Transition) else (0, False))
-        steps.append(ReplayStep(message, logged.log_time_ns, label, attacked))
+        assert isinstance(message, EpisodeStart | Transition | TransitionBlock)
+        if isinstance(message, Transition):
+            label, attacked = truth.get(message.global_step, (0, False))
+            steps.append(ReplayStep(message, logged.log_time_ns, label, attacked))
+        elif isinstance(message, TransitionBlock):
+            rows = tuple(truth.get(g, (0, False))
+                         for g in message.columns()["global_step"].tolist())
+            steps.append(ReplayStep(message, logged.log_time_ns, row_truth=rows))
+        else:
+            steps.append(ReplayStep(message, logged.log_time_ns))
     return steps
+
+
+def _ground_truth(recording: Recording, run_id: str) -> list[tuple[int, int, bool]]:
+    """(global step, label, adversarial) of every perceived transition of the run."""
+    batch, global_steps = recording.batch_and_steps(run_id)
+    adversarial = adversarial_mask(batch.label, batch.episode)
+    return list(zip(global_steps.tolist(), batch.label.tolist(), adversarial.tolist(),
+                    strict=True))
 
 
 def load_steps(path: Path, run_id: str | None) -> tuple[str, list[ReplayStep]]:
@@ -141,7 +190,7 @@ def replay(steps: list[ReplayStep], bus_settings: BusSettings, run_id: str, *,
     """
     keys = Keys(run_id)
     report = ReplayReport()
-    by_step = {s.message.global_step: s for s in steps if isinstance(s.message, Transition)}
+    by_step = {g: row for s in steps for g, row in s.rows().items()}
     scored: set[int] = set()
 
     def take(score: Score) -> None:
@@ -167,7 +216,8 @@ def replay(steps: list[ReplayStep], bus_settings: BusSettings, run_id: str, *,
             return
         # A bad score is not ours to judge: the replay counts only valid scores of its rows.
         with contextlib.suppress(ProtocolError):
-            take(decode_as(delivery.payload, Score))
+            for score in scores_of(decode(delivery.payload)):
+                take(score)
 
     with Bus(bus_settings) as bus:
         bus.subscribe(keys.score, "score")
@@ -182,7 +232,7 @@ def replay(steps: list[ReplayStep], bus_settings: BusSettings, run_id: str, *,
                 while time.monotonic() < due:
                     drain(bus, min(0.05, max(0.0, due - time.monotonic())))
             bus.publish(keys.perceived_stream, step.message.model_copy(update={"run_id": run_id}))
-            report.sent += int(isinstance(step.message, Transition))
+            report.sent += len(step.rows())
             while not bus.inbox.empty():
                 drain(bus, 0.0)
         deadline = time.monotonic() + wait_s
@@ -245,7 +295,9 @@ def record(bus_settings: BusSettings, run_id: str, out: Path, *,
 def score_line(score: Score, step: ReplayStep | None = None) -> dict[str, object]:
     """A score as one JSON line: the verdict's fields (not when it was sent), and the step's
     ground truth if known. Live and offline scores of one stream give the same lines."""
-    line: dict[str, object] = score.model_dump(exclude={"kind", "v", "timestamp"})
+    # The lane only where there is one, so that per-step lines stay as they were.
+    hidden = {"kind", "v", "timestamp"} | ({"lane"} if score.lane is None else set())
+    line: dict[str, object] = score.model_dump(exclude=hidden)
     if step is not None:
         line["label"] = step.label
         line["adversarial"] = step.adversarial

@@ -24,12 +24,16 @@ from protocol import (
     ProtocolError,
     RlguardError,
     Score,
+    ScoreBlock,
     Transition,
+    TransitionBlock,
     decode,
 )
 from services.bus import Bus
 from services.commands.node import add_bus_arguments, bus_settings, settings_error
 
+#: Lanes `rlguard watch` lists on its line for them (a vector env may have many).
+_LANES_SHOWN = 8
 #: Which node a command goes to unless --node says otherwise.
 _TARGETS: dict[str, tuple[str, ...]] = {
     "halt": ("victim",),
@@ -124,7 +128,8 @@ def run_control(args: argparse.Namespace) -> int:
 def alarm_text(alarm: Alarm) -> str:
     value = alarm.distance if alarm.statistic is None else alarm.statistic
     what = "distance" if alarm.statistic is None else "statistic"
-    return (f"ALARM run {alarm.run_id} episode {alarm.episode} step {alarm.step} "
+    lane = "" if alarm.lane is None else f" lane {alarm.lane}"
+    return (f"ALARM run {alarm.run_id}{lane} episode {alarm.episode} step {alarm.step} "
             f"(global {alarm.global_step}): {what} {value:.4g} > threshold "
             f"{alarm.threshold:.4g} [{alarm.rule}, partition {alarm.partition_id}]")
 
@@ -170,11 +175,13 @@ def run_alarms(args: argparse.Namespace) -> int:
 
 @dataclass
 class RunView:
-    """What `rlguard watch` knows of a run."""
+    """What `rlguard watch` knows of a run (of a vector env's run: of each lane too)."""
 
     run_id: str
     episode: int | None = None
     steps: int = 0
+    #: lane -> (episode, steps) of a run sending blocks (a vector env's sub-envs).
+    lanes: dict[int, tuple[int, int]] = field(default_factory=dict)
     transitions: int = 0
     scores: int = 0
     last: Score | None = None
@@ -185,13 +192,27 @@ class RunView:
 
     def take(self, message: object) -> None:
         if isinstance(message, EpisodeStart):
-            self.episode, self.steps = message.episode, 0
+            if message.lane is None:
+                self.episode, self.steps = message.episode, 0
+            else:
+                self.lanes[message.lane] = (message.episode, 0)
         elif isinstance(message, Transition):
             self.transitions += 1
             self.episode, self.steps = message.episode, message.step + 1
+        elif isinstance(message, TransitionBlock):
+            self.transitions += message.rows
+            cols = message.columns()
+            for lane, episode, step in zip(cols["lane"].tolist(), cols["episode"].tolist(),
+                                           cols["step"].tolist(), strict=True):
+                self.lanes[lane] = (episode, step + 1)
         elif isinstance(message, Score):
             self.scores += 1
             self.last = message
+        elif isinstance(message, ScoreBlock):
+            rows = message.scores()
+            self.scores += len(rows)
+            # The block's alarmed row if any (the one to see), else its last.
+            self.last = next((s for s in rows if s.alarm), rows[-1])
         elif isinstance(message, Alarm):
             self.alarms += 1
             self.last_alarm = message
@@ -206,6 +227,12 @@ class RunView:
         out = [f"run {self.run_id}: episode {episode}, step {self.steps}, "
                f"{self.transitions} transitions, {self.scores} scores, {self.alarms} alarms, "
                f"{self.errors} rejected inputs"]
+        if self.lanes:
+            shown = sorted(self.lanes.items())[:_LANES_SHOWN]
+            more = len(self.lanes) - len(shown)
+            out.append(f"  {len(self.lanes)} lanes: " + ", ".join(
+                f"{lane}: episode {ep} step {st}" for lane, (ep, st) in shown)
+                + (f", ... ({more} more)" if more > 0 else ""))
         if self.last is not None:
             s = self.last
             value = s.distance if s.statistic is None else s.statistic
@@ -214,8 +241,9 @@ class RunView:
                       else width * int(s.alarm))
             bar = "#" * filled + "." * (width - filled)
             flag = "ALARM" if s.alarm else "ok"
-            out.append(f"  last score: step {s.step} {value:.4g} / threshold {s.threshold:.4g}"
-                       f" [{bar}] {flag} ({s.rule})")
+            lane = "" if s.lane is None else f"lane {s.lane} "
+            out.append(f"  last score: {lane}step {s.step} {value:.4g} / threshold "
+                       f"{s.threshold:.4g} [{bar}] {flag} ({s.rule})")
         if self.last_alarm is not None:
             out.append("  last " + alarm_text(self.last_alarm))
         out.extend(f"  episode {text}" for text in self.ended[-3:])
@@ -262,5 +290,6 @@ def _show(view: RunView, terminal: bool) -> None:
     if terminal:
         sys.stdout.write("\x1b[H\x1b[J" + "\n".join(lines) + "\n")
     else:
-        sys.stdout.write(lines[0] + "\n" + "".join(line + "\n" for line in lines[1:2]))
+        shown = lines[1:3] if view.lanes else lines[1:2]  # a vector env's lanes, then its score
+        sys.stdout.write(lines[0] + "\n" + "".join(line + "\n" for line in shown))
     sys.stdout.flush()

@@ -14,7 +14,7 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from protocol import EpisodeStart, RlguardError, Score, Transition
+from protocol import RlguardError, Score
 from services.arguments import detector_help, detector_name
 from services.bus import Bus
 from services.commands.node import add_bus_arguments, bus_settings, settings_error
@@ -174,7 +174,7 @@ def run_score(args: argparse.Namespace) -> int:
         source, steps = load_steps(args.recording, args.run_id)
         partition = Partition.load(args.partition)
         key = Keys(source).perceived_stream
-        stream: list[tuple[str, EpisodeStart | Transition]] = [(key, s.message) for s in steps]
+        stream = [(key, s.message) for s in steps]
         result = score_stream(stream, partition,
                               _monitor_settings(args, source, BusSettings()))
     except ValidationError as exc:
@@ -183,7 +183,7 @@ def run_score(args: argparse.Namespace) -> int:
     except RlguardError as exc:
         print(f"rlguard score: {exc}", file=sys.stderr)
         return 2
-    truth = {s.message.global_step: s for s in steps if isinstance(s.message, Transition)}
+    truth = {g: row for s in steps for g, row in s.rows().items()}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     with args.out.open("w") as f:
         for score in result.scores:

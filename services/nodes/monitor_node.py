@@ -8,7 +8,8 @@ detector state, reset at its episode starts, and the state of at most `max_runs`
 A `TransitionBlock` (many rows of a run's lanes: a vectorised env) is scored in one call and
 answered with one `ScoreBlock`, plus an `Alarm` per row that fired; each lane of a run has its
 own detector state, updated row by row in order, so a row's verdict is the one it would get
-as a single `Transition` (lane 0 is the run's per-step stream).
+as a single `Transition` (lane 0 is the run's per-step stream). An `EpisodeStart` with a
+`lane` resets that lane's state only.
 
 With `share_runs`, several wildcard monitors split the runs: each declares a member token
 (`rlguard/*/member/monitor/<id>`), watches the others', and scores a run only when it has the
@@ -133,7 +134,8 @@ class MonitorNode(Node):
             msg = f"{message.kind} of run {message.run_id!r} published on run {run_id!r}'s key"
             raise ProtocolError(msg)
         if isinstance(message, EpisodeStart):
-            self._stream_for(run_id).reset(message.episode)  # evidence is per episode
+            # Evidence is per episode, of the lane that starts one (lane 0: per-step stream).
+            self._stream_for(run_id, message.lane or 0).reset(message.episode)
             self._check_policy(run_id, message.policy)
             return
         if isinstance(message, TransitionBlock):
@@ -214,6 +216,10 @@ class MonitorNode(Node):
             msg = (f"transition block states have {block.state_dim} components, "
                    f"expected {self.layout.state_dim}")
             raise ProtocolError(msg)
+        if self.layout.kind == "transition" and block.action_dim != self.layout.action_dim:
+            msg = (f"transition block actions have {block.action_dim} components, "
+                   f"expected {self.layout.action_dim}")
+            raise ProtocolError(msg)
         # Columns are validated finite; an overflowing row fails the block (DetectorInputError).
         X = self.layout.vectorize(cols["s"], cols["a"], cols["s_next"], cols["r"])
         steps = self.detector.step_scores(X)
@@ -246,7 +252,7 @@ class MonitorNode(Node):
                 run_id=run_id, episode=int(cols["episode"][i]), step=int(cols["step"][i]),
                 global_step=int(cols["global_step"][i]), distance=float(steps.distance[i]),
                 threshold=threshold, statistic=float(statistic[i]), rule=self.detector.name,
-                partition_id=pid))
+                partition_id=pid, lane=int(cols["lane"][i])))
 
     def _check_policy(self, run_id: str, policy: str | None) -> None:
         if (not self.policy_specific or policy is None or policy in self.policies

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import io
 import queue
 import threading
 import time
@@ -92,3 +93,21 @@ def cartpole_partition() -> Path:
     path = SHIPPED / "cartpole.npz"
     assert path.exists(), "run `make partitions` to fit the shipped partitions"
     return path
+
+
+@pytest.fixture(scope="session")
+def pendulum_partition(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """`rlguard collect` + `rlguard fit` on random Pendulum episodes, its calibrated rule."""
+    from services.cli import main as rlguard
+
+    out = tmp_path_factory.mktemp("pendulum")
+    clean, partition = out / "clean.npz", out / "pendulum.npz"
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert rlguard(["collect", "--env", "Pendulum-v1", "--policy", "random",
+                        "--episodes", "100", "--seed", "1", "--out", str(clean),
+                        "--no-progress"]) == 0
+        assert rlguard(["fit", "--data", str(clean), "--k", "128", "--scaling", "standard",
+                        "--holdout-fraction", "0.5", "--target-rate", "0.01",
+                        # No dynamics score: a default test trains no network.
+                        "--scores", "centroid,mahalanobis", "--out", str(partition)]) == 0
+    return partition

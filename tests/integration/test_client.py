@@ -15,7 +15,6 @@ import pytest
 
 from examples.pendulum.attack import NoisyObservation
 from monitor.partition import Partition
-from services.cli import main as rlguard
 from services.client import AttackDetected, GuardError, MonitoredEnv, MonitoredVectorEnv
 from services.runner import run_node
 from services.settings import MonitorNodeSettings
@@ -26,22 +25,6 @@ from .conftest import Hub
 pytestmark = pytest.mark.integration
 REPO = Path(__file__).resolve().parents[2]
 NOISE_SIGMA = 0.3
-
-
-@pytest.fixture(scope="module")
-def pendulum_partition(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """`rlguard collect` + `rlguard fit` on random Pendulum episodes, its calibrated rule."""
-    out = tmp_path_factory.mktemp("pendulum")
-    clean, partition = out / "clean.npz", out / "pendulum.npz"
-    with contextlib.redirect_stdout(io.StringIO()):
-        assert rlguard(["collect", "--env", "Pendulum-v1", "--policy", "random",
-                        "--episodes", "100", "--seed", "1", "--out", str(clean),
-                        "--no-progress"]) == 0
-        assert rlguard(["fit", "--data", str(clean), "--k", "128", "--scaling", "standard",
-                        "--holdout-fraction", "0.5", "--target-rate", "0.01",
-                        # No dynamics score: a default test trains no network.
-                        "--scores", "centroid,mahalanobis", "--out", str(partition)]) == 0
-    return partition
 
 
 @pytest.fixture

@@ -60,11 +60,12 @@ def _flags(draw: st.DrawFn, n: int) -> bytes:
 
 @st.composite
 def transition_blocks(draw: st.DrawFn) -> TransitionBlock:
-    n, w = draw(st.integers(1, 6)), draw(st.integers(1, 4))
+    n, w, m = draw(st.integers(1, 6)), draw(st.integers(1, 4)), draw(st.integers(1, 3))
     return TransitionBlock(
-        run_id=draw(run_ids), rows=n, state_dim=w, lane=_ints(draw, n), episode=_ints(draw, n),
-        step=_ints(draw, n), global_step=_ints(draw, n), s=_floats(draw, n * w),
-        a=_ints(draw, n), s_next=_floats(draw, n * w), r=_floats(draw, n),
+        run_id=draw(run_ids), rows=n, state_dim=w, action_dim=m, lane=_ints(draw, n),
+        episode=_ints(draw, n), step=_ints(draw, n), global_step=_ints(draw, n),
+        s=_floats(draw, n * w), a=_floats(draw, n * m), s_next=_floats(draw, n * w),
+        r=_floats(draw, n),
         terminated=_flags(draw, n), truncated=_flags(draw, n))
 
 
@@ -108,6 +109,7 @@ STRATEGIES: dict[str, st.SearchStrategy[object]] = {
             global_step=counts,
             domain=names,
             observation=st.lists(finite, min_size=1, max_size=8),
+            lane=st.none() | counts,
         ),
     "action": st.builds(Action, run_id=run_ids, episode=counts, step=counts, action=counts),
     "ground_truth": st.builds(
@@ -138,6 +140,7 @@ STRATEGIES: dict[str, st.SearchStrategy[object]] = {
             paper_alarm=st.booleans(),
             partition_id=names,
             statistic=st.none() | finite,
+            lane=st.none() | counts,
         ),
     "alarm": st.builds(
             Alarm,
@@ -150,6 +153,7 @@ STRATEGIES: dict[str, st.SearchStrategy[object]] = {
             statistic=st.none() | finite,
             rule=names,
             partition_id=names,
+            lane=st.none() | counts,
         ),
     "control": st.builds(
             Control,
@@ -379,9 +383,95 @@ NAN = np.array([np.nan]).tobytes()
     ({"rows": 0}, "rows"),
     ({"rows": 4097}, "rows"),
     ({"a": [1, 0, 1]}, "a"),
+    ({"a": np.array([1, 0, 1], dtype="<i8").tobytes(), "action_dim": 2},
+     "a has 24 bytes, 3 rows of 2 float64 need 48"),
+    ({"a": np.array([1.0, np.nan, 0.0]).tobytes()}, "a contains NaN"),
+    ({"a": np.array([1.0, 0.0, -np.inf]).tobytes()}, "a contains NaN or inf"),
+    ({"action_dim": 0}, "action_dim"),
+    ({"action_dim": None}, "action_dim"),
     ({"lane": "abc"}, "lane"),
     ({"extra": b""}, "extra"),
 ])
 def test_bad_blocks_are_rejected(overrides: dict[str, object], where: str) -> None:
     with pytest.raises(ProtocolError, match=where):
         decode(_packed(_block(**overrides)))
+
+
+def _box_block(**overrides: object) -> TransitionBlock:
+    """Three rows of states of 3 components and a Box action of 2."""
+    fields: dict[str, object] = {
+        "lane": [0, 1, 2], "episode": [0, 0, 1], "step": [4, 4, 0], "global_step": [7, 8, 9],
+        "s": np.arange(9, dtype=float).reshape(3, 3) / 7.0,
+        "a": np.array([[-1.5, 0.25], [2.0, 1e-300], [0.0, -0.0]]),
+        "s_next": np.ones((3, 3)) / 3.0, "r": [1.0, -1.0, 0.5],
+        "terminated": [False, True, False], "truncated": [False, False, True]}
+    fields.update(overrides)
+    return TransitionBlock.pack("run1", **fields)  # type: ignore[arg-type]
+
+
+def test_a_block_of_box_actions_round_trips_bit_for_bit() -> None:
+    block = _box_block()
+    assert block.action_dim == 2 and block.state_dim == 3
+    back = decode(encode(block))
+    assert back == block
+    assert isinstance(back, TransitionBlock)
+    a = back.columns()["a"]
+    assert a.shape == (3, 2)
+    np.testing.assert_array_equal(a, [[-1.5, 0.25], [2.0, 1e-300], [0.0, -0.0]])
+    assert np.signbit(a[2, 1])  # -0.0 is carried as it was, not as 0.0
+
+
+def test_discrete_actions_pack_as_one_exact_component() -> None:
+    block = _box_block(a=[3, 0, 2**52 + 1])
+    assert block.action_dim == 1
+    assert decode(encode(block)).columns()["a"][:, 0].tolist() == [3.0, 0.0, float(2**52 + 1)]
+
+
+def test_a_block_row_is_the_feature_row_of_the_same_transition_alone() -> None:
+    """Row i of a block, vectorised as the monitor does, equals `TransitionLayout.row` of the
+    same values as a `Transition` carries them (a Box action's components, a discrete index)."""
+    from monitor.features import TransitionLayout
+
+    for a, m in (([[-1.5, 0.25], [2.0, 1e-300], [0.1, -0.3]], 2), ([1, 0, 1], 1)):
+        block = decode(encode(_box_block(a=a)))
+        assert isinstance(block, TransitionBlock)
+        layout = TransitionLayout(state_dim=3, action_dim=m)
+        cols = block.columns()
+        X = layout.vectorize(cols["s"], cols["a"], cols["s_next"], cols["r"])
+        for i in range(3):
+            single = Transition(run_id="run1", episode=0, step=0, global_step=i,
+                                s=cols["s"][i].tolist(), a=a[i], s_next=cols["s_next"][i].tolist(),
+                                r=float(cols["r"][i]), terminated=False, truncated=False)
+            row = layout.row(single.s, single.a, single.s_next, single.r)
+            assert row.tobytes() == X[i].tobytes()
+
+
+def test_a_block_with_actions_of_another_shape_is_refused_when_packed() -> None:
+    with pytest.raises(ValueError, match=r"actions of a block are \(rows,\) or \(rows, "
+                                         r"action_dim\), got shape \(2,\) for 3 rows"):
+        _box_block(a=[1.0, 2.0])
+
+
+@pytest.mark.parametrize("cut", [1, 10, 100])
+def test_a_truncated_block_payload_is_a_protocol_error(cut: int) -> None:
+    payload = encode(_box_block())
+    with pytest.raises(ProtocolError, match="not a msgpack message"):
+        decode(payload[:-cut])
+
+
+def test_a_score_block_reads_as_the_scores_of_its_rows() -> None:
+    p = np.array([0.5, 0.01])
+    block = ScoreBlock(
+        run_id="run1", rows=2, rule="cusum", partition_id="abc", threshold=2.5,
+        lane=np.array([3, 1], "<i8").tobytes(), episode=np.array([0, 4], "<i8").tobytes(),
+        step=np.array([9, 0], "<i8").tobytes(), global_step=np.array([20, 21], "<i8").tobytes(),
+        nearest_cluster=np.array([7, 2], "<i8").tobytes(),
+        distance=np.array([0.1, 3.25]).tobytes(), paper_threshold=np.array([1.0, 1.5]).tobytes(),
+        statistic=np.array([0.0, 2.75]).tobytes(), score=np.array([0.2, 9.0]).tobytes(),
+        p_value=p.tobytes(), alarm=bytes([0, 1]), paper_alarm=bytes([0, 1]), timestamp=5.0)
+    first, second = block.scores()
+    assert first == Score(run_id="run1", timestamp=5.0, lane=3, episode=0, step=9,
+                          global_step=20, distance=0.1, nearest_cluster=7, threshold=2.5,
+                          alarm=False, rule="cusum", paper_threshold=1.0, paper_alarm=False,
+                          partition_id="abc", statistic=0.0, score=0.2, p_value=0.5)
+    assert (second.lane, second.global_step, second.alarm, second.statistic) == (1, 21, True, 2.75)
