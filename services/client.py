@@ -411,7 +411,7 @@ class MonitoredVectorEnv(gym.vector.VectorWrapper):
         self._obs: list[list[float]] = []
         self._restart = np.zeros(env.num_envs, dtype=bool)
         self._alarmed = np.zeros(env.num_envs, dtype=bool)
-        self._domain = env.spec.id if env.spec is not None else type(env).__name__
+        self._domain = _vector_domain(env)
 
     def _flat(self, observations: Any, i: int) -> list[float]:
         return flat_observation(self.env.single_observation_space, observations[i]).tolist()
@@ -495,6 +495,17 @@ class MonitoredVectorEnv(gym.vector.VectorWrapper):
     def close(self, **kwargs: Any) -> None:
         self.guard.close()
         super().close(**kwargs)
+
+
+def _vector_domain(env: gym.vector.VectorEnv) -> str:
+    """The env id of a vector env, or of its first sub-env (a hand-built `SyncVectorEnv`)."""
+    if env.spec is not None:
+        return env.spec.id
+    try:
+        spec = env.get_attr("spec")[0]
+    except (AttributeError, IndexError):
+        spec = None
+    return spec.id if spec is not None else type(env).__name__
 
 
 class _SingleSpaces:

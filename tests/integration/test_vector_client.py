@@ -1,6 +1,6 @@
 """`MonitoredVectorEnv` over a real bus: one block per step, the offline verdicts, lanes apart.
 
-CartPole (discrete actions) with the shipped victim and the shipped `cartpole.npz`, and
+CartPole (discrete actions) with the shipped victim and the shipped `cartpole-any.npz`, and
 Pendulum-v1 (a Box action) with random actions and the partition `rlguard collect` + `fit`
 make for it (`pendulum_partition`), each served with its calibrated deployed detector. The
 attack is a user's own wrapper, the example's observation noise, on one sub-env.
@@ -50,7 +50,9 @@ def _cartpole() -> Case:
     from simulators.victims import load_victim
 
     victim = load_victim("cartpole")
-    return Case(SHIPPED / "cartpole.npz", lambda: make_env("cartpole"),
+    # cartpole-any's deployed rule (dynamics/window-4) has state within an episode: a lane's
+    # verdicts are the offline ones only if that lane's state alone is reset at its starts.
+    return Case(SHIPPED / "cartpole-any.npz", lambda: make_env("cartpole"),
                 lambda _env, obs: np.array([victim.act(o) for o in obs]), sigma=0.5,
                 checks_spaces=False)
 
@@ -114,6 +116,8 @@ class Run:
     reports: list[list[dict[str, Any]]] = field(default_factory=list)
     truncated: list[np.ndarray] = field(default_factory=list)
     stream: list[Message] = field(default_factory=list)
+    #: Everything else the hub saw meanwhile (its other subscriptions').
+    others: list[Message] = field(default_factory=list)
     #: Each lane's episode at the end.
     episodes: dict[int, int] = field(default_factory=dict)
 
@@ -146,6 +150,7 @@ def _guarded_run(hub: Hub, case: Case, run_id: str, steps: int, attacked: int | 
 
     seen = hub.collect(complete)
     run.stream = [m for channel, m in seen if channel == "stream"]
+    run.others = [m for channel, m in seen if channel != "stream"]
     return run
 
 
@@ -255,3 +260,65 @@ def test_a_lost_monitor_triggers_the_fail_safe(hub: Hub, pendulum_partition: Pat
     with pytest.raises(GuardError, match="no monitor for run 'vlost'"):
         MonitoredVectorEnv(_vector(case), run_id="vlost", connect=[hub.endpoint],
                            await_monitor_s=0.5)
+
+
+def test_a_recorded_vector_run_scores_offline_bit_for_bit(
+        hub: Hub, tmp_path: Path, pendulum_partition: Path,
+        monitors: Callable[..., Monitor]) -> None:
+    """`rlguard record` of a vector run (blocks), then `rlguard score`: every row's live score
+    again, bit for bit, with its lane; the recording reads back as a batch of its lanes'
+    episodes, back to back."""
+    import contextlib
+    import io
+    import json
+
+    from protocol import ScoreBlock
+    from services.cli import main as rlguard
+    from services.mcap_log import read_log
+    from services.recording import record, score_line
+
+    case, run_id, out = _pendulum(pendulum_partition), "vrec", tmp_path / "vrec.mcap"
+    stop, ready = threading.Event(), threading.Event()
+    recorder = threading.Thread(target=record, args=(hub.client(), run_id, out),
+                                kwargs={"stop": stop, "ready": ready}, daemon=True)
+    recorder.start()
+    assert ready.wait(20) and not hub.bus.await_nodes(run_id, ["recorder"], timeout_s=20)
+    monitors(run_id, case.partition)
+    hub.bus.subscribe(Keys(run_id).score, "score")
+    run = _guarded_run(hub, case, run_id, 40, attacked=ATTACKED)
+    rows = 40 * N_ENVS
+    def answered(seen: list[tuple[str, Message]]) -> int:
+        return sum(m.rows for _, m in seen if isinstance(m, ScoreBlock))
+
+    seen = [("score", m) for m in run.others]
+    seen += hub.collect(lambda s: answered(seen) + answered(s) >= rows)
+    assert answered(seen) == rows
+    stop.set()  # the recorder's subscription saw what the hub's did: both are loopback
+    recorder.join(timeout=20)
+    recording = read_log(out)
+    live = {s.global_step: score_line(s) for m in recording.messages
+            if isinstance(m.message, ScoreBlock) for s in m.message.scores()}
+    assert sorted(live) == list(range(rows))
+    assert {g: (line["distance"], line["statistic"], line["alarm"])
+            for g, line in live.items()} == _given_verdicts(run)
+    scores = tmp_path / "scores.jsonl"
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert rlguard(["score", str(out), "--partition", str(case.partition),
+                        "--out", str(scores)]) == 0
+    offline = [json.loads(line) for line in scores.read_text().splitlines()]
+    assert len(offline) == rows
+    for line in offline:
+        assert {k: line[k] for k in live[line["global_step"]]} == live[line["global_step"]]
+    assert {line["lane"] for line in offline} == set(range(N_ENVS))
+    batch = recording.batch(run_id)
+    assert len(batch) == rows
+    episode_changes = np.flatnonzero(np.diff(batch.episode)) + 1
+    with_rows = {(lane, episode) for m in run.stream if isinstance(m, TransitionBlock)
+                 for lane, episode in zip(m.columns()["lane"].tolist(),
+                                          m.columns()["episode"].tolist(), strict=True)}
+    assert batch.n_episodes == len(with_rows) == len(episode_changes) + 1
+    assert len(with_rows) > N_ENVS  # the attacked lane had episodes of its own
+    assert batch.domain == "Pendulum-v1"
+    for ep in np.unique(batch.episode):  # each episode's steps 0, 1, ... back to back
+        assert batch.step[batch.episode == ep].tolist() == list(
+            range(int(np.sum(batch.episode == ep))))
