@@ -4,7 +4,9 @@
 stream (the key the proxy uses, so order is kept) and returns the monitor's `Score`s, blocking
 or not. `MonitoredEnv` wraps any gymnasium env with Box or Discrete spaces: each step publishes
 the transition the agent perceives and, when gated, waits for its score; an alarm ends the
-episode (`truncated=True`), raises `AttackDetected` or only warns.
+episode (`truncated=True`), raises `AttackDetected` or only warns. `MonitoredVectorEnv` is the
+vector form: one run, one `TransitionBlock` per step (a lane per sub-env), one `ScoreBlock`
+back, whose rows the guard reads as the `Score`s of the sub-envs.
 
 The fail-safe watches the monitor's liveliness token (`rlguard/<run>/alive/monitor/<partition>`):
 a gated step whose monitor is gone, or whose score does not come within `score_timeout_s`,

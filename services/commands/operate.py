@@ -224,9 +224,10 @@ class RunView:
 
     def lines(self) -> list[str]:
         episode = "-" if self.episode is None else str(self.episode)
-        out = [f"run {self.run_id}: episode {episode}, step {self.steps}, "
-               f"{self.transitions} transitions, {self.scores} scores, {self.alarms} alarms, "
-               f"{self.errors} rejected inputs"]
+        where = (f"{len(self.lanes)} lanes" if self.lanes and self.episode is None
+                 else f"episode {episode}, step {self.steps}")
+        out = [f"run {self.run_id}: {where}, {self.transitions} transitions, "
+               f"{self.scores} scores, {self.alarms} alarms, {self.errors} rejected inputs"]
         if self.lanes:
             shown = sorted(self.lanes.items())[:_LANES_SHOWN]
             more = len(self.lanes) - len(shown)
