@@ -98,8 +98,6 @@ def run_control(args: argparse.Namespace) -> int:
     nodes = (args.node,) if args.node else _TARGETS[command]
     try:
         keys = Keys(args.run_id)
-        message = Control(run_id=args.run_id, command=command, episode=args.episode,
-                          reason=args.reason or f"rlguard control {args.command}")
         with Bus(bus_settings(args)) as bus:
             sent = []
             for node in nodes:
@@ -109,7 +107,10 @@ def run_control(args: argparse.Namespace) -> int:
                         msg = f"no {node} node of run {args.run_id!r} listens on {key}"
                         raise RlguardError(msg)
                     continue  # stop: to every node there is
-                bus.publish(key, message)
+                # Stamped once the node listens: a node ignores controls older than itself.
+                bus.publish(key, Control(run_id=args.run_id, command=command,
+                                         episode=args.episode,
+                                         reason=args.reason or f"rlguard control {args.command}"))
                 sent.append(key)
     except ValidationError as exc:
         print(f"rlguard control: {settings_error(exc)}", file=sys.stderr)

@@ -13,6 +13,7 @@ from typing import ClassVar
 from pydantic import ValidationError
 
 from protocol import (
+    Control,
     EpisodeStart,
     ErrorReport,
     Keys,
@@ -24,6 +25,7 @@ from protocol import (
     decode,
     run_id_of,
 )
+from protocol.codec import decode_as
 from services.bus import Bus, Delivery
 
 log = logging.getLogger(__name__)
@@ -52,6 +54,8 @@ class NodeStats:
     errors_by_channel: dict[str, int] = field(default_factory=dict)
     #: Samples the bus reported missed and unrecoverable (counted, also reported as errors).
     lost: int = 0
+    #: Controls stamped before the node started (a publisher's cache replayed them): ignored.
+    stale_controls: int = 0
 
 
 class SampleLossError(RlguardError):
@@ -74,6 +78,8 @@ class Node(ABC):
         self.idle_timeout_s = idle_timeout_s
         self.stats = NodeStats()
         self.finished = False
+        #: Wall-clock start, before any subscription: older controls are not for this node.
+        self.started_at = time.time()
 
     @abstractmethod
     def handle(self, delivery: Delivery) -> None:
@@ -84,6 +90,21 @@ class Node(ABC):
 
     def start(self) -> None:
         """Called once, after subscriptions, before the loop (e.g. announce, begin an episode)."""
+
+    def control_of(self, delivery: Delivery) -> Control | None:
+        """The control a delivery carries, or None if it was sent before this node started.
+
+        Controls are commands, not state: every publisher keeps a cache of recent samples
+        (for recovery after a router outage), which a subscriber that joins late is offered,
+        so an earlier `stop` or `halt` would otherwise reach a node started after it.
+        """
+        control = decode_as(delivery.payload, Control)
+        if control.timestamp < self.started_at:
+            self.stats.stale_controls += 1
+            log.info("%s: ignored a %s on %s sent %.3f s before this node started", self.name,
+                     control.command, delivery.key, self.started_at - control.timestamp)
+            return None
+        return control
 
     def publish(self, key: str, message: Message) -> None:
         self.bus.publish(key, message)

@@ -89,7 +89,9 @@ class EnvNode(Node):
 
     def handle(self, delivery: Delivery) -> None:
         if delivery.channel == "control":
-            self._on_control(decode_as(delivery.payload, Control))
+            control = self.control_of(delivery)
+            if control is not None:
+                self._on_control(control)
         else:
             self._on_action(decode_as(delivery.payload, Action))
 

@@ -42,7 +42,6 @@ from protocol import (
     TransitionBlock,
     run_id_of,
 )
-from protocol.codec import decode_as
 from services.bus import Bus, Delivery
 from services.nodes.base import Node, decode_stream
 from services.settings import MonitorNodeSettings
@@ -120,7 +119,9 @@ class MonitorNode(Node):
 
     def handle(self, delivery: Delivery) -> None:
         if delivery.channel == "control":
-            self._on_control(delivery.key, decode_as(delivery.payload, Control))
+            control = self.control_of(delivery)
+            if control is not None:
+                self._on_control(delivery.key, control)
             return
         if delivery.channel == "members":
             self._on_member(delivery.key.rsplit("/", 1)[-1], gone=delivery.gone)

@@ -84,7 +84,9 @@ class ProxyNode(Node):
         elif delivery.channel == "action":
             self._on_action(decode_as(delivery.payload, Action))
         else:
-            self._on_control(decode_as(delivery.payload, Control))
+            control = self.control_of(delivery)
+            if control is not None:
+                self._on_control(control)
 
     def _on_start(self, start: EpisodeStart) -> None:
         self.episode = start.episode

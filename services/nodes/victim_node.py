@@ -126,7 +126,9 @@ class VictimNode(Node):
             case "monitor":
                 self._on_monitor(delivery.key, gone=delivery.gone)
             case _:
-                self._on_control(decode_as(delivery.payload, Control))
+                control = self.control_of(delivery)
+                if control is not None:
+                    self._on_control(control)
 
     def _check_verdict(self, partition_id: str) -> None:
         """A verdict counts only if it comes from the trusted partition."""
