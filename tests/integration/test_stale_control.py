@@ -15,6 +15,7 @@ import pytest
 
 from monitor.partition import Partition
 from protocol import Control, Keys, Score, Transition
+from services.nodes.base import NodeStats
 from services.runner import run_node
 from services.settings import MonitorNodeSettings
 
@@ -39,7 +40,8 @@ def test_a_stop_sent_before_a_monitor_started_does_not_stop_it(
     stop = threading.Event()
     settings = MonitorNodeSettings(run_id=run_id, partition=cartpole_partition,
                                    bus=hub.client(), idle_timeout_s=30)
-    node = threading.Thread(target=run_node, args=(settings, stop), daemon=True)
+    stats: list[NodeStats] = []
+    node = threading.Thread(target=lambda: stats.append(run_node(settings, stop)), daemon=True)
     node.start()
     try:
         assert not hub.bus.await_nodes(run_id, ["monitor"], timeout_s=20)
@@ -56,3 +58,4 @@ def test_a_stop_sent_before_a_monitor_started_does_not_stop_it(
     finally:
         stop.set()
         node.join(timeout=10)
+    assert [(s.stale_controls, s.errors) for s in stats] == [(1, 0)]  # offered once, ignored
