@@ -365,6 +365,44 @@ def bench_bus(records: list[Record], n: int, pings: int, batched: int, lanes: in
     return lost_total
 
 
+def bench_vector_env(records: list[Record], steps: int, lanes: int) -> None:
+    """Gated `MonitoredEnv` against gated `MonitoredVectorEnv` (one block per step), rows/s."""
+    import gymnasium as gym
+
+    from services.client import MonitoredEnv, MonitoredVectorEnv
+    from simulators.domains import make_env
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    client = BusSettings(mode="client", connect=[endpoint])
+    with Bus(BusSettings(mode="router", listen=[endpoint], connect=[])), Bus(client) as bus:
+        node = Served(_monitor, endpoint, "*", str(shipped_partition(DOMAIN)))
+        try:
+            env = MonitoredEnv(make_env(DOMAIN), run_id="bench-env", connect=[endpoint])
+            env.reset(seed=0)
+            t0 = time.perf_counter()
+            for _ in range(steps):
+                _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+                if terminated or truncated:
+                    env.reset()
+            record(records, "guarded_env_per_s", steps / (time.perf_counter() - t0),
+                   "transitions/s")
+            env.close()
+            vector = MonitoredVectorEnv(
+                gym.vector.SyncVectorEnv([lambda: make_env(DOMAIN)] * lanes),
+                run_id="bench-vector", connect=[endpoint])
+            vector.reset(seed=0)
+            rows, t0 = 0, time.perf_counter()
+            for _ in range(steps):
+                _, _, _, _, infos = vector.step(vector.action_space.sample())
+                rows += sum("global_step" in r for r in infos["rlguard"])
+            record(records, "guarded_vector_env_per_s", rows / (time.perf_counter() - t0),
+                   "transitions/s")
+            record(records, "guarded_vector_env_lanes", lanes, "sub-envs")
+            vector.close()
+        finally:
+            node.stop(bus, "*")
+
+
 def bench_demo(records: list[Record]) -> None:
     import io
 
@@ -385,6 +423,7 @@ RATIOS = (
     ("score_batch_per_s", "sklearn_predict_batch_per_s", ">=", 2.0),
     ("fit_s", "sklearn_fit_s", "<=", 1.0),
     ("fit_inertia", "sklearn_fit_inertia", "<=", 1.01),
+    ("guarded_vector_env_per_s", "guarded_env_per_s", ">=", 5.0),
 )
 ABSOLUTE = (("score_one_us", "<=", 15.0), ("demo_steps_per_s", ">=", 1000.0), ("lost", "<=", 0))
 
@@ -413,12 +452,15 @@ def main() -> int:
     parser.add_argument("--transitions", type=int, default=5000)
     parser.add_argument("--pings", type=int, default=500)
     parser.add_argument("--batched", type=int, default=64_000, help="rows sent in blocks")
-    parser.add_argument("--block-rows", type=int, default=64)
+    parser.add_argument("--block-rows", type=int, default=64,
+                        help="rows a block carries (and sub-envs of the guarded vector env)")
+    parser.add_argument("--vector-steps", type=int, default=300,
+                        help="steps of the guarded env and vector env")
     parser.add_argument("--rows", type=int, default=25_000)
     parser.add_argument("--single", type=int, default=2000)
     parser.add_argument("--fit-iter", type=int, default=100)
     parser.add_argument("--skip", nargs="*", default=[],
-                        choices=["scoring", "fit", "bus", "demo"])
+                        choices=["scoring", "fit", "bus", "vector", "demo"])
     args = parser.parse_args()
     os.environ.setdefault("RUST_LOG", "error")
     records: list[Record] = []
@@ -431,6 +473,8 @@ def main() -> int:
     if "bus" not in args.skip:
         lost = bench_bus(records, args.transitions, args.pings, args.batched, args.block_rows)
         record(records, "lost", lost, "transitions")
+    if "vector" not in args.skip:
+        bench_vector_env(records, args.vector_steps, args.block_rows)
     if "demo" not in args.skip:
         bench_demo(records)
     report(records)
