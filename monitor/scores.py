@@ -28,6 +28,7 @@ import math
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field, replace
+from itertools import pairwise
 from typing import Any, ClassVar
 
 import numpy as np
@@ -60,11 +61,13 @@ CLUSTER_PRIOR_ROWS = 10.0
 CLUSTER_CANDIDATES = 3
 
 
-def _fixed_order_sq_norm(v: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Sum of squares over the last axis, column by column (batch-independent rounding)."""
-    acc = v[..., 0] * v[..., 0]
+def _fixed_order_sq_norm(v: NDArray[np.float64], *, squared: bool = False) -> NDArray[np.float64]:
+    """Sum of squares over the last axis, column by column (batch-independent rounding);
+    `squared`: `v` already holds the squares."""
+    sq = v if squared else v * v
+    acc = sq[..., 0]
     for col in range(1, v.shape[-1]):
-        acc = acc + v[..., col] * v[..., col]
+        acc = acc + sq[..., col]
     return acc
 
 
@@ -240,6 +243,12 @@ def _f32(a: NDArray[np.float64]) -> NDArray[np.float64]:
 class DynamicsScore(ScoreModel):
     """Residual of a forward model f(s, a) -> s' - s, in clean residual units per dimension.
 
+    The model is an ensemble of M MLPs (weights stacked (M, in, out), biases (M, out); one
+    member is 2-D weights). Its prediction is the members' mean, and their disagreement (the
+    variance across members) is added to each residual's variance: where the members were fit
+    on transitions they agree, and where none was seen (a state no fitting behaviour reached)
+    they part, so a clean transition there is not mistaken for an attack.
+
     With `cluster_scale` (k, state_dim), each residual is also divided by the clean residual
     spread of a nearby cluster: how well the model predicts varies across the state space
     (contacts, walls, chaotic regions), and one global scale would let the hardest region set
@@ -277,11 +286,23 @@ class DynamicsScore(ScoreModel):
                 raise PartitionError("dynamics cluster scales must be positive")
         if not all(np.isfinite(a).all() for a in arrays):
             raise PartitionError("dynamics model contains NaN or inf")
-        if self.weights[-1].shape[1] != self.state_dim or self.residual_std.shape != (
+        weights = [np.asarray(wt, dtype=np.float64) for wt in self.weights]
+        weights = [wt[None] if wt.ndim == 2 else wt for wt in weights]
+        biases = [np.asarray(b, dtype=np.float64) for b in self.biases]
+        biases = [b[None] if b.ndim == 1 else b[:, 0, :] if b.ndim == 3 else b for b in biases]
+        members = weights[0].shape[0]
+        shapes_fit = all(
+            wt.ndim == 3 and wt.shape[0] == members and b.shape == (members, wt.shape[2])
+            for wt, b in zip(weights, biases, strict=True)
+        ) and all(a.shape[2] == b.shape[1] for a, b in pairwise(weights))
+        if not shapes_fit:
+            raise PartitionError("dynamics model layers do not chain (M, in, out) to (M, out)")
+        if weights[-1].shape[2] != self.state_dim or self.residual_std.shape != (
             self.state_dim,
         ):
             raise PartitionError("dynamics model output does not match the state dimension")
-        self.weights = [np.ascontiguousarray(wt, dtype=np.float64) for wt in self.weights]
+        self.weights = [np.ascontiguousarray(wt) for wt in weights]
+        self.biases = [np.ascontiguousarray(b[:, None, :]) for b in biases]  # (M, 1, out)
 
     @property
     def clusters_needed(self) -> int:
@@ -289,32 +310,67 @@ class DynamicsScore(ScoreModel):
 
     @property
     def n_inputs(self) -> int:
+        return int(self.weights[0].shape[1])
+
+    @property
+    def members(self) -> int:
         return int(self.weights[0].shape[0])
 
-    def predict_scaled(self, inputs: NDArray[np.float64]) -> NDArray[np.float64]:
-        """The model's output (scaled s' - s) for raw (s, a) rows, one stacked product a layer."""
-        h = ((inputs - self.in_mean) / self.in_std)[:, None, :]
+    def predict_members(self, inputs: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Every member's output (scaled s' - s) for raw (s, a) rows, (n, M, state_dim).
+
+        One stacked product a layer, each row and member its own vector-matrix product, so a
+        row's values do not depend on the batch it came in."""
+        h = ((inputs - self.in_mean) / self.in_std)[:, None, None, :]  # (n, 1, 1, in)
         last = len(self.weights) - 1
         for i, (wt, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            h = h @ wt + b
+            h = h @ wt + b  # (n, M, 1, out)
             if i < last:
                 h = np.tanh(h)
-        return h[:, 0, :]
+        return h[:, :, 0, :]
+
+    def predict_scaled(self, inputs: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The ensemble's prediction (scaled s' - s) for raw (s, a) rows: the members' mean."""
+        return self._mean(self.predict_members(inputs))
+
+    @staticmethod
+    def _mean(members: NDArray[np.float64]) -> NDArray[np.float64]:
+        acc = members[:, 0, :]
+        for j in range(1, members.shape[1]):  # fixed order: batch-independent rounding
+            acc = acc + members[:, j, :]
+        return acc / members.shape[1]
+
+    def _residuals_and_spread(
+        self, X: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        n, n_in = self.state_dim, self.n_inputs
+        target = (X[:, n_in : n_in + n] - X[:, :n] - self.out_mean) / self.out_std
+        members = self.predict_members(X[:, :n_in])
+        mean = self._mean(members)
+        resid = (target - mean) / self.residual_std
+        if self.members == 1:
+            return resid, np.zeros_like(resid)
+        dev = members - mean[:, None, :]
+        spread = self._mean(dev * dev) * (self.members / (self.members - 1))
+        return resid, spread / (self.residual_std * self.residual_std)
 
     def score(self, batch: ScoringBatch) -> NDArray[np.float64]:
-        resid = self.residuals(batch.X)
+        resid, spread = self._residuals_and_spread(batch.X)
         if self.cluster_scale is None:
-            return np.sqrt(_fixed_order_sq_norm(resid))
+            return np.sqrt(_fixed_order_sq_norm(resid * resid / (1.0 + spread), squared=True))
         m = min(self.candidates, self.cluster_scale.shape[0])
         cand = batch.nearest[:, None] if m == 1 else batch.nearest_clusters(m)
-        scaled = resid[:, None, :] / self.cluster_scale[cand]  # (n, m, state_dim)
-        return np.sqrt(_fixed_order_sq_norm(scaled).min(axis=1))
+        scale = self.cluster_scale[cand]  # (n, m, state_dim)
+        ratio = (resid * resid)[:, None, :] / (scale * scale + spread[:, None, :])
+        return np.sqrt(_fixed_order_sq_norm(ratio, squared=True).min(axis=1))
 
     def residuals(self, X: NDArray[np.float64]) -> NDArray[np.float64]:
         """Residuals of rows in global residual units, (n, state_dim) (no cluster scale)."""
-        n, n_in = self.state_dim, self.n_inputs
-        target = (X[:, n_in : n_in + n] - X[:, :n] - self.out_mean) / self.out_std
-        return (target - self.predict_scaled(X[:, :n_in])) / self.residual_std
+        return self._residuals_and_spread(X)[0]
+
+    def spread(self, X: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The members' disagreement per row and dimension, in squared residual units."""
+        return self._residuals_and_spread(X)[1]
 
     def localized(self, X: NDArray[np.float64], nearest: NDArray[np.int64], k: int,
                   prior_rows: float = CLUSTER_PRIOR_ROWS,
@@ -334,7 +390,8 @@ class DynamicsScore(ScoreModel):
         return replace(self, cluster_scale=np.maximum(scale, 1e-6), candidates=candidates)
 
     def params(self) -> dict[str, Any]:
-        return {"layers": len(self.weights), "state_dim": int(self.state_dim),
+        return {"layers": len(self.weights), "members": self.members,
+                "state_dim": int(self.state_dim),
                 "fit": self.fit_info, "cluster_scale": self.cluster_scale is not None,
                 "candidates": int(self.candidates)}
 
@@ -347,7 +404,7 @@ class DynamicsScore(ScoreModel):
             out["cluster_scale"] = self.cluster_scale
         for i, (wt, b) in enumerate(zip(self.weights, self.biases, strict=True)):
             out[f"w{i}"] = wt
-            out[f"b{i}"] = b
+            out[f"b{i}"] = b[:, 0, :]
         return out
 
 
@@ -362,6 +419,7 @@ def fit_dynamics(
     layout: TransitionLayout,
     *,
     seed: int,
+    members: int = 5,
     hidden: int = 64,
     max_epochs: int = 200,
     batch_size: int = 256,
@@ -369,17 +427,26 @@ def fit_dynamics(
     patience: int = 12,
     lr_patience: int = 3,
     max_seconds: float = 300.0,
+    member_share: float = 0.8,
 ) -> DynamicsScore:
-    """Fit f on 90% of the episodes; early stopping and residual spread on the other 10%.
+    """Fit an ensemble of `members` MLPs on 90% of the episodes; early stopping and residual
+    spread on the other 10%.
 
-    The learning rate drops (x0.3) when the held-out error stalls for `lr_patience` epochs: a
+    The members are trained side by side as one batched network: each starts from its own
+    initial weights and sees its own random `member_share` of the training episodes, in its
+    own order, so they agree where transitions were seen and part where none were. The
+    learning rate drops (x0.3) when the held-out error stalls for `lr_patience` epochs: a
     deterministic env's residual floor is the optimiser's noise at a fixed rate, and a tighter
-    floor is what lets the score see small perturbations.
+    floor is what lets the score see small perturbations. Each member keeps its own best epoch.
     """
     import torch  # only fitting needs torch; scoring is numpy
 
     if layout.kind != "transition":
         raise PartitionError("a dynamics model needs transition rows (s, a, s')")
+    if members < 1 or not 0 < member_share <= 1:
+        msg = (f"an ensemble needs members >= 1 and 0 < member_share <= 1, got {members} "
+               f"and {member_share}")
+        raise PartitionError(msg)
     n = layout.state_dim
     n_in = n + action_columns(layout)
     inputs = X[:, :n_in]
@@ -395,56 +462,81 @@ def fit_dynamics(
     xs = (inputs - in_mean) / in_std
     ys = (delta - out_mean) / out_std
 
+    # Each member's rows: a random share of the training episodes, all members equally many.
+    train_rows = np.flatnonzero(~held)
+    train_eps = np.unique(episodes[train_rows])
+    own = []
+    for _ in range(members):
+        chosen = rng.permutation(train_eps)[: max(1, round(member_share * len(train_eps)))]
+        own.append(train_rows[np.isin(episodes[train_rows], chosen)])
+    size = min(len(r) for r in own)
+    own = [rng.permutation(r)[:size] for r in own]
+
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # a small MLP: threads only add contention
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
-    net = torch.nn.Sequential(
-        torch.nn.Linear(n_in, hidden), torch.nn.Tanh(),
-        torch.nn.Linear(hidden, hidden), torch.nn.Tanh(),
-        torch.nn.Linear(hidden, n),
-    )
-    opt = torch.optim.Adam(net.parameters(), lr=lr)
+    sizes = [n_in, hidden, hidden, n]
+    params: list[torch.nn.Parameter] = []
+    for fan_in, fan_out in pairwise(sizes):  # torch.nn.Linear's initialisation, per member
+        bound = 1.0 / math.sqrt(fan_in)
+        params.append(torch.nn.Parameter(torch.empty(members, fan_in, fan_out).uniform_(
+            -bound, bound, generator=gen)))
+        params.append(torch.nn.Parameter(torch.empty(members, 1, fan_out).uniform_(
+            -bound, bound, generator=gen)))
+
+    def forward(x: torch.Tensor) -> torch.Tensor:  # (M, B, n_in) -> (M, B, n)
+        h = x
+        for i in range(0, len(params), 2):
+            h = torch.baddbmm(params[i + 1], h, params[i])
+            if i + 2 < len(params):
+                h = torch.tanh(h)
+        return h
+
+    opt = torch.optim.Adam(params, lr=lr)
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.3, patience=lr_patience)
-    x_tr = torch.from_numpy(xs[~held].astype(np.float32))
-    y_tr = torch.from_numpy(ys[~held].astype(np.float32))
-    x_va = torch.from_numpy(xs[held].astype(np.float32))
-    y_va = torch.from_numpy(ys[held].astype(np.float32))
-    best = (math.inf, [p.detach().clone() for p in net.parameters()])
-    stale, epochs, t0 = 0, 0, time.perf_counter()
+    x_all = torch.from_numpy(xs.astype(np.float32))
+    y_all = torch.from_numpy(ys.astype(np.float32))
+    rows = torch.from_numpy(np.stack(own))  # (M, size)
+    x_va = x_all[torch.from_numpy(np.flatnonzero(held))].expand(members, -1, -1)
+    y_va = y_all[torch.from_numpy(np.flatnonzero(held))].expand(members, -1, -1)
+    best_val = np.full(members, np.inf)
+    best = [p.detach().clone() for p in params]
+    best_mean, stale, epochs, t0 = math.inf, 0, 0, time.perf_counter()
     for epochs in range(1, max_epochs + 1):  # noqa: B007 (epochs is reported)
-        perm = torch.randperm(len(x_tr), generator=gen)
-        net.train()
-        for i in range(0, len(perm), batch_size):
-            idx = perm[i : i + batch_size]
-            loss = torch.nn.functional.mse_loss(net(x_tr[idx]), y_tr[idx])
+        order = torch.stack([torch.randperm(size, generator=gen) for _ in range(members)])
+        batches = torch.gather(rows, 1, order)
+        for i in range(0, size, batch_size):
+            idx = batches[:, i : i + batch_size]
+            loss = ((forward(x_all[idx]) - y_all[idx]) ** 2).mean(dim=(1, 2)).sum()
             opt.zero_grad()
             loss.backward()
             opt.step()
         with torch.no_grad():
-            val = float(torch.nn.functional.mse_loss(net(x_va), y_va))
-        sched.step(val)
-        if val < best[0] * (1 - 1e-4):
-            best = (val, [p.detach().clone() for p in net.parameters()])
-            stale = 0
+            val = ((forward(x_va) - y_va) ** 2).mean(dim=(1, 2)).numpy().astype(np.float64)
+            improved = val < best_val * (1 - 1e-4)
+            for p, b in zip(params, best, strict=True):
+                b[torch.from_numpy(improved)] = p.detach()[torch.from_numpy(improved)]
+            best_val = np.where(improved, val, best_val)
+        mean_val = float(val.mean())
+        sched.step(mean_val)
+        if mean_val < best_mean * (1 - 1e-4):
+            best_mean, stale = mean_val, 0
         else:
             stale += 1
         if stale >= patience or time.perf_counter() - t0 > max_seconds:
             break
-    with torch.no_grad():
-        for p, b in zip(net.parameters(), best[1], strict=True):
-            p.copy_(b)
     torch.set_num_threads(threads)
-    linears = [m for m in net if isinstance(m, torch.nn.Linear)]
-    weights = [m.weight.detach().numpy().T.astype(np.float64) for m in linears]
-    biases = [m.bias.detach().numpy().astype(np.float64) for m in linears]
+    weights = [b.numpy().astype(np.float64) for b in best[0::2]]
+    biases = [b.numpy()[:, 0, :].astype(np.float64) for b in best[1::2]]
     model = DynamicsScore(weights, biases, in_mean, in_std, out_mean, out_std,
                           np.ones(n), n)
     resid = ys[held] - model.predict_scaled(inputs[held])
     # The floor keeps a dimension the model predicts perfectly (a deterministic grid) finite.
     residual_std = np.maximum(np.sqrt(np.mean(resid * resid, axis=0)), 1e-3)
     model.residual_std = residual_std
-    model.fit_info = {"epochs": epochs, "val_mse": float(best[0]), "hidden": hidden,
+    model.fit_info = {"epochs": epochs, "val_mse": [round(float(v), 8) for v in best_val],
+                      "hidden": hidden, "members": members,
                       "seconds": round(time.perf_counter() - t0, 2), "seed": int(seed)}
     return model
 

@@ -190,30 +190,58 @@ def test_linear_dynamics_equals_the_closed_form() -> None:
     assert (_exact_model().score(_batch(pushed, np.zeros((1, 6)), pushed)) > 10).all()
 
 
-def _mlp_model(rng: np.random.Generator) -> DynamicsScore:
-    w1, b1 = rng.normal(size=(3, 8)), rng.normal(size=8)
-    w2, b2 = rng.normal(size=(8, 8)), rng.normal(size=8)
-    w3, b3 = rng.normal(size=(8, 2)), rng.normal(size=2)
+def _mlp_model(rng: np.random.Generator, members: int = 1) -> DynamicsScore:
+    def layer(fan_in: int, fan_out: int) -> tuple[np.ndarray, np.ndarray]:
+        w, b = rng.normal(size=(members, fan_in, fan_out)), rng.normal(size=(members, fan_out))
+        return (w[0], b[0]) if members == 1 else (w, b)
+
+    (w1, b1), (w2, b2), (w3, b3) = layer(3, 8), layer(8, 8), layer(8, 2)
     return DynamicsScore([w1, w2, w3], [b1, b2, b3], rng.normal(size=3), rng.uniform(0.5, 2, 3),
                          rng.normal(size=2), rng.uniform(0.5, 2, 2), rng.uniform(0.1, 1, 2), 2)
 
 
 def test_mlp_dynamics_equals_numpy_forward_pass() -> None:
-    """tanh hidden layers, linear output, standardised input and output."""
+    """tanh hidden layers, linear output, standardised input and output; one member."""
     rng = np.random.default_rng(2)
     m = _mlp_model(rng)
     X, _ = rotation_episodes(2, 25, seed=1)
+    w, b = [wt[0] for wt in m.weights], [bias[0, 0] for bias in m.biases]
     xs = (X[:, :3] - m.in_mean) / m.in_std
-    pred = np.tanh(np.tanh(xs @ m.weights[0] + m.biases[0]) @ m.weights[1] + m.biases[1])
-    pred = pred @ m.weights[2] + m.biases[2]
+    pred = np.tanh(np.tanh(xs @ w[0] + b[0]) @ w[1] + b[1]) @ w[2] + b[2]
     target = (X[:, 3:5] - X[:, :2] - m.out_mean) / m.out_std
     expected = np.linalg.norm((target - pred) / m.residual_std, axis=1)
     np.testing.assert_allclose(m.score(_batch(X, np.zeros((1, 6)), X)), expected, rtol=1e-10)
+    assert (m.spread(X) == 0).all()
 
 
-def test_dynamics_is_batch_independent() -> None:
+def test_ensemble_scores_by_hand() -> None:
+    """Prediction = the members' mean; each residual's variance grows by the members' sample
+    variance: score = sqrt(sum r^2 / (1 + var))."""
+    rng = np.random.default_rng(3)
+    m = _mlp_model(rng, members=4)
+    assert m.members == 4
+    X, _ = rotation_episodes(2, 25, seed=1)
+    xs = (X[:, :3] - m.in_mean) / m.in_std
+    preds = []
+    for j in range(4):
+        w, b = [wt[j] for wt in m.weights], [bias[j, 0] for bias in m.biases]
+        preds.append(np.tanh(np.tanh(xs @ w[0] + b[0]) @ w[1] + b[1]) @ w[2] + b[2])
+    preds = np.stack(preds)  # (M, n, 2)
+    target = (X[:, 3:5] - X[:, :2] - m.out_mean) / m.out_std
+    r = (target - preds.mean(axis=0)) / m.residual_std
+    var = preds.var(axis=0, ddof=1) / m.residual_std**2
+    np.testing.assert_allclose(m.spread(X), var, rtol=1e-10)
+    expected = np.sqrt((r * r / (1 + var)).sum(axis=1))
+    np.testing.assert_allclose(m.score(_batch(X, np.zeros((1, 6)), X)), expected, rtol=1e-10)
+    again = score_model_from_file("dynamics", m.params(), m.arrays())
+    batch = _batch(X, np.zeros((1, 6)), X)
+    assert again.members == 4 and again.score(batch).tobytes() == m.score(batch).tobytes()
+
+
+@pytest.mark.parametrize("members", [1, 5])
+def test_dynamics_is_batch_independent(members: int) -> None:
     rng = np.random.default_rng(4)
-    m = _mlp_model(rng)
+    m = _mlp_model(rng, members)
     X = rng.normal(size=(500, 6))
     full = m.score(_batch(X, np.zeros((1, 6)), X))
     alone = [m.score(_batch(X[i : i + 1], np.zeros((1, 6)), X[i : i + 1]))[0] for i in range(500)]
@@ -231,6 +259,9 @@ def test_dynamics_rejects_bad_models() -> None:
         DynamicsScore([m.weights[0] * np.nan], m.biases, *args)
     with pytest.raises(PartitionError, match="state dimension"):
         DynamicsScore([np.zeros((3, 3))], [np.zeros(3)], *args)
+    with pytest.raises(PartitionError, match="do not chain"):
+        DynamicsScore([np.zeros((2, 3, 4)), np.zeros((3, 4, 2))], [np.zeros((2, 4)),
+                      np.zeros((3, 2))], *args)
     with pytest.raises(PartitionError, match="transition rows"):
         fit_dynamics(np.zeros((10, 2)), np.zeros(10, dtype=np.int64),
                      TransitionLayout(2, kind="state"), seed=0)
