@@ -306,12 +306,16 @@ def test_fit_dynamics_learns_the_rotation() -> None:
 
 
 def test_localized_scales_by_hand() -> None:
-    """Per cluster: sqrt((sum r^2 + n0 * pooled mean r^2) / (count + n0)), per dimension."""
+    """Per cluster: sqrt((sum r^2 + n0 * pooled mean r^2) / (count + n0)), per dimension, at
+    least 1 (the global scale). The rows here are noisier than the model's unit: clusters of
+    3x-noisy rows get their own wider scale."""
     X, _ = rotation_episodes(4, 30, seed=3)
+    X[:, 3:5] += np.random.default_rng(1).normal(0, 3 * NOISE, (len(X), 2))
     m = _exact_model()
     nearest = np.arange(len(X)) % 3  # cluster 3 of 4 stays empty
     local = m.localized(X, nearest, 4, prior_rows=5.0)
     r2 = m.residuals(X) ** 2
+    assert (np.sqrt(r2.mean(axis=0)) > 2).all()
     pooled = r2.mean(axis=0)
     for j in range(3):
         rows = r2[nearest == j]
@@ -339,7 +343,9 @@ def test_localized_score_divides_by_the_nearest_clusters_scale() -> None:
     for j in (0, 1):
         batch.nearest[:] = j
         assert local.score(batch)[0] == pytest.approx(by_cluster[j], rel=1e-12)
-    assert local.score(batch)[0] != pytest.approx(plain, rel=1e-3)
+    assert local.cluster_scale[1, 0] == 1.0  # a quieter cluster keeps the global scale
+    assert (local.cluster_scale >= 1).all() and plain / 1.2 < by_cluster[1] <= plain
+    assert by_cluster[0] < plain / 5
     # With two candidates the row is judged by the more lenient (noisier) cluster, whichever
     # is nearer: the batch's candidates are used as given.
     both = replace(local, candidates=2)

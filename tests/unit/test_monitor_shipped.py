@@ -12,7 +12,8 @@ from monitor.detector import Detector
 from monitor.features import TransitionLayout
 from monitor.partition import Partition
 from simulators.collect import collect_clean
-from simulators.domains import get_domain
+from simulators.domains import get_domain, make_env
+from simulators.spaces import SPACES_KEY, SpaceMismatchError, check_spaces
 from simulators.victims import load_victim
 
 PARTITIONS = Path(__file__).resolve().parents[2] / "monitor" / "partitions"
@@ -76,3 +77,15 @@ def test_shipped_detector_on_fresh_clean_and_offset_episodes(domain: str) -> Non
         caught += int(v.alarm[rows].any())
     # The issue's bar is 95% of attacked episodes; 19 of 20 meets it here.
     assert eligible >= 15 and caught >= 0.95 * eligible, (domain, caught, eligible)
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in PARTITIONS.glob("*.npz")))
+def test_shipped_partition_records_its_envs_spaces(name: str) -> None:
+    """What `MonitoredEnv(partition=...)` checks: the domain's own env passes, another fails."""
+    partition = Partition.load(PARTITIONS / name)
+    recorded = partition.meta[SPACES_KEY]
+    domain = partition.env_id
+    check_spaces(recorded, make_env(domain), name)
+    other = "acrobot" if domain != "acrobot" else "cartpole"
+    with pytest.raises(SpaceMismatchError, match="observation_space"):
+        check_spaces(recorded, make_env(other), name)
