@@ -22,16 +22,13 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from monitor.errors import DetectorInputError, PartitionError
+from monitor.kernels import OUT_D2, OUT_DYNAMICS, OUT_MAHALANOBIS, step_row
 from monitor.rules import Rule, make_rule
-from monitor.scores import BASE_SCORES, SCORE_NAMES, ScoringBatch
+from monitor.scores import BASE_SCORES, SCORE_NAMES, DynamicsScore, MahalanobisScore, ScoringBatch
 
 if TYPE_CHECKING:
     from monitor.partition import Partition
 
-#: Scores whose one-row path runs in plain floats (the others go through `step_scores`).
-_LEAN_SCORES = ("centroid", "mahalanobis")
-#: Rows with a larger value take the array path, where overflow is handled and reported.
-_LEAN_MAX = 1e100
 
 __all__ = [
     "BatchVerdict",
@@ -193,6 +190,58 @@ def step_scores(
     return out
 
 
+def _neg_log(p_value: float) -> float:
+    """-log p of one value by numpy's log, as `StepScores.evidence` takes it (0 for p = 1)."""
+    return float(0.0 - np.log(np.array([p_value]))[0])
+
+
+class _RowKernel:
+    """One row through `monitor.kernels.step_row`: the partition's arrays and work buffers.
+
+    Used by one thread at a time (a detector serves one node's loop).
+    """
+
+    def __init__(self, partition: Partition, needed: tuple[str, ...]) -> None:
+        p = partition
+        w = p.layout.width
+        maha = p.score_models.get("mahalanobis") if "mahalanobis" in needed else None
+        dyn = p.score_models.get("dynamics") if "dynamics" in needed else None
+        m = min(maha.candidates, p.k) if isinstance(maha, MahalanobisScore) else 1
+        self.idx = np.empty(m, dtype=np.int64)
+        none1, none2, none3 = np.zeros(1), np.zeros((1, 1)), np.zeros((1, 1, 1))
+        scaled = p.scaling is not None
+        if isinstance(dyn, DynamicsScore):
+            dyn_args = dyn.kernel_args()
+            widest = dyn.widest
+        else:
+            dyn_args = (0, 0, none1, none1, none1, none1, none1, none1, none1,
+                        np.zeros((1, 2), dtype=np.int64))
+            widest = 1
+        self.out = np.empty(3)
+        self.args = (
+            p.scaling.mean if scaled else none1, p.scaling.std if scaled else none1, scaled,
+            p.search.ct, m, self.idx, np.empty(m), np.empty(p.k), np.empty(w),
+            maha is not None, maha.means if maha is not None else none2,
+            maha.whiten if maha is not None else none3,
+            dyn is not None, *dyn_args, np.empty(widest), np.empty(widest), self.out,
+        )
+        self.radii: list[float] = p.radii.tolist()
+        #: Where the detector's own score lands in `out` (centroid: from the distance).
+        self.slot = OUT_DYNAMICS if needed == ("dynamics",) else OUT_MAHALANOBIS
+
+    @classmethod
+    def of(cls, partition: Partition, score: str) -> _RowKernel | None:
+        """The kernel for `score`, or None when a model or reference is missing (the array
+        path then raises the usual error)."""
+        needed = base_scores_of(score)
+        fitted = all(s in partition.score_models and s in partition.references for s in needed)
+        return cls(partition, needed) if fitted else None
+
+    def run(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        step_row(np.ascontiguousarray(x), *self.args)
+        return self.out
+
+
 class Detector:
     """Scores feature rows (in the partition's layout) with one calibrated detector."""
 
@@ -207,14 +256,8 @@ class Detector:
         self.spec = DetectorSpec.parse(chosen)
         self.name = self.spec.name
         self.threshold = partition.threshold_of(self.name)
-        # The one-row path in plain floats serves scores that need only the centroid search.
-        score = self.spec.score
-        # (Without its model or reference the array path raises the usual error.)
-        self._lean = (score in _LEAN_SCORES and score in partition.score_models
-                      and score in partition.references)
         self._rule_kind = self.spec.make_rule()
-        maha = partition.score_models.get("mahalanobis")
-        self._m = getattr(maha, "candidates", 1) if self.spec.score == "mahalanobis" else 1
+        self._row = _RowKernel.of(partition, self.spec.score)
 
     # -- per-row values -------------------------------------------------------------------
 
@@ -241,20 +284,24 @@ class Detector:
 
     def step_one(self, x: NDArray[np.float64]) -> tuple[float, int, float, float, float]:
         """(distance, nearest, radius, score, p-value) of one checked row: `step_scores`'s
-        values for it, bit for bit, without its per-call array work where plain floats do."""
-        p = self.partition
-        if self._lean and max(map(abs, x.tolist())) < _LEAN_MAX:
-            z = x if p.scaling is None else (x - p.scaling.mean) / p.scaling.std
-            js, d2s = p.search.one(z, self._m)
-            dist = math.sqrt(d2s[0])
-            if self.spec.score == "mahalanobis":
-                model = p.score_models["mahalanobis"]
-                value = model.score_one(z[None, :], np.array([js]))  # type: ignore[attr-defined]
+        values for it, bit for bit, from one compiled call and plain floats."""
+        row = self._row
+        if row is not None:
+            out = row.run(x)
+            dist = math.sqrt(out[OUT_D2])
+            j = int(row.idx[0])
+            score = self.spec.score
+            refs = self.partition.references
+            if score == "combined":
+                p_value = min(1.0, len(BASE_SCORES) * min(refs["centroid"].p_value_one(dist, dist),
+                                           refs["mahalanobis"].p_value_one(out[1], dist),
+                                           refs["dynamics"].p_value_one(out[2], dist)))
+                value = _neg_log(p_value)
             else:
-                value = dist
-            if math.isfinite(value) and math.isfinite(dist):
-                p_value = p.references[self.spec.score].p_value_one(value, dist)
-                return dist, js[0], float(p.radii[js[0]]), value, p_value
+                value = dist if score == "centroid" else out[row.slot]
+                p_value = refs[score].p_value_one(value, dist)
+            if math.isfinite(dist) and math.isfinite(value):
+                return dist, j, row.radii[j], value, p_value
         steps = self.step_scores(x[None, :])  # raises on overflow, as for any batch
         return (float(steps.distance[0]), int(steps.nearest[0]), float(steps.radius[0]),
                 float(steps.score[0]), float(steps.p_value[0]))
@@ -314,7 +361,7 @@ class DetectorStream:
         d = self.detector
         dist, nearest, radius, score, p_value = d.step_one(d.check(x, 1))
         if self.rule.reads_evidence:
-            value = float(0.0 - np.log(np.array([p_value]))[0])  # as `StepScores.evidence`
+            value = score if d.spec.score == "combined" else _neg_log(p_value)
         else:
             value = dist - radius
         stat = self.rule.update(value)

@@ -10,7 +10,8 @@ centroid of a row and is left out). With `T` a bound on |a_j + |z|^2 - _exact_sq
 one of the m nearest satisfies a_j <= a_(m) + 2 T (a_(m) the m-th smallest a), so only those are
 re-checked with the direct form. Batches compute `a` with one float32 GEMM, `[z, 1]` times
 `[[-2 c^T], [|c|^2]]` (half the memory traffic of float64, no pass for the norms); the bound for
-it is `_f32_tolerance` below. One row uses a float64 gemv.
+it is `_f32_tolerance` below. One row is searched by the direct form over every centroid
+(compiled: `monitor.kernels`), which is brute force itself.
 
 float32 bound, u = 2^-24, w = the width, |z| and |c| Euclidean norms: rounding z, -2c and |c|^2
 to float32 moves each of the w + 1 products by at most (2u + u^2) of its size; their sum, in any
@@ -27,6 +28,8 @@ import math
 
 import numpy as np
 from numpy.typing import NDArray
+
+from monitor.kernels import nearest_row
 
 __all__ = ["CentroidSearch", "exact_sq", "nearest_centroid"]
 
@@ -55,16 +58,6 @@ def exact_sq(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float
     return acc
 
 
-def _exact_sq_py(a: list[float], b: list[float]) -> float:
-    """`exact_sq` for one pair in plain floats: the same IEEE operations in the same order."""
-    diff = a[0] - b[0]
-    acc = diff * diff
-    for x, y in zip(a[1:], b[1:], strict=True):
-        diff = x - y
-        acc += diff * diff
-    return acc
-
-
 class CentroidSearch:
     """The exact m nearest centroids of rows, with everything per-partition computed once."""
 
@@ -73,7 +66,8 @@ class CentroidSearch:
         self.k, self.width = self.centroids.shape
         self.c_norm2 = np.einsum("ij,ij->i", self.centroids, self.centroids)
         self.c_max = float(self.c_norm2.max())
-        self.c_rows = [row.tolist() for row in self.centroids]
+        #: (width, k): the one-row kernel reads each column of every centroid contiguously.
+        self.ct = np.ascontiguousarray(self.centroids.T)
         self._neg2_c = -2.0 * self.centroids  # scaling by -2 is exact
         self._neg2_ct = self._neg2_c.T
         self.f32 = bool(np.abs(self.centroids).max() <= _F32_SAFE)
@@ -85,25 +79,17 @@ class CentroidSearch:
     # -- one row ---------------------------------------------------------------------------
 
     def one(self, z: NDArray[np.float64], m: int = 1) -> tuple[list[int], list[float]]:
-        """The m nearest of one row, nearest first, and their squared distances."""
-        approx = self._neg2_c @ z
-        approx += self.c_norm2
-        tol = 2.0 * (_REL_TOL_F64 * (float(z @ z) + self.c_max) + _ABS_TOL_F64)
-        zl = z.tolist()
-        rows = self.c_rows
+        """The m nearest of one row, nearest first, and their squared distances.
+
+        The direct form over every centroid, compiled (`monitor.kernels.nearest_row`): at
+        k = 1024 it costs less than the expanded form's candidates plus their re-check.
+        """
         m = min(m, self.k)
-        if m == 1:
-            j = int(approx.argmin())
-            if np.count_nonzero(approx <= approx[j] + tol) == 1:
-                return [j], [_exact_sq_py(zl, rows[j])]
-            bound = float(approx[j]) + tol
-        else:
-            bound = float(np.partition(approx, m - 1)[m - 1]) + tol
-        cand = np.flatnonzero(approx <= bound).tolist()
-        if len(cand) < m:  # NaN from values that overflow: every centroid is a candidate
-            cand = list(range(self.k))
-        ranked = sorted((_exact_sq_py(zl, rows[j]), j) for j in cand)[:m]
-        return [j for _, j in ranked], [d2 for d2, _ in ranked]
+        idx = np.empty(m, dtype=np.int64)
+        d2 = np.empty(m, dtype=np.float64)
+        nearest_row(np.ascontiguousarray(z, dtype=np.float64), self.ct, m, idx, d2,
+                    np.empty(self.k, dtype=np.float64))
+        return idx.tolist(), d2.tolist()
 
     # -- batches ---------------------------------------------------------------------------
 

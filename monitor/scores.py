@@ -35,6 +35,7 @@ from numpy.typing import NDArray
 
 from monitor.errors import PartitionError
 from monitor.features import TransitionLayout
+from monitor.kernels import dynamics_rows, mahalanobis_rows
 from monitor.nearest import CentroidSearch
 
 __all__ = [
@@ -53,7 +54,6 @@ __all__ = [
 #: Scores with a model of their own; `combined` pools their p-values (see `monitor.detector`).
 BASE_SCORES = ("centroid", "mahalanobis", "dynamics")
 SCORE_NAMES = (*BASE_SCORES, "combined")
-_CHUNK_ROWS = 2048
 
 
 def _fixed_order_sq_norm(v: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -61,14 +61,6 @@ def _fixed_order_sq_norm(v: NDArray[np.float64]) -> NDArray[np.float64]:
     acc = v[..., 0] * v[..., 0]
     for col in range(1, v.shape[-1]):
         acc = acc + v[..., col] * v[..., col]
-    return acc
-
-
-def _fixed_order_sq_norm_py(v: list[float]) -> float:
-    """`_fixed_order_sq_norm` of one vector in plain floats: the same operations, same order."""
-    acc = v[0] * v[0]
-    for x in v[1:]:
-        acc = acc + x * x
     return acc
 
 
@@ -129,6 +121,8 @@ class MahalanobisScore(ScoreModel):
             raise PartitionError("mahalanobis model contains NaN or inf")
         if self.candidates < 1:
             raise PartitionError("mahalanobis needs at least one candidate cluster")
+        self.means = np.ascontiguousarray(self.means, dtype=np.float64)
+        self.whiten = np.ascontiguousarray(self.whiten, dtype=np.float64)
 
     def _candidates(self, batch: ScoringBatch, m: int) -> NDArray[np.int64]:
         """The m Euclidean-nearest clusters of each row (exact, ties to the lowest index)."""
@@ -141,30 +135,12 @@ class MahalanobisScore(ScoreModel):
             return np.array([search.one(batch.Z[0], m)[0]], dtype=np.int64)
         return search.many(batch.Z, m)[0]
 
-    def _whitened(self, z: NDArray[np.float64], cand: NDArray[np.int64]) -> NDArray[np.float64]:
-        """(n, m, w) residuals of rows z (n, w) to their candidates (n, m), each in its shape."""
-        diff = z[:, None, :] - self.means[cand]  # (n, m, w)
-        # Stacked matrix-vector products: each row's values do not depend on the batch.
-        return (self.whiten[cand] @ diff[..., None])[..., 0]
-
     def score(self, batch: ScoringBatch) -> NDArray[np.float64]:
-        Z = batch.Z
         m = min(self.candidates, self.means.shape[0])
-        cand_all = self._candidates(batch, m)
-        if len(Z) == 1:
-            return np.array([self.score_one(Z, cand_all)])
-        out = np.empty(len(Z), dtype=np.float64)
-        for start in range(0, len(Z), _CHUNK_ROWS):
-            y = self._whitened(Z[start : start + _CHUNK_ROWS],
-                               cand_all[start : start + _CHUNK_ROWS])
-            out[start : start + len(y)] = np.sqrt(_fixed_order_sq_norm(y).min(axis=1))
+        cand = np.ascontiguousarray(self._candidates(batch, m)[:, :m])
+        out = np.empty(len(batch.Z), dtype=np.float64)
+        mahalanobis_rows(np.ascontiguousarray(batch.Z), cand, m, self.means, self.whiten, out)
         return out
-
-    def score_one(self, z: NDArray[np.float64], cand: NDArray[np.int64]) -> float:
-        """One row (1, w) with its (1, >= m) candidates: `score`'s value, in plain floats."""
-        m = min(self.candidates, self.means.shape[0])
-        y = self._whitened(z, cand[:, :m])
-        return math.sqrt(min(_fixed_order_sq_norm_py(v) for v in y[0].tolist()))
 
     def params(self) -> dict[str, Any]:
         return {"candidates": int(self.candidates)}
@@ -247,6 +223,7 @@ class DynamicsScore(ScoreModel):
         ):
             raise PartitionError("dynamics model output does not match the state dimension")
         self.weights = [np.ascontiguousarray(wt, dtype=np.float64) for wt in self.weights]
+        self._kernel_args: tuple[Any, ...] | None = None
 
     @property
     def n_inputs(self) -> int:
@@ -262,12 +239,28 @@ class DynamicsScore(ScoreModel):
                 h = np.tanh(h)
         return h[:, 0, :]
 
+    def kernel_args(self) -> tuple[Any, ...]:
+        """The model as `monitor.kernels` takes it, every layer in one flat array."""
+        if self._kernel_args is None:
+            f64 = [np.ascontiguousarray(a, dtype=np.float64) for a in (
+                self.in_mean, self.in_std, self.out_mean, self.out_std, self.residual_std)]
+            self._kernel_args = (
+                self.n_inputs, self.state_dim, *f64,
+                np.concatenate([wt.ravel() for wt in self.weights]),
+                np.concatenate([np.asarray(b, dtype=np.float64).ravel() for b in self.biases]),
+                np.array([wt.shape for wt in self.weights], dtype=np.int64))
+        return self._kernel_args
+
+    @property
+    def widest(self) -> int:
+        """Work buffer length for the kernels: the widest layer's input or output."""
+        return max(self.n_inputs, *(wt.shape[1] for wt in self.weights))
+
     def score(self, batch: ScoringBatch) -> NDArray[np.float64]:
-        X, n = batch.X, self.state_dim
-        n_in = self.n_inputs
-        target = (X[:, n_in : n_in + n] - X[:, :n] - self.out_mean) / self.out_std
-        resid = (target - self.predict_scaled(X[:, :n_in])) / self.residual_std
-        return np.sqrt(_fixed_order_sq_norm(resid))
+        out = np.empty(len(batch.X), dtype=np.float64)
+        dynamics_rows(np.ascontiguousarray(batch.X), *self.kernel_args(),
+                      np.empty(self.widest), np.empty(self.widest), out)
+        return out
 
     def params(self) -> dict[str, Any]:
         return {"layers": len(self.weights), "state_dim": int(self.state_dim),
@@ -368,10 +361,10 @@ def fit_dynamics(
     resid = ys[held] - model.predict_scaled(inputs[held])
     # The floor keeps a dimension the model predicts perfectly (a deterministic grid) finite.
     residual_std = np.maximum(np.sqrt(np.mean(resid * resid, axis=0)), 1e-3)
-    model.residual_std = residual_std
-    model.fit_info = {"epochs": epochs, "val_mse": float(best[0]), "hidden": hidden,
-                      "seconds": round(time.perf_counter() - t0, 2), "seed": int(seed)}
-    return model
+    fit_info = {"epochs": epochs, "val_mse": float(best[0]), "hidden": hidden,
+                "seconds": round(time.perf_counter() - t0, 2), "seed": int(seed)}
+    return DynamicsScore(weights, biases, in_mean, in_std, out_mean, out_std, residual_std, n,
+                         fit_info=fit_info)
 
 
 def _standardiser(a: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
