@@ -207,23 +207,20 @@ class _RowKernel:
         maha = p.score_models.get("mahalanobis") if "mahalanobis" in needed else None
         dyn = p.score_models.get("dynamics") if "dynamics" in needed else None
         m = min(maha.candidates, p.k) if isinstance(maha, MahalanobisScore) else 1
+        widest = dyn.widest if isinstance(dyn, DynamicsScore) else 0
+        dyn_args = (dyn.kernel_args() if isinstance(dyn, DynamicsScore)
+                    else (np.zeros(1), np.zeros(3, dtype=np.int64)))
+        scale = (np.ones((2, w)) if p.scaling is None
+                 else np.ascontiguousarray(np.stack([p.scaling.mean, p.scaling.std])))
+        flags = np.array([m, p.scaling is not None, maha is not None, dyn is not None],
+                         dtype=np.int64)
         self.idx = np.empty(m, dtype=np.int64)
-        none1, none2, none3 = np.zeros(1), np.zeros((1, 1)), np.zeros((1, 1, 1))
-        scaled = p.scaling is not None
-        if isinstance(dyn, DynamicsScore):
-            dyn_args = dyn.kernel_args()
-            widest = dyn.widest
-        else:
-            dyn_args = (0, 0, none1, none1, none1, none1, none1, none1, none1,
-                        np.zeros((1, 2), dtype=np.int64))
-            widest = 1
-        self.out = np.empty(3)
+        self.out = np.empty(OUT_D2 + m)
         self.args = (
-            p.scaling.mean if scaled else none1, p.scaling.std if scaled else none1, scaled,
-            p.search.ct, m, self.idx, np.empty(m), np.empty(p.k), np.empty(w),
-            maha is not None, maha.means if maha is not None else none2,
-            maha.whiten if maha is not None else none3,
-            dyn is not None, *dyn_args, np.empty(widest), np.empty(widest), self.out,
+            scale, p.search.ct,
+            maha.means if isinstance(maha, MahalanobisScore) else np.zeros((1, 1)),
+            maha.whiten if isinstance(maha, MahalanobisScore) else np.zeros((1, 1, 1)),
+            *dyn_args, flags, np.empty(p.k + w + 2 * widest), self.idx, self.out,
         )
         self.radii: list[float] = p.radii.tolist()
         #: Where the detector's own score lands in `out` (centroid: from the distance).
@@ -294,8 +291,10 @@ class Detector:
             refs = self.partition.references
             if score == "combined":
                 p_value = min(1.0, len(BASE_SCORES) * min(refs["centroid"].p_value_one(dist, dist),
-                                           refs["mahalanobis"].p_value_one(out[1], dist),
-                                           refs["dynamics"].p_value_one(out[2], dist)))
+                                           refs["mahalanobis"].p_value_one(
+                                               out[OUT_MAHALANOBIS], dist),
+                                           refs["dynamics"].p_value_one(
+                                               out[OUT_DYNAMICS], dist)))
                 value = _neg_log(p_value)
             else:
                 value = dist if score == "centroid" else out[row.slot]

@@ -22,8 +22,8 @@ __all__ = ["dynamics_rows", "mahalanobis_rows", "nearest_row", "step_row"]
 
 _JIT = {"cache": True, "nogil": True, "boundscheck": False}
 
-#: `step_row` output slots (squared distances and scores, NaN where a score is not asked).
-OUT_D2, OUT_MAHALANOBIS, OUT_DYNAMICS = 0, 1, 2
+#: `step_row` output slots: the scores (NaN where not asked), then the m squared distances.
+OUT_MAHALANOBIS, OUT_DYNAMICS, OUT_D2 = 0, 1, 2
 
 
 @njit(**_JIT)
@@ -44,25 +44,22 @@ def _direct_sq(z: NDArray[np.float64], ct: NDArray[np.float64], acc: NDArray[np.
 @njit(**_JIT)
 def _smallest(acc: NDArray[np.float64], m: int, idx: NDArray[np.int64],
               d2: NDArray[np.float64]) -> None:
-    """The m smallest of acc, smallest first, ties to the lowest index (brute force's order)."""
-    k = acc.shape[0]
-    for i in range(m):
-        best = -1
-        best_v = 0.0
-        for j in range(k):
-            taken = False
-            for q in range(i):
-                if idx[q] == j:
-                    taken = True
-                    break
-            if taken:
-                continue
-            v = acc[j]
-            if best < 0 or v < best_v:
-                best = j
-                best_v = v
-        idx[i] = best
-        d2[i] = best_v
+    """The m smallest of acc, smallest first, ties to the lowest index (brute force's order):
+    one pass, each value inserted after the equal ones already kept."""
+    filled = 0
+    for j in range(acc.shape[0]):
+        v = acc[j]
+        if filled == m and not v < d2[m - 1]:
+            continue
+        q = filled if filled < m else m - 1
+        while q > 0 and v < d2[q - 1]:
+            d2[q] = d2[q - 1]
+            idx[q] = idx[q - 1]
+            q -= 1
+        d2[q] = v
+        idx[q] = j
+        if filled < m:
+            filled += 1
 
 
 @njit(**_JIT)
@@ -102,71 +99,78 @@ def mahalanobis_rows(Z: NDArray[np.float64], cand: NDArray[np.int64], m: int,
 
 
 @njit(**_JIT)
-def _dynamics_row(x: NDArray[np.float64], n_in: int, n: int, in_mean: NDArray[np.float64],
-                  in_std: NDArray[np.float64], out_mean: NDArray[np.float64],
-                  out_std: NDArray[np.float64], residual_std: NDArray[np.float64],
-                  flat_w: NDArray[np.float64], flat_b: NDArray[np.float64],
-                  shapes: NDArray[np.int64], h: NDArray[np.float64],
+def _dynamics_row(x: NDArray[np.float64], params: NDArray[np.float64],
+                  layout: NDArray[np.int64], h: NDArray[np.float64],
                   g: NDArray[np.float64]) -> float:
-    """The residual norm of the forward model: layers of h @ W + b, tanh between them."""
+    """The residual norm of the forward model: layers of h @ W + b, tanh between them.
+
+    `params` and `layout` are `DynamicsScore.kernel_args()`: [in_mean, in_std, out_mean,
+    out_std, residual_std, W_0 (row-major), b_0, W_1, b_1, ...] and [n_in, n, layers,
+    rows_0, cols_0, rows_1, cols_1, ...].
+    """
+    n_in = layout[0]
+    n = layout[1]
+    layers = layout[2]
     for i in range(n_in):
-        h[i] = (x[i] - in_mean[i]) / in_std[i]
-    layers = shapes.shape[0]
-    w_off = 0
-    b_off = 0
+        h[i] = (x[i] - params[i]) / params[n_in + i]
+    off = 2 * n_in + 3 * n
     for layer in range(layers):
-        rows = shapes[layer, 0]
-        cols = shapes[layer, 1]
+        rows = layout[3 + 2 * layer]
+        cols = layout[4 + 2 * layer]
         for c in range(cols):
-            g[c] = h[0] * flat_w[w_off + c]
+            g[c] = h[0] * params[off + c]
         for r in range(1, rows):
             hr = h[r]
-            base = w_off + r * cols
+            base = off + r * cols
             for c in range(cols):
-                g[c] += hr * flat_w[base + c]
+                g[c] += hr * params[base + c]
+        off += rows * cols
         last = layer == layers - 1
         for c in range(cols):
-            v = g[c] + flat_b[b_off + c]
+            v = g[c] + params[off + c]
             h[c] = v if last else math.tanh(v)
-        w_off += rows * cols
-        b_off += cols
+        off += cols
     sq = 0.0
+    o = 2 * n_in
     for c in range(n):
-        target = (x[n_in + c] - x[c] - out_mean[c]) / out_std[c]
-        resid = (target - h[c]) / residual_std[c]
+        target = (x[n_in + c] - x[c] - params[o + c]) / params[o + n + c]
+        resid = (target - h[c]) / params[o + 2 * n + c]
         sq = resid * resid if c == 0 else sq + resid * resid
     return math.sqrt(sq)
 
 
 @njit(**_JIT)
-def dynamics_rows(X: NDArray[np.float64], n_in: int, n: int, in_mean: NDArray[np.float64],
-                  in_std: NDArray[np.float64], out_mean: NDArray[np.float64],
-                  out_std: NDArray[np.float64], residual_std: NDArray[np.float64],
-                  flat_w: NDArray[np.float64], flat_b: NDArray[np.float64],
-                  shapes: NDArray[np.int64], h: NDArray[np.float64], g: NDArray[np.float64],
+def dynamics_rows(X: NDArray[np.float64], params: NDArray[np.float64],
+                  layout: NDArray[np.int64], h: NDArray[np.float64], g: NDArray[np.float64],
                   out: NDArray[np.float64]) -> None:
     for i in range(X.shape[0]):
-        out[i] = _dynamics_row(X[i], n_in, n, in_mean, in_std, out_mean, out_std,
-                               residual_std, flat_w, flat_b, shapes, h, g)
+        out[i] = _dynamics_row(X[i], params, layout, h, g)
 
 
 @njit(**_JIT)
-def step_row(x: NDArray[np.float64], mean: NDArray[np.float64], std: NDArray[np.float64],
-             scaled: bool, ct: NDArray[np.float64], m: int, idx: NDArray[np.int64],
-             d2: NDArray[np.float64], acc: NDArray[np.float64], z: NDArray[np.float64],
-             maha: bool, means: NDArray[np.float64], whiten: NDArray[np.float64],
-             dyn: bool, n_in: int, n: int, in_mean: NDArray[np.float64],
-             in_std: NDArray[np.float64], out_mean: NDArray[np.float64],
-             out_std: NDArray[np.float64], residual_std: NDArray[np.float64],
-             flat_w: NDArray[np.float64], flat_b: NDArray[np.float64],
-             shapes: NDArray[np.int64], h: NDArray[np.float64], g: NDArray[np.float64],
+def step_row(x: NDArray[np.float64], scale: NDArray[np.float64], ct: NDArray[np.float64],
+             means: NDArray[np.float64], whiten: NDArray[np.float64],
+             dyn_params: NDArray[np.float64], dyn_layout: NDArray[np.int64],
+             flags: NDArray[np.int64], work: NDArray[np.float64], idx: NDArray[np.int64],
              out: NDArray[np.float64]) -> None:
-    """One row's scaling, m nearest centroids and the asked base scores, in one call."""
-    for c in range(x.shape[0]):
-        z[c] = (x[c] - mean[c]) / std[c] if scaled else x[c]
-    nearest_row(z, ct, m, idx, d2, acc)
-    out[OUT_D2] = d2[0]
-    out[OUT_MAHALANOBIS] = _mahalanobis_row(z, idx, m, means, whiten) if maha else np.nan
-    out[OUT_DYNAMICS] = (_dynamics_row(x, n_in, n, in_mean, in_std, out_mean, out_std,
-                                       residual_std, flat_w, flat_b, shapes, h, g)
-                         if dyn else np.nan)
+    """One row's scaling, m nearest centroids and the asked base scores, in one call.
+
+    `scale` is (2, width): mean and std; `flags` [m, scaled, mahalanobis, dynamics]; `work`
+    holds k + width + 2 x the widest dynamics layer; `out` (OUT_D2 + m) gets the scores and
+    the m squared distances, `idx` the m nearest.
+    """
+    w, k = ct.shape
+    m = flags[0]
+    acc = work[:k]
+    z = work[k : k + w]
+    for c in range(w):
+        z[c] = (x[c] - scale[0, c]) / scale[1, c] if flags[1] else x[c]
+    nearest_row(z, ct, m, idx, out[OUT_D2 : OUT_D2 + m], acc)
+    out[OUT_MAHALANOBIS] = _mahalanobis_row(z, idx, m, means, whiten) if flags[2] else np.nan
+    if flags[3]:
+        half = (work.shape[0] - k - w) // 2
+        h = work[k + w : k + w + half]
+        g = work[k + w + half : k + w + 2 * half]
+        out[OUT_DYNAMICS] = _dynamics_row(x, dyn_params, dyn_layout, h, g)
+    else:
+        out[OUT_DYNAMICS] = np.nan

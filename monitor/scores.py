@@ -28,6 +28,7 @@ import math
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
+from itertools import pairwise
 from typing import Any, ClassVar
 
 import numpy as np
@@ -223,7 +224,16 @@ class DynamicsScore(ScoreModel):
         ):
             raise PartitionError("dynamics model output does not match the state dimension")
         self.weights = [np.ascontiguousarray(wt, dtype=np.float64) for wt in self.weights]
-        self._kernel_args: tuple[Any, ...] | None = None
+        # The compiled forward pass trusts these shapes: a stored model must agree with itself.
+        n_in, n = self.weights[0].shape[0], self.state_dim
+        chained = all(a.shape[1] == b.shape[0] for a, b in pairwise(self.weights))
+        biased = all(np.shape(b) == (wt.shape[1],)
+                     for wt, b in zip(self.weights, self.biases, strict=True))
+        sizes = [np.shape(self.in_mean), np.shape(self.in_std), np.shape(self.out_mean),
+                 np.shape(self.out_std)]
+        if not (chained and biased and sizes == [(n_in,), (n_in,), (n,), (n,)]):
+            raise PartitionError("dynamics model layers, biases and standardisers disagree")
+        self._kernel_args: tuple[NDArray[np.float64], NDArray[np.int64]] | None = None
 
     @property
     def n_inputs(self) -> int:
@@ -239,16 +249,22 @@ class DynamicsScore(ScoreModel):
                 h = np.tanh(h)
         return h[:, 0, :]
 
-    def kernel_args(self) -> tuple[Any, ...]:
-        """The model as `monitor.kernels` takes it, every layer in one flat array."""
+    def kernel_args(self) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+        """The model as `monitor.kernels` takes it: (params, layout), every array in one.
+
+        params: in_mean, in_std, out_mean, out_std, residual_std, then each layer's weights
+        (row-major) and biases; layout: n_in, n, layers, then each layer's (rows, cols).
+        """
         if self._kernel_args is None:
-            f64 = [np.ascontiguousarray(a, dtype=np.float64) for a in (
-                self.in_mean, self.in_std, self.out_mean, self.out_std, self.residual_std)]
+            parts = [self.in_mean, self.in_std, self.out_mean, self.out_std, self.residual_std]
+            for wt, b in zip(self.weights, self.biases, strict=True):
+                parts += [wt.ravel(), b]
+            layout = [self.n_inputs, self.state_dim, len(self.weights)]
+            for wt in self.weights:
+                layout += list(wt.shape)
             self._kernel_args = (
-                self.n_inputs, self.state_dim, *f64,
-                np.concatenate([wt.ravel() for wt in self.weights]),
-                np.concatenate([np.asarray(b, dtype=np.float64).ravel() for b in self.biases]),
-                np.array([wt.shape for wt in self.weights], dtype=np.int64))
+                np.concatenate([np.asarray(a, dtype=np.float64).ravel() for a in parts]),
+                np.array(layout, dtype=np.int64))
         return self._kernel_args
 
     @property
