@@ -90,6 +90,16 @@ class Observer:
         default_factory=list)
     #: Global steps whose transition was adversarial (from the ground truth).
     attacked_steps: set[int] = field(default_factory=set)
+    #: Wall-clock arrival of the first and the last score (the stepping rate's interval).
+    first_score_at: float | None = None
+    last_score_at: float | None = None
+
+    def steps_per_s(self) -> float | None:
+        """Steps of the running loop per second: scores after the first one, over the time
+        from the first score to the last (node and env start-up are not in it)."""
+        if self.first_score_at is None or self.last_score_at is None or self.scores < 2:
+            return None
+        return (self.scores - 1) / max(self.last_score_at - self.first_score_at, 1e-9)
 
     def record(self, episode: int) -> EpisodeRecord:
         if episode not in self.episodes:
@@ -105,6 +115,9 @@ class Observer:
             return
         if isinstance(message, Score):
             self.scores += 1
+            if self.first_score_at is None:
+                self.first_score_at = delivery.received_at
+            self.last_score_at = delivery.received_at
             evidence = -math.log(message.p_value) if message.p_value else 0.0
             self.stream.append((message.global_step, message.distance, message.paper_threshold,
                                 evidence, message.statistic or 0.0, message.threshold,
@@ -292,12 +305,16 @@ def run_demo(settings: DemoSettings, out: TextIO = sys.stdout,
     finally:
         _stop_children(children)
         signal.signal(signal.SIGTERM, previous_handler)
-    steps = sum(e.steps for e in observer.episodes.values())
+    rate = observer.steps_per_s()
+    stepping = (observer.last_score_at - observer.first_score_at
+                if observer.first_score_at is not None and observer.last_score_at is not None
+                else None)
     timings = {
         "startup": round(t_ready - t0, 3),
         "run": round(t_done - t_ready, 3),
+        "stepping": None if stepping is None else round(stepping, 3),
         "total": round(time.monotonic() - t0, 3),
-        "steps_per_s": round(steps / max(t_done - t_ready, 1e-9), 1),
+        "steps_per_s": None if rate is None else round(rate, 1),
     }
     summary = summarize(observer, settings, partition.partition_id, timings, detector)
     if plot_path is not None:
@@ -353,8 +370,9 @@ def print_summary(summary: dict[str, Any], out: TextIO = sys.stdout) -> None:
     print(f"  transitions / scores      {summary['transitions_sent']} / "
           f"{summary['scores_received']}", file=out)
     t = summary["timings_s"]
-    print(f"  time                      startup {t['startup']} s, run {t['run']} s, "
-          f"total {t['total']} s ({t['steps_per_s']} steps/s)", file=out)
+    print(f"  time                      startup {t['startup']} s, run {t['run']} s "
+          f"(stepping {show(t['stepping'])} s: {show(t['steps_per_s'])} steps/s), "
+          f"total {t['total']} s", file=out)
     for error in summary["errors"]:
         print(f"  error: {error}", file=out)
 

@@ -209,6 +209,11 @@ def test_demo_detects_attack_halts_agent_and_leaves_no_process(tmp_path: Path) -
     assert summary["halted"] is True
     assert summary["first_alarm_step"] >= summary["attack_start_step"]
     assert summary["transitions_sent"] == summary["scores_received"]
+    # The stepping rate is over the run's own loop: node and env start-up are outside it.
+    t = summary["timings_s"]
+    assert 0 < t["stepping"] < t["run"]
+    rate = (summary["scores_received"] - 1) / t["stepping"]
+    assert abs(t["steps_per_s"] - rate) <= 0.01 * rate
     assert not summary["errors"]
     leftover = subprocess.run(["pgrep", "-f", "--", f"--run-id {run_id} "],
                               capture_output=True, text=True, check=False)
