@@ -1,6 +1,6 @@
 """rlguard wire protocol: message models, the msgpack codec, key expressions, errors."""
 
-from protocol.codec import decode, decode_as, encode
+from protocol.codec import decode, decode_as, encode, encode_fields
 from protocol.errors import ProtocolError, RecordFileError, RlguardError
 from protocol.keys import Keys, run_id_of
 from protocol.messages import (
@@ -42,5 +42,6 @@ __all__ = [
     "decode",
     "decode_as",
     "encode",
+    "encode_fields",
     "run_id_of",
 ]

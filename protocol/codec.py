@@ -3,14 +3,21 @@
 Transitions are validated by the model too: pydantic-core checks one in ~7 us, less than the
 same checks written in Python (~9 us, measured); what costs per transition is elsewhere, and
 many transitions travel as one `TransitionBlock` whose columns are numpy views of its bytes.
+
+`encode_fields` writes the bytes `encode` writes for a model, from field values, without
+building the model (~2 us instead of ~10): for a node's own hot-path output whose values its
+own code guarantees valid (a monitor's verdict per transition). Receivers validate as always.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import msgpack
 from pydantic import ValidationError
+from pydantic_core import PydanticUndefined
 
 from protocol.errors import ProtocolError
 from protocol.messages import MESSAGE_TYPES, SCHEMA_VERSION, EpisodeStart, Message, Transition
@@ -22,6 +29,44 @@ _M = TypeVar("_M", bound=Message)
 def encode(message: Message) -> bytes:
     """Serialise a message to msgpack bytes."""
     return msgpack.packb(message.model_dump(mode="python"), use_bin_type=True)
+
+
+@dataclass(frozen=True)
+class _Fields:
+    """A model's fields in `model_dump` order: defaults, factories, the names required."""
+
+    defaults: dict[str, Any]
+    factories: tuple[tuple[str, Callable[[], Any]], ...]
+    required: frozenset[str]
+
+
+_FIELDS: dict[type[Message], _Fields] = {}
+
+
+def _fields_of(model: type[Message]) -> _Fields:
+    info = model.model_fields
+    return _FIELDS.setdefault(model, _Fields(
+        {name: None if f.default is PydanticUndefined else f.default for name, f in info.items()},
+        tuple((name, f.default_factory) for name, f in info.items()  # type: ignore[misc]
+              if f.default_factory is not None),
+        frozenset(name for name, f in info.items() if f.is_required())))
+
+
+def encode_fields(model: type[Message], **fields: Any) -> bytes:
+    """`encode(model(**fields))` without the model: the same bytes, for values the caller
+    guarantees valid (plain ints, finite floats, strings within their limits)."""
+    spec = _FIELDS.get(model) or _fields_of(model)
+    out = spec.defaults.copy()
+    out.update(fields)  # keys keep the model's order
+    if len(out) != len(spec.defaults) or not spec.required <= fields.keys():
+        unknown = sorted(fields.keys() - spec.defaults.keys())
+        missing = sorted(spec.required - fields.keys())
+        msg = f"{model.__name__}: unknown fields {unknown}, missing fields {missing}"
+        raise TypeError(msg)
+    for name, factory in spec.factories:
+        if name not in fields:
+            out[name] = factory()
+    return msgpack.packb(out, use_bin_type=True)
 
 
 def _unpack(payload: bytes) -> tuple[dict[str, Any], str]:

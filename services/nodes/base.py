@@ -8,7 +8,7 @@ import threading
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import ClassVar
+from typing import Any, ClassVar
 
 from pydantic import ValidationError
 
@@ -22,6 +22,7 @@ from protocol import (
     Transition,
     TransitionBlock,
     decode,
+    encode_fields,
     run_id_of,
 )
 from services.bus import Bus, Delivery
@@ -87,6 +88,12 @@ class Node(ABC):
 
     def publish(self, key: str, message: Message) -> None:
         self.bus.publish(key, message)
+        self.stats.published += 1
+
+    def publish_fields(self, key: str, model: type[Message], **fields: Any) -> None:
+        """Publish `model(**fields)` without building it (`protocol.codec.encode_fields`):
+        for hot-path output whose values this node's own code guarantees valid."""
+        self.bus.publish_raw(key, encode_fields(model, **fields))
         self.stats.published += 1
 
     def run(self, stop: threading.Event | None = None) -> NodeStats:

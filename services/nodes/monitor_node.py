@@ -179,33 +179,21 @@ class MonitorNode(Node):
         row = self.layout.row(transition.s, transition.a, transition.s_next, transition.r)
         stream = self._stream_for(run_id)
         stream.enter(transition.episode)
-        verdict = stream.score_one(row)
+        v = stream.score_one(row)
         keys = self._keys(run_id)
-        score = Score(
-            run_id=run_id,
-            episode=transition.episode,
-            step=transition.step,
-            global_step=transition.global_step,
-            distance=verdict.distance,
-            nearest_cluster=verdict.nearest,
-            threshold=verdict.threshold,
-            alarm=verdict.alarm,
-            rule=self.detector.name,
-            paper_threshold=verdict.radius,
-            paper_alarm=verdict.paper_alarm,
-            partition_id=self.partition.partition_id,
-            statistic=verdict.statistic,
-            score=verdict.score,
-            p_value=verdict.p_value,
-            warning=self._pending_warning(run_id),
-        )
-        self.publish(keys.score, score)
+        # Every value is the detector's (finite, checked) or the validated transition's.
+        common = {"run_id": run_id, "episode": transition.episode, "step": transition.step,
+                  "global_step": transition.global_step, "distance": v.distance,
+                  "threshold": v.threshold, "rule": self.detector.name,
+                  "partition_id": self.partition.partition_id, "statistic": v.statistic}
+        self.publish_fields(keys.score, Score, **common, nearest_cluster=v.nearest,
+                            alarm=v.alarm, paper_threshold=v.radius, paper_alarm=v.paper_alarm,
+                            score=v.score, p_value=v.p_value,
+                            warning=self._pending_warning(run_id))
         self.scored[run_id] += 1
-        if verdict.alarm:
+        if v.alarm:
             self.alarms[run_id] += 1
-            fields = {name: getattr(score, name) for name in Alarm.model_fields
-                      if name not in ("kind", "timestamp")}
-            self.publish(keys.alarm, Alarm(**fields))
+            self.publish_fields(keys.alarm, Alarm, **common)
 
     def _score_block(self, run_id: str, block: TransitionBlock) -> None:
         """Every row in one call; the rule row by row, in order, per lane."""

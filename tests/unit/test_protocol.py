@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import time
 
 import msgpack
 import numpy as np
@@ -29,6 +30,7 @@ from protocol import (
     decode,
     decode_as,
     encode,
+    encode_fields,
     run_id_of,
 )
 from protocol.messages import MESSAGE_TYPES
@@ -220,6 +222,30 @@ def _packed(fields: dict[str, object]) -> bytes:
 def test_round_trip_every_kind(message: object) -> None:
     """decode(encode(m)) == m for every message kind."""
     assert decode(encode(message)) == message  # type: ignore[arg-type]
+
+
+@settings(max_examples=300, deadline=None)
+@given(messages)
+def test_encode_fields_writes_the_models_bytes(message: object) -> None:
+    """encode_fields(type(m), **fields of m) == encode(m), byte for byte, for every kind; with
+    the defaults left out too (the factory's timestamp aside)."""
+    model = type(message)
+    fields = {name: getattr(message, name) for name in model.model_fields}
+    assert encode_fields(model, **fields) == encode(message)  # type: ignore[arg-type]
+    given_only = {k: v for k, v in fields.items()
+                  if k == "timestamp" or v != model.model_fields[k].default}
+    assert encode_fields(model, **given_only) == encode(message)  # type: ignore[arg-type]
+
+
+def test_encode_fields_rejects_unknown_and_missing_fields() -> None:
+    fields = {"run_id": "r", "episode": 0, "step": 0, "action": 1}
+    sent = decode(encode_fields(Action, **fields))
+    assert sent == Action(**fields, timestamp=sent.timestamp)
+    assert abs(sent.timestamp - time.time()) < 60  # the factory's own timestamp
+    with pytest.raises(TypeError, match=r"unknown fields \['actoin'\]"):
+        encode_fields(Action, run_id="r", episode=0, step=0, action=1, actoin=2)
+    with pytest.raises(TypeError, match=r"missing fields \['action'\]"):
+        encode_fields(Action, run_id="r", episode=0, step=0)
 
 
 @pytest.mark.parametrize("kind", sorted(MESSAGE_TYPES))
