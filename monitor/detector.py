@@ -279,28 +279,37 @@ class Detector:
         """Distance, radius, score and p-value of checked rows (no rule, no state)."""
         return step_scores(self.partition, X, (self.spec.score,))[self.spec.score]
 
-    def step_one(self, x: NDArray[np.float64]) -> tuple[float, int, float, float, float]:
-        """(distance, nearest, radius, score, p-value) of one checked row: `step_scores`'s
-        values for it, bit for bit, from one compiled call and plain floats."""
+    def step_one(self, x: ArrayLike) -> tuple[float, int, float, float, float]:
+        """(distance, nearest, radius, score, p-value) of one row: `step_scores`'s values for
+        it, bit for bit, from one compiled call and plain floats.
+
+        A float64 row of the right width goes to the kernel unchecked: a NaN or inf in it
+        makes the distance non-finite, and the row is then checked and reported as any."""
         row = self._row
-        if row is not None:
-            out = row.run(x)
-            dist = math.sqrt(out[OUT_D2])
-            j = int(row.idx[0])
-            score = self.spec.score
-            refs = self.partition.references
-            if score == "combined":
-                p_value = min(1.0, len(BASE_SCORES) * min(refs["centroid"].p_value_one(dist, dist),
-                                           refs["mahalanobis"].p_value_one(
-                                               out[OUT_MAHALANOBIS], dist),
-                                           refs["dynamics"].p_value_one(
-                                               out[OUT_DYNAMICS], dist)))
-                value = _neg_log(p_value)
-            else:
-                value = dist if score == "centroid" else out[row.slot]
-                p_value = refs[score].p_value_one(value, dist)
-            if math.isfinite(dist) and math.isfinite(value):
-                return dist, j, row.radii[j], value, p_value
+        if (row is None or type(x) is not np.ndarray or x.dtype != np.float64
+                or x.shape != (self.width,)):
+            return self._step_one_array(self.check(x, 1))
+        out = row.run(x)
+        dist = math.sqrt(out[OUT_D2])
+        score = self.spec.score
+        refs = self.partition.references
+        if score == "combined":
+            maha, dyn = out[OUT_MAHALANOBIS], out[OUT_DYNAMICS]
+            if not math.isfinite(dist + maha + dyn):
+                return self._step_one_array(self.check(x, 1))
+            p_value = min(1.0, len(BASE_SCORES) * min(refs["centroid"].p_value_one(dist, dist),
+                                                      refs["mahalanobis"].p_value_one(maha, dist),
+                                                      refs["dynamics"].p_value_one(dyn, dist)))
+            value = _neg_log(p_value)
+        else:
+            value = dist if score == "centroid" else out[row.slot]
+            if not math.isfinite(dist + value):
+                return self._step_one_array(self.check(x, 1))
+            p_value = refs[score].p_value_one(value, dist)
+        j = int(row.idx[0])
+        return dist, j, row.radii[j], value, p_value
+
+    def _step_one_array(self, x: NDArray[np.float64]) -> tuple[float, int, float, float, float]:
         steps = self.step_scores(x[None, :])  # raises on overflow, as for any batch
         return (float(steps.distance[0]), int(steps.nearest[0]), float(steps.radius[0]),
                 float(steps.score[0]), float(steps.p_value[0]))
@@ -358,7 +367,7 @@ class DetectorStream:
 
     def score_one(self, x: ArrayLike) -> Verdict:
         d = self.detector
-        dist, nearest, radius, score, p_value = d.step_one(d.check(x, 1))
+        dist, nearest, radius, score, p_value = d.step_one(x)
         if self.rule.reads_evidence:
             value = score if d.spec.score == "combined" else _neg_log(p_value)
         else:
