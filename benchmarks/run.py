@@ -331,35 +331,51 @@ def bench_scaleout(records: list[Record], endpoint: str, bus: Bus, n: int, lanes
     return lost
 
 
-def bench_bus(records: list[Record], n: int, pings: int, batched: int, lanes: int) -> int:
+def bench_bus(records: list[Record], n: int, pings: int, batched: int, lanes: int,
+              repeats: int) -> int:
+    """The raw echo and the monitor up together, measured in turn `repeats` times: each
+    figure is the best of its runs (the least disturbed, as `best_time`; the machine is
+    shared and its load moves within seconds)."""
     partition = Partition.load(shipped_partition(DOMAIN))
     path = str(shipped_partition(DOMAIN))
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     client = BusSettings(mode="client", connect=[endpoint])
     lost_total = 0
     with Bus(BusSettings(mode="router", listen=[endpoint], connect=[])), Bus(client) as bus:
-        for label, target in (("raw_echo", _raw_echo), ("monitor", _monitor)):
-            run_id = f"bench-{label.replace('_', '-')}"
-            keys = Keys(run_id)
-            args = (endpoint, run_id) if target is _raw_echo else (endpoint, run_id, path)
-            node = Served(target, *args)
-            bus.subscribe(keys.score, label)
-            bus.prepare(keys.perceived_stream, keys.control("monitor"))
-            if bus.await_nodes(run_id, ["monitor"], timeout_s=60):
-                msg = f"{label}: the node did not come up"
-                raise RuntimeError(msg)
-            bus.await_subscribers(keys.perceived_stream, timeout_s=20)
-            payloads = stream_payloads(partition, run_id, n)
-            try:
-                rate, rtts, lost = throughput_and_rtt(bus, keys.perceived_stream, payloads,
-                                                      pings, label)
-            finally:
-                node.stop(bus, run_id)
+        served: dict[str, tuple[Served, Keys, list[bytes]]] = {}
+        try:
+            for label, target in (("raw_echo", _raw_echo), ("monitor", _monitor)):
+                run_id = f"bench-{label.replace('_', '-')}"
+                keys = Keys(run_id)
+                args = (endpoint, run_id) if target is _raw_echo else (endpoint, run_id, path)
+                served[label] = (Served(target, *args), keys,
+                                 stream_payloads(partition, run_id, n))
+                bus.subscribe(keys.score, label)
+                bus.prepare(keys.perceived_stream, keys.control("monitor"))
+                if bus.await_nodes(run_id, ["monitor"], timeout_s=60):
+                    msg = f"{label}: the node did not come up"
+                    raise RuntimeError(msg)
+                bus.await_subscribers(keys.perceived_stream, timeout_s=20)
+            best: dict[str, list[float]] = {}
+            for _ in range(repeats):
+                for label, (_, keys, payloads) in served.items():
+                    rate, rtts, lost = throughput_and_rtt(bus, keys.perceived_stream,
+                                                          payloads, pings, label)
+                    lost_total += lost
+                    figures = [rate, float(np.median(rtts)), float(np.percentile(rtts, 99))]
+                    old = best.get(label)
+                    best[label] = figures if old is None else [
+                        max(figures[0], old[0]), min(figures[1], old[1]),
+                        min(figures[2], old[2])]
+        finally:
+            for node, keys, _ in served.values():
+                node.stop(bus, keys.run_id)
                 bus.release(keys.perceived_stream)
-            lost_total += lost
+        for label, (rate, p50, p99) in best.items():
             record(records, f"{label}_per_s", rate, "transitions/s")
-            record(records, f"{label}_rtt_p50_us", float(np.median(rtts)), "us")
-            record(records, f"{label}_rtt_p99_us", float(np.percentile(rtts, 99)), "us")
+            record(records, f"{label}_rtt_p50_us", p50, "us")
+            record(records, f"{label}_rtt_p99_us", p99, "us")
+        record(records, "bus_repeats", repeats, "runs")
         lost_total += bench_batched(records, endpoint, bus, batched, lanes)
         lost_total += bench_scaleout(records, endpoint, bus, batched, lanes, runs=8)
     return lost_total
@@ -414,6 +430,8 @@ def main() -> int:
     parser.add_argument("--pings", type=int, default=500)
     parser.add_argument("--batched", type=int, default=64_000, help="rows sent in blocks")
     parser.add_argument("--block-rows", type=int, default=64)
+    parser.add_argument("--repeats", type=int, default=3,
+                        help="turns of the raw echo and the monitor; the best of each is kept")
     parser.add_argument("--rows", type=int, default=25_000)
     parser.add_argument("--single", type=int, default=2000)
     parser.add_argument("--fit-iter", type=int, default=100)
@@ -429,7 +447,8 @@ def main() -> int:
     if "fit" not in args.skip:
         bench_fit(records, args.rows, 1024, args.fit_iter)
     if "bus" not in args.skip:
-        lost = bench_bus(records, args.transitions, args.pings, args.batched, args.block_rows)
+        lost = bench_bus(records, args.transitions, args.pings, args.batched, args.block_rows,
+                         args.repeats)
         record(records, "lost", lost, "transitions")
     if "demo" not in args.skip:
         bench_demo(records)

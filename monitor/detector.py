@@ -314,6 +314,19 @@ class Detector:
         return (float(steps.distance[0]), int(steps.nearest[0]), float(steps.radius[0]),
                 float(steps.score[0]), float(steps.p_value[0]))
 
+    def warm_up(self) -> None:
+        """Load the compiled kernels now (~0.4 s from numba's cache, seconds on a first run
+        on this machine), not at the first transition: a row at a centroid, alone and as a
+        batch of two. (A detector without its models raises at its first row instead.)"""
+        if self._row is None:
+            return
+        c = self.partition.centroids[:2]
+        X = c if self.partition.scaling is None else self.partition.scaling.std * c + \
+            self.partition.scaling.mean
+        self.step_one(np.ascontiguousarray(X[0]))
+        if len(X) == 2:
+            self.step_scores(X)
+
     # -- batch and stream -------------------------------------------------------------------
 
     def score_episodes(self, X: ArrayLike, episodes: ArrayLike) -> BatchVerdict:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import logging
 import queue
 import threading
@@ -100,6 +101,10 @@ class Node(ABC):
         """Loop until finished, `stop` is set, or nothing arrives for the idle timeout."""
         try:
             self.start()
+            # What start-up built (modules, models, partitions) lives as long as the node:
+            # moved out of the collector's generations, so no collection scans it again
+            # (full collections of it took milliseconds, in the middle of a transition).
+            gc.freeze()
             self._loop(stop)
         finally:
             self.stop()

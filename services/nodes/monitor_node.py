@@ -65,6 +65,7 @@ class MonitorNode(Node):
         self.partition = partition
         self.layout = partition.layout
         self.detector = Detector(partition, settings.detector)  # fails now if not calibrated
+        self.detector.warm_up()  # compiled kernels loaded before the node announces itself
         # One BLAS thread: a (64 x 1024) product gains nothing from more, and idle BLAS threads
         # spin against the node's own on a shared machine.
         threadpool_limits(limits=1, user_api="blas")
