@@ -274,9 +274,15 @@ def run_demo(settings: DemoSettings, out: TextIO = sys.stdout,
                 _node_command("env", settings, port, partition_path, detector),
                 stdout=subprocess.DEVNULL)
             deadline = t_ready + settings.timeout_s
+            next_check = 0.0
             while time.monotonic() < deadline:
                 with contextlib.suppress(queue.Empty):
                     observer.take(bus.inbox.get(timeout=0.05))
+                # This process is also the router: its bookkeeping runs every 50 ms, not on
+                # every message, to leave the CPU to the nodes' loop.
+                if time.monotonic() < next_check:
+                    continue
+                next_check = time.monotonic() + 0.05
                 for line in observer.lines_ready():
                     print(line, file=out, flush=True)
                 _check_children(children)

@@ -111,6 +111,8 @@ class Node(ABC):
         return self.stats
 
     def _report_losses(self) -> None:
+        if self.bus.losses.empty():  # the usual case, without raising queue.Empty
+            return
         while True:
             try:
                 loss = self.bus.losses.get_nowait()
