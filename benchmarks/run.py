@@ -4,7 +4,9 @@ Scoring (the shipped Acrobot partition, k = 1024, width 14) against scikit-learn
 `KMeans.predict`; k-means fitting (k = 1024 on 25k x 14) against scikit-learn's float64 fit;
 the bus on loopback: a raw echo (bytes republished undecoded, the bus's limit in Python), the
 monitor one message per transition, the monitor on batches of transitions in one and two
-processes; the gated demo. `lost` is published minus scored over every throughput run.
+processes; the gated demo (steps/s as the demo itself reports it: over its running loop). `lost`
+is published minus scored over every throughput run. The raw echo and the monitor are measured
+in turns, best of `--repeats` each.
 
 Run: `.venv/bin/python benchmarks/run.py --json bench.json [--transitions 5000]`.
 Writes a flat list of {name, value, unit} and prints the ratios the targets are stated in.
@@ -114,20 +116,19 @@ def _bench_scoring(records: list[Record], rows: int, single: int, KMeans: type) 
     few_x = X[:single]
     t_one = best_time(lambda: [paper.score_one(x) for x in few_x])
     record(records, "score_one_us", t_one / single * 1e6, "us")
-    for domain in (DOMAIN, "cartpole"):
+    for domain in ("acrobot", "cartpole", "mountaincar", "grid"):
         part = partition if domain == DOMAIN else Partition.load(shipped_partition(domain))
-        stream = Detector(part).stream()
+        stream = Detector(part).stream()  # the deployed detector, as the monitor runs it
         stream.reset(0)
         xs = clean_like_rows(part, single, seed=1)
         t_det = best_time(lambda s=stream, xs=xs: [s.score_one(x) for x in xs])
-        suffix = "" if domain == DOMAIN else f"_{domain}"
-        record(records, f"detector_score_one_us{suffix}", t_det / single * 1e6, "us")
+        record(records, f"deployed_step_us_{domain}", t_det / single * 1e6, "us")
         det = Detector(part)
         batch = clean_like_rows(part, rows, seed=2)
         episodes = np.repeat(np.arange(rows // 500 + 1), 500)[:rows]
         t_det_batch = best_time(lambda d=det, b=batch, e=episodes: d.score_episodes(b, e),
                                 repeats=2)
-        record(records, f"detector_score_batch_per_s{suffix}", rows / t_det_batch, "rows/s")
+        record(records, f"deployed_batch_per_s_{domain}", rows / t_det_batch, "rows/s")
 
 
 def bench_fit(records: list[Record], rows: int, k: int, max_iter: int) -> None:
@@ -386,9 +387,12 @@ def bench_demo(records: list[Record]) -> None:
 
     from services.demo import run_demo
 
-    summary = run_demo(DemoSettings(domain=DOMAIN, clean_episodes=2, attack_episodes=1),
+    summary = run_demo(DemoSettings(domain=DOMAIN, clean_episodes=6, attack_episodes=1),
                        out=io.StringIO())
+    # The demo's own figure: scores after the first over the time from the first to the last.
     record(records, "demo_steps_per_s", summary["timings_s"]["steps_per_s"], "steps/s")
+    record(records, "demo_steps", summary["scores_received"], "steps")
+    record(records, "demo_startup_s", summary["timings_s"]["startup"], "s")
 
 
 # -- report -----------------------------------------------------------------------------------

@@ -98,53 +98,71 @@ def mahalanobis_rows(Z: NDArray[np.float64], cand: NDArray[np.int64], m: int,
         out[i] = _mahalanobis_row(Z[i], cand[i], m, means, whiten)
 
 
+#: Rows the dynamics kernel takes at a time: its inner loops run across them (SIMD), each
+#: row's own operations staying in the order a single row has.
+DYNAMICS_BLOCK = 32
+
+
 @njit(**_JIT)
-def _dynamics_row(x: NDArray[np.float64], params: NDArray[np.float64],
-                  layout: NDArray[np.int64], h: NDArray[np.float64],
-                  g: NDArray[np.float64]) -> float:
-    """The residual norm of the forward model: layers of h @ W + b, tanh between them.
+def _dynamics_block(X: NDArray[np.float64], start: int, count: int,
+                    params: NDArray[np.float64], layout: NDArray[np.int64],
+                    H: NDArray[np.float64], G: NDArray[np.float64],
+                    out: NDArray[np.float64]) -> None:
+    """The residual norm of the forward model for rows start..start+count of X: layers of
+    h @ W + b, tanh between them. H and G are (widest layer, >= count) work arrays.
 
     `params` and `layout` are `DynamicsScore.kernel_args()`: [in_mean, in_std, out_mean,
     out_std, residual_std, W_0 (row-major), b_0, W_1, b_1, ...] and [n_in, n, layers,
-    rows_0, cols_0, rows_1, cols_1, ...].
+    rows_0, cols_0, rows_1, cols_1, ...]. For each row: h_c = sum_r h_r W_rc summed from
+    r = 0 up, then + b_c, then tanh (not after the last layer).
     """
     n_in = layout[0]
     n = layout[1]
     layers = layout[2]
     for i in range(n_in):
-        h[i] = (x[i] - params[i]) / params[n_in + i]
+        mean = params[i]
+        std = params[n_in + i]
+        for b in range(count):
+            H[i, b] = (X[start + b, i] - mean) / std
     off = 2 * n_in + 3 * n
     for layer in range(layers):
         rows = layout[3 + 2 * layer]
         cols = layout[4 + 2 * layer]
         for c in range(cols):
-            g[c] = h[0] * params[off + c]
-        for r in range(1, rows):
-            hr = h[r]
-            base = off + r * cols
-            for c in range(cols):
-                g[c] += hr * params[base + c]
+            w0 = params[off + c]
+            for b in range(count):
+                G[c, b] = H[0, b] * w0
+            for r in range(1, rows):
+                w = params[off + r * cols + c]
+                for b in range(count):
+                    G[c, b] += H[r, b] * w
         off += rows * cols
         last = layer == layers - 1
         for c in range(cols):
-            v = g[c] + params[off + c]
-            h[c] = v if last else math.tanh(v)
+            bias = params[off + c]
+            for b in range(count):
+                v = G[c, b] + bias
+                H[c, b] = v if last else math.tanh(v)
         off += cols
-    sq = 0.0
     o = 2 * n_in
-    for c in range(n):
-        target = (x[n_in + c] - x[c] - params[o + c]) / params[o + n + c]
-        resid = (target - h[c]) / params[o + 2 * n + c]
-        sq = resid * resid if c == 0 else sq + resid * resid
-    return math.sqrt(sq)
+    for b in range(count):
+        x = X[start + b]
+        sq = 0.0
+        for c in range(n):
+            target = (x[n_in + c] - x[c] - params[o + c]) / params[o + n + c]
+            resid = (target - H[c, b]) / params[o + 2 * n + c]
+            sq = resid * resid if c == 0 else sq + resid * resid
+        out[start + b] = math.sqrt(sq)
 
 
 @njit(**_JIT)
 def dynamics_rows(X: NDArray[np.float64], params: NDArray[np.float64],
-                  layout: NDArray[np.int64], h: NDArray[np.float64], g: NDArray[np.float64],
+                  layout: NDArray[np.int64], H: NDArray[np.float64], G: NDArray[np.float64],
                   out: NDArray[np.float64]) -> None:
-    for i in range(X.shape[0]):
-        out[i] = _dynamics_row(X[i], params, layout, h, g)
+    """`_dynamics_block` over every row, DYNAMICS_BLOCK at a time (H, G: (widest, block))."""
+    block = H.shape[1]
+    for start in range(0, X.shape[0], block):
+        _dynamics_block(X, start, min(block, X.shape[0] - start), params, layout, H, G, out)
 
 
 @njit(**_JIT)
@@ -169,8 +187,9 @@ def step_row(x: NDArray[np.float64], scale: NDArray[np.float64], ct: NDArray[np.
     out[OUT_MAHALANOBIS] = _mahalanobis_row(z, idx, m, means, whiten) if flags[2] else np.nan
     if flags[3]:
         half = (work.shape[0] - k - w) // 2
-        h = work[k + w : k + w + half]
-        g = work[k + w + half : k + w + 2 * half]
-        out[OUT_DYNAMICS] = _dynamics_row(x, dyn_params, dyn_layout, h, g)
+        H = work[k + w : k + w + half].reshape((half, 1))
+        G = work[k + w + half : k + w + 2 * half].reshape((half, 1))
+        _dynamics_block(x.reshape((1, w)), 0, 1, dyn_params, dyn_layout, H, G,
+                        out[OUT_DYNAMICS : OUT_DYNAMICS + 1])
     else:
         out[OUT_DYNAMICS] = np.nan

@@ -36,7 +36,7 @@ from numpy.typing import NDArray
 
 from monitor.errors import PartitionError
 from monitor.features import TransitionLayout
-from monitor.kernels import dynamics_rows, mahalanobis_rows
+from monitor.kernels import DYNAMICS_BLOCK, dynamics_rows, mahalanobis_rows
 from monitor.nearest import CentroidSearch
 
 __all__ = [
@@ -274,8 +274,9 @@ class DynamicsScore(ScoreModel):
 
     def score(self, batch: ScoringBatch) -> NDArray[np.float64]:
         out = np.empty(len(batch.X), dtype=np.float64)
-        dynamics_rows(np.ascontiguousarray(batch.X), *self.kernel_args(),
-                      np.empty(self.widest), np.empty(self.widest), out)
+        block = (self.widest, DYNAMICS_BLOCK)
+        dynamics_rows(np.ascontiguousarray(batch.X), *self.kernel_args(), np.empty(block),
+                      np.empty(block), out)
         return out
 
     def params(self) -> dict[str, Any]:
