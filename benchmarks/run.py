@@ -257,8 +257,10 @@ def throughput_and_rtt(bus: Bus, key: str, payloads: list[bytes], pings: int, ch
     return rate, np.asarray(rtts), lost
 
 
-def bench_batched(records: list[Record], endpoint: str, bus: Bus, n: int, lanes: int) -> int:
-    """The monitor on blocks of `lanes` transitions: rows scored per second, rows lost."""
+def bench_batched(records: list[Record], endpoint: str, bus: Bus, n: int, lanes: int,
+                  repeats: int) -> int:
+    """The monitor on blocks of `lanes` transitions: rows scored per second (the best of
+    `repeats` turns), rows lost."""
     partition = Partition.load(shipped_partition(DOMAIN))
     run_id = "bench-batched"
     keys = Keys(run_id)
@@ -269,18 +271,21 @@ def bench_batched(records: list[Record], endpoint: str, bus: Bus, n: int, lanes:
         raise RuntimeError("batched: the monitor did not come up")
     bus.await_subscribers(keys.perceived_stream, timeout_s=20)
     payloads = block_payloads(partition, run_id, n, lanes)
+    rate, lost = 0.0, 0
     try:
-        t0 = time.perf_counter()
-        for payload in payloads:
-            bus.publish_raw(keys.perceived_stream, payload)
-        got = drain(bus, len(payloads) * lanes, timeout_s=10, channel="batched", rows=lanes)
-        rate = got / (time.perf_counter() - t0)
+        for _ in range(repeats):  # the best turn, as for its raw echo baseline
+            t0 = time.perf_counter()
+            for payload in payloads:
+                bus.publish_raw(keys.perceived_stream, payload)
+            got = drain(bus, len(payloads) * lanes, timeout_s=10, channel="batched", rows=lanes)
+            rate = max(rate, got / (time.perf_counter() - t0))
+            lost += len(payloads) * lanes - got
     finally:
         node.stop(bus, run_id)
         bus.release(keys.perceived_stream)
     record(records, "monitor_batched_per_s", rate, "transitions/s")
     record(records, "monitor_batched_block_rows", lanes, "rows")
-    return len(payloads) * lanes - got
+    return lost
 
 
 def bench_scaleout(records: list[Record], endpoint: str, bus: Bus, n: int, lanes: int,
@@ -377,7 +382,7 @@ def bench_bus(records: list[Record], n: int, pings: int, batched: int, lanes: in
             record(records, f"{label}_rtt_p50_us", p50, "us")
             record(records, f"{label}_rtt_p99_us", p99, "us")
         record(records, "bus_repeats", repeats, "runs")
-        lost_total += bench_batched(records, endpoint, bus, batched, lanes)
+        lost_total += bench_batched(records, endpoint, bus, batched, lanes, repeats)
         lost_total += bench_scaleout(records, endpoint, bus, batched, lanes, runs=8)
     return lost_total
 
