@@ -13,7 +13,16 @@ from dataclasses import dataclass, field
 from pydantic import ValidationError
 
 from monitor.partition import Partition
-from protocol import Alarm, EpisodeStart, Message, RlguardError, Score, Transition, encode
+from protocol import (
+    Alarm,
+    EpisodeStart,
+    Message,
+    RlguardError,
+    Score,
+    Transition,
+    decode,
+    encode,
+)
 from services.bus import Delivery
 from services.nodes.monitor_node import MonitorNode
 from services.settings import MonitorNodeSettings
@@ -40,6 +49,11 @@ class OfflineBus:
 
     def publish(self, key: str, message: Message) -> None:
         self.published.append((key, message))
+
+    def publish_raw(self, key: str, payload: bytes) -> None:
+        """Bytes the node encoded itself (`Node.publish_fields`): kept as the message they
+        decode to, validated as any receiver would."""
+        self.published.append((key, decode(payload)))
 
 
 @dataclass
