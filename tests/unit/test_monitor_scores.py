@@ -229,6 +229,13 @@ def test_dynamics_rejects_bad_models() -> None:
         DynamicsScore([m.weights[0] * np.nan], m.biases, *args)
     with pytest.raises(PartitionError, match="state dimension"):
         DynamicsScore([np.zeros((3, 3))], [np.zeros(3)], *args)
+    # The compiled forward pass reads these by offset: a mismatch is refused, not read past.
+    with pytest.raises(PartitionError, match="standardisers disagree"):
+        DynamicsScore(m.weights, m.biases, np.zeros(2), *args[1:])
+    with pytest.raises(PartitionError, match="standardisers disagree"):
+        DynamicsScore([np.zeros((3, 4)), np.zeros((5, 2))], [np.zeros(4), np.zeros(2)], *args)
+    with pytest.raises(PartitionError, match="standardisers disagree"):
+        DynamicsScore(m.weights, [np.zeros(3)], *args)
     with pytest.raises(PartitionError, match="transition rows"):
         fit_dynamics(np.zeros((10, 2)), np.zeros(10, dtype=np.int64),
                      TransitionLayout(2, kind="state"), seed=0)
