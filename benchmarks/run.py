@@ -4,7 +4,9 @@ Scoring (the shipped Acrobot partition, k = 1024, width 14) against scikit-learn
 `KMeans.predict`; k-means fitting (k = 1024 on 25k x 14) against scikit-learn's float64 fit;
 the bus on loopback: a raw echo (bytes republished undecoded, the bus's limit in Python), the
 monitor one message per transition, the monitor on batches of transitions in one and two
-processes; the gated demo. `lost` is published minus scored over every throughput run.
+processes; the gated demo (steps/s as the demo itself reports it: over its running loop). `lost`
+is published minus scored over every throughput run. The raw echo and the monitor are measured
+in turns, best of `--repeats` each.
 
 Run: `.venv/bin/python benchmarks/run.py --json bench.json [--transitions 5000]`.
 Writes a flat list of {name, value, unit} and prints the ratios the targets are stated in.
@@ -114,20 +116,19 @@ def _bench_scoring(records: list[Record], rows: int, single: int, KMeans: type) 
     few_x = X[:single]
     t_one = best_time(lambda: [paper.score_one(x) for x in few_x])
     record(records, "score_one_us", t_one / single * 1e6, "us")
-    for domain in (DOMAIN, "cartpole"):
+    for domain in ("acrobot", "cartpole", "mountaincar", "grid"):
         part = partition if domain == DOMAIN else Partition.load(shipped_partition(domain))
-        stream = Detector(part).stream()
+        stream = Detector(part).stream()  # the deployed detector, as the monitor runs it
         stream.reset(0)
         xs = clean_like_rows(part, single, seed=1)
         t_det = best_time(lambda s=stream, xs=xs: [s.score_one(x) for x in xs])
-        suffix = "" if domain == DOMAIN else f"_{domain}"
-        record(records, f"detector_score_one_us{suffix}", t_det / single * 1e6, "us")
+        record(records, f"deployed_step_us_{domain}", t_det / single * 1e6, "us")
         det = Detector(part)
         batch = clean_like_rows(part, rows, seed=2)
         episodes = np.repeat(np.arange(rows // 500 + 1), 500)[:rows]
         t_det_batch = best_time(lambda d=det, b=batch, e=episodes: d.score_episodes(b, e),
                                 repeats=2)
-        record(records, f"detector_score_batch_per_s{suffix}", rows / t_det_batch, "rows/s")
+        record(records, f"deployed_batch_per_s_{domain}", rows / t_det_batch, "rows/s")
 
 
 def bench_fit(records: list[Record], rows: int, k: int, max_iter: int) -> None:
@@ -256,8 +257,10 @@ def throughput_and_rtt(bus: Bus, key: str, payloads: list[bytes], pings: int, ch
     return rate, np.asarray(rtts), lost
 
 
-def bench_batched(records: list[Record], endpoint: str, bus: Bus, n: int, lanes: int) -> int:
-    """The monitor on blocks of `lanes` transitions: rows scored per second, rows lost."""
+def bench_batched(records: list[Record], endpoint: str, bus: Bus, n: int, lanes: int,
+                  repeats: int) -> int:
+    """The monitor on blocks of `lanes` transitions: rows scored per second (the best of
+    `repeats` turns), rows lost."""
     partition = Partition.load(shipped_partition(DOMAIN))
     run_id = "bench-batched"
     keys = Keys(run_id)
@@ -268,18 +271,21 @@ def bench_batched(records: list[Record], endpoint: str, bus: Bus, n: int, lanes:
         raise RuntimeError("batched: the monitor did not come up")
     bus.await_subscribers(keys.perceived_stream, timeout_s=20)
     payloads = block_payloads(partition, run_id, n, lanes)
+    rate, lost = 0.0, 0
     try:
-        t0 = time.perf_counter()
-        for payload in payloads:
-            bus.publish_raw(keys.perceived_stream, payload)
-        got = drain(bus, len(payloads) * lanes, timeout_s=10, channel="batched", rows=lanes)
-        rate = got / (time.perf_counter() - t0)
+        for _ in range(repeats):  # the best turn, as for its raw echo baseline
+            t0 = time.perf_counter()
+            for payload in payloads:
+                bus.publish_raw(keys.perceived_stream, payload)
+            got = drain(bus, len(payloads) * lanes, timeout_s=10, channel="batched", rows=lanes)
+            rate = max(rate, got / (time.perf_counter() - t0))
+            lost += len(payloads) * lanes - got
     finally:
         node.stop(bus, run_id)
         bus.release(keys.perceived_stream)
     record(records, "monitor_batched_per_s", rate, "transitions/s")
     record(records, "monitor_batched_block_rows", lanes, "rows")
-    return len(payloads) * lanes - got
+    return lost
 
 
 def bench_scaleout(records: list[Record], endpoint: str, bus: Bus, n: int, lanes: int,
@@ -331,36 +337,52 @@ def bench_scaleout(records: list[Record], endpoint: str, bus: Bus, n: int, lanes
     return lost
 
 
-def bench_bus(records: list[Record], n: int, pings: int, batched: int, lanes: int) -> int:
+def bench_bus(records: list[Record], n: int, pings: int, batched: int, lanes: int,
+              repeats: int) -> int:
+    """The raw echo and the monitor up together, measured in turn `repeats` times: each
+    figure is the best of its runs (the least disturbed, as `best_time`; the machine is
+    shared and its load moves within seconds)."""
     partition = Partition.load(shipped_partition(DOMAIN))
     path = str(shipped_partition(DOMAIN))
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     client = BusSettings(mode="client", connect=[endpoint])
     lost_total = 0
     with Bus(BusSettings(mode="router", listen=[endpoint], connect=[])), Bus(client) as bus:
-        for label, target in (("raw_echo", _raw_echo), ("monitor", _monitor)):
-            run_id = f"bench-{label.replace('_', '-')}"
-            keys = Keys(run_id)
-            args = (endpoint, run_id) if target is _raw_echo else (endpoint, run_id, path)
-            node = Served(target, *args)
-            bus.subscribe(keys.score, label)
-            bus.prepare(keys.perceived_stream, keys.control("monitor"))
-            if bus.await_nodes(run_id, ["monitor"], timeout_s=60):
-                msg = f"{label}: the node did not come up"
-                raise RuntimeError(msg)
-            bus.await_subscribers(keys.perceived_stream, timeout_s=20)
-            payloads = stream_payloads(partition, run_id, n)
-            try:
-                rate, rtts, lost = throughput_and_rtt(bus, keys.perceived_stream, payloads,
-                                                      pings, label)
-            finally:
-                node.stop(bus, run_id)
+        served: dict[str, tuple[Served, Keys, list[bytes]]] = {}
+        try:
+            for label, target in (("raw_echo", _raw_echo), ("monitor", _monitor)):
+                run_id = f"bench-{label.replace('_', '-')}"
+                keys = Keys(run_id)
+                args = (endpoint, run_id) if target is _raw_echo else (endpoint, run_id, path)
+                served[label] = (Served(target, *args), keys,
+                                 stream_payloads(partition, run_id, n))
+                bus.subscribe(keys.score, label)
+                bus.prepare(keys.perceived_stream, keys.control("monitor"))
+                if bus.await_nodes(run_id, ["monitor"], timeout_s=60):
+                    msg = f"{label}: the node did not come up"
+                    raise RuntimeError(msg)
+                bus.await_subscribers(keys.perceived_stream, timeout_s=20)
+            best: dict[str, list[float]] = {}
+            for _ in range(repeats):
+                for label, (_, keys, payloads) in served.items():
+                    rate, rtts, lost = throughput_and_rtt(bus, keys.perceived_stream,
+                                                          payloads, pings, label)
+                    lost_total += lost
+                    figures = [rate, float(np.median(rtts)), float(np.percentile(rtts, 99))]
+                    old = best.get(label)
+                    best[label] = figures if old is None else [
+                        max(figures[0], old[0]), min(figures[1], old[1]),
+                        min(figures[2], old[2])]
+        finally:
+            for node, keys, _ in served.values():
+                node.stop(bus, keys.run_id)
                 bus.release(keys.perceived_stream)
-            lost_total += lost
+        for label, (rate, p50, p99) in best.items():
             record(records, f"{label}_per_s", rate, "transitions/s")
-            record(records, f"{label}_rtt_p50_us", float(np.median(rtts)), "us")
-            record(records, f"{label}_rtt_p99_us", float(np.percentile(rtts, 99)), "us")
-        lost_total += bench_batched(records, endpoint, bus, batched, lanes)
+            record(records, f"{label}_rtt_p50_us", p50, "us")
+            record(records, f"{label}_rtt_p99_us", p99, "us")
+        record(records, "bus_repeats", repeats, "runs")
+        lost_total += bench_batched(records, endpoint, bus, batched, lanes, repeats)
         lost_total += bench_scaleout(records, endpoint, bus, batched, lanes, runs=8)
     return lost_total
 
@@ -408,9 +430,12 @@ def bench_demo(records: list[Record]) -> None:
 
     from services.demo import run_demo
 
-    summary = run_demo(DemoSettings(domain=DOMAIN, clean_episodes=2, attack_episodes=1),
+    summary = run_demo(DemoSettings(domain=DOMAIN, clean_episodes=6, attack_episodes=1),
                        out=io.StringIO())
+    # The demo's own figure: scores after the first over the time from the first to the last.
     record(records, "demo_steps_per_s", summary["timings_s"]["steps_per_s"], "steps/s")
+    record(records, "demo_steps", summary["scores_received"], "steps")
+    record(records, "demo_startup_s", summary["timings_s"]["startup"], "s")
 
 
 # -- report -----------------------------------------------------------------------------------
@@ -456,6 +481,8 @@ def main() -> int:
                         help="rows a block carries (and sub-envs of the guarded vector env)")
     parser.add_argument("--vector-steps", type=int, default=300,
                         help="steps of the guarded env and vector env")
+    parser.add_argument("--repeats", type=int, default=3,
+                        help="turns of the raw echo and the monitor; the best of each is kept")
     parser.add_argument("--rows", type=int, default=25_000)
     parser.add_argument("--single", type=int, default=2000)
     parser.add_argument("--fit-iter", type=int, default=100)
@@ -471,7 +498,8 @@ def main() -> int:
     if "fit" not in args.skip:
         bench_fit(records, args.rows, 1024, args.fit_iter)
     if "bus" not in args.skip:
-        lost = bench_bus(records, args.transitions, args.pings, args.batched, args.block_rows)
+        lost = bench_bus(records, args.transitions, args.pings, args.batched, args.block_rows,
+                         args.repeats)
         record(records, "lost", lost, "transitions")
     if "vector" not in args.skip:
         bench_vector_env(records, args.vector_steps, args.block_rows)

@@ -22,16 +22,13 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from monitor.errors import DetectorInputError, PartitionError
+from monitor.kernels import OUT_D2, OUT_DYNAMICS, OUT_MAHALANOBIS, step_row
 from monitor.rules import Rule, make_rule
-from monitor.scores import BASE_SCORES, SCORE_NAMES, ScoringBatch
+from monitor.scores import BASE_SCORES, SCORE_NAMES, DynamicsScore, MahalanobisScore, ScoringBatch
 
 if TYPE_CHECKING:
     from monitor.partition import Partition
 
-#: Scores whose one-row path runs in plain floats (the others go through `step_scores`).
-_LEAN_SCORES = ("centroid", "mahalanobis")
-#: Rows with a larger value take the array path, where overflow is handled and reported.
-_LEAN_MAX = 1e100
 
 __all__ = [
     "BatchVerdict",
@@ -192,6 +189,58 @@ def step_scores(
     return out
 
 
+def _neg_log(p_value: float) -> float:
+    """-log p of one value by numpy's log, as `StepScores.evidence` takes it (0 for p = 1)."""
+    return float(0.0 - np.log(np.array([p_value]))[0])
+
+
+class _RowKernel:
+    """One row through `monitor.kernels.step_row`: the partition's arrays and work buffers.
+
+    Used by one thread at a time (a detector serves one node's loop).
+    """
+
+    def __init__(self, partition: Partition, needed: tuple[str, ...]) -> None:
+        p = partition
+        w = p.layout.width
+        maha = p.score_models.get("mahalanobis") if "mahalanobis" in needed else None
+        dyn = p.score_models.get("dynamics") if "dynamics" in needed else None
+        m = min(maha.candidates, p.k) if isinstance(maha, MahalanobisScore) else 1
+        widest = dyn.widest if isinstance(dyn, DynamicsScore) else 0
+        dyn_args = (dyn.kernel_args() if isinstance(dyn, DynamicsScore)
+                    else (np.zeros(1), np.zeros(3, dtype=np.int64)))
+        scale = (np.ones((2, w)) if p.scaling is None
+                 else np.ascontiguousarray(np.stack([p.scaling.mean, p.scaling.std])))
+        flags = np.array([m, p.scaling is not None, maha is not None, dyn is not None],
+                         dtype=np.int64)
+        self.idx = np.empty(m, dtype=np.int64)
+        self.out = np.empty(OUT_D2 + m)
+        self.args = (
+            scale, p.search.ct,
+            maha.means if isinstance(maha, MahalanobisScore) else np.zeros((1, 1)),
+            maha.whiten if isinstance(maha, MahalanobisScore) else np.zeros((1, 1, 1)),
+            *dyn_args, flags, np.empty(p.k + w + 2 * widest), self.idx, self.out,
+        )
+        self.radii: list[float] = p.radii.tolist()
+        #: Where the detector's own score lands in `out` (centroid: from the distance).
+        self.slot = OUT_DYNAMICS if needed == ("dynamics",) else OUT_MAHALANOBIS
+
+    @classmethod
+    def of(cls, partition: Partition, score: str) -> _RowKernel | None:
+        """The kernel for `score`, or None when a model or reference is missing (the array
+        path then raises the usual error) or the dynamics model is an ensemble or has cluster
+        scales (the array path scores it)."""
+        needed = base_scores_of(score)
+        fitted = all(s in partition.score_models and s in partition.references for s in needed)
+        dyn = partition.score_models.get("dynamics") if "dynamics" in needed else None
+        compiled = not isinstance(dyn, DynamicsScore) or dyn.kernel_ready
+        return cls(partition, needed) if fitted and compiled else None
+
+    def run(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        step_row(np.ascontiguousarray(x), *self.args)
+        return self.out
+
+
 class Detector:
     """Scores feature rows (in the partition's layout) with one calibrated detector."""
 
@@ -206,13 +255,8 @@ class Detector:
         self.spec = DetectorSpec.parse(chosen)
         self.name = self.spec.name
         self.threshold = partition.threshold_of(self.name)
-        # The one-row path in plain floats serves scores that need only the centroid search.
-        score = self.spec.score
-        # (Without its model or reference the array path raises the usual error.)
-        self._lean = (score in _LEAN_SCORES and score in partition.score_models
-                      and score in partition.references)
         self._rule_kind = self.spec.make_rule()
-        self._m = partition.score_models[score].clusters_needed if self._lean else 1
+        self._row = _RowKernel.of(partition, self.spec.score)
 
     # -- per-row values -------------------------------------------------------------------
 
@@ -237,25 +281,53 @@ class Detector:
         """Distance, radius, score and p-value of checked rows (no rule, no state)."""
         return step_scores(self.partition, X, (self.spec.score,))[self.spec.score]
 
-    def step_one(self, x: NDArray[np.float64]) -> tuple[float, int, float, float, float]:
-        """(distance, nearest, radius, score, p-value) of one checked row: `step_scores`'s
-        values for it, bit for bit, without its per-call array work where plain floats do."""
-        p = self.partition
-        if self._lean and max(map(abs, x.tolist())) < _LEAN_MAX:
-            z = x if p.scaling is None else (x - p.scaling.mean) / p.scaling.std
-            js, d2s = p.search.one(z, self._m)
-            dist = math.sqrt(d2s[0])
-            if self.spec.score == "mahalanobis":
-                model = p.score_models["mahalanobis"]
-                value = model.score_one(z[None, :], np.array([js]))  # type: ignore[attr-defined]
-            else:
-                value = dist
-            if math.isfinite(value) and math.isfinite(dist):
-                p_value = p.references[self.spec.score].p_value_one(value, dist)
-                return dist, js[0], float(p.radii[js[0]]), value, p_value
+    def step_one(self, x: ArrayLike) -> tuple[float, int, float, float, float]:
+        """(distance, nearest, radius, score, p-value) of one row: `step_scores`'s values for
+        it, bit for bit, from one compiled call and plain floats.
+
+        A float64 row of the right width goes to the kernel unchecked: a NaN or inf in it
+        makes the distance non-finite, and the row is then checked and reported as any."""
+        row = self._row
+        if (row is None or type(x) is not np.ndarray or x.dtype != np.float64
+                or x.shape != (self.width,)):
+            return self._step_one_array(self.check(x, 1))
+        out = row.run(x)
+        dist = math.sqrt(out[OUT_D2])
+        score = self.spec.score
+        refs = self.partition.references
+        if score == "combined":
+            maha, dyn = out[OUT_MAHALANOBIS], out[OUT_DYNAMICS]
+            if not math.isfinite(dist + maha + dyn):
+                return self._step_one_array(self.check(x, 1))
+            p_value = min(1.0, len(BASE_SCORES) * min(refs["centroid"].p_value_one(dist, dist),
+                                                      refs["mahalanobis"].p_value_one(maha, dist),
+                                                      refs["dynamics"].p_value_one(dyn, dist)))
+            value = _neg_log(p_value)
+        else:
+            value = dist if score == "centroid" else out[row.slot]
+            if not math.isfinite(dist + value):
+                return self._step_one_array(self.check(x, 1))
+            p_value = refs[score].p_value_one(value, dist)
+        j = int(row.idx[0])
+        return dist, j, row.radii[j], value, p_value
+
+    def _step_one_array(self, x: NDArray[np.float64]) -> tuple[float, int, float, float, float]:
         steps = self.step_scores(x[None, :])  # raises on overflow, as for any batch
         return (float(steps.distance[0]), int(steps.nearest[0]), float(steps.radius[0]),
                 float(steps.score[0]), float(steps.p_value[0]))
+
+    def warm_up(self) -> None:
+        """Load the compiled kernels now (~0.4 s from numba's cache, seconds on a first run
+        on this machine), not at the first transition: a row at a centroid, alone and as a
+        batch of two. (A detector without its models raises at its first row instead.)"""
+        if self._row is None:
+            return
+        c = self.partition.centroids[:2]
+        X = c if self.partition.scaling is None else self.partition.scaling.std * c + \
+            self.partition.scaling.mean
+        self.step_one(np.ascontiguousarray(X[0]))
+        if len(X) == 2:
+            self.step_scores(X)
 
     # -- batch and stream -------------------------------------------------------------------
 
@@ -310,9 +382,9 @@ class DetectorStream:
 
     def score_one(self, x: ArrayLike) -> Verdict:
         d = self.detector
-        dist, nearest, radius, score, p_value = d.step_one(d.check(x, 1))
+        dist, nearest, radius, score, p_value = d.step_one(x)
         if self.rule.reads_evidence:
-            value = float(0.0 - np.log(np.array([p_value]))[0])  # as `StepScores.evidence`
+            value = score if d.spec.score == "combined" else _neg_log(p_value)
         else:
             value = dist - radius
         stat = self.rule.update(value)

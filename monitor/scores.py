@@ -36,6 +36,7 @@ from numpy.typing import NDArray
 
 from monitor.errors import PartitionError
 from monitor.features import TransitionLayout
+from monitor.kernels import DYNAMICS_BLOCK, dynamics_rows, mahalanobis_rows
 from monitor.nearest import CentroidSearch
 
 __all__ = [
@@ -54,7 +55,6 @@ __all__ = [
 #: Scores with a model of their own; `combined` pools their p-values (see `monitor.detector`).
 BASE_SCORES = ("centroid", "mahalanobis", "dynamics")
 SCORE_NAMES = (*BASE_SCORES, "combined")
-_CHUNK_ROWS = 2048
 #: Weight of the global residual spread in a cluster's, in rows (`DynamicsScore.localized`).
 CLUSTER_PRIOR_ROWS = 10.0
 #: Nearest clusters whose residual scales a row is judged by (the most lenient wins).
@@ -68,14 +68,6 @@ def _fixed_order_sq_norm(v: NDArray[np.float64], *, squared: bool = False) -> ND
     acc = sq[..., 0]
     for col in range(1, v.shape[-1]):
         acc = acc + sq[..., col]
-    return acc
-
-
-def _fixed_order_sq_norm_py(v: list[float]) -> float:
-    """`_fixed_order_sq_norm` of one vector in plain floats: the same operations, same order."""
-    acc = v[0] * v[0]
-    for x in v[1:]:
-        acc = acc + x * x
     return acc
 
 
@@ -155,35 +147,19 @@ class MahalanobisScore(ScoreModel):
             raise PartitionError("mahalanobis model contains NaN or inf")
         if self.candidates < 1:
             raise PartitionError("mahalanobis needs at least one candidate cluster")
+        self.means = np.ascontiguousarray(self.means, dtype=np.float64)
+        self.whiten = np.ascontiguousarray(self.whiten, dtype=np.float64)
 
     @property
     def clusters_needed(self) -> int:
         return self.candidates
 
-    def _whitened(self, z: NDArray[np.float64], cand: NDArray[np.int64]) -> NDArray[np.float64]:
-        """(n, m, w) residuals of rows z (n, w) to their candidates (n, m), each in its shape."""
-        diff = z[:, None, :] - self.means[cand]  # (n, m, w)
-        # Stacked matrix-vector products: each row's values do not depend on the batch.
-        return (self.whiten[cand] @ diff[..., None])[..., 0]
-
     def score(self, batch: ScoringBatch) -> NDArray[np.float64]:
-        Z = batch.Z
         m = min(self.candidates, self.means.shape[0])
-        cand_all = batch.nearest_clusters(m)
-        if len(Z) == 1:
-            return np.array([self.score_one(Z, cand_all)])
-        out = np.empty(len(Z), dtype=np.float64)
-        for start in range(0, len(Z), _CHUNK_ROWS):
-            y = self._whitened(Z[start : start + _CHUNK_ROWS],
-                               cand_all[start : start + _CHUNK_ROWS])
-            out[start : start + len(y)] = np.sqrt(_fixed_order_sq_norm(y).min(axis=1))
+        cand = np.ascontiguousarray(batch.nearest_clusters(m)[:, :m])
+        out = np.empty(len(batch.Z), dtype=np.float64)
+        mahalanobis_rows(np.ascontiguousarray(batch.Z), cand, m, self.means, self.whiten, out)
         return out
-
-    def score_one(self, z: NDArray[np.float64], cand: NDArray[np.int64]) -> float:
-        """One row (1, w) with its (1, >= m) candidates: `score`'s value, in plain floats."""
-        m = min(self.candidates, self.means.shape[0])
-        y = self._whitened(z, cand[:, :m])
-        return math.sqrt(min(_fixed_order_sq_norm_py(v) for v in y[0].tolist()))
 
     def params(self) -> dict[str, Any]:
         return {"candidates": int(self.candidates)}
@@ -301,12 +277,25 @@ class DynamicsScore(ScoreModel):
             self.state_dim,
         ):
             raise PartitionError("dynamics model output does not match the state dimension")
+        # The compiled forward pass trusts these shapes: a stored model must agree with itself.
+        n_in, n = weights[0].shape[1], self.state_dim
+        sizes = [np.shape(self.in_mean), np.shape(self.in_std), np.shape(self.out_mean),
+                 np.shape(self.out_std)]
+        if sizes != [(n_in,), (n_in,), (n,), (n,)]:
+            raise PartitionError("dynamics model layers, biases and standardisers disagree")
         self.weights = [np.ascontiguousarray(wt) for wt in weights]
         self.biases = [np.ascontiguousarray(b[:, None, :]) for b in biases]  # (M, 1, out)
+        self._kernel_args: tuple[NDArray[np.float64], NDArray[np.int64]] | None = None
 
     @property
     def clusters_needed(self) -> int:
         return 1 if self.cluster_scale is None else self.candidates
+
+    @property
+    def kernel_ready(self) -> bool:
+        """One network and one global scale: the compiled kernels (`monitor.kernels`) score
+        it; an ensemble or cluster scales go through numpy."""
+        return self.members == 1 and self.cluster_scale is None
 
     @property
     def n_inputs(self) -> int:
@@ -354,7 +343,39 @@ class DynamicsScore(ScoreModel):
         spread = self._mean(dev * dev) * (self.members / (self.members - 1))
         return resid, spread / (self.residual_std * self.residual_std)
 
+    def kernel_args(self) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+        """The model as `monitor.kernels` takes it: (params, layout), every array in one.
+
+        params: in_mean, in_std, out_mean, out_std, residual_std, then each layer's weights
+        (row-major) and biases; layout: n_in, n, layers, then each layer's (rows, cols).
+        Only for a `kernel_ready` model (one member).
+        """
+        if not self.kernel_ready:
+            raise PartitionError("the compiled kernels score one network without cluster scales")
+        if self._kernel_args is None:
+            parts = [self.in_mean, self.in_std, self.out_mean, self.out_std, self.residual_std]
+            for wt, b in zip(self.weights, self.biases, strict=True):
+                parts += [wt[0].ravel(), b[0, 0]]
+            layout = [self.n_inputs, self.state_dim, len(self.weights)]
+            for wt in self.weights:
+                layout += list(wt.shape[1:])
+            self._kernel_args = (
+                np.concatenate([np.asarray(a, dtype=np.float64).ravel() for a in parts]),
+                np.array(layout, dtype=np.int64))
+        return self._kernel_args
+
+    @property
+    def widest(self) -> int:
+        """Work buffer length for the kernels: the widest layer's input or output."""
+        return max(self.n_inputs, *(wt.shape[2] for wt in self.weights))
+
     def score(self, batch: ScoringBatch) -> NDArray[np.float64]:
+        if self.kernel_ready:
+            out = np.empty(len(batch.X), dtype=np.float64)
+            block = (self.widest, DYNAMICS_BLOCK)
+            dynamics_rows(np.ascontiguousarray(batch.X), *self.kernel_args(), np.empty(block),
+                          np.empty(block), out)
+            return out
         resid, spread = self._residuals_and_spread(batch.X)
         if self.cluster_scale is None:
             return np.sqrt(_fixed_order_sq_norm(resid * resid / (1.0 + spread), squared=True))
@@ -538,11 +559,11 @@ def fit_dynamics(
     resid = ys[held] - model.predict_scaled(inputs[held])
     # The floor keeps a dimension the model predicts perfectly (a deterministic grid) finite.
     residual_std = np.maximum(np.sqrt(np.mean(resid * resid, axis=0)), 1e-3)
-    model.residual_std = residual_std
-    model.fit_info = {"epochs": epochs, "val_mse": [round(float(v), 8) for v in best_val],
-                      "hidden": hidden, "members": members,
-                      "seconds": round(time.perf_counter() - t0, 2), "seed": int(seed)}
-    return model
+    fit_info = {"epochs": epochs, "val_mse": [round(float(v), 8) for v in best_val],
+                "hidden": hidden, "members": members,
+                "seconds": round(time.perf_counter() - t0, 2), "seed": int(seed)}
+    return DynamicsScore(weights, biases, in_mean, in_std, out_mean, out_std, residual_std, n,
+                         fit_info=fit_info)
 
 
 def _standardiser(a: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import gc
 import logging
 import queue
 import threading
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import ClassVar
+from typing import Any, ClassVar
 
 from pydantic import ValidationError
 
@@ -23,6 +24,7 @@ from protocol import (
     Transition,
     TransitionBlock,
     decode,
+    encode_fields,
     run_id_of,
 )
 from protocol.codec import decode_as
@@ -110,16 +112,28 @@ class Node(ABC):
         self.bus.publish(key, message)
         self.stats.published += 1
 
+    def publish_fields(self, key: str, model: type[Message], **fields: Any) -> None:
+        """Publish `model(**fields)` without building it (`protocol.codec.encode_fields`):
+        for hot-path output whose values this node's own code guarantees valid."""
+        self.bus.publish_raw(key, encode_fields(model, **fields))
+        self.stats.published += 1
+
     def run(self, stop: threading.Event | None = None) -> NodeStats:
         """Loop until finished, `stop` is set, or nothing arrives for the idle timeout."""
         try:
             self.start()
+            # What start-up built (modules, models, partitions) lives as long as the node:
+            # moved out of the collector's generations, so no collection scans it again
+            # (full collections of it took milliseconds, in the middle of a transition).
+            gc.freeze()
             self._loop(stop)
         finally:
             self.stop()
         return self.stats
 
     def _report_losses(self) -> None:
+        if self.bus.losses.empty():  # the usual case, without raising queue.Empty
+            return
         while True:
             try:
                 loss = self.bus.losses.get_nowait()

@@ -262,6 +262,13 @@ def test_dynamics_rejects_bad_models() -> None:
     with pytest.raises(PartitionError, match="do not chain"):
         DynamicsScore([np.zeros((2, 3, 4)), np.zeros((3, 4, 2))], [np.zeros((2, 4)),
                       np.zeros((3, 2))], *args)
+    # The compiled forward pass reads these by offset: a mismatch is refused, not read past.
+    with pytest.raises(PartitionError, match="standardisers disagree"):
+        DynamicsScore(m.weights, m.biases, np.zeros(2), *args[1:])
+    with pytest.raises(PartitionError, match="do not chain"):
+        DynamicsScore([np.zeros((3, 4)), np.zeros((5, 2))], [np.zeros(4), np.zeros(2)], *args)
+    with pytest.raises(PartitionError, match="do not chain"):
+        DynamicsScore(m.weights, [np.zeros(3)], *args)
     with pytest.raises(PartitionError, match="transition rows"):
         fit_dynamics(np.zeros((10, 2)), np.zeros(10, dtype=np.int64),
                      TransitionLayout(2, kind="state"), seed=0)
