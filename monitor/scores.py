@@ -400,11 +400,7 @@ class DynamicsScore(ScoreModel):
 
         A cluster's mean squared residual per dimension is shrunk towards the global one as if
         the global one were `prior_rows` more rows of the cluster, so a small or empty cluster
-        takes the global spread rather than a noisy one. A cluster's scale only widens the
-        global one: a region the model predicts worse than usual (a wall, a contact) is judged
-        by its own spread, but one it predicts better keeps the global scale, since another
-        behaviour's transitions there (another action in the same states) are predicted only
-        about as well as transitions in general.
+        takes the global spread rather than a noisy one.
         """
         r2 = self.residuals(X) ** 2
         total = np.zeros((k, self.state_dim))
@@ -412,7 +408,7 @@ class DynamicsScore(ScoreModel):
         counts = np.bincount(nearest, minlength=k).astype(np.float64)[:, None]
         pooled = r2.mean(axis=0)
         scale = np.sqrt((total + prior_rows * pooled) / (counts + prior_rows))
-        return replace(self, cluster_scale=np.maximum(scale, 1.0), candidates=candidates)
+        return replace(self, cluster_scale=np.maximum(scale, 1e-6), candidates=candidates)
 
     def params(self) -> dict[str, Any]:
         return {"layers": len(self.weights), "members": self.members,

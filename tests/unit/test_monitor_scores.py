@@ -313,9 +313,9 @@ def test_fit_dynamics_learns_the_rotation() -> None:
 
 
 def test_localized_scales_by_hand() -> None:
-    """Per cluster: sqrt((sum r^2 + n0 * pooled mean r^2) / (count + n0)), per dimension, at
-    least 1 (the global scale). The rows here are noisier than the model's unit: clusters of
-    3x-noisy rows get their own wider scale."""
+    """Per cluster: sqrt((sum r^2 + n0 * pooled mean r^2) / (count + n0)), per dimension.
+    The rows here are noisier than the model's unit: clusters of 3x-noisy rows get their own
+    wider scale."""
     X, _ = rotation_episodes(4, 30, seed=3)
     X[:, 3:5] += np.random.default_rng(1).normal(0, 3 * NOISE, (len(X), 2))
     m = _exact_model()
@@ -350,8 +350,8 @@ def test_localized_score_divides_by_the_nearest_clusters_scale() -> None:
     for j in (0, 1):
         batch.nearest[:] = j
         assert local.score(batch)[0] == pytest.approx(by_cluster[j], rel=1e-12)
-    assert local.cluster_scale[1, 0] == 1.0  # a quieter cluster keeps the global scale
-    assert (local.cluster_scale >= 1).all() and plain / 1.2 < by_cluster[1] <= plain
+    assert local.cluster_scale[1, 0] < 1.0  # a quieter cluster: a tighter scale
+    assert by_cluster[1] > plain
     assert by_cluster[0] < plain / 5
     # With two candidates the row is judged by the more lenient (noisier) cluster, whichever
     # is nearer: the batch's candidates are used as given.
