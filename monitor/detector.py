@@ -205,13 +205,20 @@ class _RowKernel:
         w = p.layout.width
         maha = p.score_models.get("mahalanobis") if "mahalanobis" in needed else None
         dyn = p.score_models.get("dynamics") if "dynamics" in needed else None
-        m = min(maha.candidates, p.k) if isinstance(maha, MahalanobisScore) else 1
-        widest = dyn.widest if isinstance(dyn, DynamicsScore) else 0
-        dyn_args = (dyn.kernel_args() if isinstance(dyn, DynamicsScore)
-                    else (np.zeros(1), np.zeros(3, dtype=np.int64)))
+        m_maha = min(maha.candidates, p.k) if isinstance(maha, MahalanobisScore) else 0
+        if isinstance(dyn, DynamicsScore):
+            m_dyn, widest = dyn.scale_candidates(p.k), dyn.widest
+            dyn_args = dyn.kernel_args()
+            planes = np.empty((dyn.members + 2, dyn.state_dim, 1))
+        else:
+            m_dyn, widest = 0, 0
+            dyn_args = (np.zeros(1), np.zeros(4, dtype=np.int64), np.zeros((1, 1)))
+            planes = np.empty((1, 1, 1))
+        # One search serves the distance and every score's candidates, as in `step_scores`.
+        m = max(1, m_maha, m_dyn)
         scale = (np.ones((2, w)) if p.scaling is None
                  else np.ascontiguousarray(np.stack([p.scaling.mean, p.scaling.std])))
-        flags = np.array([m, p.scaling is not None, maha is not None, dyn is not None],
+        flags = np.array([m, p.scaling is not None, m_maha, dyn is not None, m_dyn],
                          dtype=np.int64)
         self.idx = np.empty(m, dtype=np.int64)
         self.out = np.empty(OUT_D2 + m)
@@ -219,7 +226,7 @@ class _RowKernel:
             scale, p.search.ct,
             maha.means if isinstance(maha, MahalanobisScore) else np.zeros((1, 1)),
             maha.whiten if isinstance(maha, MahalanobisScore) else np.zeros((1, 1, 1)),
-            *dyn_args, flags, np.empty(p.k + w + 2 * widest), self.idx, self.out,
+            *dyn_args, flags, np.empty(p.k + w + 2 * widest), planes, self.idx, self.out,
         )
         self.radii: list[float] = p.radii.tolist()
         #: Where the detector's own score lands in `out` (centroid: from the distance).
@@ -228,13 +235,10 @@ class _RowKernel:
     @classmethod
     def of(cls, partition: Partition, score: str) -> _RowKernel | None:
         """The kernel for `score`, or None when a model or reference is missing (the array
-        path then raises the usual error) or the dynamics model is an ensemble or has cluster
-        scales (the array path scores it)."""
+        path then raises the usual error)."""
         needed = base_scores_of(score)
         fitted = all(s in partition.score_models and s in partition.references for s in needed)
-        dyn = partition.score_models.get("dynamics") if "dynamics" in needed else None
-        compiled = not isinstance(dyn, DynamicsScore) or dyn.kernel_ready
-        return cls(partition, needed) if fitted and compiled else None
+        return cls(partition, needed) if fitted else None
 
     def run(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
         step_row(np.ascontiguousarray(x), *self.args)

@@ -104,30 +104,22 @@ DYNAMICS_BLOCK = 32
 
 
 @njit(**_JIT)
-def _dynamics_block(X: NDArray[np.float64], start: int, count: int,
-                    params: NDArray[np.float64], layout: NDArray[np.int64],
-                    H: NDArray[np.float64], G: NDArray[np.float64],
-                    out: NDArray[np.float64]) -> None:
-    """The residual norm of the forward model for rows start..start+count of X: layers of
-    h @ W + b, tanh between them. H and G are (widest layer, >= count) work arrays.
-
-    `params` and `layout` are `DynamicsScore.kernel_args()`: [in_mean, in_std, out_mean,
-    out_std, residual_std, W_0 (row-major), b_0, W_1, b_1, ...] and [n_in, n, layers,
-    rows_0, cols_0, rows_1, cols_1, ...]. For each row: h_c = sum_r h_r W_rc summed from
-    r = 0 up, then + b_c, then tanh (not after the last layer).
-    """
+def _forward_block(X: NDArray[np.float64], start: int, count: int,
+                   params: NDArray[np.float64], layout: NDArray[np.int64], off: int,
+                   H: NDArray[np.float64], G: NDArray[np.float64]) -> None:
+    """One member's layers (its weights from params[off]) for rows start..start+count of X;
+    the output is left in H[:n, :count]. For each row: h_c = sum_r h_r W_rc summed from r = 0
+    up, then + b_c, then tanh (not after the last layer)."""
     n_in = layout[0]
-    n = layout[1]
     layers = layout[2]
     for i in range(n_in):
         mean = params[i]
         std = params[n_in + i]
         for b in range(count):
             H[i, b] = (X[start + b, i] - mean) / std
-    off = 2 * n_in + 3 * n
     for layer in range(layers):
-        rows = layout[3 + 2 * layer]
-        cols = layout[4 + 2 * layer]
+        rows = layout[4 + 2 * layer]
+        cols = layout[5 + 2 * layer]
         for c in range(cols):
             w0 = params[off + c]
             for b in range(count):
@@ -144,38 +136,138 @@ def _dynamics_block(X: NDArray[np.float64], start: int, count: int,
                 v = G[c, b] + bias
                 H[c, b] = v if last else math.tanh(v)
         off += cols
+
+
+@njit(**_JIT)
+def _forward_one(x: NDArray[np.float64], params: NDArray[np.float64],
+                 layout: NDArray[np.int64], off: int, h: NDArray[np.float64],
+                 g: NDArray[np.float64]) -> NDArray[np.float64]:
+    """`_forward_block` for one row, the same operations per output, the loop over outputs
+    innermost (SIMD across a layer's outputs rather than across rows). Returns h[:n]."""
+    n_in = layout[0]
+    layers = layout[2]
+    for i in range(n_in):
+        h[i] = (x[i] - params[i]) / params[n_in + i]
+    for layer in range(layers):
+        rows = layout[4 + 2 * layer]
+        cols = layout[5 + 2 * layer]
+        h0 = h[0]
+        for c in range(cols):
+            g[c] = h0 * params[off + c]
+        for r in range(1, rows):
+            hr = h[r]
+            base = off + r * cols
+            for c in range(cols):
+                g[c] += hr * params[base + c]
+        off += rows * cols
+        if layer == layers - 1:
+            for c in range(cols):
+                h[c] = g[c] + params[off + c]
+        else:
+            for c in range(cols):
+                h[c] = math.tanh(g[c] + params[off + c])
+        off += cols
+    return h[: layout[1]]
+
+
+@njit(**_JIT)
+def _dynamics_score(x: NDArray[np.float64], P: NDArray[np.float64], b: int,
+                    params: NDArray[np.float64], layout: NDArray[np.int64],
+                    cluster_sq: NDArray[np.float64], cand: NDArray[np.int64],
+                    m: int) -> float:
+    """One row's score from its members' outputs P[j, :, b] (P has members + 2 planes; the
+    last two take the squared residuals and the spread).
+
+    mean_c = (sum_j P_jc, j = 0 up) / M; r_c = (target_c - mean_c) / residual_std_c;
+    spread_c = (sum_j (P_jc - mean_c)^2) / M * (M / (M - 1)) / residual_std_c^2 (0 for one
+    member); score = sqrt(sum_c r_c^2 / (1 + spread_c)), or with cluster scales the min over
+    the m candidates j of sum_c r_c^2 / (scale_jc^2 + spread_c) under the root.
+    """
+    n_in = layout[0]
+    n = layout[1]
+    members = layout[3]
     o = 2 * n_in
-    for b in range(count):
-        x = X[start + b]
+    for c in range(n):
+        acc = P[0, c, b]
+        for j in range(1, members):
+            acc = acc + P[j, c, b]
+        mean = acc / members
+        rs = params[o + 2 * n + c]
+        target = (x[n_in + c] - x[c] - params[o + c]) / params[o + n + c]
+        resid = (target - mean) / rs
+        P[members, c, b] = resid * resid
+        if members == 1:
+            P[members + 1, c, b] = 0.0
+        else:
+            dev = P[0, c, b] - mean
+            acc = dev * dev
+            for j in range(1, members):
+                dev = P[j, c, b] - mean
+                acc = acc + dev * dev
+            P[members + 1, c, b] = acc / members * (members / (members - 1)) / (rs * rs)
+    if m == 0:
         sq = 0.0
         for c in range(n):
-            target = (x[n_in + c] - x[c] - params[o + c]) / params[o + n + c]
-            resid = (target - H[c, b]) / params[o + 2 * n + c]
-            sq = resid * resid if c == 0 else sq + resid * resid
-        out[start + b] = math.sqrt(sq)
+            v = P[members, c, b] / (1.0 + P[members + 1, c, b])
+            sq = v if c == 0 else sq + v
+        return math.sqrt(sq)
+    best = np.inf
+    for q in range(m):
+        j = cand[q]
+        sq = 0.0
+        for c in range(n):
+            v = P[members, c, b] / (cluster_sq[j, c] + P[members + 1, c, b])
+            sq = v if c == 0 else sq + v
+        if q == 0 or sq < best:
+            best = sq
+    return math.sqrt(best)
 
 
 @njit(**_JIT)
 def dynamics_rows(X: NDArray[np.float64], params: NDArray[np.float64],
-                  layout: NDArray[np.int64], H: NDArray[np.float64], G: NDArray[np.float64],
+                  layout: NDArray[np.int64], cluster_sq: NDArray[np.float64],
+                  cand: NDArray[np.int64], m: int, H: NDArray[np.float64],
+                  G: NDArray[np.float64], P: NDArray[np.float64],
                   out: NDArray[np.float64]) -> None:
-    """`_dynamics_block` over every row, DYNAMICS_BLOCK at a time (H, G: (widest, block))."""
+    """The dynamics score of every row of X, DYNAMICS_BLOCK rows at a time.
+
+    `params`, `layout` and `cluster_sq` are `DynamicsScore.kernel_args()`: params [in_mean,
+    in_std, out_mean, out_std, residual_std, then per member W_0 (row-major), b_0, W_1, b_1,
+    ...], layout [n_in, n, layers, members, rows_0, cols_0, rows_1, cols_1, ...], cluster_sq
+    the squared cluster scales (k, n). `cand` (rows, >= m) holds each row's nearest clusters,
+    m of them read (0: the global scale). H, G: (widest layer, block); P: (members + 2, n,
+    block).
+    """
     block = H.shape[1]
+    n_in = layout[0]
+    n = layout[1]
+    members = layout[3]
+    stride = (params.shape[0] - 2 * n_in - 3 * n) // members
     for start in range(0, X.shape[0], block):
-        _dynamics_block(X, start, min(block, X.shape[0] - start), params, layout, H, G, out)
+        count = min(block, X.shape[0] - start)
+        for j in range(members):
+            _forward_block(X, start, count, params, layout, 2 * n_in + 3 * n + j * stride, H, G)
+            for c in range(n):
+                for b in range(count):
+                    P[j, c, b] = H[c, b]
+        for b in range(count):
+            out[start + b] = _dynamics_score(X[start + b], P, b, params, layout, cluster_sq,
+                                             cand[start + b], m)
 
 
 @njit(**_JIT)
 def step_row(x: NDArray[np.float64], scale: NDArray[np.float64], ct: NDArray[np.float64],
              means: NDArray[np.float64], whiten: NDArray[np.float64],
              dyn_params: NDArray[np.float64], dyn_layout: NDArray[np.int64],
-             flags: NDArray[np.int64], work: NDArray[np.float64], idx: NDArray[np.int64],
+             cluster_sq: NDArray[np.float64], flags: NDArray[np.int64],
+             work: NDArray[np.float64], P: NDArray[np.float64], idx: NDArray[np.int64],
              out: NDArray[np.float64]) -> None:
     """One row's scaling, m nearest centroids and the asked base scores, in one call.
 
-    `scale` is (2, width): mean and std; `flags` [m, scaled, mahalanobis, dynamics]; `work`
-    holds k + width + 2 x the widest dynamics layer; `out` (OUT_D2 + m) gets the scores and
-    the m squared distances, `idx` the m nearest.
+    `scale` is (2, width): mean and std; `flags` [m, scaled, Mahalanobis candidates (0: not
+    asked), dynamics asked, dynamics cluster candidates (0: the global scale)], each at most
+    m; `work` holds k + width + 2 x the widest dynamics layer, P (members + 2, n, 1); `out`
+    (OUT_D2 + m) gets the scores and the m squared distances, `idx` the m nearest.
     """
     w, k = ct.shape
     m = flags[0]
@@ -184,12 +276,21 @@ def step_row(x: NDArray[np.float64], scale: NDArray[np.float64], ct: NDArray[np.
     for c in range(w):
         z[c] = (x[c] - scale[0, c]) / scale[1, c] if flags[1] else x[c]
     nearest_row(z, ct, m, idx, out[OUT_D2 : OUT_D2 + m], acc)
-    out[OUT_MAHALANOBIS] = _mahalanobis_row(z, idx, m, means, whiten) if flags[2] else np.nan
+    out[OUT_MAHALANOBIS] = (_mahalanobis_row(z, idx, flags[2], means, whiten) if flags[2]
+                            else np.nan)
     if flags[3]:
         half = (work.shape[0] - k - w) // 2
-        H = work[k + w : k + w + half].reshape((half, 1))
-        G = work[k + w + half : k + w + 2 * half].reshape((half, 1))
-        _dynamics_block(x.reshape((1, w)), 0, 1, dyn_params, dyn_layout, H, G,
-                        out[OUT_DYNAMICS : OUT_DYNAMICS + 1])
+        h = work[k + w : k + w + half]
+        g = work[k + w + half : k + w + 2 * half]
+        n_in = dyn_layout[0]
+        n = dyn_layout[1]
+        members = dyn_layout[3]
+        stride = (dyn_params.shape[0] - 2 * n_in - 3 * n) // members
+        for j in range(members):
+            y = _forward_one(x, dyn_params, dyn_layout, 2 * n_in + 3 * n + j * stride, h, g)
+            for c in range(n):
+                P[j, c, 0] = y[c]
+        out[OUT_DYNAMICS] = _dynamics_score(x, P, 0, dyn_params, dyn_layout, cluster_sq, idx,
+                                            flags[4])
     else:
         out[OUT_DYNAMICS] = np.nan

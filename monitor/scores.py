@@ -285,17 +285,12 @@ class DynamicsScore(ScoreModel):
             raise PartitionError("dynamics model layers, biases and standardisers disagree")
         self.weights = [np.ascontiguousarray(wt) for wt in weights]
         self.biases = [np.ascontiguousarray(b[:, None, :]) for b in biases]  # (M, 1, out)
-        self._kernel_args: tuple[NDArray[np.float64], NDArray[np.int64]] | None = None
+        self._kernel_args: tuple[NDArray[np.float64], NDArray[np.int64],
+                                 NDArray[np.float64]] | None = None
 
     @property
     def clusters_needed(self) -> int:
         return 1 if self.cluster_scale is None else self.candidates
-
-    @property
-    def kernel_ready(self) -> bool:
-        """One network and one global scale: the compiled kernels (`monitor.kernels`) score
-        it; an ensemble or cluster scales go through numpy."""
-        return self.members == 1 and self.cluster_scale is None
 
     @property
     def n_inputs(self) -> int:
@@ -343,26 +338,32 @@ class DynamicsScore(ScoreModel):
         spread = self._mean(dev * dev) * (self.members / (self.members - 1))
         return resid, spread / (self.residual_std * self.residual_std)
 
-    def kernel_args(self) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-        """The model as `monitor.kernels` takes it: (params, layout), every array in one.
+    def kernel_args(self) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64]]:
+        """The model as `monitor.kernels` takes it: (params, layout, cluster_sq).
 
-        params: in_mean, in_std, out_mean, out_std, residual_std, then each layer's weights
-        (row-major) and biases; layout: n_in, n, layers, then each layer's (rows, cols).
-        Only for a `kernel_ready` model (one member).
+        params: in_mean, in_std, out_mean, out_std, residual_std, then each member's layers'
+        weights (row-major) and biases; layout: n_in, n, layers, members, then each layer's
+        (rows, cols); cluster_sq: the squared cluster scales (k, n), or (1, n) zeros unused
+        without them.
         """
-        if not self.kernel_ready:
-            raise PartitionError("the compiled kernels score one network without cluster scales")
         if self._kernel_args is None:
             parts = [self.in_mean, self.in_std, self.out_mean, self.out_std, self.residual_std]
-            for wt, b in zip(self.weights, self.biases, strict=True):
-                parts += [wt[0].ravel(), b[0, 0]]
-            layout = [self.n_inputs, self.state_dim, len(self.weights)]
+            for j in range(self.members):
+                for wt, b in zip(self.weights, self.biases, strict=True):
+                    parts += [wt[j].ravel(), b[j, 0]]
+            layout = [self.n_inputs, self.state_dim, len(self.weights), self.members]
             for wt in self.weights:
                 layout += list(wt.shape[1:])
+            scale = (np.zeros((1, self.state_dim)) if self.cluster_scale is None
+                     else self.cluster_scale * self.cluster_scale)
             self._kernel_args = (
                 np.concatenate([np.asarray(a, dtype=np.float64).ravel() for a in parts]),
-                np.array(layout, dtype=np.int64))
+                np.array(layout, dtype=np.int64), np.ascontiguousarray(scale, dtype=np.float64))
         return self._kernel_args
+
+    def scale_candidates(self, k: int) -> int:
+        """Nearest clusters (of k) whose scales a row is judged by; 0: the global scale."""
+        return 0 if self.cluster_scale is None else min(self.candidates, k)
 
     @property
     def widest(self) -> int:
@@ -370,20 +371,16 @@ class DynamicsScore(ScoreModel):
         return max(self.n_inputs, *(wt.shape[2] for wt in self.weights))
 
     def score(self, batch: ScoringBatch) -> NDArray[np.float64]:
-        if self.kernel_ready:
-            out = np.empty(len(batch.X), dtype=np.float64)
-            block = (self.widest, DYNAMICS_BLOCK)
-            dynamics_rows(np.ascontiguousarray(batch.X), *self.kernel_args(), np.empty(block),
-                          np.empty(block), out)
-            return out
-        resid, spread = self._residuals_and_spread(batch.X)
-        if self.cluster_scale is None:
-            return np.sqrt(_fixed_order_sq_norm(resid * resid / (1.0 + spread), squared=True))
-        m = min(self.candidates, self.cluster_scale.shape[0])
-        cand = batch.nearest[:, None] if m == 1 else batch.nearest_clusters(m)
-        scale = self.cluster_scale[cand]  # (n, m, state_dim)
-        ratio = (resid * resid)[:, None, :] / (scale * scale + spread[:, None, :])
-        return np.sqrt(_fixed_order_sq_norm(ratio, squared=True).min(axis=1))
+        rows = len(batch.X)
+        m = self.scale_candidates(len(batch.centroids))
+        cand = np.ascontiguousarray(batch.nearest[:, None] if m <= 1
+                                    else batch.nearest_clusters(m)[:, :m], dtype=np.int64)
+        out = np.empty(rows, dtype=np.float64)
+        block = (self.widest, DYNAMICS_BLOCK)
+        dynamics_rows(np.ascontiguousarray(batch.X), *self.kernel_args(), cand, m,
+                      np.empty(block), np.empty(block),
+                      np.empty((self.members + 2, self.state_dim, DYNAMICS_BLOCK)), out)
+        return out
 
     def residuals(self, X: NDArray[np.float64]) -> NDArray[np.float64]:
         """Residuals of rows in global residual units, (n, state_dim) (no cluster scale)."""
