@@ -120,22 +120,23 @@ def _forward_block(X: NDArray[np.float64], start: int, count: int,
     for layer in range(layers):
         rows = layout[4 + 2 * layer]
         cols = layout[5 + 2 * layer]
+        W = params[off : off + rows * cols].reshape((rows, cols))
+        bias = params[off + rows * cols : off + rows * cols + cols]
+        off += rows * cols + cols
         for c in range(cols):
-            w0 = params[off + c]
+            w0 = W[0, c]
             for b in range(count):
                 G[c, b] = H[0, b] * w0
             for r in range(1, rows):
-                w = params[off + r * cols + c]
+                w = W[r, c]
                 for b in range(count):
                     G[c, b] += H[r, b] * w
-        off += rows * cols
         last = layer == layers - 1
         for c in range(cols):
-            bias = params[off + c]
+            bc = bias[c]
             for b in range(count):
-                v = G[c, b] + bias
+                v = G[c, b] + bc
                 H[c, b] = v if last else math.tanh(v)
-        off += cols
 
 
 @njit(**_JIT)
@@ -151,22 +152,24 @@ def _forward_one(x: NDArray[np.float64], params: NDArray[np.float64],
     for layer in range(layers):
         rows = layout[4 + 2 * layer]
         cols = layout[5 + 2 * layer]
+        W = params[off : off + rows * cols].reshape((rows, cols))  # views: no index wrap-around
+        bias = params[off + rows * cols : off + rows * cols + cols]
+        off += rows * cols + cols
         h0 = h[0]
+        w0 = W[0]
         for c in range(cols):
-            g[c] = h0 * params[off + c]
+            g[c] = h0 * w0[c]
         for r in range(1, rows):
             hr = h[r]
-            base = off + r * cols
+            wr = W[r]
             for c in range(cols):
-                g[c] += hr * params[base + c]
-        off += rows * cols
+                g[c] += hr * wr[c]
         if layer == layers - 1:
             for c in range(cols):
-                h[c] = g[c] + params[off + c]
+                h[c] = g[c] + bias[c]
         else:
             for c in range(cols):
-                h[c] = math.tanh(g[c] + params[off + c])
-        off += cols
+                h[c] = math.tanh(g[c] + bias[c])
     return h[: layout[1]]
 
 

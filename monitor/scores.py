@@ -13,9 +13,10 @@
   row ever varies in stays finite. The score is the smallest distance over the `candidates`
   Euclidean-nearest clusters, so a row near a cluster boundary is judged by the cluster whose
   shape fits it.
-- `dynamics`: a forward model s' - s ~ f(s, a) (a small MLP fitted with torch, evaluated here in
-  numpy), and the norm of its residual in units of the clean residual spread per dimension. It
-  tests the environment's physics rather than the policy's habits.
+- `dynamics`: a forward model s' - s ~ f(s, a) (an ensemble of small MLPs fitted with torch,
+  scored by `monitor.kernels`; numpy's forward pass serves the fitting), and the norm of its
+  residual in units of the clean residual spread per dimension. It tests the environment's
+  physics rather than the policy's habits.
 
 Every score is computed per row with operations whose result does not depend on the other rows
 of a batch (stacked matrix-vector products, fixed-order sums), so one transition scored alone

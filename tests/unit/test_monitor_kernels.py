@@ -1,9 +1,11 @@
-"""The compiled kernels on every shipped partition: one row alone (`score_one`) equals the same
-row in a batch (`score_episodes`) bit for bit for every base score and the deployed detector,
-and the kernels compute what the numpy definitions compute."""
+"""The compiled kernels on every shipped partition and on 5-member ensembles with cluster scales
+built from them: one row alone (`score_one`) equals the same row in a batch (`score_episodes`)
+bit for bit for every base score and the deployed detector, and the kernels compute what the
+numpy definitions compute."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +15,7 @@ from monitor.detector import Detector, step_scores
 from monitor.kernels import OUT_D2, nearest_row
 from monitor.nearest import exact_sq
 from monitor.partition import Partition
-from monitor.scores import ScoringBatch
+from monitor.scores import DynamicsScore, ScoringBatch
 
 PARTITIONS = Path(__file__).resolve().parents[2] / "monitor" / "partitions"
 SHIPPED = sorted(p.stem for p in PARTITIONS.glob("*.npz"))
@@ -27,6 +29,26 @@ def _rows(p: Partition, rng: np.random.Generator, n: int) -> np.ndarray:
     base = X[rng.integers(0, p.k, n)]
     noise = rng.normal(size=base.shape) * spread * rng.choice([0.002, 0.05, 0.5, 5.0], (n, 1))
     return base + noise
+
+
+def _ensemble_partition(name: str, members: int = 5) -> Partition:
+    """A shipped partition whose dynamics model is an ensemble (the shipped network and
+    perturbed copies of it) with per-cluster scales (3 candidates) from rows near its
+    centroids; its shipped references and thresholds are kept."""
+    p = Partition.load(PARTITIONS / f"{name}.npz")
+    dyn = p.score_models["dynamics"]
+    rng = np.random.default_rng(11)
+
+    def stack(a: np.ndarray) -> np.ndarray:
+        return np.concatenate([a, *(a + 0.02 * rng.normal(size=a.shape)
+                                    for _ in range(members - 1))])
+
+    ens = DynamicsScore([stack(w) for w in dyn.weights], [stack(b[:, 0]) for b in dyn.biases],
+                        dyn.in_mean, dyn.in_std, dyn.out_mean, dyn.out_std, dyn.residual_std,
+                        dyn.state_dim)
+    X = _rows(p, rng, 3000)
+    local = ens.localized(X, p.search.many(p.transform(X), 1)[0][:, 0], p.k, candidates=3)
+    return replace(p, score_models={**p.score_models, "dynamics": local})
 
 
 def test_every_partition_is_shipped() -> None:
@@ -53,11 +75,49 @@ def test_one_row_equals_batch_for_every_score(name: str) -> None:
     assert alarms > 0  # the rows reach the alarm branch too
 
 
-@pytest.mark.parametrize("name", ["acrobot", "cartpole", "mountaincar"])
+@pytest.mark.parametrize("name", ["acrobot", "grid"])
+def test_one_row_equals_batch_for_an_ensemble_with_cluster_scales(name: str) -> None:
+    """The ensemble goes through the compiled row kernel (not the array path), and scores
+    every row as the batch does, alone and combined with the other scores."""
+    p = _ensemble_partition(name)
+    X = _rows(p, np.random.default_rng(9), 300)
+    ep = np.repeat(np.arange(3), 100)
+    alarms = 0
+    for det_name in ("dynamics/step", "combined/step", p.deployed):
+        det = Detector(p, det_name)
+        assert det._row is not None
+        batch = det.score_episodes(X, ep)
+        stream = det.stream()
+        for i, row in enumerate(X):
+            stream.enter(int(ep[i]))
+            assert stream.score_one(row) == batch[i], (det_name, i)
+        part = np.random.default_rng(1).permutation(300)[:41]
+        assert det.step_scores(X[part]).score.tobytes() == batch.steps.score[part].tobytes()
+        alarms += int(batch.alarm.sum())
+    assert alarms > 0
+
+
+def _numpy_dynamics(dyn: DynamicsScore, X: np.ndarray, cand: np.ndarray) -> np.ndarray:
+    """The dynamics score by its definition in numpy: members' mean, their sample variance,
+    the lowest over the candidates' cluster scales."""
+    n, n_in = dyn.state_dim, dyn.n_inputs
+    preds = dyn.predict_members(X[:, :n_in])  # (rows, M, n)
+    target = (X[:, n_in : n_in + n] - X[:, :n] - dyn.out_mean) / dyn.out_std
+    r2 = ((target - preds.mean(axis=1)) / dyn.residual_std) ** 2
+    spread = (preds.var(axis=1, ddof=1) if dyn.members > 1 else np.zeros_like(r2))
+    spread = spread / dyn.residual_std**2
+    if dyn.cluster_scale is None:
+        return np.sqrt((r2 / (1 + spread)).sum(axis=1))
+    ratio = r2[:, None, :] / (dyn.cluster_scale[cand] ** 2 + spread[:, None, :])
+    return np.sqrt(ratio.sum(axis=2).min(axis=1))
+
+
+@pytest.mark.parametrize("name", ["acrobot", "cartpole", "mountaincar", "ensemble-cartpole"])
 def test_kernels_match_the_numpy_definitions(name: str) -> None:
     """Direct distances bit for bit; Mahalanobis and dynamics to rounding (they sum in
     another order than numpy's BLAS)."""
-    p = Partition.load(PARTITIONS / f"{name}.npz")
+    p = (_ensemble_partition(name.removeprefix("ensemble-")) if name.startswith("ensemble-")
+         else Partition.load(PARTITIONS / f"{name}.npz"))
     X = _rows(p, np.random.default_rng(8), 200)
     Z = p.transform(X)
     idx, d2 = np.empty(3, dtype=np.int64), np.empty(3)
@@ -77,10 +137,9 @@ def test_kernels_match_the_numpy_definitions(name: str) -> None:
     want_maha = np.sqrt((y * y).sum(axis=2).min(axis=1))
     np.testing.assert_allclose(maha.score(batch), want_maha, rtol=1e-12)
     dyn = p.score_models["dynamics"]
-    n, n_in = dyn.state_dim, dyn.n_inputs
-    target = (X[:, n_in : n_in + n] - X[:, :n] - dyn.out_mean) / dyn.out_std
-    resid = (target - dyn.predict_scaled(X[:, :n_in])) / dyn.residual_std
-    np.testing.assert_allclose(dyn.score(batch), np.linalg.norm(resid, axis=1), rtol=1e-9)
+    assert (dyn.members, dyn.cluster_scale is not None) == (
+        (5, True) if name.startswith("ensemble-") else (1, False))
+    np.testing.assert_allclose(dyn.score(batch), _numpy_dynamics(dyn, X, cand), rtol=1e-9)
 
 
 def test_step_row_overflow_takes_the_array_path_and_its_error() -> None:

@@ -238,16 +238,43 @@ def test_ensemble_scores_by_hand() -> None:
     assert again.members == 4 and again.score(batch).tobytes() == m.score(batch).tobytes()
 
 
-@pytest.mark.parametrize("members", [1, 5])
-def test_dynamics_is_batch_independent(members: int) -> None:
+@pytest.mark.parametrize(("members", "scaled"), [(1, False), (5, False), (1, True), (5, True)])
+def test_dynamics_is_batch_independent(members: int, scaled: bool) -> None:
     rng = np.random.default_rng(4)
     m = _mlp_model(rng, members)
     X = rng.normal(size=(500, 6))
-    full = m.score(_batch(X, np.zeros((1, 6)), X))
-    alone = [m.score(_batch(X[i : i + 1], np.zeros((1, 6)), X[i : i + 1]))[0] for i in range(500)]
+    centroids = rng.normal(size=(7, 6))
+    if scaled:  # per-cluster scales, judged by each row's 3 nearest of 7 clusters
+        m = m.localized(X, rng.integers(0, 7, 500), 7, prior_rows=2.0)
+        assert m.clusters_needed == 3
+    full = m.score(_batch(X, centroids, X))
+    alone = [m.score(_batch(X[i : i + 1], centroids, X[i : i + 1]))[0] for i in range(500)]
     assert full.tobytes() == np.array(alone).tobytes()
     part = rng.permutation(500)[:77]
-    assert m.score(_batch(X[part], np.zeros((1, 6)), X[part])).tobytes() == full[part].tobytes()
+    assert m.score(_batch(X[part], centroids, X[part])).tobytes() == full[part].tobytes()
+
+
+def test_ensemble_with_cluster_scales_by_hand() -> None:
+    """score = sqrt(min over the candidates j of sum_d r_d^2 / (scale_jd^2 + var_d)): the
+    members' disagreement adds to every candidate cluster's residual variance."""
+    rng = np.random.default_rng(6)
+    m = _mlp_model(rng, members=5)
+    X, _ = rotation_episodes(2, 25, seed=3)
+    local = m.localized(X, rng.integers(0, 4, len(X)), 4, prior_rows=3.0)
+    assert local.candidates == 3 and local.members == 5
+    cand = np.stack([rng.permutation(4)[:3] for _ in range(len(X))])
+    batch = _batch(X, np.zeros((4, 6)), X)
+    batch.candidates = cand
+    r2, var = m.residuals(X) ** 2, m.spread(X)
+    assert (var > 0).all()
+    by_cluster = (r2[:, None, :] / (local.cluster_scale[cand] ** 2 + var[:, None, :])).sum(axis=2)
+    np.testing.assert_allclose(local.score(batch), np.sqrt(by_cluster.min(axis=1)), rtol=1e-10)
+    # The most lenient candidate decides, so a row judged by one cluster scores at least that.
+    first = replace(local, candidates=1)
+    batch.nearest[:] = cand[:, 0]
+    np.testing.assert_allclose(first.score(batch), np.sqrt(by_cluster[:, 0]), rtol=1e-10)
+    assert (first.score(batch) >= local.score(batch)).all()
+    assert (first.score(batch) > local.score(batch)).any()
 
 
 def test_dynamics_rejects_bad_models() -> None:
