@@ -113,7 +113,9 @@ def test_alarm_halts_the_victim(hub: Hub, cartpole_partition: Path, detector: st
     _observe(hub, keys)
     _start_system(hub, "halt", cartpole_partition, attack="uniform", episodes=2, attack_from=1,
                   detector=detector)
+    # The halted episode's end can overtake the score that halted it: wait for both.
     seen = hub.collect(lambda s: len(_ends(s)) == 2
+                       and any(x.alarm and x.episode == 1 for x in _of(s, Score))
                        and len(_of(s, Alarm)) >= sum(x.alarm for x in _of(s, Score)))
     clean, attacked = _ends(seen)
     assert clean.outcome != "halted"

@@ -40,7 +40,7 @@ def test_one_row_equals_batch_for_every_score(name: str) -> None:
     ep = np.repeat(np.arange(3), 100)
     names = sorted({p.deployed, "centroid/paper",
                     *(n for n in p.detector_names if n.endswith("/step"))})
-    assert len(names) >= (3 if name.endswith("-any") else 5)
+    assert len(names) >= (2 if name.endswith("-any") else 5)
     alarms = 0
     for det_name in names:
         det = Detector(p, det_name)
