@@ -1,7 +1,8 @@
 """Every performance figure in one run, each next to its baseline measured in the same run.
 
 Scoring (the shipped Acrobot partition, k = 1024, width 14) against scikit-learn's
-`KMeans.predict`; k-means fitting (k = 1024 on 25k x 14) against scikit-learn's float64 fit;
+`KMeans.predict`; one row through each -any partition's dynamics ensemble against its first
+member alone; k-means fitting (k = 1024 on 25k x 14) against scikit-learn's float64 fit;
 the bus on loopback: a raw echo (bytes republished undecoded, the bus's limit in Python), the
 monitor one message per transition, the monitor on batches of transitions in one and two
 processes; the gated demo (steps/s as the demo itself reports it: over its running loop). `lost`
@@ -22,6 +23,7 @@ import queue
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -30,12 +32,14 @@ import numpy as np
 from monitor.detector import Detector
 from monitor.nearest import exact_sq
 from monitor.partition import Partition, run_kmeans
+from monitor.scores import DynamicsScore
 from protocol import Control, Keys, Transition, TransitionBlock, encode
 from services.bus import Bus
 from services.demo import free_port, shipped_partition
 from services.settings import BusSettings, DemoSettings, MonitorNodeSettings
 
 DOMAIN = "acrobot"
+ENSEMBLE_DOMAINS = ("acrobot", "cartpole", "mountaincar", "grid")
 Record = dict[str, Any]
 
 
@@ -129,6 +133,28 @@ def _bench_scoring(records: list[Record], rows: int, single: int, KMeans: type) 
         t_det_batch = best_time(lambda d=det, b=batch, e=episodes: d.score_episodes(b, e),
                                 repeats=2)
         record(records, f"deployed_batch_per_s_{domain}", rows / t_det_batch, "rows/s")
+    # A -any partition's dynamics ensemble (5 members, cluster scales) against its first
+    # member alone with one global scale, one row at a time through the deployed detector.
+    for domain in ENSEMBLE_DOMAINS:
+        shipped = Partition.load(shipped_partition(f"{domain}-any"))
+        xs = clean_like_rows(shipped, single, seed=3)
+        for label, part in (("ensemble", shipped), ("one_member", first_member(shipped))):
+            stream = Detector(part).stream()
+            stream.reset(0)
+            t_det = best_time(lambda s=stream, xs=xs: [s.score_one(x) for x in xs])
+            record(records, f"{label}_step_us_{domain}", t_det / single * 1e6, "us")
+
+
+def first_member(partition: Partition) -> Partition:
+    """The partition with its dynamics model cut to the ensemble's first member and one
+    global residual scale: the single network an ensemble's cost is compared with."""
+    dyn = partition.score_models["dynamics"]
+    if not isinstance(dyn, DynamicsScore):
+        msg = f"partition {partition.partition_id} has no dynamics model"
+        raise TypeError(msg)
+    one = replace(dyn, weights=[w[0] for w in dyn.weights], biases=[b[0, 0] for b in dyn.biases],
+                  cluster_scale=None, candidates=1)
+    return replace(partition, score_models={**partition.score_models, "dynamics": one})
 
 
 def bench_fit(records: list[Record], rows: int, k: int, max_iter: int) -> None:
@@ -449,6 +475,7 @@ RATIOS = (
     ("fit_s", "sklearn_fit_s", "<=", 1.0),
     ("fit_inertia", "sklearn_fit_inertia", "<=", 1.01),
     ("guarded_vector_env_per_s", "guarded_env_per_s", ">=", 5.0),
+    *((f"ensemble_step_us_{d}", f"one_member_step_us_{d}", "<=", 2.0) for d in ENSEMBLE_DOMAINS),
 )
 ABSOLUTE = (("score_one_us", "<=", 15.0), ("demo_steps_per_s", ">=", 1000.0), ("lost", "<=", 0))
 

@@ -66,6 +66,7 @@ def test_one_row_equals_batch_for_every_score(name: str) -> None:
     alarms = 0
     for det_name in names:
         det = Detector(p, det_name)
+        assert det._row is not None  # ensembles with cluster scales too (-any)
         batch = det.score_episodes(X, ep)
         stream = det.stream()
         for i, row in enumerate(X):
