@@ -84,8 +84,9 @@ def bench_scoring(records: list[Record], rows: int, single: int) -> None:
     from sklearn.cluster import KMeans
     from threadpoolctl import threadpool_limits
 
-    # One BLAS thread for both, as the monitor node runs (threads only spin on a shared box).
-    with threadpool_limits(limits=1, user_api="blas"):
+    # One thread for both, as the monitor node runs (threads only spin on a shared box): BLAS
+    # for ours, and OpenMP too, which scikit-learn's predict otherwise spreads over every core.
+    with threadpool_limits(limits=1):
         _bench_scoring(records, rows, single, KMeans)
 
 
