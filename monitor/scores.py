@@ -15,8 +15,9 @@
   shape fits it.
 - `dynamics`: a forward model s' - s ~ f(s, a) (an ensemble of small MLPs fitted with torch,
   scored by `monitor.kernels`; numpy's forward pass serves the fitting), and the norm of its
-  residual in units of the clean residual spread per dimension. It tests the environment's
-  physics rather than the policy's habits.
+  residual in units of the clean residual spread per dimension (of the row's region, with
+  cluster scales), its variance widened by the members' disagreement. It tests the
+  environment's physics rather than the policy's habits.
 
 Every score is computed per row with operations whose result does not depend on the other rows
 of a batch (stacked matrix-vector products, fixed-order sums), so one transition scored alone
