@@ -328,6 +328,8 @@ class ScoreBlock(_Message):
     p_value: Packed
     alarm: Packed
     paper_alarm: Packed
+    #: As `Score.warning`: set on the run's first block after a policy mismatch (its first row).
+    warning: Annotated[str, Field(min_length=1, max_length=512)] | None = None
 
     @model_validator(mode="after")
     def _columns_fit(self) -> ScoreBlock:
@@ -359,7 +361,8 @@ class ScoreBlock(_Message):
                       distance=cols["distance"][i], nearest_cluster=cols["nearest_cluster"][i],
                       alarm=bool(cols["alarm"][i]), paper_threshold=cols["paper_threshold"][i],
                       paper_alarm=bool(cols["paper_alarm"][i]), statistic=cols["statistic"][i],
-                      score=cols["score"][i], p_value=cols["p_value"][i])
+                      score=cols["score"][i], p_value=cols["p_value"][i],
+                      warning=self.warning if i == 0 else None)
                 for i in range(self.rows)]
 
 

@@ -187,7 +187,7 @@ class Guard:
         self.step = 0
         self._bus().publish(self.keys.perceived_stream, EpisodeStart(
             run_id=self.settings.run_id, episode=self.episode, global_step=self.global_step,
-            domain=domain[:64], observation=observation))
+            domain=domain[:64], observation=observation, policy=self.settings.policy))
         return self.episode
 
     def publish(self, s: list[float], a: int | list[float], s_next: list[float],
@@ -212,7 +212,8 @@ class Guard:
             self.lane_step[lane] = 0
             self._bus().publish(self.keys.perceived_stream, EpisodeStart(
                 run_id=self.settings.run_id, episode=episode, global_step=self.global_step,
-                domain=domain[:64], observation=observation, lane=lane))
+                domain=domain[:64], observation=observation, lane=lane,
+                policy=self.settings.policy))
             episodes.append(episode)
         return episodes
 

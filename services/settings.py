@@ -30,7 +30,7 @@ from pydantic.fields import FieldInfo
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 from protocol.errors import RlguardError
-from protocol.messages import RunId
+from protocol.messages import PolicyId, RunId
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 Endpoint = Annotated[str, Field(pattern=r"^(tcp|udp|tls|quic|unixsock-stream)/.+$")]
@@ -313,6 +313,10 @@ class GuardSettings(_LayeredSettings):
     #: A lost monitor (no score in time, or its liveliness token gone): end the episode
     #: (`halt`) or go on unguarded (`continue`), flagged in the step's info either way.
     on_monitor_loss: Literal["halt", "continue"] = "halt"
+    #: This agent's policy (a checkpoint's sha256, or a name you give each version), declared
+    #: in every episode start: a monitor serving a partition fitted on other policies says so
+    #: in the run's first score (`info["rlguard"]["warning"]`).
+    policy: PolicyId | None = None
 
 
 class DemoSettings(_LayeredSettings):

@@ -233,6 +233,7 @@ class MonitorNode(Node):
             statistic=statistic.tobytes(), score=steps.score.tobytes(),
             p_value=steps.p_value.tobytes(), alarm=alarm.astype(np.uint8).tobytes(),
             paper_alarm=(steps.distance > steps.radius).astype(np.uint8).tobytes(),
+            warning=self._pending_warning(run_id),
         )
         self.publish(keys.score, reply)
         self.scored[run_id] += block.rows

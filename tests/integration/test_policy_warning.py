@@ -84,3 +84,47 @@ def test_the_proxy_declares_the_victims_checkpoint(hub: Hub, cartpole_partition:
     assert [s.policy for s in starts] == [policy_identity("cartpole")] * 2
     scores = [m for _, m in seen if isinstance(m, Score)]
     assert scores and [s.global_step for s in scores if s.warning is not None] == [0]
+
+
+def test_the_client_declares_its_policy(hub: Hub, cartpole_partition: Path) -> None:
+    """`MonitoredEnv(policy=...)` and the vector form declare it; the shipped (per-policy)
+    CartPole partition warns in the first score of a run of another policy only, and of the
+    vector form in its first block's first row."""
+    import gymnasium as gym
+
+    from services.client import MonitoredEnv, MonitoredVectorEnv
+    from simulators.victims import load_victim, policy_identity
+
+    shipped = Partition.load(cartpole_partition)
+    assert shipped.meta["policy_specific"] is True
+    assert policy_identity("cartpole") in shipped.meta["policies"]
+    hub.start("monitor", MonitorNodeSettings(run_id="*", partition=cartpole_partition,
+                                             bus=hub.client(), idle_timeout_s=30))
+    victim = load_victim("cartpole")
+    reports = {}
+    for run_id, policy in (("retrained", "my-agent-v2"), ("fitted", policy_identity("cartpole")),
+                           ("undeclared", None)):
+        env = MonitoredEnv(gym.make("CartPole-v1"), run_id=run_id, connect=[hub.endpoint],
+                           policy=policy)
+        obs, _ = env.reset(seed=5)
+        reports[run_id] = []
+        for _ in range(3):
+            obs, _, _, _, info = env.step(victim.act(obs))
+            reports[run_id].append(info["rlguard"].get("warning"))
+        env.close()
+    first, *rest = reports["retrained"]
+    assert first is not None and "fitted on other policies than my-agent-v2" in first
+    assert rest == [None, None]
+    assert reports["fitted"] == [None] * 3 and reports["undeclared"] == [None] * 3
+
+    envs = gym.vector.SyncVectorEnv([lambda: gym.make("CartPole-v1")] * 3)
+    vec = MonitoredVectorEnv(envs, run_id="retrained-fleet", connect=[hub.endpoint],
+                             policy="my-agent-v2")
+    obs, _ = vec.reset(seed=[1, 2, 3])
+    warnings = []
+    for _ in range(2):
+        obs, _, _, _, infos = vec.step([victim.act(o) for o in obs])
+        warnings.append([r.get("warning") for r in infos["rlguard"]])
+    vec.close()
+    assert "fitted on other policies than my-agent-v2" in str(warnings[0][0])
+    assert warnings[0][1:] == [None, None] and warnings[1] == [None, None, None]
