@@ -116,6 +116,7 @@ class Guard:
         self.lane_episode: dict[int, int] = {}
         self.lane_step: dict[int, int] = {}
         self.scores: dict[int, Score] = {}  # global step -> score not yet taken
+        self._given_up = -1  # scores of steps up to this one were waited for in vain
         self.monitor_errors: list[ErrorReport] = []
         self._monitors: set[str] = set()  # keys of the monitor liveliness tokens seen alive
         self._liveliness: zenoh.Subscriber | None = None
@@ -254,10 +255,12 @@ class Guard:
             log.warning("guard: undecodable message on %s: %s", delivery.key, exc)
             return
         if isinstance(message, Score):
-            self.scores[message.global_step] = message
+            if message.global_step > self._given_up:
+                self.scores[message.global_step] = message
         elif isinstance(message, ScoreBlock):
             for score in message.scores():
-                self.scores[score.global_step] = score
+                if score.global_step > self._given_up:
+                    self.scores[score.global_step] = score
         elif isinstance(message, ErrorReport):
             self.monitor_errors.append(message)
 
@@ -285,6 +288,10 @@ class Guard:
         while any(g not in self.scores for g in global_steps):
             self._raise_monitor_errors()
             if not self.monitor_alive or time.monotonic() > deadline:
+                # Given up: these steps' scores, now or when late, are of no use any more.
+                for g in global_steps:
+                    self.scores.pop(g, None)
+                self._given_up = max(self._given_up, *global_steps)
                 return None
             self._take(_POLL_S)
         return [self.scores.pop(g) for g in global_steps]
@@ -337,6 +344,7 @@ class MonitoredEnv(gym.Wrapper):
         action_value(env.action_space, env.action_space.sample())
         self.on_alarm = on_alarm
         self.gate = gate
+        self._owns_guard = guard is None  # a guard the caller gave stays the caller's to close
         self.guard = guard or Guard(run_id=run_id, connect=connect, **options)
         self.guard.open()
         self._obs: list[float] = []
@@ -374,7 +382,8 @@ class MonitoredEnv(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
     def close(self) -> None:
-        self.guard.close()
+        if self._owns_guard:
+            self.guard.close()
         super().close()
 
 
@@ -409,6 +418,7 @@ class MonitoredVectorEnv(gym.vector.VectorWrapper):
             check_partition_spaces(partition, _SingleSpaces(env))
         self.on_alarm = on_alarm
         self.gate = gate
+        self._owns_guard = guard is None  # a guard the caller gave stays the caller's to close
         self.guard = guard or Guard(run_id=run_id, connect=connect, **options)
         self.guard.open()
         self._obs: list[list[float]] = []
@@ -496,7 +506,8 @@ class MonitoredVectorEnv(gym.vector.VectorWrapper):
         return obs
 
     def close(self, **kwargs: Any) -> None:
-        self.guard.close()
+        if self._owns_guard:
+            self.guard.close()
         super().close(**kwargs)
 
 

@@ -19,10 +19,11 @@ def register(subparsers: Any) -> None:
         "transfer",
         help="false halts and detection of each partition on victims it was not fitted on",
         description="For every (partition, victim) pair of each domain (partitions "
-        "monitor/partitions/<domain>.npz and <domain>-any.npz; the shipped victim and those in "
-        "simulators/checkpoints/transfer/): clean false halts per 100 episodes with their "
-        "Clopper-Pearson 95%% interval, attacked-episode detection and median delay per attack, "
-        "scored with each partition's deployed detector. Writes JSON, prints a Markdown table.",
+        "monitor/partitions/<domain>.npz and <domain>-any.npz; the shipped victim, those in "
+        "simulators/checkpoints/transfer/ and the domain's hand-written controller): clean false "
+        "halts per 100 episodes with their Clopper-Pearson 95% interval, attacked-episode "
+        "detection and median delay per attack, scored with each partition's deployed "
+        "detector. Writes JSON, prints a Markdown table.",
     )
     p.add_argument("--json", type=Path, default=None, metavar="OUT", help="output JSON file")
     p.add_argument("--domains", nargs="+", default=list(DOMAIN_ORDER), choices=DOMAIN_ORDER)

@@ -103,8 +103,10 @@ class Node(ABC):
         control = decode_as(delivery.payload, Control)
         if control.timestamp < self.started_at:
             self.stats.stale_controls += 1
-            log.info("%s: ignored a %s on %s sent %.3f s before this node started", self.name,
-                     control.command, delivery.key, self.started_at - control.timestamp)
+            # Loud: a sender whose clock is behind this node's would lose real commands here.
+            log.warning("%s: ignored a %s on %s stamped %.3f s before this node started (a "
+                        "publisher's cached sample; or the sender's clock is behind)", self.name,
+                        control.command, delivery.key, self.started_at - control.timestamp)
             return None
         return control
 
@@ -129,6 +131,7 @@ class Node(ABC):
             self._loop(stop)
         finally:
             self.stop()
+            gc.unfreeze()  # a process that runs nodes one after another collects them again
         return self.stats
 
     def _report_losses(self) -> None:

@@ -10,9 +10,10 @@ from simulators.errors import DomainError
 from simulators.heuristics import heuristic_victim
 from simulators.victims import load_victim, policy_identity
 
-# Mean return over 10 episodes must reach this (the shipped DQNs: cartpole 300, mountaincar
-# -119, acrobot -85; the grid's goal pays 10).
-SOLVED = {"grid": 10.0, "cartpole": 299.0, "mountaincar": -160.0, "acrobot": -120.0}
+# Mean return over these 10 episodes must reach this: about 10% under what the controllers
+# get (mountaincar -129.4, acrobot -87.5; the shipped DQNs: -119 and -85), and the maxima of
+# the grid (its goal pays 10) and CartPole (300 steps).
+SOLVED = {"grid": 10.0, "cartpole": 300.0, "mountaincar": -142.0, "acrobot": -96.0}
 
 
 @pytest.mark.parametrize("domain", sorted(SOLVED))
