@@ -180,3 +180,21 @@ def test_vector_env_guards_each_sub_env(hub: Hub, monitor: threading.Event,
     env.close()
     assert clean_ends == [199]
     assert alarm_steps and alarm_steps[0] < 199
+
+
+def test_given_up_steps_leave_no_scores_behind(hub: Hub, monitor: threading.Event) -> None:
+    """A step waited for in vain: its score, arriving late, is dropped, not kept forever; the
+    next step's score is delivered as usual. A guard the caller gave stays open."""
+    from services.client import Guard
+
+    with Guard(run_id="late", connect=[hub.endpoint]) as guard:
+        guard.start_episode([1.0, 0.0, 0.0], "Pendulum-v1")
+        first = guard.publish([1.0, 0.0, 0.0], [0.5], [0.99, 0.1, 0.2], -0.1, False, False)
+        assert guard.verdicts([first], timeout_s=0.0) is None  # given up at once
+        second = guard.publish([0.99, 0.1, 0.2], [0.5], [0.98, 0.2, 0.3], -0.1, False, False)
+        score = guard.verdict(second, timeout_s=10)
+        assert score is not None and score.global_step == second == first + 1
+        assert guard.scores == {}  # the first step's late score was not kept
+        env = MonitoredEnv(gym.make("Pendulum-v1"), guard=guard)
+        env.close()
+        assert guard.bus is not None  # not closed by the wrapper it was lent to
