@@ -8,7 +8,11 @@ import logging
 import pkgutil
 import sys
 
+from pydantic import ValidationError
+
+from protocol.errors import RlguardError
 from services import commands
+from services.commands.node import settings_error
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -31,7 +35,20 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(
         level=args.log_level, format="%(asctime)s %(name)s %(levelname)s: %(message)s"
     )
-    return int(args.func(args))
+    try:
+        return int(args.func(args))
+    except ValidationError as exc:  # settings: flags, environment, the config file
+        print(f"{_name(args)}: {settings_error(exc)}", file=sys.stderr)
+        return 2
+    except RlguardError as exc:  # bad input, files, the bus: a clear line, not a traceback
+        print(f"{_name(args)}: {exc}", file=sys.stderr)
+        return 2
+
+
+def _name(args: argparse.Namespace) -> str:
+    """The command as typed: `rlguard alarms`, `rlguard node monitor`."""
+    node = getattr(args, "node", None) if args.command == "node" else None
+    return " ".join(["rlguard", args.command, *([node] if node else [])])
 
 
 if __name__ == "__main__":

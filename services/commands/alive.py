@@ -6,11 +6,8 @@ import argparse
 import sys
 from typing import Any
 
-from pydantic import ValidationError
-
-from protocol import RlguardError
 from services.bus import Bus
-from services.commands.node import add_bus_arguments, bus_settings, settings_error
+from services.commands.node import add_bus_arguments, bus_settings
 
 
 def register(subparsers: Any) -> None:
@@ -26,16 +23,9 @@ def register(subparsers: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     wanted = [n for n in args.nodes.split(",") if n]
-    try:
-        settings = bus_settings(args)
-        with Bus(settings) as bus:
-            missing = bus.await_nodes(args.run_id, wanted, args.timeout)
-    except ValidationError as exc:
-        print(f"rlguard alive: {settings_error(exc)}", file=sys.stderr)
-        return 2
-    except RlguardError as exc:
-        print(f"rlguard alive: {exc}", file=sys.stderr)
-        return 2
+    settings = bus_settings(args)
+    with Bus(settings) as bus:
+        missing = bus.await_nodes(args.run_id, wanted, args.timeout)
     if missing:
         print(f"not alive for run {args.run_id}: {', '.join(sorted(missing))}", file=sys.stderr)
         return 1

@@ -8,11 +8,9 @@ from argparse import SUPPRESS
 from pathlib import Path
 from typing import Any
 
-from pydantic import ValidationError
-
 from protocol import RlguardError
 from services.arguments import detector_help, detector_name
-from services.commands.node import default_help, settings_error
+from services.commands.node import default_help
 from services.demo import print_summary, run_demo, write_summary
 from services.settings import DemoSettings, load_settings
 
@@ -53,9 +51,6 @@ def run(args: argparse.Namespace) -> int:
                  if hasattr(args, name)}
         settings = load_settings(DemoSettings, args.config, **given)
         summary = run_demo(settings, plot_path=args.plot_path)
-    except ValidationError as exc:
-        print(f"rlguard demo: {settings_error(exc)}", file=sys.stderr)
-        return 2
     except RlguardError as exc:
         print(f"rlguard demo: {exc}", file=sys.stderr)
         return 1

@@ -3,14 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 from typing import Any
 
 from pydantic import ValidationError
 from pydantic_core import PydanticUndefined
 
-from protocol import RlguardError
 from services.arguments import detector_help, detector_name
 from services.runner import run_node
 from services.settings import (
@@ -205,12 +203,6 @@ def run(args: argparse.Namespace) -> int:
     try:
         settings = _settings(args)
         stats = run_node(settings)
-    except ValidationError as exc:
-        print(f"rlguard node {args.node}: {settings_error(exc)}", file=sys.stderr)
-        return 2
-    except RlguardError as exc:
-        print(f"rlguard node {args.node}: {exc}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         return 130
     rejected = ", ".join(f"{c}: {n}" for c, n in sorted(stats.errors_by_channel.items()))

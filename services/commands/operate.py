@@ -12,8 +12,6 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-from pydantic import ValidationError
-
 from protocol import (
     Alarm,
     Control,
@@ -30,7 +28,7 @@ from protocol import (
     decode,
 )
 from services.bus import Bus
-from services.commands.node import add_bus_arguments, bus_settings, settings_error
+from services.commands.node import add_bus_arguments, bus_settings
 
 #: Lanes `rlguard watch` lists on its line for them (a vector env may have many).
 _LANES_SHOWN = 8
@@ -96,28 +94,21 @@ def _stop_on_signals() -> threading.Event:
 def run_control(args: argparse.Namespace) -> int:
     command = args.command.replace("-", "_")
     nodes = (args.node,) if args.node else _TARGETS[command]
-    try:
-        keys = Keys(args.run_id)
-        with Bus(bus_settings(args)) as bus:
-            sent = []
-            for node in nodes:
-                key = keys.control(node)  # type: ignore[arg-type]
-                if not bus.await_subscribers(key, args.wait):
-                    if args.node or command != "stop":
-                        msg = f"no {node} node of run {args.run_id!r} listens on {key}"
-                        raise RlguardError(msg)
-                    continue  # stop: to every node there is
-                # Stamped once the node listens: a node ignores controls older than itself.
-                bus.publish(key, Control(run_id=args.run_id, command=command,
-                                         episode=args.episode,
-                                         reason=args.reason or f"rlguard control {args.command}"))
-                sent.append(key)
-    except ValidationError as exc:
-        print(f"rlguard control: {settings_error(exc)}", file=sys.stderr)
-        return 2
-    except RlguardError as exc:
-        print(f"rlguard control: {exc}", file=sys.stderr)
-        return 2
+    keys = Keys(args.run_id)
+    with Bus(bus_settings(args)) as bus:
+        sent = []
+        for node in nodes:
+            key = keys.control(node)  # type: ignore[arg-type]
+            if not bus.await_subscribers(key, args.wait):
+                if args.node or command != "stop":
+                    msg = f"no {node} node of run {args.run_id!r} listens on {key}"
+                    raise RlguardError(msg)
+                continue  # stop: to every node there is
+            # Stamped once the node listens: a node ignores controls older than itself.
+            bus.publish(key, Control(run_id=args.run_id, command=command,
+                                     episode=args.episode,
+                                     reason=args.reason or f"rlguard control {args.command}"))
+            sent.append(key)
     if not sent:
         print(f"rlguard control: no node of run {args.run_id!r} listens", file=sys.stderr)
         return 2
@@ -138,37 +129,30 @@ def alarm_text(alarm: Alarm) -> str:
 def run_alarms(args: argparse.Namespace) -> int:
     stop = _stop_on_signals()
     seen = rejected = 0
-    try:
-        with Bus(bus_settings(args)) as bus:
-            bus.subscribe(Keys(args.run_id).alarm, "alarm")
-            bus.announce(args.run_id, "alarms")
-            deadline = None if args.duration is None else time.monotonic() + args.duration
-            while not stop.is_set() and (deadline is None or time.monotonic() < deadline) \
-                    and (args.count is None or seen < args.count):
-                try:
-                    delivery = bus.inbox.get(timeout=0.05)
-                except queue.Empty:
-                    continue
-                try:
-                    message = decode(delivery.payload)
-                except ProtocolError as exc:
-                    rejected += 1
-                    print(f"rlguard alarms: rejected a message on {delivery.key}: {exc}",
-                          file=sys.stderr)
-                    continue
-                if not isinstance(message, Alarm):
-                    rejected += 1
-                    continue
-                seen += 1
-                line = (json.dumps(message.model_dump(exclude={"v"})) if args.json
-                        else alarm_text(message))
-                print(line, flush=True)
-    except ValidationError as exc:
-        print(f"rlguard alarms: {settings_error(exc)}", file=sys.stderr)
-        return 2
-    except RlguardError as exc:
-        print(f"rlguard alarms: {exc}", file=sys.stderr)
-        return 2
+    with Bus(bus_settings(args)) as bus:
+        bus.subscribe(Keys(args.run_id).alarm, "alarm")
+        bus.announce(args.run_id, "alarms")
+        deadline = None if args.duration is None else time.monotonic() + args.duration
+        while not stop.is_set() and (deadline is None or time.monotonic() < deadline) \
+                and (args.count is None or seen < args.count):
+            try:
+                delivery = bus.inbox.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            try:
+                message = decode(delivery.payload)
+            except ProtocolError as exc:
+                rejected += 1
+                print(f"rlguard alarms: rejected a message on {delivery.key}: {exc}",
+                      file=sys.stderr)
+                continue
+            if not isinstance(message, Alarm):
+                rejected += 1
+                continue
+            seen += 1
+            line = (json.dumps(message.model_dump(exclude={"v"})) if args.json
+                    else alarm_text(message))
+            print(line, flush=True)
     if rejected:
         print(f"rlguard alarms: {rejected} messages rejected", file=sys.stderr)
     return 0
@@ -257,33 +241,26 @@ def run_watch(args: argparse.Namespace) -> int:
     terminal = sys.stdout.isatty()
     interval = args.interval or (0.25 if terminal else 1.0)
     view = RunView(args.run_id)
-    try:
-        keys = Keys(args.run_id)
-        with Bus(bus_settings(args)) as bus:
-            for key in (keys.perceived_stream, keys.score, keys.alarm, keys.episode_end,
-                        keys.error("*")):
-                bus.subscribe(key, "watch")
-            bus.announce(args.run_id, "watch")
-            deadline = None if args.duration is None else time.monotonic() + args.duration
-            next_view = time.monotonic() + interval
-            while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
-                try:
-                    delivery = bus.inbox.get(timeout=0.05)
-                    view.take(decode(delivery.payload))
-                except queue.Empty:
-                    pass
-                except ProtocolError:
-                    view.errors += 1
-                if time.monotonic() >= next_view:
-                    _show(view, terminal)
-                    next_view = time.monotonic() + interval
-            _show(view, terminal)
-    except ValidationError as exc:
-        print(f"rlguard watch: {settings_error(exc)}", file=sys.stderr)
-        return 2
-    except RlguardError as exc:
-        print(f"rlguard watch: {exc}", file=sys.stderr)
-        return 2
+    keys = Keys(args.run_id)
+    with Bus(bus_settings(args)) as bus:
+        for key in (keys.perceived_stream, keys.score, keys.alarm, keys.episode_end,
+                    keys.error("*")):
+            bus.subscribe(key, "watch")
+        bus.announce(args.run_id, "watch")
+        deadline = None if args.duration is None else time.monotonic() + args.duration
+        next_view = time.monotonic() + interval
+        while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+            try:
+                delivery = bus.inbox.get(timeout=0.05)
+                view.take(decode(delivery.payload))
+            except queue.Empty:
+                pass
+            except ProtocolError:
+                view.errors += 1
+            if time.monotonic() >= next_view:
+                _show(view, terminal)
+                next_view = time.monotonic() + interval
+        _show(view, terminal)
     return 0
 
 

@@ -9,11 +9,9 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from pydantic import ValidationError
-
 from protocol import RlguardError
 from services.bus import Bus
-from services.commands.node import add_identity_arguments, identity_settings, settings_error
+from services.commands.node import add_identity_arguments, identity_settings
 from services.settings import DEFAULT_ENDPOINT, BusSettings
 
 
@@ -38,11 +36,7 @@ def router_settings(args: argparse.Namespace) -> BusSettings:
 
 
 def run_router(args: argparse.Namespace) -> int:
-    try:
-        settings = router_settings(args)
-    except ValidationError as exc:
-        print(f"rlguard router: {settings_error(exc)}", file=sys.stderr)
-        return 2
+    settings = router_settings(args)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

@@ -12,12 +12,10 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from pydantic import ValidationError
-
 from protocol import RlguardError, Score
 from services.arguments import detector_help, detector_name
 from services.bus import Bus
-from services.commands.node import add_bus_arguments, bus_settings, settings_error
+from services.commands.node import add_bus_arguments, bus_settings
 from services.demo import free_port
 from services.recording import ReplayStep, load_steps, record, replay, score_line
 from services.settings import BusSettings, MonitorNodeSettings
@@ -79,15 +77,8 @@ def run_record(args: argparse.Namespace) -> int:
     threading.Thread(target=lambda: ready.wait() and print(
         f"recording run {args.run_id} to {args.out}", file=sys.stderr, flush=True),
         daemon=True).start()
-    try:
-        report = record(bus_settings(args), args.run_id, args.out, duration_s=args.duration,
-                        stop=stop, ready=ready)
-    except ValidationError as exc:
-        print(f"rlguard record: {settings_error(exc)}", file=sys.stderr)
-        return 2
-    except RlguardError as exc:
-        print(f"rlguard record: {exc}", file=sys.stderr)
-        return 2
+    report = record(bus_settings(args), args.run_id, args.out, duration_s=args.duration,
+                    stop=stop, ready=ready)
     kinds = ", ".join(f"{k}: {n}" for k, n in sorted(report.by_kind.items())) or "nothing"
     print(f"recorded {report.messages} messages ({kinds}; {report.rejected} undecodable)"
           f" -> {report.path}")
@@ -144,17 +135,10 @@ def run_replay(args: argparse.Namespace) -> int:
     def emit(score: Score, step: ReplayStep) -> None:
         print(json.dumps(score_line(score, step)), flush=True)
 
-    try:
-        _, steps = load_steps(args.recording, args.run_id)
-        with _own_monitor(args) as bus:
-            report = replay(steps, bus, args.as_run, speed=args.speed, wait_s=args.wait,
-                            on_score=emit)
-    except ValidationError as exc:
-        print(f"rlguard replay: {settings_error(exc)}", file=sys.stderr)
-        return 2
-    except RlguardError as exc:
-        print(f"rlguard replay: {exc}", file=sys.stderr)
-        return 2
+    _, steps = load_steps(args.recording, args.run_id)
+    with _own_monitor(args) as bus:
+        report = replay(steps, bus, args.as_run, speed=args.speed, wait_s=args.wait,
+                        on_score=emit)
     summary = report.as_dict()
     print(json.dumps(summary), file=sys.stderr)
     if args.json_path is not None:
@@ -170,19 +154,12 @@ def run_score(args: argparse.Namespace) -> int:
     if args.partition is None:
         print("rlguard score: --partition is required", file=sys.stderr)
         return 2
-    try:
-        source, steps = load_steps(args.recording, args.run_id)
-        partition = Partition.load(args.partition)
-        key = Keys(source).perceived_stream
-        stream = [(key, s.message) for s in steps]
-        result = score_stream(stream, partition,
-                              _monitor_settings(args, source, BusSettings()))
-    except ValidationError as exc:
-        print(f"rlguard score: {settings_error(exc)}", file=sys.stderr)
-        return 2
-    except RlguardError as exc:
-        print(f"rlguard score: {exc}", file=sys.stderr)
-        return 2
+    source, steps = load_steps(args.recording, args.run_id)
+    partition = Partition.load(args.partition)
+    key = Keys(source).perceived_stream
+    stream = [(key, s.message) for s in steps]
+    result = score_stream(stream, partition,
+                          _monitor_settings(args, source, BusSettings()))
     truth = {g: row for s in steps for g, row in s.rows().items()}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     with args.out.open("w") as f:

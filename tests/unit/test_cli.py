@@ -68,3 +68,16 @@ def test_every_command_has_help(command: str, capsys: pytest.CaptureFixture[str]
     text = capsys.readouterr().out
     assert text.startswith(f"usage: rlguard {command}")
     assert "options:" in text and "--" in text.split("options:", 1)[1]
+
+
+@pytest.mark.parametrize("command", [["alive", "--nodes", "monitor"], ["alarms"], ["watch", "r"],
+                                     ["record", "--run-id", "r", "--out", "x.mcap"]])
+def test_every_command_reports_bad_settings_in_one_line(
+    command: list[str], capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The one handler in `main`: named after the command, exit 2, no traceback."""
+    code = main([*command, "--connect", "nonsense"])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"rlguard {command[0]}: invalid setting ")
+    assert "Traceback" not in err
