@@ -29,6 +29,15 @@ def _pyplot():  # type: ignore[no-untyped-def]
     return plt
 
 
+def _save(plt: Any, fig: Any, path: Path) -> Path:
+    """Lay out, write the PNG (creating its folder) and free the figure."""
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def _thin(n: int, at_most: int) -> NDArray[np.int64]:
     """Indices of at most `at_most` points, always keeping both ends (drawing cost only)."""
     if n <= at_most:
@@ -65,11 +74,7 @@ def plot_roc(
         ax.set(xlabel="FPR", ylabel="TPR", title=f"k = {k}", xlim=(0, 1), ylim=(0, 1.02))
         ax.legend(fontsize=7, loc="lower right")
     fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def plot_elbow(path: Path, title: str, points: Sequence[ElbowPoint]) -> Path:
@@ -84,11 +89,7 @@ def plot_elbow(path: Path, title: str, points: Sequence[ElbowPoint]) -> Path:
     if (means > 0).all():
         ax.set_yscale("log")
     ax.set(xlabel="k", ylabel="distortion (inertia)", title=title)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def plot_gamma(
@@ -110,11 +111,7 @@ def plot_gamma(
     ax.axvline(n0, color="grey", ls="--")
     ax.set(xlabel="time step", ylabel=f"SMA({window}) of d", title=title)
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def plot_detector_stream(
@@ -158,11 +155,7 @@ def plot_detector_stream(
     bottom.set_ylim(0, top_y)
     bottom.set(xlabel="global step", ylabel="evidence")
     bottom.legend(fontsize=7, loc="upper left")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def _shade(ax: Any, steps: NDArray[np.int64], attacked: NDArray[np.bool_]) -> None:
