@@ -12,7 +12,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import warnings
 import zipfile
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -25,6 +24,7 @@ from numpy.typing import ArrayLike, NDArray
 from monitor.conformal import Reference
 from monitor.errors import MonitorError, PartitionError
 from monitor.features import Scaling, TransitionLayout, resolve_scaling
+from monitor.kmeans import kmeans
 from monitor.nearest import CentroidSearch, nearest_centroid
 from monitor.scores import CentroidScore, MahalanobisScore, ScoreModel, score_model_from_file
 
@@ -424,26 +424,12 @@ def run_kmeans(
     Equivalent to k-means on Z itself, cheaper when rows repeat, and safe for k >= distinct rows:
     then every distinct row is its own centroid and the inertia is 0.
     """
-    from sklearn.cluster import KMeans  # the import costs ~0.5 s; only fitting needs it
-
     uniq, counts = np.unique(Z, axis=0, return_counts=True)
     n_distinct = len(uniq)
     if k >= n_distinct:
         return uniq.astype(np.float64), n_distinct, 0.0
-    km = KMeans(
-        n_clusters=k,
-        n_init=n_init,
-        max_iter=max_iter,
-        random_state=seed,
-        algorithm="lloyd",
-    )
-    with warnings.catch_warnings():
-        # Near-duplicate rows can still trigger ConvergenceWarning; the stats say what happened.
-        warnings.simplefilter("ignore")
-        # float32 fits 2-3x faster (k = 1024, 28k rows: ~4 s instead of ~12 s); the centroids are
-        # means anyway, and radii and scores are recomputed in float64 from them.
-        km.fit(uniq.astype(np.float32), sample_weight=counts.astype(np.float32))
-    centroids = km.cluster_centers_.astype(np.float64)
+    centroids, _, _ = kmeans(uniq, k, weights=counts.astype(np.float64), seed=seed,
+                             n_init=n_init, max_iter=max_iter)
     d, _ = nearest_centroid(uniq, centroids, np.einsum("ij,ij->i", centroids, centroids))
     return centroids, n_distinct, float(np.dot(counts, d * d))  # inertia, in float64
 
