@@ -18,7 +18,14 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-__all__ = ["dynamics_rows", "mahalanobis_rows", "nearest_row", "step_row"]
+__all__ = [
+    "dynamics_rows",
+    "mahalanobis_rows",
+    "nearest_row",
+    "p_values_rows",
+    "settle_candidates",
+    "step_row",
+]
 
 _JIT = {"cache": True, "nogil": True, "boundscheck": False}
 
@@ -42,24 +49,32 @@ def _direct_sq(z: NDArray[np.float64], ct: NDArray[np.float64], acc: NDArray[np.
 
 
 @njit(**_JIT)
-def _smallest(acc: NDArray[np.float64], m: int, idx: NDArray[np.int64],
+def _insert_sorted(v: float, j: int, q: int, idx: NDArray[np.int64],
+                   d2: NDArray[np.float64]) -> None:
+    """Put (v, j) at slot q or before it, after the equal values already there."""
+    while q > 0 and v < d2[q - 1]:
+        d2[q] = d2[q - 1]
+        idx[q] = idx[q - 1]
+        q -= 1
+    d2[q] = v
+    idx[q] = j
+
+
+@njit(**_JIT)
+def _smallest(acc: NDArray[np.floating], m: int, idx: NDArray[np.int64],
               d2: NDArray[np.float64]) -> None:
     """The m smallest of acc, smallest first, ties to the lowest index (brute force's order):
-    one pass, each value inserted after the equal ones already kept."""
-    filled = 0
-    for j in range(acc.shape[0]):
+    one pass, each value inserted after the equal ones already kept (NaN never displaces)."""
+    k = acc.shape[0]
+    first = min(m, k)
+    for j in range(first):
+        _insert_sorted(acc[j], j, j, idx, d2)
+    worst = d2[first - 1]
+    for j in range(first, k):
         v = acc[j]
-        if filled == m and not v < d2[m - 1]:
-            continue
-        q = filled if filled < m else m - 1
-        while q > 0 and v < d2[q - 1]:
-            d2[q] = d2[q - 1]
-            idx[q] = idx[q - 1]
-            q -= 1
-        d2[q] = v
-        idx[q] = j
-        if filled < m:
-            filled += 1
+        if v < worst:  # rare after the first few: the loop is a load and a compare
+            _insert_sorted(v, j, m - 1, idx, d2)
+            worst = d2[m - 1]
 
 
 @njit(**_JIT)
@@ -69,6 +84,93 @@ def nearest_row(z: NDArray[np.float64], ct: NDArray[np.float64], m: int,
     """The m nearest centroids of one row by the direct form over all of them (brute force)."""
     _direct_sq(z, ct, acc)
     _smallest(acc, m, idx, d2)
+
+
+@njit(**_JIT)
+def _direct_one(z: NDArray[np.float64], ct: NDArray[np.float64], j: int) -> float:
+    """`_direct_sq` of one centroid: the same operations in the same order."""
+    d = z[0] - ct[0, j]
+    acc = d * d
+    for c in range(1, ct.shape[0]):
+        d = z[c] - ct[c, j]
+        acc += d * d
+    return acc
+
+
+@njit(**_JIT)
+def settle_candidates(picked: NDArray[np.int64], values: NDArray[np.floating],
+                      runner_up: NDArray[np.floating], Z: NDArray[np.float64],
+                      ct: NDArray[np.float64], tol: NDArray[np.float64],
+                      idx_out: NDArray[np.int64], d2_out: NDArray[np.float64],
+                      acc: NDArray[np.float64]) -> int:
+    """The exact m nearest of each row of Z from the m smallest expanded-form values.
+
+    `picked` and `values` (n, m) are a row's m smallest expanded-form values and their
+    centroids, `runner_up` the next value (inf when m = k). When it lies beyond the m-th value
+    plus the row's rounding bound `tol`, the m picked are the m nearest (monitor.nearest); they
+    get their direct distances and brute force's order (distance, then index). Otherwise (a
+    near tie, or NaN) the row is searched by brute force. Returns the rows searched so.
+    """
+    n, m = picked.shape
+    brute = 0
+    for i in range(n):
+        z = Z[i]
+        if not runner_up[i] > values[i, m - 1] + tol[i]:
+            _direct_sq(z, ct, acc)
+            _smallest(acc, m, idx_out[i], d2_out[i])
+            brute += 1
+            continue
+        for q in range(m):  # insertion by (direct distance, index): m is small
+            j = picked[i, q]
+            v = _direct_one(z, ct, j)
+            p = q
+            while p > 0 and (v < d2_out[i, p - 1] or (v == d2_out[i, p - 1]
+                                                      and j < idx_out[i, p - 1])):
+                d2_out[i, p] = d2_out[i, p - 1]
+                idx_out[i, p] = idx_out[i, p - 1]
+                p -= 1
+            d2_out[i, p] = v
+            idx_out[i, p] = j
+    return brute
+
+
+@njit(**_JIT)
+def p_values_rows(x: NDArray[np.float64], d: NDArray[np.float64], edges: NDArray[np.float64],
+                  sorted_all: NDArray[np.float64], starts: NDArray[np.int64],
+                  counts: NDArray[np.float64], scales: NDArray[np.float64], floor: float,
+                  out: NDArray[np.float64]) -> None:
+    """`monitor.conformal.Reference.p_values` of scores x at centroid distances d.
+
+    The stratum is the number of edges <= d; its sorted scores are
+    `sorted_all[starts[s]:starts[s + 1]]`, standing for `counts[s]` clean ones. Up to their
+    maximum the conformal p-value, beyond it the exponential tail of scale `scales[s]`, both
+    clipped to [floor, 1], in the operations `TailReference.p_value_one` uses (libm's exp).
+    """
+    for i in range(x.shape[0]):
+        v = x[i]
+        lo, hi = 0, edges.shape[0]
+        while lo < hi:  # bisect_right: NaN goes to the last stratum, as numpy's searchsorted
+            mid = (lo + hi) // 2
+            if d[i] < edges[mid]:
+                hi = mid
+            else:
+                lo = mid + 1
+        a, b = starts[lo], starts[lo + 1]
+        n = counts[lo]
+        top = sorted_all[b - 1]
+        if v > top:
+            p = math.exp(-(v - top) / scales[lo]) / (n + 1.0)
+        else:
+            m = b - a
+            left, right = a, b  # bisect_left: the first reference score >= v
+            while left < right:
+                mid = (left + right) // 2
+                if sorted_all[mid] < v:
+                    left = mid + 1
+                else:
+                    right = mid
+            p = (1.0 + n * ((m - (left - a)) / m)) / (n + 1.0)
+        out[i] = min(max(p, floor), 1.0)
 
 
 @njit(**_JIT)

@@ -29,7 +29,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from monitor.kernels import nearest_row
+from monitor.kernels import nearest_row, settle_candidates
 
 __all__ = ["CentroidSearch", "exact_sq", "nearest_centroid"]
 
@@ -72,7 +72,12 @@ class CentroidSearch:
         self._neg2_ct = self._neg2_c.T
         self.f32 = bool(np.abs(self.centroids).max() <= _F32_SAFE)
         # [z, 1] @ [[-2 c^T], [|c|^2]]: the norms ride in the GEMM, no extra pass over (n, k).
-        self._aug32 = np.vstack([self._neg2_ct, self.c_norm2[None, :]]).astype(np.float32)
+        # Padded with zero rows to a multiple of 8 (exact: 0 * 0 adds nothing): OpenBLAS's
+        # sgemm runs 25% faster at depth 16 than at 15.
+        depth = -(-(self.width + 1) // 8) * 8
+        self._aug32 = np.zeros((depth, self.k), dtype=np.float32)
+        self._aug32[: self.width] = self._neg2_ct
+        self._aug32[self.width] = self.c_norm2
         self._tol32 = _f32_tolerance(self.width)
         self._abs32 = (self.width + 4) * 1e-27
 
@@ -119,58 +124,36 @@ class CentroidSearch:
                     d2[start + rows] = d_part
         return idx, d2
 
+    def expanded32(self, z: NDArray[np.float64]) -> NDArray[np.float32]:
+        """(n, k) float32 `|c_j|^2 - 2 z.c_j`: one GEMM of `[z, 1, 0...]` by the padded block."""
+        z_aug = np.zeros((len(z), self._aug32.shape[0]), dtype=np.float32)
+        z_aug[:, : self.width] = z
+        z_aug[:, self.width] = 1.0
+        return z_aug @ self._aug32
+
     def _chunk(self, z: NDArray[np.float64], m: int, use32: bool,
                idx_out: NDArray[np.int64], d2_out: NDArray[np.float64]) -> None:
         zz = np.einsum("ij,ij->i", z, z)
         if use32:
-            z_aug = np.empty((len(z), self.width + 1), dtype=np.float32)
-            z_aug[:, :-1] = z
-            z_aug[:, -1] = 1.0
-            approx = z_aug @ self._aug32
+            approx = self.expanded32(z)
             tol = 2.0 * (self._tol32 * (zz + 2.0 * self.c_max) + self._abs32)
         else:
             approx = z @ self._neg2_ct
             approx += self.c_norm2
             tol = 2.0 * (_REL_TOL_F64 * (zz + self.c_max) + _ABS_TOL_F64)
         rows = np.arange(len(z))
-        # The m smallest by repeated min passes (SIMD, no sort), then the runner-up after them.
+        # The m smallest by repeated min passes (numpy's SIMD argmin: a compiled scan of the
+        # row is 9x slower), then the runner-up after them; the kernel settles the rest.
         picked = np.empty((len(z), m), dtype=np.int64)
         values = np.empty((len(z), m), dtype=approx.dtype)
         for i in range(m):
             picked[:, i] = approx.argmin(axis=1)
             values[:, i] = approx[rows, picked[:, i]]
             approx[rows, picked[:, i]] = np.inf
-        runner_up = approx.min(axis=1) if m < self.k else np.full(len(z), np.inf)
-        bound = values[:, m - 1].astype(np.float64) + tol
-        # NaN (values that overflow) compares false: such rows are settled by brute force.
-        ambiguous = np.flatnonzero(~(runner_up.astype(np.float64) > bound))
-        d2 = exact_sq(np.repeat(z, m, axis=0), self.centroids[picked.ravel()]).reshape(-1, m)
-        if m > 1:  # the set is exact; its order is the direct distance, then the index
-            order = np.lexsort((picked, d2), axis=1)
-            picked = np.take_along_axis(picked, order, axis=1)
-            d2 = np.take_along_axis(d2, order, axis=1)
-        idx_out[:] = picked
-        d2_out[:] = d2
-        if not ambiguous.size:
-            return
-        for i in range(m):  # the values as they were, for the rows settled exactly
-            approx[ambiguous, picked[ambiguous, i]] = values[ambiguous, i]
-        if use32:  # rounded up to float32: the comparison stays in float32, never below bound
-            b = bound[ambiguous]
-            b32 = b.astype(np.float32)
-            b32 = np.where(b32.astype(np.float64) < b, np.nextafter(b32, np.float32(np.inf)), b32)
-            mask = approx[ambiguous] <= b32[:, None]
-        else:
-            mask = approx[ambiguous] <= bound[ambiguous][:, None]
-        short = np.count_nonzero(mask, axis=1) < m
-        mask[short] = True  # NaN rows: every centroid is a candidate
-        r, c = np.nonzero(mask)
-        d2 = exact_sq(z[ambiguous[r]], self.centroids[c])
-        order = np.lexsort((c, d2, r))  # by row, then distance, then centroid index
-        starts = np.r_[0, np.cumsum(np.bincount(r, minlength=len(ambiguous)))[:-1]]
-        take = (starts[:, None] + np.arange(m)).ravel()
-        idx_out[ambiguous] = c[order][take].reshape(-1, m)
-        d2_out[ambiguous] = d2[order][take].reshape(-1, m)
+        runner_up = (approx.min(axis=1) if m < self.k
+                     else np.full(len(z), np.inf, dtype=approx.dtype))
+        settle_candidates(picked, values, runner_up, z, self.ct, tol, idx_out, d2_out,
+                          np.empty(self.k, dtype=np.float64))
 
 
 def nearest_centroid(

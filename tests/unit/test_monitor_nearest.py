@@ -66,8 +66,7 @@ def test_float32_bound_covers_the_observed_error() -> None:
     p = Partition.load(PARTITIONS / "acrobot.npz")
     s = p.search
     Z = _hard_rows(p, np.random.default_rng(1))[:-10]  # the float32 rows only
-    z_aug = np.hstack([Z, np.ones((len(Z), 1))]).astype(np.float32)
-    approx = (z_aug @ s._aug32).astype(np.float64)
+    approx = s.expanded32(Z).astype(np.float64)
     exact = np.stack([exact_sq(Z, np.broadcast_to(c, Z.shape)) for c in s.centroids], axis=1)
     err = np.abs(approx + np.einsum("ij,ij->i", Z, Z)[:, None] - exact)
     bound = _f32_tolerance(s.width) * (np.einsum("ij,ij->i", Z, Z) + 2 * s.c_max)
