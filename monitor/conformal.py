@@ -37,6 +37,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from monitor.errors import MonitorError
+from monitor.kernels import p_values_rows
 
 __all__ = [
     "DEFAULT_STRATA",
@@ -52,6 +53,8 @@ MAX_REFERENCE_POINTS = 16384
 DEFAULT_TAIL_FRACTION = 0.01
 _MIN_TAIL_POINTS = 20
 _P_FLOOR = 1e-300
+#: `_pack`: sorted scores of every stratum end to end, offsets, counts, tail scales.
+_Packed = tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]
 #: Quantiles of the clean centroid distance that bound the strata of a stratified reference.
 DEFAULT_STRATA = (0.5, 0.9, 0.99)
 #: A stratum keeps at least this many clean rows (edges that would leave fewer are dropped).
@@ -103,29 +106,23 @@ class TailReference:
 
     def p_values(self, scores: ArrayLike) -> NDArray[np.float64]:
         """Conformal p-values up to the clean maximum, the exponential tail beyond it."""
-        x = np.asarray(scores, dtype=np.float64)
-        m = self.sorted_scores.size
-        # Fraction of the reference at or above x, from the (possibly thinned) order statistics.
-        at_least = (m - np.searchsorted(self.sorted_scores, x, side="left")) / m
-        p = (1.0 + self.n * at_least) / (self.n + 1.0)
-        beyond = x > self.maximum
-        if beyond.any():
-            with np.errstate(over="ignore", under="ignore"):
-                tail = np.exp(-(x - self.maximum) / self.tail_scale) / (self.n + 1.0)
-            p = np.where(beyond, tail, p)
-        return np.clip(p, _P_FLOOR, 1.0)
+        return _p_values(np.zeros(0), self._kernel_args, scores, None)
+
+    @cached_property
+    def _kernel_args(self) -> _Packed:
+        return _pack((self,))
 
     @cached_property
     def _sorted_list(self) -> list[float]:
         return self.sorted_scores.tolist()
 
     def p_value_one(self, score: float) -> float:
-        """`p_values` of one score in plain floats (the same operations; exp stays numpy's)."""
+        """`p_values` of one score in plain floats: the kernel's operations, libm's exp."""
         s = self._sorted_list
         m = len(s)
         if score > s[-1]:
-            tail = np.exp(np.array([-(score - s[-1]) / self.tail_scale]))[0] / (self.n + 1.0)
-            return min(max(float(tail), _P_FLOOR), 1.0)
+            tail = math.exp(-(score - s[-1]) / self.tail_scale) / (self.n + 1.0)
+            return min(max(tail, _P_FLOOR), 1.0)
         at_least = (m - bisect.bisect_left(s, score)) / m
         p = (1.0 + self.n * at_least) / (self.n + 1.0)
         return min(max(p, _P_FLOOR), 1.0)
@@ -200,21 +197,13 @@ class Reference:
 
     def p_values(self, scores: ArrayLike, distances: ArrayLike | None = None
                  ) -> NDArray[np.float64]:
-        x = np.asarray(scores, dtype=np.float64)
-        if not self.edges.size:
-            return self.parts[0].p_values(x)
-        if distances is None:
+        if self.edges.size and distances is None:
             raise MonitorError("a stratified reference needs each row's centroid distance")
-        which = np.searchsorted(self.edges, np.asarray(distances, dtype=np.float64),
-                                side="right")
-        if x.size == 1:  # the per-step path: one stratum, no masks
-            return self.parts[int(which.ravel()[0])].p_values(x)
-        p = np.empty(x.shape, dtype=np.float64)
-        for i, part in enumerate(self.parts):
-            rows = which == i
-            if rows.any():
-                p[rows] = part.p_values(x[rows])
-        return p
+        return _p_values(self.edges, self._kernel_args, scores, distances)
+
+    @cached_property
+    def _kernel_args(self) -> _Packed:
+        return _pack(self.parts)
 
     @cached_property
     def _edge_list(self) -> list[float]:
@@ -241,6 +230,27 @@ class Reference:
         return cls(np.asarray(data["edges"], dtype=np.float64),
                    tuple(TailReference.from_dict(p, a) for p, a in zip(parts, arrays,
                                                                        strict=True)))
+
+
+def _pack(parts: tuple[TailReference, ...]) -> _Packed:
+    """The strata's sorted scores end to end, their offsets, counts and tail scales."""
+    sizes = [p.sorted_scores.size for p in parts]
+    return (np.concatenate([p.sorted_scores for p in parts]),
+            np.r_[0, np.cumsum(sizes)].astype(np.int64),
+            np.array([float(p.n) for p in parts]), np.array([p.tail_scale for p in parts]))
+
+
+def _p_values(edges: NDArray[np.float64], packed: _Packed, scores: ArrayLike,
+              distances: ArrayLike | None) -> NDArray[np.float64]:
+    """Every row's p-value in one compiled pass (`monitor.kernels.p_values_rows`)."""
+    x = np.asarray(scores, dtype=np.float64)
+    flat = np.ascontiguousarray(x.ravel())
+    d = (np.zeros(flat.size) if distances is None or not edges.size
+         else np.ascontiguousarray(np.broadcast_to(np.asarray(distances, dtype=np.float64),
+                                                   x.shape).ravel()))
+    out = np.empty(flat.size)
+    p_values_rows(flat, d, np.ascontiguousarray(edges, dtype=np.float64), *packed, _P_FLOOR, out)
+    return out.reshape(x.shape)
 
 
 def episode_maxima(values: ArrayLike, episodes: ArrayLike) -> NDArray[np.float64]:

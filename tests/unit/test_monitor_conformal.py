@@ -206,3 +206,24 @@ def test_clopper_pearson_known_values() -> None:
     lo, hi = clopper_pearson(1, 200, confidence=0.9)
     assert lo == pytest.approx(1 - 0.95 ** (1 / 200), rel=1e-6)  # k = 1: lower = 1-(1-a)^(1/n)
     assert clopper_pearson(0, 0) == (0.0, 1.0)
+
+
+def test_one_row_equals_the_batch_bit_for_bit() -> None:
+    """`p_value_one` (plain floats) and the compiled batch pass give the same bits: on every
+    reference score (ties), between them, below the minimum, far into the tail, at the
+    stratum edges themselves, and for a thinned reference."""
+    v, d = _strata_data()
+    refs = [Reference.fit(v, d, (0.5, 0.9, 0.99)), Reference.fit(v),
+            Reference.fit(np.random.default_rng(2).gamma(2.0, size=3 * MAX_REFERENCE_POINTS))]
+    rng = np.random.default_rng(7)
+    for ref in refs:
+        scores = np.concatenate([
+            *(p.sorted_scores[::7] for p in ref.parts),
+            rng.uniform(-1.0, 2.0 * max(p.maximum for p in ref.parts), 300),
+            [max(p.maximum for p in ref.parts) * 50.0, -1e9]])
+        dist = rng.choice(np.concatenate([ref.edges, rng.uniform(0, 1.2, 50)]), scores.size)
+        batch = ref.p_values(scores, dist)
+        one = np.array([ref.p_value_one(float(x), float(t)) for x, t in zip(scores, dist,
+                                                                          strict=True)])
+        np.testing.assert_array_equal(batch, one)
+        assert batch.min() < 1e-6  # the tail was reached: the test covers both branches
