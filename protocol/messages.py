@@ -15,7 +15,15 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictBytes, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PrivateAttr,
+    StrictBool,
+    StrictBytes,
+    model_validator,
+)
 
 from protocol.keys import RUN_ID_PATTERN
 
@@ -239,6 +247,24 @@ def _checked(columns: dict[str, NDArray[Any]]) -> None:
             raise ValueError(msg)
 
 
+class _Views:
+    """Column views kept beside a block, with the bytes they view. Not part of the block's
+    value: equal to anything, so blocks compare by their fields alone."""
+
+    __slots__ = ("source", "views")
+
+    def __init__(self, source: tuple[bytes, ...], views: dict[str, NDArray[Any]]) -> None:
+        self.source, self.views = source, views
+
+    def views_of(self, source: tuple[bytes, ...]) -> bool:
+        return all(a is b for a, b in zip(self.source, source, strict=True))
+
+    def __eq__(self, other: object) -> bool:
+        return True
+
+    __hash__ = None  # type: ignore[assignment]
+
+
 class TransitionBlock(_Message):
     """`rows` transitions as packed columns (int64 counts, float64 values, uint8 flags).
 
@@ -262,14 +288,29 @@ class TransitionBlock(_Message):
     terminated: Packed
     truncated: Packed
 
+    #: The views the validator checked: a receiver asks for them right after.
+    _views: _Views | None = PrivateAttr(default=None)
+
     @model_validator(mode="after")
     def _columns_fit(self) -> TransitionBlock:
-        _checked(self.columns())
+        views = self._unpacked()
+        _checked(views)
+        self._views = _Views(self._packed(), views)
         return self
 
     def columns(self) -> dict[str, NDArray[Any]]:
         """Read-only numpy views of every column: (rows,), (rows, state_dim) for states and
         (rows, action_dim) for actions."""
+        cached = self._views
+        if cached is not None and cached.views_of(self._packed()):
+            return cached.views
+        return self._unpacked()  # e.g. a `model_copy(update=...)` with other bytes
+
+    def _packed(self) -> tuple[bytes, ...]:
+        return (self.lane, self.episode, self.step, self.global_step, self.s, self.a,
+                self.s_next, self.r, self.terminated, self.truncated)
+
+    def _unpacked(self) -> dict[str, NDArray[Any]]:
         n, w = self.rows, self.state_dim
         out = {name: _column(getattr(self, name), _INT, n, name)
                for name in ("lane", "episode", "step", "global_step")}

@@ -225,7 +225,9 @@ class MonitorNode(Node):
         alarm = statistic > threshold
         keys = self._keys(run_id)
         pid = self.partition.partition_id
-        reply = ScoreBlock(
+        # Every column is the detector's (finite, p-values in [0, 1]) or the validated block's.
+        self.publish_fields(
+            keys.score, ScoreBlock,
             run_id=run_id, rows=block.rows, rule=self.detector.name, partition_id=pid,
             threshold=threshold, lane=block.lane, episode=block.episode, step=block.step,
             global_step=block.global_step, nearest_cluster=steps.nearest.tobytes(),
@@ -235,7 +237,6 @@ class MonitorNode(Node):
             paper_alarm=(steps.distance > steps.radius).astype(np.uint8).tobytes(),
             warning=self._pending_warning(run_id),
         )
-        self.publish(keys.score, reply)
         self.scored[run_id] += block.rows
         for i in np.flatnonzero(alarm).tolist():
             self.alarms[run_id] += 1

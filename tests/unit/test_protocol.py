@@ -435,6 +435,18 @@ def _box_block(**overrides: object) -> TransitionBlock:
     return TransitionBlock.pack("run1", **fields)  # type: ignore[arg-type]
 
 
+def test_block_columns_follow_a_copy_with_other_bytes() -> None:
+    """The views kept from validation are the block's own: a copy with new state bytes
+    reads the new states, and two blocks with equal fields compare equal."""
+    block = decode(encode(_box_block()))
+    assert isinstance(block, TransitionBlock)
+    other = np.full((3, 3), 9.5)
+    copy = block.model_copy(update={"s": other.tobytes()})
+    np.testing.assert_array_equal(copy.columns()["s"], other)
+    np.testing.assert_array_equal(block.columns()["s"], np.arange(9).reshape(3, 3) / 7.0)
+    assert block == decode(encode(block))
+
+
 def test_a_block_of_box_actions_round_trips_bit_for_bit() -> None:
     block = _box_block()
     assert block.action_dim == 2 and block.state_dim == 3
