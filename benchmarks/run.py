@@ -58,24 +58,32 @@ def best_time(fn: Callable[[], object], repeats: int = 3) -> float:
     return best
 
 
-def clean_like_rows(partition: Partition, n: int, seed: int) -> np.ndarray:
-    """Raw rows close to clean ones: centroids of clusters of one action, a little noise.
+_CLEAN: dict[str, np.ndarray] = {}
 
-    The Acrobot detector raises no alarm on them (a bench of alarms would time publishing);
-    the action stays an index, as on the wire.
+
+def clean_rows(partition: Partition, n: int, seed: int) -> np.ndarray:
+    """`n` raw rows of real clean transitions: the domain's shipped victim, greedy.
+
+    Collected once per domain (episodes from env seed 90000) and taken from offset `seed` x
+    997 on, wrapping around, so the parts of a run get different rows. Real transitions, so
+    nearest-centroid searches meet the distances and near ties they meet in service; the
+    deployed detectors raise about as many alarms as on any clean stream (a handful).
     """
-    rng = np.random.default_rng(seed)
-    c = partition.centroids
-    X = c if partition.scaling is None else c * partition.scaling.std + partition.scaling.mean
-    sd = partition.layout.state_dim
-    actions = X[:, sd] if partition.layout.kind == "transition" else np.zeros(len(X))
-    pure = np.flatnonzero(np.abs(actions - np.rint(actions)) < 1e-6)
-    pick = rng.choice(pure if pure.size else np.arange(len(X)), n)
-    spread = 1.0 if partition.scaling is None else partition.scaling.std
-    rows = X[pick] + 0.002 * spread * rng.normal(size=(n, X.shape[1]))
-    if partition.layout.kind == "transition":
-        rows[:, sd] = np.rint(X[pick, sd])
-    return rows
+    from simulators.collect import collect_clean
+    from simulators.victims import load_victim
+
+    domain = partition.env_id  # our domain's name (simulators.domains)
+    if domain not in _CLEAN:
+        victim = load_victim(domain)
+        parts, total = [], 0
+        while total < 25_600:  # the largest part (25k rows); blocks wrap around
+            batch = collect_clean(victim, domain, 50, seed=90_000 + total, progress=False)
+            parts.append(partition.layout.vectorize(batch.s, batch.a, batch.s_next, batch.r))
+            total += len(parts[-1])
+        _CLEAN[domain] = np.vstack(parts)
+    X = _CLEAN[domain]
+    take = (seed * 997 + np.arange(n)) % len(X)
+    return X[take]
 
 
 # -- scoring ----------------------------------------------------------------------------------
@@ -92,7 +100,7 @@ def bench_scoring(records: list[Record], rows: int, single: int) -> None:
 
 def _bench_scoring(records: list[Record], rows: int, single: int, KMeans: type) -> None:
     partition = Partition.load(shipped_partition(DOMAIN))
-    X = clean_like_rows(partition, rows, seed=0)
+    X = clean_rows(partition, rows, seed=0)
     Z = partition.transform(X)
     kmeans = KMeans(n_clusters=partition.k, n_init=1, max_iter=1).fit(partition.centroids)
     kmeans.cluster_centers_ = partition.centroids.copy()
@@ -125,11 +133,11 @@ def _bench_scoring(records: list[Record], rows: int, single: int, KMeans: type) 
         part = partition if domain == DOMAIN else Partition.load(shipped_partition(domain))
         stream = Detector(part).stream()  # the deployed detector, as the monitor runs it
         stream.reset(0)
-        xs = clean_like_rows(part, single, seed=1)
+        xs = clean_rows(part, single, seed=1)
         t_det = best_time(lambda s=stream, xs=xs: [s.score_one(x) for x in xs])
         record(records, f"deployed_step_us_{domain}", t_det / single * 1e6, "us")
         det = Detector(part)
-        batch = clean_like_rows(part, rows, seed=2)
+        batch = clean_rows(part, rows, seed=2)
         episodes = np.repeat(np.arange(rows // 500 + 1), 500)[:rows]
         t_det_batch = best_time(lambda d=det, b=batch, e=episodes: d.score_episodes(b, e),
                                 repeats=2)
@@ -138,7 +146,7 @@ def _bench_scoring(records: list[Record], rows: int, single: int, KMeans: type) 
     # member alone with one global scale, one row at a time through the deployed detector.
     for domain in ENSEMBLE_DOMAINS:
         shipped = Partition.load(shipped_partition(f"{domain}-any"))
-        xs = clean_like_rows(shipped, single, seed=3)
+        xs = clean_rows(shipped, single, seed=3)
         for label, part in (("ensemble", shipped), ("one_member", first_member(shipped))):
             stream = Detector(part).stream()
             stream.reset(0)
@@ -224,7 +232,7 @@ def _concrete(run_id: str) -> str:
 
 
 def stream_payloads(partition: Partition, run_id: str, n: int) -> list[bytes]:
-    X = clean_like_rows(partition, n, seed=4)
+    X = clean_rows(partition, n, seed=4)
     sd = partition.layout.state_dim
     return [encode(Transition(run_id=run_id, episode=0, step=i, global_step=i,
                               s=x[:sd].tolist(), a=round(x[sd]),
@@ -235,7 +243,7 @@ def stream_payloads(partition: Partition, run_id: str, n: int) -> list[bytes]:
 
 def block_payloads(partition: Partition, run_id: str, n: int, lanes: int) -> list[bytes]:
     """Blocks of `lanes` rows, one per lane: a vectorised env's steps, `n` rows in all."""
-    X = clean_like_rows(partition, n, seed=5)
+    X = clean_rows(partition, n, seed=5)
     sd = partition.layout.state_dim
     out = []
     for start in range(0, n - lanes + 1, lanes):
