@@ -7,9 +7,12 @@ one row and the same row inside any batch give bit-identical results.
 
 Candidates come from the expanded form `a_j = |c_j|^2 - 2 z.c_j` (|z|^2 is the same for every
 centroid of a row and is left out). With `T` a bound on |a_j + |z|^2 - _exact_sq(z, c_j)|, every
-one of the m nearest satisfies a_j <= a_(m) + 2 T (a_(m) the m-th smallest a), so only those are
-re-checked with the direct form. Batches compute `a` with one float32 GEMM, `[z, 1]` times
-`[[-2 c^T], [|c|^2]]` (half the memory traffic of float64, no pass for the norms); the bound for
+one of the m nearest satisfies a_j <= a_(m) + 2 T (a_(m) the m-th smallest a). So when the
+(m+1)-th smallest a lies beyond a_(m) + 2 T, the m smallest a are the m nearest, and get their
+direct distances; otherwise (a near tie: ~0.7% of real Acrobot rows at k = 1024) the row is
+searched by brute force (`monitor.kernels.settle_candidates`). Batches compute `a` with one
+float32 GEMM, `[z, 1, 0...]` times `[[-2 c^T], [|c|^2], [0...]]` (half the memory traffic of
+float64, no pass for the norms, depth padded to 16 for sgemm's sake); the bound for
 it is `_f32_tolerance` below. One row is searched by the direct form over every centroid
 (compiled: `monitor.kernels`), which is brute force itself.
 

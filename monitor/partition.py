@@ -1,10 +1,11 @@
 """The transition-space partition of Algorithm 1: k-means centroids, radii (eq. 6), scoring, file.
 
-Scoring is plain numpy through `monitor.nearest.CentroidSearch`, built once per partition:
-candidates from the expanded form `|c|^2 - 2 z.c` (one float32 GEMM for a batch), every centroid
-within a proven rounding bound of the best re-checked with the direct `sqrt(sum((z - c)^2))`,
-summed column by column, so one row and the same row inside a batch give bit-identical results
-(those of a brute-force search).
+Scoring goes through `monitor.nearest.CentroidSearch`, built once per partition: candidates
+from the expanded form `|c|^2 - 2 z.c` (one float32 GEMM for a batch), settled with the direct
+`sqrt(sum((z - c)^2))`, summed column by column, and rows with a candidate within a proven
+rounding bound of the best searched by brute force, so one row and the same row inside a batch
+give bit-identical results (those of a brute-force search). k-means itself is
+`monitor.kmeans`.
 """
 
 from __future__ import annotations
