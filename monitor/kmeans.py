@@ -50,7 +50,7 @@ def kmeans(
 
     w = np.ones(len(X)) if weights is None else np.asarray(weights, dtype=np.float64)
     best: tuple[NDArray[np.float64], float, int] | None = None
-    workers = max(1, min(len(os.sched_getaffinity(0)), len(X) // _BLOCK_ROWS))
+    workers = max(1, min(_cores(), len(X) // _BLOCK_ROWS))
     with ThreadPoolExecutor(workers) as pool, threadpool_limits(limits=1, user_api="blas"):
         for run in range(max(1, n_init)):
             result = _lloyd(X, w, _seeds(X, w, k, seed + run), max_iter, pool, workers)
@@ -58,6 +58,13 @@ def kmeans(
                 best = result
     assert best is not None
     return best
+
+
+def _cores() -> int:
+    """Cores this process may run on (the affinity mask where the OS has one)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
 
 
 def _seeds(X: NDArray[np.float64], w: NDArray[np.float64], k: int, seed: int
