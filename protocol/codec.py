@@ -94,6 +94,19 @@ def _unpack(payload: bytes) -> tuple[dict[str, Any], str]:
     return data, kind
 
 
+def session_of(payload: bytes) -> str | None:
+    """The `session` a payload names, if it is a msgpack map with a well-formed one (for
+    reports on input that failed to decode or validate); None otherwise."""
+    if len(payload) > MAX_MESSAGE_BYTES:
+        return None
+    try:
+        data = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True)
+    except (msgpack.UnpackException, ValueError, TypeError):
+        return None
+    session = data.get("session") if isinstance(data, dict) else None
+    return session if isinstance(session, str) and 1 <= len(session) <= 64 else None
+
+
 def decode(payload: bytes, *, state_dim: int | None = None) -> Message:
     """Parse and validate bytes into a message; `state_dim` checks the states' lengths."""
     data, kind = _unpack(payload)

@@ -41,6 +41,10 @@ AttackTarget = Literal["state", "action", "reward"]
 #: `guarded`: a monitor of the trusted partition is alive for the run; `unguarded`: none is.
 GuardState = Literal["guarded", "unguarded"]
 PartitionId = Annotated[str, Field(min_length=1, max_length=64)]
+#: A sender's session: a run id can be used again by a later agent (a restart), and the
+#: publishers' caches offer it the earlier session's scores. Scores echo the session of the
+#: transitions they judge, so a receiver keeps only its own.
+SessionId = Annotated[str, Field(min_length=1, max_length=64)]
 
 
 def now() -> float:
@@ -88,6 +92,8 @@ class Transition(_Message):
     r: FiniteFloat
     terminated: StrictBool
     truncated: StrictBool
+    #: The sending session (`SessionId`); the monitor echoes it in the score.
+    session: SessionId | None = None
 
     @model_validator(mode="after")
     def _states_match(self) -> Transition:
@@ -152,6 +158,8 @@ class Score(_Message):
     #: The lane of a block row this score was read from (`ScoreBlock.scores`); None for a
     #: per-step score.
     lane: Count | None = None
+    #: The session of the transition judged, as it carried it.
+    session: SessionId | None = None
 
 
 class Alarm(_Message):
@@ -169,6 +177,8 @@ class Alarm(_Message):
     partition_id: Annotated[str, Field(min_length=1, max_length=64)]
     #: The lane of the block row that fired; None for a per-step transition.
     lane: Count | None = None
+    #: The session of the transition that fired, as it carried it.
+    session: SessionId | None = None
 
 
 class Control(_Message):
@@ -213,6 +223,9 @@ class ErrorReport(_Message):
     key: Annotated[str, Field(max_length=512)]
     error: Annotated[str, Field(max_length=2048)]
     error_count: Count
+    #: The session of the rejected input, when its bytes could be read that far: a sender
+    #: takes as its own only the reports of its own session (`Transition.session`).
+    session: SessionId | None = None
 
 
 #: Rows one block may carry; a block must also fit the codec's 1 MB (64 rows of width 64: 70 kB).
@@ -287,6 +300,8 @@ class TransitionBlock(_Message):
     r: Packed
     terminated: Packed
     truncated: Packed
+    #: The sending session (`SessionId`), for every row; echoed in the `ScoreBlock`.
+    session: SessionId | None = None
 
     #: The views the validator checked: a receiver asks for them right after.
     _views: _Views | None = PrivateAttr(default=None)
@@ -324,8 +339,8 @@ class TransitionBlock(_Message):
 
     @classmethod
     def pack(cls, run_id: str, *, lane: Any, episode: Any, step: Any, global_step: Any,
-             s: Any, a: Any, s_next: Any, r: Any, terminated: Any, truncated: Any
-             ) -> TransitionBlock:
+             s: Any, a: Any, s_next: Any, r: Any, terminated: Any, truncated: Any,
+             session: str | None = None) -> TransitionBlock:
         """A block from array-likes of one row each: states (rows, state_dim), actions (rows,)
         (one component each: discrete indices) or (rows, action_dim)."""
         s_arr = np.ascontiguousarray(s, dtype=_FLOAT)
@@ -346,7 +361,8 @@ class TransitionBlock(_Message):
         return cls(run_id=run_id, rows=s_arr.shape[0], state_dim=s_arr.shape[1],
                    action_dim=a_arr.shape[1], s=s_arr.tobytes(), a=a_arr.tobytes(),
                    s_next=np.ascontiguousarray(s_next, dtype=_FLOAT).tobytes(),
-                   r=np.ascontiguousarray(r, dtype=_FLOAT).tobytes(), **ints, **flags)
+                   r=np.ascontiguousarray(r, dtype=_FLOAT).tobytes(), session=session,
+                   **ints, **flags)
 
 
 class ScoreBlock(_Message):
@@ -371,6 +387,8 @@ class ScoreBlock(_Message):
     paper_alarm: Packed
     #: As `Score.warning`: set on the run's first block after a policy mismatch (its first row).
     warning: Annotated[str, Field(min_length=1, max_length=512)] | None = None
+    #: The session of the block judged, as it carried it.
+    session: SessionId | None = None
 
     @model_validator(mode="after")
     def _columns_fit(self) -> ScoreBlock:
@@ -403,7 +421,7 @@ class ScoreBlock(_Message):
                       alarm=bool(cols["alarm"][i]), paper_threshold=cols["paper_threshold"][i],
                       paper_alarm=bool(cols["paper_alarm"][i]), statistic=cols["statistic"][i],
                       score=cols["score"][i], p_value=cols["p_value"][i],
-                      warning=self.warning if i == 0 else None)
+                      warning=self.warning if i == 0 else None, session=self.session)
                 for i in range(self.rows)]
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import queue
 import time
+import uuid
 import warnings
 from pathlib import Path
 from types import TracebackType
@@ -118,6 +119,13 @@ class Guard:
         self.scores: dict[int, Score] = {}  # global step -> score not yet taken
         self._given_up = -1  # scores of steps up to this one were waited for in vain
         self.monitor_errors: list[ErrorReport] = []
+        #: This session's id, in every transition it sends and every score it takes (a new
+        #: one at each `open`): the same run id's earlier sessions' scores are not its own.
+        self.session = uuid.uuid4().hex
+        #: Scores received of other sessions of this run id (publishers' caches offer them),
+        #: and the monitor's error reports on input that was not this session's.
+        self.foreign_scores = 0
+        self.foreign_errors = 0
         self._monitors: set[str] = set()  # keys of the monitor liveliness tokens seen alive
         self._liveliness: zenoh.Subscriber | None = None
 
@@ -134,6 +142,7 @@ class Guard:
         """Join the bus, see the monitor alive and subscribed, then announce the agent."""
         if self.bus is not None:
             return
+        self.session = uuid.uuid4().hex
         bus = Bus(self.settings.bus)
         try:
             bus.subscribe(self.keys.score, "score")
@@ -165,6 +174,9 @@ class Guard:
         if self.bus is not None:
             self._close_bus(self.bus)
             self.bus = None
+        if self.foreign_scores:
+            log.info("guard: ignored %d scores of earlier sessions of run %s",
+                     self.foreign_scores, self.settings.run_id)
 
     def _close_bus(self, bus: Bus) -> None:
         if self._liveliness is not None:
@@ -200,7 +212,7 @@ class Guard:
         self._bus().publish(self.keys.perceived_stream, Transition(
             run_id=self.settings.run_id, episode=self.episode, step=self.step,
             global_step=global_step, s=s, a=a, s_next=s_next, r=r,
-            terminated=terminated, truncated=truncated))
+            terminated=terminated, truncated=truncated, session=self.session))
         self.step += 1
         self.global_step += 1
         return global_step
@@ -235,7 +247,7 @@ class Guard:
             self.settings.run_id, lane=lanes, episode=[self.lane_episode[i] for i in lanes],
             step=[self.lane_step[i] for i in lanes], global_step=global_steps, s=s,
             a=np.asarray(a, dtype=np.float64).reshape(len(lanes), -1), s_next=s_next, r=r,
-            terminated=terminated, truncated=truncated)
+            terminated=terminated, truncated=truncated, session=self.session)
         self._bus().publish(self.keys.perceived_stream, block)
         for lane in lanes:
             self.lane_step[lane] += 1
@@ -254,6 +266,9 @@ class Guard:
         except ProtocolError as exc:
             log.warning("guard: undecodable message on %s: %s", delivery.key, exc)
             return
+        if isinstance(message, Score | ScoreBlock) and message.session != self.session:
+            self.foreign_scores += 1 if isinstance(message, Score) else message.rows
+            return
         if isinstance(message, Score):
             if message.global_step > self._given_up:
                 self.scores[message.global_step] = message
@@ -262,7 +277,12 @@ class Guard:
                 if score.global_step > self._given_up:
                     self.scores[score.global_step] = score
         elif isinstance(message, ErrorReport):
-            self.monitor_errors.append(message)
+            if message.session == self.session:
+                self.monitor_errors.append(message)
+            else:  # garbage of another sender, or an earlier session's (from a cache)
+                self.foreign_errors += 1
+                log.warning("guard: the monitor rejected input on run %s that is not this "
+                            "session's: %s", self.settings.run_id, message.error)
 
     def poll(self) -> list[Score]:
         """Every score received so far and not yet taken, in step order (never blocks)."""

@@ -27,7 +27,7 @@ from protocol import (
     encode_fields,
     run_id_of,
 )
-from protocol.codec import decode_as
+from protocol.codec import decode_as, session_of
 from services.bus import Bus, Delivery
 
 log = logging.getLogger(__name__)
@@ -169,12 +169,12 @@ class Node(ABC):
                 self.on_tick()
             # A ValidationError here is an outgoing message the input made unbuildable.
             except (RlguardError, ValidationError) as exc:
-                self.report_error(delivery.channel, delivery.key, exc)
+                self.report_error(delivery.channel, delivery.key, exc, delivery.payload)
 
     def stop(self) -> None:
         """Called once when the loop ends; the default does nothing."""
 
-    def report_error(self, channel: str, key: str, exc: Exception) -> None:
+    def report_error(self, channel: str, key: str, exc: Exception, payload: bytes = b"") -> None:
         self.stats.errors += 1
         self.stats.errors_by_channel[channel] = self.stats.errors_by_channel.get(channel, 0) + 1
         log.warning("%s: rejected input on %s (%s): %s", self.name, channel, key, exc)
@@ -190,5 +190,6 @@ class Node(ABC):
             key=key[:512],
             error=str(exc)[:2048],
             error_count=self.stats.errors,
+            session=session_of(payload),
         )
         self.publish(Keys(run_id).error(self.name), report)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import time
+import uuid
 
 import numpy as np
 
@@ -31,6 +32,9 @@ class EnvNode(Node):
         self.episode = 0
         self.step = 0
         self.global_step = 0
+        #: This run of the env: its transitions carry it, the victim takes only verdicts
+        #: echoing it (a long-lived monitor's cache holds an earlier run's under this run id).
+        self.session = uuid.uuid4().hex
         self.episode_return = 0.0
         self.obs: np.ndarray = np.zeros(0)
         self.waiting_since = 0.0
@@ -135,6 +139,7 @@ class EnvNode(Node):
                 r=float(reward),
                 terminated=bool(terminated),
                 truncated=bool(truncated),
+                session=self.session,
             ),
         )
         self.step += 1

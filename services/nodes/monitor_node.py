@@ -189,7 +189,8 @@ class MonitorNode(Node):
         common = {"run_id": run_id, "episode": transition.episode, "step": transition.step,
                   "global_step": transition.global_step, "distance": v.distance,
                   "threshold": v.threshold, "rule": self.detector.name,
-                  "partition_id": self.partition.partition_id, "statistic": v.statistic}
+                  "partition_id": self.partition.partition_id, "statistic": v.statistic,
+                  "session": transition.session}
         self.publish_fields(keys.score, Score, **common, nearest_cluster=v.nearest,
                             alarm=v.alarm, paper_threshold=v.radius, paper_alarm=v.paper_alarm,
                             score=v.score, p_value=v.p_value,
@@ -235,7 +236,7 @@ class MonitorNode(Node):
             statistic=statistic.tobytes(), score=steps.score.tobytes(),
             p_value=steps.p_value.tobytes(), alarm=alarm.astype(np.uint8).tobytes(),
             paper_alarm=(steps.distance > steps.radius).astype(np.uint8).tobytes(),
-            warning=self._pending_warning(run_id),
+            warning=self._pending_warning(run_id), session=block.session,
         )
         self.scored[run_id] += block.rows
         for i in np.flatnonzero(alarm).tolist():
@@ -244,7 +245,7 @@ class MonitorNode(Node):
                 run_id=run_id, episode=int(cols["episode"][i]), step=int(cols["step"][i]),
                 global_step=int(cols["global_step"][i]), distance=float(steps.distance[i]),
                 threshold=threshold, statistic=float(statistic[i]), rule=self.detector.name,
-                partition_id=pid, lane=int(cols["lane"][i])))
+                partition_id=pid, lane=int(cols["lane"][i]), session=block.session))
 
     def _check_policy(self, run_id: str, policy: str | None) -> None:
         if (not self.policy_specific or policy is None or policy in self.policies

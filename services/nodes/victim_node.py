@@ -46,6 +46,8 @@ class _PendingStep:
     next_step: int
     observation: np.ndarray
     deadline: float
+    #: The session of the transition waited on: only a score echoing it is its verdict.
+    session: str | None
 
 
 class VictimNode(Node):
@@ -64,12 +66,15 @@ class VictimNode(Node):
         self.suspended = False  # the whole agent: halted by an operator until `resume`
         self.waiting_start: EpisodeStart | None = None  # an episode start seen while not acting
         self.pending: dict[int, _PendingStep] = {}  # global_step -> step waiting for its score
-        self.early_scores: dict[int, Score] = {}  # scores that arrived before their transition
+        #: Scores that arrived before their transition, by (global step, session): an earlier
+        #: session's score for the same step must not displace this session's.
+        self.early_scores: dict[tuple[int, str | None], Score] = {}
         #: The partition whose verdicts are trusted (pinned by the first monitor if not set).
         self.trusted_partition = settings.expected_partition_id
         self.monitors: set[str] = set()  # liveliness keys of the trusted monitors alive now
         self.env_paused = False  # this victim paused the env when its monitor went
         self.rejected_verdicts = 0
+        self.foreign_scores = 0  # scores of another session of this run id: not verdicts
         self.warned_episode = -1  # the last episode logged as acting unguarded
         bus.prepare(self.keys.action, self.keys.control("env"), self.keys.state(self.name),
                     self.keys.error(self.name))
@@ -91,6 +96,9 @@ class VictimNode(Node):
         if self.rejected_verdicts:
             log.warning("victim: rejected %d verdicts of partitions other than %s",
                         self.rejected_verdicts, self.trusted_partition)
+        if self.foreign_scores:
+            log.info("victim: ignored %d scores of earlier sessions of run %s",
+                     self.foreign_scores, self.run_id)
 
     def _acting(self) -> bool:
         if self.suspended:
@@ -210,7 +218,8 @@ class VictimNode(Node):
         self.episode = start.episode
         self.halted = False
         self.pending.clear()
-        self.early_scores = {g: s for g, s in self.early_scores.items() if g >= start.global_step}
+        self.early_scores = {key: s for key, s in self.early_scores.items()
+                             if key[0] >= start.global_step}
         if not self.guarded:
             self._warn_unguarded(start.episode)
         self._act(start.episode, 0, np.asarray(start.observation, dtype=np.float64))
@@ -229,18 +238,23 @@ class VictimNode(Node):
             transition.step + 1,
             observation,
             time.monotonic() + self.settings.monitor_timeout_s,
+            transition.session,
         )
-        score = self.early_scores.pop(transition.global_step, None)
+        score = self.early_scores.pop((transition.global_step, transition.session), None)
         if score is None:
             self.pending[transition.global_step] = pending
         else:
             self._resolve(pending, score)
 
     def _on_score(self, score: Score) -> None:
-        pending = self.pending.pop(score.global_step, None)
+        pending = self.pending.get(score.global_step)
+        if pending is not None and score.session != pending.session:
+            self.foreign_scores += 1  # an earlier session's, from a publisher's cache
+            return
+        self.pending.pop(score.global_step, None)
         if pending is None:
             if score.episode == self.episode and not self.halted:
-                self.early_scores[score.global_step] = score
+                self.early_scores[(score.global_step, score.session)] = score
             return
         self._resolve(pending, score)
 

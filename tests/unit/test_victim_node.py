@@ -80,15 +80,17 @@ def _start(episode: int) -> EpisodeStart:
                         observation=[0.0, 0.0, 0.01, 0.0])
 
 
-def _transition(step: int) -> Transition:
+def _transition(step: int, session: str | None = None) -> Transition:
     return Transition(run_id=RUN, episode=0, step=step, global_step=step, s=[0.0] * 4, a=0,
-                      s_next=[0.0, 0.0, 0.01, 0.0], r=1.0, terminated=False, truncated=False)
+                      s_next=[0.0, 0.0, 0.01, 0.0], r=1.0, terminated=False, truncated=False,
+                      session=session)
 
 
-def _score(step: int, alarm: bool) -> Score:
+def _score(step: int, alarm: bool, session: str | None = None) -> Score:
     return Score(run_id=RUN, episode=0, step=step, global_step=step, distance=0.1,
                  nearest_cluster=0, threshold=0.5, alarm=alarm, rule="calibrated",
-                 paper_threshold=0.05, paper_alarm=True, partition_id=PARTITION)
+                 paper_threshold=0.05, paper_alarm=True, partition_id=PARTITION,
+                 session=session)
 
 
 def _actions(bus: RecordingBus) -> list[Action]:
@@ -122,6 +124,26 @@ def test_score_before_its_transition_is_kept() -> None:
     _feed(node, "score", _score(0, alarm=False))
     _feed(node, "stream", _transition(0))
     assert [a.step for a in _actions(bus)] == [0, 1]
+
+
+def test_an_earlier_sessions_score_is_not_a_verdict() -> None:
+    """A run id used again: the earlier session's scores (a publisher's cache offers them)
+    neither release nor halt this session's steps, early or late; its own score does."""
+    node, bus = _node()
+    _feed(node, "stream", _start(0))
+    _feed(node, "score", _score(0, alarm=True, session="old"))  # early, of the earlier session
+    _feed(node, "stream", _transition(0, session="new"))
+    assert len(_actions(bus)) == 1 and not _halts(bus)  # still waiting
+    _feed(node, "score", _score(0, alarm=False, session="old"))  # late, of the earlier one
+    assert len(_actions(bus)) == 1
+    _feed(node, "score", _score(0, alarm=False, session="new"))
+    assert [a.step for a in _actions(bus)] == [0, 1]
+    assert node.foreign_scores == 1  # the late one; the early one was never matched
+    # Both early, this session's first: the earlier session's does not displace it.
+    _feed(node, "score", _score(1, alarm=False, session="new"))
+    _feed(node, "score", _score(1, alarm=True, session="old"))
+    _feed(node, "stream", _transition(1, session="new"))
+    assert [a.step for a in _actions(bus)] == [0, 1, 2] and not _halts(bus)
 
 
 def test_operator_halt_suspends_until_resume() -> None:

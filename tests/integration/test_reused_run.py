@@ -1,0 +1,117 @@
+"""A run id used again by a new agent session gets its own verdicts, never the last session's.
+
+Every publisher keeps a cache of its recent samples, and a subscriber that meets a publisher
+fetches it (that is what recovers what a router outage drops). A long-lived monitor's score
+publisher for run "lab-1" therefore offers the previous session's scores to the next session
+that joins under "lab-1", for global steps 0, 1, 2, ... that the new session will use again.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from monitor.partition import Partition
+from services.client import Guard, GuardError
+from services.runner import run_node
+from services.settings import MonitorNodeSettings
+
+from .conftest import Hub
+
+pytestmark = pytest.mark.integration
+RUN = "lab-1"
+STEPS = 12
+
+
+@pytest.fixture
+def monitor(hub: Hub, cartpole_partition: Path) -> Iterator[None]:
+    """One monitor for every run, alive across both sessions (as deployed)."""
+    stop = threading.Event()
+    settings = MonitorNodeSettings(run_id="*", partition=cartpole_partition, bus=hub.client(),
+                                   idle_timeout_s=60)
+    thread = threading.Thread(target=run_node, args=(settings, stop), daemon=True)
+    thread.start()
+    yield
+    stop.set()
+    thread.join(timeout=10)
+    assert not thread.is_alive()
+
+
+def _session(hub: Hub, rows: list[tuple[list[float], int, list[float], float]]
+             ) -> list[float]:
+    """One gated session of `rows` under RUN: the distance of each verdict."""
+    distances = []
+    with Guard(run_id=RUN, connect=[hub.endpoint], score_timeout_s=10.0) as guard:
+        guard.start_episode(rows[0][0], "cartpole")
+        for s, a, s_next, r in rows:
+            g = guard.publish(s, a, s_next, r, terminated=False, truncated=False)
+            score = guard.verdict(g)
+            assert score is not None, f"no verdict for global step {g}"
+            assert score.global_step == g
+            distances.append(score.distance)
+    return distances
+
+
+def _cartpole_rows(seed: int, noise: float) -> list[tuple[list[float], int, list[float], float]]:
+    env = gym.make("CartPole-v1")
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    rows = []
+    for _ in range(STEPS):
+        a = int(rng.integers(2))
+        nxt, r, terminated, truncated, _ = env.step(a)
+        if terminated or truncated:
+            nxt, _ = env.reset()
+        s_next = nxt + noise * rng.normal(size=nxt.shape)
+        rows.append((obs.tolist(), a, s_next.tolist(), float(r)))
+        obs = nxt
+    env.close()
+    return rows
+
+
+def test_a_new_session_is_not_answered_with_the_last_sessions_scores(
+        hub: Hub, monitor: None, cartpole_partition: Path) -> None:
+    partition = Partition.load(cartpole_partition)
+    first = _cartpole_rows(seed=1, noise=3.0)  # far off: large distances, alarms
+    second = _cartpole_rows(seed=2, noise=0.0)
+    d_first = _session(hub, first)
+    d_second = _session(hub, second)
+    for rows, got in ((first, d_first), (second, d_second)):
+        X = np.stack([partition.layout.row(s, a, s_next, r) for s, a, s_next, r in rows])
+        want, _ = partition.score_batch(X)
+        np.testing.assert_array_equal(got, want)  # each session's own transitions, bit for bit
+    assert min(d_first) > max(d_second)  # the two sessions' verdicts cannot be mistaken
+
+
+def test_an_earlier_sessions_rejected_input_is_not_this_sessions_error(
+        hub: Hub, monitor: None, cartpole_partition: Path) -> None:
+    """The monitor's report on session 1's malformed transition ends session 1's wait with
+    the error; session 2 under the same run id is offered that report too (the monitor's
+    error publisher caches it), counts it as not its own and runs on."""
+    rows = _cartpole_rows(seed=3, noise=0.0)
+    with Guard(run_id=RUN, connect=[hub.endpoint], score_timeout_s=10.0) as guard:
+        guard.start_episode(rows[0][0], "cartpole")
+        g = guard.publish([0.0, 0.0, 0.0], 0, [0.0, 0.0, 0.0], 1.0, False, False)  # 3 of 4
+        with pytest.raises(GuardError, match=r"the monitor rejected this run.s stream: .*"
+                                             r"3 components"):
+            guard.verdict(g)
+    partition = Partition.load(cartpole_partition)
+    with Guard(run_id=RUN, connect=[hub.endpoint], score_timeout_s=10.0) as guard:
+        deadline = time.monotonic() + 5.0
+        while guard.foreign_errors + len(guard.monitor_errors) == 0:  # the cached report
+            assert time.monotonic() < deadline, "the earlier session's report never came"
+            guard.poll()
+            time.sleep(0.01)
+        assert guard.foreign_errors == 1
+        guard.start_episode(rows[0][0], "cartpole")
+        for s, a, s_next, r in rows:
+            score = guard.verdict(guard.publish(s, a, s_next, r, False, False))
+            assert score is not None
+            want, _ = partition.score_batch(partition.layout.row(s, a, s_next, r)[None, :])
+            assert score.distance == want[0]
