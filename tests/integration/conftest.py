@@ -18,7 +18,7 @@ from services.bus import Bus, Delivery
 from services.demo import free_port
 from services.nodes.base import NodeStats
 from services.runner import NodeSettings, run_node
-from services.settings import BusSettings
+from services.settings import BusSettings, MonitorNodeSettings
 
 TEST_TIMEOUT_S = 60.0
 
@@ -76,6 +76,24 @@ def running_hub(**router: object) -> Iterator[Hub]:
             thread.join(timeout=10)
         bus.close()
     assert not any(t.is_alive() for t in h.threads), "a node thread did not stop"
+
+
+@contextlib.contextmanager
+def wildcard_monitor(hub: Hub, partition: Path, idle_timeout_s: float = 60
+                     ) -> Iterator[threading.Event]:
+    """A monitor node for every run (`run_id="*"`), in a thread, as a long-lived deployment
+    would run one. Setting the yielded event stops it (the monitor is lost)."""
+    stop = threading.Event()
+    settings = MonitorNodeSettings(run_id="*", partition=partition, bus=hub.client(),
+                                   idle_timeout_s=idle_timeout_s)
+    thread = threading.Thread(target=run_node, args=(settings, stop), daemon=True)
+    thread.start()
+    try:
+        yield stop
+    finally:
+        stop.set()
+        thread.join(timeout=10)
+    assert not thread.is_alive()
 
 
 @pytest.fixture

@@ -16,11 +16,9 @@ import pytest
 from examples.pendulum.attack import NoisyObservation
 from monitor.partition import Partition
 from services.client import AttackDetected, GuardError, MonitoredEnv, MonitoredVectorEnv
-from services.runner import run_node
-from services.settings import MonitorNodeSettings
 from simulators.spaces import SpaceMismatchError
 
-from .conftest import Hub
+from .conftest import Hub, wildcard_monitor
 
 pytestmark = pytest.mark.integration
 REPO = Path(__file__).resolve().parents[2]
@@ -30,15 +28,8 @@ NOISE_SIGMA = 0.3
 @pytest.fixture
 def monitor(hub: Hub, pendulum_partition: Path) -> Iterator[threading.Event]:
     """A monitor node for every run; setting the yielded event stops it (the monitor is lost)."""
-    stop = threading.Event()
-    settings = MonitorNodeSettings(run_id="*", partition=pendulum_partition, bus=hub.client(),
-                                   idle_timeout_s=60)
-    thread = threading.Thread(target=run_node, args=(settings, stop), daemon=True)
-    thread.start()
-    yield stop
-    stop.set()
-    thread.join(timeout=10)
-    assert not thread.is_alive()
+    with wildcard_monitor(hub, pendulum_partition) as stop:
+        yield stop
 
 
 def _readme_snippet() -> str:

@@ -8,7 +8,6 @@ that joins under "lab-1", for global steps 0, 1, 2, ... that the new session wil
 
 from __future__ import annotations
 
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -19,10 +18,8 @@ import pytest
 
 from monitor.partition import Partition
 from services.client import Guard, GuardError
-from services.runner import run_node
-from services.settings import MonitorNodeSettings
 
-from .conftest import Hub
+from .conftest import Hub, wildcard_monitor
 
 pytestmark = pytest.mark.integration
 RUN = "lab-1"
@@ -32,15 +29,8 @@ STEPS = 12
 @pytest.fixture
 def monitor(hub: Hub, cartpole_partition: Path) -> Iterator[None]:
     """One monitor for every run, alive across both sessions (as deployed)."""
-    stop = threading.Event()
-    settings = MonitorNodeSettings(run_id="*", partition=cartpole_partition, bus=hub.client(),
-                                   idle_timeout_s=60)
-    thread = threading.Thread(target=run_node, args=(settings, stop), daemon=True)
-    thread.start()
-    yield
-    stop.set()
-    thread.join(timeout=10)
-    assert not thread.is_alive()
+    with wildcard_monitor(hub, cartpole_partition):
+        yield
 
 
 def _session(hub: Hub, rows: list[tuple[list[float], int, list[float], float]]

@@ -9,7 +9,6 @@ uniform attack, applied by this test's own wrapper, the episode is halted.
 
 from __future__ import annotations
 
-import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -20,12 +19,10 @@ import pytest
 
 from monitor.partition import Partition
 from services.client import MonitoredEnv
-from services.runner import run_node
-from services.settings import MonitorNodeSettings
 from simulators.domains import get_domain
 from simulators.victims import load_victim, policy_identity
 
-from .conftest import Hub
+from .conftest import Hub, wildcard_monitor
 
 pytestmark = pytest.mark.integration
 PARTITION = Path(__file__).resolve().parents[2] / "monitor" / "partitions" / "mountaincar-any.npz"
@@ -49,15 +46,8 @@ class UniformPerturbation(gym.ObservationWrapper):
 
 @pytest.fixture
 def monitor(hub: Hub) -> Iterator[None]:
-    stop = threading.Event()
-    settings = MonitorNodeSettings(run_id="*", partition=PARTITION, bus=hub.client(),
-                                   idle_timeout_s=120)
-    thread = threading.Thread(target=run_node, args=(settings, stop), daemon=True)
-    thread.start()
-    yield
-    stop.set()
-    thread.join(timeout=10)
-    assert not thread.is_alive()
+    with wildcard_monitor(hub, PARTITION, idle_timeout_s=120):
+        yield
 
 
 def _play(env: MonitoredEnv, episodes: int, seed: int) -> list[dict[str, Any]]:
