@@ -68,6 +68,11 @@ def register(subparsers: Any) -> None:
     alarms.add_argument("--json", action="store_true", help="JSON lines")
     alarms.add_argument("--count", type=int, default=None, help="stop after this many alarms")
     alarms.add_argument("--duration", type=float, default=None, help="stop after this long")
+    alarms.add_argument(
+        "--since", type=float, default=5.0, metavar="SECONDS",
+        help="print alarms stamped at most this long before the subscriber started (default 5;"
+        " older ones are a publisher's cache replaying an earlier session's, and are counted"
+        " on stderr instead)")
     add_bus_arguments(alarms)
     alarms.set_defaults(func=run_alarms)
 
@@ -127,8 +132,13 @@ def alarm_text(alarm: Alarm) -> str:
 
 
 def run_alarms(args: argparse.Namespace) -> int:
+    if not args.since >= 0:
+        raise RlguardError(f"--since must be >= 0 seconds, got {args.since}")
     stop = _stop_on_signals()
-    seen = rejected = 0
+    seen = rejected = replayed = 0
+    # A late subscriber is offered the publishers' caches: alarms raised before it started
+    # (by the monitor's clock, with `--since` of slack for clocks that differ) are history.
+    oldest = time.time() - args.since
     with Bus(bus_settings(args)) as bus:
         bus.subscribe(Keys(args.run_id).alarm, "alarm")
         bus.announce(args.run_id, "alarms")
@@ -149,12 +159,18 @@ def run_alarms(args: argparse.Namespace) -> int:
             if not isinstance(message, Alarm):
                 rejected += 1
                 continue
+            if message.timestamp < oldest:
+                replayed += 1
+                continue
             seen += 1
             line = (json.dumps(message.model_dump(exclude={"v"})) if args.json
                     else alarm_text(message))
             print(line, flush=True)
     if rejected:
         print(f"rlguard alarms: {rejected} messages rejected", file=sys.stderr)
+    if replayed:
+        print(f"rlguard alarms: {replayed} alarms raised before this subscriber started were"
+              f" not printed (a publisher's cache; --since to see them)", file=sys.stderr)
     return 0
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -91,6 +92,29 @@ def test_alarms_prints_json_lines(hub: Hub) -> None:
     lines = [json.loads(line) for line in out.splitlines()]
     assert lines == [a.model_dump(exclude={"v"}) for a in alarms]
     assert "1 messages rejected" in err
+
+
+def test_alarms_skips_an_earlier_sessions_cached_alarm(hub: Hub) -> None:
+    """An alarm raised a minute before the subscriber started reaches it from the
+    publisher's cache; it is counted on stderr, not printed as a live alarm."""
+    old = Alarm(run_id="r1", episode=0, step=1, global_step=1, distance=0.9, threshold=0.5,
+                rule="calibrated", partition_id="p", timestamp=time.time() - 60.0)
+    hub.bus.publish(Keys("r1").alarm, old)  # before the subscriber: in the publisher's cache
+    proc = _rlguard("alarms", "--run-id", "r1", "--json", "--count", "1", "--duration", "60",
+                    "--connect", hub.endpoint)
+    try:
+        assert not hub.bus.await_nodes("r1", ["alarms"], timeout_s=30)
+        time.sleep(1.0)  # the cache is offered when the subscriber meets the publisher
+        live = Alarm(run_id="r1", episode=3, step=2, global_step=40, distance=0.8,
+                     threshold=0.5, rule="calibrated", partition_id="p")
+        hub.bus.publish(Keys("r1").alarm, live)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert [json.loads(line) for line in out.splitlines()] == [live.model_dump(exclude={"v"})]
+    assert "1 alarms raised before this subscriber started were not printed" in err
 
 
 def test_watch_shows_the_run(hub: Hub) -> None:
