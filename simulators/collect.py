@@ -25,30 +25,82 @@ from simulators.errors import DomainError
 from simulators.spaces import SPACES_KEY, action_value, describe_spaces, flat_observation
 from simulators.victims import Victim
 
-__all__ = ["Behaviour", "EpsilonGreedy", "collect_clean", "collect_mixture"]
+__all__ = ["Behaviour", "EpsilonGreedy", "HoldTime", "collect_clean", "collect_mixture"]
+
+
+@dataclass(frozen=True)
+class HoldTime:
+    """How many steps a random action is kept: geometric with mean m, where m is `low` for
+    every episode (`low == high`) or drawn anew each episode, log-uniformly in [low, high].
+
+    A drawn mean covers every switching rate between chattering (m = 1: a fresh action every
+    step) and long pushes (m = high) in one behaviour: a policy that switches at a rate no
+    single mean has then acts where the fitting data also went.
+    """
+
+    low: float = 1.0
+    high: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not 1.0 <= self.low <= self.high or not np.isfinite(self.high):
+            msg = f"hold must be >= 1 step with low <= high, got {self.low:g}:{self.high:g}"
+            raise DomainError(msg)
+
+    @classmethod
+    def parse(cls, text: str) -> HoldTime:
+        """`"10"` (a mean of 10 steps every episode) or `"1:100"` (a mean drawn per episode)."""
+        low, sep, high = text.partition(":")
+        try:
+            lo = float(low)
+            hi = float(high) if sep else lo
+        except ValueError:
+            msg = f"hold {text!r}: use a mean number of steps (10) or a range (1:100)"
+            raise DomainError(msg) from None
+        return cls(lo, hi)
+
+    @property
+    def varies(self) -> bool:
+        return self.high > self.low
+
+    @property
+    def label(self) -> str:
+        return f"{self.low:g}:{self.high:g}" if self.varies else f"{self.low:g}"
+
+    def draw(self, rng: np.random.Generator) -> float:
+        """The mean hold of one episode."""
+        if not self.varies:
+            return self.low
+        return float(np.exp(rng.uniform(np.log(self.low), np.log(self.high))))
 
 
 class EpsilonGreedy:
     """A victim's greedy action, or with probability `epsilon` a uniformly random one.
 
-    With `hold` > 1 a random action is kept for a geometric number of steps (mean `hold`):
-    persistent exploration that reaches the far ends of the state space (MountainCar's left
-    wall, Acrobot's high swings), where one-step dithering around a policy never goes.
+    A random action is kept for a geometric number of steps (`hold`, a `HoldTime` or a fixed
+    mean): persistent exploration that reaches the far ends of the state space (MountainCar's
+    left wall, Acrobot's high swings), where one-step dithering around a policy never goes.
+    With a varying hold, `begin_episode` draws the episode's mean and drops the action held
+    from the last episode (a fixed hold lets it run on, as the shipped mixtures were collected).
     """
 
-    def __init__(self, victim: Victim, epsilon: float, seed: int, hold: float = 1.0) -> None:
+    def __init__(self, victim: Victim, epsilon: float, seed: int,
+                 hold: HoldTime | float = 1.0) -> None:
         if not 0.0 <= epsilon <= 1.0:
             raise DomainError(f"epsilon must be in [0, 1], got {epsilon}")
-        if hold < 1.0:
-            raise DomainError(f"hold must be >= 1 step, got {hold}")
+        self.hold = hold if isinstance(hold, HoldTime) else HoldTime(float(hold), float(hold))
         self.victim = victim
         self.domain = victim.domain
         self.n_actions = victim.n_actions
         self.epsilon = float(epsilon)
-        self.hold = float(hold)
         self.rng = np.random.default_rng(seed)
+        self._mean_hold = self.hold.low
         self._held = 0
         self._left = 0
+
+    def begin_episode(self) -> None:
+        if self.hold.varies:
+            self._left = 0
+            self._mean_hold = self.hold.draw(self.rng)
 
     def act(self, obs: ArrayLike) -> int:
         if self._left > 0:
@@ -56,7 +108,7 @@ class EpsilonGreedy:
             return self._held
         if self.epsilon > 0.0 and self.rng.random() < self.epsilon:
             self._held = int(self.rng.integers(self.n_actions))
-            self._left = int(self.rng.geometric(1.0 / self.hold)) - 1
+            self._left = int(self.rng.geometric(1.0 / self._mean_hold)) - 1
             return self._held
         return self.victim.act(obs)
 
@@ -79,12 +131,14 @@ Policy = Callable[[Any], Any]
 def collect_episodes(
     env: gym.Env[Any, Any], policy: Policy, episodes: int, seed: int, domain: str,
     progress: bool = True, identity: str | None = None,
+    begin_episode: Callable[[], None] | None = None,
 ) -> TransitionBatch:
     """H = `episodes` episodes of `policy(observation) -> action` on `env`, seeded once.
 
     Rewards are the env's true rewards. `s_next` of a truncated or terminal step is the env's
     final observation (no auto-reset mixes in). The batch's meta records the env's spaces, and
-    `identity` (the acting policy's, if known) goes in its policies.
+    `identity` (the acting policy's, if known) goes in its policies. `begin_episode` (if given)
+    is called before each episode's first action.
     """
     if episodes < 1:
         raise DomainError(f"episodes must be >= 1, got {episodes}")
@@ -101,6 +155,8 @@ def collect_episodes(
     bar = tqdm(range(episodes), desc=f"collect {domain}", disable=not progress)
     for episode in bar:
         obs, _ = env.reset(seed=seed if episode == 0 else None)
+        if begin_episode is not None:
+            begin_episode()
         step, done = 0, False
         while not done:
             action = policy(obs)
@@ -141,9 +197,10 @@ def collect_clean(
     if victim.domain != spec.name:
         raise DomainError(f"victim is for {victim.domain!r}, not {spec.name!r}")
     env = make_env(spec.name)
+    begin = victim.begin_episode if isinstance(victim, EpsilonGreedy) else None
     try:
         return collect_episodes(env, victim.act, episodes, seed, spec.name, progress,
-                                identity=policy)
+                                identity=policy, begin_episode=begin)
     finally:
         env.close()
 

@@ -52,8 +52,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="random-action probability around each checkpoint (repeatable; default 0)",
     )
     parser.add_argument(
-        "--hold", type=float, default=1.0,
-        help="mean steps a random action is held (default 1: plain epsilon-greedy)",
+        "--hold", default="1",
+        help="mean steps a random action is held (default 1: plain epsilon-greedy), or LOW:HIGH"
+        " to draw each episode's mean log-uniformly in that range (every switching rate from"
+        " chattering to long pushes)",
     )
     parser.add_argument(
         "--policy-name", default=None,
@@ -103,7 +105,7 @@ def _collect(args: argparse.Namespace) -> Any:
             msg = f"no shipped victim for {args.env!r}: use --policy random or module:callable"
             raise RlguardError(msg)
         return _collect_victims(args)
-    if args.checkpoint or args.epsilon or args.hold != 1.0:
+    if args.checkpoint or args.epsilon or args.hold.high > 1.0:
         msg = "--checkpoint, --epsilon and --hold are for our domains' victims (--policy victim)"
         raise RlguardError(msg)
     try:
@@ -128,6 +130,7 @@ def _collect_victims(args: argparse.Namespace) -> Any:
     from simulators.collect import Behaviour, EpsilonGreedy, collect_mixture
     from simulators.victims import load_victim, policy_identity
 
+    hold = args.hold
     behaviours = []
     checkpoints, epsilons = _behaviour_axes(args)
     n_parts = len(checkpoints) * len(epsilons)
@@ -138,9 +141,9 @@ def _collect_victims(args: argparse.Namespace) -> Any:
             part = len(behaviours)
             episodes = args.episodes // n_parts + (part < args.episodes % n_parts)
             policy = victim if eps == 0.0 else EpsilonGreedy(victim, eps, args.seed + part,
-                                                             args.hold)
-            hold = f",hold={args.hold:g}" if args.hold != 1.0 else ""
-            identity = base if eps == 0.0 else f"{base}@epsilon={eps:g}{hold}"
+                                                             hold)
+            held = f",hold={hold.label}" if hold.high > 1.0 else ""
+            identity = base if eps == 0.0 else f"{base}@epsilon={eps:g}{held}"
             behaviours.append(Behaviour(identity, policy, episodes))
     return collect_mixture(behaviours, args.env, args.seed, progress=not args.no_progress)
 
@@ -152,7 +155,14 @@ def _behaviour_axes(args: argparse.Namespace) -> tuple[list[Path | None], list[f
 def run(args: argparse.Namespace) -> int:
     import torch
 
+    from simulators.collect import HoldTime
+
     torch.set_num_threads(1)
+    try:
+        args.hold = HoldTime.parse(args.hold)
+    except RlguardError as exc:
+        print(f"collect: {exc}", file=sys.stderr)
+        return 2
     checkpoints, epsilons = _behaviour_axes(args)
     n_parts = len(checkpoints) * len(epsilons)
     if args.episodes < n_parts:
@@ -162,8 +172,8 @@ def run(args: argparse.Namespace) -> int:
         print("collect: --policy-name names one policy: give one --checkpoint at most",
               file=sys.stderr)
         return 2
-    if any(not 0.0 <= e <= 1.0 for e in epsilons) or args.hold < 1.0:
-        print("collect: --epsilon must be in [0, 1] and --hold >= 1", file=sys.stderr)
+    if any(not 0.0 <= e <= 1.0 for e in epsilons):
+        print("collect: --epsilon must be in [0, 1]", file=sys.stderr)
         return 2
     try:
         batch = _collect(args)

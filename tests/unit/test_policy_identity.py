@@ -13,7 +13,8 @@ import pytest
 from monitor.partition import Partition
 from protocol.batch import TransitionBatch
 from protocol.errors import RecordFileError
-from simulators.collect import Behaviour, EpsilonGreedy, collect_clean, collect_mixture
+from simulators.collect import Behaviour, EpsilonGreedy, HoldTime, collect_clean, collect_mixture
+from simulators.errors import DomainError
 from simulators.victims import default_checkpoint_path, load_victim, policy_identity
 
 
@@ -107,3 +108,21 @@ def test_held_random_actions_come_in_runs_of_the_mean_length() -> None:
     plain = EpsilonGreedy(victim, 1.0, seed=3)
     acts = np.array([plain.act(np.zeros(2)) for _ in range(20_000)])
     assert 1.3 < len(acts) / np.count_nonzero(np.diff(acts)) < 1.7
+
+
+def test_a_hold_range_draws_each_episode_its_own_switching_rate() -> None:
+    assert HoldTime.parse("10") == HoldTime(10.0, 10.0)
+    assert HoldTime.parse("1:100").label == "1:100"
+    for bad in ("0.5", "5:2", "x", "1:inf"):
+        with pytest.raises(DomainError):
+            HoldTime.parse(bad)
+    policy = EpsilonGreedy(load_victim("mountaincar"), 1.0, seed=5, hold=HoldTime(1.0, 100.0))
+    run_lengths = []
+    for _ in range(200):
+        policy.begin_episode()
+        acts = np.array([policy.act(np.zeros(2)) for _ in range(200)])
+        run_lengths.append(len(acts) / (1 + np.count_nonzero(np.diff(acts))))
+    # chattering episodes (runs of about 1.5 steps) and long holds both occur, log-uniformly
+    assert min(run_lengths) < 2.0
+    assert max(run_lengths) > 40.0
+    assert 0.15 < np.mean(np.array(run_lengths) < 3.0) < 0.45
