@@ -20,12 +20,14 @@ from numpy.typing import ArrayLike, NDArray
 from tqdm import tqdm
 
 from protocol.batch import TransitionBatch
-from simulators.domains import get_domain, make_env
+from simulators.domains import get_domain, make_env, reset_at
 from simulators.errors import DomainError
 from simulators.spaces import SPACES_KEY, action_value, describe_spaces, flat_observation
 from simulators.victims import Victim
 
-__all__ = ["Behaviour", "EpsilonGreedy", "HoldTime", "collect_clean", "collect_mixture"]
+__all__ = [
+    "Behaviour", "EpsilonGreedy", "HoldTime", "PerturbedStarts", "collect_clean", "collect_mixture",
+]
 
 
 @dataclass(frozen=True)
@@ -116,29 +118,65 @@ class EpsilonGreedy:
         return self.victim.q_values(obs)
 
 
+class PerturbedStarts:
+    """Episode starts spread around visited states: a row of `states` drawn at random, each
+    component moved by Gaussian noise of `noise` times that component's spread over `states`,
+    and the env put there (`simulators.domains.reset_at`).
+
+    Behaviours from a reset state visit the pairings of state components their own dynamics
+    produce (a balancing policy keeps the cart's and the pole's speeds in step); a start moved
+    independently along every component reaches the pairings next to them, from where the
+    acting policy recovers or falls, recording the physics there too.
+    """
+
+    def __init__(self, domain: str, states: ArrayLike, noise: float, seed: int) -> None:
+        pool = np.asarray(states, dtype=np.float64)
+        dim = get_domain(domain).state_dim
+        if pool.ndim != 2 or pool.shape[1] != dim or len(pool) == 0:
+            msg = f"starts for {domain} must be rows of {dim} numbers, got shape {pool.shape}"
+            raise DomainError(msg)
+        if not np.isfinite(pool).all():
+            raise DomainError("start states contain NaN or inf")
+        if not (np.isfinite(noise) and noise >= 0.0):
+            raise DomainError(f"start noise must be >= 0, got {noise}")
+        self.domain = domain
+        self.states = pool
+        self.noise = float(noise) * pool.std(axis=0)
+        self.rng = np.random.default_rng(seed)
+
+    def __call__(self, env: gym.Env[Any, Any], seed: int | None) -> Any:
+        start = self.states[self.rng.integers(len(self.states))]
+        return reset_at(env, self.domain, start + self.rng.normal(0.0, 1.0, start.shape)
+                        * self.noise, seed=seed)
+
+
 @dataclass(frozen=True)
 class Behaviour:
-    """One part of a mixture: who acts, under which identity, for how many episodes."""
+    """One part of a mixture: who acts, under which identity, for how many episodes, and
+    where its episodes start (the env's own reset without `starts`)."""
 
     identity: str
     policy: Victim
     episodes: int
+    starts: PerturbedStarts | None = None
 
 
 Policy = Callable[[Any], Any]
+Start = Callable[[gym.Env[Any, Any], int | None], Any]
 
 
 def collect_episodes(
     env: gym.Env[Any, Any], policy: Policy, episodes: int, seed: int, domain: str,
     progress: bool = True, identity: str | None = None,
-    begin_episode: Callable[[], None] | None = None,
+    begin_episode: Callable[[], None] | None = None, start: Start | None = None,
 ) -> TransitionBatch:
     """H = `episodes` episodes of `policy(observation) -> action` on `env`, seeded once.
 
     Rewards are the env's true rewards. `s_next` of a truncated or terminal step is the env's
     final observation (no auto-reset mixes in). The batch's meta records the env's spaces, and
     `identity` (the acting policy's, if known) goes in its policies. `begin_episode` (if given)
-    is called before each episode's first action.
+    is called before each episode's first action; `start(env, seed)` (if given) resets the
+    env in place of `env.reset(seed=seed)` and returns the first observation.
     """
     if episodes < 1:
         raise DomainError(f"episodes must be >= 1, got {episodes}")
@@ -154,7 +192,8 @@ def collect_episodes(
     truncated_flags: list[bool] = []
     bar = tqdm(range(episodes), desc=f"collect {domain}", disable=not progress)
     for episode in bar:
-        obs, _ = env.reset(seed=seed if episode == 0 else None)
+        reset_seed = seed if episode == 0 else None
+        obs = env.reset(seed=reset_seed)[0] if start is None else start(env, reset_seed)
         if begin_episode is not None:
             begin_episode()
         step, done = 0, False
@@ -190,9 +229,10 @@ def collect_episodes(
 
 def collect_clean(
     victim: Victim, domain: str, episodes: int, seed: int, progress: bool = True,
-    policy: str | None = None,
+    policy: str | None = None, starts: PerturbedStarts | None = None,
 ) -> TransitionBatch:
-    """H = `episodes` clean episodes of the victim's greedy policy on our domain `domain`."""
+    """H = `episodes` clean episodes of the victim's greedy policy on our domain `domain`
+    (from `starts` if given, else from the env's resets)."""
     spec = get_domain(domain)
     if victim.domain != spec.name:
         raise DomainError(f"victim is for {victim.domain!r}, not {spec.name!r}")
@@ -200,7 +240,7 @@ def collect_clean(
     begin = victim.begin_episode if isinstance(victim, EpsilonGreedy) else None
     try:
         return collect_episodes(env, victim.act, episodes, seed, spec.name, progress,
-                                identity=policy, begin_episode=begin)
+                                identity=policy, begin_episode=begin, start=starts)
     finally:
         env.close()
 
@@ -223,7 +263,8 @@ def collect_mixture(
     parts: list[TransitionBatch] = []
     offset = 0
     for i, b in enumerate(behaviours):
-        part = collect_clean(b.policy, domain, b.episodes, seed + 100_003 * i, progress, b.identity)
+        part = collect_clean(b.policy, domain, b.episodes, seed + 100_003 * i, progress,
+                             b.identity, b.starts)
         parts.append(part.renumbered(offset))
         offset += b.episodes
     return TransitionBatch.concatenate(parts)

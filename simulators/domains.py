@@ -220,3 +220,44 @@ def make_env(name: str, *, seed: int | None = None, **kwargs: Any) -> gym.Env:
         env.reset(seed=seed)
         env.action_space.seed(seed)
     return env
+
+
+def reset_at(env: gym.Env, name: str, obs: ArrayLike,
+             seed: int | None = None) -> NDArray[np.float32]:
+    """Reset domain `name`'s env and put it in the state nearest to observation `obs`.
+
+    Returns the observation the env now shows (what a policy sees first). Each domain maps an
+    observation back to its env's internal state: CartPole and MountainCar keep the observation
+    itself as `state` (MountainCar's position and speed clipped to its bounds), Acrobot keeps
+    the two angles (from their cos and sin) and the angular velocities (clipped to its limits),
+    the grid starts in the nearest cell. gymnasium's `reset(options={"low", "high"})` cannot do
+    this: it takes one bound for every component.
+    """
+    spec = get_domain(name)
+    target = np.asarray(obs, dtype=np.float64).reshape(-1)
+    if target.shape != (spec.state_dim,) or not np.isfinite(target).all():
+        msg = f"{spec.name}: a start must be {spec.state_dim} finite numbers, got {target}"
+        raise DomainError(msg)
+    if spec.name == "grid":
+        from simulators.grid import xy_to_cell
+
+        cell = xy_to_cell(target[0], target[1], env.unwrapped.size)
+        return env.reset(seed=seed, options={"start_cell": cell})[0]
+    env.reset(seed=seed)
+    base = env.unwrapped
+    if spec.name == "cartpole":
+        base.state = target.copy()
+        base.steps_beyond_terminated = None
+        return np.array(base.state, dtype=np.float32)
+    if spec.name == "mountaincar":
+        position = np.clip(target[0], base.min_position, base.max_position)
+        speed = np.clip(target[1], -base.max_speed, base.max_speed)
+        base.state = np.array([position, speed])
+        return np.array(base.state, dtype=np.float32)
+    theta1 = np.arctan2(target[1], target[0])
+    theta2 = np.arctan2(target[3], target[2])
+    w1 = np.clip(target[4], -base.MAX_VEL_1, base.MAX_VEL_1)
+    w2 = np.clip(target[5], -base.MAX_VEL_2, base.MAX_VEL_2)
+    base.state = np.array([theta1, theta2, w1, w2])
+    return np.array([np.cos(theta1), np.sin(theta1), np.cos(theta2), np.sin(theta2), w1, w2],
+                    dtype=np.float32)

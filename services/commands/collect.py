@@ -58,6 +58,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         " chattering to long pushes)",
     )
     parser.add_argument(
+        "--start-from", type=Path, action="append", default=None,
+        help="batch file(s) whose visited states start the episodes, each moved by noise"
+        " (repeatable; our domains' victims; default: the env's own resets)",
+    )
+    parser.add_argument(
+        "--start-noise", type=float, default=0.5,
+        help="with --start-from: Gaussian noise per state component, in units of that"
+        " component's spread over the visited states (default 0.5)",
+    )
+    parser.add_argument(
         "--policy-name", default=None,
         help="the policy's identity to record instead of its checkpoint hash (one checkpoint)",
     )
@@ -105,8 +115,9 @@ def _collect(args: argparse.Namespace) -> Any:
             msg = f"no shipped victim for {args.env!r}: use --policy random or module:callable"
             raise RlguardError(msg)
         return _collect_victims(args)
-    if args.checkpoint or args.epsilon or args.hold.high > 1.0:
-        msg = "--checkpoint, --epsilon and --hold are for our domains' victims (--policy victim)"
+    if args.checkpoint or args.epsilon or args.hold.high > 1.0 or args.start_from:
+        msg = ("--checkpoint, --epsilon, --hold and --start-from are for our domains' victims"
+               " (--policy victim)")
         raise RlguardError(msg)
     try:
         if is_domain:
@@ -127,10 +138,11 @@ def _collect(args: argparse.Namespace) -> Any:
 
 def _collect_victims(args: argparse.Namespace) -> Any:
     """Our victims: one checkpoint greedy, or a mixture over checkpoints and epsilons."""
-    from simulators.collect import Behaviour, EpsilonGreedy, collect_mixture
+    from simulators.collect import Behaviour, EpsilonGreedy, PerturbedStarts, collect_mixture
     from simulators.victims import load_victim, policy_identity
 
     hold = args.hold
+    visited = _visited_states(args)
     behaviours = []
     checkpoints, epsilons = _behaviour_axes(args)
     n_parts = len(checkpoints) * len(epsilons)
@@ -144,8 +156,29 @@ def _collect_victims(args: argparse.Namespace) -> Any:
                                                              hold)
             held = f",hold={hold.label}" if hold.high > 1.0 else ""
             identity = base if eps == 0.0 else f"{base}@epsilon={eps:g}{held}"
-            behaviours.append(Behaviour(identity, policy, episodes))
+            starts = None if visited is None else PerturbedStarts(
+                args.env, visited, args.start_noise, args.seed + part)
+            behaviours.append(Behaviour(identity, policy, episodes, starts))
     return collect_mixture(behaviours, args.env, args.seed, progress=not args.no_progress)
+
+
+def _visited_states(args: argparse.Namespace) -> Any:
+    """The s rows of the --start-from batches (of this domain), or None without any."""
+    if not args.start_from:
+        return None
+    import numpy as np
+
+    from protocol.batch import TransitionBatch
+    from simulators.domains import get_domain
+
+    rows = []
+    for path in args.start_from:
+        batch = TransitionBatch.load(path)
+        if batch.domain != get_domain(args.env).name:
+            msg = f"--start-from {path} holds {batch.domain!r} transitions, not {args.env!r}"
+            raise RlguardError(msg)
+        rows.append(batch.s)
+    return np.vstack(rows)
 
 
 def _behaviour_axes(args: argparse.Namespace) -> tuple[list[Path | None], list[float]]:
@@ -172,8 +205,8 @@ def run(args: argparse.Namespace) -> int:
         print("collect: --policy-name names one policy: give one --checkpoint at most",
               file=sys.stderr)
         return 2
-    if any(not 0.0 <= e <= 1.0 for e in epsilons):
-        print("collect: --epsilon must be in [0, 1]", file=sys.stderr)
+    if any(not 0.0 <= e <= 1.0 for e in epsilons) or not args.start_noise >= 0.0:
+        print("collect: --epsilon must be in [0, 1] and --start-noise >= 0", file=sys.stderr)
         return 2
     try:
         batch = _collect(args)

@@ -8,7 +8,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from protocol.errors import RlguardError
-from simulators.domains import DOMAINS, get_domain, make_env
+from simulators.domains import DOMAINS, get_domain, make_env, reset_at
 from simulators.errors import DomainError
 from simulators.grid import (
     GOAL_CELL,
@@ -226,3 +226,24 @@ def test_grid_walls_and_actions() -> None:
     assert xy_to_cell(*obs) == 11
     with pytest.raises(ValueError):
         env.step(4)
+
+
+def test_reset_at_puts_each_env_in_the_state_of_the_observation() -> None:
+    cartpole = make_env("cartpole")
+    start = [0.5, -0.2, 0.05, 0.3]
+    obs = reset_at(cartpole, "cartpole", start, seed=1)
+    np.testing.assert_array_equal(obs, np.float32(start))
+    nxt = cartpole.step(1)[0]
+    assert nxt[0] == pytest.approx(0.5 - 0.02 * 0.2, abs=1e-6)  # Euler: x' = x + tau * x_dot
+    mountaincar = make_env("mountaincar")
+    np.testing.assert_array_equal(reset_at(mountaincar, "mountaincar", [-1.5, 0.2]),
+                                  np.float32([-1.2, 0.07]))  # clipped to the env's bounds
+    acrobot = make_env("acrobot")
+    obs = reset_at(acrobot, "acrobot", [0.6, 0.8, -1.0, 0.0, 3.0, -40.0])
+    np.testing.assert_allclose(obs, [0.6, 0.8, -1.0, 0.0, 3.0, -9 * np.pi], rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(acrobot.unwrapped.state, [np.arctan2(0.8, 0.6), np.pi, 3.0,
+                                                         -9 * np.pi])
+    grid = make_env("grid")
+    np.testing.assert_array_equal(reset_at(grid, "grid", [3.4, 7.6]), [3.0, 8.0])
+    with pytest.raises(DomainError, match="4 finite numbers"):
+        reset_at(cartpole, "cartpole", [0.0, np.nan, 0.0, 0.0])

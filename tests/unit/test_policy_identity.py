@@ -13,7 +13,15 @@ import pytest
 from monitor.partition import Partition
 from protocol.batch import TransitionBatch
 from protocol.errors import RecordFileError
-from simulators.collect import Behaviour, EpsilonGreedy, HoldTime, collect_clean, collect_mixture
+from simulators.collect import (
+    Behaviour,
+    EpsilonGreedy,
+    HoldTime,
+    PerturbedStarts,
+    collect_clean,
+    collect_mixture,
+)
+from simulators.domains import make_env
 from simulators.errors import DomainError
 from simulators.victims import default_checkpoint_path, load_victim, policy_identity
 
@@ -126,3 +134,33 @@ def test_a_hold_range_draws_each_episode_its_own_switching_rate() -> None:
     assert min(run_lengths) < 2.0
     assert max(run_lengths) > 40.0
     assert 0.15 < np.mean(np.array(run_lengths) < 3.0) < 0.45
+
+
+def test_perturbed_starts_spread_around_the_visited_states() -> None:
+    pool = collect_clean(load_victim("cartpole"), "cartpole", 3, seed=2, progress=False).s
+    exact = PerturbedStarts("cartpole", pool, 0.0, seed=0)
+    env = make_env("cartpole")
+    firsts = np.array([exact(env, None) for _ in range(50)])
+    assert all((row == pool).all(axis=1).any() for row in firsts)  # no noise: a visited state
+    moved = PerturbedStarts("cartpole", pool, 0.5, seed=0)
+    draws = np.array([moved(env, None) for _ in range(2000)])
+    spread = draws.std(axis=0) / pool.std(axis=0)
+    # a draw's spread is the pool's plus the noise's: sqrt(1 + 0.5 ** 2) of the pool's
+    np.testing.assert_allclose(spread, np.sqrt(1.25), rtol=0.1)
+    batch = collect_mixture([Behaviour("v", load_victim("cartpole"), 4, moved)], "cartpole",
+                            seed=1, progress=False)
+    np.testing.assert_array_equal(batch.s[1:][batch.step[1:] > 0], batch.s_next[:-1][
+        batch.step[1:] > 0])  # episodes from a moved start chain as any other
+    with pytest.raises(DomainError, match="rows of 4"):
+        PerturbedStarts("cartpole", pool[:, :2], 0.5, seed=0)
+
+
+def test_collect_refuses_starts_of_another_domain(tmp_path: Path) -> None:
+    grid = collect_clean(load_victim("grid"), "grid", 1, seed=0, progress=False)
+    path = grid.save(tmp_path / "grid.npz")
+    cli = [sys.executable, "-m", "services.cli", "collect", "--env", "cartpole", "--episodes",
+           "2", "--no-progress", "--out", str(tmp_path / "x.npz")]
+    wrong = subprocess.run([*cli, "--start-from", str(path)], capture_output=True, text=True)
+    assert wrong.returncode == 2 and "holds 'grid' transitions" in wrong.stderr
+    bad = subprocess.run([*cli, "--hold", "3:2"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "low <= high" in bad.stderr
