@@ -53,12 +53,15 @@ partitions: $(STAMP)
 	    --target-rate 0.005 --out monitor/partitions/$$d.npz || exit 1; \
 	done
 
-# Policy-independent partitions (docs/transfer.md): 1500 clean episodes of several behaviours of
+# Policy-independent partitions (docs/transfer.md): 2100 clean episodes of several behaviours of
 # the domain: the shipped victim greedy (400), epsilon-greedy at 0.1 and 0.3 (400), the same with
 # random actions held for 10 steps on average (300), a partially trained victim in
 # simulators/checkpoints/partial/ greedy and epsilon-greedy (200), random play with actions held
-# for 20 steps (200). Fitted with the physics score only (dynamics), k = 1024, references on 450
-# held-out episodes, thresholds on 450 more, for 0.5% false halts per clean episode.
+# for 20 steps (200), epsilon 0.3 and random play with each episode's mean hold drawn in 1..100
+# steps (300), and the victim greedy and at epsilon 0.3 (holds 1..100) from starts spread around
+# the states parts 1-5 visited (300). Fitted with the physics score only (dynamics), k = 1024,
+# references on 420 held-out episodes, thresholds on 840 more, for 0.5% false halts per clean
+# episode.
 ANY_DIR := simulators/checkpoints/partial
 COLLECT := $(BIN)/rlguard collect --no-progress
 collect-any: $(STAMP)
@@ -73,13 +76,19 @@ collect-any: $(STAMP)
 	  $(COLLECT) --env $$d --episodes 200 --seed 43000 --checkpoint $(ANY_DIR)/$$d.$$ext \
 	    --epsilon 0 --epsilon 0.1 --epsilon 0.3 --out out/$$d-any-4.npz && \
 	  $(COLLECT) --env $$d --episodes 200 --seed 44000 --epsilon 1 --hold 20 \
-	    --out out/$$d-any-5.npz || exit 1; \
+	    --out out/$$d-any-5.npz && \
+	  $(COLLECT) --env $$d --episodes 300 --seed 45000 --epsilon 0.3 --epsilon 1 --hold 1:100 \
+	    --out out/$$d-any-6.npz && \
+	  $(COLLECT) --env $$d --episodes 300 --seed 47000 --epsilon 0 --epsilon 0.3 --hold 1:100 \
+	    $$(for i in 1 2 3 4 5; do echo --start-from out/$$d-any-$$i.npz; done) \
+	    --out out/$$d-any-7.npz || exit 1; \
 	done
 
 partitions-any: collect-any
 	for d in $(DOMAINS); do \
 	  $(BIN)/rlguard fit --data out/$$d-any-1.npz --data out/$$d-any-2.npz \
-	    --data out/$$d-any-3.npz --data out/$$d-any-4.npz --data out/$$d-any-5.npz --k 1024 \
+	    --data out/$$d-any-3.npz --data out/$$d-any-4.npz --data out/$$d-any-5.npz \
+	    --data out/$$d-any-6.npz --data out/$$d-any-7.npz --k 1024 \
 	    --holdout-fraction 0.6 --target-rate 0.005 --scores dynamics --policy-independent \
 	    --out monitor/partitions/$$d-any.npz || exit 1; \
 	done
