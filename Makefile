@@ -53,15 +53,21 @@ partitions: $(STAMP)
 	    --target-rate 0.005 --out monitor/partitions/$$d.npz || exit 1; \
 	done
 
-# Policy-independent partitions (docs/transfer.md): 2100 clean episodes of several behaviours of
-# the domain: the shipped victim greedy (400), epsilon-greedy at 0.1 and 0.3 (400), the same with
-# random actions held for 10 steps on average (300), a partially trained victim in
-# simulators/checkpoints/partial/ greedy and epsilon-greedy (200), random play with actions held
-# for 20 steps (200), epsilon 0.3 and random play with each episode's mean hold drawn in 1..100
-# steps (300), and the victim greedy and at epsilon 0.3 (holds 1..100) from starts spread around
-# the states parts 1-5 visited (300). Fitted with the physics score only (dynamics), k = 1024,
-# references on 420 held-out episodes, thresholds on 840 more, for 0.5% false halts per clean
-# episode.
+# Policy-independent partitions (docs/transfer.md): clean episodes of several behaviours of the
+# domain: 1 the shipped victim greedy (400), 2 epsilon-greedy at 0.1 and 0.3 (400), 3 the same
+# with random actions held for 10 steps on average (300), 4 a partially trained victim in
+# simulators/checkpoints/partial/ greedy and epsilon-greedy (200), 5 random play with actions
+# held for 20 steps (200), 6 epsilon 0.3 and random play with each episode's mean hold drawn in
+# 1..100 steps (300), 7 the victim greedy and at epsilon 0.3 (holds 1..100) from starts spread
+# around the states parts 1-5 visited (300). Every part is collected for every domain; a domain's
+# shipped partition is fitted on the parts in ANY_PARTS_<domain> (parts 6-7 only where they
+# lowered the false halts of unseen agents, docs/transfer.md). Fitted with the physics score only
+# (dynamics), k = 1024, 40% of the episodes for the fit, the rest for references (a third) and
+# thresholds, for 0.5% false halts per clean episode.
+ANY_PARTS_grid := 1 2 3 4 5
+ANY_PARTS_cartpole := 1 2 3 4 5
+ANY_PARTS_mountaincar := 1 2 3 4 5
+ANY_PARTS_acrobot := 1 2 3 4 5 6 7
 ANY_DIR := simulators/checkpoints/partial
 COLLECT := $(BIN)/rlguard collect --no-progress
 collect-any: $(STAMP)
@@ -85,13 +91,9 @@ collect-any: $(STAMP)
 	done
 
 partitions-any: collect-any
-	for d in $(DOMAINS); do \
-	  $(BIN)/rlguard fit --data out/$$d-any-1.npz --data out/$$d-any-2.npz \
-	    --data out/$$d-any-3.npz --data out/$$d-any-4.npz --data out/$$d-any-5.npz \
-	    --data out/$$d-any-6.npz --data out/$$d-any-7.npz --k 1024 \
-	    --holdout-fraction 0.6 --target-rate 0.005 --scores dynamics --policy-independent \
-	    --out monitor/partitions/$$d-any.npz || exit 1; \
-	done
+	$(foreach d,$(DOMAINS),$(BIN)/rlguard fit $(foreach i,$(ANY_PARTS_$(d)),--data out/$(d)-any-$(i).npz) \
+	  --k 1024 --holdout-fraction 0.6 --target-rate 0.005 --scores dynamics --policy-independent \
+	  --out monitor/partitions/$(d)-any.npz &&) true
 
 # Every partition against the shipped victim and the evaluation-only ones (docs/transfer.md).
 transfer: $(STAMP)
