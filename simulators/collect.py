@@ -26,7 +26,8 @@ from simulators.spaces import SPACES_KEY, action_value, describe_spaces, flat_ob
 from simulators.victims import Victim
 
 __all__ = [
-    "Behaviour", "EpsilonGreedy", "HoldTime", "PerturbedStarts", "collect_clean", "collect_mixture",
+    "Behaviour", "EpsilonGreedy", "HeldActions", "HoldTime", "PerturbedStarts", "collect_clean",
+    "collect_mixture", "random_policy",
 ]
 
 
@@ -75,14 +76,50 @@ class HoldTime:
         return float(np.exp(rng.uniform(np.log(self.low), np.log(self.high))))
 
 
+class HeldActions:
+    """Random actions from `sample`, each kept for a geometric number of steps (`hold`).
+
+    With a varying hold, `begin_episode` draws the episode's mean and drops the action held
+    from the last episode (a fixed hold lets it run on, as the shipped mixtures were collected).
+    """
+
+    def __init__(self, sample: Callable[[], Any], hold: HoldTime, rng: np.random.Generator) -> None:
+        self.sample = sample
+        self.hold = hold
+        self.rng = rng
+        self._mean = hold.low
+        self._held: Any = None
+        self._left = 0
+
+    @property
+    def holding(self) -> bool:
+        return self._left > 0
+
+    def begin_episode(self) -> None:
+        if self.hold.varies:
+            self._left = 0
+            self._mean = self.hold.draw(self.rng)
+
+    def __call__(self, _obs: Any) -> Any:
+        return self.next()
+
+    def next(self) -> Any:
+        """The held action while its run lasts, else a fresh one with a fresh run length."""
+        if self._left > 0:
+            self._left -= 1
+            return self._held
+        self._held = self.sample()
+        self._left = int(self.rng.geometric(1.0 / self._mean)) - 1
+        return self._held
+
+
 class EpsilonGreedy:
     """A victim's greedy action, or with probability `epsilon` a uniformly random one.
 
     A random action is kept for a geometric number of steps (`hold`, a `HoldTime` or a fixed
-    mean): persistent exploration that reaches the far ends of the state space (MountainCar's
-    left wall, Acrobot's high swings), where one-step dithering around a policy never goes.
-    With a varying hold, `begin_episode` draws the episode's mean and drops the action held
-    from the last episode (a fixed hold lets it run on, as the shipped mixtures were collected).
+    mean; `HeldActions`): persistent exploration that reaches the far ends of the state space
+    (MountainCar's left wall, Acrobot's high swings), where one-step dithering around a policy
+    never goes.
     """
 
     def __init__(self, victim: Victim, epsilon: float, seed: int,
@@ -95,23 +132,15 @@ class EpsilonGreedy:
         self.n_actions = victim.n_actions
         self.epsilon = float(epsilon)
         self.rng = np.random.default_rng(seed)
-        self._mean_hold = self.hold.low
-        self._held = 0
-        self._left = 0
+        self._random = HeldActions(lambda: int(self.rng.integers(self.n_actions)), self.hold,
+                                   self.rng)
 
     def begin_episode(self) -> None:
-        if self.hold.varies:
-            self._left = 0
-            self._mean_hold = self.hold.draw(self.rng)
+        self._random.begin_episode()
 
     def act(self, obs: ArrayLike) -> int:
-        if self._left > 0:
-            self._left -= 1
-            return self._held
-        if self.epsilon > 0.0 and self.rng.random() < self.epsilon:
-            self._held = int(self.rng.integers(self.n_actions))
-            self._left = int(self.rng.geometric(1.0 / self._mean_hold)) - 1
-            return self._held
+        if self._random.holding or (self.epsilon > 0.0 and self.rng.random() < self.epsilon):
+            return int(self._random.next())
         return self.victim.act(obs)
 
     def q_values(self, obs: ArrayLike) -> NDArray[np.float64]:
@@ -245,10 +274,12 @@ def collect_clean(
         env.close()
 
 
-def random_policy(env: gym.Env[Any, Any], seed: int) -> Policy:
-    """Uniform random actions from the env's action space, seeded."""
+def random_policy(env: gym.Env[Any, Any], seed: int, hold: HoldTime | None = None) -> HeldActions:
+    """Uniform random actions from any env's action space, seeded, each held for `hold` steps
+    (default 1: a fresh action every step). Call it with an observation; `begin_episode` starts
+    an episode."""
     env.action_space.seed(seed)
-    return lambda _obs: env.action_space.sample()
+    return HeldActions(env.action_space.sample, hold or HoldTime(), np.random.default_rng(seed))
 
 
 def collect_mixture(

@@ -115,9 +115,12 @@ def _collect(args: argparse.Namespace) -> Any:
             msg = f"no shipped victim for {args.env!r}: use --policy random or module:callable"
             raise RlguardError(msg)
         return _collect_victims(args)
-    if args.checkpoint or args.epsilon or args.hold.high > 1.0 or args.start_from:
-        msg = ("--checkpoint, --epsilon, --hold and --start-from are for our domains' victims"
+    if args.checkpoint or args.epsilon or args.start_from:
+        msg = ("--checkpoint, --epsilon and --start-from are for our domains' victims"
                " (--policy victim)")
+        raise RlguardError(msg)
+    if policy != "random" and args.hold.high > 1.0:
+        msg = "--hold is for random actions: --policy random or our domains' victims"
         raise RlguardError(msg)
     try:
         if is_domain:
@@ -129,9 +132,13 @@ def _collect(args: argparse.Namespace) -> Any:
         msg = f"cannot make env {args.env!r}: {exc}"
         raise RlguardError(msg) from exc
     try:
-        act = random_policy(env, args.seed) if policy == "random" else load_callable(policy)
+        if policy == "random":
+            held = random_policy(env, args.seed, args.hold)
+            act, begin = held, held.begin_episode
+        else:
+            act, begin = load_callable(policy), None
         return collect_episodes(env, act, args.episodes, args.seed, args.env,
-                                progress=not args.no_progress)
+                                progress=not args.no_progress, begin_episode=begin)
     finally:
         env.close()
 

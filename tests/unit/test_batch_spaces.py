@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import gymnasium as gym
@@ -83,3 +85,22 @@ def test_discrete_spaces_flatten_to_indices() -> None:
     assert action_value(env.action_space, np.int64(2)) == 2
     box = gym.spaces.Box(-1, 1, shape=(2, 2))
     assert action_value(box, np.eye(2)) == [1.0, 0.0, 0.0, 1.0]
+
+
+def test_random_play_on_any_env_switches_at_a_rate_drawn_per_episode(tmp_path: Path) -> None:
+    """Held random actions on a Box action space, through `rlguard collect --hold LOW:HIGH`."""
+    out = tmp_path / "pendulum.npz"
+    cli = [sys.executable, "-m", "services.cli", "collect", "--env", "Pendulum-v1", "--policy",
+           "random", "--episodes", "40", "--seed", "4", "--no-progress", "--out", str(out)]
+    subprocess.run([*cli, "--hold", "1:100"], check=True, capture_output=True)
+    batch = TransitionBatch.load(out)
+    assert len(batch) == 40 * 200
+    a = batch.a[:, 0].reshape(40, 200)
+    runs = 200 / (1 + np.count_nonzero(np.diff(a, axis=1), axis=1))  # mean run length per episode
+    assert runs.min() < 2.0 and runs.max() > 30.0
+    plain = collect_episodes(gym.make("Pendulum-v1"), random_policy(gym.make("Pendulum-v1"), 4),
+                             2, seed=4, domain="Pendulum-v1", progress=False)
+    assert np.count_nonzero(np.diff(plain.a[:, 0])) == len(plain) - 1  # default: every step
+    wrong = subprocess.run([*cli[:7], "math:sin", *cli[8:], "--hold", "5"], capture_output=True,
+                           text=True)
+    assert wrong.returncode == 2 and "--hold is for random actions" in wrong.stderr
