@@ -52,8 +52,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="random-action probability around each checkpoint (repeatable; default 0)",
     )
     parser.add_argument(
-        "--hold", type=float, default=1.0,
-        help="mean steps a random action is held (default 1: plain epsilon-greedy)",
+        "--hold", default="1",
+        help="mean steps a random action is held (default 1: plain epsilon-greedy), or LOW:HIGH"
+        " to draw each episode's mean log-uniformly in that range (every switching rate from"
+        " chattering to long pushes)",
+    )
+    parser.add_argument(
+        "--start-from", type=Path, action="append", default=None,
+        help="batch file(s) whose visited states start the episodes, each moved by noise"
+        " (repeatable; our domains' victims; default: the env's own resets)",
+    )
+    parser.add_argument(
+        "--start-noise", type=float, default=0.5,
+        help="with --start-from: Gaussian noise per state component, in units of that"
+        " component's spread over the visited states (default 0.5)",
     )
     parser.add_argument(
         "--policy-name", default=None,
@@ -103,8 +115,12 @@ def _collect(args: argparse.Namespace) -> Any:
             msg = f"no shipped victim for {args.env!r}: use --policy random or module:callable"
             raise RlguardError(msg)
         return _collect_victims(args)
-    if args.checkpoint or args.epsilon or args.hold != 1.0:
-        msg = "--checkpoint, --epsilon and --hold are for our domains' victims (--policy victim)"
+    if args.checkpoint or args.epsilon or args.start_from:
+        msg = ("--checkpoint, --epsilon and --start-from are for our domains' victims"
+               " (--policy victim)")
+        raise RlguardError(msg)
+    if policy != "random" and args.hold.high > 1.0:
+        msg = "--hold is for random actions: --policy random or our domains' victims"
         raise RlguardError(msg)
     try:
         if is_domain:
@@ -116,18 +132,24 @@ def _collect(args: argparse.Namespace) -> Any:
         msg = f"cannot make env {args.env!r}: {exc}"
         raise RlguardError(msg) from exc
     try:
-        act = random_policy(env, args.seed) if policy == "random" else load_callable(policy)
+        if policy == "random":
+            held = random_policy(env, args.seed, args.hold)
+            act, begin = held, held.begin_episode
+        else:
+            act, begin = load_callable(policy), None
         return collect_episodes(env, act, args.episodes, args.seed, args.env,
-                                progress=not args.no_progress)
+                                progress=not args.no_progress, begin_episode=begin)
     finally:
         env.close()
 
 
 def _collect_victims(args: argparse.Namespace) -> Any:
     """Our victims: one checkpoint greedy, or a mixture over checkpoints and epsilons."""
-    from simulators.collect import Behaviour, EpsilonGreedy, collect_mixture
+    from simulators.collect import Behaviour, EpsilonGreedy, PerturbedStarts, collect_mixture
     from simulators.victims import load_victim, policy_identity
 
+    hold = args.hold
+    visited = _visited_states(args)
     behaviours = []
     checkpoints, epsilons = _behaviour_axes(args)
     n_parts = len(checkpoints) * len(epsilons)
@@ -138,11 +160,32 @@ def _collect_victims(args: argparse.Namespace) -> Any:
             part = len(behaviours)
             episodes = args.episodes // n_parts + (part < args.episodes % n_parts)
             policy = victim if eps == 0.0 else EpsilonGreedy(victim, eps, args.seed + part,
-                                                             args.hold)
-            hold = f",hold={args.hold:g}" if args.hold != 1.0 else ""
-            identity = base if eps == 0.0 else f"{base}@epsilon={eps:g}{hold}"
-            behaviours.append(Behaviour(identity, policy, episodes))
+                                                             hold)
+            held = f",hold={hold.label}" if hold.high > 1.0 else ""
+            identity = base if eps == 0.0 else f"{base}@epsilon={eps:g}{held}"
+            starts = None if visited is None else PerturbedStarts(
+                args.env, visited, args.start_noise, args.seed + part)
+            behaviours.append(Behaviour(identity, policy, episodes, starts))
     return collect_mixture(behaviours, args.env, args.seed, progress=not args.no_progress)
+
+
+def _visited_states(args: argparse.Namespace) -> Any:
+    """The s rows of the --start-from batches (of this domain), or None without any."""
+    if not args.start_from:
+        return None
+    import numpy as np
+
+    from protocol.batch import TransitionBatch
+    from simulators.domains import get_domain
+
+    rows = []
+    for path in args.start_from:
+        batch = TransitionBatch.load(path)
+        if batch.domain != get_domain(args.env).name:
+            msg = f"--start-from {path} holds {batch.domain!r} transitions, not {args.env!r}"
+            raise RlguardError(msg)
+        rows.append(batch.s)
+    return np.vstack(rows)
 
 
 def _behaviour_axes(args: argparse.Namespace) -> tuple[list[Path | None], list[float]]:
@@ -152,7 +195,14 @@ def _behaviour_axes(args: argparse.Namespace) -> tuple[list[Path | None], list[f
 def run(args: argparse.Namespace) -> int:
     import torch
 
+    from simulators.collect import HoldTime
+
     torch.set_num_threads(1)
+    try:
+        args.hold = HoldTime.parse(args.hold)
+    except RlguardError as exc:
+        print(f"collect: {exc}", file=sys.stderr)
+        return 2
     checkpoints, epsilons = _behaviour_axes(args)
     n_parts = len(checkpoints) * len(epsilons)
     if args.episodes < n_parts:
@@ -162,8 +212,8 @@ def run(args: argparse.Namespace) -> int:
         print("collect: --policy-name names one policy: give one --checkpoint at most",
               file=sys.stderr)
         return 2
-    if any(not 0.0 <= e <= 1.0 for e in epsilons) or args.hold < 1.0:
-        print("collect: --epsilon must be in [0, 1] and --hold >= 1", file=sys.stderr)
+    if any(not 0.0 <= e <= 1.0 for e in epsilons) or not args.start_noise >= 0.0:
+        print("collect: --epsilon must be in [0, 1] and --start-noise >= 0", file=sys.stderr)
         return 2
     try:
         batch = _collect(args)
