@@ -167,19 +167,31 @@ def first_member(partition: Partition) -> Partition:
 
 
 def bench_fit(records: list[Record], rows: int, k: int, max_iter: int) -> None:
+    """k-means both ways: as each runs by default (scikit-learn's OpenMP threads, our thread
+    per core), then both on one thread (OpenMP and BLAS held to one; our one worker)."""
     from sklearn.cluster import KMeans
+    from threadpoolctl import threadpool_limits
+
+    from monitor.kmeans import kmeans
 
     rng = np.random.default_rng(3)
     X = rng.normal(size=(rows, 14))
-    t0 = time.perf_counter()
-    km = KMeans(n_clusters=k, n_init=1, max_iter=max_iter, random_state=0,
-                algorithm="lloyd").fit(X)
-    record(records, "sklearn_fit_s", time.perf_counter() - t0, "s")
-    record(records, "sklearn_fit_inertia", km.inertia_, "")
-    t0 = time.perf_counter()
-    _, _, inertia = run_kmeans(X, k, seed=0, max_iter=max_iter)
-    record(records, "fit_s", time.perf_counter() - t0, "s")
-    record(records, "fit_inertia", inertia, "")
+    for suffix, threads in (("", None), ("_1thread", 1)):
+        with threadpool_limits(limits=threads):
+            t0 = time.perf_counter()
+            km = KMeans(n_clusters=k, n_init=1, max_iter=max_iter, random_state=0,
+                        algorithm="lloyd").fit(X)
+            record(records, f"sklearn_fit{suffix}_s", time.perf_counter() - t0, "s")
+            if not suffix:
+                record(records, "sklearn_fit_inertia", km.inertia_, "")
+                t0 = time.perf_counter()
+                _, _, inertia = run_kmeans(X, k, seed=0, max_iter=max_iter)
+                record(records, "fit_s", time.perf_counter() - t0, "s")
+                record(records, "fit_inertia", inertia, "")
+            else:
+                t0 = time.perf_counter()
+                kmeans(X, k, seed=0, max_iter=max_iter, threads=1)
+                record(records, "fit_1thread_s", time.perf_counter() - t0, "s")
 
 
 # -- the bus ----------------------------------------------------------------------------------
@@ -482,6 +494,7 @@ RATIOS = (
     ("monitor_2proc_batched_per_s", "monitor_mesh_batched_per_s", ">=", 1.0),
     ("score_batch_per_s", "sklearn_predict_batch_per_s", ">=", 2.0),
     ("fit_s", "sklearn_fit_s", "<=", 1.0),
+    ("fit_1thread_s", "sklearn_fit_1thread_s", "<=", 1.0),
     ("fit_inertia", "sklearn_fit_inertia", "<=", 1.01),
     ("guarded_vector_env_per_s", "guarded_env_per_s", ">=", 5.0),
     *((f"ensemble_step_us_{d}", f"one_member_step_us_{d}", "<=", 2.0) for d in ENSEMBLE_DOMAINS),

@@ -40,9 +40,11 @@ def kmeans(
     seed: int = 0,
     n_init: int = 1,
     max_iter: int = 300,
+    threads: int | None = None,
 ) -> tuple[NDArray[np.float64], float, int]:
     """(centroids, weighted inertia as the assignment saw it, iterations) of the best of
-    `n_init` runs, each from its own k-means++ seeds (`seed`, `seed + 1`, ...)."""
+    `n_init` runs, each from its own k-means++ seeds (`seed`, `seed + 1`, ...); `threads`
+    assign blocks at once (default: one per core)."""
     if not 1 <= k <= len(X):
         msg = f"k-means needs 1 <= k <= rows, got k={k} for {len(X)} rows"
         raise ValueError(msg)
@@ -50,7 +52,7 @@ def kmeans(
 
     w = np.ones(len(X)) if weights is None else np.asarray(weights, dtype=np.float64)
     best: tuple[NDArray[np.float64], float, int] | None = None
-    workers = max(1, min(_cores(), len(X) // _BLOCK_ROWS))
+    workers = max(1, min(threads or _cores(), len(X) // _BLOCK_ROWS))
     with ThreadPoolExecutor(workers) as pool, threadpool_limits(limits=1, user_api="blas"):
         for run in range(max(1, n_init)):
             result = _lloyd(X, w, _seeds(X, w, k, seed + run), max_iter, pool, workers)
