@@ -12,6 +12,7 @@ import contextlib
 import queue
 import threading
 import time
+import uuid
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -192,11 +193,14 @@ def replay(steps: list[ReplayStep], bus_settings: BusSettings, run_id: str, *,
     report = ReplayReport()
     by_step = {g: row for s in steps for g, row in s.rows().items()}
     scored: set[int] = set()
+    # The replay is a session of its own: a monitor that scored this run id before (the
+    # recorded run itself, an earlier replay) offers those scores from its cache too.
+    session = uuid.uuid4().hex
 
     def take(score: Score) -> None:
         step = by_step.get(score.global_step)
-        if step is None or score.global_step in scored:
-            return  # another publisher's step, or a duplicate
+        if step is None or score.global_step in scored or score.session != session:
+            return  # another publisher's step, an earlier session's score, or a duplicate
         scored.add(score.global_step)
         report.scores += 1
         report.alarms += int(score.alarm)
@@ -231,7 +235,10 @@ def replay(steps: list[ReplayStep], bus_settings: BusSettings, run_id: str, *,
                 due = started + (step.log_time_ns - origin_ns) / 1e9 / speed
                 while time.monotonic() < due:
                     drain(bus, min(0.05, max(0.0, due - time.monotonic())))
-            bus.publish(keys.perceived_stream, step.message.model_copy(update={"run_id": run_id}))
+            update: dict[str, str] = {"run_id": run_id}
+            if isinstance(step.message, Transition | TransitionBlock):
+                update["session"] = session
+            bus.publish(keys.perceived_stream, step.message.model_copy(update=update))
             report.sent += len(step.rows())
             while not bus.inbox.empty():
                 drain(bus, 0.0)

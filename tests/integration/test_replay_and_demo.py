@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace as dc_replace
 from pathlib import Path
 
 import numpy as np
@@ -65,6 +66,34 @@ def test_replayed_stream_is_scored_completely(hub: Hub) -> None:
     assert report.first_alarm_step == 35
     assert report.as_dict()["tpr"] == 1.0
     assert report.as_dict()["fpr"] == 0.0
+
+
+def test_a_second_replay_under_the_same_run_id_gets_its_own_scores(hub: Hub) -> None:
+    """The monitor scored run "again" before (an attacked replay); a clean replay under the
+    same run id is offered those cached scores for the same global steps, and ignores them."""
+    partition = Partition.load(SHIPPED)
+    hub.start("monitor", MonitorNodeSettings(run_id="*", partition=SHIPPED,
+                                             bus=hub.client(), idle_timeout_s=30))
+    attacked = _attacked_batch(partition)
+    first = replay(batch_steps(attacked, "again"), hub.client(), "again", wait_s=20)
+    assert first.first_alarm_step == 35
+    time.sleep(2.5)  # a later replay, as a user starts one: the cache is offered by then
+    clean = dc_replace(attacked, s=attacked.s.copy(), s_next=attacked.s_next.copy(),
+                    label=np.zeros(40, dtype=np.int64))
+    clean.s_next[35:] -= 5.0
+    clean.s[36:] -= 5.0
+    # Paced as recorded, 20 ms a step: the cache's offer (within a heartbeat, 100 ms) comes
+    # before the later steps' own scores, as it does for any replay longer than that.
+    paced = [dc_replace(step, log_time_ns=i * 20_000_000)
+             for i, step in enumerate(batch_steps(clean, "again"))]
+    distances: dict[int, float] = {}
+    second = replay(paced, hub.client(), "again", speed=1.0, wait_s=20,
+                    on_score=lambda score, _step: distances.setdefault(score.global_step,
+                                                                       score.distance))
+    assert second.sent == second.scores == 40
+    assert second.alarms == 0 and second.first_alarm_step is None
+    want, _ = partition.score_batch(partition.layout.from_batch(clean))
+    np.testing.assert_array_equal([distances[g] for g in range(40)], want)
 
 
 def test_replay_keeps_the_recorded_timing(hub: Hub, tmp_path: Path) -> None:
