@@ -11,6 +11,13 @@
    several times, each half calibrates and the other counts its false halts: at most twice the
    target rate), and of those the shortest delay wins, then the lower out-of-sample rate, then
    the earlier candidate (simpler scores and rules first). No attack data is used anywhere.
+4. When the calibration episodes come from several behaviours (`groups`: a policy-independent
+   fit on a mixture, one group per recorded batch), the threshold is also tested on a behaviour
+   it was not calibrated on: for each group, a threshold set on the other groups' threshold
+   episodes counts that group's false halts (leave one behaviour out). Random halvings cannot see
+   a rule that halts one behaviour only (a biased residual added up over many steps): both halves
+   hold every behaviour. Among the tied candidates, those whose mean rate over the groups is at
+   most twice the target come first (if none is, the lowest mean), then the halvings as above.
 """
 
 from __future__ import annotations
@@ -89,11 +96,15 @@ def fit_monitor(
     meta: dict[str, Any] | None = None,
     progress: Callable[[str], None] | None = None,
     dynamics: ScoreModel | None = None,
+    groups: NDArray[np.int64] | None = None,
 ) -> Partition:
     """A partition with its scores, references, calibrated detectors and the deployed one.
 
     `dynamics`: a forward model already fitted on these fit rows (it does not depend on the
     partition, so an evaluation over several k and scalings fits it once).
+    `groups`: the behaviour each calibration row comes from (one value per episode, aligned
+    with `ep_cal`), for a fit on a mixture of behaviours; with two or more groups among the
+    threshold episodes the choice also weighs leave-one-behaviour-out false halts.
     """
     say = progress or (lambda _msg: None)
     cal_ids = np.unique(ep_cal)
@@ -101,6 +112,8 @@ def fit_monitor(
         msg = (f"calibration needs at least 2 held-out clean episodes, got {cal_ids.size}: "
                "hold out more episodes")
         raise PartitionError(msg)
+    if groups is not None:
+        _check_groups(groups, ep_cal)
     scores = tuple(s for s in config.scores if s != "dynamics" or layout.kind == "transition")
     if not scores:
         msg = f"no candidate score among {', '.join(config.scores)} fits layout {layout.kind}"
@@ -165,6 +178,11 @@ def fit_monitor(
         name: {"per_family": {}, "cv_false_halt_rate": _cross_false_halts(
             maxima[name], config.target_rate, config.seed)} for name in names
     }
+    thr_groups = None if groups is None else _episode_groups(groups[thr_mask], ep_thr)
+    if thr_groups is not None and np.unique(thr_groups).size >= 2:
+        for name in names:
+            table[name].update(_behaviour_false_halts(maxima[name], thr_groups,
+                                                      config.target_rate))
     for ps in perturbed:
         steps = step_scores(partition, ps.X, available)
         for name in names:
@@ -190,6 +208,38 @@ def fit_monitor(
     }
     say(f"deployed {chosen} ({table[chosen]['mean_detection']:.3f} of synthetic episodes)")
     return replace(partition, deployed=chosen, selection=selection)
+
+
+def _check_groups(groups: NDArray[np.int64], ep_cal: NDArray[np.int64]) -> None:
+    if groups.shape != ep_cal.shape:
+        msg = f"groups has shape {groups.shape}, the calibration episodes {ep_cal.shape}"
+        raise PartitionError(msg)
+    starts = np.flatnonzero(np.r_[True, ep_cal[1:] != ep_cal[:-1]])
+    per_run = np.repeat(groups[starts], np.diff(np.r_[starts, ep_cal.size]))
+    if np.any(per_run != groups):
+        msg = "groups must be constant within each calibration episode"
+        raise PartitionError(msg)
+
+
+def _episode_groups(groups: NDArray[np.int64], episodes: NDArray[np.int64]) -> NDArray[np.int64]:
+    """One group per episode, in the order of `episode_maxima` (first appearance)."""
+    _, first = np.unique(episodes, return_index=True)
+    return groups[np.sort(first)]
+
+
+def _behaviour_false_halts(
+    maxima: NDArray[np.float64], groups: NDArray[np.int64], rate: float
+) -> dict[str, Any]:
+    """Each group's false halts under a threshold set on the other groups' episode maxima."""
+    per_group: dict[str, float] = {}
+    for g in np.unique(groups).tolist():
+        held = groups == g
+        threshold, _ = conformal_threshold(maxima[~held], rate)
+        per_group[str(g)] = float(np.mean(maxima[held] > threshold))
+    rates = list(per_group.values())
+    return {"behaviour_false_halt_rates": per_group,
+            "behaviour_false_halt_mean": float(np.mean(rates)),
+            "behaviour_false_halt_max": float(np.max(rates))}
 
 
 def _halve(ep: NDArray[np.int64]) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
@@ -245,11 +295,15 @@ def _detection(
             "median_delay": float(np.median(delays)) if delays else None}
 
 
-def choice_key(row: dict[str, Any], target_rate: float) -> tuple[bool, float, float]:
-    """Among equally detecting candidates: holds out of sample, shorter delay, lower rate."""
+def choice_key(row: dict[str, Any], target_rate: float) -> tuple[float, bool, float, float]:
+    """Among equally detecting candidates: holds on a left-out behaviour (when the row has
+    behaviour groups; else, or if none does, the lowest such rate), holds out of sample,
+    shorter delay, lower rate."""
     delay = row["mean_delay"] if row["mean_delay"] is not None else math.inf
     cv = row["cv_false_halt_rate"]
-    return (cv > 2.0 * target_rate, delay, cv)
+    behaviour = row.get("behaviour_false_halt_mean", 0.0)
+    return (behaviour if behaviour > 2.0 * target_rate else 0.0, cv > 2.0 * target_rate,
+            delay, cv)
 
 
 def _choose(names: list[str], table: dict[str, dict[str, Any]], target_rate: float) -> str:

@@ -110,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
         if args.k < 1:
             msg = f"--k must be >= 1, got {args.k}"
             raise RlguardError(msg)
-        batch = _load(args.data, args.run_id)
+        batch, behaviour = _load(args.data, args.run_id)
         layout = TransitionLayout(batch.state_dim, include_reward=not args.no_reward,
                                   action_dim=batch.action_dim)
         X = layout.from_batch(batch)
@@ -130,6 +130,8 @@ def run(args: argparse.Namespace) -> int:
             X[fit_mask], batch.episode[fit_mask], X[hold_mask], batch.episode[hold_mask],
             layout=layout, env_id=args.env_id or batch.domain, config=config, meta=meta,
             progress=lambda m: print(f"rlguard fit: {m} ...", file=sys.stderr, flush=True),
+            # A mixture's batches are its behaviours: the choice leaves each one out in turn.
+            groups=behaviour[hold_mask] if args.policy_independent else None,
         )
         seconds = time.perf_counter() - t0
         partition.save(args.out)
@@ -140,8 +142,11 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _load(paths: list[Path], run_id: str | None) -> TransitionBatch:
-    """The clean batches (or recordings) joined in order, episodes numbered on."""
+def _load(
+    paths: list[Path], run_id: str | None
+) -> tuple[TransitionBatch, np.ndarray]:
+    """The clean batches (or recordings) joined in order, episodes numbered on, and the index
+    of the batch each row comes from."""
     from services.recording import load_batch
 
     parts, first = [], 0
@@ -153,7 +158,9 @@ def _load(paths: list[Path], run_id: str | None) -> TransitionBatch:
             raise RlguardError(msg)
         parts.append(part.renumbered(first))
         first += part.n_episodes
-    return parts[0] if len(parts) == 1 else TransitionBatch.concatenate(parts)
+    behaviour = np.concatenate([np.full(len(p.episode), i, dtype=np.int64)
+                                for i, p in enumerate(parts)])
+    return (parts[0] if len(parts) == 1 else TransitionBatch.concatenate(parts)), behaviour
 
 
 def _report(partition: Any, args: argparse.Namespace, layout: Any, fit_mask: Any,
@@ -173,16 +180,24 @@ def _report(partition: Any, args: argparse.Namespace, layout: Any, fit_mask: Any
           f"{sel.get('threshold_episodes', '-')} for thresholds at {args.target_rate:g} false "
           "halts per episode")
     cands = sel.get("candidates", {})
+    by_behaviour = any("behaviour_false_halt_rates" in r for r in cands.values())
+    extra = f" {'halvings':>8} {'leave-1-out mean':>16} {'max':>6}  per behaviour" if (
+        by_behaviour) else ""
     print(f"  {'detector':28} {'threshold':>10} {'resolved':>8} {'synthetic det':>13} "
-          f"{'delay':>6}")
+          f"{'delay':>6}{extra}")
     for cal in partition.detectors:
         row = cands.get(cal.name, {})
         det = row.get("mean_detection")
         delay = row.get("mean_delay")
         mark = " <- deployed" if cal.name == partition.deployed else ""
+        rates = ""
+        if by_behaviour and "behaviour_false_halt_rates" in row:
+            per = " ".join(f"{float(v):.3f}" for v in row["behaviour_false_halt_rates"].values())
+            rates = (f" {row['cv_false_halt_rate']:8.4f} {row['behaviour_false_halt_mean']:16.4f}"
+                     f" {row['behaviour_false_halt_max']:6.3f}  {per}")
         print(f"  {cal.name:28} {cal.threshold:10.4g} {cal.resolved!s:>8} "
               f"{'-' if det is None else f'{det:.3f}':>13} "
-              f"{'-' if delay is None else f'{delay:.1f}':>6}{mark}")
+              f"{'-' if delay is None else f'{delay:.1f}':>6}{rates}{mark}")
     if not all(c.resolved for c in partition.detectors):
         print("  note: too few held-out episodes to resolve the target rate; unresolved "
               "thresholds come from a tail model of the clean maxima, at least the largest")

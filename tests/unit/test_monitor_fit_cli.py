@@ -33,8 +33,9 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _batch(n_episodes: int = 10, length: int = 7, labelled: bool = False) -> TransitionBatch:
-    rng = np.random.default_rng(0)
+def _batch(n_episodes: int = 10, length: int = 7, labelled: bool = False, seed: int = 0,
+           drift: float = 0.1) -> TransitionBatch:
+    rng = np.random.default_rng(seed)
     n = n_episodes * length
     s = rng.normal(size=(n, 2))
     label = np.zeros(n, dtype=np.int64)
@@ -44,7 +45,7 @@ def _batch(n_episodes: int = 10, length: int = 7, labelled: bool = False) -> Tra
         domain="toy",
         s=s,
         a=rng.integers(0, 2, n),
-        s_next=s + 0.1,
+        s_next=s + drift,
         r=np.ones(n),
         episode=np.repeat(np.arange(n_episodes), length),
         step=np.tile(np.arange(length), n_episodes),
@@ -80,6 +81,37 @@ def test_fit_writes_calibrated_partition(
     assert p.meta == {"data": "clean.npz", "episodes": 10, "policies": [], "policy_specific": True}
     printed = capsys.readouterr().out
     assert p.partition_id in printed and f"{p.deployed}" in printed and "<- deployed" in printed
+
+
+def test_policy_independent_fit_leaves_each_batch_out(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """With --policy-independent, each --data batch is one behaviour: every candidate carries
+    the false-halt rate of each batch under a threshold set on the others' episodes, and the
+    table prints them; a policy-specific fit of the same batches carries none."""
+    first = _batch(30, seed=1).save(tmp_path / "a.npz")
+    second = _batch(30, seed=2, drift=0.12).save(tmp_path / "b.npz")
+    out = tmp_path / "p.npz"
+    argv = ["fit", "--data", str(first), "--data", str(second), "--k", "4",
+            "--holdout-fraction", "0.6", "--target-rate", "0.05", "--rules", "step,window-4",
+            "--out", str(out)]
+    args = _parser().parse_args([*argv, "--policy-independent"])
+    assert args.func(args) == 0
+    p = Partition.load(out)
+    cands = p.selection["candidates"]
+    for row in cands.values():
+        rates = row["behaviour_false_halt_rates"]
+        assert list(rates) == ["0", "1"]
+        assert all(0.0 <= v <= 1.0 for v in rates.values())
+        assert row["behaviour_false_halt_mean"] == pytest.approx(sum(rates.values()) / 2)
+        assert row["behaviour_false_halt_max"] == max(rates.values())
+    assert p.deployed == fitting._choose([d.name for d in p.detectors], cands, 0.05)
+    assert "leave-1-out mean" in capsys.readouterr().out
+    args = _parser().parse_args(argv)
+    assert args.func(args) == 0
+    specific = Partition.load(out).selection["candidates"]
+    assert not any("behaviour_false_halt_rates" in row for row in specific.values())
+    assert "leave-1-out" not in capsys.readouterr().out
 
 
 def test_fit_deploy_and_bad_arguments(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

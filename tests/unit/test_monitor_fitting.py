@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -233,3 +235,112 @@ def test_fit_monitor_with_the_mlp_end_to_end(tmp_path) -> None:  # type: ignore[
     v = det.score_episodes(X, ep)
     halted_by_20 = [v.alarm[ep == e][:21].any() for e in np.unique(ep)]
     assert np.mean(halted_by_20) >= 0.95
+
+
+def _biased_behaviour_maxima() -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Clean episode maxima of two rules over 4 behaviours of 100 threshold episodes each:
+    under `step` all behaviours look alike; under `window-16` behaviour 2's maxima sit 2.5
+    higher (a biased residual added up over the window)."""
+    rng = np.random.default_rng(3)
+    groups = np.repeat(np.arange(4), 100)
+    step = rng.normal(size=400)
+    window = rng.normal(size=400) + np.where(groups == 2, 2.5, 0.0)
+    return {"dynamics/step": step, "dynamics/window-16": window}, groups
+
+
+def _synthetic_table(maxima: dict[str, np.ndarray], groups: np.ndarray | None) -> dict:  # type: ignore[type-arg]
+    """Both rules detect every synthetic perturbation; window-16 is the faster."""
+    table = {}
+    for name, m in maxima.items():
+        table[name] = {"mean_detection": 1.0,
+                       "mean_delay": 0.0 if "window" in name else 2.0,
+                       "cv_false_halt_rate": fitting._cross_false_halts(m, 0.005, 0)}
+        if groups is not None:
+            table[name].update(fitting._behaviour_false_halts(m, groups, 0.005))
+    return table
+
+
+def test_leaving_a_behaviour_out_rejects_the_rule_that_halts_it() -> None:
+    """Random halvings hold the biased behaviour on both sides, so the accumulating rule's
+    threshold passes them and its shorter delay would win; left out, the biased behaviour is
+    halted about a third of the time, and `step` (which treats every behaviour alike) wins."""
+    maxima, groups = _biased_behaviour_maxima()
+    names = list(maxima)
+    table = _synthetic_table(maxima, groups)
+    window, step = table["dynamics/window-16"], table["dynamics/step"]
+    assert window["cv_false_halt_rate"] <= 2 * 0.005  # the halvings see nothing wrong
+    assert step["cv_false_halt_rate"] <= 2 * 0.005
+    rates = window["behaviour_false_halt_rates"]
+    assert list(rates) == ["0", "1", "2", "3"]
+    held = maxima["dynamics/window-16"][groups == 2]
+    others = maxima["dynamics/window-16"][groups != 2]
+    assert rates["2"] == np.mean(held > conformal_threshold(others, 0.005)[0]) > 0.2
+    assert rates["0"] == rates["1"] == rates["3"] == 0.0
+    assert window["behaviour_false_halt_max"] == rates["2"]
+    assert window["behaviour_false_halt_mean"] == pytest.approx(rates["2"] / 4)
+    assert step["behaviour_false_halt_mean"] <= 2 * 0.005
+    assert fitting._choose(names, table, 0.005) == "dynamics/step"
+    # Without behaviour groups the choice is the one of before: the shorter delay.
+    assert fitting._choose(names, _synthetic_table(maxima, None), 0.005) == "dynamics/window-16"
+
+
+def test_when_no_rule_holds_on_a_left_out_behaviour_the_lowest_rate_wins() -> None:
+    """Every behaviour biased under one rule or the other: neither mean is within twice the
+    target, and the one that halts left-out behaviours less is deployed, whatever its delay."""
+    maxima, groups = _biased_behaviour_maxima()
+    rng = np.random.default_rng(4)
+    maxima["dynamics/step"] = rng.normal(size=400) + np.where(groups == 1, 1.5, 0.0)
+    table = _synthetic_table(maxima, groups)
+    step, window = table["dynamics/step"], table["dynamics/window-16"]
+    assert 2 * 0.005 < step["behaviour_false_halt_mean"] < window["behaviour_false_halt_mean"]
+    assert fitting._choose(list(maxima), table, 0.005) == "dynamics/step"
+
+
+def test_one_behaviour_group_chooses_exactly_as_without_groups() -> None:
+    """One group (one --data batch) has nothing to leave out: the selection table and the
+    deployed detector are those of a fit without groups."""
+    m = rotation_monitor()
+    config = replace(ROTATION_CONFIG, scores=("centroid", "mahalanobis"))
+    kwargs = {"layout": LAYOUT, "env_id": "rotation", "config": config}
+    plain = fit_monitor(m.X_fit, m.ep_fit, m.X_cal, m.ep_cal, **kwargs)
+    one = fit_monitor(m.X_fit, m.ep_fit, m.X_cal, m.ep_cal, groups=np.zeros_like(m.ep_cal),
+                      **kwargs)
+    assert one.deployed == plain.deployed
+    assert one.selection == plain.selection
+    assert not any("behaviour_false_halt_mean" in r for r in one.selection["candidates"].values())
+
+
+def test_behaviour_groups_of_a_fit_are_its_calibration_episodes_per_group() -> None:
+    """Two behaviours (the calibration episodes split in two by id): every candidate's rates
+    are those of a threshold set on the other behaviour's threshold-episode maxima; groups
+    that change within an episode, or do not match the rows, are refused."""
+    m = rotation_monitor()
+    config = replace(ROTATION_CONFIG, scores=("centroid", "mahalanobis"))
+    groups = (m.ep_cal >= np.median(np.unique(m.ep_cal))).astype(np.int64)
+    p = fit_monitor(m.X_fit, m.ep_fit, m.X_cal, m.ep_cal, layout=LAYOUT, env_id="rotation",
+                    config=config, groups=groups)
+    rf = config.reference_fraction
+    _, thr_mask = episode_masks(m.ep_cal, (rf, 1 - rf), config.seed + 1)
+    X_thr, ep_thr, g_thr = m.X_cal[thr_mask], m.ep_cal[thr_mask], groups[thr_mask]
+    ids = list(dict.fromkeys(ep_thr.tolist()))
+    ep_group = np.array([g_thr[ep_thr == e][0] for e in ids])
+    assert set(ep_group.tolist()) == {0, 1}
+    for cal in p.detectors:
+        stat = Detector(p, cal.name).score_episodes(X_thr, ep_thr).statistic
+        maxima = np.array([stat[ep_thr == e].max() for e in ids])
+        row = p.selection["candidates"][cal.name]
+        for g in (0, 1):
+            threshold, _ = conformal_threshold(maxima[ep_group != g], config.target_rate)
+            expected = float(np.mean(maxima[ep_group == g] > threshold))
+            assert row["behaviour_false_halt_rates"][str(g)] == pytest.approx(expected)
+        rates = list(row["behaviour_false_halt_rates"].values())
+        assert row["behaviour_false_halt_mean"] == pytest.approx(np.mean(rates))
+        assert row["behaviour_false_halt_max"] == max(rates)
+    mixed = groups.copy()
+    mixed[1] = 1 - mixed[0]
+    with pytest.raises(PartitionError, match="constant within each"):
+        fit_monitor(m.X_fit, m.ep_fit, m.X_cal, m.ep_cal, layout=LAYOUT, env_id="rotation",
+                    config=config, groups=mixed)
+    with pytest.raises(PartitionError, match="shape"):
+        fit_monitor(m.X_fit, m.ep_fit, m.X_cal, m.ep_cal, layout=LAYOUT, env_id="rotation",
+                    config=config, groups=groups[:-1])
