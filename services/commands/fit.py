@@ -81,7 +81,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("--policy-independent", action="store_true",
                    help="record that the partition serves any policy of the domain (fitted on "
                         "a mixture of behaviours): a monitor then does not warn about a policy "
-                        "it was not fitted on")
+                        "it was not fitted on; each --data batch is one behaviour, left out of "
+                        "the thresholds in turn when the deployed rule is chosen")
     p.add_argument("--deploy", type=detector_name, default=None,
                    help="deploy this detector instead of choosing one on synthetic perturbations")
     p.add_argument("--no-reward", action="store_true", help="leave the reward column out")
