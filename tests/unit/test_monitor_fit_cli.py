@@ -87,8 +87,9 @@ def test_policy_independent_fit_leaves_each_batch_out(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """With --policy-independent, each --data batch is one behaviour: every candidate carries
-    the false-halt rate of each batch under a threshold set on the others' episodes, and the
-    table prints them; a policy-specific fit of the same batches carries none."""
+    the false-halt rate of each batch under a threshold set on the others' episodes (a biased
+    one shows), and the table prints them; a policy-specific fit of the same batches carries
+    none."""
     first = _batch(30, seed=1).save(tmp_path / "a.npz")
     second = _batch(30, seed=2, drift=0.12).save(tmp_path / "b.npz")
     out = tmp_path / "p.npz"
@@ -105,7 +106,12 @@ def test_policy_independent_fit_leaves_each_batch_out(
         assert all(0.0 <= v <= 1.0 for v in rates.values())
         assert row["behaviour_false_halt_mean"] == pytest.approx(sum(rates.values()) / 2)
         assert row["behaviour_false_halt_max"] == max(rates.values())
-    assert p.deployed == fitting._choose([d.name for d in p.detectors], cands, 0.05)
+    # The second batch drifts faster than the first: the forward model fitted on both is off
+    # for each, a window adds that bias up over 4 steps, and a threshold set on the first
+    # batch's episodes halts most of the second's.
+    window = cands["dynamics/window-4"]["behaviour_false_halt_rates"]
+    assert window["0"] == 0.0 and window["1"] > 0.5
+    assert cands[p.deployed]["behaviour_false_halt_mean"] <= 2 * 0.05
     assert "leave-1-out mean" in capsys.readouterr().out
     args = _parser().parse_args(argv)
     assert args.func(args) == 0
