@@ -52,6 +52,14 @@ def _f32_tolerance(width: int) -> float:
     return 1.01 * (gamma + 6.0 * _U32) + 2.0 * (width + 2) * _U64
 
 
+def _checked_m(m: int, k: int) -> int:
+    """How many nearest to find: at least one (the kernels index the m-th), at most k."""
+    if m < 1:
+        msg = f"the number of nearest centroids must be >= 1, got {m}"
+        raise ValueError(msg)
+    return min(m, k)
+
+
 def exact_sq(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
     """Row-wise squared distance, summed column by column in a fixed order."""
     diff = a - b
@@ -92,7 +100,7 @@ class CentroidSearch:
         The direct form over every centroid, compiled (`monitor.kernels.nearest_row`): at
         k = 1024 it costs less than the expanded form's candidates plus their re-check.
         """
-        m = min(m, self.k)
+        m = _checked_m(m, self.k)
         idx = np.empty(m, dtype=np.int64)
         d2 = np.empty(m, dtype=np.float64)
         nearest_row(np.ascontiguousarray(z, dtype=np.float64), self.ct, m, idx, d2,
@@ -105,7 +113,7 @@ class CentroidSearch:
              ) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
         """(n, m) nearest indices, nearest first, and their (n, m) squared distances."""
         n = Z.shape[0]
-        m = min(m, self.k)
+        m = _checked_m(m, self.k)
         idx = np.empty((n, m), dtype=np.int64)
         d2 = np.empty((n, m), dtype=np.float64)
         if n == 0:

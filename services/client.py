@@ -64,6 +64,9 @@ class AttackDetected(RlguardError):  # noqa: N818  (the name the issue asks for)
 
 
 #: Score fields a step's report leaves out: the wire's, and the lane (the report's own index).
+#: Clock difference allowed between the monitor and this process when a report names no
+#: session: one stamped earlier than that before `open` is an earlier session's, from a cache.
+_REPORT_SLACK_S = 5.0
 _NOT_REPORTED = {"kind", "v", "run_id", "timestamp", "lane"}
 
 
@@ -126,6 +129,7 @@ class Guard:
         #: and the monitor's error reports on input that was not this session's.
         self.foreign_scores = 0
         self.foreign_errors = 0
+        self._opened_at = time.time()
         self._monitors: set[str] = set()  # keys of the monitor liveliness tokens seen alive
         self._liveliness: zenoh.Subscriber | None = None
 
@@ -143,6 +147,7 @@ class Guard:
         if self.bus is not None:
             return
         self.session = uuid.uuid4().hex
+        self._opened_at = time.time()
         bus = Bus(self.settings.bus)
         try:
             bus.subscribe(self.keys.score, "score")
@@ -277,12 +282,20 @@ class Guard:
                 if score.global_step > self._given_up:
                     self.scores[score.global_step] = score
         elif isinstance(message, ErrorReport):
-            if message.session == self.session:
+            if self._reports_on_this_session(message):
                 self.monitor_errors.append(message)
-            else:  # garbage of another sender, or an earlier session's (from a cache)
+            else:
                 self.foreign_errors += 1
-                log.warning("guard: the monitor rejected input on run %s that is not this "
-                            "session's: %s", self.settings.run_id, message.error)
+                log.info("guard: a monitor report of another session of run %s: %s",
+                         self.settings.run_id, message.error)
+
+    def _reports_on_this_session(self, report: ErrorReport) -> bool:
+        """A report names this session; or it names none (input it could not read, a lost
+        sample, a monitor too old to know sessions) and is not older than this session,
+        give or take `_REPORT_SLACK_S` of clock difference (a cache offers older ones)."""
+        if report.session is not None:
+            return report.session == self.session
+        return report.timestamp >= self._opened_at - _REPORT_SLACK_S
 
     def poll(self) -> list[Score]:
         """Every score received so far and not yet taken, in step order (never blocks)."""

@@ -254,6 +254,9 @@ def reset_at(env: gym.Env, name: str, obs: ArrayLike,
         speed = np.clip(target[1], -base.max_speed, base.max_speed)
         base.state = np.array([position, speed])
         return np.array(base.state, dtype=np.float32)
+    if spec.name != "acrobot":
+        msg = f"{spec.name}: no way to put this domain's env in a given state"
+        raise DomainError(msg)
     theta1 = np.arctan2(target[1], target[0])
     theta2 = np.arctan2(target[3], target[2])
     w1 = np.clip(target[4], -base.MAX_VEL_1, base.MAX_VEL_1)

@@ -70,9 +70,10 @@ def register(subparsers: Any) -> None:
     alarms.add_argument("--duration", type=float, default=None, help="stop after this long")
     alarms.add_argument(
         "--since", type=float, default=5.0, metavar="SECONDS",
-        help="print alarms stamped at most this long before the subscriber started (default 5;"
-        " older ones are a publisher's cache replaying an earlier session's, and are counted"
-        " on stderr instead)")
+        help="alarms that arrive in the first seconds after subscribing and are stamped more"
+        " than this long before the subscriber started are a publisher's cache replaying an"
+        " earlier session's: counted on stderr, not printed (default 5: the clock difference"
+        " allowed between the monitor and this machine)")
     add_bus_arguments(alarms)
     alarms.set_defaults(func=run_alarms)
 
@@ -131,6 +132,11 @@ def alarm_text(alarm: Alarm) -> str:
             f"{alarm.threshold:.4g} [{alarm.rule}, partition {alarm.partition_id}]")
 
 
+#: A publisher's cache reaches a subscriber within a heartbeat or two of joining (~10 ms
+#: measured): alarms after this long are live, whatever their stamp.
+_CACHE_BURST_S = 3.0
+
+
 def run_alarms(args: argparse.Namespace) -> int:
     if not args.since >= 0:
         raise RlguardError(f"--since must be >= 0 seconds, got {args.since}")
@@ -139,6 +145,7 @@ def run_alarms(args: argparse.Namespace) -> int:
     # A late subscriber is offered the publishers' caches: alarms raised before it started
     # (by the monitor's clock, with `--since` of slack for clocks that differ) are history.
     oldest = time.time() - args.since
+    subscribed = time.monotonic()
     with Bus(bus_settings(args)) as bus:
         bus.subscribe(Keys(args.run_id).alarm, "alarm")
         bus.announce(args.run_id, "alarms")
@@ -159,7 +166,9 @@ def run_alarms(args: argparse.Namespace) -> int:
             if not isinstance(message, Alarm):
                 rejected += 1
                 continue
-            if message.timestamp < oldest:
+            # Only the burst a cache sends on joining: a monitor whose clock is behind loses
+            # no live alarm after it.
+            if message.timestamp < oldest and time.monotonic() - subscribed < _CACHE_BURST_S:
                 replayed += 1
                 continue
             seen += 1

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from monitor.partition import Partition
+from protocol import ErrorReport, Keys
 from services.client import Guard, GuardError
 
 from .conftest import Hub, wildcard_monitor
@@ -33,11 +34,18 @@ def monitor(hub: Hub, cartpole_partition: Path) -> Iterator[None]:
         yield
 
 
-def _session(hub: Hub, rows: list[tuple[list[float], int, list[float], float]]
-             ) -> list[float]:
-    """One gated session of `rows` under RUN: the distance of each verdict."""
+def _session(hub: Hub, rows: list[tuple[list[float], int, list[float], float]],
+             cached: int = 0) -> list[float]:
+    """One gated session of `rows` under RUN: the distance of each verdict. With `cached`,
+    first wait (bounded) until that many scores of an earlier session have been offered."""
     distances = []
     with Guard(run_id=RUN, connect=[hub.endpoint], score_timeout_s=10.0) as guard:
+        deadline = time.monotonic() + 10.0
+        while guard.foreign_scores < cached:  # the monitor's cache, offered to a late joiner
+            assert time.monotonic() < deadline, f"{guard.foreign_scores} cached scores came"
+            guard.poll()
+            time.sleep(0.01)
+        assert guard.foreign_scores == cached and not guard.poll()
         guard.start_episode(rows[0][0], "cartpole")
         for s, a, s_next, r in rows:
             g = guard.publish(s, a, s_next, r, terminated=False, truncated=False)
@@ -71,7 +79,7 @@ def test_a_new_session_is_not_answered_with_the_last_sessions_scores(
     first = _cartpole_rows(seed=1, noise=3.0)  # far off: large distances, alarms
     second = _cartpole_rows(seed=2, noise=0.0)
     d_first = _session(hub, first)
-    d_second = _session(hub, second)
+    d_second = _session(hub, second, cached=STEPS)  # session 1's scores are all offered
     for rows, got in ((first, d_first), (second, d_second)):
         X = np.stack([partition.layout.row(s, a, s_next, r) for s, a, s_next, r in rows])
         want, _ = partition.score_batch(X)
@@ -105,3 +113,33 @@ def test_an_earlier_sessions_rejected_input_is_not_this_sessions_error(
             assert score is not None
             want, _ = partition.score_batch(partition.layout.row(s, a, s_next, r)[None, :])
             assert score.distance == want[0]
+
+
+def test_a_report_naming_no_session_counts_unless_older_than_the_session(
+        hub: Hub, monitor: None) -> None:
+    """A monitor too old to know sessions, a lost sample, unreadable bytes: a report without a
+    session is this session's when stamped after it opened (a wait ends with the error), and
+    a cache's replay when stamped well before (counted, the session runs on)."""
+    rows = _cartpole_rows(seed=4, noise=0.0)
+    key = Keys(RUN).error("monitor")
+    with Guard(run_id=RUN, connect=[hub.endpoint], score_timeout_s=10.0) as guard:
+        hub.bus.publish(key, ErrorReport(run_id=RUN, node="monitor", key=key, error="stale",
+                                         error_count=1, timestamp=time.time() - 60.0))
+        deadline = time.monotonic() + 5.0
+        while guard.foreign_errors == 0:
+            assert time.monotonic() < deadline, "the stale report never came"
+            guard.poll()
+            time.sleep(0.01)
+        guard.start_episode(rows[0][0], "cartpole")
+        s, a, s_next, r = rows[0]
+        assert guard.verdict(guard.publish(s, a, s_next, r, False, False)) is not None
+        hub.bus.publish(key, ErrorReport(run_id=RUN, node="monitor", key=key,
+                                         error="invalid transition message: session: Extra "
+                                               "inputs are not permitted", error_count=2))
+        s, a, s_next, r = rows[1]
+        g = guard.publish(s, a, s_next, r, False, False)
+        with pytest.raises(GuardError, match="Extra inputs are not permitted"):
+            deadline = time.monotonic() + 5.0
+            while time.monotonic() < deadline:  # the report may trail this step's own score
+                guard.verdict(g)
+                g = guard.publish(s, a, s_next, r, False, False)

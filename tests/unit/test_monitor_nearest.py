@@ -72,3 +72,12 @@ def test_float32_bound_covers_the_observed_error() -> None:
     bound = _f32_tolerance(s.width) * (np.einsum("ij,ij->i", Z, Z) + 2 * s.c_max)
     assert (err.max(axis=1) < bound).all()
     assert err.max() > 0  # float32 does round: the test would see a bound too small
+
+
+def test_asking_for_no_nearest_centroid_is_a_clear_error() -> None:
+    """m = 0 would index the m-th of nothing in the compiled kernels: refused up front."""
+    s = Partition.load(PARTITIONS / "grid.npz").search
+    with pytest.raises(ValueError, match="must be >= 1, got 0"):
+        s.one(s.centroids[0], 0)
+    with pytest.raises(ValueError, match="must be >= 1, got 0"):
+        s.many(s.centroids[:3], 0)
