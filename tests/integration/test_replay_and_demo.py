@@ -202,8 +202,11 @@ def test_record_score_replay_round_trip(hub: Hub, tmp_path: Path) -> None:
     assert proc.returncode == 0, proc.stderr[-2000:]
     replayed = [json.loads(line) for line in proc.stdout.splitlines()]
     assert sorted(r["global_step"] for r in replayed) == list(range(n_steps))
+    # The replay is a session of its own: one session on every score, not the recorded one.
+    (replay_session,) = {line["session"] for line in replayed}
+    assert replay_session not in {line["session"] for line in live.values()}
     for line in replayed:
-        expected = dict(live[line["global_step"]], run_id="again")
+        expected = dict(live[line["global_step"]], run_id="again", session=replay_session)
         assert {k: line[k] for k in expected} == expected
         assert line["label"] == offline[line["global_step"]]["label"]
 
