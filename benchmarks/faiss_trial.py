@@ -41,22 +41,21 @@ def dump(path: Path) -> None:
     from run import clean_rows
     from threadpoolctl import threadpool_limits
 
-    from monitor.kmeans import kmeans
-    from monitor.partition import Partition
+    from monitor.partition import Partition, run_kmeans
     from services.demo import shipped_partition
 
     partition = Partition.load(shipped_partition("acrobot"))
     Z = partition.transform(clean_rows(partition, ROWS, seed=0))
     X = np.random.default_rng(3).normal(size=(ROWS, 14))
-    kmeans(X[:2048], 8, seed=0)  # scikit-learn's import (~0.5 s) is not the fit's time
+    run_kmeans(X[:2048], 8, seed=0)  # scikit-learn's import (~0.5 s) is not the fit's time
     with threadpool_limits(limits=1):
         ours = {m: best(lambda m=m: partition.search.many(Z, m))[0] for m in (1, 3)}
-        t_fit = best(lambda: kmeans(X, K, seed=0, max_iter=ITERATIONS, threads=1), 1)[0]
+        t_fit = best(lambda: run_kmeans(X, K, seed=0, max_iter=ITERATIONS), 1)[0]
     idx, _ = partition.search.many(Z, 3)
     np.savez(path, Z=Z, C=partition.centroids, idx=idx, X=X, ours_1=ours[1], ours_3=ours[3],
              ours_fit=t_fit)
     print(f"ours, one thread: m=1 {ROWS / ours[1]:,.0f} rows/s, m=3 {ROWS / ours[3]:,.0f} "
-          f"rows/s (exact); k-means (k-means++ seeds + Lloyd) {t_fit:.2f} s -> {path}")
+          f"rows/s (exact); k-means (run_kmeans: scikit-learn, float32) {t_fit:.2f} s -> {path}")
 
 
 def trial(path: Path) -> None:
@@ -95,7 +94,7 @@ def trial(path: Path) -> None:
         t = time.perf_counter() - t0
         print(f"faiss k-means from {label}: {t:.2f} s of Lloyd, "
               f"inertia {inertia(km.centroids):,.0f}")
-    print(f"k-means++ seeds (scikit-learn): {t_seeds:.2f} s; ours in all "
+    print(f"k-means++ seeds (scikit-learn): {t_seeds:.2f} s; run_kmeans in all "
           f"(--dump): {float(data['ours_fit']):.2f} s")
 
 

@@ -167,12 +167,11 @@ def first_member(partition: Partition) -> Partition:
 
 
 def bench_fit(records: list[Record], rows: int, k: int, max_iter: int) -> None:
-    """k-means both ways: as each runs by default (scikit-learn's OpenMP threads, our thread
-    per core), then both on one thread (OpenMP and BLAS held to one; our one worker)."""
+    """Our fit (`run_kmeans`: scikit-learn's KMeans on the distinct rows in float32) against
+    scikit-learn's float64 fit: as each runs by default (OpenMP threads), then both held to
+    one thread (OpenMP and BLAS)."""
     from sklearn.cluster import KMeans
     from threadpoolctl import threadpool_limits
-
-    from monitor.kmeans import kmeans
 
     rng = np.random.default_rng(3)
     X = rng.normal(size=(rows, 14))
@@ -182,16 +181,12 @@ def bench_fit(records: list[Record], rows: int, k: int, max_iter: int) -> None:
             km = KMeans(n_clusters=k, n_init=1, max_iter=max_iter, random_state=0,
                         algorithm="lloyd").fit(X)
             record(records, f"sklearn_fit{suffix}_s", time.perf_counter() - t0, "s")
-            if not suffix:
-                record(records, "sklearn_fit_inertia", km.inertia_, "")
-                t0 = time.perf_counter()
-                _, _, inertia = run_kmeans(X, k, seed=0, max_iter=max_iter)
-                record(records, "fit_s", time.perf_counter() - t0, "s")
-                record(records, "fit_inertia", inertia, "")
-            else:
-                t0 = time.perf_counter()
-                kmeans(X, k, seed=0, max_iter=max_iter, threads=1)
-                record(records, "fit_1thread_s", time.perf_counter() - t0, "s")
+            t0 = time.perf_counter()
+            _, _, inertia = run_kmeans(X, k, seed=0, max_iter=max_iter)
+            record(records, f"fit{suffix}_s", time.perf_counter() - t0, "s")
+        if not suffix:
+            record(records, "sklearn_fit_inertia", km.inertia_, "")
+            record(records, "fit_inertia", inertia, "")
 
 
 # -- the bus ----------------------------------------------------------------------------------

@@ -49,9 +49,21 @@ from monitor.scores import (
 from monitor.splits import episode_masks
 from monitor.synthetic import FAMILIES, perturb_episodes
 
-__all__ = ["DEFAULT_RULES", "FitConfig", "candidate_names", "fit_monitor"]
+__all__ = [
+    "DEFAULT_RULES",
+    "POLICY_INDEPENDENT_RULES",
+    "FitConfig",
+    "candidate_names",
+    "fit_monitor",
+]
 
 DEFAULT_RULES = ("step", "window-4", "window-8", "window-16", "cusum-1", "page-hinkley-1")
+#: The candidates of a partition for any policy. Beside an agent it was not fitted on, a monitor
+#: knows that agent's clean residuals only approximately, and a rule of unbounded memory (CUSUM,
+#: Page-Hinkley) adds up the smallest steady misfit until it halts a clean episode, the longer
+#: the episode the surer; a window bounds what it adds. (A CartPole partition clustered
+#: otherwise deployed cusum-1 and halted 66-100 of 100 clean episodes of retrained agents.)
+POLICY_INDEPENDENT_RULES = ("step", "window-4", "window-8", "window-16")
 _TIE = 0.01  # detection rates this close are a tie, broken by out-of-sample false halts
 _HALVINGS = 16
 

@@ -4,8 +4,7 @@ Scoring goes through `monitor.nearest.CentroidSearch`, built once per partition:
 from the expanded form `|c|^2 - 2 z.c` (one float32 GEMM for a batch), settled with the direct
 `sqrt(sum((z - c)^2))`, summed column by column, and rows with a candidate within a proven
 rounding bound of the best searched by brute force, so one row and the same row inside a batch
-give bit-identical results (those of a brute-force search). k-means itself is
-`monitor.kmeans`.
+give bit-identical results (those of a brute-force search).
 """
 
 from __future__ import annotations
@@ -13,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import warnings
 import zipfile
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -25,7 +25,6 @@ from numpy.typing import ArrayLike, NDArray
 from monitor.conformal import Reference
 from monitor.errors import MonitorError, PartitionError
 from monitor.features import Scaling, TransitionLayout, resolve_scaling
-from monitor.kmeans import kmeans
 from monitor.nearest import CentroidSearch, nearest_centroid
 from monitor.scores import CentroidScore, MahalanobisScore, ScoreModel, score_model_from_file
 
@@ -425,12 +424,29 @@ def run_kmeans(
     Equivalent to k-means on Z itself, cheaper when rows repeat, and safe for k >= distinct rows:
     then every distinct row is its own centroid and the inertia is 0.
     """
+    from sklearn.cluster import KMeans  # the import costs ~0.5 s; only fitting needs it
+
     uniq, counts = np.unique(Z, axis=0, return_counts=True)
     n_distinct = len(uniq)
     if k >= n_distinct:
         return uniq.astype(np.float64), n_distinct, 0.0
-    centroids, _, _ = kmeans(uniq, k, weights=counts.astype(np.float64), seed=seed,
-                             n_init=n_init, max_iter=max_iter)
+    km = KMeans(
+        n_clusters=k,
+        n_init=n_init,
+        max_iter=max_iter,
+        random_state=seed,
+        algorithm="lloyd",
+    )
+    with warnings.catch_warnings():
+        # Near-duplicate rows can still trigger ConvergenceWarning; the stats say what happened.
+        warnings.simplefilter("ignore")
+        # float32, as every shipped partition was fitted: a refit reproduces them. (A faster
+        # Lloyd of our own, 0.35% worse in inertia on the CartPole mixture, refitted a
+        # cartpole-any that halted 93.5 of 100 clean episodes of an unseen agent, against 0
+        # here: docs/performance.md.) The centroids are means anyway, and radii and scores are
+        # recomputed in float64 from them.
+        km.fit(uniq.astype(np.float32), sample_weight=counts.astype(np.float32))
+    centroids = km.cluster_centers_.astype(np.float64)
     d, _ = nearest_centroid(uniq, centroids, np.einsum("ij,ij->i", centroids, centroids))
     return centroids, n_distinct, float(np.dot(counts, d * d))  # inertia, in float64
 

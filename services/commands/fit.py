@@ -14,6 +14,16 @@ from protocol.batch import TransitionBatch
 from protocol.errors import RlguardError
 
 
+def candidate_rules(given: tuple[str, ...] | None, policy_independent: bool
+                    ) -> tuple[str, ...]:
+    """The rules given, or the default set for the kind of partition."""
+    from monitor.fitting import DEFAULT_RULES, POLICY_INDEPENDENT_RULES
+
+    if given is not None:
+        return given
+    return POLICY_INDEPENDENT_RULES if policy_independent else DEFAULT_RULES
+
+
 def _rules(text: str) -> tuple[str, ...]:
     from monitor.errors import MonitorError
     from monitor.rules import make_rule
@@ -39,7 +49,7 @@ def _scores(text: str) -> tuple[str, ...]:
 
 
 def register(subparsers: Any) -> None:
-    from monitor.fitting import DEFAULT_RULES, FitConfig
+    from monitor.fitting import DEFAULT_RULES, POLICY_INDEPENDENT_RULES, FitConfig
     from services.arguments import detector_name
 
     defaults = FitConfig()
@@ -72,8 +82,10 @@ def register(subparsers: Any) -> None:
         default=defaults.target_rate,
         help=f"false halts per clean episode to calibrate for (default {defaults.target_rate})",
     )
-    p.add_argument("--rules", type=_rules, default=DEFAULT_RULES,
-                   help=f"candidate rules (default {','.join(DEFAULT_RULES)})")
+    p.add_argument("--rules", type=_rules, default=None,
+                   help=f"candidate rules (default {','.join(DEFAULT_RULES)}; with "
+                        f"--policy-independent {','.join(POLICY_INDEPENDENT_RULES)}: no rule "
+                        "of unbounded memory, which adds up an unseen agent's steady misfit)")
     p.add_argument("--scores", type=_scores, default=defaults.scores,
                    help=f"candidate scores (default {','.join(defaults.scores)}; `combined` "
                         "needs the three others); a partition for any policy uses the "
@@ -120,7 +132,9 @@ def run(args: argparse.Namespace) -> int:
         )
         config = FitConfig(k=args.k, seed=args.seed, scaling=args.scaling, n_init=args.n_init,
                            max_iter=args.max_iter, target_rate=args.target_rate,
-                           scores=args.scores, rules=args.rules, deploy=args.deploy)
+                           scores=args.scores,
+                           rules=candidate_rules(args.rules, args.policy_independent),
+                           deploy=args.deploy)
         t0 = time.perf_counter()
         # The env's spaces, when the batch knows them: a client checks its env against them.
         meta = {key: batch.meta[key] for key in (SPACES_KEY,) if key in batch.meta}

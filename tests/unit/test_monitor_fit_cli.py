@@ -179,3 +179,18 @@ def test_split_is_by_episode() -> None:
     fit_mask, hold_mask = episode_masks(ep, (0.75, 0.25), seed=1)
     assert not set(ep[fit_mask]) & set(ep[hold_mask])
     assert len(set(ep[hold_mask])) == 5
+
+
+def test_a_partition_for_any_policy_chooses_among_bounded_rules() -> None:
+    """--policy-independent without --rules leaves out CUSUM and Page-Hinkley (unbounded
+    memory adds up an unseen agent's steady misfit); given rules are kept as given."""
+    from services.commands.fit import candidate_rules
+
+    base = ["fit", "--data", "x.npz", "--out", "p.npz"]
+    args = _parser().parse_args([*base, "--policy-independent"])
+    rules = candidate_rules(args.rules, args.policy_independent)
+    assert rules == ("step", "window-4", "window-8", "window-16")
+    args = _parser().parse_args(base)
+    assert "cusum-1" in candidate_rules(args.rules, args.policy_independent)
+    args = _parser().parse_args([*base, "--policy-independent", "--rules", "cusum-1,step"])
+    assert candidate_rules(args.rules, args.policy_independent) == ("cusum-1", "step")
