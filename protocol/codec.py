@@ -69,8 +69,8 @@ def encode_fields(model: type[Message], **fields: Any) -> bytes:
     return msgpack.packb(out, use_bin_type=True)
 
 
-def _unpack(payload: bytes) -> tuple[dict[str, Any], str]:
-    """The msgpack map of a message of a known kind and this schema version, and its kind."""
+def _msgpack_map(payload: bytes) -> dict[str, Any]:
+    """The payload as a msgpack map within the size limit, or `ProtocolError` saying why."""
     if len(payload) > MAX_MESSAGE_BYTES:
         msg = f"message of {len(payload)} bytes exceeds the limit of {MAX_MESSAGE_BYTES}"
         raise ProtocolError(msg)
@@ -82,6 +82,12 @@ def _unpack(payload: bytes) -> tuple[dict[str, Any], str]:
     if not isinstance(data, dict):
         msg = f"message must be a msgpack map, got {type(data).__name__}"
         raise ProtocolError(msg)
+    return data
+
+
+def _unpack(payload: bytes) -> tuple[dict[str, Any], str]:
+    """The msgpack map of a message of a known kind and this schema version, and its kind."""
+    data = _msgpack_map(payload)
     kind = data.get("kind")
     model = MESSAGE_TYPES.get(kind) if isinstance(kind, str) else None
     if model is None:
@@ -97,13 +103,10 @@ def _unpack(payload: bytes) -> tuple[dict[str, Any], str]:
 def session_of(payload: bytes) -> str | None:
     """The `session` a payload names, if it is a msgpack map with a well-formed one (for
     reports on input that failed to decode or validate); None otherwise."""
-    if len(payload) > MAX_MESSAGE_BYTES:
-        return None
     try:
-        data = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True)
-    except (msgpack.UnpackException, ValueError, TypeError):
+        session = _msgpack_map(payload).get("session")
+    except ProtocolError:
         return None
-    session = data.get("session") if isinstance(data, dict) else None
     return session if isinstance(session, str) and 1 <= len(session) <= 64 else None
 
 
