@@ -380,6 +380,31 @@ class DetectorStream:
         if episode != self.episode:
             self.reset(episode)
 
+    def snapshot(self) -> dict[str, Any]:
+        """The stream's state (rule, episode, the rule's numbers): `restore` resumes from it
+        bit for bit, in another process too (a monitor taking the run over)."""
+        return {"rule": self.rule.label, "episode": self.episode, "state": self.rule.state()}
+
+    def restore(self, snapshot: dict[str, Any]) -> None:
+        """Continue from another stream's `snapshot()` of the same rule."""
+        if not isinstance(snapshot, dict) or set(snapshot) != {"rule", "episode", "state"}:
+            msg = "a detector stream snapshot has rule, episode and state"
+            raise DetectorInputError(msg)
+        if snapshot["rule"] != self.rule.label:
+            msg = (f"a snapshot of rule {snapshot['rule']!r} cannot resume a stream of "
+                   f"{self.rule.label!r}")
+            raise DetectorInputError(msg)
+        episode = snapshot["episode"]
+        if episode is not None and (isinstance(episode, bool) or not isinstance(episode, int)
+                                    or episode < 0):
+            msg = f"a snapshot's episode must be an int >= 0 or None, got {episode!r}"
+            raise DetectorInputError(msg)
+        state = snapshot["state"]
+        if not isinstance(state, dict):
+            raise DetectorInputError("a snapshot's state must be a map")
+        self.rule.restore(state)
+        self.episode = episode
+
     def update(self, value: float) -> float:
         """The rule's statistic after one more row (its `Detector.rule_inputs` value)."""
         return self.rule.update(value)

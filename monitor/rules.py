@@ -53,6 +53,14 @@ def _non_negative(value: float, what: str) -> float:
     return v
 
 
+def _finite(value: Any, what: str) -> float:
+    """A restored number: finite, a float or an int (never a bool or a string)."""
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        msg = f"a rule state's {what} must be a finite number, got {value!r}"
+        raise MonitorError(msg)
+    return float(value)
+
+
 class Rule(ABC):
     """An online statistic over one episode's per-step values."""
 
@@ -72,6 +80,21 @@ class Rule(ABC):
 
     def params(self) -> dict[str, Any]:
         return {}
+
+    def state(self) -> dict[str, float | int | list[float]]:
+        """Everything `update` reads, as plain numbers: a successor resumes from it exactly."""
+        return {"statistic": self.statistic}
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Continue from `state()` of a rule of the same label (floats round-trip exactly)."""
+        names = set(self.state())
+        if set(state) != names:
+            msg = f"a {self.label} state has {sorted(names)}, got {sorted(state)}"
+            raise MonitorError(msg)
+        self._restore(state)
+
+    def _restore(self, state: dict[str, Any]) -> None:
+        self.statistic = _finite(state["statistic"], "statistic")
 
     @property
     def label(self) -> str:
@@ -131,6 +154,17 @@ class WindowRule(Rule):
     def reset(self) -> None:
         self._recent: deque[float] = deque([_CLEAN_MEAN] * self.window, maxlen=self.window)
         self.statistic = 0.0
+
+    def state(self) -> dict[str, float | int | list[float]]:
+        return {"statistic": self.statistic, "recent": list(self._recent)}
+
+    def _restore(self, state: dict[str, Any]) -> None:
+        recent = state["recent"]
+        if not isinstance(recent, list) or len(recent) != self.window:
+            msg = f"a {self.label} state needs {self.window} recent values"
+            raise MonitorError(msg)
+        self._recent = deque([_finite(x, "recent value") for x in recent], maxlen=self.window)
+        self.statistic = _finite(state["statistic"], "statistic")
 
     def update(self, value: float) -> float:
         self._recent.append(value)
@@ -195,6 +229,21 @@ class PageHinkleyRule(Rule):
         self._sum = 0.0
         self._m = 0.0
         self._min_m = 0.0
+
+    def state(self) -> dict[str, float | int | list[float]]:
+        return {"statistic": self.statistic, "n": self._n, "sum": self._sum, "m": self._m,
+                "min_m": self._min_m}
+
+    def _restore(self, state: dict[str, Any]) -> None:
+        n = state["n"]
+        if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+            msg = f"a {self.label} state's step count must be an int >= 0, got {n!r}"
+            raise MonitorError(msg)
+        self._n = n
+        self._sum = _finite(state["sum"], "sum")
+        self._m = _finite(state["m"], "m")
+        self._min_m = _finite(state["min_m"], "min_m")
+        self.statistic = _finite(state["statistic"], "statistic")
 
     def update(self, value: float) -> float:
         self._n += 1

@@ -184,3 +184,35 @@ def test_a_bad_row_leaves_the_stream_state_alone() -> None:
         out.append(stream.score_one(row))
     assert out == [reference[i] for i in range(len(rows))]
     assert reference.alarm.any()
+
+
+def test_a_stream_snapshot_resumes_elsewhere_bit_for_bit() -> None:
+    """The monitor hands a run's evidence to its successor as `snapshot()`: restored in
+    another stream (of another Detector object) mid-episode, the verdicts go on unchanged."""
+    import msgpack
+
+    p = rotation_monitor().partition
+    X, ep = _stream_with_attack()
+    for name in ("mahalanobis/window-8", "dynamics/cusum-1", "combined/page-hinkley-1"):
+        det = Detector(p, name)
+        unbroken = det.stream()
+        expected = []
+        for i, row in enumerate(X):
+            unbroken.enter(int(ep[i]))
+            expected.append(unbroken.score_one(row))
+        for cut in (17, 45, 76):  # mid-episode, where the statistic has memory
+            before = det.stream()
+            for i in range(cut):
+                before.enter(int(ep[i]))
+                before.score_one(X[i])
+            after = Detector(p, name).stream()
+            after.restore(msgpack.unpackb(msgpack.packb(before.snapshot())))
+            for i in range(cut, len(X)):
+                after.enter(int(ep[i]))
+                assert after.score_one(X[i]) == expected[i], (name, cut, i)
+    with pytest.raises(DetectorInputError, match="cannot resume"):
+        Detector(p, "dynamics/cusum-1").stream().restore(
+            Detector(p, "mahalanobis/window-8").stream().snapshot())
+    with pytest.raises(DetectorInputError, match="episode"):
+        det.stream().restore({"rule": det.stream().rule.label, "episode": "3",
+                              "state": det.stream().rule.state()})

@@ -153,3 +153,41 @@ def test_bad_parameters_rejected() -> None:
             PageHinkleyRule(bad)
     with pytest.raises(MonitorError, match="prior weight"):
         PageHinkleyRule(1.0, prior_weight=-1.0)
+
+
+@pytest.mark.parametrize("label", LABELS)
+def test_state_restored_elsewhere_continues_bit_for_bit(label: str) -> None:
+    """A rule's state taken at any step, sent through msgpack (the bus) and restored in a fresh
+    rule, gives the statistics an unbroken rule gives (a monitor taking a run over)."""
+    import msgpack
+
+    rng = np.random.default_rng(3)
+    values = rng.exponential(size=40).tolist()
+    values[20:30] = (rng.exponential(size=10) + 3.0).tolist()  # evidence that accumulates
+    unbroken = make_rule(label)
+    expected = [unbroken.update(v) for v in values]
+    for cut in range(1, len(values)):
+        before = make_rule(label)
+        for v in values[:cut]:
+            before.update(v)
+        after = make_rule(label)
+        after.restore(msgpack.unpackb(msgpack.packb(before.state())))
+        assert [after.update(v) for v in values[cut:]] == expected[cut:], (label, cut)
+    fresh = make_rule(label)
+    restarted = [fresh.update(v) for v in values[25:]]
+    if label not in ("step", "paper", "window-1"):  # the check can fail: memory matters
+        assert restarted != expected[25:]
+
+
+@pytest.mark.parametrize(("label", "state", "match"), [
+    ("cusum-1", {"statistic": float("nan")}, "finite"),
+    ("cusum-1", {"statistic": "1"}, "finite"),
+    ("cusum-1", {}, "a cusum-1 state has"),
+    ("window-3", {"statistic": 1.0, "recent": [1.0, 2.0]}, "3 recent values"),
+    ("page-hinkley-1", {"statistic": 0.0, "n": -1, "sum": 0.0, "m": 0.0, "min_m": 0.0},
+     "step count"),
+])
+def test_bad_states_rejected(label: str, state: dict[str, object], match: str) -> None:
+    rule = make_rule(label)
+    with pytest.raises(MonitorError, match=match):
+        rule.restore(state)  # type: ignore[arg-type]
