@@ -111,9 +111,21 @@ class Keys:
         """Every liveliness token of the run, with or without a detail."""
         return self._key("alive", "**")
 
-    def member(self, node: NodeName, member_id: str) -> str:
-        """A liveliness token naming one of several nodes sharing a wildcard's runs."""
-        return self._key("member", node, member_id)
+    def monitor_member(self, partition_id: str, pool: str, member: str) -> str:
+        """The liveliness token of one member of a monitor pool sharing a wildcard's runs
+        (`alive/monitor/<partition_id>/<pool>/<member>`): each member its own, so a victim
+        sees the owner of its run go, not only the last member of the pool."""
+        return self._key("alive", "monitor", partition_id, pool, member)
+
+    @property
+    def alive_monitors(self) -> str:
+        """Every monitor token of the run: single monitors' and pool members'."""
+        return self._key("alive", "monitor", "**")
+
+    @property
+    def run_state(self) -> str:
+        """A pool member's evidence for the run (`RunState`), for its successor."""
+        return self._key("monitor", "state")
 
     def state(self, node: NodeName | Literal["*"]) -> str:
         """A node's fail-safe state (`NodeState`), e.g. the victim going unguarded."""

@@ -45,6 +45,10 @@ PartitionId = Annotated[str, Field(min_length=1, max_length=64)]
 #: publishers' caches offer it the earlier session's scores. Scores echo the session of the
 #: transitions they judge, so a receiver keeps only its own.
 SessionId = Annotated[str, Field(min_length=1, max_length=64)]
+#: A monitor pool's name, or one member's id in it: one key chunk each.
+MemberId = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")]
+#: A detector stream's rule state (`monitor.rules.Rule.state`): numbers, or a list of them.
+RuleState = dict[str, FiniteFloat | int | list[FiniteFloat]]
 
 
 def now() -> float:
@@ -202,6 +206,8 @@ class NodeState(_Message):
     #: Scores and alarms rejected so far because they came from another partition.
     rejected_verdicts: Count = 0
     reason: Annotated[str, Field(max_length=512)] = ""
+    #: The pool member that owns the run now (`pool_member` of its token), if a pool serves it.
+    owner: MemberId | None = None
 
 
 class EpisodeEnd(_Message):
@@ -425,6 +431,35 @@ class ScoreBlock(_Message):
                 for i in range(self.rows)]
 
 
+class LaneState(BaseModel):
+    """One lane's detector stream (`monitor.detector.DetectorStream.snapshot`)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
+    lane: Count
+    episode: Count | None
+    state: RuleState
+
+
+class RunState(_Message):
+    """A pool member's evidence for one run: each lane's rule state after `global_step`.
+
+    The run's owner publishes it every few scored transitions, and a successor resumes from
+    the newest it holds (`handover_to` set: the owner hands the run to a member that joined,
+    with its state after the last step it scored, and scores the run no more).
+    """
+
+    kind: Literal["run_state"] = "run_state"
+    pool: MemberId
+    member: MemberId
+    partition_id: PartitionId
+    rule: Annotated[str, Field(min_length=1, max_length=64)]
+    #: The last transition the state includes (None: the member never scored the run).
+    global_step: Count | None
+    session: SessionId | None = None
+    lanes: Annotated[list[LaneState], Field(max_length=4096)] = Field(default_factory=list)
+    handover_to: MemberId | None = None
+
+
 Message = (
     EpisodeStart
     | Transition
@@ -438,6 +473,7 @@ Message = (
     | NodeState
     | TransitionBlock
     | ScoreBlock
+    | RunState
 )
 
 MESSAGE_TYPES: dict[str, type[_Message]] = {
@@ -455,5 +491,6 @@ MESSAGE_TYPES: dict[str, type[_Message]] = {
         NodeState,
         TransitionBlock,
         ScoreBlock,
+        RunState,
     )
 }

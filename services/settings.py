@@ -30,7 +30,7 @@ from pydantic.fields import FieldInfo
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 from protocol.errors import RlguardError
-from protocol.messages import PolicyId, RunId
+from protocol.messages import MemberId, PolicyId, RunId
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 Endpoint = Annotated[str, Field(pattern=r"^(tcp|udp|tls|quic|unixsock-stream)/.+$")]
@@ -289,14 +289,27 @@ class MonitorNodeSettings(_NodeSettings):
     #: Runs whose detector state is kept at once (least recently active forgotten first).
     max_runs: Annotated[int, Field(ge=1, le=1_000_000)] = 4096
     idle_timeout_s: PositiveSeconds = 3600.0
-    #: Share the runs of the wildcard with the other sharing monitors alive (liveliness): each
-    #: run is scored by one of them (rendezvous hashing on the run id), and moves when it dies.
+    #: Share the runs of the wildcard with the other members of `pool` alive (liveliness):
+    #: each run is scored by one of them (rendezvous hashing on the run id); when it dies, or
+    #: a member joins, the run is handed over with its evidence at the first step not scored.
     share_runs: bool = False
+    #: The pool's name: members of one pool share runs (one partition per pool).
+    pool: MemberId = "default"
+    #: This member's id in the pool. Give it (one per monitor, kept across restarts) so a
+    #: restarted monitor takes back only its own runs; None draws a random one at start.
+    member_id: MemberId | None = None
+    #: Publish a run's evidence (`RunState`) for a successor every this many scored messages.
+    state_every: Annotated[int, Field(ge=1, le=10_000)] = 4
+    #: Deliveries kept per run this member does not score, for taking the run over from the
+    #: first step its owner did not score (its evidence at most `state_every` behind).
+    handover_backlog: Annotated[int, Field(ge=8, le=1_000_000)] = 512
 
     @model_validator(mode="after")
     def _shares_a_wildcard(self) -> MonitorNodeSettings:
         if self.share_runs and self.run_id != "*":
             raise ValueError("share_runs needs the wildcard run id '*'")
+        if self.handover_backlog <= 2 * self.state_every:
+            raise ValueError("handover_backlog must exceed twice state_every")
         return self
 
 

@@ -109,7 +109,8 @@ _FIELDS: dict[str, tuple[str, ...]] = {
     "proxy": ("domain", "attack", "seed", "attack_from_episode", "victim_checkpoint"),
     "victim": ("domain", "checkpoint", "gate_on_monitor", "monitor_timeout_s",
                "on_monitor_timeout", "on_monitor_loss", "expected_partition_id"),
-    "monitor": ("partition", "detector", "max_runs"),
+    "monitor": ("partition", "detector", "max_runs", "share_runs", "pool", "member_id",
+                "state_every"),
 }
 _CLASSES: dict[str, type[Any]] = {"env": EnvNodeSettings, "proxy": ProxyNodeSettings,
                                   "victim": VictimNodeSettings, "monitor": MonitorNodeSettings}
@@ -177,6 +178,16 @@ def register(subparsers: Any) -> None:
     monitor.add_argument("--detector", type=detector_name, help=detector_help())
     monitor.add_argument("--max-runs", type=int,
                          help=f"runs whose state is kept at once {default_help(m, 'max_runs')}")
+    monitor.add_argument("--share-runs", action="store_true",
+                         help="share the wildcard's runs with the other members of the pool"
+                         " alive (needs --run-id '*', the default); docs/scale-out.md")
+    monitor.add_argument("--pool", help=f"the pool's name {default_help(m, 'pool')}")
+    monitor.add_argument("--member-id",
+                         help="this member's id in the pool, kept across restarts so a restart"
+                         " takes back only its own runs (default: a random one)")
+    monitor.add_argument("--state-every", type=int,
+                         help="publish each run's evidence for a successor every N scored"
+                         f" messages {default_help(m, 'state_every')}")
 
     for sub in (env, proxy, victim, monitor):
         cls = _CLASSES[sub.prog.rsplit(" ", 1)[-1]]
