@@ -1,6 +1,6 @@
 """rlguard wire protocol: message models, the msgpack codec, key expressions, errors."""
 
-from protocol.codec import decode, decode_as, encode, encode_fields
+from protocol.codec import decode, decode_as, digest, encode, encode_fields
 from protocol.errors import ProtocolError, RecordFileError, RlguardError
 from protocol.keys import Keys, run_id_of
 from protocol.messages import (
@@ -41,6 +41,7 @@ __all__ = [
     "TransitionBlock",
     "decode",
     "decode_as",
+    "digest",
     "encode",
     "encode_fields",
     "run_id_of",

@@ -11,6 +11,7 @@ own code guarantees valid (a monitor's verdict per transition). Receivers valida
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar
@@ -67,6 +68,12 @@ def encode_fields(model: type[Message], **fields: Any) -> bytes:
         if name not in fields:
             out[name] = factory()
     return msgpack.packb(out, use_bin_type=True)
+
+
+def digest(payload: bytes) -> str:
+    """What a verdict names as the input it judged: blake2b-128 of the payload bytes as
+    received (zenoh delivers every subscriber the bytes the publisher put), in hex."""
+    return hashlib.blake2b(payload, digest_size=16).hexdigest()
 
 
 def _msgpack_map(payload: bytes) -> dict[str, Any]:

@@ -45,6 +45,10 @@ PartitionId = Annotated[str, Field(min_length=1, max_length=64)]
 #: publishers' caches offer it the earlier session's scores. Scores echo the session of the
 #: transitions they judge, so a receiver keeps only its own.
 SessionId = Annotated[str, Field(min_length=1, max_length=64)]
+#: What a verdict judged: blake2b-128 of the transition's (or block's) payload bytes as
+#: received, in hex (`protocol.codec.digest`). A receiver acts on a verdict only if it names
+#: the very bytes it is about to act on: a second transition for a step cannot borrow it.
+Digest = Annotated[str, Field(min_length=32, max_length=32, pattern=r"^[0-9a-f]{32}$")]
 
 
 def now() -> float:
@@ -160,6 +164,8 @@ class Score(_Message):
     lane: Count | None = None
     #: The session of the transition judged, as it carried it.
     session: SessionId | None = None
+    #: The digest of the transition judged (of its block, for a block's row).
+    digest: Digest | None = None
 
 
 class Alarm(_Message):
@@ -179,6 +185,8 @@ class Alarm(_Message):
     lane: Count | None = None
     #: The session of the transition that fired, as it carried it.
     session: SessionId | None = None
+    #: The digest of the transition (or block) that fired.
+    digest: Digest | None = None
 
 
 class Control(_Message):
@@ -389,6 +397,8 @@ class ScoreBlock(_Message):
     warning: Annotated[str, Field(min_length=1, max_length=512)] | None = None
     #: The session of the block judged, as it carried it.
     session: SessionId | None = None
+    #: The digest of the block judged (every row's `Score.digest`).
+    digest: Digest | None = None
 
     @model_validator(mode="after")
     def _columns_fit(self) -> ScoreBlock:
@@ -421,7 +431,8 @@ class ScoreBlock(_Message):
                       alarm=bool(cols["alarm"][i]), paper_threshold=cols["paper_threshold"][i],
                       paper_alarm=bool(cols["paper_alarm"][i]), statistic=cols["statistic"][i],
                       score=cols["score"][i], p_value=cols["p_value"][i],
-                      warning=self.warning if i == 0 else None, session=self.session)
+                      warning=self.warning if i == 0 else None, session=self.session,
+                      digest=self.digest)
                 for i in range(self.rows)]
 
 

@@ -40,6 +40,7 @@ from protocol import (
     ScoreBlock,
     Transition,
     TransitionBlock,
+    digest,
     run_id_of,
 )
 from services.bus import Bus, Delivery
@@ -141,9 +142,9 @@ class MonitorNode(Node):
             self._check_policy(run_id, message.policy)
             return
         if isinstance(message, TransitionBlock):
-            self._score_block(run_id, message)
+            self._score_block(run_id, message, digest(delivery.payload))
             return
-        self._score(run_id, message)
+        self._score(run_id, message, digest(delivery.payload))
 
     def _on_member(self, member_id: str, *, gone: bool) -> None:
         """A sharing monitor came or went: runs are re-dealt; state of runs that left goes."""
@@ -179,7 +180,7 @@ class MonitorNode(Node):
             raise ProtocolError(msg)
         self.finished = True
 
-    def _score(self, run_id: str, transition: Transition) -> None:
+    def _score(self, run_id: str, transition: Transition, judged: str) -> None:
         row = self.layout.row(transition.s, transition.a, transition.s_next, transition.r)
         stream = self._stream_for(run_id)
         stream.enter(transition.episode)
@@ -190,7 +191,7 @@ class MonitorNode(Node):
                   "global_step": transition.global_step, "distance": v.distance,
                   "threshold": v.threshold, "rule": self.detector.name,
                   "partition_id": self.partition.partition_id, "statistic": v.statistic,
-                  "session": transition.session}
+                  "session": transition.session, "digest": judged}
         self.publish_fields(keys.score, Score, **common, nearest_cluster=v.nearest,
                             alarm=v.alarm, paper_threshold=v.radius, paper_alarm=v.paper_alarm,
                             score=v.score, p_value=v.p_value,
@@ -200,7 +201,7 @@ class MonitorNode(Node):
             self.alarms[run_id] += 1
             self.publish_fields(keys.alarm, Alarm, **common)
 
-    def _score_block(self, run_id: str, block: TransitionBlock) -> None:
+    def _score_block(self, run_id: str, block: TransitionBlock, judged: str) -> None:
         """Every row in one call; the rule row by row, in order, per lane."""
         cols = block.columns()
         if block.state_dim != self.layout.state_dim:
@@ -236,7 +237,7 @@ class MonitorNode(Node):
             statistic=statistic.tobytes(), score=steps.score.tobytes(),
             p_value=steps.p_value.tobytes(), alarm=alarm.astype(np.uint8).tobytes(),
             paper_alarm=(steps.distance > steps.radius).astype(np.uint8).tobytes(),
-            warning=self._pending_warning(run_id), session=block.session,
+            warning=self._pending_warning(run_id), session=block.session, digest=judged,
         )
         self.scored[run_id] += block.rows
         for i in np.flatnonzero(alarm).tolist():
@@ -245,7 +246,8 @@ class MonitorNode(Node):
                 run_id=run_id, episode=int(cols["episode"][i]), step=int(cols["step"][i]),
                 global_step=int(cols["global_step"][i]), distance=float(steps.distance[i]),
                 threshold=threshold, statistic=float(statistic[i]), rule=self.detector.name,
-                partition_id=pid, lane=int(cols["lane"][i]), session=block.session))
+                partition_id=pid, lane=int(cols["lane"][i]), session=block.session,
+                digest=judged))
 
     def _check_policy(self, run_id: str, policy: str | None) -> None:
         if (not self.policy_specific or policy is None or policy in self.policies
