@@ -15,7 +15,7 @@ import json
 import logging
 import queue
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
@@ -146,7 +146,8 @@ class Bus:
         #: Unrecoverable sample losses, drained and reported by the node's loop.
         self.losses: queue.SimpleQueue[SampleLoss] = queue.SimpleQueue()
         self._publishers: dict[str, zenoh.ext.AdvancedPublisher] = {}
-        self._subscribers: list[zenoh.Subscriber | zenoh.ext.AdvancedSubscriber] = []
+        self._subscribers: list[
+            zenoh.Subscriber | zenoh.ext.AdvancedSubscriber | zenoh.Queryable] = []
         self._listeners: list[zenoh.ext.SampleMissListener] = []
         self._tokens: list[zenoh.LivelinessToken] = []
 
@@ -271,6 +272,24 @@ class Bus:
     def declare_token(self, key: str) -> None:
         """A liveliness token on `key`, gone when this session ends."""
         self._tokens.append(self.session.liveliness().declare_token(key))
+
+    def tokens(self, key_expr: str, timeout_s: float = 1.0) -> list[str]:
+        """The keys of the liveliness tokens matching `key_expr` alive now."""
+        replies = self.session.liveliness().get(key_expr, timeout=timeout_s)
+        return [str(r.ok.key_expr) for r in replies if r.ok is not None]
+
+    def connected_routers(self) -> int:
+        """Routers this session is connected to now (0: cut off from the bus)."""
+        return len(list(self.session.info.routers_zid()))
+
+    def declare_queryable(self, key_expr: str, answer: Callable[[zenoh.Query], None]) -> None:
+        """Answer queries on `key_expr` (on zenoh's threads: `answer` must only read)."""
+        self._subscribers.append(self.session.declare_queryable(key_expr, answer))
+
+    def query(self, selector: str, timeout_s: float = 1.0) -> list[tuple[str, bytes]]:
+        """(key, payload) of every reply to a query on `selector`."""
+        return [(str(r.ok.key_expr), r.ok.payload.to_bytes())
+                for r in self.session.get(selector, timeout=timeout_s) if r.ok is not None]
 
     def alive_nodes(self, run_id: str, timeout_s: float = 1.0) -> set[str]:
         """The nodes whose liveliness token for `run_id` is visible now."""

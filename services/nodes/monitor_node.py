@@ -20,9 +20,7 @@ afresh; while members join or leave, a run's samples may briefly reach two or no
 
 from __future__ import annotations
 
-import hashlib
 import logging
-import uuid
 from collections import Counter, OrderedDict
 
 import numpy as np
@@ -36,6 +34,7 @@ from protocol import (
     EpisodeStart,
     Keys,
     ProtocolError,
+    RunState,
     Score,
     ScoreBlock,
     Transition,
@@ -43,16 +42,13 @@ from protocol import (
     digest,
     run_id_of,
 )
+from protocol.messages import LaneState
 from services.bus import Bus, Delivery
 from services.nodes.base import Node, decode_stream
+from services.nodes.pool import MonitorPool, position_of
 from services.settings import MonitorNodeSettings
 
 log = logging.getLogger(__name__)
-
-
-def _rendezvous(member_id: str, run_id: str) -> int:
-    return int.from_bytes(hashlib.blake2b(f"{member_id}/{run_id}".encode(),
-                                          digest_size=8).digest(), "big")
 
 
 class MonitorNode(Node):
@@ -86,19 +82,23 @@ class MonitorNode(Node):
             bus.prepare(keys.score, keys.alarm, keys.error(self.name))
         bus.subscribe(keys.perceived_stream, "stream")
         bus.subscribe(keys.control("monitor"), "control")
-        #: Sharing monitors alive (this one included), and which runs are this one's.
-        self.member_id = uuid.uuid4().hex[:12]
-        self.members = {self.member_id}
-        self._owned: dict[str, bool] = {}
-        self.not_owned = 0
-        if settings.share_runs:
-            bus.watch_liveliness(Keys.any_run().member(self.name, "*"), "members")
+        #: Per run, the lanes with a detector stream, and (session, global step) of the last
+        #: transition this monitor's streams include (scored, published or not).
+        self.run_lanes: dict[str, set[int]] = {}
+        self.positions: OrderedDict[str, tuple[str | None, int]] = OrderedDict()
+        #: Per run, the last transition anyone scored (this monitor, or a pool member seen):
+        #: a transition of the same session at or before it is stale, and not scored again.
+        self.scored_through: OrderedDict[str, tuple[str | None, int]] = OrderedDict()
+        self.stale = 0
+        #: The pool this monitor shares runs in (`share_runs`), None if it scores every run.
+        self.pool = MonitorPool(self, settings, bus) if settings.share_runs else None
 
     def start(self) -> None:
-        if self.settings.share_runs:
-            self.bus.declare_token(Keys.any_run().member(self.name, self.member_id))
-        # The token names the partition: victims trust only verdicts of the one they expect.
-        self.bus.announce(self.settings.run_id, self.name, self.partition.partition_id)
+        if self.pool is not None:
+            self.pool.start()  # its own member token: victims watch their run's owner
+        else:
+            # The token names the partition: victims trust only verdicts of the one they expect.
+            self.bus.announce(self.settings.run_id, self.name, self.partition.partition_id)
         log.info("monitor: partition %s (%s, k=%d), detector %s (threshold %.6g)",
                  self.partition.partition_id, self.layout.describe(), self.partition.k,
                  self.detector.name, self.detector.threshold)
@@ -107,8 +107,10 @@ class MonitorNode(Node):
         stream = self.streams.get((run_id, lane))
         if stream is None:
             stream = self.streams[(run_id, lane)] = self.detector.stream()
+            self.run_lanes.setdefault(run_id, set()).add(lane)
             if len(self.streams) > self.settings.max_runs:
-                self.streams.popitem(last=False)
+                (old_run, old_lane), _ = self.streams.popitem(last=False)
+                self._forget_lane(old_run, old_lane)
                 self.forgotten_runs += 1
         else:
             self.streams.move_to_end((run_id, lane))
@@ -125,47 +127,106 @@ class MonitorNode(Node):
             if control is not None:
                 self._on_control(delivery.key, control)
             return
-        if delivery.channel == "members":
-            self._on_member(delivery.key.rsplit("/", 1)[-1], gone=delivery.gone)
+        if self.pool is not None and self.pool.handles(delivery):
             return
         run_id = run_id_of(delivery.key)
-        if self.settings.share_runs and not self._owns(run_id):
-            self.not_owned += 1
-            return
-        message = decode_stream(delivery.payload, self.layout.state_dim, blocks=True)
+        if self.pool is not None and not self.pool.admit(run_id, delivery.payload):
+            return  # another member's run, or one this member takes over from a successor
+        self.apply(run_id, self.decode_for(run_id, delivery.payload), delivery.payload)
+
+    def on_tick(self) -> None:
+        if self.pool is not None:
+            self.pool.on_tick()
+
+    def decode_for(self, run_id: str, payload: bytes
+                   ) -> EpisodeStart | Transition | TransitionBlock:
+        """A delivery of the run's perceived stream, checked to be of that run."""
+        message = decode_stream(payload, self.layout.state_dim, blocks=True)
         if message.run_id != run_id:
             msg = f"{message.kind} of run {message.run_id!r} published on run {run_id!r}'s key"
             raise ProtocolError(msg)
+        return message
+
+    def apply(self, run_id: str, message: EpisodeStart | Transition | TransitionBlock,
+              payload: bytes, *, publish: bool = True) -> None:
+        """Update the run's evidence with one message; publish its verdicts unless a takeover
+        replays what the previous owner scored already (`publish=False`)."""
         if isinstance(message, EpisodeStart):
             # Evidence is per episode, of the lane that starts one (lane 0: per-step stream).
             self._stream_for(run_id, message.lane or 0).reset(message.episode)
             self._check_policy(run_id, message.policy)
             return
-        if isinstance(message, TransitionBlock):
-            self._score_block(run_id, message, digest(delivery.payload))
+        position = position_of(message)
+        if publish and self.is_stale(run_id, position):
+            self.stale += 1  # a publisher's cache offered it again: scored once already
+            log.debug("monitor: run %s: step %d of session %s scored already", run_id,
+                      position[1], position[0])
             return
-        self._score(run_id, message, digest(delivery.payload))
+        if isinstance(message, TransitionBlock):
+            self._score_block(run_id, message, digest(payload), publish=publish)
+        else:
+            self._score(run_id, message, digest(payload), publish=publish)
+        self._remember(self.positions, run_id, position)
+        self.mark_scored(run_id, position)
+        if publish and self.pool is not None:
+            self.pool.after_scored(run_id)
 
-    def _on_member(self, member_id: str, *, gone: bool) -> None:
-        """A sharing monitor came or went: runs are re-dealt; state of runs that left goes."""
-        if gone and member_id != self.member_id:
-            self.members.discard(member_id)
-        elif not gone:
-            self.members.add(member_id)
-        self._owned.clear()
-        for key in [k for k in self.streams if not self._owns(k[0])]:
-            del self.streams[key]
-        log.info("monitor %s: %d sharing monitor(s) alive", self.member_id, len(self.members))
+    def is_stale(self, run_id: str, position: tuple[str | None, int]) -> bool:
+        """Scored already: the same session (a sessionless stream is never stale) at a global
+        step no later than the last one scored."""
+        last = self.scored_through.get(run_id)
+        return (position[0] is not None and last is not None and last[0] == position[0]
+                and position[1] <= last[1])
 
-    def _owns(self, run_id: str) -> bool:
-        """Rendezvous hashing: the run is scored by the member with the highest hash with it."""
-        owned = self._owned.get(run_id)
-        if owned is None:
-            owner = max(self.members, key=lambda m: (_rendezvous(m, run_id), m))
-            owned = self._owned[run_id] = owner == self.member_id
-            if len(self._owned) > self.settings.max_runs:
-                self._owned.clear()
-        return owned
+    def mark_scored(self, run_id: str, position: tuple[str | None, int]) -> None:
+        """Someone scored the run through `position` (a later step, or another session)."""
+        last = self.scored_through.get(run_id)
+        if last is None or last[0] != position[0] or position[1] > last[1]:
+            self._remember(self.scored_through, run_id, position)
+
+    def _remember(self, table: OrderedDict[str, tuple[str | None, int]], run_id: str,
+                  position: tuple[str | None, int]) -> None:
+        table[run_id] = position
+        table.move_to_end(run_id)
+        if len(table) > self.settings.max_runs:
+            table.popitem(last=False)
+
+    # -- a run's evidence, for a pool's handovers ---------------------------------------------
+    def run_snapshot(self, run_id: str) -> list[LaneState]:
+        """Each lane's detector stream of the run (`DetectorStream.snapshot`)."""
+        out = []
+        for lane in sorted(self.run_lanes.get(run_id, ())):
+            snap = self.streams[(run_id, lane)].snapshot()
+            out.append(LaneState(lane=lane, episode=snap["episode"], state=snap["state"]))
+        return out
+
+    def restore_run(self, run_id: str, state: RunState) -> None:
+        """Resume the run from a member's evidence: its lanes, through its global step."""
+        self.drop_run(run_id)
+        for lane in state.lanes:
+            self._stream_for(run_id, lane.lane).restore(
+                {"rule": self.detector.spec.make_rule().label, "episode": lane.episode,
+                 "state": dict(lane.state)})
+        if state.global_step is not None:
+            self._remember(self.positions, run_id, (state.session, state.global_step))
+            self.mark_scored(run_id, (state.session, state.global_step))
+
+    def drop_run(self, run_id: str) -> None:
+        """Forget the run's evidence (another member scores it now)."""
+        for lane in self.run_lanes.pop(run_id, set()):
+            self.streams.pop((run_id, lane), None)
+        self.positions.pop(run_id, None)
+
+    def holds(self, run_id: str) -> bool:
+        """Whether this monitor has evidence of the run (it scores it, or did)."""
+        return run_id in self.run_lanes
+
+    def _forget_lane(self, run_id: str, lane: int) -> None:
+        lanes = self.run_lanes.get(run_id)
+        if lanes is not None:
+            lanes.discard(lane)
+            if not lanes:
+                del self.run_lanes[run_id]
 
     def _on_control(self, key: str, control: Control) -> None:
         """`stop` ends the monitor only if addressed to all it watches.
@@ -180,11 +241,14 @@ class MonitorNode(Node):
             raise ProtocolError(msg)
         self.finished = True
 
-    def _score(self, run_id: str, transition: Transition, judged: str) -> None:
+    def _score(self, run_id: str, transition: Transition, judged: str, *,
+               publish: bool = True) -> None:
         row = self.layout.row(transition.s, transition.a, transition.s_next, transition.r)
         stream = self._stream_for(run_id)
         stream.enter(transition.episode)
         v = stream.score_one(row)
+        if not publish:
+            return
         keys = self._keys(run_id)
         # Every value is the detector's (finite, checked) or the validated transition's.
         common = {"run_id": run_id, "episode": transition.episode, "step": transition.step,
@@ -201,7 +265,8 @@ class MonitorNode(Node):
             self.alarms[run_id] += 1
             self.publish_fields(keys.alarm, Alarm, **common)
 
-    def _score_block(self, run_id: str, block: TransitionBlock, judged: str) -> None:
+    def _score_block(self, run_id: str, block: TransitionBlock, judged: str, *,
+                     publish: bool = True) -> None:
         """Every row in one call; the rule row by row, in order, per lane."""
         cols = block.columns()
         if block.state_dim != self.layout.state_dim:
@@ -224,6 +289,8 @@ class MonitorNode(Node):
             stream = self._stream_for(run_id, lane)
             stream.enter(episode)
             statistic[i] = stream.update(value)
+        if not publish:
+            return
         alarm = statistic > threshold
         keys = self._keys(run_id)
         pid = self.partition.partition_id

@@ -138,7 +138,7 @@ def test_sharing_monitors_score_each_run_once_and_take_over_a_dead_ones_runs(hub
     b = threading.Thread(target=run_node, args=(MonitorNodeSettings(**sharing), stop_b),
                          daemon=True)
     b.start()
-    member_key = Keys.any_run().member("monitor", "*")
+    member_key = Keys.any_run().monitor_member(p.partition_id, "default", "*")
     deadline = time.monotonic() + 20
     while len(list(hub.bus.session.liveliness().get(member_key, timeout=1))) < 2:
         assert time.monotonic() < deadline, "the two sharing monitors did not come up"

@@ -1,0 +1,373 @@
+"""A pool of monitors sharing a wildcard's runs, with handovers that lose and double nothing.
+
+Each member declares its own liveliness token (`rlguard/*/alive/monitor/<partition>/<pool>/
+<member>`); a run belongs to the member `protocol.pool.owner_of` names among those alive, the
+one function victims and clients read too. Every member receives every run's stream and keeps,
+for the runs it does not score, the deliveries since the owner's last published evidence.
+
+- Evidence on the bus: the owner publishes each run's detector state (`RunState`: every lane's
+  rule state, the last global step and session it includes) on `rlguard/<run>/monitor/state`
+  every `state_every` scored messages; every member keeps the newest of each run, and answers
+  queries on that key with the states of the runs it owns now.
+- Failover: when the owner's token goes, its successor restores the newest state it holds and
+  replays its backlog after that step: silently up to the last step it saw scored (the scores
+  are the record of what was judged), published from the first step nobody scored.
+- Joining (a new member, or one restarted with its `member_id`): the owner of each run that
+  moves to it hands the run over (a `RunState` with `handover_to`, after the last step it
+  scored) and scores it no more; the newcomer resumes from it, so it scores no history and no
+  step twice. A run a member is about to own and has no evidence of waits for the member that
+  would own it otherwise (it hands over what it has, or nothing); a bounded wait
+  (`HANDOVER_WAIT_S`) takes the best evidence at hand if that never comes.
+- Its router gone, a member is cut off, not alone: members that vanish then are not taken as
+  dead; when its router is back it asks who is alive and waits for the handovers of its runs
+  (the other side may have scored them meanwhile).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+import uuid
+from collections import OrderedDict, deque
+from typing import TYPE_CHECKING
+
+import zenoh
+
+from protocol import (
+    EpisodeStart,
+    Keys,
+    ProtocolError,
+    RlguardError,
+    RunState,
+    Score,
+    ScoreBlock,
+    Transition,
+    TransitionBlock,
+    decode,
+)
+from protocol.codec import decode_as, encode
+from protocol.pool import owner_of, parse_monitor_token
+from services.bus import Bus, Delivery
+from services.settings import MonitorNodeSettings
+
+if TYPE_CHECKING:
+    from services.nodes.monitor_node import MonitorNode
+
+log = logging.getLogger(__name__)
+#: How long a member waits for a run's handover before taking it from the evidence at hand.
+HANDOVER_WAIT_S = 2.0
+Position = tuple[str | None, int]
+
+
+def position_of(message: Transition | TransitionBlock) -> Position:
+    """(session, last global step) of a transition or a block: where it leaves the run."""
+    if isinstance(message, TransitionBlock):
+        return message.session, int(message.columns()["global_step"].max())
+    return message.session, message.global_step
+
+
+class MonitorPool:
+    """One member's view of its pool: who is alive, whose runs, and their evidence."""
+
+    def __init__(self, node: MonitorNode, settings: MonitorNodeSettings, bus: Bus) -> None:
+        self.node = node
+        self.bus = bus
+        self.name = settings.pool
+        self.member = settings.member_id or uuid.uuid4().hex[:12]
+        if settings.member_id is None:
+            log.warning("monitor: pool member id %s drawn at random: a restart takes other runs "
+                        "(give --member-id)", self.member)
+        self.partition_id = node.partition.partition_id
+        self.rule = node.detector.name
+        self.state_every = settings.state_every
+        self.max_runs = settings.max_runs
+        self.backlog_size = settings.handover_backlog
+        self.members = {self.member}
+        #: The newest evidence heard per run from another member (periodic, or a handover).
+        self.checkpoints: OrderedDict[str, RunState] = OrderedDict()
+        #: Raw deliveries of runs this member does not score now; `marks`: how many of them
+        #: came before the owner's previous evidence (covered by its latest: dropped).
+        self.backlog: OrderedDict[str, deque[bytes]] = OrderedDict()
+        self.marks: dict[str, int] = {}
+        #: Runs this member owns but waits to be handed: run -> (member, deadline).
+        self.awaiting: dict[str, tuple[str, float]] = {}
+        #: Handovers sent since membership last changed: (run, to whom).
+        self.offered: set[tuple[str, str]] = set()
+        self.since_state: dict[str, int] = {}
+        self.isolated = False
+        self.handovers_sent = 0
+        self.takeovers = 0
+        self.replayed_silently = 0
+        #: The RunState bytes last published per run owned, for queries (zenoh's threads).
+        self._published: dict[str, bytes] = {}
+        self._lock = threading.Lock()
+        any_run = Keys.any_run()
+        self.token_key = any_run.monitor_member(self.partition_id, self.name, self.member)
+        self.members_key = any_run.monitor_member(self.partition_id, self.name, "*")
+        bus.subscribe(any_run.run_state, "run_state")
+        bus.subscribe(any_run.score, "pool_score")
+        bus.watch_liveliness(any_run.alive_monitors, "members")
+
+    # -- membership ---------------------------------------------------------------------------
+    def start(self) -> None:
+        """Learn who is alive before saying so: runs are dealt over the members already there."""
+        for member in self._alive_members():
+            self.members.add(member)
+        self.bus.declare_queryable(Keys.any_run().run_state, self._answer)
+        self.bus.declare_token(self.token_key)
+        log.info("monitor: member %s of pool %s (partition %s), %d member(s) alive",
+                 self.member, self.name, self.partition_id, len(self.members))
+
+    def _alive_members(self) -> set[str]:
+        out = set()
+        for key in self.bus.tokens(self.members_key):
+            token = parse_monitor_token(key)
+            if token.member is not None and token.member != self.member:
+                out.add(token.member)
+        return out
+
+    def handles(self, delivery: Delivery) -> bool:
+        """Take the pool's own deliveries (members, evidence, scores); False for the rest."""
+        if delivery.channel == "members":
+            token = parse_monitor_token(delivery.key)
+            if token.pool != self.name or token.member in (None, self.member):
+                return True  # a single monitor, another pool, or this member's own token
+            if token.partition_id != self.partition_id:
+                msg = (f"member {token.member} of pool {self.name} serves partition "
+                       f"{token.partition_id}, this member {self.partition_id}: not shared")
+                raise ProtocolError(msg)
+            self._on_member(token.member, gone=delivery.gone)
+            return True
+        if delivery.channel == "run_state":
+            self._on_state(decode_as(delivery.payload, RunState))
+            return True
+        if delivery.channel == "pool_score":
+            self._on_score(delivery.payload)
+            return True
+        return False
+
+    def _on_member(self, member: str, *, gone: bool) -> None:
+        if gone and self.bus.connected_routers() == 0:
+            # Our router is gone: the others vanish from here, they are not dead.
+            if not self.isolated:
+                log.warning("monitor %s: cut off from the bus; %s not taken as gone",
+                            self.member, member)
+            self.isolated = True
+            return
+        before = set(self.members)
+        if gone:
+            self.members.discard(member)
+        else:
+            self.members.add(member)
+        if self.members != before:
+            self._membership_changed(before)
+
+    def _rejoin(self) -> None:
+        """Our router is back: who is alive now, and the handovers of runs scored meanwhile."""
+        self.isolated = False
+        before = set(self.members)
+        self.members = {self.member} | self._alive_members()
+        log.info("monitor %s: back on the bus, %d member(s) alive", self.member,
+                 len(self.members))
+        # Everyone may have scored our runs while we were away: treat them all as joining.
+        self._membership_changed(before - (self.members - {self.member}) | {self.member})
+
+    def _membership_changed(self, before: set[str]) -> None:
+        self.offered.clear()
+        joined = self.members - before
+        left = before - self.members
+        now = time.monotonic()
+        for run_id in list(self.awaiting):
+            if self.awaiting[run_id][0] in left:
+                self._take_over(run_id, self.checkpoints.get(run_id))
+        for run_id in self._known_runs():
+            owner = owner_of(run_id, self.members)
+            was = owner_of(run_id, before)
+            if owner != self.member:
+                if self.node.holds(run_id) and owner in joined:
+                    self._hand_over(run_id, owner)
+                continue
+            if was in left and not self.node.holds(run_id):
+                self._take_over(run_id, self.checkpoints.get(run_id))
+            elif self.node.holds(run_id) and run_id not in self.awaiting:
+                second = owner_of(run_id, self.members - {self.member})
+                if second in joined:  # it may hold newer evidence (a partition healed)
+                    self.awaiting[run_id] = (second, now + HANDOVER_WAIT_S)
+        log.info("monitor %s: pool %s: %d member(s) alive (joined %s, left %s)", self.member,
+                 self.name, len(self.members), sorted(joined), sorted(left))
+
+    def _known_runs(self) -> list[str]:
+        return list(dict.fromkeys([*self.node.run_lanes, *self.backlog, *self.checkpoints]))
+
+    # -- the stream ---------------------------------------------------------------------------
+    def admit(self, run_id: str, payload: bytes) -> bool:
+        """Whether the node scores this delivery now; if not it is kept for a takeover."""
+        if self.isolated and self.bus.connected_routers() > 0:
+            self._rejoin()
+        owner = owner_of(run_id, self.members)
+        if owner != self.member:
+            self._keep(run_id, payload)
+            if owner_of(run_id, self.members - {owner}) == self.member:
+                self._hand_over(run_id, owner)  # what we have, or that we have nothing
+            return False
+        if run_id in self.awaiting:
+            self._keep(run_id, payload)
+            return False
+        if self.node.holds(run_id):
+            return True
+        self._keep(run_id, payload)
+        checkpoint = self.checkpoints.get(run_id)
+        second = owner_of(run_id, self.members - {self.member})
+        if (checkpoint is not None and checkpoint.handover_to == self.member) or second is None:
+            self._take_over(run_id, checkpoint)
+        else:
+            self.awaiting[run_id] = (second, time.monotonic() + HANDOVER_WAIT_S)
+        return False
+
+    def _keep(self, run_id: str, payload: bytes) -> None:
+        kept = self.backlog.get(run_id)
+        if kept is None:
+            kept = self.backlog[run_id] = deque(maxlen=self.backlog_size)
+            if len(self.backlog) > self.max_runs:
+                old, _ = self.backlog.popitem(last=False)
+                self.marks.pop(old, None)
+        kept.append(payload)
+
+    def on_tick(self) -> None:
+        if self.isolated and self.bus.connected_routers() > 0:
+            self._rejoin()
+        if not self.awaiting:
+            return
+        now = time.monotonic()
+        for run_id, (member, deadline) in list(self.awaiting.items()):
+            if deadline < now:
+                log.warning("monitor %s: no handover of run %s from %s within %.1f s: taking it "
+                            "from the evidence at hand", self.member, run_id, member,
+                            HANDOVER_WAIT_S)
+                self._take_over(run_id, self.checkpoints.get(run_id))
+
+    # -- evidence -----------------------------------------------------------------------------
+    def _state(self, run_id: str, handover_to: str | None = None) -> RunState:
+        session, global_step = self.node.positions.get(run_id, (None, None))
+        return RunState(run_id=run_id, pool=self.name, member=self.member,
+                        partition_id=self.partition_id, rule=self.rule,
+                        global_step=global_step, session=session,
+                        lanes=self.node.run_snapshot(run_id), handover_to=handover_to)
+
+    def after_scored(self, run_id: str) -> None:
+        """Publish the run's evidence every `state_every` scored messages."""
+        n = self.since_state.get(run_id, 0) + 1
+        if n < self.state_every:
+            self.since_state[run_id] = n
+            return
+        self.since_state[run_id] = 0
+        payload = encode(self._state(run_id))
+        with self._lock:
+            self._published[run_id] = payload
+            if len(self._published) > self.max_runs:
+                self._published.pop(next(iter(self._published)))
+        self.bus.publish_raw(Keys(run_id).run_state, payload)
+        if len(self.since_state) > self.max_runs:
+            self.since_state.pop(next(iter(self.since_state)))
+
+    def _hand_over(self, run_id: str, to: str) -> None:
+        """Give the run to `to` with its evidence after the last step we scored; score it no
+        more (once per run and membership)."""
+        if (run_id, to) in self.offered:
+            return
+        self.offered.add((run_id, to))
+        self.bus.publish(Keys(run_id).run_state, self._state(run_id, handover_to=to))
+        self.handovers_sent += 1
+        self.node.drop_run(run_id)
+        self.awaiting.pop(run_id, None)
+        with self._lock:
+            self._published.pop(run_id, None)
+
+    def _on_state(self, state: RunState) -> None:
+        if (state.member == self.member or state.pool != self.name
+                or state.partition_id != self.partition_id):
+            return
+        if state.rule != self.rule:
+            msg = (f"member {state.member} of pool {self.name} runs {state.rule}, this member "
+                   f"{self.rule}: its evidence cannot be resumed")
+            raise ProtocolError(msg)
+        run_id = state.run_id
+        self.checkpoints[run_id] = state
+        self.checkpoints.move_to_end(run_id)
+        if len(self.checkpoints) > self.max_runs:
+            self.checkpoints.popitem(last=False)
+        if state.handover_to == self.member and run_id in self.awaiting:
+            self._take_over(run_id, state)
+            return
+        # Deliveries kept before the owner's previous evidence are in this one: drop them.
+        kept = self.backlog.get(run_id)
+        if kept is not None and state.handover_to is None:
+            for _ in range(min(self.marks.get(run_id, 0), len(kept))):
+                kept.popleft()
+            self.marks[run_id] = len(kept)
+
+    def _on_score(self, payload: bytes) -> None:
+        """A verdict published (by anyone): the record of what was judged."""
+        message = decode(payload)
+        if isinstance(message, Score):
+            self.node.mark_scored(message.run_id, (message.session, message.global_step))
+        elif isinstance(message, ScoreBlock):
+            last = int(message.columns()["global_step"].max())
+            self.node.mark_scored(message.run_id, (message.session, last))
+        else:
+            msg = f"a {message.kind} message on a score key"
+            raise ProtocolError(msg)
+
+    def _newer(self, state: RunState, own: Position | None, latest: Position | None) -> bool:
+        if state.global_step is None:
+            return False
+        if own is None:
+            return True
+        if state.session == own[0]:
+            return state.global_step > own[1]
+        return latest is not None and state.session == latest[0]
+
+    def _take_over(self, run_id: str, state: RunState | None) -> None:
+        """Own the run from the first step nobody scored: restore the newest evidence, replay
+        the backlog after it (silently up to the last step seen scored)."""
+        self.awaiting.pop(run_id, None)
+        self.takeovers += 1
+        latest = self.node.scored_through.get(run_id)
+        if state is not None and self._newer(state, self.node.positions.get(run_id), latest):
+            self.node.restore_run(run_id, state)
+        base = self.node.positions.get(run_id)
+        kept = self.backlog.pop(run_id, deque())
+        self.marks.pop(run_id, None)
+        for payload in kept:
+            try:
+                self._replay(run_id, payload, base, latest)
+            except RlguardError as exc:  # bad input on the way: counted, the rest goes on
+                self.node.report_error("stream", Keys(run_id).perceived_stream, exc, payload)
+        log.info("monitor %s: took run %s over after step %s (%d kept deliveries)",
+                 self.member, run_id, None if base is None else base[1], len(kept))
+
+    def _replay(self, run_id: str, payload: bytes, base: Position | None,
+                latest: Position | None) -> None:
+        message = self.node.decode_for(run_id, payload)
+        if isinstance(message, EpisodeStart):
+            if base is None or message.global_step > base[1]:
+                self.node.apply(run_id, message, payload)
+            return
+        session, step = position_of(message)
+        if base is not None and session == base[0] and step <= base[1]:
+            return  # in the evidence restored
+        judged = latest is not None and session == latest[0] and step <= latest[1]
+        if judged:
+            self.replayed_silently += 1
+        self.node.apply(run_id, message, payload, publish=not judged)
+
+    def _answer(self, query: zenoh.Query) -> None:
+        """Queries on `rlguard/<run>/monitor/state`: the evidence of the runs owned here."""
+        wanted = zenoh.KeyExpr(str(query.key_expr))
+        with self._lock:
+            published = list(self._published.items())
+        for run_id, payload in published:
+            key = Keys(run_id).run_state
+            if wanted.intersects(zenoh.KeyExpr(key)):
+                query.reply(key, payload)
