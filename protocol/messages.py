@@ -24,6 +24,7 @@ from pydantic import (
     StrictBytes,
     model_validator,
 )
+from typing_extensions import TypedDict
 
 from protocol.keys import RUN_ID_PATTERN
 
@@ -214,8 +215,8 @@ class NodeState(_Message):
     #: Scores and alarms rejected so far because they came from another partition.
     rejected_verdicts: Count = 0
     reason: Annotated[str, Field(max_length=512)] = ""
-    #: The pool member that owns the run now (`pool_member` of its token), if a pool serves it.
-    owner: MemberId | None = None
+    #: `<pool>/<member>` of the monitor that owns the run now, if a pool serves it.
+    owner: Annotated[str, Field(min_length=1, max_length=256)] | None = None
 
 
 class EpisodeEnd(_Message):
@@ -442,10 +443,11 @@ class ScoreBlock(_Message):
                 for i in range(self.rows)]
 
 
-class LaneState(BaseModel):
-    """One lane's detector stream (`monitor.detector.DetectorStream.snapshot`)."""
+class LaneState(TypedDict):
+    """One lane's detector stream (`monitor.detector.DetectorStream.snapshot`); a plain map
+    on the wire, like every other field."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
+    __pydantic_config__ = ConfigDict(extra="forbid", strict=True)  # type: ignore[misc]
     lane: Count
     episode: Count | None
     state: RuleState

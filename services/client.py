@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import queue
+import threading
 import time
 import uuid
 import warnings
@@ -40,6 +41,7 @@ from protocol import (
     TransitionBlock,
     decode,
 )
+from protocol.pool import MonitorWatch, parse_monitor_token
 from services.bus import Bus
 from services.settings import GuardSettings
 from simulators.spaces import SPACES_KEY, action_value, check_spaces, flat_observation
@@ -130,7 +132,13 @@ class Guard:
         self.foreign_scores = 0
         self.foreign_errors = 0
         self._opened_at = time.time()
-        self._monitors: set[str] = set()  # keys of the monitor liveliness tokens seen alive
+        #: The monitor tokens seen alive: who serves this run (a pool's owner of it).
+        self._watch = MonitorWatch(self.keys.run_id)
+        self._watch_lock = threading.Lock()
+        #: (monotonic time, owner before, owner after) at each change of the run's pool owner.
+        self.owner_changes: list[tuple[float, str | None, str | None]] = []
+        #: Steps given up (no verdict in time, or no monitor): never scored as live later.
+        self.abandoned = 0
         self._liveliness: zenoh.Subscriber | None = None
 
     # -- session ---------------------------------------------------------------------------
@@ -152,17 +160,10 @@ class Guard:
         try:
             bus.subscribe(self.keys.score, "score")
             bus.subscribe(self.keys.error("monitor"), "error")
-            monitors = self._monitors
-
-            def on_token(sample: zenoh.Sample) -> None:
-                if sample.kind == zenoh.SampleKind.PUT:
-                    monitors.add(str(sample.key_expr))
-                else:
-                    monitors.discard(str(sample.key_expr))
-
-            # The monitor's token names its partition: alive/monitor/<partition_id>.
+            # A monitor's token names its partition (alive/monitor/<partition_id>), and a
+            # pool member's its pool and id: the owner of this run is computed from them.
             self._liveliness = bus.session.liveliness().declare_subscriber(
-                self.keys.alive("monitor", "*"), on_token, history=True)
+                self.keys.alive_monitors, self._on_token, history=True)
             wait_s = self.settings.await_monitor_s
             if bus.await_nodes(self.settings.run_id, ["monitor"], wait_s) or \
                     not bus.await_subscribers(self.keys.perceived_stream, wait_s):
@@ -189,9 +190,48 @@ class Guard:
             self._liveliness = None
         bus.close()
 
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        """A monitor token came or went (on zenoh's thread)."""
+        key = str(sample.key_expr)
+        try:
+            token = parse_monitor_token(key)
+        except ProtocolError as exc:
+            log.warning("guard: %s", exc)
+            return
+        with self._watch_lock:
+            before = self._watch.owner(None)
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._watch.put(token)
+            else:
+                self._watch.remove(key)
+            after = self._watch.owner(None)
+            if after != before and before is not None:
+                self.owner_changes.append((time.monotonic(), before, after))
+        if after != before and before is not None:
+            log.info("guard: run %s now owned by %s (was %s)", self.keys.run_id, after, before)
+
     @property
     def monitor_alive(self) -> bool:
-        return bool(self._monitors)
+        with self._watch_lock:
+            return self._watch.serving(None)
+
+    @property
+    def owner(self) -> str | None:
+        """`<pool>/<member>` scoring this run when a pool serves it (None: a single monitor)."""
+        with self._watch_lock:
+            return self._watch.owner(None)
+
+    def _await_monitor(self) -> None:
+        """Hold a new episode while no monitor serves the run (a router outage), bounded by
+        `await_monitor_s`: an episode begun then would end at its first step, unscored."""
+        if self.monitor_alive:
+            return
+        wait_s = self.settings.await_monitor_s
+        log.warning("guard: no monitor serves run %s: holding the episode start (up to %g s)",
+                    self.keys.run_id, wait_s)
+        deadline = time.monotonic() + wait_s
+        while not self.monitor_alive and time.monotonic() < deadline:
+            time.sleep(_POLL_S)
 
     def _bus(self) -> Bus:
         if self.bus is None:
@@ -201,6 +241,7 @@ class Guard:
     # -- publishing --------------------------------------------------------------------------
     def start_episode(self, observation: list[float], domain: str) -> int:
         """Publish an episode start (the perceived s_0); returns the episode index."""
+        self._await_monitor()
         self.episode += 1
         self.step = 0
         self._bus().publish(self.keys.perceived_stream, EpisodeStart(
@@ -225,6 +266,7 @@ class Guard:
     def start_lanes(self, observations: dict[int, list[float]], domain: str) -> list[int]:
         """Publish an episode start (the perceived s_0) for each lane given; their episodes."""
         episodes = []
+        self._await_monitor()
         for lane, observation in observations.items():
             episode = self.lane_episode[lane] = self.lane_episode.get(lane, -1) + 1
             self.lane_step[lane] = 0
@@ -325,9 +367,18 @@ class Guard:
                 for g in global_steps:
                     self.scores.pop(g, None)
                 self._given_up = max(self._given_up, *global_steps)
+                self._abandon(len(global_steps))
                 return None
             self._take(_POLL_S)
         return [self.scores.pop(g) for g in global_steps]
+
+    def _abandon(self, steps: int) -> None:
+        """Given up on: a router outage may still hold these steps in our publisher's cache,
+        to be recovered and scored as if live after it heals. A new publisher drops them."""
+        self.abandoned += steps
+        bus = self._bus()
+        bus.release(self.keys.perceived_stream)
+        bus.prepare(self.keys.perceived_stream)
 
     def monitor_loss_halts(self, global_step: int) -> bool:
         """Log a lost monitor at `global_step`; whether the fail-safe says to halt."""

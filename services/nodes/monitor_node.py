@@ -204,9 +204,9 @@ class MonitorNode(Node):
         """Resume the run from a member's evidence: its lanes, through its global step."""
         self.drop_run(run_id)
         for lane in state.lanes:
-            self._stream_for(run_id, lane.lane).restore(
-                {"rule": self.detector.spec.make_rule().label, "episode": lane.episode,
-                 "state": dict(lane.state)})
+            self._stream_for(run_id, lane["lane"]).restore(
+                {"rule": self.detector.spec.make_rule().label, "episode": lane["episode"],
+                 "state": dict(lane["state"])})
         if state.global_step is not None:
             self._remember(self.positions, run_id, (state.session, state.global_step))
             self.mark_scored(run_id, (state.session, state.global_step))

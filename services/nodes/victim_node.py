@@ -31,6 +31,7 @@ from protocol import (
     Transition,
 )
 from protocol.codec import decode_as
+from protocol.pool import MonitorWatch, parse_monitor_token
 from services.bus import Bus, Delivery
 from services.nodes.base import Node, decode_stream
 from services.settings import VictimNodeSettings
@@ -72,6 +73,8 @@ class VictimNode(Node):
         #: The partition whose verdicts are trusted (pinned by the first monitor if not set).
         self.trusted_partition = settings.expected_partition_id
         self.monitors: set[str] = set()  # liveliness keys of the trusted monitors alive now
+        #: The trusted monitors' tokens: which pool member owns this run (one function).
+        self.watch = MonitorWatch(settings.run_id)
         self.env_paused = False  # this victim paused the env when its monitor went
         self.rejected_verdicts = 0
         self.foreign_scores = 0  # scores of another session of this run id: not verdicts
@@ -82,11 +85,16 @@ class VictimNode(Node):
         bus.subscribe(self.keys.score, "score")
         bus.subscribe(self.keys.alarm, "alarm")
         bus.subscribe(self.keys.control("victim"), "control")
-        bus.watch_liveliness(self.keys.alive("monitor", "*"), "monitor")
+        bus.watch_liveliness(self.keys.alive_monitors, "monitor")
 
     @property
     def guarded(self) -> bool:
         return bool(self.monitors)
+
+    @property
+    def owner(self) -> str | None:
+        """`<pool>/<member>` scoring this run, if a pool serves it."""
+        return self.watch.owner(self.trusted_partition)
 
     def start(self) -> None:
         self._publish_state("no monitor seen yet")
@@ -110,7 +118,7 @@ class VictimNode(Node):
             run_id=self.run_id, node=self.name,
             state="guarded" if self.guarded else "unguarded", acting=self._acting(),
             partition_id=self.trusted_partition, rejected_verdicts=self.rejected_verdicts,
-            reason=reason[:512]))
+            reason=reason[:512], owner=self.owner))
 
     def handle(self, delivery: Delivery) -> None:
         match delivery.channel:
@@ -149,16 +157,20 @@ class VictimNode(Node):
         raise ProtocolError(msg)
 
     def _on_monitor(self, key: str, *, gone: bool) -> None:
-        partition_id = key.rsplit("/", 1)[-1]
-        was_guarded = self.guarded
+        token = parse_monitor_token(key)
+        partition_id = token.partition_id
+        was_guarded, was_owner = self.guarded, self.owner
         if gone:
             self.monitors.discard(key)
+            self.watch.remove(key)
         elif self.trusted_partition is None:
             self.trusted_partition = partition_id
             log.info("victim: trusting the verdicts of partition %s", partition_id)
             self.monitors.add(key)
+            self.watch.put(token)
         elif partition_id == self.trusted_partition:
             self.monitors.add(key)
+            self.watch.put(token)
         else:
             msg = (f"a monitor of partition {partition_id!r} is alive, but the victim trusts "
                    f"{self.trusted_partition!r}: it does not guard this agent")
@@ -167,6 +179,14 @@ class VictimNode(Node):
             self._on_unguarded()
         elif self.guarded and not was_guarded:
             self._on_guarded()
+        elif self.guarded and self.owner != was_owner:
+            # The pool re-dealt the run: the new owner scores it from the first step its
+            # predecessor did not, so the steps waiting for a verdict stay waiting.
+            log.info("victim: run %s now owned by %s (was %s)", self.run_id, self.owner,
+                     was_owner)
+            self._publish_state(f"owner {was_owner} of the run gone: {self.owner} takes it "
+                                "over" if gone else f"{self.owner} takes the run over from "
+                                f"{was_owner}")
 
     def _on_unguarded(self) -> None:
         reason = f"monitor of partition {self.trusted_partition} lost"

@@ -23,6 +23,7 @@ from protocol import (
     Keys,
     NodeState,
     ProtocolError,
+    RunState,
     Score,
     ScoreBlock,
     Transition,
@@ -33,7 +34,7 @@ from protocol import (
     encode_fields,
     run_id_of,
 )
-from protocol.messages import MESSAGE_TYPES
+from protocol.messages import MESSAGE_TYPES, LaneState
 
 run_ids = st.from_regex(r"[A-Za-z0-9_.\-]{1,20}", fullmatch=True)
 finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
@@ -190,6 +191,22 @@ STRATEGIES: dict[str, st.SearchStrategy[object]] = {
             partition_id=st.none() | names,
             rejected_verdicts=counts,
             reason=st.text(max_size=40),
+            owner=st.none() | names,
+        ),
+    "run_state": st.builds(
+            RunState,
+            run_id=run_ids,
+            pool=run_ids,
+            member=run_ids,
+            partition_id=names,
+            rule=names,
+            global_step=st.none() | counts,
+            session=st.none() | names,
+            lanes=st.lists(st.builds(
+                LaneState, lane=counts, episode=st.none() | counts,
+                state=st.dictionaries(names, finite | counts | st.lists(finite, max_size=8),
+                                      max_size=4)), max_size=3),
+            handover_to=st.none() | run_ids,
         ),
     "transition_block": transition_blocks(),
     "score_block": score_blocks(),
