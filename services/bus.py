@@ -81,6 +81,15 @@ def zenoh_config(settings: BusSettings) -> zenoh.Config:
             "period_max_ms": max(settings.retry_period_ms, 1000),
             "period_increase_factor": 2,
         }
+    elif settings.mode == "router" and settings.connect:
+        # A mesh: start without the other routers if they are down, and keep trying them.
+        entries["connect/timeout_ms"] = 0
+        entries["connect/exit_on_failure"] = False
+        entries["connect/retry"] = {
+            "period_init_ms": settings.retry_period_ms,
+            "period_max_ms": max(settings.retry_period_ms, 1000),
+            "period_increase_factor": 2,
+        }
     if settings.username is not None and settings.password_file is not None:
         entries["transport/auth/usrpwd/user"] = settings.username
         entries["transport/auth/usrpwd/password"] = _read_secret(settings.password_file,

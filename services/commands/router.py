@@ -20,6 +20,10 @@ def register(subparsers: Any) -> None:
     router.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
                         help=f"endpoint to listen on (repeatable; default {DEFAULT_ENDPOINT},"
                         " or the config file's)")
+    router.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                        help="another router to connect to (repeatable): routers connected so "
+                        "form a mesh, and a client of any one reaches every node "
+                        "(docs/scale-out.md)")
     router.add_argument("--duration", type=float, default=None,
                         help="stop after this many seconds (default: until SIGINT/SIGTERM)")
     router.add_argument("--users", type=Path, default=None, dest="usrpwd_dictionary",
@@ -31,7 +35,7 @@ def register(subparsers: Any) -> None:
 def router_settings(args: argparse.Namespace) -> BusSettings:
     """The router's bus settings; a config file's own endpoints stand unless --listen is given."""
     listen = args.listen or ([] if args.zenoh_config is not None else [DEFAULT_ENDPOINT])
-    return BusSettings(mode="router", listen=listen, connect=[],
+    return BusSettings(mode="router", listen=listen, connect=args.connect or [],
                        usrpwd_dictionary=args.usrpwd_dictionary, **identity_settings(args))
 
 
@@ -47,6 +51,8 @@ def run_router(args: argparse.Namespace) -> int:
         return 2
     with bus:
         where = ", ".join(settings.listen) or f"the endpoints of {settings.zenoh_config}"
-        print(f"rlguard router listening on {where} (profile {settings.profile})", flush=True)
+        mesh = f", connecting to {', '.join(settings.connect)}" if settings.connect else ""
+        print(f"rlguard router listening on {where}{mesh} (profile {settings.profile})",
+              flush=True)
         stop.wait(args.duration)
     return 0
