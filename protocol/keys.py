@@ -18,7 +18,7 @@ ANY_RUN = "*"
 RUN_ID_PATTERN = r"^[A-Za-z0-9_.\-]{1,128}$"
 _RUN_ID = re.compile(RUN_ID_PATTERN)
 NodeName = Literal[
-    "env", "victim", "proxy", "monitor", "demo", "recorder", "agent", "alarms", "watch"
+    "env", "victim", "proxy", "monitor", "demo", "recorder", "agent", "alarms", "watch", "router"
 ]
 
 

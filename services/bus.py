@@ -243,6 +243,10 @@ class Bus:
             if publisher is not None:
                 publisher.undeclare()
 
+    def release_all(self) -> None:
+        """Undeclare every publisher (their caches go); each is declared again at its next put."""
+        self.release(*list(self._publishers))
+
     def _publisher(self, key: str) -> zenoh.ext.AdvancedPublisher:
         publisher = self._publishers.get(key)
         if publisher is None:

@@ -50,6 +50,8 @@ def run_router(args: argparse.Namespace) -> int:
         print(f"rlguard router: {exc}", file=sys.stderr)
         return 2
     with bus:
+        # Its own token, so `rlguard status` lists the routers of the mesh.
+        bus.announce("*", "router", str(bus.session.zid()))
         where = ", ".join(settings.listen) or f"the endpoints of {settings.zenoh_config}"
         mesh = f", connecting to {', '.join(settings.connect)}" if settings.connect else ""
         print(f"rlguard router listening on {where}{mesh} (profile {settings.profile})",

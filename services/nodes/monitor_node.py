@@ -152,6 +152,12 @@ class MonitorNode(Node):
         """Update the run's evidence with one message; publish its verdicts unless a takeover
         replays what the previous owner scored already (`publish=False`)."""
         if isinstance(message, EpisodeStart):
+            last = self.scored_through.get(run_id)
+            if publish and last is not None and message.global_step <= last[1]:
+                # Its first transition is scored already: a publisher's cache offered it
+                # again (a heal), and it must not reset the evidence of a later episode.
+                self.stale += 1
+                return
             # Evidence is per episode, of the lane that starts one (lane 0: per-step stream).
             self._stream_for(run_id, message.lane or 0).reset(message.episode)
             self._check_policy(run_id, message.policy)

@@ -30,6 +30,7 @@ import threading
 import time
 import uuid
 from collections import OrderedDict, deque
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import zenoh
@@ -60,6 +61,22 @@ HANDOVER_WAIT_S = 2.0
 Position = tuple[str | None, int]
 
 
+@dataclass(frozen=True)
+class _Kept:
+    """A delivery kept for a takeover: (session, last global step) where it leaves the run."""
+
+    session: str | None
+    global_step: int
+    payload: bytes
+    start: bool = False
+
+    def covered_by(self, session: str | None, global_step: int) -> bool:
+        """Whether evidence through (session, global_step) includes it."""
+        if self.start:
+            return self.global_step <= global_step
+        return self.session == session and self.global_step <= global_step
+
+
 def position_of(message: Transition | TransitionBlock) -> Position:
     """(session, last global step) of a transition or a block: where it leaves the run."""
     if isinstance(message, TransitionBlock):
@@ -86,10 +103,9 @@ class MonitorPool:
         self.members = {self.member}
         #: The newest evidence heard per run from another member (periodic, or a handover).
         self.checkpoints: OrderedDict[str, RunState] = OrderedDict()
-        #: Raw deliveries of runs this member does not score now; `marks`: how many of them
-        #: came before the owner's previous evidence (covered by its latest: dropped).
-        self.backlog: OrderedDict[str, deque[bytes]] = OrderedDict()
-        self.marks: dict[str, int] = {}
+        #: Deliveries of runs this member does not score now, with where each leaves the run
+        #: (dropped once the owner's evidence covers them).
+        self.backlog: OrderedDict[str, deque[_Kept]] = OrderedDict()
         #: Runs this member owns but waits to be handed: run -> (member, deadline).
         self.awaiting: dict[str, tuple[str, float]] = {}
         #: Handovers sent since membership last changed: (run, to whom).
@@ -99,21 +115,23 @@ class MonitorPool:
         self.handovers_sent = 0
         self.takeovers = 0
         self.replayed_silently = 0
+        self.stale_handovers = 0
         #: The RunState bytes last published per run owned, for queries (zenoh's threads).
         self._published: dict[str, bytes] = {}
         self._lock = threading.Lock()
         any_run = Keys.any_run()
         self.token_key = any_run.monitor_member(self.partition_id, self.name, self.member)
         self.members_key = any_run.monitor_member(self.partition_id, self.name, "*")
+        # Who is alive before watching: a liveliness query made just after declaring the
+        # watch (with its history) was seen to answer nothing.
+        self.members |= self._alive_members()
         bus.subscribe(any_run.run_state, "run_state")
         bus.subscribe(any_run.score, "pool_score")
         bus.watch_liveliness(any_run.alive_monitors, "members")
 
     # -- membership ---------------------------------------------------------------------------
     def start(self) -> None:
-        """Learn who is alive before saying so: runs are dealt over the members already there."""
-        for member in self._alive_members():
-            self.members.add(member)
+        """Say this member is alive (runs are dealt over the members already there)."""
         self.bus.declare_queryable(Keys.any_run().run_state, self._answer)
         self.bus.declare_token(self.token_key)
         log.info("monitor: member %s of pool %s (partition %s), %d member(s) alive",
@@ -153,6 +171,9 @@ class MonitorPool:
             if not self.isolated:
                 log.warning("monitor %s: cut off from the bus; %s not taken as gone",
                             self.member, member)
+                # Whatever we published since the link went reached nobody, and the others
+                # score those steps again: our caches must not offer them after the heal.
+                self.bus.release_all()
             self.isolated = True
             return
         before = set(self.members)
@@ -167,7 +188,7 @@ class MonitorPool:
         """Our router is back: who is alive now, and the handovers of runs scored meanwhile."""
         self.isolated = False
         before = set(self.members)
-        self.members = {self.member} | self._alive_members()
+        self.members = {self.member} | self._alive_members() | self._alive_members()
         log.info("monitor %s: back on the bus, %d member(s) alive", self.member,
                  len(self.members))
         # Everyone may have scored our runs while we were away: treat them all as joining.
@@ -230,9 +251,17 @@ class MonitorPool:
         if kept is None:
             kept = self.backlog[run_id] = deque(maxlen=self.backlog_size)
             if len(self.backlog) > self.max_runs:
-                old, _ = self.backlog.popitem(last=False)
-                self.marks.pop(old, None)
-        kept.append(payload)
+                self.backlog.popitem(last=False)
+        try:
+            message = self.node.decode_for(run_id, payload)
+        except RlguardError:
+            kept.append(_Kept(None, -1, payload))  # reported if it is ever replayed
+            return
+        if isinstance(message, EpisodeStart):
+            # Covered once the evidence includes the episode's first transition.
+            kept.append(_Kept(None, message.global_step, payload, start=True))
+        else:
+            kept.append(_Kept(*position_of(message), payload))
 
     def on_tick(self) -> None:
         if self.isolated and self.bus.connected_routers() > 0:
@@ -292,6 +321,11 @@ class MonitorPool:
             msg = (f"member {state.member} of pool {self.name} runs {state.rule}, this member "
                    f"{self.rule}: its evidence cannot be resumed")
             raise ProtocolError(msg)
+        if state.handover_to is not None and state.timestamp < self.node.started_at:
+            # A handover from an earlier life of this member id, offered again from the
+            # sender's cache: not ours to resume from.
+            self.stale_handovers += 1
+            return
         run_id = state.run_id
         self.checkpoints[run_id] = state
         self.checkpoints.move_to_end(run_id)
@@ -300,12 +334,11 @@ class MonitorPool:
         if state.handover_to == self.member and run_id in self.awaiting:
             self._take_over(run_id, state)
             return
-        # Deliveries kept before the owner's previous evidence are in this one: drop them.
+        # Deliveries the owner's evidence includes are not needed to take the run over.
         kept = self.backlog.get(run_id)
-        if kept is not None and state.handover_to is None:
-            for _ in range(min(self.marks.get(run_id, 0), len(kept))):
+        if kept is not None and state.global_step is not None:
+            while kept and kept[0].covered_by(state.session, state.global_step):
                 kept.popleft()
-            self.marks[run_id] = len(kept)
 
     def _on_score(self, payload: bytes) -> None:
         """A verdict published (by anyone): the record of what was judged."""
@@ -338,8 +371,8 @@ class MonitorPool:
             self.node.restore_run(run_id, state)
         base = self.node.positions.get(run_id)
         kept = self.backlog.pop(run_id, deque())
-        self.marks.pop(run_id, None)
-        for payload in kept:
+        for entry in kept:
+            payload = entry.payload
             try:
                 self._replay(run_id, payload, base, latest)
             except RlguardError as exc:  # bad input on the way: counted, the rest goes on
