@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test test-all test-chaos lint clean partitions collect-any partitions-any transfer bench reliability
+.PHONY: setup demo test test-all test-chaos lint clean partitions collect-any partitions-any transfer agent-pool pool bench reliability
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -98,6 +98,17 @@ partitions-any: collect-any
 # Every partition against the shipped victim and the evaluation-only ones (docs/transfer.md).
 transfer: $(STAMP)
 	$(BIN)/rlguard transfer --json out/transfer.json
+
+# The validation and test agent pools from scratch (trains stable-baselines3 agents: minutes).
+agent-pool: $(STAMP)
+	$(BIN)/pip install --quiet -e ".[sb3]"
+	rm -rf simulators/checkpoints/pool
+	OMP_NUM_THREADS=1 $(BIN)/python benchmarks/agent_pool.py
+
+# The shipped partitions beside both agent pools, each pool reported apart (docs/agent-pool.md).
+pool: $(STAMP)
+	$(BIN)/rlguard pool $(foreach d,$(DOMAINS),--partition monitor/partitions/$(d).npz \
+	  --partition monitor/partitions/$(d)-any.npz) --json out/pool.json --png out/pool.png
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -54,8 +54,13 @@ _SEED = 30_000  # far from the fitting seeds (10_000 on): clean test episodes ar
 
 @dataclass(frozen=True)
 class VictimRef:
+    """A victim by name: loaded from `path` (`load_victim`), or by `load` when given (a pool
+    agent, `pool` naming its pool)."""
+
     name: str
     path: Path
+    load: Callable[[], Any] | None = None
+    pool: str | None = None
 
 
 @dataclass(frozen=True)
@@ -120,6 +125,7 @@ def _attack_record(detector: Detector, attacked: Collected, clean_return: float,
         "detection": outcome.detection_rate,
         "pre_attack_halts": outcome.pre_attack_alarm_episodes,
         "median_delay": outcome.median_delay,
+        "delays": list(outcome.delays),
         "attacked_return": ret,
         "attacked_length": length,
         "clean_length": clean_length,
@@ -146,7 +152,7 @@ def evaluate_domain(
                  for p in (partitions if partitions is not None else domain_partitions(domain))]
     records: list[dict[str, Any]] = []
     for ref in victims:
-        victim = load_victim(domain, ref.path)
+        victim = ref.load() if ref.load is not None else load_victim(domain, ref.path)
         say(f"{domain}: {ref.name}: {config.clean_episodes} clean episodes")
         clean = collect_episodes(victim, domain, make_attack("none", domain, seed=config.seed),
                                  config.clean_episodes, config.seed, unperturbed_reset=False)
@@ -168,6 +174,7 @@ def evaluate_domain(
                 "partition_id": part.partition_id,
                 "policy_specific": bool(part.meta.get("policy_specific", True)),
                 "victim": ref.name,
+                "pool": ref.pool,
                 "victim_seen_in_fit": _seen(part, ref.path, domain),
                 "detector": detector.name,
                 "threshold": detector.threshold,

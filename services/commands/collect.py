@@ -33,9 +33,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help=f"a domain ({', '.join(sorted(DOMAINS))}) or a gymnasium env id")
     parser.add_argument(
         "--policy", default=None,
-        help="'victim' (the shipped agent; the default for our domains), 'random', or"
-        " 'module:callable' taking an observation and returning an action (importable from"
-        " the working directory)",
+        help="'victim' (the shipped agent; the default for our domains), 'random',"
+        " 'torch:PATH.pt' (a TorchScript module mapping an observation batch to action"
+        " preferences or actions; simulators/policies.py), or 'module:callable' taking an"
+        " observation and returning an action (importable from the working directory)",
     )
     parser.add_argument(
         "--episodes", type=int, default=200, help="H, episodes in all (default: the paper's 200)"
@@ -86,7 +87,7 @@ def load_callable(spec: str) -> Any:
         sys.path.insert(0, os.getcwd())
     module_name, _, attr = spec.partition(":")
     if not module_name or not attr:
-        msg = f"policy {spec!r}: use 'random', 'victim' or 'module:callable'"
+        msg = f"policy {spec!r}: use 'random', 'victim', 'torch:PATH' or 'module:callable'"
         raise RlguardError(msg)
     try:
         target = getattr(importlib.import_module(module_name), attr)
@@ -104,11 +105,12 @@ def _collect(args: argparse.Namespace) -> Any:
 
     from simulators.collect import collect_episodes, random_policy
     from simulators.domains import get_domain, make_env
+    from simulators.policies import is_policy_spec, load_policy
 
     is_domain = args.env in DOMAINS
     policy = args.policy or ("victim" if is_domain else None)
     if policy is None:
-        msg = f"--policy is needed for {args.env!r} (random or module:callable)"
+        msg = f"--policy is needed for {args.env!r} (random, torch:PATH or module:callable)"
         raise RlguardError(msg)
     if policy == "victim":
         if not is_domain:
@@ -132,13 +134,19 @@ def _collect(args: argparse.Namespace) -> Any:
         msg = f"cannot make env {args.env!r}: {exc}"
         raise RlguardError(msg) from exc
     try:
+        identity = args.policy_name
         if policy == "random":
             held = random_policy(env, args.seed, args.hold)
             act, begin = held, held.begin_episode
+        elif is_policy_spec(policy):
+            act, begin = load_policy(policy, args.env, env.observation_space,
+                                     env.action_space), None
+            identity = identity or getattr(act, "identity", None)
         else:
             act, begin = load_callable(policy), None
         return collect_episodes(env, act, args.episodes, args.seed, args.env,
-                                progress=not args.no_progress, begin_episode=begin)
+                                progress=not args.no_progress, begin_episode=begin,
+                                identity=identity)
     finally:
         env.close()
 
