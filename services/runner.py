@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 
 from monitor.partition import Partition
 from services.bus import Bus
@@ -32,11 +33,13 @@ def build_node(settings: NodeSettings, bus: Bus, partition: Partition | None = N
     return MonitorNode(settings, bus, partition or Partition.load(settings.partition))
 
 
-def run_node(settings: NodeSettings, stop: threading.Event | None = None) -> NodeStats:
-    """Open a session, run the node until it finishes (or `stop`), close the session."""
+def run_node(settings: NodeSettings, stop: threading.Event | None = None,
+             started: Callable[[Node], None] | None = None) -> NodeStats:
+    """Open a session, run the node until it finishes (or `stop`), close the session
+    (`started` is told once the node announced itself)."""
     # A bad partition file fails before any session opens.
     partition = (Partition.load(settings.partition)
                  if isinstance(settings, MonitorNodeSettings) else None)
     with Bus(settings.bus) as bus:
         node = build_node(settings, bus, partition)
-        return node.run(stop)
+        return node.run(stop, started)

@@ -230,6 +230,15 @@ class _NodeSettings(_LayeredSettings):
     idle_timeout_s: PositiveSeconds = 60.0
 
 
+class _MeasuredNodeSettings(_NodeSettings):
+    """A node that can serve Prometheus metrics (`services.metrics`)."""
+
+    #: Serve /metrics on this port (0: any free port, logged); None: no metrics server.
+    metrics_port: Annotated[int, Field(ge=0, le=65535)] | None = None
+    #: The address the metrics server binds (0.0.0.0 in a container, for Prometheus to scrape).
+    metrics_address: Annotated[str, Field(min_length=1, max_length=255)] = "127.0.0.1"
+
+
 class EnvNodeSettings(_NodeSettings):
     """The simulator: steps the domain on the victim's actions and publishes true transitions."""
 
@@ -258,7 +267,7 @@ class ProxyNodeSettings(_NodeSettings):
     victim_checkpoint: Path | None = None
 
 
-class VictimNodeSettings(_NodeSettings):
+class VictimNodeSettings(_MeasuredNodeSettings):
     """The trained agent: acts on perceived observations, stops on an alarm."""
 
     section = "victim"
@@ -277,7 +286,7 @@ class VictimNodeSettings(_NodeSettings):
     expected_partition_id: Annotated[str, Field(pattern=r"^[0-9a-f]{12}$")] | None = None
 
 
-class MonitorNodeSettings(_NodeSettings):
+class MonitorNodeSettings(_MeasuredNodeSettings):
     """The detector: scores every perceived transition, publishes scores and alarms."""
 
     section = "monitor"

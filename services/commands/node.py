@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import signal
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -108,8 +110,9 @@ _FIELDS: dict[str, tuple[str, ...]] = {
     "env": ("domain", "episodes", "seed", "await_nodes", "await_timeout_s", "action_timeout_s"),
     "proxy": ("domain", "attack", "seed", "attack_from_episode", "victim_checkpoint"),
     "victim": ("domain", "checkpoint", "gate_on_monitor", "monitor_timeout_s",
-               "on_monitor_timeout", "on_monitor_loss", "expected_partition_id"),
-    "monitor": ("partition", "detector", "max_runs"),
+               "on_monitor_timeout", "on_monitor_loss", "expected_partition_id",
+               "metrics_port", "metrics_address"),
+    "monitor": ("partition", "detector", "max_runs", "metrics_port", "metrics_address"),
 }
 _CLASSES: dict[str, type[Any]] = {"env": EnvNodeSettings, "proxy": ProxyNodeSettings,
                                   "victim": VictimNodeSettings, "monitor": MonitorNodeSettings}
@@ -178,6 +181,14 @@ def register(subparsers: Any) -> None:
     monitor.add_argument("--max-runs", type=int,
                          help=f"runs whose state is kept at once {default_help(m, 'max_runs')}")
 
+    for sub in (victim, monitor):
+        sub.add_argument("--metrics-port", type=int, dest="metrics_port",
+                         help="serve Prometheus metrics on http://ADDRESS:PORT/metrics (0: any"
+                         " free port, logged) " + default_help(m, "metrics_port"))
+        sub.add_argument("--metrics-address", dest="metrics_address",
+                         help="address the metrics server binds "
+                         + default_help(m, "metrics_address"))
+
     for sub in (env, proxy, victim, monitor):
         cls = _CLASSES[sub.prog.rsplit(" ", 1)[-1]]
         sub.add_argument("--config", type=Path, default=None,
@@ -200,11 +211,16 @@ def _settings(args: argparse.Namespace) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
+    settings = _settings(args)
+    # SIGINT and SIGTERM end the loop: the node stops, closes its session and reports.
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set())
+                for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        settings = _settings(args)
-        stats = run_node(settings)
-    except KeyboardInterrupt:
-        return 130
+        stats = run_node(settings, stop, lambda node: print(node.describe(), flush=True))
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     rejected = ", ".join(f"{c}: {n}" for c, n in sorted(stats.errors_by_channel.items()))
     print(f"{args.node} node done: received {stats.received}, published {stats.published}, "
           f"rejected {stats.errors}" + (f" ({rejected})" if rejected else ""), flush=True)

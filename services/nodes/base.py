@@ -8,6 +8,7 @@ import queue
 import threading
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -29,6 +30,7 @@ from protocol import (
 )
 from protocol.codec import decode_as, session_of
 from services.bus import Bus, Delivery
+from services.metrics import NodeMetrics
 
 log = logging.getLogger(__name__)
 _POLL_S = 0.02
@@ -82,6 +84,20 @@ class Node(ABC):
         self.finished = False
         #: Wall-clock start, before any subscription: older controls are not for this node.
         self.started_at = time.time()
+        #: Prometheus metrics, when the node serves them (`serve_metrics`).
+        self.metrics: NodeMetrics | None = None
+        self._metrics_at: tuple[int, str] | None = None
+
+    def serve_metrics(self, metrics: NodeMetrics, port: int, address: str) -> None:
+        """Count into `metrics` and serve them on /metrics while the node runs."""
+        self.metrics = metrics
+        self._metrics_at = (port, address)
+
+    def metrics_url(self) -> str | None:
+        """Where /metrics is served (the port bound, once running), or None."""
+        if self._metrics_at is None:
+            return None
+        return f"http://{self._metrics_at[1]}:{self._metrics_at[0]}/metrics"
 
     @abstractmethod
     def handle(self, delivery: Delivery) -> None:
@@ -92,6 +108,10 @@ class Node(ABC):
 
     def start(self) -> None:
         """Called once, after subscriptions, before the loop (e.g. announce, begin an episode)."""
+
+    def describe(self) -> str:
+        """One line saying what this node serves, printed by `rlguard node` once it started."""
+        return f"{self.name} node: run {self.run_id}"
 
     def control_of(self, delivery: Delivery) -> Control | None:
         """The control a delivery carries, or None if it was sent before this node started.
@@ -120,10 +140,16 @@ class Node(ABC):
         self.bus.publish_raw(key, encode_fields(model, **fields))
         self.stats.published += 1
 
-    def run(self, stop: threading.Event | None = None) -> NodeStats:
-        """Loop until finished, `stop` is set, or nothing arrives for the idle timeout."""
+    def run(self, stop: threading.Event | None = None,
+            started: Callable[[Node], None] | None = None) -> NodeStats:
+        """Loop until finished, `stop` is set, or nothing arrives for the idle timeout
+        (`started` is told once the node announced itself)."""
         try:
+            if self.metrics is not None and self._metrics_at is not None:
+                self._metrics_at = (self.metrics.serve(*self._metrics_at), self._metrics_at[1])
             self.start()
+            if started is not None:
+                started(self)
             # What start-up built (modules, models, partitions) lives as long as the node:
             # moved out of the collector's generations, so no collection scans it again
             # (full collections of it took milliseconds, in the middle of a transition).
@@ -131,6 +157,8 @@ class Node(ABC):
             self._loop(stop)
         finally:
             self.stop()
+            if self.metrics is not None:
+                self.metrics.close()
             gc.unfreeze()  # a process that runs nodes one after another collects them again
         return self.stats
 
@@ -143,6 +171,8 @@ class Node(ABC):
             except queue.Empty:
                 return
             self.stats.lost += loss.count
+            if self.metrics is not None:
+                self.metrics.lost_samples(loss.count)
             error = SampleLossError(f"{loss.count} sample(s) from {loss.source} lost on "
                                     f"{loss.channel} ({self.stats.lost} so far)")
             self.report_error(loss.channel, f"{loss.channel}:{loss.source}", error)
@@ -177,6 +207,8 @@ class Node(ABC):
     def report_error(self, channel: str, key: str, exc: Exception, payload: bytes = b"") -> None:
         self.stats.errors += 1
         self.stats.errors_by_channel[channel] = self.stats.errors_by_channel.get(channel, 0) + 1
+        if self.metrics is not None:
+            self.metrics.rejected_input(channel, exc)
         log.warning("%s: rejected input on %s (%s): %s", self.name, channel, key, exc)
         run_id = self.run_id
         if run_id == "*":

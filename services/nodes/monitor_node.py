@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import time
 import uuid
 from collections import Counter, OrderedDict
 
@@ -43,6 +44,7 @@ from protocol import (
     run_id_of,
 )
 from services.bus import Bus, Delivery
+from services.metrics import MonitorMetrics
 from services.nodes.base import Node, decode_stream
 from services.settings import MonitorNodeSettings
 
@@ -92,6 +94,11 @@ class MonitorNode(Node):
         self.not_owned = 0
         if settings.share_runs:
             bus.watch_liveliness(Keys.any_run().member(self.name, "*"), "members")
+        self.monitor_metrics: MonitorMetrics | None = None
+        if settings.metrics_port is not None:
+            self.monitor_metrics = MonitorMetrics(lambda: len(self.run_keys))
+            self.serve_metrics(self.monitor_metrics, settings.metrics_port,
+                               settings.metrics_address)
 
     def start(self) -> None:
         if self.settings.share_runs:
@@ -101,6 +108,15 @@ class MonitorNode(Node):
         log.info("monitor: partition %s (%s, k=%d), detector %s (threshold %.6g)",
                  self.partition.partition_id, self.layout.describe(), self.partition.k,
                  self.detector.name, self.detector.threshold)
+
+    def describe(self) -> str:
+        where = ", ".join(self.settings.bus.connect or self.settings.bus.listen)
+        served = self.metrics_url()
+        return (f"monitor node: partition {self.partition.partition_id} "
+                f"({self.settings.partition}; env {self.layout.describe()}, "
+                f"k={self.partition.k}), detector {self.detector.name} threshold "
+                f"{self.detector.threshold:.6g}, run {self.settings.run_id}, bus {where}"
+                + (f", metrics {served}" if served else ""))
 
     def _stream_for(self, run_id: str, lane: int = 0) -> DetectorStream:
         stream = self.streams.get((run_id, lane))
@@ -140,10 +156,13 @@ class MonitorNode(Node):
             self._stream_for(run_id, message.lane or 0).reset(message.episode)
             self._check_policy(run_id, message.policy)
             return
+        began = time.perf_counter()
         if isinstance(message, TransitionBlock):
             self._score_block(run_id, message)
-            return
-        self._score(run_id, message)
+        else:
+            self._score(run_id, message)
+        if self.monitor_metrics is not None:
+            self.monitor_metrics.latency.observe(time.perf_counter() - began)
 
     def _on_member(self, member_id: str, *, gone: bool) -> None:
         """A sharing monitor came or went: runs are re-dealt; state of runs that left goes."""
@@ -199,6 +218,8 @@ class MonitorNode(Node):
         if v.alarm:
             self.alarms[run_id] += 1
             self.publish_fields(keys.alarm, Alarm, **common)
+        if self.monitor_metrics is not None:
+            self.monitor_metrics.scored_rows(run_id, [v.statistic], [v.p_value], int(v.alarm))
 
     def _score_block(self, run_id: str, block: TransitionBlock) -> None:
         """Every row in one call; the rule row by row, in order, per lane."""
@@ -239,6 +260,9 @@ class MonitorNode(Node):
             warning=self._pending_warning(run_id), session=block.session,
         )
         self.scored[run_id] += block.rows
+        if self.monitor_metrics is not None:
+            self.monitor_metrics.scored_rows(run_id, statistic.tolist(), steps.p_value.tolist(),
+                                             int(alarm.sum()))
         for i in np.flatnonzero(alarm).tolist():
             self.alarms[run_id] += 1
             self.publish(keys.alarm, Alarm(
@@ -272,8 +296,10 @@ class MonitorNode(Node):
         if keys is None:
             keys = self.run_keys[run_id] = Keys(run_id)
             if len(self.run_keys) > self.settings.max_runs:
-                _, old = self.run_keys.popitem(last=False)
+                old_run, old = self.run_keys.popitem(last=False)
                 self.bus.release(old.score, old.alarm)  # publishers and caches are per run
+                if self.monitor_metrics is not None:
+                    self.monitor_metrics.forget(old_run)
         else:
             self.run_keys.move_to_end(run_id)
         return keys

@@ -32,6 +32,7 @@ from protocol import (
 )
 from protocol.codec import decode_as
 from services.bus import Bus, Delivery
+from services.metrics import VictimMetrics
 from services.nodes.base import Node, decode_stream
 from services.settings import VictimNodeSettings
 from simulators.domains import get_domain
@@ -83,6 +84,11 @@ class VictimNode(Node):
         bus.subscribe(self.keys.alarm, "alarm")
         bus.subscribe(self.keys.control("victim"), "control")
         bus.watch_liveliness(self.keys.alive("monitor", "*"), "monitor")
+        self.victim_metrics: VictimMetrics | None = None
+        if settings.metrics_port is not None:
+            self.victim_metrics = VictimMetrics()
+            self.serve_metrics(self.victim_metrics, settings.metrics_port,
+                               settings.metrics_address)
 
     @property
     def guarded(self) -> bool:
@@ -91,6 +97,12 @@ class VictimNode(Node):
     def start(self) -> None:
         self._publish_state("no monitor seen yet")
         self.bus.announce(self.run_id, self.name)
+
+    def describe(self) -> str:
+        served = self.metrics_url()
+        return (f"victim node: run {self.run_id}, domain {self.settings.domain}, gate "
+                f"{self.settings.gate_on_monitor}, on monitor loss "
+                f"{self.settings.on_monitor_loss}" + (f", metrics {served}" if served else ""))
 
     def stop(self) -> None:
         if self.rejected_verdicts:
@@ -106,6 +118,8 @@ class VictimNode(Node):
         return self.guarded or self.settings.on_monitor_loss == "continue"
 
     def _publish_state(self, reason: str) -> None:
+        if self.victim_metrics is not None:
+            self.victim_metrics.guarded.set(int(self.guarded))
         self.publish(self.keys.state(self.name), NodeState(
             run_id=self.run_id, node=self.name,
             state="guarded" if self.guarded else "unguarded", acting=self._acting(),
@@ -130,7 +144,7 @@ class VictimNode(Node):
                 if alarm.episode == self.episode:
                     value = alarm.distance if alarm.statistic is None else alarm.statistic
                     self._halt(f"alarm at step {alarm.step}: {value:.4g} "
-                               f"> {alarm.threshold:.4g} ({alarm.rule})")
+                               f"> {alarm.threshold:.4g} ({alarm.rule})", "alarm")
             case "monitor":
                 self._on_monitor(delivery.key, gone=delivery.gone)
             case _:
@@ -179,6 +193,8 @@ class VictimNode(Node):
                 self._act(step.episode, step.next_step, step.observation)
             return
         log.warning("victim: %s: agent suspended, env paused until it is back", reason)
+        if self.victim_metrics is not None:
+            self.victim_metrics.suspensions.labels("monitor_lost").inc()
         self.pending.clear()
         self.halted = True
         self.env_paused = True
@@ -264,13 +280,15 @@ class VictimNode(Node):
         if score.alarm:
             value = score.distance if score.statistic is None else score.statistic
             self._halt(f"score at step {score.step}: {value:.4g} "
-                       f"> {score.threshold:.4g} ({score.rule})")
+                       f"> {score.threshold:.4g} ({score.rule})", "alarm")
         else:
             self._act(pending.episode, pending.next_step, pending.observation)
 
-    def _halt(self, reason: str) -> None:
+    def _halt(self, reason: str, cause: str) -> None:
         if self.halted:
             return
+        if self.victim_metrics is not None:
+            self.victim_metrics.halts.labels(cause).inc()
         self.halted = True
         self.pending.clear()
         log.info("victim: halting episode %d: %s", self.episode, reason)
@@ -283,9 +301,11 @@ class VictimNode(Node):
         """`halt` with an episode halts that episode; without one, the agent until `resume`."""
         if control.command == "halt":
             if control.episode is None:
+                if not self.suspended and self.victim_metrics is not None:
+                    self.victim_metrics.suspensions.labels("operator").inc()
                 self.suspended = True
             if control.episode in (None, self.episode):
-                self._halt(control.reason or "halt requested")
+                self._halt(control.reason or "halt requested", "operator")
         elif control.command == "resume":
             self.suspended = False
             if self._acting():
@@ -304,7 +324,7 @@ class VictimNode(Node):
                 self._act(pending.episode, pending.next_step, pending.observation)
             else:
                 self._halt(f"no score for step {global_step} within "
-                           f"{self.settings.monitor_timeout_s} s")
+                           f"{self.settings.monitor_timeout_s} s", "monitor_timeout")
         if expired:
             msg = f"monitor did not score steps {expired} in time"
             raise ProtocolError(msg)
