@@ -36,7 +36,8 @@ services:
     <<: *node
     restart: unless-stopped
     command: ["node", "monitor", "--run-id", "*", "--partition", "monitor/partitions/cartpole.npz",
-              "--connect", "tcp/router:7447"]
+              "--connect", "tcp/router:7447", "--metrics-port", "9464",
+              "--metrics-address", "0.0.0.0"]
     healthcheck:
       <<: *node-health
       test: ["CMD", "rlguard", "alive", "--run-id", "*", "--nodes", "monitor",
@@ -54,7 +55,8 @@ services:
   victim:
     <<: *node
     command: ["node", "victim", "--run-id", "run-0", "--domain", "cartpole",
-              "--on-monitor-loss", "halt", "--connect", "tcp/router:7447"]
+              "--on-monitor-loss", "halt", "--connect", "tcp/router:7447", "--metrics-port", "9465",
+              "--metrics-address", "0.0.0.0"]
     healthcheck:
       <<: *node-health
       test: ["CMD", "rlguard", "alive", "--run-id", "run-0", "--nodes", "victim",
@@ -69,3 +71,12 @@ services:
       victim: {condition: service_healthy}
     command: ["node", "env", "--run-id", "run-0", "--domain", "cartpole", "--episodes", "10",
               "--await", "proxy,victim,monitor", "--connect", "tcp/router:7447"]
+
+  # Scrapes the monitor's and the victim's /metrics (deploy/prometheus.yml); the Grafana
+  # dashboard deploy/grafana-dashboard.json reads this Prometheus.
+  prometheus:
+    image: prom/prometheus:v3.5.0
+    command: ["--config.file=/etc/prometheus/prometheus.yml"]
+    volumes: ["./deploy/prometheus.yml:/etc/prometheus/prometheus.yml:ro"]
+    ports: ["127.0.0.1:9090:9090"]
+    restart: unless-stopped

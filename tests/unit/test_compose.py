@@ -118,3 +118,42 @@ def test_the_secure_override_router_accepts_its_nodes_credentials(tmp_path: Path
         # Without credentials the same router turns a node away.
         with pytest.raises(Exception, match="cannot open"):
             Bus(BusSettings(connect=[endpoint], connect_timeout_s=1))
+
+
+def test_prometheus_scrapes_the_ports_the_nodes_serve_and_the_dashboard_reads_their_metrics(
+) -> None:
+    """deploy/prometheus.yml's targets are the compose nodes' --metrics-port (bound to all
+    addresses, in a container), and every series the Grafana dashboard queries is exported."""
+    import json
+    import re
+
+    from prometheus_client.registry import CollectorRegistry
+
+    from services.metrics import MonitorMetrics, VictimMetrics
+
+    services = _compose("docker-compose.yml")
+    prometheus = services["prometheus"]
+    config = _host_path(prometheus, "/etc/prometheus/prometheus.yml", REPO)
+    assert config == REPO / "deploy" / "prometheus.yml"
+    targets = {t for job in yaml.safe_load(config.read_text())["scrape_configs"]
+               for static in job["static_configs"] for t in static["targets"]}
+    parser = build_parser()
+    served = set()
+    for name in ("monitor", "victim"):
+        args = parser.parse_args(services[name]["command"])
+        assert args.metrics_address == "0.0.0.0"
+        served.add(f"{name}:{args.metrics_port}")
+    assert targets == served
+    exported: set[str] = set()
+    registries: list[CollectorRegistry] = [MonitorMetrics(lambda: 0).registry,
+                                           VictimMetrics().registry]
+    for registry in registries:
+        for family in registry.collect():
+            suffixes = {"counter": ("_total",), "histogram": ("_bucket", "_count", "_sum"),
+                        "gauge": ("",)}[family.type]
+            exported |= {family.name + s for s in suffixes}
+    dashboard = json.loads((REPO / "deploy" / "grafana-dashboard.json").read_text())
+    queried = {name for panel in dashboard["panels"] for target in panel["targets"]
+               for name in re.findall(r"rlguard_[a-z_]+", target["expr"])}
+    assert len(queried) >= 10
+    assert queried <= exported, queried - exported
