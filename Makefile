@@ -4,8 +4,9 @@ PYTHON ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+comma := ,
 
-.PHONY: setup demo test test-all test-chaos lint clean partitions collect-any partitions-any transfer bench reliability
+.PHONY: setup demo test test-all test-chaos lint clean partitions collect-any partitions-any transfer bench reliability figures render-figures
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -37,6 +38,17 @@ reliability: $(STAMP)
 # Figures, not pass/fail: ratios against a baseline measured in the same run.
 bench: $(STAMP)
 	$(BIN)/python benchmarks/run.py --json bench.json
+
+# Every figure README.md and docs/ publish (evaluation/figure_registry.py), each into
+# docs/figures/<name>.json with its meta, then the tables rendered from them. Long (about two
+# hours on 2 cores: `python -m evaluation.figures list`); not in CI, which checks only that
+# the committed tables equal the rendering of the committed JSON (tests/unit/test_figures.py).
+# FIGURES=name1,name2 makes only those.
+figures: $(STAMP)
+	$(BIN)/python -m evaluation.figures make $(subst $(comma), ,$(FIGURES))
+
+render-figures: $(STAMP)
+	$(BIN)/python -m evaluation.figures render
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -1,8 +1,9 @@
 """Every performance figure in one run, each next to its baseline measured in the same run.
 
 Scoring (the shipped Acrobot partition, k = 1024, width 14) against scikit-learn's
-`KMeans.predict`; one row through each -any partition's dynamics ensemble against its first
-member alone; k-means fitting (k = 1024 on 25k x 14) against scikit-learn's float64 fit;
+`KMeans.predict`; one row through every shipped partition's deployed detector, each -any
+partition's also with its dynamics ensemble cut to the first member; k-means fitting
+(k = 1024 on 25k x 14) against scikit-learn's float64 fit;
 the bus on loopback: a raw echo (bytes republished undecoded, the bus's limit in Python), the
 monitor one message per transition, the monitor on batches of transitions in one and two
 processes; the gated demo (steps/s as the demo itself reports it: over its running loop). `lost`
@@ -10,7 +11,11 @@ is published minus scored over every throughput run. The raw echo and the monito
 in turns, best of `--repeats` each.
 
 Run: `.venv/bin/python benchmarks/run.py --json bench.json [--transitions 5000]`.
-Writes a flat list of {name, value, unit} and prints the ratios the targets are stated in.
+Writes a flat list of {name, value, unit} measurements, then one {name, value, unit, target,
+met} per target (a ratio against its baseline, or the figure itself), and prints both. The
+per-step target is judged on every shipped partition's deployed detector
+(`deployed_step_us_<partition>`), the ensemble's ratio on each -any partition's deployed
+detector against its first member alone (`one_member_step_us_<domain>-any`).
 """
 
 from __future__ import annotations
@@ -39,12 +44,13 @@ from services.demo import free_port, shipped_partition
 from services.settings import BusSettings, DemoSettings, MonitorNodeSettings
 
 DOMAIN = "acrobot"
-ENSEMBLE_DOMAINS = ("acrobot", "cartpole", "mountaincar", "grid")
+DOMAINS = ("acrobot", "cartpole", "mountaincar", "grid")
+SHIPPED = (*DOMAINS, *(f"{d}-any" for d in DOMAINS))  # every file in monitor/partitions/
 Record = dict[str, Any]
 
 
-def record(records: list[Record], name: str, value: float, unit: str) -> float:
-    records.append({"name": name, "value": float(value), "unit": unit})
+def record(records: list[Record], name: str, value: float, unit: str, **extra: Any) -> float:
+    records.append({"name": name, "value": float(value), "unit": unit, **extra})
     return float(value)
 
 
@@ -128,30 +134,31 @@ def _bench_scoring(records: list[Record], rows: int, single: int, KMeans: type) 
     paper.reset(0)
     few_x = X[:single]
     t_one = best_time(lambda: [paper.score_one(x) for x in few_x])
-    record(records, "score_one_us", t_one / single * 1e6, "us")
-    for domain in ("acrobot", "cartpole", "mountaincar", "grid"):
-        part = partition if domain == DOMAIN else Partition.load(shipped_partition(domain))
-        stream = Detector(part).stream()  # the deployed detector, as the monitor runs it
+    record(records, "paper_rule_step_us", t_one / single * 1e6, "us")
+    # What a monitor serving each shipped partition pays per step: its deployed detector, one
+    # row at a time, as the node runs it. The per-step target is judged on these.
+    for name in SHIPPED:
+        part = partition if name == DOMAIN else Partition.load(shipped_partition(name))
+        stream = Detector(part).stream()
         stream.reset(0)
         xs = clean_rows(part, single, seed=1)
         t_det = best_time(lambda s=stream, xs=xs: [s.score_one(x) for x in xs])
-        record(records, f"deployed_step_us_{domain}", t_det / single * 1e6, "us")
-        det = Detector(part)
-        batch = clean_rows(part, rows, seed=2)
-        episodes = np.repeat(np.arange(rows // 500 + 1), 500)[:rows]
-        t_det_batch = best_time(lambda d=det, b=batch, e=episodes: d.score_episodes(b, e),
-                                repeats=2)
-        record(records, f"deployed_batch_per_s_{domain}", rows / t_det_batch, "rows/s")
-    # A -any partition's dynamics ensemble (5 members, cluster scales) against its first
-    # member alone with one global scale, one row at a time through the deployed detector.
-    for domain in ENSEMBLE_DOMAINS:
-        shipped = Partition.load(shipped_partition(f"{domain}-any"))
-        xs = clean_rows(shipped, single, seed=3)
-        for label, part in (("ensemble", shipped), ("one_member", first_member(shipped))):
-            stream = Detector(part).stream()
+        record(records, f"deployed_step_us_{name}", t_det / single * 1e6, "us",
+               detector=part.deployed)
+        if name.endswith("-any"):  # the ensemble against its first member alone
+            stream = Detector(first_member(part)).stream()
             stream.reset(0)
-            t_det = best_time(lambda s=stream, xs=xs: [s.score_one(x) for x in xs])
-            record(records, f"{label}_step_us_{domain}", t_det / single * 1e6, "us")
+            t_one = best_time(lambda s=stream, xs=xs: [s.score_one(x) for x in xs])
+            record(records, f"one_member_step_us_{name}", t_one / single * 1e6, "us",
+                   detector=part.deployed)
+        else:
+            det = Detector(part)
+            batch = clean_rows(part, rows, seed=2)
+            episodes = np.repeat(np.arange(rows // 500 + 1), 500)[:rows]
+            t_batch = best_time(lambda d=det, b=batch, e=episodes: d.score_episodes(b, e),
+                                repeats=2)
+            record(records, f"deployed_batch_per_s_{name}", rows / t_batch, "rows/s",
+                   detector=part.deployed)
 
 
 def first_member(partition: Partition) -> Partition:
@@ -492,27 +499,46 @@ RATIOS = (
     ("fit_1thread_s", "sklearn_fit_1thread_s", "<=", 1.0),
     ("fit_inertia", "sklearn_fit_inertia", "<=", 1.01),
     ("guarded_vector_env_per_s", "guarded_env_per_s", ">=", 5.0),
-    *((f"ensemble_step_us_{d}", f"one_member_step_us_{d}", "<=", 2.0) for d in ENSEMBLE_DOMAINS),
+    *((f"deployed_step_us_{d}-any", f"one_member_step_us_{d}-any", "<=", 2.0) for d in DOMAINS),
 )
-ABSOLUTE = (("score_one_us", "<=", 15.0), ("demo_steps_per_s", ">=", 1000.0), ("lost", "<=", 0))
+# The per-step target holds for what a monitor serves: every shipped partition's deployed
+# detector (the paper rule's `paper_rule_step_us` is recorded, not judged: nothing deploys it).
+ABSOLUTE = (
+    *((f"deployed_step_us_{name}", "<=", 15.0) for name in SHIPPED),
+    ("demo_steps_per_s", ">=", 1000.0),
+    ("lost", "<=", 0),
+)
 
 
-def report(records: list[Record]) -> None:
-    values = {r["name"]: r["value"] for r in records}
-    for r in records:
-        print(f"{r['name']:44s} {r['value']:14,.2f} {r['unit']}")
-    print()
+def judge(records: list[Record]) -> list[Record]:
+    """One record per target whose figures were measured: the value (a ratio against its
+    baseline of the same run, or the figure itself), the target and whether it is met."""
+    values = {r["name"]: r["value"] for r in records if "target" not in r}
+    out: list[Record] = []
     for name, base, op, target in RATIOS:
         if name in values and base in values and values[base]:
             ratio = values[name] / values[base]
             met = ratio >= target if op == ">=" else ratio <= target
-            print(f"{name} / {base} = {ratio:.2f}  (target {op} {target})  "
-                  f"{'met' if met else 'MISSED'}")
+            out.append({"name": f"{name}/{base}", "value": ratio, "unit": "ratio",
+                        "target": f"{op} {target:g}", "met": bool(met)})
     for name, op, target in ABSOLUTE:
         if name in values:
             met = values[name] >= target if op == ">=" else values[name] <= target
-            print(f"{name} = {values[name]:,.2f}  (target {op} {target:g})  "
-                  f"{'met' if met else 'MISSED'}")
+            unit = next(r["unit"] for r in records if r["name"] == name)
+            out.append({"name": name, "value": values[name], "unit": unit,
+                        "target": f"{op} {target:g}", "met": bool(met)})
+    return out
+
+
+def report(records: list[Record]) -> None:
+    for r in records:
+        if "target" not in r:
+            print(f"{r['name']:44s} {r['value']:14,.2f} {r['unit']}")
+    print()
+    for r in records:
+        if "target" in r:
+            print(f"{r['name']} = {r['value']:,.2f}  (target {r['target']})  "
+                  f"{'met' if r['met'] else 'MISSED'}")
 
 
 def main() -> int:
@@ -549,6 +575,7 @@ def main() -> int:
         bench_vector_env(records, args.vector_steps, args.block_rows)
     if "demo" not in args.skip:
         bench_demo(records)
+    records += judge(records)
     report(records)
     if args.json is not None:
         args.json.write_text(json.dumps(records, indent=1) + "\n")

@@ -17,12 +17,14 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from evaluation.export import Collected, collect_episodes
+from evaluation.figures import Column, Table
 from evaluation.metrics import adversarial_mask, episode_outcomes
 from monitor.conformal import clopper_pearson
 from monitor.detector import Detector
@@ -42,6 +44,7 @@ __all__ = [
     "domain_victims",
     "evaluate_domain",
     "format_table",
+    "transfer_table",
 ]
 
 DEFAULT_ATTACKS = ("uniform", "mo-0.2", "mo-0.7")
@@ -190,24 +193,37 @@ def _seen(partition: Partition, path: Path, domain: str) -> bool | None:
     return policy_identity(domain, path) in policies
 
 
+def seen_cell(r: dict[str, Any]) -> str:
+    return {True: "yes", False: "no", None: "?"}[r["victim_seen_in_fit"]]
+
+
+def false_halts_cell(r: dict[str, Any]) -> str:
+    lo, hi = r["false_halts_ci95"]
+    return f"{r['false_halts_per_100']:.1f} [{lo:.1f}, {hi:.1f}]"
+
+
+def attack_cell(r: dict[str, Any], attack: str) -> str:
+    """Detection rate, (median delay), and whether the attack hurt the victim at all."""
+    att = r["attacks"][attack]
+    if att["detection"] is None:
+        return "never fires"
+    delay = "-" if att["median_delay"] is None else f"{att['median_delay']:g}"
+    hurt = "" if att["hurts"] else " (no harm)"
+    return f"{100 * att['detection']:.0f}% ({delay}){hurt}"
+
+
+def transfer_table(attacks: Sequence[str]) -> Table:
+    """One row per (partition, victim): clean false halts, detection and delay per attack."""
+    return Table((
+        Column("domain", "{domain}"), Column("partition", "{partition}"),
+        Column("detector", "`{detector}`"), Column("victim", "{victim}"),
+        Column("seen", seen_cell),
+        Column("false halts /100 [95% CI]", false_halts_cell, right=True),
+        *(Column(f"{a} det. (delay)", partial(attack_cell, attack=a), right=True)
+          for a in attacks),
+    ))
+
+
 def format_table(records: Sequence[dict[str, Any]], attacks: Sequence[str]) -> str:
-    """A Markdown table: one row per (partition, victim), detection and delay per attack."""
-    head = ["domain", "partition", "detector", "victim", "seen", "false halts /100 [95% CI]"]
-    head += [f"{a} det. (delay)" for a in attacks]
-    lines = ["| " + " | ".join(head) + " |",
-             "| " + " | ".join(["---"] * 5 + ["---:"] * (1 + len(attacks))) + " |"]
-    for r in records:
-        lo, hi = r["false_halts_ci95"]
-        cells = [r["domain"], r["partition"], f"`{r['detector']}`", r["victim"],
-                 {True: "yes", False: "no", None: "?"}[r["victim_seen_in_fit"]],
-                 f"{r['false_halts_per_100']:.1f} [{lo:.1f}, {hi:.1f}]"]
-        for a in attacks:
-            att = r["attacks"][a]
-            if att["detection"] is None:
-                cells.append("never fires")
-                continue
-            delay = "-" if att["median_delay"] is None else f"{att['median_delay']:g}"
-            hurt = "" if att["hurts"] else " (no harm)"
-            cells.append(f"{100 * att['detection']:.0f}% ({delay}){hurt}")
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+    """The Markdown table `rlguard transfer` prints (and docs/transfer.md renders)."""
+    return transfer_table(attacks).render(records)

@@ -1,0 +1,78 @@
+"""Every figure README.md and docs/ publish: name -> the command that writes it, its tables.
+
+To publish a figure: register it here (a command writing JSON to `{out}`, how its records read
+from that JSON when it is not already a list of flat records, and its tables), run
+`python -m evaluation.figures make NAME`, put `<!-- figure:NAME -->` and
+`<!-- /figure:NAME -->` on their own lines where the table goes (`figure:NAME:VIEW` for
+another of its tables), run `python -m evaluation.figures render`, and commit both the
+document and `docs/figures/NAME.json`. `minutes` is what `make figures` should expect on 2
+shared cores.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+from evaluation.figures import Column, Figure, Table
+from evaluation.transfer import transfer_table
+
+
+def number(v: float) -> str:
+    """A measured figure as people read it: whole numbers, thousands separated, from 100 on;
+    one decimal from 10; three below (a ratio against a target of 1.01 needs them)."""
+    if v == int(v) or abs(v) >= 100:
+        return f"{v:,.0f}"
+    return f"{v:.1f}" if abs(v) >= 10 else f"{v:.3f}"
+
+
+def _value(r: Mapping[str, Any]) -> str:
+    return f"{number(r['value'])} {r['unit']}".rstrip()
+
+
+def _verdict(r: Mapping[str, Any]) -> str:
+    return "met" if r["met"] else "**missed**"
+
+
+FIGURES: dict[str, Figure] = {}
+
+
+def register(figure: Figure) -> Figure:
+    if figure.name in FIGURES:
+        raise ValueError(f"figure {figure.name!r} registered twice")
+    FIGURES[figure.name] = figure
+    return figure
+
+
+register(Figure(
+    name="bench",
+    command=("python", "benchmarks/run.py", "--json", "{out}"),
+    minutes=8,
+    doc="docs/performance.md: every performance figure against its baseline of the same run",
+    fields=("name", "value", "unit"),
+    tables={
+        "": Table((Column("record", "`{name}`"), Column("value", _value, right=True),
+                   Column("target", "{target}"), Column("verdict", _verdict)),
+                  where=lambda r: "target" in r),
+        "values": Table((Column("record", "`{name}`"), Column("value", _value, right=True)),
+                        where=lambda r: "target" not in r),
+    },
+))
+
+register(Figure(
+    name="transfer",
+    command=("rlguard", "transfer", "--json", "{out}"),
+    minutes=15,
+    doc="docs/transfer.md: every partition beside every victim, uniform and MO attacks",
+    fields=("domain", "partition", "victim", "detector", "false_halts_per_100", "attacks"),
+    tables={"": transfer_table(("uniform", "mo-0.2", "mo-0.7"))},
+))
+
+register(Figure(
+    name="transfer-stq",
+    command=("rlguard", "transfer", "--attacks", "strategic", "qvalue", "--json", "{out}"),
+    minutes=12,
+    doc="docs/transfer.md: the same pairs under the strategic and Q-value attacks",
+    fields=("domain", "partition", "victim", "detector", "false_halts_per_100", "attacks"),
+    tables={"": transfer_table(("strategic", "qvalue"))},
+))

@@ -1,0 +1,156 @@
+"""The published tables are the rendering of their committed JSON, and every JSON says where it
+came from (evaluation/figures.py, evaluation/figure_registry.py)."""
+
+from __future__ import annotations
+
+import json
+import operator
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from evaluation.figure_registry import FIGURES
+from evaluation.figures import (
+    FIGURE_DIR,
+    META_KEYS,
+    Column,
+    Figure,
+    FigureError,
+    Table,
+    documents,
+    load,
+    make,
+    markers,
+    render_text,
+    stale,
+)
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def test_every_committed_table_equals_the_rendering_of_its_json() -> None:
+    assert stale(FIGURES, REPO) == [], "run `python -m evaluation.figures render` and commit"
+
+
+def test_every_marker_names_a_registered_figure_with_a_json() -> None:
+    keys = [k for doc in documents(REPO) if doc.is_file() for k in markers(doc.read_text())]
+    for key in keys:
+        name = key.partition(":")[0]
+        assert name in FIGURES, f"marker figure:{key} names no registered figure"
+        assert (REPO / FIGURE_DIR / f"{name}.json").is_file(), f"{name}.json is not committed"
+
+
+def test_every_committed_json_is_registered_and_carries_its_meta() -> None:
+    paths = sorted((REPO / FIGURE_DIR).glob("*.json"))
+    for path in paths:
+        assert path.stem in FIGURES, f"{path.name}: no registered figure makes it"
+        data = load(FIGURES[path.stem], REPO)  # raises on a missing meta key or no records
+        assert all(data["meta"][k] not in (None, "") for k in META_KEYS)
+        assert data["meta"]["command"] == FIGURES[path.stem].command_line(), (
+            f"{path.name} was made by another command than the registered one")
+
+
+def test_every_registered_figure_has_a_command_and_a_table() -> None:
+    for figure in FIGURES.values():
+        assert figure.command and figure.tables and "" in figure.tables, figure.name
+        assert "{out}" in figure.command, f"{figure.name}: its command writes no JSON"
+
+
+# -- the machinery can fail -----------------------------------------------------------------
+
+
+def _toy(tmp_path: Path) -> tuple[dict[str, Figure], Path]:
+    figure = Figure(name="toy", command=("python", "-c", "", "{out}"), minutes=0,
+                    tables={"": Table((Column("domain", "{domain}"),
+                                       Column("FH/100", "{fh:.1f}", right=True))),
+                            "grid": Table((Column("FH/100", "{fh:.1f}"),),
+                                          where=lambda r: r["domain"] == "grid")})
+    (tmp_path / FIGURE_DIR).mkdir(parents=True)
+    data = {"meta": {"commit": "abc", "command": figure.command_line(), "cores": 2,
+                     "date": "2026-12-19T00:00:00Z"},
+            "records": [{"domain": "grid", "fh": 0.0}, {"domain": "cartpole", "fh": 2.5}]}
+    (tmp_path / FIGURE_DIR / "toy.json").write_text(json.dumps(data))
+    doc = "# t\n\n<!-- figure:toy -->\n<!-- /figure:toy -->\n\n<!-- figure:toy:grid -->\n" \
+          "<!-- /figure:toy:grid -->\n"
+    (tmp_path / "README.md").write_text(render_text(doc, {"toy": figure}, tmp_path))
+    return {"toy": figure}, tmp_path
+
+
+def test_a_region_edited_by_hand_or_a_json_changed_is_stale(tmp_path: Path) -> None:
+    registry, root = _toy(tmp_path)
+    text = (root / "README.md").read_text()
+    assert "| cartpole | 2.5 |" in text and "| 0.0 |" in text
+    assert "| cartpole |" not in text.split("figure:toy:grid")[1]  # the view's filter
+    assert "`python -c '' out/figures/toy.json` at abc, 2 cores, 2026-12-19" in text
+    assert stale(registry, root) == []
+    (root / "README.md").write_text(text.replace("| cartpole | 2.5 |", "| cartpole | 0.5 |"))
+    assert stale(registry, root) == ["README.md"]
+    (root / "README.md").write_text(text)
+    data = json.loads((root / FIGURE_DIR / "toy.json").read_text())
+    data["records"][1]["fh"] = 3.0
+    (root / FIGURE_DIR / "toy.json").write_text(json.dumps(data))
+    assert stale(registry, root) == ["README.md"]
+
+
+@pytest.mark.parametrize("broken", ["no-meta", "no-commit", "no-records"])
+def test_a_json_without_its_meta_or_records_is_refused(tmp_path: Path, broken: str) -> None:
+    registry, root = _toy(tmp_path)
+    data = json.loads((root / FIGURE_DIR / "toy.json").read_text())
+    if broken == "no-meta":
+        del data["meta"]
+    elif broken == "no-commit":
+        del data["meta"]["commit"]
+    else:
+        data["records"] = []
+    (root / FIGURE_DIR / "toy.json").write_text(json.dumps(data))
+    with pytest.raises(FigureError, match=r"meta|records"):
+        stale(registry, root)
+
+
+def test_unbalanced_or_unknown_markers_are_errors(tmp_path: Path) -> None:
+    registry, root = _toy(tmp_path)
+    with pytest.raises(FigureError, match="unbalanced"):
+        render_text("<!-- figure:toy -->\nno end\n", registry, root)
+    with pytest.raises(FigureError, match="no figure 'nope'"):
+        render_text("<!-- figure:nope -->\n<!-- /figure:nope -->\n", registry, root)
+    with pytest.raises(FigureError, match="no view 'x'"):
+        render_text("<!-- figure:toy:x -->\n<!-- /figure:toy:x -->\n", registry, root)
+
+
+def test_make_runs_the_command_and_stamps_the_commit(tmp_path: Path) -> None:
+    script = ("import json, sys; json.dump({'records': [{'domain': 'grid', 'fh': 1.25}]}, "
+              "open(sys.argv[1], 'w'))")
+    figure = Figure(name="made", command=("python", "-c", script, "{out}"), minutes=0,
+                    tables={"": Table((Column("FH/100", "{fh}"),))}, fields=("fh",))
+    for cmd in (["init", "-q"], ["-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q",
+                                 "--allow-empty", "-m", "x"]):
+        subprocess.run(["git", *cmd], cwd=tmp_path, check=True)
+    head = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], cwd=tmp_path, check=True,
+                          capture_output=True, text=True).stdout.strip()
+    data = json.loads(make(figure, tmp_path).read_text())
+    assert data["records"] == [{"domain": "grid", "fh": 1.25}]
+    assert data["meta"]["commit"] == head and data["meta"]["dirty"] is False
+    assert data["meta"]["command"] == figure.command_line()
+    failing = Figure(name="bad", command=("python", "-c", "import sys; sys.exit(3)", "{out}"),
+                     minutes=0, tables=figure.tables)
+    with pytest.raises(FigureError, match="exited 3"):
+        make(failing, tmp_path)
+
+
+# -- the benchmark's verdicts -----------------------------------------------------------------
+
+
+def test_the_benchmark_judges_every_shipped_partitions_deployed_step_and_marks_it() -> None:
+    path = REPO / FIGURE_DIR / "bench.json"
+    if not path.is_file():
+        pytest.skip("docs/figures/bench.json not made yet")
+    records = json.loads(path.read_text())["records"]
+    judged = {r["name"]: r for r in records if "target" in r}
+    shipped = sorted(p.stem for p in (REPO / "monitor" / "partitions").glob("*.npz"))
+    assert sorted(n.removeprefix("deployed_step_us_") for n in judged
+                  if n.startswith("deployed_step_us_") and "/" not in n) == shipped
+    ops = {"<=": operator.le, ">=": operator.ge}
+    for name, r in judged.items():
+        op, target = r["target"].split()
+        assert r["met"] == ops[op](r["value"], float(target)), name
