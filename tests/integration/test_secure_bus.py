@@ -82,8 +82,7 @@ def test_forged_alarm_and_control_delivered_under_dev(hub: Hub) -> None:
                       "authorised_controls": 1}
 
 
-def test_wrong_or_missing_credentials_cannot_join(secure_hub: Hub, credentials: Path,
-                                                  tmp_path: Path) -> None:
+def test_wrong_or_missing_credentials_cannot_join(secure_hub: Hub, tmp_path: Path) -> None:
     wrong = tmp_path / "wrong.password"
     wrong.write_text("not-the-password\n")
     with pytest.raises(BusError, match="cannot open"):

@@ -25,12 +25,9 @@ PAPER_K = {"grid": 30, "cartpole": 300, "mountaincar": 200, "acrobot": 500}
 PAPER_SHAPE = {"grid": (2, 4), "cartpole": (4, 2), "mountaincar": (2, 3), "acrobot": (6, 3)}
 PAPER_HIDDEN = {"cartpole": (24, 48), "mountaincar": (24, 24), "acrobot": (24, 48)}
 
-# The authors' clean grid episode (paper-data/1-grid/*/standard_transitions.txt): s, a, s', r
-AUTHORS_GRID_EPISODE = [
-    (41, 1, 51, 0), (51, 3, 52, 0), (52, 3, 53, 0), (53, 1, 63, 0), (63, 3, 64, 0),
-    (64, 1, 74, 0), (74, 1, 84, 0), (84, 1, 94, 0), (94, 3, 95, 0), (95, 3, 96, 0),
-    (96, 3, 97, 0), (97, 3, 98, 0), (98, 3, 98, 10),
-]  # fmt: skip
+# A shortest path of our own from the start cell 41 (row 4, col 1) to the goal 99: 8 steps
+# right (action 3, cell + 1), then 5 down (action 1, cell + 10); the last step pays 10.
+GRID_PATH_ACTIONS = [3] * 8 + [1] * 5
 
 
 def test_names_and_paper_parameters() -> None:
@@ -198,19 +195,20 @@ def test_cell_helpers() -> None:
         cell_to_xy(100)
 
 
-def test_grid_replays_the_authors_clean_episode() -> None:
+def test_grid_walks_a_shortest_path_to_the_goal() -> None:
     env = make_env("grid", seed=0)
     obs, _ = env.reset()
-    assert xy_to_cell(*obs) == START_CELL
-    for s, a, s_next, r in AUTHORS_GRID_EPISODE:
-        assert xy_to_cell(*obs) == s
+    cell = START_CELL
+    assert xy_to_cell(*obs) == cell == 41
+    for i, a in enumerate(GRID_PATH_ACTIONS):
         obs, reward, terminated, truncated, _ = env.step(a)
-        assert reward == r
-        assert not truncated
-        # the authors log the goal step with s' = s; we return the goal cell itself
-        assert xy_to_cell(*obs) == (GOAL_CELL if r > 0 else s_next)
-        assert terminated == (r > 0)
-    assert shortest_path_length() == len(AUTHORS_GRID_EPISODE) == 13
+        cell += {3: 1, 1: 10}[a]
+        last = i == len(GRID_PATH_ACTIONS) - 1
+        assert xy_to_cell(*obs) == cell
+        assert reward == (10 if last else 0)
+        assert terminated == last and not truncated
+    assert cell == GOAL_CELL
+    assert shortest_path_length() == len(GRID_PATH_ACTIONS) == 13
 
 
 def test_grid_walls_and_actions() -> None:

@@ -24,14 +24,14 @@ def test_grid_clean_rows(tmp_path: Path) -> None:
     path = _write(
         tmp_path,
         "standard_transitions.txt",
-        "41, 1, 51, 0\n51, 3, 52, 0\n52, 3, 53, 10\n41, 1, 51, 0\n51, 3, 52, 10\n",
+        "12, 3, 13, 0\n13, 1, 23, 0\n23, 3, 24, 10\n12, 3, 13, 0\n13, 3, 14, 10\n",
     )
     pf = read_paper_file(path)
     assert (pf.state_dim, pf.labelled) == (1, False)
     b = pf.batch
-    assert b.s[:, 0].tolist() == [41, 51, 52, 41, 51]
-    assert b.a[:, 0].tolist() == [1, 3, 3, 1, 3]
-    assert b.s_next[:, 0].tolist() == [51, 52, 53, 51, 52]
+    assert b.s[:, 0].tolist() == [12, 13, 23, 12, 13]
+    assert b.a[:, 0].tolist() == [3, 1, 3, 3, 3]
+    assert b.s_next[:, 0].tolist() == [13, 23, 24, 13, 14]
     assert b.r.tolist() == [0, 0, 10, 0, 10]
     assert b.episode.tolist() == [0, 0, 0, 1, 1]
     assert b.step.tolist() == [0, 1, 2, 0, 1]
@@ -41,7 +41,7 @@ def test_grid_clean_rows(tmp_path: Path) -> None:
 
 def test_grid_attack_rows(tmp_path: Path) -> None:
     """5 fields: n = 1 plus a label; the perturbed s' chains into the next row's s."""
-    path = _write(tmp_path, "uniform.txt", "41, 1, 41, 0, 2\n41, 1, 71, 0, 1\n71, 3, 52, 0, 2\n")
+    path = _write(tmp_path, "uniform.txt", "12, 3, 12, 0, 2\n12, 3, 22, 0, 1\n22, 3, 23, 0, 2\n")
     b = read_paper_file(path).batch
     assert b.label.tolist() == [2, 1, 2]
     assert b.episode.tolist() == [0, 0, 0]
@@ -52,18 +52,18 @@ def test_cartpole_rows(tmp_path: Path) -> None:
     clean = _write(
         tmp_path,
         "c.txt",
-        "-0.046, -0.046, 0.026, -0.045, 0, -0.047, -0.242, 0.025, 0.256, 1.0\n"
-        "-0.047, -0.242, 0.025, 0.256, 1, -0.052, -0.047, 0.030, -0.029, -1.0\n",
+        "0.012, 0.150, -0.020, -0.310, 1, 0.015, 0.345, -0.026, -0.608, 1.0\n"
+        "0.015, 0.345, -0.026, -0.608, 0, 0.022, 0.151, -0.038, -0.323, -1.0\n",
     )
     pf = read_paper_file(clean)
     assert (pf.state_dim, pf.labelled, pf.n_episodes) == (4, False, 1)
-    np.testing.assert_array_equal(pf.batch.s_next[1], [-0.052, -0.047, 0.030, -0.029])
+    np.testing.assert_array_equal(pf.batch.s_next[1], [0.022, 0.151, -0.038, -0.323])
     assert pf.batch.r.tolist() == [1.0, -1.0]
     att = _write(
         tmp_path,
         "a.txt",
-        "0.027, -0.030, -0.046, -0.001, 0, 0.479, 0.036, -0.102, 1.088, 1, 6\n"
-        "0.041, -0.036, -0.031, -0.038, 0, -0.007, -0.733, -0.467, 0.195, 0, 4\n",
+        "0.033, -0.120, 0.044, 0.210, 1, 0.510, 0.075, -0.090, 0.950, 1, 6\n"
+        "-0.021, 0.064, 0.018, -0.115, 0, 0.008, -0.640, -0.395, 0.172, 0, 4\n",
     )
     pf = read_paper_file(att)
     assert (pf.state_dim, pf.labelled, pf.n_episodes) == (4, True, 2)
