@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import time
 import uuid
 from collections import Counter, OrderedDict
 
@@ -40,9 +41,11 @@ from protocol import (
     ScoreBlock,
     Transition,
     TransitionBlock,
+    digest,
     run_id_of,
 )
 from services.bus import Bus, Delivery
+from services.metrics import MonitorMetrics
 from services.nodes.base import Node, decode_stream
 from services.settings import MonitorNodeSettings
 
@@ -92,6 +95,11 @@ class MonitorNode(Node):
         self.not_owned = 0
         if settings.share_runs:
             bus.watch_liveliness(Keys.any_run().member(self.name, "*"), "members")
+        self.monitor_metrics: MonitorMetrics | None = None
+        if settings.metrics_port is not None:
+            self.monitor_metrics = MonitorMetrics(lambda: len(self.run_keys))
+            self.serve_metrics(self.monitor_metrics, settings.metrics_port,
+                               settings.metrics_address)
 
     def start(self) -> None:
         if self.settings.share_runs:
@@ -101,6 +109,15 @@ class MonitorNode(Node):
         log.info("monitor: partition %s (%s, k=%d), detector %s (threshold %.6g)",
                  self.partition.partition_id, self.layout.describe(), self.partition.k,
                  self.detector.name, self.detector.threshold)
+
+    def describe(self) -> str:
+        where = ", ".join(self.settings.bus.connect or self.settings.bus.listen)
+        served = self.metrics_url()
+        return (f"monitor node: partition {self.partition.partition_id} "
+                f"({self.settings.partition}; env {self.layout.describe()}, "
+                f"k={self.partition.k}), detector {self.detector.name} threshold "
+                f"{self.detector.threshold:.6g}, run {self.settings.run_id}, bus {where}"
+                + (f", metrics {served}" if served else ""))
 
     def _stream_for(self, run_id: str, lane: int = 0) -> DetectorStream:
         stream = self.streams.get((run_id, lane))
@@ -140,10 +157,13 @@ class MonitorNode(Node):
             self._stream_for(run_id, message.lane or 0).reset(message.episode)
             self._check_policy(run_id, message.policy)
             return
+        began = time.perf_counter()
         if isinstance(message, TransitionBlock):
-            self._score_block(run_id, message)
-            return
-        self._score(run_id, message)
+            self._score_block(run_id, message, digest(delivery.payload))
+        else:
+            self._score(run_id, message, digest(delivery.payload))
+        if self.monitor_metrics is not None:
+            self.monitor_metrics.latency.observe(time.perf_counter() - began)
 
     def _on_member(self, member_id: str, *, gone: bool) -> None:
         """A sharing monitor came or went: runs are re-dealt; state of runs that left goes."""
@@ -179,7 +199,7 @@ class MonitorNode(Node):
             raise ProtocolError(msg)
         self.finished = True
 
-    def _score(self, run_id: str, transition: Transition) -> None:
+    def _score(self, run_id: str, transition: Transition, judged: str) -> None:
         row = self.layout.row(transition.s, transition.a, transition.s_next, transition.r)
         stream = self._stream_for(run_id)
         stream.enter(transition.episode)
@@ -190,7 +210,7 @@ class MonitorNode(Node):
                   "global_step": transition.global_step, "distance": v.distance,
                   "threshold": v.threshold, "rule": self.detector.name,
                   "partition_id": self.partition.partition_id, "statistic": v.statistic,
-                  "session": transition.session}
+                  "session": transition.session, "digest": judged}
         self.publish_fields(keys.score, Score, **common, nearest_cluster=v.nearest,
                             alarm=v.alarm, paper_threshold=v.radius, paper_alarm=v.paper_alarm,
                             score=v.score, p_value=v.p_value,
@@ -199,8 +219,10 @@ class MonitorNode(Node):
         if v.alarm:
             self.alarms[run_id] += 1
             self.publish_fields(keys.alarm, Alarm, **common)
+        if self.monitor_metrics is not None:
+            self.monitor_metrics.scored_rows(run_id, [v.statistic], [v.p_value], int(v.alarm))
 
-    def _score_block(self, run_id: str, block: TransitionBlock) -> None:
+    def _score_block(self, run_id: str, block: TransitionBlock, judged: str) -> None:
         """Every row in one call; the rule row by row, in order, per lane."""
         cols = block.columns()
         if block.state_dim != self.layout.state_dim:
@@ -236,16 +258,20 @@ class MonitorNode(Node):
             statistic=statistic.tobytes(), score=steps.score.tobytes(),
             p_value=steps.p_value.tobytes(), alarm=alarm.astype(np.uint8).tobytes(),
             paper_alarm=(steps.distance > steps.radius).astype(np.uint8).tobytes(),
-            warning=self._pending_warning(run_id), session=block.session,
+            warning=self._pending_warning(run_id), session=block.session, digest=judged,
         )
         self.scored[run_id] += block.rows
+        if self.monitor_metrics is not None:
+            self.monitor_metrics.scored_rows(run_id, statistic.tolist(), steps.p_value.tolist(),
+                                             int(alarm.sum()))
         for i in np.flatnonzero(alarm).tolist():
             self.alarms[run_id] += 1
             self.publish(keys.alarm, Alarm(
                 run_id=run_id, episode=int(cols["episode"][i]), step=int(cols["step"][i]),
                 global_step=int(cols["global_step"][i]), distance=float(steps.distance[i]),
                 threshold=threshold, statistic=float(statistic[i]), rule=self.detector.name,
-                partition_id=pid, lane=int(cols["lane"][i]), session=block.session))
+                partition_id=pid, lane=int(cols["lane"][i]), session=block.session,
+                digest=judged))
 
     def _check_policy(self, run_id: str, policy: str | None) -> None:
         if (not self.policy_specific or policy is None or policy in self.policies
@@ -272,8 +298,10 @@ class MonitorNode(Node):
         if keys is None:
             keys = self.run_keys[run_id] = Keys(run_id)
             if len(self.run_keys) > self.settings.max_runs:
-                _, old = self.run_keys.popitem(last=False)
+                old_run, old = self.run_keys.popitem(last=False)
                 self.bus.release(old.score, old.alarm)  # publishers and caches are per run
+                if self.monitor_metrics is not None:
+                    self.monitor_metrics.forget(old_run)
         else:
             self.run_keys.move_to_end(run_id)
         return keys
