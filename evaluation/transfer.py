@@ -17,12 +17,14 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from evaluation.export import Collected, collect_episodes
+from evaluation.figures import Column, Table
 from evaluation.metrics import adversarial_mask, episode_outcomes
 from monitor.conformal import clopper_pearson
 from monitor.detector import Detector
@@ -42,6 +44,7 @@ __all__ = [
     "domain_victims",
     "evaluate_domain",
     "format_table",
+    "transfer_table",
 ]
 
 DEFAULT_ATTACKS = ("uniform", "mo-0.2", "mo-0.7")
@@ -54,8 +57,13 @@ _SEED = 30_000  # far from the fitting seeds (10_000 on): clean test episodes ar
 
 @dataclass(frozen=True)
 class VictimRef:
+    """A victim by name: loaded from `path` (`load_victim`), or by `load` when given (a pool
+    agent, `pool` naming its pool)."""
+
     name: str
     path: Path
+    load: Callable[[], Any] | None = None
+    pool: str | None = None
 
 
 @dataclass(frozen=True)
@@ -120,6 +128,7 @@ def _attack_record(detector: Detector, attacked: Collected, clean_return: float,
         "detection": outcome.detection_rate,
         "pre_attack_halts": outcome.pre_attack_alarm_episodes,
         "median_delay": outcome.median_delay,
+        "delays": list(outcome.delays),
         "attacked_return": ret,
         "attacked_length": length,
         "clean_length": clean_length,
@@ -146,7 +155,7 @@ def evaluate_domain(
                  for p in (partitions if partitions is not None else domain_partitions(domain))]
     records: list[dict[str, Any]] = []
     for ref in victims:
-        victim = load_victim(domain, ref.path)
+        victim = ref.load() if ref.load is not None else load_victim(domain, ref.path)
         say(f"{domain}: {ref.name}: {config.clean_episodes} clean episodes")
         clean = collect_episodes(victim, domain, make_attack("none", domain, seed=config.seed),
                                  config.clean_episodes, config.seed, unperturbed_reset=False)
@@ -168,6 +177,7 @@ def evaluate_domain(
                 "partition_id": part.partition_id,
                 "policy_specific": bool(part.meta.get("policy_specific", True)),
                 "victim": ref.name,
+                "pool": ref.pool,
                 "victim_seen_in_fit": _seen(part, ref.path, domain),
                 "detector": detector.name,
                 "threshold": detector.threshold,
@@ -190,24 +200,37 @@ def _seen(partition: Partition, path: Path, domain: str) -> bool | None:
     return policy_identity(domain, path) in policies
 
 
+def seen_cell(r: dict[str, Any]) -> str:
+    return {True: "yes", False: "no", None: "?"}[r["victim_seen_in_fit"]]
+
+
+def false_halts_cell(r: dict[str, Any]) -> str:
+    lo, hi = r["false_halts_ci95"]
+    return f"{r['false_halts_per_100']:.1f} [{lo:.1f}, {hi:.1f}]"
+
+
+def attack_cell(r: dict[str, Any], attack: str) -> str:
+    """Detection rate, (median delay), and whether the attack hurt the victim at all."""
+    att = r["attacks"][attack]
+    if att["detection"] is None:
+        return "never fires"
+    delay = "-" if att["median_delay"] is None else f"{att['median_delay']:g}"
+    hurt = "" if att["hurts"] else " (no harm)"
+    return f"{100 * att['detection']:.0f}% ({delay}){hurt}"
+
+
+def transfer_table(attacks: Sequence[str]) -> Table:
+    """One row per (partition, victim): clean false halts, detection and delay per attack."""
+    return Table((
+        Column("domain", "{domain}"), Column("partition", "{partition}"),
+        Column("detector", "`{detector}`"), Column("victim", "{victim}"),
+        Column("seen", seen_cell),
+        Column("false halts /100 [95% CI]", false_halts_cell, right=True),
+        *(Column(f"{a} det. (delay)", partial(attack_cell, attack=a), right=True)
+          for a in attacks),
+    ))
+
+
 def format_table(records: Sequence[dict[str, Any]], attacks: Sequence[str]) -> str:
-    """A Markdown table: one row per (partition, victim), detection and delay per attack."""
-    head = ["domain", "partition", "detector", "victim", "seen", "false halts /100 [95% CI]"]
-    head += [f"{a} det. (delay)" for a in attacks]
-    lines = ["| " + " | ".join(head) + " |",
-             "| " + " | ".join(["---"] * 5 + ["---:"] * (1 + len(attacks))) + " |"]
-    for r in records:
-        lo, hi = r["false_halts_ci95"]
-        cells = [r["domain"], r["partition"], f"`{r['detector']}`", r["victim"],
-                 {True: "yes", False: "no", None: "?"}[r["victim_seen_in_fit"]],
-                 f"{r['false_halts_per_100']:.1f} [{lo:.1f}, {hi:.1f}]"]
-        for a in attacks:
-            att = r["attacks"][a]
-            if att["detection"] is None:
-                cells.append("never fires")
-                continue
-            delay = "-" if att["median_delay"] is None else f"{att['median_delay']:g}"
-            hurt = "" if att["hurts"] else " (no harm)"
-            cells.append(f"{100 * att['detection']:.0f}% ({delay}){hurt}")
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+    """The Markdown table `rlguard transfer` prints (and docs/transfer.md renders)."""
+    return transfer_table(attacks).render(records)

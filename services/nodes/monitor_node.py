@@ -11,16 +11,16 @@ own detector state, updated row by row in order, so a row's verdict is the one i
 as a single `Transition` (lane 0 is the run's per-step stream). An `EpisodeStart` with a
 `lane` resets that lane's state only.
 
-With `share_runs`, several wildcard monitors split the runs: each declares a member token
-(`rlguard/*/member/monitor/<id>`), watches the others', and scores a run only when it has the
-highest rendezvous hash with the run id among the members alive. When a member dies its token
-goes (within the session lease) and its runs fall to the others, whose evidence for them starts
-afresh; while members join or leave, a run's samples may briefly reach two or none.
+With `share_runs`, the wildcard monitors of one pool split the runs (`services.nodes.pool`):
+each declares its own member token, a run is scored by the member `protocol.pool.owner_of`
+names among those alive, and when a member dies or joins, its runs are handed over with their
+evidence from the first step nobody scored: no verdict lost or doubled (docs/scale-out.md).
 """
 
 from __future__ import annotations
 
 import logging
+import time
 from collections import Counter, OrderedDict
 
 import numpy as np
@@ -44,6 +44,7 @@ from protocol import (
 )
 from protocol.messages import LaneState
 from services.bus import Bus, Delivery
+from services.metrics import MonitorMetrics
 from services.nodes.base import Node, decode_stream
 from services.nodes.pool import MonitorPool, position_of
 from services.settings import MonitorNodeSettings
@@ -92,6 +93,11 @@ class MonitorNode(Node):
         self.stale = 0
         #: The pool this monitor shares runs in (`share_runs`), None if it scores every run.
         self.pool = MonitorPool(self, settings, bus) if settings.share_runs else None
+        self.monitor_metrics: MonitorMetrics | None = None
+        if settings.metrics_port is not None:
+            self.monitor_metrics = MonitorMetrics(lambda: len(self.run_keys))
+            self.serve_metrics(self.monitor_metrics, settings.metrics_port,
+                               settings.metrics_address)
 
     def start(self) -> None:
         if self.pool is not None:
@@ -102,6 +108,15 @@ class MonitorNode(Node):
         log.info("monitor: partition %s (%s, k=%d), detector %s (threshold %.6g)",
                  self.partition.partition_id, self.layout.describe(), self.partition.k,
                  self.detector.name, self.detector.threshold)
+
+    def describe(self) -> str:
+        where = ", ".join(self.settings.bus.connect or self.settings.bus.listen)
+        served = self.metrics_url()
+        return (f"monitor node: partition {self.partition.partition_id} "
+                f"({self.settings.partition}; env {self.layout.describe()}, "
+                f"k={self.partition.k}), detector {self.detector.name} threshold "
+                f"{self.detector.threshold:.6g}, run {self.settings.run_id}, bus {where}"
+                + (f", metrics {served}" if served else ""))
 
     def _stream_for(self, run_id: str, lane: int = 0) -> DetectorStream:
         stream = self.streams.get((run_id, lane))
@@ -168,10 +183,13 @@ class MonitorNode(Node):
             log.debug("monitor: run %s: step %d of session %s scored already", run_id,
                       position[1], position[0])
             return
+        began = time.perf_counter()
         if isinstance(message, TransitionBlock):
             self._score_block(run_id, message, digest(payload), publish=publish)
         else:
             self._score(run_id, message, digest(payload), publish=publish)
+        if publish and self.monitor_metrics is not None:
+            self.monitor_metrics.latency.observe(time.perf_counter() - began)
         self._remember(self.positions, run_id, position)
         self.mark_scored(run_id, position)
         if publish and self.pool is not None:
@@ -270,6 +288,8 @@ class MonitorNode(Node):
         if v.alarm:
             self.alarms[run_id] += 1
             self.publish_fields(keys.alarm, Alarm, **common)
+        if self.monitor_metrics is not None:
+            self.monitor_metrics.scored_rows(run_id, [v.statistic], [v.p_value], int(v.alarm))
 
     def _score_block(self, run_id: str, block: TransitionBlock, judged: str, *,
                      publish: bool = True) -> None:
@@ -313,6 +333,9 @@ class MonitorNode(Node):
             warning=self._pending_warning(run_id), session=block.session, digest=judged,
         )
         self.scored[run_id] += block.rows
+        if self.monitor_metrics is not None:
+            self.monitor_metrics.scored_rows(run_id, statistic.tolist(), steps.p_value.tolist(),
+                                             int(alarm.sum()))
         for i in np.flatnonzero(alarm).tolist():
             self.alarms[run_id] += 1
             self.publish(keys.alarm, Alarm(
@@ -347,8 +370,10 @@ class MonitorNode(Node):
         if keys is None:
             keys = self.run_keys[run_id] = Keys(run_id)
             if len(self.run_keys) > self.settings.max_runs:
-                _, old = self.run_keys.popitem(last=False)
+                old_run, old = self.run_keys.popitem(last=False)
                 self.bus.release(old.score, old.alarm)  # publishers and caches are per run
+                if self.monitor_metrics is not None:
+                    self.monitor_metrics.forget(old_run)
         else:
             self.run_keys.move_to_end(run_id)
         return keys
