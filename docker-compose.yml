@@ -35,9 +35,11 @@ services:
   monitor:
     <<: *node
     restart: unless-stopped
+    # A pool of one (member monitor-1): `--profile mesh` adds a second router and a second
+    # member, which then share the runs and take each other's over (docs/scale-out.md).
     command: ["node", "monitor", "--run-id", "*", "--partition", "monitor/partitions/cartpole.npz",
               "--connect", "tcp/router:7447", "--metrics-port", "9464",
-              "--metrics-address", "0.0.0.0"]
+              "--metrics-address", "0.0.0.0", "--share-runs", "--member-id", "monitor-1"]
     healthcheck:
       <<: *node-health
       test: ["CMD", "rlguard", "alive", "--run-id", "*", "--nodes", "monitor",
@@ -71,6 +73,24 @@ services:
       victim: {condition: service_healthy}
     command: ["node", "env", "--run-id", "run-0", "--domain", "cartpole", "--episodes", "10",
               "--await", "proxy,victim,monitor", "--connect", "tcp/router:7447"]
+
+  # `docker compose --profile mesh up`: a second router meshed with the first (it connects to
+  # it, retrying), and a second pool member on it. Nodes may connect to either router.
+  router-2:
+    <<: *node
+    profiles: ["mesh"]
+    restart: unless-stopped
+    command: ["router", "--listen", "tcp/0.0.0.0:7447", "--connect", "tcp/router:7447"]
+    ports: ["127.0.0.1:7448:7447"]
+
+  monitor-2:
+    <<: *node
+    profiles: ["mesh"]
+    restart: unless-stopped
+    depends_on:
+      router-2: {condition: service_started}
+    command: ["node", "monitor", "--run-id", "*", "--partition", "monitor/partitions/cartpole.npz",
+              "--connect", "tcp/router-2:7447", "--share-runs", "--member-id", "monitor-2"]
 
   # Scrapes the monitor's and the victim's /metrics (deploy/prometheus.yml); the Grafana
   # dashboard deploy/grafana-dashboard.json reads this Prometheus.

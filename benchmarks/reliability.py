@@ -4,7 +4,8 @@ Forged alarms and controls under the secure and dev profiles; the monitor SIGKIL
 SIGSTOPped (time until the victim is suspended, against the lease plus one step of the same
 run); the router SIGKILLed and restarted mid-run (transitions lost or scored twice); fuzzed
 payloads on every key each node subscribes to while a valid run flows; concurrent runs at full
-publish rate under one wildcard monitor (published vs scored, the monitor's RSS).
+publish rate under one wildcard monitor (published vs scored, the monitor's RSS); a pool of two
+monitors behind a mesh of two routers under kill -9 of each (`pool_*`, `mesh_*`).
 
 Run: `.venv/bin/python benchmarks/reliability.py --json reliability.json [--fuzz 100000]`.
 Writes a flat list of {name, value, unit, target, met}; `target` is an upper bound for faults
@@ -135,6 +136,30 @@ def loading(runs: int, per_run: int) -> list[dict[str, Any]]:
     ]
 
 
+def pool_and_mesh() -> list[dict[str, Any]]:
+    """Two pooled monitors behind two routers, 8 runs: kill -9 a monitor, restart it, kill -9
+    a router, restart it (`services.pool_faults`, docs/scale-out.md)."""
+    from services.pool_faults import pool_faults
+
+    lease = BusSettings().lease_ms
+    r = pool_faults()
+    return [
+        record("pool_runs", r.runs, "runs", 8, "=="),
+        record("pool_verdicts", r.verdicts, "verdicts", None),
+        record("pool_step_ms", round(r.step_ms, 2), "ms", None),
+        record("pool_kill_moved_runs", r.moved_runs, "runs", None),
+        record("pool_kill_suspend_ms", round(r.kill_suspend_ms, 1), "ms",
+               round(lease + r.step_ms, 1)),
+        record("pool_kill_lost_verdicts", r.kill_lost_verdicts, "verdicts", 0),
+        record("pool_duplicate_scores", r.duplicate_scores, "scores", 0),
+        record("pool_statistic_mismatch_steps", r.statistic_mismatch_steps, "steps", 0),
+        record("mesh_router_outage_ms", round(r.router_outage_ms, 1), "ms", None),
+        record("mesh_router_kill_junk_episodes", r.router_kill_junk_episodes, "episodes", 0),
+        record("mesh_router_kill_cut_episodes", r.router_kill_cut_episodes, "episodes", None),
+        record("mesh_heal_stale_scored", r.heal_stale_scored, "transitions", 0),
+    ]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", type=Path, default=None, dest="json_path")
@@ -144,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.ERROR)
     records: list[dict[str, Any]] = []
-    for part in (forged, monitor_faults, router_faults,
+    for part in (forged, monitor_faults, router_faults, pool_and_mesh,
                  lambda: fuzzing(args.fuzz), lambda: loading(args.runs, args.per_run)):
         records += part()
     width = max(len(r["name"]) for r in records)

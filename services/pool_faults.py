@@ -294,3 +294,27 @@ def pool_faults(*, runs: int = 8, step_s: float = 0.01, score_timeout_s: float =
         router_outage_ms=outage_ms,
         moved_runs=moved,
     )
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m services.pool_faults [--faults monitor,router]`: the figures, as JSON."""
+    import argparse
+    import json
+    from dataclasses import asdict
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--faults", default="monitor,router",
+                        help="comma-separated: monitor, router (default: both)")
+    parser.add_argument("--runs", type=int, default=8)
+    args = parser.parse_args(argv)
+    faults = tuple(f for f in args.faults.split(",") if f)
+    unknown = set(faults) - {"monitor", "router"}
+    if unknown:
+        parser.error(f"unknown faults {sorted(unknown)}: use monitor, router")
+    logging.basicConfig(level=logging.ERROR)
+    print(json.dumps(asdict(pool_faults(runs=args.runs, faults=faults)), indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

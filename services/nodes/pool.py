@@ -305,6 +305,8 @@ class MonitorPool:
         more (once per run and membership)."""
         if (run_id, to) in self.offered:
             return
+        if len(self.offered) > self.max_runs:
+            self.offered.clear()  # bounded; a second offer of a run is harmless
         self.offered.add((run_id, to))
         self.bus.publish(Keys(run_id).run_state, self._state(run_id, handover_to=to))
         self.handovers_sent += 1
@@ -343,6 +345,9 @@ class MonitorPool:
     def _on_score(self, payload: bytes) -> None:
         """A verdict published (by anyone): the record of what was judged."""
         message = decode(payload)
+        if isinstance(message, Score | ScoreBlock) and (
+                message.partition_id != self.partition_id or message.rule != self.rule):
+            return  # another detector's verdicts (a single monitor beside the pool)
         if isinstance(message, Score):
             self.node.mark_scored(message.run_id, (message.session, message.global_step))
         elif isinstance(message, ScoreBlock):

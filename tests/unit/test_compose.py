@@ -157,3 +157,20 @@ def test_prometheus_scrapes_the_ports_the_nodes_serve_and_the_dashboard_reads_th
                for name in re.findall(r"rlguard_[a-z_]+", target["expr"])}
     assert len(queried) >= 10
     assert queried <= exported, queried - exported
+
+
+def test_the_mesh_profile_adds_a_meshed_router_and_a_second_pool_member() -> None:
+    """`--profile mesh`: router-2 connects to the first router; monitor-2 joins monitor-1's
+    pool (same partition, pool and detector, another member id) through router-2."""
+    services = _compose("docker-compose.yml")
+    parser = build_parser()
+    router2 = parser.parse_args(services["router-2"]["command"])
+    assert router2.connect == ["tcp/router:7447"] and services["router-2"]["profiles"] == ["mesh"]
+    one = parser.parse_args(services["monitor"]["command"])
+    two = parser.parse_args(services["monitor-2"]["command"])
+    assert two.connect == ["tcp/router-2:7447"] and services["monitor-2"]["profiles"] == ["mesh"]
+    for args in (one, two):
+        assert args.share_runs and args.run_id == "*"
+    assert (one.partition, getattr(one, "pool", None)) == (two.partition,
+                                                           getattr(two, "pool", None))
+    assert one.member_id != two.member_id

@@ -1,0 +1,269 @@
+"""The pool's handovers, step by step: real `MonitorNode`s and detector over an in-memory mesh.
+
+Each member has its own inbox; what one publishes on a score or evidence key reaches the
+others, a stream message reaches every member alive, and a member's token coming or going
+reaches the others as zenoh's liveliness does. A killed member's inbox is lost with it (what
+it had received and not handled is in flight). Every test compares the verdicts with the same
+detector run over an unbroken stream: the same steps, once each, the same statistics bit for
+bit.
+"""
+
+from __future__ import annotations
+
+import queue
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pytest
+
+from monitor.detector import Detector
+from monitor.partition import Partition
+from protocol import EpisodeStart, Keys, Message, Score, Transition, decode, encode
+from protocol.pool import owner_of
+from services.bus import Delivery
+from services.nodes.monitor_node import MonitorNode
+from services.reliability import clean_rollout
+from services.settings import MonitorNodeSettings
+from tests.conftest import REPO
+
+PARTITION = REPO / "monitor" / "partitions" / "cartpole.npz"
+DETECTOR = "mahalanobis/window-16"
+RUNS = [f"run-{i}" for i in range(8)]
+EPISODE = 40
+
+
+@dataclass
+class _Bus:
+    """One member's side of the mesh (the methods `MonitorNode` and `MonitorPool` call)."""
+
+    mesh: _Mesh
+    inbox: queue.SimpleQueue[Delivery] = field(default_factory=queue.SimpleQueue)
+    losses: queue.SimpleQueue[Any] = field(default_factory=queue.SimpleQueue)
+    tokens_held: list[str] = field(default_factory=list)
+
+    def subscribe(self, key_expr: str, channel: str) -> None: ...
+    def watch_liveliness(self, key_expr: str, channel: str) -> None: ...
+    def prepare(self, *keys: str) -> None: ...
+    def release(self, *keys: str) -> None: ...
+    def release_all(self) -> None: ...
+    def declare_queryable(self, key_expr: str, answer: Any) -> None: ...
+    def announce(self, run_id: str, node: str, detail: str | None = None) -> None: ...
+
+    def connected_routers(self) -> int:
+        return 1
+
+    def tokens(self, key_expr: str, timeout_s: float = 1.0) -> list[str]:
+        return [t for bus in self.mesh.alive for t in bus.tokens_held]
+
+    def declare_token(self, key: str) -> None:
+        self.tokens_held.append(key)
+        self.mesh.token(key, self, gone=False)
+
+    def publish(self, key: str, message: Message) -> None:
+        self.publish_raw(key, encode(message))
+
+    def publish_raw(self, key: str, payload: bytes) -> None:
+        self.mesh.route(self, key, payload)
+
+
+@dataclass
+class _Mesh:
+    alive: list[_Bus] = field(default_factory=list)
+    nodes: dict[str, MonitorNode] = field(default_factory=dict)
+    buses: dict[str, _Bus] = field(default_factory=dict)
+    scores: list[Score] = field(default_factory=list)
+
+    def join(self, member: str, partition: Partition) -> MonitorNode:
+        bus = _Bus(self)
+        settings = MonitorNodeSettings(partition=PARTITION, detector=DETECTOR, share_runs=True,
+                                       member_id=member)
+        node = MonitorNode(settings, bus, partition)  # type: ignore[arg-type]
+        self.alive.append(bus)
+        self.nodes[member], self.buses[member] = node, bus
+        node.start()
+        return node
+
+    def kill(self, member: str) -> None:
+        """Gone with whatever it had received and not handled yet."""
+        bus = self.buses.pop(member)
+        self.nodes.pop(member)
+        self.alive.remove(bus)
+        for key in bus.tokens_held:
+            self.token(key, bus, gone=True)
+
+    def token(self, key: str, owner: _Bus, *, gone: bool) -> None:
+        for bus in self.alive:
+            if bus is not owner:
+                bus.inbox.put(Delivery("members", key, b"", gone=gone))
+
+    def route(self, sender: _Bus, key: str, payload: bytes) -> None:
+        if key.endswith("/monitor/score"):
+            message = decode(payload)
+            assert isinstance(message, Score)
+            self.scores.append(message)
+            channel = "pool_score"
+        elif key.endswith("/monitor/state"):
+            channel = "run_state"
+        else:
+            return  # alarms, errors: nobody in the pool reads them
+        for bus in self.alive:
+            bus.inbox.put(Delivery(channel, key, payload))  # the sender's own too, as zenoh
+
+    def send(self, key: str, message: Message) -> None:
+        for bus in self.alive:
+            bus.inbox.put(Delivery("stream", key, encode(message)))
+
+    def pump(self, *, only: str | None = None) -> None:
+        """Every member handles its inbox until all are empty (or only `only` does)."""
+        busy = True
+        while busy:
+            busy = False
+            for member, node in list(self.nodes.items()):
+                if only is not None and member != only:
+                    continue
+                bus = self.buses[member]
+                while not bus.inbox.empty():
+                    node.handle(bus.inbox.get())
+                    busy = True
+                node.on_tick()
+
+
+@dataclass
+class _Agent:
+    """The runs' perceived streams: one session each, episodes of EPISODE clean steps."""
+
+    partition: Partition
+    rows: list[tuple[list[float], int, list[float], float]]
+    sent: dict[str, list[tuple[int, int, list[float]]]] = field(default_factory=dict)
+
+    def step(self, mesh: _Mesh, run_id: str, g: int) -> None:
+        s, a, s_next, r = self.rows[(g + 31 * RUNS.index(run_id)) % len(self.rows)]
+        keys = Keys(run_id)
+        episode, step = divmod(g, EPISODE)
+        if step == 0:
+            mesh.send(keys.perceived_stream, EpisodeStart(
+                run_id=run_id, episode=episode, global_step=g, domain="cartpole",
+                observation=s))
+        mesh.send(keys.perceived_stream, Transition(
+            run_id=run_id, episode=episode, step=step, global_step=g, s=s, a=a, s_next=s_next,
+            r=r, terminated=False, truncated=False, session=f"session-{run_id}"))
+        row = self.partition.layout.row(s, a, s_next, r).tolist()
+        self.sent.setdefault(run_id, []).append((g, episode, row))
+
+    def expected(self, detector: Detector) -> dict[tuple[str, int], float]:
+        out = {}
+        for run_id, sent in self.sent.items():
+            X = np.asarray([row for _, _, row in sent])
+            episodes = np.asarray([e for _, e, _ in sent])
+            stats = detector.score_episodes(X, episodes).statistic.tolist()
+            out.update({(run_id, g): stat for (g, _, _), stat in zip(sent, stats, strict=True)})
+        return out
+
+
+@pytest.fixture(scope="module")
+def partition() -> Partition:
+    return Partition.load(PARTITION)
+
+
+@pytest.fixture(scope="module")
+def rows() -> list[tuple[list[float], int, list[float], float]]:
+    return clean_rollout(400)
+
+
+def _check(mesh: _Mesh, agent: _Agent, detector: Detector) -> None:
+    """Every step sent scored once, with the unbroken stream's statistic."""
+    judged = [(s.run_id, s.global_step) for s in mesh.scores]
+    assert len(judged) == len(set(judged)), "a step was scored twice"
+    expected = agent.expected(detector)
+    assert set(judged) == set(expected), "a step was not scored"
+    wrong = [(s.run_id, s.global_step) for s in mesh.scores
+             if s.statistic != expected[(s.run_id, s.global_step)]]
+    assert not wrong, f"statistics differ from an unbroken stream at {wrong[:5]}"
+
+
+def test_a_killed_members_runs_go_on_exactly_from_the_first_step_it_did_not_score(
+        partition: Partition, rows: list[tuple[list[float], int, list[float], float]]) -> None:
+    mesh, agent = _Mesh(), _Agent(partition, rows)
+    detector = Detector(partition, DETECTOR)
+    mesh.join("a", partition)
+    mesh.join("b", partition)
+    mesh.pump()
+    moved = [r for r in RUNS if owner_of(r, ["a", "b"]) == "a"]
+    assert 0 < len(moved) < len(RUNS)
+    for g in range(27):  # mid-episode, the window full, evidence 3 steps past a's last state
+        for run_id in RUNS:
+            agent.step(mesh, run_id, g)
+        mesh.pump()
+    for run_id in RUNS:  # in flight: both received step 27, only b handled it
+        agent.step(mesh, run_id, 27)
+    mesh.pump(only="b")
+    for run_id in moved[:2]:  # and a scored step 28 of two runs before it died
+        agent.step(mesh, run_id, 28)
+    mesh.pump(only="a")
+    mesh.pump(only="b")
+    mesh.kill("a")
+    mesh.pump()
+    for g in range(28, 70):
+        for run_id in RUNS:
+            if g > 28 or run_id not in moved[:2]:
+                agent.step(mesh, run_id, g)
+        mesh.pump()
+    _check(mesh, agent, detector)
+    pool = mesh.nodes["b"].pool
+    assert pool is not None and pool.takeovers >= len(moved)
+    assert pool.replayed_silently >= 2  # the steps a scored that b replayed without a verdict
+
+
+def test_a_restarted_member_takes_back_its_runs_from_the_handover_point_only(
+        partition: Partition, rows: list[tuple[list[float], int, list[float], float]]) -> None:
+    mesh, agent = _Mesh(), _Agent(partition, rows)
+    detector = Detector(partition, DETECTOR)
+    mesh.join("a", partition)
+    mesh.join("b", partition)
+    mesh.pump()
+    for g in range(10):
+        for run_id in RUNS:
+            agent.step(mesh, run_id, g)
+        mesh.pump()
+    mesh.kill("a")
+    mesh.pump()
+    history: list[tuple[str, Message]] = []
+    for g in range(10, 33):
+        for run_id in RUNS:
+            agent.step(mesh, run_id, g)
+        mesh.pump()
+    # The same member id comes back; the publishers' caches offer it the runs' history first.
+    for run_id in RUNS:
+        for g, episode, _ in agent.sent[run_id]:
+            s, a, s_next, r = rows[(g + 31 * RUNS.index(run_id)) % len(rows)]
+            history.append((Keys(run_id).perceived_stream, Transition(
+                run_id=run_id, episode=episode, step=g % EPISODE, global_step=g, s=s, a=a,
+                s_next=s_next, r=r, terminated=False, truncated=False,
+                session=f"session-{run_id}")))
+    before = len(mesh.scores)
+    a = mesh.join("a", partition)
+    for key, message in history:
+        mesh.buses["a"].inbox.put(Delivery("stream", key, encode(message)))
+    mesh.pump()
+    assert len(mesh.scores) == before  # no history scored, by anyone
+    for g in range(33, 60):
+        for run_id in RUNS:
+            agent.step(mesh, run_id, g)
+        mesh.pump()
+    _check(mesh, agent, detector)
+    back = {s.run_id for s in mesh.scores[before:]} & set(RUNS)
+    assert back == set(RUNS)
+    assert a.pool is not None and set(a.run_lanes) == {
+        r for r in RUNS if owner_of(r, ["a", "b"]) == "a"}  # only its own runs came back
+
+
+def test_a_member_of_another_rule_is_refused(partition: Partition) -> None:
+    from protocol import ProtocolError, RunState
+
+    mesh = _Mesh()
+    node = mesh.join("a", partition)
+    state = RunState(run_id="run-0", pool="default", member="z",
+                     partition_id=partition.partition_id, rule="centroid/step", global_step=3)
+    with pytest.raises(ProtocolError, match="cannot be resumed"):
+        node.handle(Delivery("run_state", Keys("run-0").run_state, encode(state)))
