@@ -180,3 +180,15 @@ def build_attack(
 
     w = float(name.split("-", 1)[1])
     return multiobjective.MOAttack.from_checkpoint(ctx, seed, w=w, path=options.get("path"))
+
+
+def threat_budget(domain: str) -> dict[str, np.ndarray]:
+    """The threat model's budget in `domain`, as `monitor.recovery.PerturbationBudget` takes
+    it: the perturbation set, the gradient attacks' L-inf radius (epsilon x clean state std;
+    0 where they do not apply) and the observation bounds."""
+    ctx = domain_context(domain)
+    stats = DOMAIN_STATS.get(domain, {})
+    radius = np.zeros(ctx.state_dim)
+    if domain != "grid" and stats.get("state_std") is not None:
+        radius = float(stats.get("epsilon", 0.3)) * np.asarray(stats["state_std"], dtype=float)
+    return {"vectors": ctx.vectors, "radius": radius, "low": ctx.low, "high": ctx.high}

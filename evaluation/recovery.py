@@ -1,0 +1,203 @@
+"""Guarded runs in process: each attack unguarded, halted at the first alarm, and recovered.
+
+The same objects the bus runs: `AttackedEnv` (the proxy's order), the partition's deployed
+`Detector` stream (the monitor's arithmetic, one row at a time) and `monitor.recovery`'s
+`Reconstructor` (what `MonitoredEnv(on_alarm="recover")` and the victim node run). Episodes are
+paired: every mode of a cell starts episode i from the same env seed, and the attack's RNG is
+seeded alike, so the clean, unguarded, halted and recovered returns compare episode by
+episode. Returns count the TRUE reward.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from monitor.detector import Detector
+from monitor.partition import Partition
+from monitor.recovery import PerturbationBudget, Reconstructor
+
+Mode = Literal["unguarded", "halt", "recover"]
+MODES: tuple[Mode, ...] = ("unguarded", "halt", "recover")
+
+
+@dataclass
+class EpisodeLog:
+    """One guarded episode: what happened, and how far the estimates were from the truth."""
+
+    episode_return: float = 0.0
+    steps: int = 0
+    attacked: int = 0
+    halted: bool = False
+    #: Alarms (steps whose verdict flagged the stream).
+    alarms: int = 0
+    #: Steps the agent acted on a reconstruction instead of the observation.
+    reconstructed: int = 0
+    #: Halts because the forward model's members disagreed past the bound.
+    unsafe_halts: int = 0
+    #: Largest |estimate - true| (L-inf) over the reconstructed steps.
+    max_error: float = 0.0
+    #: The longest run of open-loop (projected) estimates.
+    longest_open_loop: int = 0
+    #: Actions that differed from the ones the agent would take on the true state.
+    wrong_actions: int = 0
+
+
+@dataclass
+class ModeRun:
+    episodes: list[EpisodeLog] = field(default_factory=list)
+
+    @property
+    def returns(self) -> list[float]:
+        return [e.episode_return for e in self.episodes]
+
+    def mean(self, name: str) -> float:
+        return float(np.mean([getattr(e, name) for e in self.episodes]))
+
+
+def guarded_run(domain: str, strategy: Any, victim: Any, detector: Detector | None,
+                reconstructor: Reconstructor | None, mode: Mode, episodes: int,
+                seed: int) -> ModeRun:
+    """`episodes` episodes of `victim` under `strategy`, guarded as `mode` says."""
+    from simulators.attacks.wrappers import AttackedEnv
+    from simulators.domains import make_env
+
+    if mode != "unguarded" and detector is None:
+        raise ValueError(f"mode {mode} needs a detector")
+    if mode == "recover" and reconstructor is None:
+        raise ValueError("mode recover needs a reconstructor")
+    layout = detector.partition.layout if detector is not None else None
+    stream = detector.stream() if detector is not None else None
+    env = AttackedEnv(make_env(domain, seed=seed), strategy, victim)
+    out = ModeRun()
+    try:
+        for episode in range(episodes):
+            obs, info = env.reset()
+            log = EpisodeLog()
+            acted = np.asarray(obs, dtype=np.float64)
+            if stream is not None:
+                stream.reset(episode)
+            if reconstructor is not None and mode == "recover":
+                reconstructor.reset(obs)
+            open_loop = 0
+            terminated = truncated = False
+            while not (terminated or truncated):
+                log.attacked += int(info["attack"].attacked)
+                action = victim.act(acted)
+                log.wrong_actions += int(action != victim.act(info["obs_true"]))
+                prev = np.asarray(obs, dtype=np.float64)
+                obs, reward, terminated, truncated, info = env.step(action)
+                log.episode_return += info["reward_true"]
+                log.steps += 1
+                acted = np.asarray(obs, dtype=np.float64)
+                if mode == "unguarded" or stream is None or layout is None:
+                    continue
+                verdict = stream.score_one(layout.row(prev.tolist(), int(action),
+                                                      acted.tolist(), float(reward)))
+                log.alarms += int(verdict.alarm)
+                if mode == "halt":
+                    if verdict.alarm and not (terminated or truncated):
+                        log.halted = True
+                        break
+                    continue
+                assert reconstructor is not None
+                rec = reconstructor.step(int(action), acted, verdict.alarm)
+                if rec.source != "observed":
+                    log.reconstructed += 1
+                    log.max_error = max(log.max_error, float(np.abs(
+                        rec.estimate - info["obs_true"]).max()))
+                open_loop = open_loop + 1 if rec.source == "projected" else 0
+                log.longest_open_loop = max(log.longest_open_loop, open_loop)
+                if not rec.safe and not (terminated or truncated):
+                    log.halted = True
+                    log.unsafe_halts += 1
+                    break
+                acted = rec.estimate
+            out.episodes.append(log)
+    finally:
+        env.close()
+    return out
+
+
+#: The judged bar: the recovered return loses at most this share of the clean return's size.
+BAR = 0.1
+
+
+def meets_bar(recovered: float, clean: float) -> bool:
+    """Recovered >= 90% of clean, read on returns of either sign: at most `BAR` x |clean|
+    below clean (MountainCar's and Acrobot's returns are negative: a cost per step)."""
+    return recovered >= clean - BAR * abs(clean)
+
+
+def recovery_record(domain: str, attack: str, clean: ModeRun, clean_recover: ModeRun,
+                    runs: dict[Mode, ModeRun]) -> dict[str, Any]:
+    """One table record: the four returns, halts, reconstructions, the estimates' errors."""
+    rec, halt, ung = runs["recover"], runs["halt"], runs["unguarded"]
+    clean_ret = float(np.mean(clean.returns))
+    recovered = float(np.mean(rec.returns))
+    return {
+        "domain": domain,
+        "attack": attack,
+        "episodes": len(rec.episodes),
+        "clean_return": round(clean_ret, 3),
+        "clean_recover_return": round(float(np.mean(clean_recover.returns)), 3),
+        "clean_identical": clean.returns == clean_recover.returns,
+        "clean_reconstructed_steps": round(clean_recover.mean("reconstructed"), 3),
+        "unguarded_return": round(float(np.mean(ung.returns)), 3),
+        "halted_return": round(float(np.mean(halt.returns)), 3),
+        "recovered_return": round(recovered, 3),
+        "meets_bar": meets_bar(recovered, clean_ret),
+        "halts_per_episode": round(float(np.mean([e.halted for e in halt.episodes])), 3),
+        "recover_halts_per_episode": round(float(np.mean([e.halted for e in rec.episodes])), 3),
+        "attacked_steps": round(rec.mean("attacked"), 2),
+        "reconstructed_steps": round(rec.mean("reconstructed"), 2),
+        "steps": round(rec.mean("steps"), 2),
+        "max_error": round(float(np.max([e.max_error for e in rec.episodes])), 5),
+        "longest_open_loop": int(np.max([e.longest_open_loop for e in rec.episodes])),
+        "wrong_action_fraction": round(sum(e.wrong_actions for e in rec.episodes)
+                                       / max(sum(e.steps for e in rec.episodes), 1), 4),
+        "per_episode": [
+            {"clean": c.episode_return, "recovered": r.episode_return, "attacked": r.attacked,
+             "reconstructed": r.reconstructed, "longest_open_loop": r.longest_open_loop,
+             "halted": r.halted}
+            for c, r in zip(clean.episodes, rec.episodes, strict=True)
+        ],
+    }
+
+
+def recovery_table(domains: list[str], attacks: list[str], episodes: int, seed: int,
+                   partitions: Callable[[str], Partition],
+                   progress: Callable[[dict[str, Any]], None] | None = None
+                   ) -> list[dict[str, Any]]:
+    """Records (see `recovery_record`), one per domain and attack."""
+    from simulators.attacks.base import make_attack
+    from simulators.attacks.factory import threat_budget
+    from simulators.victims import load_victim
+
+    records: list[dict[str, Any]] = []
+    for domain in domains:
+        victim = load_victim(domain)
+        partition = partitions(domain)
+        detector = Detector(partition)
+        budget = PerturbationBudget(**threat_budget(domain))
+        recon = Reconstructor.from_partition(partition, budget)
+
+        def cell(attack: str, mode: Mode, d: str = domain, v: Any = victim,
+                 det: Detector = detector, r: Reconstructor = recon) -> ModeRun:
+            strategy = make_attack(attack, d, seed=seed, victim=v)
+            return guarded_run(d, strategy, v, det, r, mode, episodes, seed)
+
+        clean = cell("none", "unguarded")
+        clean_recover = cell("none", "recover")
+        for attack in attacks:
+            if attack in ("fgsm", "pgd") and domain == "grid":
+                continue  # tabular victim: no gradient
+            runs = {mode: cell(attack, mode) for mode in MODES}
+            records.append(recovery_record(domain, attack, clean, clean_recover, runs))
+            if progress is not None:
+                progress(records[-1])
+    return records
+
