@@ -43,9 +43,9 @@ from monitor.scores import DynamicsScore
 __all__ = [
     "DEFAULT_MAX_SPREAD",
     "PerturbationBudget",
+    "Reconstructor",
     "RecoveryError",
     "RecoveryStep",
-    "Reconstructor",
 ]
 
 #: The members' disagreement (standard deviation, in clean residual units, largest dimension)

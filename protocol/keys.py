@@ -115,6 +115,10 @@ class Keys:
         """A liveliness token naming one of several nodes sharing a wildcard's runs."""
         return self._key("member", node, member_id)
 
+    def recovery(self, node: NodeName | Literal["*"]) -> str:
+        """What a node's agent acted on instead of a flagged observation (`Recovery`)."""
+        return self._key("recovery", node)
+
     def state(self, node: NodeName | Literal["*"]) -> str:
         """A node's fail-safe state (`NodeState`), e.g. the victim going unguarded."""
         return self._key("state", node)

@@ -189,6 +189,37 @@ class Alarm(_Message):
     digest: Digest | None = None
 
 
+class Recovery(_Message):
+    """What the agent acted on instead of an observation the monitor flagged (a reconstructed
+    state, `monitor.recovery`), or that it halted because the reconstruction was not safe."""
+
+    kind: Literal["recovery"] = "recovery"
+    episode: Count
+    step: Count
+    global_step: Count
+    observed: Vector
+    estimate: Vector
+    #: How the estimate was reached: a candidate of the budget, or the prediction projected
+    #: onto the budget's box.
+    source: Literal["candidate", "projected"]
+    #: The forward model's members' disagreement (std in clean residual units).
+    spread: Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+    #: Steps since the estimate was last anchored (observed, or a candidate).
+    open_loop: Count
+    #: True: the spread was past the safe bound, and the agent halted instead.
+    halted: StrictBool = False
+    lane: Count | None = None
+    session: SessionId | None = None
+
+    @model_validator(mode="after")
+    def _states_match(self) -> Recovery:
+        if len(self.observed) != len(self.estimate):
+            msg = (f"observed has {len(self.observed)} components but estimate has "
+                   f"{len(self.estimate)}")
+            raise ValueError(msg)
+        return self
+
+
 class Control(_Message):
     """A command to a node: halt / resume the agent, switch the attack, stop the run."""
 
@@ -444,6 +475,7 @@ Message = (
     | Score
     | Alarm
     | Control
+    | Recovery
     | EpisodeEnd
     | ErrorReport
     | NodeState
@@ -461,6 +493,7 @@ MESSAGE_TYPES: dict[str, type[_Message]] = {
         Score,
         Alarm,
         Control,
+        Recovery,
         EpisodeEnd,
         ErrorReport,
         NodeState,

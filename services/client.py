@@ -28,11 +28,13 @@ import gymnasium as gym
 import numpy as np
 import zenoh
 
+from monitor.recovery import PerturbationBudget, Reconstructor, RecoveryStep
 from protocol import (
     EpisodeStart,
     ErrorReport,
     Keys,
     ProtocolError,
+    Recovery,
     RlguardError,
     Score,
     ScoreBlock,
@@ -41,11 +43,15 @@ from protocol import (
     decode,
 )
 from services.bus import Bus
+from services.recovery import domain_of, reconstructor_for, recovery_message
 from services.settings import GuardSettings
 from simulators.spaces import SPACES_KEY, action_value, check_spaces, flat_observation
 
 log = logging.getLogger(__name__)
-OnAlarm = Literal["truncate", "raise", "warn"]
+#: What an alarm does: end the episode, raise `AttackDetected`, only warn, or act on a
+#: reconstructed observation while the monitor flags the stream (`monitor.recovery`).
+OnAlarm = Literal["truncate", "raise", "warn", "recover"]
+ON_ALARM: tuple[OnAlarm, ...] = ("truncate", "raise", "warn", "recover")
 _POLL_S = 0.02
 
 
@@ -169,6 +175,7 @@ class Guard:
                 msg = (f"no monitor for run {self.settings.run_id!r} within {wait_s} s "
                        f"(start one: rlguard node monitor --partition P)")
                 raise GuardError(msg)
+            bus.prepare(self.keys.recovery("agent"))
             bus.announce(self.settings.run_id, "agent")
         except BaseException:
             self._close_bus(bus)
@@ -258,6 +265,10 @@ class Guard:
             self.lane_step[lane] += 1
         self.global_step += len(lanes)
         return global_steps
+
+    def publish_recovery(self, message: Recovery) -> None:
+        """Say what the agent acted on instead of a flagged observation (or that it halted)."""
+        self._bus().publish(self.keys.recovery("agent"), message)
 
     # -- verdicts ----------------------------------------------------------------------------
     def _take(self, timeout_s: float) -> None:
@@ -355,34 +366,91 @@ def check_partition_spaces(partition: str | Path, env: Any) -> None:
     check_spaces(recorded, env, f"partition {partition}")
 
 
+def _check_on_alarm(on_alarm: str, gate: bool, partition: str | Path | None,
+                    observation_space: gym.Space[Any]) -> None:
+    if on_alarm not in ON_ALARM:
+        msg = f"on_alarm must be one of {', '.join(ON_ALARM)}, got {on_alarm!r}"
+        raise GuardError(msg)
+    if on_alarm != "recover":
+        return
+    if not gate:
+        raise GuardError("on_alarm='recover' needs gate=True: it acts on each step's verdict")
+    if partition is None:
+        raise GuardError("on_alarm='recover' needs partition=: the monitor's partition file, "
+                         "whose forward model reconstructs the flagged observations")
+    if not isinstance(observation_space, gym.spaces.Box):
+        raise GuardError("on_alarm='recover' needs a Box observation space")
+
+
+def _recoverer(on_alarm: str, partition: str | Path | None, budget: PerturbationBudget | None,
+               env_id: str) -> tuple[Reconstructor | None, str]:
+    """The reconstruction `on_alarm` asks for (None for the others), and its partition's id."""
+    if on_alarm != "recover" or partition is None:
+        return None, ""
+    from monitor.partition import Partition
+
+    try:
+        loaded = Partition.load(partition)
+        return reconstructor_for(loaded, budget, domain_of(env_id)), loaded.partition_id
+    except RlguardError as exc:
+        raise GuardError(str(exc)) from exc
+
+
+def _acted_observation(space: gym.spaces.Box, step: RecoveryStep) -> Any:
+    """The estimate as the env's observation (its shape and dtype)."""
+    return np.asarray(step.estimate, dtype=space.dtype).reshape(space.shape)
+
+
+def _check_scorer(score: Score, partition_id: str) -> None:
+    """The forward model reconstructing must be the one of the partition judging."""
+    if score.partition_id != partition_id:
+        msg = (f"the monitor serves partition {score.partition_id}, the reconstruction was "
+               f"given {partition_id}: recover with the monitor's own partition file")
+        raise GuardError(msg)
+
+
+def _recovery_report(step: RecoveryStep) -> dict[str, Any]:
+    return {"source": step.source, "spread": step.spread, "open_loop": step.open_loop,
+            "safe": step.safe, "estimate": step.estimate.tolist()}
+
+
 class MonitoredEnv(gym.Wrapper):
     """Any Box/Discrete-observation env with a Discrete or Box action, guarded by the monitor.
 
     `info["rlguard"]` of every step holds the score's fields (distance, threshold, alarm,
     rule, nearest cluster, ...) and `monitor_lost`. With `partition`, the env's spaces are
     checked against those the partition was fitted on before anything is published.
+
+    `on_alarm="recover"` (with the monitor's `partition` file, and `budget`, the perturbation
+    budget, unless the env is one of rlguard's domains): while the monitor flags the stream the
+    agent is given a reconstructed observation (`monitor.recovery`; `info["rlguard"]
+    ["recovery"]` says how it was reached, and a `Recovery` goes on `recovery/agent`), and the
+    observation itself again once the evidence clears; where the forward model's members
+    disagree past the safe bound it truncates, as `truncate` would. An episode the monitor
+    never flags is the unguarded one, bit for bit. `on_alarm=None` takes the settings' value.
     """
 
     def __init__(self, env: gym.Env[Any, Any], *, run_id: str | None = None,
-                 connect: list[str] | None = None, on_alarm: OnAlarm = "truncate",
+                 connect: list[str] | None = None, on_alarm: OnAlarm | None = None,
                  gate: bool = True, partition: str | Path | None = None,
-                 guard: Guard | None = None, **options: Any) -> None:
+                 guard: Guard | None = None, budget: PerturbationBudget | None = None,
+                 **options: Any) -> None:
         super().__init__(env)
-        if on_alarm not in ("truncate", "raise", "warn"):
-            msg = f"on_alarm must be truncate, raise or warn, got {on_alarm!r}"
-            raise GuardError(msg)
         if partition is not None:
             check_partition_spaces(partition, env)
         flat_observation(env.observation_space, env.observation_space.sample())
         action_value(env.action_space, env.action_space.sample())
-        self.on_alarm = on_alarm
         self.gate = gate
+        self._domain = env.spec.id if env.spec is not None else type(env.unwrapped).__name__
         self._owns_guard = guard is None  # a guard the caller gave stays the caller's to close
         self.guard = guard or Guard(run_id=run_id, connect=connect, **options)
+        self.on_alarm: OnAlarm = on_alarm or self.guard.settings.on_alarm
+        _check_on_alarm(self.on_alarm, gate, partition, env.observation_space)
+        self.reconstructor, self._partition_id = _recoverer(self.on_alarm, partition, budget,
+                                                            self._domain)
         self.guard.open()
         self._obs: list[float] = []
         self._alarmed = False
-        self._domain = env.spec.id if env.spec is not None else type(env.unwrapped).__name__
 
     def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
@@ -390,14 +458,16 @@ class MonitoredEnv(gym.Wrapper):
         self.guard.poll()  # scores of the last episode are of no use any more
         self._obs = flat_observation(self.observation_space, obs).tolist()
         self._alarmed = False
+        if self.reconstructor is not None:
+            self.reconstructor.reset(self._obs)
         info["rlguard"] = {"episode": self.guard.start_episode(self._obs, self._domain)}
         return obs, info
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(action)
         s_next = flat_observation(self.observation_space, obs).tolist()
-        global_step = self.guard.publish(self._obs, action_value(self.action_space, action),
-                                         s_next, float(reward), bool(terminated),
+        a = action_value(self.action_space, action)
+        global_step = self.guard.publish(self._obs, a, s_next, float(reward), bool(terminated),
                                          bool(truncated))
         self._obs = s_next
         if self.gate:
@@ -409,7 +479,24 @@ class MonitoredEnv(gym.Wrapper):
         info["rlguard"], alarm = _report(scores, self.guard.episode, global_step, lost)
         if lost and self.guard.monitor_loss_halts(global_step):
             truncated = True
-        if alarm is not None and not self._alarmed:
+        if self.reconstructor is not None:
+            flagged = bool(scores) and scores[-1].alarm
+            if scores:
+                _check_scorer(scores[-1], self._partition_id)
+            rec = self.reconstructor.step(a, s_next, flagged)
+            if rec.source != "observed":
+                self.guard.publish_recovery(recovery_message(
+                    self.guard.settings.run_id, rec, np.asarray(s_next),
+                    episode=self.guard.episode, step_index=self.guard.step - 1,
+                    global_step=global_step, session=self.guard.session))
+                info["rlguard"]["recovery"] = _recovery_report(rec)
+                if rec.safe:
+                    obs = _acted_observation(self.observation_space, rec)
+                else:
+                    log.warning("guard: the reconstruction is not safe at step %d (spread "
+                                "%.3g): halting the episode", global_step, rec.spread)
+                    truncated = True
+        elif alarm is not None and not self._alarmed:
             self._alarmed = True
             truncated = _alarm_truncates(self.on_alarm, alarm) or truncated
         return obs, reward, terminated, truncated, info

@@ -273,8 +273,24 @@ class VictimNodeSettings(_NodeSettings):
     #: suspends the agent (and pauses the env) until one is back; `continue` acts unguarded and
     #: says so loudly once per episode.
     on_monitor_loss: Literal["halt", "continue"] = "halt"
+    #: What an alarm does: `halt` the episode; `recover`: act on a reconstructed observation
+    #: while the monitor flags the stream (needs `partition`, the monitor's file, for its
+    #: forward model; halts where the reconstruction is not safe); `continue`: act on the
+    #: observation regardless (an experiment's baseline, logged).
+    on_alarm: Literal["halt", "recover", "continue"] = "halt"
+    #: The monitor's partition file, whose forward model reconstructs (`on_alarm=recover`).
+    partition: Path | None = None
     #: The partition whose verdicts are trusted; None: the first monitor seen alive pins it.
     expected_partition_id: Annotated[str, Field(pattern=r"^[0-9a-f]{12}$")] | None = None
+
+
+    @model_validator(mode="after")
+    def _recovery_has_a_model(self) -> VictimNodeSettings:
+        if self.on_alarm == "recover" and self.partition is None:
+            raise ValueError("on_alarm recover needs partition: the monitor's partition file")
+        if self.on_alarm == "recover" and not self.gate_on_monitor:
+            raise ValueError("on_alarm recover needs gate_on_monitor: it acts on each verdict")
+        return self
 
 
 class MonitorNodeSettings(_NodeSettings):
@@ -313,6 +329,9 @@ class GuardSettings(_LayeredSettings):
     #: A lost monitor (no score in time, or its liveliness token gone): end the episode
     #: (`halt`) or go on unguarded (`continue`), flagged in the step's info either way.
     on_monitor_loss: Literal["halt", "continue"] = "halt"
+    #: What an alarm does to a `MonitoredEnv` that does not say: end the episode (`truncate`),
+    #: raise, warn, or act on a reconstruction while the stream is flagged (`recover`).
+    on_alarm: Literal["truncate", "raise", "warn", "recover"] = "truncate"
     #: This agent's policy (a checkpoint's sha256, or a name you give each version), declared
     #: in every episode start: a monitor serving a partition fitted on other policies says so
     #: in the run's first score (`info["rlguard"]["warning"]`).

@@ -108,7 +108,8 @@ _FIELDS: dict[str, tuple[str, ...]] = {
     "env": ("domain", "episodes", "seed", "await_nodes", "await_timeout_s", "action_timeout_s"),
     "proxy": ("domain", "attack", "seed", "attack_from_episode", "victim_checkpoint"),
     "victim": ("domain", "checkpoint", "gate_on_monitor", "monitor_timeout_s",
-               "on_monitor_timeout", "on_monitor_loss", "expected_partition_id"),
+               "on_monitor_timeout", "on_monitor_loss", "expected_partition_id", "on_alarm",
+               "partition"),
     "monitor": ("partition", "detector", "max_runs"),
 }
 _CLASSES: dict[str, type[Any]] = {"env": EnvNodeSettings, "proxy": ProxyNodeSettings,
@@ -166,6 +167,14 @@ def register(subparsers: Any) -> None:
                         help="no monitor of the trusted partition alive: suspend the agent and"
                         " pause the env until one is back (halt), or act unguarded (continue) "
                         + default_help(v, "on_monitor_loss"))
+    victim.add_argument("--on-alarm", choices=["halt", "recover", "continue"],
+                        help="an alarm halts the episode; recover: act on a reconstructed"
+                        " observation while the monitor flags the stream (needs --partition);"
+                        " continue: act on the observation anyway "
+                        + default_help(v, "on_alarm"))
+    victim.add_argument("--partition", type=Path,
+                        help="the monitor's partition file, whose forward model reconstructs"
+                        " under --on-alarm recover")
     victim.add_argument("--expected-partition-id",
                         help="trust only verdicts of this partition (default: the first"
                         " monitor seen alive pins it)")

@@ -1,4 +1,7 @@
-"""The victim agent: acts on perceived observations; on an alarm it stops and halts the episode.
+"""The victim agent: acts on perceived observations; on an alarm it stops and halts the episode
+(`on_alarm=halt`), or acts on a reconstruction while the stream is flagged (`recover`: the
+forward model of the monitor's partition file, `monitor.recovery`; each such step is published
+as a `Recovery` on `recovery/victim`), or acts on the observation anyway (`continue`).
 
 With `gate_on_monitor`, the victim acts on a transition's s' only after the monitor has scored
 that transition: the monitor is inside the loop, and an alarm stops the very next action.
@@ -33,6 +36,7 @@ from protocol import (
 from protocol.codec import decode_as
 from services.bus import Bus, Delivery
 from services.nodes.base import Node, decode_stream
+from services.recovery import reconstructor_for, recovery_message
 from services.settings import VictimNodeSettings
 from simulators.domains import get_domain
 from simulators.victims import load_victim
@@ -48,6 +52,9 @@ class _PendingStep:
     deadline: float
     #: The session of the transition waited on: only a score echoing it is its verdict.
     session: str | None
+    #: The transition's action and global step (what the reconstruction steps with).
+    action: int | list[float] = 0
+    global_step: int = 0
 
 
 class VictimNode(Node):
@@ -71,13 +78,27 @@ class VictimNode(Node):
         self.early_scores: dict[tuple[int, str | None], Score] = {}
         #: The partition whose verdicts are trusted (pinned by the first monitor if not set).
         self.trusted_partition = settings.expected_partition_id
+        #: `on_alarm=recover`: the reconstruction, with the forward model of the monitor's
+        #: partition file, whose verdicts alone are then trusted.
+        self.reconstructor = None
+        self.recovered_steps = 0
+        if settings.on_alarm == "recover" and settings.partition is not None:
+            from monitor.partition import Partition
+
+            partition = Partition.load(settings.partition)
+            if self.trusted_partition not in (None, partition.partition_id):
+                msg = (f"--partition {settings.partition} is {partition.partition_id}, not the "
+                       f"expected partition {self.trusted_partition}")
+                raise ProtocolError(msg)
+            self.trusted_partition = partition.partition_id
+            self.reconstructor = reconstructor_for(partition, None, settings.domain)
         self.monitors: set[str] = set()  # liveliness keys of the trusted monitors alive now
         self.env_paused = False  # this victim paused the env when its monitor went
         self.rejected_verdicts = 0
         self.foreign_scores = 0  # scores of another session of this run id: not verdicts
         self.warned_episode = -1  # the last episode logged as acting unguarded
         bus.prepare(self.keys.action, self.keys.control("env"), self.keys.state(self.name),
-                    self.keys.error(self.name))
+                    self.keys.error(self.name), self.keys.recovery(self.name))
         bus.subscribe(self.keys.perceived_stream, "stream")
         bus.subscribe(self.keys.score, "score")
         bus.subscribe(self.keys.alarm, "alarm")
@@ -99,6 +120,8 @@ class VictimNode(Node):
         if self.foreign_scores:
             log.info("victim: ignored %d scores of earlier sessions of run %s",
                      self.foreign_scores, self.run_id)
+        if self.recovered_steps:
+            log.info("victim: acted on %d reconstructed observations", self.recovered_steps)
 
     def _acting(self) -> bool:
         if self.suspended:
@@ -127,7 +150,7 @@ class VictimNode(Node):
             case "alarm":
                 alarm = decode_as(delivery.payload, Alarm)
                 self._check_verdict(alarm.partition_id)
-                if alarm.episode == self.episode:
+                if alarm.episode == self.episode and self.settings.on_alarm == "halt":
                     value = alarm.distance if alarm.statistic is None else alarm.statistic
                     self._halt(f"alarm at step {alarm.step}: {value:.4g} "
                                f"> {alarm.threshold:.4g} ({alarm.rule})")
@@ -222,7 +245,10 @@ class VictimNode(Node):
                              if key[0] >= start.global_step}
         if not self.guarded:
             self._warn_unguarded(start.episode)
-        self._act(start.episode, 0, np.asarray(start.observation, dtype=np.float64))
+        observation = np.asarray(start.observation, dtype=np.float64)
+        if self.reconstructor is not None:
+            self.reconstructor.reset(observation)
+        self._act(start.episode, 0, observation)
 
     def _on_transition(self, transition: Transition) -> None:
         if transition.episode != self.episode or self.halted or not self._acting():
@@ -231,7 +257,8 @@ class VictimNode(Node):
             return  # the env ends the episode; nothing to act on
         observation = np.asarray(transition.s_next, dtype=np.float64)
         if not self.settings.gate_on_monitor or not self.guarded:
-            self._act(transition.episode, transition.step + 1, observation)
+            self._act_observed(transition.episode, transition.step + 1, observation,
+                               transition.a)
             return
         pending = _PendingStep(
             transition.episode,
@@ -239,6 +266,8 @@ class VictimNode(Node):
             observation,
             time.monotonic() + self.settings.monitor_timeout_s,
             transition.session,
+            transition.a,
+            transition.global_step,
         )
         score = self.early_scores.pop((transition.global_step, transition.session), None)
         if score is None:
@@ -261,12 +290,40 @@ class VictimNode(Node):
     def _resolve(self, pending: _PendingStep, score: Score) -> None:
         if self.halted or pending.episode != self.episode:
             return
-        if score.alarm:
-            value = score.distance if score.statistic is None else score.statistic
-            self._halt(f"score at step {score.step}: {value:.4g} "
-                       f"> {score.threshold:.4g} ({score.rule})")
-        else:
+        if not score.alarm:
+            self._act_observed(pending.episode, pending.next_step, pending.observation,
+                               pending.action)
+            return
+        value = score.distance if score.statistic is None else score.statistic
+        why = f"score at step {score.step}: {value:.4g} > {score.threshold:.4g} ({score.rule})"
+        if self.settings.on_alarm == "continue":
+            log.info("victim: %s; acting on the observation (--on-alarm continue)", why)
             self._act(pending.episode, pending.next_step, pending.observation)
+        elif self.reconstructor is not None:
+            self._act_recovered(pending, why)
+        else:
+            self._halt(why)
+
+    def _act_observed(self, episode: int, step: int, observation: np.ndarray,
+                      action: int | list[float]) -> None:
+        """Act on the observation as it came (the reconstruction follows it unflagged)."""
+        if self.reconstructor is not None:
+            self.reconstructor.step(action, observation, False)
+        self._act(episode, step, observation)
+
+    def _act_recovered(self, pending: _PendingStep, why: str) -> None:
+        """Act on the reconstruction of a flagged observation, or halt where it is not safe."""
+        assert self.reconstructor is not None
+        rec = self.reconstructor.step(pending.action, pending.observation, True)
+        self.publish(self.keys.recovery(self.name), recovery_message(
+            self.run_id, rec, pending.observation, episode=pending.episode,
+            step_index=pending.next_step - 1, global_step=pending.global_step,
+            session=pending.session))
+        if not rec.safe:
+            self._halt(f"{why}; the reconstruction is not safe (spread {rec.spread:.3g})")
+            return
+        self.recovered_steps += 1
+        self._act(pending.episode, pending.next_step, rec.estimate)
 
     def _halt(self, reason: str) -> None:
         if self.halted:
@@ -301,7 +358,8 @@ class VictimNode(Node):
             if pending is None:
                 break  # a halt below cleared the rest
             if self.settings.on_monitor_timeout == "act":
-                self._act(pending.episode, pending.next_step, pending.observation)
+                self._act_observed(pending.episode, pending.next_step, pending.observation,
+                                   pending.action)
             else:
                 self._halt(f"no score for step {global_step} within "
                            f"{self.settings.monitor_timeout_s} s")

@@ -23,6 +23,7 @@ from protocol import (
     Keys,
     NodeState,
     ProtocolError,
+    Recovery,
     Score,
     ScoreBlock,
     Transition,
@@ -100,6 +101,16 @@ def transitions(draw: st.DrawFn) -> Transition:
         truncated=draw(st.booleans()),
         timestamp=draw(finite),
     )
+
+
+@st.composite
+def recoveries(draw: st.DrawFn) -> Recovery:
+    observed, estimate = draw(vectors_pair())
+    return Recovery(run_id=draw(run_ids), episode=draw(counts), step=draw(counts),
+                    global_step=draw(counts), observed=observed, estimate=estimate,
+                    source=draw(st.sampled_from(["candidate", "projected"])),
+                    spread=draw(st.floats(0.0, 1e6)), open_loop=draw(counts),
+                    halted=draw(st.booleans()), lane=draw(st.none() | counts))
 
 
 STRATEGIES: dict[str, st.SearchStrategy[object]] = {
@@ -193,6 +204,7 @@ STRATEGIES: dict[str, st.SearchStrategy[object]] = {
         ),
     "transition_block": transition_blocks(),
     "score_block": score_blocks(),
+    "recovery": recoveries(),
 }
 messages = st.one_of(*STRATEGIES.values())
 
