@@ -1,0 +1,121 @@
+"""`monitor.recovery`: the reconstruction with a shipped partition's forward model, on real
+episodes of the shipped victims under real attacks."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from monitor.partition import Partition
+from monitor.recovery import PerturbationBudget, Reconstructor, RecoveryError
+from monitor.scores import DynamicsScore
+from simulators.attacks import make_attack
+from simulators.attacks.factory import threat_budget
+from simulators.attacks.wrappers import AttackedEnv
+from simulators.domains import make_env
+from simulators.victims import load_victim
+
+SHIPPED = Path(__file__).resolve().parents[2] / "monitor" / "partitions"
+SEED = 20_000
+
+
+def _reconstructor(domain: str) -> Reconstructor:
+    partition = Partition.load(SHIPPED / f"{domain}.npz")
+    return Reconstructor.from_partition(partition, PerturbationBudget(**threat_budget(domain)))
+
+
+def _run(domain: str, attack: str, rec: Reconstructor, flag: bool) -> tuple[list[float],
+                                                                             list[float]]:
+    """One episode, every transition flagged (`flag`) or none; the agent acts on the
+    estimates. The L-inf errors of the estimates and of the observations, per step."""
+    victim = load_victim(domain)
+    env = AttackedEnv(make_env(domain, seed=SEED),
+                      make_attack(attack, domain, seed=SEED, victim=victim), victim)
+    obs, info = env.reset()
+    rec.reset(obs)
+    acted = np.asarray(obs, dtype=np.float64)
+    est_err, obs_err = [], []
+    done = False
+    while not done:
+        action = victim.act(acted)
+        obs, _, terminated, truncated, info = env.step(action)
+        step = rec.step(action, obs, flag)
+        est_err.append(float(np.abs(step.estimate - info["obs_true"]).max()))
+        obs_err.append(float(np.abs(np.asarray(obs) - info["obs_true"]).max()))
+        acted = step.estimate
+        done = terminated or truncated
+    return est_err, obs_err
+
+
+@pytest.mark.parametrize("domain", ["cartpole", "mountaincar"])
+def test_uniform_attack_is_undone(domain: str) -> None:
+    """Every step perturbed by a vector of the set: the estimate is the true state (up to the
+    model's residual), while the observation is off by the vector."""
+    est_err, obs_err = _run(domain, "uniform", _reconstructor(domain), flag=True)
+    vectors = np.abs(PerturbationBudget(**threat_budget(domain)).vectors).max(axis=1)
+    assert min(obs_err) >= vectors.min() - 1e-6  # the attack did perturb every step
+    assert np.mean(est_err) < 0.05 * np.mean(obs_err)
+    assert max(est_err) < 0.5 * np.median(obs_err)
+
+
+def test_unflagged_steps_are_the_observation_itself() -> None:
+    rec = _reconstructor("cartpole")
+    rec.reset([0.01, 0.0, 0.02, 0.0])
+    obs = np.array([0.3, -0.2, 0.1, 0.4], dtype=np.float32)
+    step = rec.step(1, obs, False)
+    assert step.source == "observed" and step.safe and step.open_loop == 0
+    assert np.array_equal(step.estimate, obs.astype(np.float64))
+
+
+def test_estimate_stays_within_the_budget_of_the_observation() -> None:
+    """However far the prediction, the estimate is a point the true state may be at."""
+    rec = _reconstructor("cartpole")
+    budget = rec.budget
+    rec.reset([0.0, 0.0, 0.0, 0.0])
+    far = np.array([2.0, 1.5, -0.2, 1.0])  # nowhere near what one step from 0 gives
+    step = rec.step(0, far, True)
+    assert (np.abs(step.estimate - far) <= budget.radius + 1e-12).all()
+
+
+def test_members_disagreeing_past_the_bound_is_not_safe() -> None:
+    """Two members that part: the spread is reported and past `max_spread` the step is not
+    safe (the caller halts); with one member there is no spread."""
+    partition = Partition.load(SHIPPED / "mountaincar.npz")
+    model = partition.score_models["dynamics"]
+    assert isinstance(model, DynamicsScore)
+    weights = [np.stack([w[0], w[0]]) for w in model.weights]
+    biases = [np.stack([b[0, 0], b[0, 0]]) for b in model.biases]
+    biases[-1][1] += 50.0  # the second member predicts far off
+    two = replace(model, weights=weights, biases=biases)
+    budget = PerturbationBudget(**threat_budget("mountaincar"))
+    rec = Reconstructor(two, budget, max_spread=10.0)
+    rec.reset([-0.5, 0.0])
+    step = rec.step(1, [-0.5, 0.001], True)
+    assert step.spread > 10.0 and not step.safe
+    one = Reconstructor(model, budget, max_spread=10.0)
+    one.reset([-0.5, 0.0])
+    step = one.step(1, [-0.5, 0.001], True)
+    assert step.spread == 0.0 and step.safe
+
+
+def test_bad_input_is_refused_with_a_reason() -> None:
+    rec = _reconstructor("cartpole")
+    with pytest.raises(RecoveryError, match="reset"):
+        rec.step(0, [0.0] * 4, True)
+    rec.reset([0.0] * 4)
+    with pytest.raises(RecoveryError, match="4 finite"):
+        rec.step(0, [0.0, np.nan, 0.0, 0.0], True)
+    with pytest.raises(RecoveryError, match="action"):
+        rec.step([0.0, 1.0], [0.0] * 4, True)
+    with pytest.raises(RecoveryError, match="state components"):
+        Reconstructor(rec.model, PerturbationBudget(np.zeros((1, 2)), np.zeros(2)))
+    with pytest.raises(RecoveryError, match="radii"):
+        PerturbationBudget(np.zeros((0, 2)), [-1.0, 0.0])
+    shipped = Partition.load(SHIPPED / "cartpole.npz")
+    models = {k: v for k, v in shipped.score_models.items() if k != "dynamics"}
+    centroid_only = replace(shipped, score_models=models)
+    with pytest.raises(RecoveryError, match="no forward model"):
+        Reconstructor.from_partition(centroid_only, rec.budget)
