@@ -15,6 +15,7 @@ __all__ = [
     "plot_detector_stream",
     "plot_elbow",
     "plot_gamma",
+    "plot_recovery",
     "plot_roc",
     "simple_moving_average",
 ]
@@ -166,3 +167,23 @@ def _shade(ax: Any, steps: NDArray[np.int64], attacked: NDArray[np.bool_]) -> No
     for i, (lo, hi) in enumerate(zip(edges[::2], edges[1::2], strict=True)):
         ax.axvspan(steps[lo] - 0.5, steps[hi - 1] + 0.5, color="0.85", lw=0,
                    label="attacked steps" if i == 0 else None)
+
+
+def plot_recovery(records: Sequence[Mapping[str, Any]], path: Path) -> Path:
+    """Per domain, each attacked episode's recovered return minus its paired clean return
+    against the steps it was attacked (one colour an attack): where the reconstruction stops
+    keeping up, the points fall below 0."""
+    plt = _pyplot()
+    domains = list(dict.fromkeys(str(r["domain"]) for r in records))
+    fig, axes = plt.subplots(1, len(domains), figsize=(4.2 * len(domains), 3.6), squeeze=False)
+    for ax, domain in zip(axes[0], domains, strict=True):
+        for rec in (r for r in records if r["domain"] == domain):
+            eps = rec["per_episode"]
+            ax.scatter([e["attacked"] for e in eps], [e["recovered"] - e["clean"] for e in eps],
+                       s=12, alpha=0.7, label=str(rec["attack"]))
+        ax.axhline(0.0, color="black", linewidth=0.8)
+        ax.set_title(domain)
+        ax.set_xlabel("attacked steps in the episode")
+        ax.set_ylabel("recovered - clean return")
+        ax.legend(fontsize=7)
+    return _save(plt, fig, path)

@@ -201,3 +201,21 @@ def recovery_table(domains: list[str], attacks: list[str], episodes: int, seed: 
                 progress(records[-1])
     return records
 
+
+
+def markdown_table(records: list[dict[str, Any]]) -> str:
+    """The docs' table of `recovery_table`'s records."""
+    lines = [
+        "| domain | attack | clean | unguarded | halted | recovered | >= 90% | halts/ep "
+        "(halt -> recover) | reconstructed / steps | clean identical |",
+        "| --- | --- | ---: | ---: | ---: | ---: | --- | --- | ---: | --- |",
+    ]
+    for r in records:
+        lines.append(
+            f"| {r['domain']} | {r['attack']} | {r['clean_return']:.1f} "
+            f"| {r['unguarded_return']:.1f} | {r['halted_return']:.1f} "
+            f"| {r['recovered_return']:.1f} | {'yes' if r['meets_bar'] else 'no'} "
+            f"| {r['halts_per_episode']:.2f} -> {r['recover_halts_per_episode']:.2f} "
+            f"| {r['reconstructed_steps']:.1f} / {r['steps']:.1f} "
+            f"| {'yes' if r['clean_identical'] else 'no'} |")
+    return "\n".join(lines) + "\n"

@@ -3,8 +3,8 @@
 While the monitor flags the stream, the agent acts on a secure state estimate instead of the
 observation: the partition's forward-model ensemble predicts the next state from the last
 estimate and the action taken, and the prediction is fused with the observation under the
-perturbation budget (the threat model: the true state is the observation minus one of a finite
-set of perturbation vectors, or anywhere in an L-inf box around it):
+perturbation budget (the threat model: the true state is the observation less one of a finite
+set of perturbation vectors, or anywhere in an L-inf box of a given radius around it):
 
 1. hypotheses: the true state is the observation itself, or the observation less one vector
    of the set (each a point), or anywhere in the box (uniform);
@@ -53,6 +53,10 @@ __all__ = [
 DEFAULT_MAX_SPREAD = 25.0
 
 Source = Literal["observed", "candidate", "projected"]
+#: Prior probability that an unflagged previous observation was perturbed after all (shared by
+#: its candidates) when the first flagged step judges it again.
+REJUDGE_PRIOR = 0.1
+
 
 
 class RecoveryError(MonitorError):
@@ -78,8 +82,6 @@ class PerturbationBudget:
             raise RecoveryError("a perturbation budget needs finite vectors and radii")
         if (radius < 0).any():
             raise RecoveryError("a perturbation budget's radii must be >= 0")
-        # The box holds every vector of the set: the true state is never outside it.
-        radius = np.maximum(radius, np.abs(vectors).max(axis=0)) if len(vectors) else radius
         object.__setattr__(self, "vectors", vectors)
         object.__setattr__(self, "radius", radius)
         for name in ("low", "high"):
@@ -209,6 +211,9 @@ class Reconstructor:
         hi = (obs + self.budget.radius - pred) / scale
         log_box = _log_uniform_box(lo, hi)  # (s,)
         log_w = np.concatenate([log_c, log_box[:, None]], axis=1)  # (s, c + 1)
+        if len(starts) > 1:  # unflagged, the previous observation is likelier as it came
+            log_w[0] += math.log(1.0 - REJUDGE_PRIOR)
+            log_w[1:] += math.log(REJUDGE_PRIOR / (len(starts) - 1))
         w = np.exp(log_w - log_w.max())
         w /= w.sum()
         box_mean = self.budget.project(pred, obs)  # (s, n): the prediction, within budget
@@ -216,11 +221,12 @@ class Reconstructor:
         points = np.concatenate([np.broadcast_to(cands, (len(starts), *cands.shape)),
                                  box_mean[:, None, :]], axis=1)  # (s, c + 1, n)
         flat_w, flat_p = w.reshape(-1), points.reshape(-1, obs.size)
-        estimate = flat_w @ flat_p
+        best = int(np.argmax(flat_w))
+        estimate = flat_p[best].copy()
         own_var = np.concatenate([np.zeros((len(starts), len(cands), obs.size)),
                                   box_var[:, None, :]], axis=1).reshape(-1, obs.size)
         self._variance = flat_w @ (own_var + (flat_p - estimate) ** 2)
-        i, k = np.unravel_index(int(np.argmax(w)), w.shape)
+        i, k = np.unravel_index(best, w.shape)
         if k < len(cands):
             source: Source = "candidate"
             self._open_loop = 0

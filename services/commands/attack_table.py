@@ -32,6 +32,18 @@ def register(subparsers: Any) -> None:
     p.add_argument("--seed", type=int, default=TABLE_SEED, help="env and attack seed")
     p.add_argument("--domains", nargs="+", default=list(DOMAIN_ORDER), choices=DOMAIN_ORDER)
     p.add_argument("--attacks", nargs="+", default=list(TABLE_ATTACKS), choices=TABLE_ATTACKS)
+    p.add_argument(
+        "--recover", action="store_true",
+        help="guard the victim with the domain's partition (its deployed detector) and compare, "
+        "per domain and attack on paired episodes, the clean, unguarded, halted (at the first "
+        "alarm) and recovered (on_alarm=recover) returns; records {domain, attack, episodes, "
+        "clean_return, unguarded_return, halted_return, recovered_return, meets_bar, "
+        "halts_per_episode, reconstructed_steps, clean_identical, ...} (docs/recovery.md)",
+    )
+    p.add_argument("--partitions", type=Path, default=None, metavar="DIR",
+                   help="with --recover: folder of <domain>.npz partitions (default: shipped)")
+    p.add_argument("--plot", type=Path, default=None, metavar="PNG",
+                   help="with --recover: return against attack length, per domain")
     p.set_defaults(func=run)
 
 
@@ -45,6 +57,11 @@ def run(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         print("rlguard attack-table: --episodes must be >= 1", file=sys.stderr)
         return 2
+    if not args.recover and (args.plot is not None or args.partitions is not None):
+        print("rlguard attack-table: --plot and --partitions go with --recover", file=sys.stderr)
+        return 2
+    if args.recover:
+        return _run_recover(args)
 
     def show(rec: dict[str, Any]) -> None:
         # Episode lengths too: the grid's return (10 or 0) hides delays short of a miss.
@@ -85,6 +102,50 @@ def run(args: argparse.Namespace) -> int:
     args.json.write_text(json.dumps(records, indent=1) + "\n")
     print(f"wrote {len(records)} records to {args.json}")
     if args.markdown is not None:
+        args.markdown.parent.mkdir(parents=True, exist_ok=True)
+        args.markdown.write_text(markdown_table(records))
+        print(f"wrote the table to {args.markdown}")
+    return 0
+
+
+def _run_recover(args: argparse.Namespace) -> int:
+    """`--recover`: the guarded table (`evaluation.recovery`)."""
+    from evaluation.recovery import recovery_table
+    from monitor.partition import Partition
+    from protocol.errors import RlguardError
+
+    folder = args.partitions or Path(__file__).resolve().parents[2] / "monitor" / "partitions"
+    missing = [d for d in args.domains if not (folder / f"{d}.npz").exists()]
+    if missing:
+        print(f"rlguard attack-table: no partition for {', '.join(missing)} in {folder}",
+              file=sys.stderr)
+        return 2
+
+    def show(rec: dict[str, Any]) -> None:
+        print(f"{rec['domain']:12s} {rec['attack']:10s} clean {rec['clean_return']:8.2f}  "
+              f"unguarded {rec['unguarded_return']:8.2f}  halted {rec['halted_return']:8.2f}  "
+              f"recovered {rec['recovered_return']:8.2f} {'ok ' if rec['meets_bar'] else 'LOW'}"
+              f"  halts/ep {rec['halts_per_episode']:.2f} -> "
+              f"{rec['recover_halts_per_episode']:.2f}  reconstructed "
+              f"{rec['reconstructed_steps']:6.1f}/{rec['steps']:6.1f}  clean "
+              f"{'identical' if rec['clean_identical'] else 'CHANGED'}", flush=True)
+
+    try:
+        records = recovery_table(args.domains, args.attacks, args.episodes, args.seed,
+                                 lambda d: Partition.load(folder / f"{d}.npz"), show)
+    except RlguardError as exc:
+        print(f"rlguard attack-table: {exc}", file=sys.stderr)
+        return 2
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(records, indent=1) + "\n")
+    print(f"wrote {len(records)} records to {args.json}")
+    if args.plot is not None:
+        from evaluation.plots import plot_recovery
+
+        print(f"wrote {plot_recovery(records, args.plot)}")
+    if args.markdown is not None:
+        from evaluation.recovery import markdown_table
+
         args.markdown.parent.mkdir(parents=True, exist_ok=True)
         args.markdown.write_text(markdown_table(records))
         print(f"wrote the table to {args.markdown}")

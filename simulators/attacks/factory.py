@@ -184,11 +184,11 @@ def build_attack(
 
 def threat_budget(domain: str) -> dict[str, np.ndarray]:
     """The threat model's budget in `domain`, as `monitor.recovery.PerturbationBudget` takes
-    it: the perturbation set, the gradient attacks' L-inf radius (epsilon x clean state std;
-    0 where they do not apply) and the observation bounds."""
+    it: the perturbation set; the gradient attacks' L-inf radius (epsilon x clean state std),
+    or where they do not apply (the grid) the set's own extent; the observation bounds."""
     ctx = domain_context(domain)
     stats = DOMAIN_STATS.get(domain, {})
-    radius = np.zeros(ctx.state_dim)
+    radius = np.abs(ctx.vectors).max(axis=0)
     if domain != "grid" and stats.get("state_std") is not None:
         radius = float(stats.get("epsilon", 0.3)) * np.asarray(stats["state_std"], dtype=float)
     return {"vectors": ctx.vectors, "radius": radius, "low": ctx.low, "high": ctx.high}

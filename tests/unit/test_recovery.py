@@ -71,13 +71,18 @@ def test_unflagged_steps_are_the_observation_itself() -> None:
 
 
 def test_estimate_stays_within_the_budget_of_the_observation() -> None:
-    """However far the prediction, the estimate is a point the true state may be at."""
+    """However far the prediction, the estimate is a point the true state may be at: the
+    observation less a vector of the set, or within the L-inf radius of it."""
     rec = _reconstructor("cartpole")
     budget = rec.budget
     rec.reset([0.0, 0.0, 0.0, 0.0])
-    far = np.array([2.0, 1.5, -0.2, 1.0])  # nowhere near what one step from 0 gives
-    step = rec.step(0, far, True)
-    assert (np.abs(step.estimate - far) <= budget.radius + 1e-12).all()
+    rec.step(0, [0.0, -0.2, 0.0, 0.3], False)
+    for far in ([2.0, 1.5, -0.2, 1.0], [-1.0, 0.5, 0.2, -2.0], [0.2, 0.0, 0.0, 0.0]):
+        step = rec.step(0, far, True)
+        in_ball = (np.abs(step.estimate - far) <= budget.radius + 1e-12).all()
+        on_set = any(np.allclose(step.estimate, c) for c in budget.candidates(np.array(far)))
+        assert in_ball or on_set
+        assert step.source == ("projected" if in_ball and not on_set else "candidate")
 
 
 def test_members_disagreeing_past_the_bound_is_not_safe() -> None:
