@@ -15,7 +15,9 @@ from collections.abc import Mapping
 from typing import Any
 
 from evaluation.figures import Column, Figure, Table
+from evaluation.report import AUC_TABLE, DETECTION_TABLE, summary_records
 from evaluation.transfer import transfer_table
+from simulators.attacks.evaluate import drop_cell, steps_cell
 
 
 def number(v: float) -> str:
@@ -27,7 +29,8 @@ def number(v: float) -> str:
 
 
 def _value(r: Mapping[str, Any]) -> str:
-    return f"{number(r['value'])} {r['unit']}".rstrip()
+    unit = "" if r["unit"] == "ratio" else r["unit"]
+    return f"{number(r['value'])} {unit}".rstrip()
 
 
 def _verdict(r: Mapping[str, Any]) -> str:
@@ -65,7 +68,13 @@ register(Figure(
     minutes=15,
     doc="docs/transfer.md: every partition beside every victim, uniform and MO attacks",
     fields=("domain", "partition", "victim", "detector", "false_halts_per_100", "attacks"),
-    tables={"": transfer_table(("uniform", "mo-0.2", "mo-0.7"))},
+    tables={
+        "": transfer_table(("uniform", "mo-0.2", "mo-0.7")),
+        # One row per victim: the clean episodes are the same for both partitions of a domain.
+        "returns": Table((Column("domain", "{domain}"), Column("victim", "{victim}"),
+                          Column("clean return (200 ep.)", "{clean_return:.1f}", right=True)),
+                         where=lambda r: r["policy_specific"]),
+    },
 ))
 
 register(Figure(
@@ -75,4 +84,33 @@ register(Figure(
     doc="docs/transfer.md: the same pairs under the strategic and Q-value attacks",
     fields=("domain", "partition", "victim", "detector", "false_halts_per_100", "attacks"),
     tables={"": transfer_table(("strategic", "qvalue"))},
+))
+
+register(Figure(
+    name="paper-data",
+    command=("rlguard", "paper-data", "../shared/paper-data", "--json", "{out}",
+             "--elbow-runs", "0"),
+    minutes=10,
+    doc="docs/evaluation.md: the paper's evaluation on the authors' published data "
+        "(../shared/paper-data, GPL-3.0, read in place: only our figures are committed)",
+    records=summary_records,
+    fields=("folder", "attack", "deployed", "detection", "false_halts_per_100"),
+    tables={"": DETECTION_TABLE, "auc": AUC_TABLE},
+))
+
+register(Figure(
+    name="attack-table",
+    command=("rlguard", "attack-table", "--json", "{out}", "--episodes", "20"),
+    minutes=6,
+    doc="docs/attacks.md: what each attack costs each shipped victim (true return, paired drop)",
+    fields=("domain", "attack", "clean_return", "attacked_return", "return_drop", "hurts"),
+    tables={"": Table((
+        Column("domain", "{domain}"), Column("attack", "{attack}"),
+        Column("clean return", "{clean_return:.2f}", right=True),
+        Column("attacked return", "{attacked_return:.2f}", right=True),
+        Column("drop +- se", drop_cell, right=True),
+        Column("hurts", lambda r: "yes" if r["hurts"] else "no"),
+        Column("fraction attacked", "{attacked_fraction:.3f}", right=True),
+        Column("steps/episode (grid: to goal, goal reached)", steps_cell),
+    ))},
 ))
