@@ -1,0 +1,116 @@
+"""Every figure README.md and docs/ publish: name -> the command that writes it, its tables.
+
+To publish a figure: register it here (a command writing JSON to `{out}`, how its records read
+from that JSON when it is not already a list of flat records, and its tables), run
+`python -m evaluation.figures make NAME`, put `<!-- figure:NAME -->` and
+`<!-- /figure:NAME -->` on their own lines where the table goes (`figure:NAME:VIEW` for
+another of its tables), run `python -m evaluation.figures render`, and commit both the
+document and `docs/figures/NAME.json`. `minutes` is what `make figures` should expect on 2
+shared cores.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+from evaluation.figures import Column, Figure, Table
+from evaluation.report import AUC_TABLE, DETECTION_TABLE, summary_records
+from evaluation.transfer import transfer_table
+from simulators.attacks.evaluate import drop_cell, steps_cell
+
+
+def number(v: float) -> str:
+    """A measured figure as people read it: whole numbers, thousands separated, from 100 on;
+    one decimal from 10; three below (a ratio against a target of 1.01 needs them)."""
+    if v == int(v) or abs(v) >= 100:
+        return f"{v:,.0f}"
+    return f"{v:.1f}" if abs(v) >= 10 else f"{v:.3f}"
+
+
+def _value(r: Mapping[str, Any]) -> str:
+    unit = "" if r["unit"] == "ratio" else r["unit"]
+    return f"{number(r['value'])} {unit}".rstrip()
+
+
+def _verdict(r: Mapping[str, Any]) -> str:
+    return "met" if r["met"] else "**missed**"
+
+
+FIGURES: dict[str, Figure] = {}
+
+
+def register(figure: Figure) -> Figure:
+    if figure.name in FIGURES:
+        raise ValueError(f"figure {figure.name!r} registered twice")
+    FIGURES[figure.name] = figure
+    return figure
+
+
+register(Figure(
+    name="bench",
+    command=("python", "benchmarks/run.py", "--json", "{out}"),
+    minutes=8,
+    doc="docs/performance.md: every performance figure against its baseline of the same run",
+    fields=("name", "value", "unit"),
+    tables={
+        "": Table((Column("record", "`{name}`"), Column("value", _value, right=True),
+                   Column("target", "{target}"), Column("verdict", _verdict)),
+                  where=lambda r: "target" in r),
+        "values": Table((Column("record", "`{name}`"), Column("value", _value, right=True)),
+                        where=lambda r: "target" not in r),
+    },
+))
+
+register(Figure(
+    name="transfer",
+    command=("rlguard", "transfer", "--json", "{out}"),
+    minutes=15,
+    doc="docs/transfer.md: every partition beside every victim, uniform and MO attacks",
+    fields=("domain", "partition", "victim", "detector", "false_halts_per_100", "attacks"),
+    tables={
+        "": transfer_table(("uniform", "mo-0.2", "mo-0.7")),
+        # One row per victim: the clean episodes are the same for both partitions of a domain.
+        "returns": Table((Column("domain", "{domain}"), Column("victim", "{victim}"),
+                          Column("clean return (200 ep.)", "{clean_return:.1f}", right=True)),
+                         where=lambda r: r["policy_specific"]),
+    },
+))
+
+register(Figure(
+    name="transfer-stq",
+    command=("rlguard", "transfer", "--attacks", "strategic", "qvalue", "--json", "{out}"),
+    minutes=12,
+    doc="docs/transfer.md: the same pairs under the strategic and Q-value attacks",
+    fields=("domain", "partition", "victim", "detector", "false_halts_per_100", "attacks"),
+    tables={"": transfer_table(("strategic", "qvalue"))},
+))
+
+register(Figure(
+    name="paper-data",
+    command=("rlguard", "paper-data", "../shared/paper-data", "--json", "{out}",
+             "--elbow-runs", "0"),
+    minutes=10,
+    doc="docs/evaluation.md: the paper's evaluation on the authors' published data "
+        "(../shared/paper-data, GPL-3.0, read in place: only our figures are committed)",
+    records=summary_records,
+    fields=("folder", "attack", "deployed", "detection", "false_halts_per_100"),
+    tables={"": DETECTION_TABLE, "auc": AUC_TABLE},
+))
+
+register(Figure(
+    name="attack-table",
+    command=("rlguard", "attack-table", "--json", "{out}", "--episodes", "20"),
+    minutes=6,
+    doc="docs/attacks.md: what each attack costs each shipped victim (true return, paired drop)",
+    fields=("domain", "attack", "clean_return", "attacked_return", "return_drop", "hurts"),
+    tables={"": Table((
+        Column("domain", "{domain}"), Column("attack", "{attack}"),
+        Column("clean return", "{clean_return:.2f}", right=True),
+        Column("attacked return", "{attacked_return:.2f}", right=True),
+        Column("drop +- se", drop_cell, right=True),
+        Column("hurts", lambda r: "yes" if r["hurts"] else "no"),
+        Column("fraction attacked", "{attacked_fraction:.3f}", right=True),
+        Column("steps/episode (grid: to goal, goal reached)", steps_cell),
+    ))},
+))
