@@ -44,6 +44,9 @@ class EpisodeLog:
     longest_open_loop: int = 0
     #: Actions that differed from the ones the agent would take on the true state.
     wrong_actions: int = 0
+    #: The env ended the episode before K: the goal (grid, MountainCar, Acrobot) or the
+    #: pole's fall (CartPole); never for a halted episode.
+    terminated: bool = False
 
 
 @dataclass
@@ -116,6 +119,7 @@ def guarded_run(domain: str, strategy: Any, victim: Any, detector: Detector | No
                     log.unsafe_halts += 1
                     break
                 acted = rec.estimate
+            log.terminated = bool(terminated) and not log.halted
             out.episodes.append(log)
     finally:
         env.close()
@@ -150,6 +154,9 @@ def recovery_record(domain: str, attack: str, clean: ModeRun, clean_recover: Mod
         "halted_return": round(float(np.mean(halt.returns)), 3),
         "recovered_return": round(recovered, 3),
         "meets_bar": meets_bar(recovered, clean_ret),
+        **{f"{name}_terminated": round(float(np.mean([e.terminated for e in run.episodes])), 3)
+           for name, run in (("clean", clean), ("unguarded", ung), ("halted", halt),
+                             ("recovered", rec))},
         "halts_per_episode": round(float(np.mean([e.halted for e in halt.episodes])), 3),
         "recover_halts_per_episode": round(float(np.mean([e.halted for e in rec.episodes])), 3),
         "attacked_steps": round(rec.mean("attacked"), 2),

@@ -124,3 +124,28 @@ def test_bad_input_is_refused_with_a_reason() -> None:
     centroid_only = replace(shipped, score_models=models)
     with pytest.raises(RecoveryError, match="no forward model"):
         Reconstructor.from_partition(centroid_only, rec.budget)
+
+
+def test_attack_table_recover_cli(tmp_path: Path) -> None:
+    """`rlguard attack-table --recover` on the shipped MountainCar victim and partition: halting
+    stops every attacked episode short of the goal, recovering reaches it as clean does, and
+    the clean episodes under recover are the unguarded ones."""
+    import json
+
+    from services.cli import main as rlguard
+
+    out, png = tmp_path / "rec.json", tmp_path / "rec.png"
+    assert rlguard(["attack-table", "--recover", "--domains", "mountaincar", "--attacks",
+                    "uniform", "--episodes", "3", "--json", str(out), "--plot", str(png)]) == 0
+    (rec,) = json.loads(out.read_text())
+    for key in ("domain", "attack", "clean_return", "unguarded_return", "halted_return",
+                "recovered_return", "episodes"):
+        assert key in rec
+    assert rec["episodes"] == 3 and rec["clean_identical"] is True
+    assert rec["halted_terminated"] == 0.0 and rec["halts_per_episode"] == 1.0
+    assert rec["recovered_terminated"] == 1.0 and rec["recover_halts_per_episode"] == 0.0
+    assert rec["unguarded_return"] < rec["clean_return"] - 20  # the attack does hurt
+    assert rec["recovered_return"] >= rec["clean_return"] - 0.1 * abs(rec["clean_return"])
+    assert rec["reconstructed_steps"] > 0.9 * rec["attacked_steps"]
+    assert png.stat().st_size > 0
+    assert rlguard(["attack-table", "--plot", str(png), "--json", str(out)]) == 2
