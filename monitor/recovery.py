@@ -168,6 +168,10 @@ class Reconstructor:
             raise RecoveryError(msg)
         return cls(model, budget, max_spread=max_spread)
 
+    def fresh(self) -> Reconstructor:
+        """Another episode's reconstruction with the same model and budget (a lane's own)."""
+        return Reconstructor(self.model, self.budget, max_spread=self.max_spread)
+
     @property
     def estimate(self) -> NDArray[np.float64] | None:
         """The current estimate (after the last `reset` or `step`)."""

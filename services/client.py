@@ -519,37 +519,44 @@ class MonitoredVectorEnv(gym.vector.VectorWrapper):
     An alarm under `on_alarm="truncate"` resets that sub-env only, at once (its `truncated` is
     True and its observation is the new episode's first); "raise" and "warn" and a lost
     monitor behave as in `MonitoredEnv`, a lost monitor under `on_monitor_loss="halt"`
-    resetting every sub-env that had a row.
+    resetting every sub-env that had a row. Under "recover" each lane has its own
+    reconstruction: a flagged row's sub-env is given the estimate (and resets where it is not
+    safe), the others their observations.
     """
 
     def __init__(self, env: gym.vector.VectorEnv, *, run_id: str | None = None,
-                 connect: list[str] | None = None, on_alarm: OnAlarm = "truncate",
+                 connect: list[str] | None = None, on_alarm: OnAlarm | None = None,
                  gate: bool = True, partition: str | Path | None = None,
-                 guard: Guard | None = None, **options: Any) -> None:
+                 guard: Guard | None = None, budget: PerturbationBudget | None = None,
+                 **options: Any) -> None:
         super().__init__(env)
         mode = env.metadata.get("autoreset_mode", gym.vector.AutoresetMode.NEXT_STEP)
         if mode != gym.vector.AutoresetMode.NEXT_STEP:
             msg = f"MonitoredVectorEnv needs autoreset mode next-step, the env has {mode}"
             raise GuardError(msg)
-        if on_alarm not in ("truncate", "raise", "warn"):
-            msg = f"on_alarm must be truncate, raise or warn, got {on_alarm!r}"
-            raise GuardError(msg)
         if partition is not None:
             check_partition_spaces(partition, _SingleSpaces(env))
-        self.on_alarm = on_alarm
         self.gate = gate
+        self._domain = _vector_domain(env)
         self._owns_guard = guard is None  # a guard the caller gave stays the caller's to close
         self.guard = guard or Guard(run_id=run_id, connect=connect, **options)
+        self.on_alarm: OnAlarm = on_alarm or self.guard.settings.on_alarm
+        _check_on_alarm(self.on_alarm, gate, partition, env.single_observation_space)
+        first, self._partition_id = _recoverer(self.on_alarm, partition, budget, self._domain)
+        #: One reconstruction per lane (under `recover`).
+        self.reconstructors = ([] if first is None else
+                               [first, *(first.fresh() for _ in range(env.num_envs - 1))])
         self.guard.open()
         self._obs: list[list[float]] = []
         self._restart = np.zeros(env.num_envs, dtype=bool)
         self._alarmed = np.zeros(env.num_envs, dtype=bool)
-        self._domain = _vector_domain(env)
 
     def _flat(self, observations: Any, i: int) -> list[float]:
         return flat_observation(self.env.single_observation_space, observations[i]).tolist()
 
     def _start(self, lanes: list[int]) -> None:
+        for i in lanes if self.reconstructors else ():
+            self.reconstructors[i].reset(self._obs[i])
         self.guard.start_lanes({i: self._obs[i] for i in lanes}, self._domain)
         self._restart[lanes] = False
         self._alarmed[lanes] = False
@@ -591,6 +598,7 @@ class MonitoredVectorEnv(gym.vector.VectorWrapper):
         row_of = dict(zip(lanes, global_steps, strict=True))
         reports: list[dict[str, Any]] = []
         to_reset: list[int] = []
+        estimates: dict[int, RecoveryStep] = {}  # lanes given a reconstruction
         for i in range(self.num_envs):
             report: dict[str, Any] = {"episode": self.guard.lane_episode[i],
                                       "monitor_lost": False, "alarm": False}
@@ -603,7 +611,16 @@ class MonitoredVectorEnv(gym.vector.VectorWrapper):
             ending = bool(terminated[i] or truncated[i])
             if halt and not ending:
                 to_reset.append(i)
-            if alarm is not None and not self._alarmed[i]:
+            if self.reconstructors:
+                rec = self._recover(i, lane_scores, action_value(space, actions[i]),
+                                    s_next[i], row_of[i])
+                if rec is not None:
+                    report["recovery"] = _recovery_report(rec)
+                    if rec.safe:
+                        estimates[i] = rec
+                    elif not ending:
+                        to_reset.append(i)
+            elif alarm is not None and not self._alarmed[i]:
                 self._alarmed[i] = True
                 if _alarm_truncates(self.on_alarm, alarm) and not ending:
                     to_reset.append(i)
@@ -612,8 +629,32 @@ class MonitoredVectorEnv(gym.vector.VectorWrapper):
             to_reset = sorted(set(to_reset))
             obs = self._restart_now(to_reset)
             truncated[to_reset] = True
+        kept = {i: rec for i, rec in estimates.items() if i not in to_reset}
+        if kept:
+            obs = np.array(obs, copy=True)
+            space_one = self.env.single_observation_space
+            for i, rec in kept.items():
+                obs[i] = _acted_observation(space_one, rec)
         infos["rlguard"] = reports
         return obs, rewards, terminated, truncated, infos
+
+    def _recover(self, lane: int, scores: list[Score], action: int | list[float],
+                 s_next: list[float], global_step: int) -> RecoveryStep | None:
+        """Lane `lane`'s reconstruction step; the `RecoveryStep` when it is not the
+        observation (published as a `Recovery`), else None."""
+        if scores:
+            _check_scorer(scores[-1], self._partition_id)
+        rec = self.reconstructors[lane].step(action, s_next, any(sc.alarm for sc in scores))
+        if rec.source == "observed":
+            return None
+        self.guard.publish_recovery(recovery_message(
+            self.guard.settings.run_id, rec, np.asarray(s_next),
+            episode=self.guard.lane_episode[lane], step_index=self.guard.lane_step[lane] - 1,
+            global_step=global_step, lane=lane, session=self.guard.session))
+        if not rec.safe:
+            log.warning("guard: lane %d's reconstruction is not safe at step %d (spread %.3g):"
+                        " resetting it", lane, global_step, rec.spread)
+        return rec
 
     def _restart_now(self, lanes: list[int]) -> Any:
         """Reset these sub-envs now; their next episodes start on this step."""

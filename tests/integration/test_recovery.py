@@ -152,3 +152,59 @@ def test_victim_node_recovers_instead_of_halting(hub: Hub, cartpole_partition: P
     assert end.steps >= 200  # halting ends it at step 1; the unguarded victim falls in ~20
     assert len(recoveries) >= 0.9 * end.steps
     assert not any(m.halted for m in recoveries)
+
+
+def _clean_run(seed: int, victim: object) -> list[np.ndarray]:
+    env = make_env("cartpole", seed=seed)
+    obs, _ = env.reset()
+    seen, done = [np.asarray(obs).copy()], False
+    while not done:
+        obs, _, terminated, truncated, _ = env.step(victim.act(obs))  # type: ignore[attr-defined]
+        seen.append(np.asarray(obs).copy())
+        done = terminated or truncated
+    return seen
+
+
+def test_vector_env_recovers_the_attacked_lane_and_leaves_the_clean_one(
+        hub: Hub, monitor: threading.Event, cartpole_partition: Path) -> None:
+    """Lane 0 under the uniform attack, lane 1 clean: lane 0 plays its episode on estimates
+    close to the true state, lane 1 sees what an unguarded env shows, bit for bit."""
+    import gymnasium as gym
+
+    from services.client import MonitoredVectorEnv
+
+    victim = load_victim("cartpole")
+    vec = gym.vector.SyncVectorEnv([
+        lambda: AttackedEnv(make_env("cartpole", seed=SEED),
+                            make_attack("uniform", "cartpole", seed=SEED, victim=victim), victim),
+        lambda: make_env("cartpole", seed=SEED + 1)])
+    env = MonitoredVectorEnv(vec, run_id="vector-recover", connect=[hub.endpoint],
+                             on_alarm="recover", partition=cartpole_partition)
+    lane1 = [_clean_run(SEED + 1, victim)]
+    clean0 = len(_clean_run(SEED, victim)) - 1
+    try:
+        obs, _ = env.reset()
+        seen1, steps0, errors, done = [obs[1].copy()], 0, [], [False, False]
+        while not all(done):
+            obs, _, terminated, truncated, infos = env.step(
+                np.array([victim.act(o) for o in obs]))
+            for i in range(2):
+                if done[i]:
+                    continue
+                report = infos["rlguard"][i]
+                if i == 0:
+                    steps0 += 1
+                    assert "recovery" in report or not report["alarm"]
+                    if "recovery" in report:
+                        errors.append(float(np.abs(np.asarray(report["recovery"]["estimate"])
+                                                   - infos["obs_true"][0]).max()))
+                else:
+                    assert "recovery" not in report
+                    seen1.append(obs[1].copy())
+                done[i] = bool(terminated[i] or truncated[i])
+    finally:
+        env.close()
+    assert steps0 >= 0.9 * clean0
+    assert len(errors) >= 0.9 * steps0 and max(errors) < ERROR_BOUND
+    assert len(seen1) == len(lane1[0])
+    assert all(np.array_equal(a, b) for a, b in zip(seen1, lane1[0], strict=True))
