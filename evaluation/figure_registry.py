@@ -15,6 +15,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from evaluation.figures import Column, Figure, Table
+from evaluation.report import AUC_TABLE, DETECTION_TABLE, summary_records
 from evaluation.transfer import transfer_table
 
 
@@ -75,4 +76,16 @@ register(Figure(
     doc="docs/transfer.md: the same pairs under the strategic and Q-value attacks",
     fields=("domain", "partition", "victim", "detector", "false_halts_per_100", "attacks"),
     tables={"": transfer_table(("strategic", "qvalue"))},
+))
+
+register(Figure(
+    name="paper-data",
+    command=("rlguard", "paper-data", "../shared/paper-data", "--json", "{out}",
+             "--elbow-runs", "0"),
+    minutes=10,
+    doc="docs/evaluation.md: the paper's evaluation on the authors' published data "
+        "(../shared/paper-data, GPL-3.0, read in place: only our figures are committed)",
+    records=summary_records,
+    fields=("folder", "attack", "deployed", "detection", "false_halts_per_100"),
+    tables={"": DETECTION_TABLE, "auc": AUC_TABLE},
 ))
