@@ -28,7 +28,8 @@ def number(v: float) -> str:
 
 
 def _value(r: Mapping[str, Any]) -> str:
-    return f"{number(r['value'])} {r['unit']}".rstrip()
+    unit = "" if r["unit"] == "ratio" else r["unit"]
+    return f"{number(r['value'])} {unit}".rstrip()
 
 
 def _verdict(r: Mapping[str, Any]) -> str:
@@ -66,7 +67,13 @@ register(Figure(
     minutes=15,
     doc="docs/transfer.md: every partition beside every victim, uniform and MO attacks",
     fields=("domain", "partition", "victim", "detector", "false_halts_per_100", "attacks"),
-    tables={"": transfer_table(("uniform", "mo-0.2", "mo-0.7"))},
+    tables={
+        "": transfer_table(("uniform", "mo-0.2", "mo-0.7")),
+        # One row per victim: the clean episodes are the same for both partitions of a domain.
+        "returns": Table((Column("domain", "{domain}"), Column("victim", "{victim}"),
+                          Column("clean return (200 ep.)", "{clean_return:.1f}", right=True)),
+                         where=lambda r: r["policy_specific"]),
+    },
 ))
 
 register(Figure(

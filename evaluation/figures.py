@@ -201,8 +201,10 @@ def load(figure: Figure, root: Path = REPO) -> dict[str, Any]:
 def provenance(data: Mapping[str, Any], name: str) -> str:
     meta = data["meta"]
     dirty = " (with uncommitted changes)" if meta.get("dirty") else ""
+    load = meta.get("load_average_1min")
+    load = "" if load is None else f", load average {load:g}"
     return (f"*`{FIGURE_DIR / name}.json`: `{meta['command']}` at {meta['commit']}{dirty}, "
-            f"{meta['cores']} cores, {meta['date'][:10]}.*")
+            f"{meta['cores']} cores{load}, {meta['date'][:10]}.*")
 
 
 def render_view(registry: Mapping[str, Figure], key: str, root: Path = REPO) -> str:
@@ -221,9 +223,10 @@ def render_view(registry: Mapping[str, Figure], key: str, root: Path = REPO) -> 
     return f"{table}\n\n{provenance(data, name)}"
 
 
-MARKER = re.compile(r"<!-- figure:(?P<key>[\w.-]+(?::[\w.-]+)?) -->\n(?P<body>.*?)"
-                    r"<!-- /figure:(?P=key) -->", re.DOTALL)
-OPEN = re.compile(r"<!-- (/?)figure:([\w.:-]+) -->")
+# Markers stand on their own lines (a marker quoted inside a sentence is text).
+MARKER = re.compile(r"^<!-- figure:(?P<key>[\w.-]+(?::[\w.-]+)?) -->\n(?P<body>.*?)"
+                    r"^<!-- /figure:(?P=key) -->$", re.DOTALL | re.MULTILINE)
+OPEN = re.compile(r"^<!-- (/?)figure:([\w.:-]+) -->$", re.MULTILINE)
 
 
 def markers(text: str) -> list[str]:
@@ -255,15 +258,23 @@ def stale(registry: Mapping[str, Figure], root: Path = REPO) -> list[str]:
 
 
 def render_all(registry: Mapping[str, Figure], root: Path = REPO) -> list[Path]:
-    changed = []
+    """Rewrite every document's regions; a document that cannot be rendered (a JSON not made
+    yet) is left as it is, and named in the error raised once the others are written."""
+    changed, failed = [], []
     for path in documents(root):
         if not path.is_file():
             continue
         text = path.read_text()
-        new = render_text(text, registry, root)
+        try:
+            new = render_text(text, registry, root)
+        except FigureError as exc:
+            failed.append(f"{path.relative_to(root)}: {exc}")
+            continue
         if new != text:
             path.write_text(new)
             changed.append(path)
+    if failed:
+        raise FigureError("not rendered:\n  " + "\n  ".join(failed))
     return changed
 
 
@@ -311,8 +322,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                 except FigureError as exc:
                     print(f"  FAILED: {exc}", file=sys.stderr, flush=True)
                     failed.append(f.name)
-            for path in render_all(registry):
-                print(f"rendered {path.relative_to(REPO)}")
+            try:
+                for path in render_all(registry):
+                    print(f"rendered {path.relative_to(REPO)}")
+            except FigureError as exc:
+                print(f"figures: {exc}", file=sys.stderr)
+                failed.append("render")
             if failed:
                 print(f"failed: {', '.join(failed)}", file=sys.stderr)
             return 1 if failed else 0
