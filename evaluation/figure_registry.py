@@ -17,6 +17,7 @@ from typing import Any
 from evaluation.figures import Column, Figure, Table
 from evaluation.report import AUC_TABLE, DETECTION_TABLE, summary_records
 from evaluation.transfer import transfer_table
+from simulators.attacks.evaluate import drop_cell, steps_cell
 
 
 def number(v: float) -> str:
@@ -95,4 +96,21 @@ register(Figure(
     records=summary_records,
     fields=("folder", "attack", "deployed", "detection", "false_halts_per_100"),
     tables={"": DETECTION_TABLE, "auc": AUC_TABLE},
+))
+
+register(Figure(
+    name="attack-table",
+    command=("rlguard", "attack-table", "--json", "{out}", "--episodes", "20"),
+    minutes=6,
+    doc="docs/attacks.md: what each attack costs each shipped victim (true return, paired drop)",
+    fields=("domain", "attack", "clean_return", "attacked_return", "return_drop", "hurts"),
+    tables={"": Table((
+        Column("domain", "{domain}"), Column("attack", "{attack}"),
+        Column("clean return", "{clean_return:.2f}", right=True),
+        Column("attacked return", "{attacked_return:.2f}", right=True),
+        Column("drop +- se", drop_cell, right=True),
+        Column("hurts", lambda r: "yes" if r["hurts"] else "no"),
+        Column("fraction attacked", "{attacked_fraction:.3f}", right=True),
+        Column("steps/episode (grid: to goal, goal reached)", steps_cell),
+    ))},
 ))

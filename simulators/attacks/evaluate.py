@@ -144,26 +144,32 @@ def attack_table(
     return records
 
 
+def steps_cell(r: dict[str, Any]) -> str:
+    """Mean episode length clean -> attacked; for a goal domain, steps to the goal of the
+    episodes that reach it and the fraction that do."""
+    if r["domain"] in GOAL_DOMAINS:
+        return (f"{_num(r['clean_steps_to_goal'], 1)} -> {_num(r['attacked_steps_to_goal'], 1)} "
+                f"({r['clean_goal_fraction']:.0%} -> {r['attacked_goal_fraction']:.0%})")
+    return f"{r['clean_length']:.1f} -> {r['attacked_length']:.1f}"
+
+
+def drop_cell(r: dict[str, Any]) -> str:
+    return f"{r['return_drop']:.2f} +- {_num(r['return_drop_se'], 2)}"
+
+
+TABLE_HEADER = ("| domain | attack | clean return | attacked return | drop +- se | hurts "
+                "| fraction attacked | steps/episode (grid: to goal, goal reached) |\n"
+                "| --- | --- | ---: | ---: | ---: | --- | ---: | --- |")
+
+
 def markdown_table(records: list[dict[str, Any]]) -> str:
     """The docs' table: clean -> attacked return with the paired drop, fraction attacked."""
-    lines = [
-        "| domain | attack | clean return | attacked return | drop +- se | hurts "
-        "| fraction attacked | steps/episode (grid: to goal, goal reached) |",
-        "| --- | --- | ---: | ---: | ---: | --- | ---: | --- |",
-    ]
+    lines = [TABLE_HEADER]
     for r in records:
-        if r["domain"] in GOAL_DOMAINS:
-            goal = (
-                f"{_num(r['clean_steps_to_goal'], 1)} -> {_num(r['attacked_steps_to_goal'], 1)} "
-                f"({r['clean_goal_fraction']:.0%} -> {r['attacked_goal_fraction']:.0%})"
-            )
-        else:
-            goal = f"{r['clean_length']:.1f} -> {r['attacked_length']:.1f}"
         lines.append(
             f"| {r['domain']} | {r['attack']} | {r['clean_return']:.2f} "
-            f"| {r['attacked_return']:.2f} | {r['return_drop']:.2f} +- "
-            f"{_num(r['return_drop_se'], 2)} | {'yes' if r['hurts'] else 'no'} "
-            f"| {r['attacked_fraction']:.3f} | {goal} |"
+            f"| {r['attacked_return']:.2f} | {drop_cell(r)} | {'yes' if r['hurts'] else 'no'} "
+            f"| {r['attacked_fraction']:.3f} | {steps_cell(r)} |"
         )
     return "\n".join(lines) + "\n"
 
