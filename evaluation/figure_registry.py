@@ -12,11 +12,12 @@ shared cores.
 from __future__ import annotations
 
 from collections.abc import Mapping
+from functools import partial
 from typing import Any
 
 from evaluation.figures import Column, Figure, Table
 from evaluation.report import AUC_TABLE, DETECTION_TABLE, summary_records
-from evaluation.transfer import transfer_table
+from evaluation.transfer import attack_cell, false_halts_cell, transfer_table
 from simulators.attacks.evaluate import drop_cell, steps_cell
 
 
@@ -71,6 +72,14 @@ register(Figure(
     tables={
         "": transfer_table(("uniform", "mo-0.2", "mo-0.7")),
         # One row per victim: the clean episodes are the same for both partitions of a domain.
+        # README: each policy-independent partition beside the agents it never saw.
+        "unseen": Table((
+            Column("domain", "{domain}"), Column("partition", "{partition}"),
+            Column("detector", "`{detector}`"), Column("unseen agent", "{victim}"),
+            Column("false halts /100 [95% CI]", false_halts_cell, right=True),
+            *(Column(f"{a} det. (delay)", partial(attack_cell, attack=a), right=True)
+              for a in ("uniform", "mo-0.2", "mo-0.7"))),
+            where=lambda r: not r["policy_specific"] and r["victim_seen_in_fit"] is False),
         "returns": Table((Column("domain", "{domain}"), Column("victim", "{victim}"),
                           Column("clean return (200 ep.)", "{clean_return:.1f}", right=True)),
                          where=lambda r: r["policy_specific"]),
