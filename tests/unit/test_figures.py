@@ -154,3 +154,21 @@ def test_the_benchmark_judges_every_shipped_partitions_deployed_step_and_marks_i
     for name, r in judged.items():
         op, target = r["target"].split()
         assert r["met"] == ops[op](r["value"], float(target)), name
+
+
+def test_figures_of_the_shipped_partitions_were_made_with_the_shipped_files() -> None:
+    """A refit of `monitor/partitions/` without `make figures` leaves the published
+    transfer figures describing other files: their records name the partition ids."""
+    from monitor.partition import Partition
+
+    shipped: dict[str, str] = {}
+    for path in sorted((REPO / FIGURE_DIR).glob("*.json")):
+        for r in json.loads(path.read_text())["records"]:
+            if "partition_id" not in r or "partition" not in r:
+                continue
+            file = REPO / "monitor" / "partitions" / r["partition"]
+            if r["partition"] not in shipped:
+                shipped[r["partition"]] = Partition.load(file).partition_id
+            assert r["partition_id"] == shipped[r["partition"]], (
+                f"{path.name} was made with another {r['partition']}: "
+                f"python -m evaluation.figures make {path.stem}")
