@@ -16,6 +16,8 @@ from protocol.messages import (
     NodeState,
     Score,
     ScoreBlock,
+    Spaces,
+    SpaceSpec,
     Transition,
     TransitionBlock,
 )
@@ -37,6 +39,8 @@ __all__ = [
     "RlguardError",
     "Score",
     "ScoreBlock",
+    "SpaceSpec",
+    "Spaces",
     "Transition",
     "TransitionBlock",
     "decode",

@@ -65,14 +65,46 @@ class _Message(BaseModel):
     timestamp: FiniteFloat = Field(default_factory=now)
 
 
+class SpaceSpec(BaseModel):
+    """A Box or Discrete space as `simulators.spaces.describe_space` writes it (bounds may be
+    infinite: CartPole's velocities are unbounded)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
+
+    type: Literal["Box", "Discrete"]
+    n: Count | None = None
+    start: int | None = None
+    shape: Annotated[list[Count], Field(max_length=8)] | None = None
+    low: Annotated[list[float], Field(max_length=4096)] | None = None
+    high: Annotated[list[float], Field(max_length=4096)] | None = None
+
+
+class Spaces(BaseModel):
+    """An env's observation and action spaces, as a batch and a partition record them."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
+
+    observation_space: SpaceSpec
+    action_space: SpaceSpec
+
+    def described(self) -> dict[str, Any]:
+        """As `simulators.spaces.describe_spaces` gives them (the partition's record)."""
+        return self.model_dump(exclude_none=True)
+
+
 class EpisodeStart(_Message):
-    """An episode begins; `observation` is s_0 (true from the env, perceived from the proxy)."""
+    """An episode begins; `observation` is s_0 (true from the env, perceived from the proxy).
+
+    `domain` is the env's id (one of our domains or a gymnasium id) and `spaces` its spaces:
+    a monitor whose partition was fitted on another env refuses the run and says so.
+    """
 
     kind: Literal["episode_start"] = "episode_start"
     episode: Count
     global_step: Count
     domain: Annotated[str, Field(min_length=1, max_length=64)]
     observation: Vector
+    spaces: Spaces | None = None
     #: The acting policy's identity (a checkpoint's sha256, or a name its user gave), if declared.
     policy: PolicyId | None = None
     #: The lane whose episode begins (a sub-env of a vector env sending `TransitionBlock`s);

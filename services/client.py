@@ -36,13 +36,20 @@ from protocol import (
     RlguardError,
     Score,
     ScoreBlock,
+    Spaces,
     Transition,
     TransitionBlock,
     decode,
 )
 from services.bus import Bus
 from services.settings import GuardSettings
-from simulators.spaces import SPACES_KEY, action_value, check_spaces, flat_observation
+from simulators.spaces import (
+    SPACES_KEY,
+    action_value,
+    check_spaces,
+    describe_spaces,
+    flat_observation,
+)
 
 log = logging.getLogger(__name__)
 OnAlarm = Literal["truncate", "raise", "warn"]
@@ -199,13 +206,16 @@ class Guard:
         return self.bus
 
     # -- publishing --------------------------------------------------------------------------
-    def start_episode(self, observation: list[float], domain: str) -> int:
-        """Publish an episode start (the perceived s_0); returns the episode index."""
+    def start_episode(self, observation: list[float], domain: str,
+                      spaces: Spaces | None = None) -> int:
+        """Publish an episode start (the perceived s_0) of env `domain` (its id) with `spaces`
+        (a monitor of another env's partition refuses the run); returns the episode index."""
         self.episode += 1
         self.step = 0
         self._bus().publish(self.keys.perceived_stream, EpisodeStart(
             run_id=self.settings.run_id, episode=self.episode, global_step=self.global_step,
-            domain=domain[:64], observation=observation, policy=self.settings.policy))
+            domain=domain[:64], observation=observation, policy=self.settings.policy,
+            spaces=spaces))
         return self.episode
 
     def publish(self, s: list[float], a: int | list[float], s_next: list[float],
@@ -222,7 +232,8 @@ class Guard:
         self.global_step += 1
         return global_step
 
-    def start_lanes(self, observations: dict[int, list[float]], domain: str) -> list[int]:
+    def start_lanes(self, observations: dict[int, list[float]], domain: str,
+                    spaces: Spaces | None = None) -> list[int]:
         """Publish an episode start (the perceived s_0) for each lane given; their episodes."""
         episodes = []
         for lane, observation in observations.items():
@@ -231,7 +242,7 @@ class Guard:
             self._bus().publish(self.keys.perceived_stream, EpisodeStart(
                 run_id=self.settings.run_id, episode=episode, global_step=self.global_step,
                 domain=domain[:64], observation=observation, lane=lane,
-                policy=self.settings.policy))
+                policy=self.settings.policy, spaces=spaces))
             episodes.append(episode)
         return episodes
 
@@ -383,6 +394,7 @@ class MonitoredEnv(gym.Wrapper):
         self._obs: list[float] = []
         self._alarmed = False
         self._domain = env.spec.id if env.spec is not None else type(env.unwrapped).__name__
+        self._spaces = Spaces.model_validate(describe_spaces(env))
 
     def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
@@ -390,7 +402,8 @@ class MonitoredEnv(gym.Wrapper):
         self.guard.poll()  # scores of the last episode are of no use any more
         self._obs = flat_observation(self.observation_space, obs).tolist()
         self._alarmed = False
-        info["rlguard"] = {"episode": self.guard.start_episode(self._obs, self._domain)}
+        info["rlguard"] = {"episode": self.guard.start_episode(self._obs, self._domain,
+                                                                  self._spaces)}
         return obs, info
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
@@ -458,12 +471,13 @@ class MonitoredVectorEnv(gym.vector.VectorWrapper):
         self._restart = np.zeros(env.num_envs, dtype=bool)
         self._alarmed = np.zeros(env.num_envs, dtype=bool)
         self._domain = _vector_domain(env)
+        self._spaces = Spaces.model_validate(describe_spaces(_SingleSpaces(env)))
 
     def _flat(self, observations: Any, i: int) -> list[float]:
         return flat_observation(self.env.single_observation_space, observations[i]).tolist()
 
     def _start(self, lanes: list[int]) -> None:
-        self.guard.start_lanes({i: self._obs[i] for i in lanes}, self._domain)
+        self.guard.start_lanes({i: self._obs[i] for i in lanes}, self._domain, self._spaces)
         self._restart[lanes] = False
         self._alarmed[lanes] = False
 

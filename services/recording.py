@@ -21,6 +21,7 @@ from pathlib import Path
 from evaluation.metrics import adversarial_mask
 from protocol import (
     EpisodeStart,
+    GroundTruth,
     Keys,
     ProtocolError,
     RlguardError,
@@ -46,16 +47,17 @@ StreamMessage = EpisodeStart | Transition | TransitionBlock
 
 @dataclass(frozen=True)
 class ReplayStep:
-    """One message of a perceived stream to replay; `label` is its ground truth, if known.
+    """One message of a perceived stream to replay; `label` is its ground truth, None when
+    unknown (a recording without the proxy's ground truth: an agent's own run).
 
     A block's rows have their own: `row_truth`, (label, adversarial) row by row.
     """
 
     message: StreamMessage
     log_time_ns: int | None = None
-    label: int = 0
-    adversarial: bool = False
-    row_truth: tuple[tuple[int, bool], ...] = ()
+    label: int | None = None
+    adversarial: bool | None = None
+    row_truth: tuple[tuple[int | None, bool | None], ...] = ()
 
     def rows(self) -> dict[int, ReplayStep]:
         """The step's transitions by global step, each with its own ground truth."""
@@ -63,7 +65,7 @@ class ReplayStep:
         if isinstance(message, Transition):
             return {message.global_step: self}
         if isinstance(message, TransitionBlock):
-            truth = self.row_truth or ((0, False),) * message.rows
+            truth = self.row_truth or ((None, None),) * message.rows
             return {g: replace(self, label=label, adversarial=adversarial,
                                            row_truth=())
                     for g, (label, adversarial) in zip(
@@ -91,11 +93,13 @@ class ReplayReport:
     alarm_on_attacked: int = 0
     alarm_on_clean: int = 0
     attacked: int = 0
+    #: Rows whose ground truth is known clean (rows of unknown truth count in neither).
+    clean: int = 0
     missing_scores: int = 0
     first_alarm_step: int | None = None
 
     def as_dict(self) -> dict[str, object]:
-        clean = self.sent - self.attacked
+        clean = self.clean
         return {
             "sent": self.sent,
             "scores": self.scores,
@@ -145,10 +149,10 @@ def recording_steps(recording: Recording, run_id: str) -> list[ReplayStep]:
         message = logged.message
         assert isinstance(message, EpisodeStart | Transition | TransitionBlock)
         if isinstance(message, Transition):
-            label, attacked = truth.get(message.global_step, (0, False))
+            label, attacked = truth.get(message.global_step, (None, None))
             steps.append(ReplayStep(message, logged.log_time_ns, label, attacked))
         elif isinstance(message, TransitionBlock):
-            rows = tuple(truth.get(g, (0, False))
+            rows = tuple(truth.get(g, (None, None))
                          for g in message.columns()["global_step"].tolist())
             steps.append(ReplayStep(message, logged.log_time_ns, row_truth=rows))
         else:
@@ -157,11 +161,14 @@ def recording_steps(recording: Recording, run_id: str) -> list[ReplayStep]:
 
 
 def _ground_truth(recording: Recording, run_id: str) -> list[tuple[int, int, bool]]:
-    """(global step, label, adversarial) of every perceived transition of the run."""
+    """(global step, label, adversarial) of every perceived transition of the run whose
+    ground truth was recorded (a run without the proxy, an agent's own, has none)."""
     batch, global_steps = recording.batch_and_steps(run_id)
+    known = {m.message.global_step for m in recording.of_kind(run_id, GroundTruth)
+             if isinstance(m.message, GroundTruth)}
     adversarial = adversarial_mask(batch.label, batch.episode)
-    return list(zip(global_steps.tolist(), batch.label.tolist(), adversarial.tolist(),
-                    strict=True))
+    return [row for row in zip(global_steps.tolist(), batch.label.tolist(),
+                               adversarial.tolist(), strict=True) if row[0] in known]
 
 
 def load_steps(path: Path, run_id: str | None) -> tuple[str, list[ReplayStep]]:
@@ -205,8 +212,8 @@ def replay(steps: list[ReplayStep], bus_settings: BusSettings, run_id: str, *,
         report.scores += 1
         report.alarms += int(score.alarm)
         report.paper_alarms += int(score.paper_alarm)
-        report.alarm_on_attacked += int(score.alarm and step.adversarial)
-        report.alarm_on_clean += int(score.alarm and not step.adversarial)
+        report.alarm_on_attacked += int(score.alarm and step.adversarial is True)
+        report.alarm_on_clean += int(score.alarm and step.adversarial is False)
         if score.alarm and (report.first_alarm_step is None
                             or score.global_step < report.first_alarm_step):
             report.first_alarm_step = score.global_step
@@ -245,7 +252,8 @@ def replay(steps: list[ReplayStep], bus_settings: BusSettings, run_id: str, *,
         deadline = time.monotonic() + wait_s
         while report.scores < report.sent and time.monotonic() < deadline:
             drain(bus, 0.05)
-    report.attacked = sum(s.adversarial for s in by_step.values())
+    report.attacked = sum(s.adversarial is True for s in by_step.values())
+    report.clean = sum(s.adversarial is False for s in by_step.values())
     report.missing_scores = report.sent - report.scores
     return report
 
@@ -301,11 +309,12 @@ def record(bus_settings: BusSettings, run_id: str, out: Path, *,
 
 def score_line(score: Score, step: ReplayStep | None = None) -> dict[str, object]:
     """A score as one JSON line: the verdict's fields (not when it was sent), and the step's
-    ground truth if known. Live and offline scores of one stream give the same lines."""
+    ground truth if known (no label where it is not). Live and offline scores of one stream
+    give the same lines."""
     # The lane only where there is one, so that per-step lines stay as they were.
     hidden = {"kind", "v", "timestamp"} | ({"lane"} if score.lane is None else set())
     line: dict[str, object] = score.model_dump(exclude=hidden)
-    if step is not None:
+    if step is not None and step.adversarial is not None:
         line["label"] = step.label
         line["adversarial"] = step.adversarial
     return line

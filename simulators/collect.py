@@ -22,13 +22,49 @@ from tqdm import tqdm
 from protocol.batch import TransitionBatch
 from simulators.domains import get_domain, make_env, reset_at
 from simulators.errors import DomainError
-from simulators.spaces import SPACES_KEY, action_value, describe_spaces, flat_observation
+from simulators.spaces import (
+    SPACES_KEY,
+    action_value,
+    check_action,
+    describe_spaces,
+    flat_observation,
+)
 from simulators.victims import Victim
 
 __all__ = [
-    "Behaviour", "EpsilonGreedy", "HeldActions", "HoldTime", "PerturbedStarts", "collect_clean",
-    "collect_mixture", "random_policy",
+    "Behaviour", "EpsilonGreedy", "HeldActions", "HoldTime", "PerturbedStarts", "SensorNoise",
+    "collect_clean", "collect_mixture", "random_policy",
 ]
+
+
+class SensorNoise(gym.ObservationWrapper):  # type: ignore[type-arg]
+    """The deployment's expected sensor noise: Gaussian noise of std `sigma` (in the
+    observation's units) on every observation, as the agent perceives and the monitor sees it.
+
+    A deterministic agent in a deterministic env visits a thin set of states; a partition fitted
+    on them alone flags sensor noise of 1e-5. Collected through this wrapper, the clean data
+    carries the noise the deployment will carry (and the policy acts on the noisy readings).
+    """
+
+    def __init__(self, env: gym.Env[Any, Any], sigma: float, seed: int) -> None:
+        super().__init__(env)
+        if not isinstance(env.observation_space, gym.spaces.Box):
+            msg = f"sensor noise needs a Box observation space, the env has {env.observation_space}"
+            raise DomainError(msg)
+        if not (np.isfinite(sigma) and sigma > 0.0):
+            raise DomainError(f"sensor noise sigma must be finite and > 0, got {sigma}")
+        self.sigma = float(sigma)
+        self.rng = np.random.default_rng(seed)
+
+    def observation(self, observation: Any) -> Any:
+        obs = np.asarray(observation, dtype=np.float64)
+        noisy = obs + self.rng.normal(0.0, self.sigma, size=obs.shape)
+        return noisy.astype(self.observation_space.dtype, copy=False)
+
+
+def with_sensor_noise(env: gym.Env[Any, Any], sigma: float, seed: int) -> gym.Env[Any, Any]:
+    """`env` with `SensorNoise` of `sigma` (seeded apart from the env), or `env` for 0."""
+    return env if sigma == 0.0 else SensorNoise(env, sigma, seed + 7_919)
 
 
 @dataclass(frozen=True)
@@ -175,8 +211,10 @@ class PerturbedStarts:
 
     def __call__(self, env: gym.Env[Any, Any], seed: int | None) -> Any:
         start = self.states[self.rng.integers(len(self.states))]
-        return reset_at(env, self.domain, start + self.rng.normal(0.0, 1.0, start.shape)
-                        * self.noise, seed=seed)
+        obs = reset_at(env, self.domain, start + self.rng.normal(0.0, 1.0, start.shape)
+                       * self.noise, seed=seed)
+        # The first reading of the episode carries the sensor noise too.
+        return env.observation(obs) if isinstance(env, SensorNoise) else obs
 
 
 @dataclass(frozen=True)
@@ -228,6 +266,7 @@ def collect_episodes(
         step, done = 0, False
         while not done:
             action = policy(obs)
+            check_action(act_space, action, f"the policy on {domain}")
             next_obs, reward, terminated, truncated, _ = env.step(action)
             s_rows.append(flat_observation(obs_space, obs))
             s_next_rows.append(flat_observation(obs_space, next_obs))
@@ -258,14 +297,14 @@ def collect_episodes(
 
 def collect_clean(
     victim: Victim, domain: str, episodes: int, seed: int, progress: bool = True,
-    policy: str | None = None, starts: PerturbedStarts | None = None,
+    policy: str | None = None, starts: PerturbedStarts | None = None, obs_noise: float = 0.0,
 ) -> TransitionBatch:
     """H = `episodes` clean episodes of the victim's greedy policy on our domain `domain`
-    (from `starts` if given, else from the env's resets)."""
+    (from `starts` if given, else from the env's resets), under `obs_noise` sensor noise."""
     spec = get_domain(domain)
     if victim.domain != spec.name:
         raise DomainError(f"victim is for {victim.domain!r}, not {spec.name!r}")
-    env = make_env(spec.name)
+    env = with_sensor_noise(make_env(spec.name), obs_noise, seed)
     begin = victim.begin_episode if isinstance(victim, EpsilonGreedy) else None
     try:
         return collect_episodes(env, victim.act, episodes, seed, spec.name, progress,
@@ -283,7 +322,8 @@ def random_policy(env: gym.Env[Any, Any], seed: int, hold: HoldTime | None = Non
 
 
 def collect_mixture(
-    behaviours: Sequence[Behaviour], domain: str, seed: int, progress: bool = True
+    behaviours: Sequence[Behaviour], domain: str, seed: int, progress: bool = True,
+    obs_noise: float = 0.0,
 ) -> TransitionBatch:
     """The behaviours' clean episodes back to back in one batch, episodes numbered on.
 
@@ -295,7 +335,7 @@ def collect_mixture(
     offset = 0
     for i, b in enumerate(behaviours):
         part = collect_clean(b.policy, domain, b.episodes, seed + 100_003 * i, progress,
-                             b.identity, b.starts)
+                             b.identity, b.starts, obs_noise)
         parts.append(part.renumbered(offset))
         offset += b.episodes
     return TransitionBatch.concatenate(parts)

@@ -64,6 +64,32 @@ def check_spaces(recorded: dict[str, Any], env: gym.Env[Any, Any], where: str) -
             raise SpaceMismatchError(msg)
 
 
+def canonical_env_id(env_id: str) -> str:
+    """One of our domains' names as its gymnasium id (`cartpole` -> `CartPole-v1`), so a
+    partition fitted on a domain matches an env made from its gymnasium id; others as given."""
+    from simulators.domains import DOMAINS
+
+    spec = DOMAINS.get(env_id)
+    return spec.gym_id if spec is not None else env_id
+
+
+def env_mismatch(fitted_env: str, fitted_spaces: dict[str, Any] | None, env_id: str,
+                 spaces: dict[str, Any] | None) -> str | None:
+    """Why an episode of env `env_id` with `spaces` cannot be scored against a partition
+    fitted on `fitted_env` with `fitted_spaces`; None when it can (what is not declared or
+    not recorded is not compared)."""
+    if fitted_spaces is not None and spaces is not None:
+        for name in ("observation_space", "action_space"):
+            if name in fitted_spaces and fitted_spaces[name] != spaces.get(name):
+                return (f"the episode declares env {env_id!r} with {name} {spaces.get(name)}, "
+                        f"but the partition was fitted on env {fitted_env!r} with "
+                        f"{fitted_spaces[name]}: serve a partition fitted on {env_id!r}")
+    if canonical_env_id(fitted_env) != canonical_env_id(env_id):
+        return (f"the episode declares env {env_id!r}, but the partition was fitted on env "
+                f"{fitted_env!r}: serve a partition fitted on {env_id!r}")
+    return None
+
+
 def is_discrete(description: dict[str, Any] | None) -> bool:
     """A described action space is discrete (no description: one of our discrete domains)."""
     return description is None or description["type"] == "Discrete"
@@ -74,6 +100,25 @@ def flat_observation(space: gym.Space[Any], observation: Any) -> NDArray[np.floa
     if isinstance(space, gym.spaces.Discrete):
         return np.array([float(observation)], dtype=np.float64)
     return np.asarray(observation, dtype=np.float64).ravel()
+
+
+def check_action(space: gym.Space[Any], action: Any, where: str) -> None:
+    """Raise `SpaceMismatchError` unless `action` is of the space's kind and shape (a Discrete
+    index, or a Box array of its shape): a policy of another env gets this, not gymnasium's
+    AssertionError. Bounds are the env's business (most clip)."""
+    if isinstance(space, gym.spaces.Discrete):
+        value = np.asarray(action)
+        if value.shape in ((), (1,)) and np.issubdtype(value.dtype, np.integer):
+            return
+        expected = f"an integer index of {space}"
+    else:
+        value = np.asarray(action)
+        if value.shape == space.shape and np.issubdtype(value.dtype, np.number):
+            return
+        expected = f"an array of shape {space.shape} for {space}"
+    msg = (f"{where} returned {action!r} (shape {value.shape}, dtype {value.dtype}); the env "
+           f"takes {expected}")
+    raise SpaceMismatchError(msg)
 
 
 def action_value(space: gym.Space[Any], action: Any) -> int | list[float]:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import os
 import sys
 from pathlib import Path
@@ -68,6 +69,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         " component's spread over the visited states (default 0.5)",
     )
     parser.add_argument(
+        "--obs-noise", type=float, default=0.0, metavar="SIGMA",
+        help="the deployment's expected sensor noise: Gaussian noise of this std (in the"
+        " observation's units) on every observation the policy sees and the batch records"
+        " (default 0; a deterministic agent in a deterministic env needs it, or its partition"
+        " flags the smallest sensor noise)",
+    )
+    parser.add_argument(
         "--policy-name", default=None,
         help="the policy's identity to record instead of its checkpoint hash (one checkpoint)",
     )
@@ -102,7 +110,7 @@ def load_callable(spec: str) -> Any:
 def _collect(args: argparse.Namespace) -> Any:
     import gymnasium as gym
 
-    from simulators.collect import collect_episodes, random_policy
+    from simulators.collect import collect_episodes, random_policy, with_sensor_noise
     from simulators.domains import get_domain, make_env
 
     is_domain = args.env in DOMAINS
@@ -131,6 +139,7 @@ def _collect(args: argparse.Namespace) -> Any:
     except gym.error.Error as exc:
         msg = f"cannot make env {args.env!r}: {exc}"
         raise RlguardError(msg) from exc
+    env = with_sensor_noise(env, args.obs_noise, args.seed)
     try:
         if policy == "random":
             held = random_policy(env, args.seed, args.hold)
@@ -166,7 +175,8 @@ def _collect_victims(args: argparse.Namespace) -> Any:
             starts = None if visited is None else PerturbedStarts(
                 args.env, visited, args.start_noise, args.seed + part)
             behaviours.append(Behaviour(identity, policy, episodes, starts))
-    return collect_mixture(behaviours, args.env, args.seed, progress=not args.no_progress)
+    return collect_mixture(behaviours, args.env, args.seed, progress=not args.no_progress,
+                           obs_noise=args.obs_noise)
 
 
 def _visited_states(args: argparse.Namespace) -> Any:
@@ -215,13 +225,18 @@ def run(args: argparse.Namespace) -> int:
     if any(not 0.0 <= e <= 1.0 for e in epsilons) or not args.start_noise >= 0.0:
         print("collect: --epsilon must be in [0, 1] and --start-noise >= 0", file=sys.stderr)
         return 2
+    if not (math.isfinite(args.obs_noise) and args.obs_noise >= 0.0):
+        print("collect: --obs-noise must be finite and >= 0", file=sys.stderr)
+        return 2
     try:
         batch = _collect(args)
         out = batch.save(args.out)
     except (RlguardError, OSError) as exc:
         print(f"collect: {exc}", file=sys.stderr)
         return 2
-    print(f"collected {len(batch)} clean transitions in {batch.n_episodes} episodes -> {out}")
+    noise = f" under sensor noise {args.obs_noise:g}" if args.obs_noise else ""
+    print(f"collected {len(batch)} clean transitions in {batch.n_episodes} episodes{noise}"
+          f" -> {out}")
     for identity in batch.policies:
         print(f"  policy {identity}")
     return 0

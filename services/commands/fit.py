@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import itertools
 import sys
 import time
 from pathlib import Path
@@ -127,6 +128,7 @@ def run(args: argparse.Namespace) -> int:
         layout = TransitionLayout(batch.state_dim, include_reward=not args.no_reward,
                                   action_dim=batch.action_dim)
         X = layout.from_batch(batch)
+        _warn_if_repetitive(X, batch.episode)
         fit_mask, hold_mask = episode_masks(
             batch.episode, (1 - args.holdout_fraction, args.holdout_fraction), args.seed
         )
@@ -155,6 +157,25 @@ def run(args: argparse.Namespace) -> int:
         return 2
     _report(partition, args, layout, fit_mask, hold_mask, batch, seconds)
     return 0
+
+
+#: Below this share of distinct rows the clean data is one trace replayed (a deterministic
+#: agent in a deterministic env): any deviation, sensor noise included, looks like an attack.
+_MIN_DISTINCT_SHARE = 0.5
+
+
+def _warn_if_repetitive(X: np.ndarray, episode: np.ndarray) -> None:
+    n_distinct = len(np.unique(X, axis=0))
+    if n_distinct >= _MIN_DISTINCT_SHARE * len(X):
+        return
+    ids, starts = np.unique(episode, return_index=True)
+    bounds = [*np.sort(starts).tolist(), len(X)]
+    traces = {X[a:b].tobytes() for a, b in itertools.pairwise(bounds)}
+    print(f"rlguard fit: warning: only {n_distinct} of {len(X)} clean transitions are distinct"
+          f" ({len(traces)} distinct episodes of {len(ids)}): the partition will flag any"
+          " deviation from them, the smallest sensor noise included. Collect the deployment's"
+          " expected sensor noise (rlguard collect --obs-noise SIGMA) or varied starts.",
+          file=sys.stderr, flush=True)
 
 
 def _load(

@@ -8,12 +8,22 @@ import uuid
 
 import numpy as np
 
-from protocol import Action, Control, EpisodeEnd, EpisodeStart, Keys, ProtocolError, Transition
+from protocol import (
+    Action,
+    Control,
+    EpisodeEnd,
+    EpisodeStart,
+    Keys,
+    ProtocolError,
+    Spaces,
+    Transition,
+)
 from protocol.codec import decode_as
 from services.bus import Bus, BusError, Delivery
 from services.nodes.base import Node
 from services.settings import EnvNodeSettings
 from simulators.domains import make_env
+from simulators.spaces import describe_spaces
 
 log = logging.getLogger(__name__)
 
@@ -29,6 +39,8 @@ class EnvNode(Node):
         self.keys = Keys(settings.run_id)
         self.env = make_env(settings.domain, seed=settings.seed)
         self.n_actions = int(self.env.action_space.n)  # type: ignore[attr-defined]
+        #: Declared in every episode start: a monitor of another env's partition refuses it.
+        self.spaces = Spaces.model_validate(describe_spaces(self.env))
         self.episode = 0
         self.step = 0
         self.global_step = 0
@@ -70,6 +82,7 @@ class EnvNode(Node):
                 global_step=self.global_step,
                 domain=self.settings.domain,
                 observation=np.asarray(self.obs, dtype=np.float64).tolist(),
+                spaces=self.spaces,
             ),
         )
 

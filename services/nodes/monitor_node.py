@@ -48,6 +48,7 @@ from services.bus import Bus, Delivery
 from services.metrics import MonitorMetrics
 from services.nodes.base import Node, decode_stream
 from services.settings import MonitorNodeSettings
+from simulators.spaces import SPACES_KEY, env_mismatch
 
 log = logging.getLogger(__name__)
 
@@ -83,6 +84,8 @@ class MonitorNode(Node):
         self.policy_specific = bool(partition.meta.get("policy_specific", True)) and bool(
             self.policies)
         self.policy_warnings: OrderedDict[str, str | None] = OrderedDict()  # None: sent
+        #: Runs whose last episode start declared another env than the partition's: why.
+        self.refused_runs: OrderedDict[str, str] = OrderedDict()
         keys = Keys(settings.run_id)
         if settings.run_id != "*":  # a wildcard monitor's keys are known run by run
             bus.prepare(keys.score, keys.alarm, keys.error(self.name))
@@ -153,10 +156,15 @@ class MonitorNode(Node):
             msg = f"{message.kind} of run {message.run_id!r} published on run {run_id!r}'s key"
             raise ProtocolError(msg)
         if isinstance(message, EpisodeStart):
+            self._check_env(run_id, message)
             # Evidence is per episode, of the lane that starts one (lane 0: per-step stream).
             self._stream_for(run_id, message.lane or 0).reset(message.episode)
             self._check_policy(run_id, message.policy)
             return
+        refused = self.refused_runs.get(run_id)
+        if refused is not None:
+            msg = f"run {run_id!r} refused: {refused}"
+            raise ProtocolError(msg)
         began = time.perf_counter()
         if isinstance(message, TransitionBlock):
             self._score_block(run_id, message, digest(delivery.payload))
@@ -272,6 +280,22 @@ class MonitorNode(Node):
                 threshold=threshold, statistic=float(statistic[i]), rule=self.detector.name,
                 partition_id=pid, lane=int(cols["lane"][i]), session=block.session,
                 digest=judged))
+
+    def _check_env(self, run_id: str, start: EpisodeStart) -> None:
+        """Refuse a run of another env (its id or spaces) than the partition was fitted on:
+        its scores would be meaningless (every clean step an alarm)."""
+        spaces = None if start.spaces is None else start.spaces.described()
+        why = env_mismatch(self.partition.env_id, self.partition.meta.get(SPACES_KEY),
+                           start.domain, spaces)
+        if why is None:
+            self.refused_runs.pop(run_id, None)
+            return
+        self.refused_runs[run_id] = why
+        self.refused_runs.move_to_end(run_id)
+        if len(self.refused_runs) > self.settings.max_runs:
+            self.refused_runs.popitem(last=False)
+        msg = f"run {run_id!r} refused: {why}"
+        raise ProtocolError(msg)
 
     def _check_policy(self, run_id: str, policy: str | None) -> None:
         if (not self.policy_specific or policy is None or policy in self.policies

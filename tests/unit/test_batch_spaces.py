@@ -104,3 +104,19 @@ def test_random_play_on_any_env_switches_at_a_rate_drawn_per_episode(tmp_path: P
     wrong = subprocess.run([*cli[:7], "math:sin", *cli[8:], "--hold", "5"], capture_output=True,
                            text=True)
     assert wrong.returncode == 2 and "--hold is for random actions" in wrong.stderr
+
+
+def test_env_mismatch_names_the_space_and_accepts_a_domain_by_its_gymnasium_id() -> None:
+    from simulators.domains import make_env
+    from simulators.spaces import describe_spaces, env_mismatch
+
+    cartpole = describe_spaces(make_env("cartpole"))
+    assert env_mismatch("cartpole", cartpole, "CartPole-v1", cartpole) is None
+    assert env_mismatch("cartpole", cartpole, "cartpole", None) is None  # spaces undeclared
+    other = {**cartpole, "action_space": {"type": "Discrete", "n": 3, "start": 0}}
+    why = env_mismatch("cartpole", cartpole, "CartPole-v1", other)
+    assert why is not None and why.startswith("the episode declares env 'CartPole-v1' with "
+                                              "action_space {'type': 'Discrete', 'n': 3")
+    why = env_mismatch("Pendulum-v1", None, "CartPole-v1", cartpole)
+    assert why == ("the episode declares env 'CartPole-v1', but the partition was fitted on env "
+                   "'Pendulum-v1': serve a partition fitted on 'CartPole-v1'")

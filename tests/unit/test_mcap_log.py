@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import json
 from pathlib import Path
 
 import numpy as np
@@ -19,8 +20,10 @@ RUN = "logged"
 KEYS = Keys(RUN)
 
 
-def _write(path: Path, episodes: int = 3, steps: int = 40, attacked: int = 2) -> None:
-    """Perceived episodes with a two-component action, and ground truth attacking one."""
+def _write(path: Path, episodes: int = 3, steps: int = 40, attacked: int = 2,
+           truth_from: int = 0) -> None:
+    """Perceived episodes with a two-component action, and ground truth attacking one (from
+    episode `truth_from` on: before it, the truth is not recorded)."""
     rng = np.random.default_rng(0)
     log = McapLog(path)
     g = 0
@@ -35,11 +38,12 @@ def _write(path: Path, episodes: int = 3, steps: int = 40, attacked: int = 2) ->
                 a=rng.uniform(-1, 1, size=2).tolist(), s_next=s_next, r=float(step),
                 terminated=False, truncated=step == steps - 1, timestamp=100.0 + g)),
                 receive_time_s=100.0 + g + 0.002)
-            log.write(KEYS.ground_truth, encode(GroundTruth(
-                run_id=RUN, episode=episode, step=step, global_step=g,
-                attacked=episode == attacked, index=1 if episode == attacked else 0,
-                delta=[0.0, 0.0], strategy="toy",
-                timestamp=100.0 + g)), receive_time_s=100.0 + g + 0.003)
+            if episode >= truth_from:
+                log.write(KEYS.ground_truth, encode(GroundTruth(
+                    run_id=RUN, episode=episode, step=step, global_step=g,
+                    attacked=episode == attacked, index=1 if episode == attacked else 0,
+                    delta=[0.0, 0.0], strategy="toy",
+                    timestamp=100.0 + g)), receive_time_s=100.0 + g + 0.003)
             g += 1
     assert log.write(KEYS.perceived_stream, b"\xc1", 999.0) is None  # undecodable: left out
     assert log.rejected == 1
@@ -87,6 +91,24 @@ def test_batch_from_recording_and_fit_on_it(tmp_path: Path) -> None:
     partition = Partition.load(out)
     assert partition.layout.action_dim == 2 and partition.layout.width == 7
     assert partition.env_id == "toy"
+
+
+def test_score_writes_no_label_where_the_truth_is_unknown(tmp_path: Path) -> None:
+    """`rlguard score` labels only rows whose ground truth was recorded."""
+    clean, path, out = tmp_path / "clean.mcap", tmp_path / "run.mcap", tmp_path / "p.npz"
+    _write(clean, episodes=6, attacked=-1)
+    _write(path, truth_from=1)  # episode 0: no ground truth (an agent's own run)
+    scores = tmp_path / "scores.jsonl"
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        assert rlguard(["fit", "--data", str(clean), "--k", "4", "--holdout-fraction", "0.5",
+                        "--scores", "centroid,mahalanobis", "--out", str(out)]) == 0
+        assert rlguard(["score", str(path), "--partition", str(out), "--out",
+                        str(scores)]) == 0
+    lines = [json.loads(line) for line in scores.read_text().splitlines()]
+    assert len(lines) == 120
+    assert not any("label" in line or "adversarial" in line for line in lines[:40])
+    assert [line["label"] for line in lines[40:]] == [0] * 40 + [1] * 40
+    assert [line["adversarial"] for line in lines[40:]] == [False] * 40 + [True] * 40
 
 
 def test_torn_tail_and_foreign_files(tmp_path: Path) -> None:

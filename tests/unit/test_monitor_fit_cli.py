@@ -194,3 +194,20 @@ def test_a_partition_for_any_policy_chooses_among_bounded_rules() -> None:
     assert "cusum-1" in candidate_rules(args.rules, args.policy_independent)
     args = _parser().parse_args([*base, "--policy-independent", "--rules", "cusum-1,step"])
     assert candidate_rules(args.rules, args.policy_independent) == ("cusum-1", "step")
+
+
+def test_fit_warns_when_the_clean_data_repeats_itself(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """One deterministic trace replayed in every episode: a warning naming --obs-noise."""
+    varied = _batch(n_episodes=12)
+    replayed = _batch(n_episodes=1, length=7)
+    b = TransitionBatch.concatenate([replayed.renumbered(i) for i in range(12)])
+    for batch, name in ((varied, "varied"), (b, "replayed")):
+        batch.save(tmp_path / f"{name}.npz")
+        args = _parser().parse_args(["fit", "--data", str(tmp_path / f"{name}.npz"), "--k", "3",
+                                     "--scores", "centroid", "--out", str(tmp_path / "p.npz")])
+        assert args.func(args) == 0
+        err = capsys.readouterr().err
+        warned = "warning: only 7 of 84 clean transitions are distinct (1 distinct episodes of 12)"
+        assert (warned in err) == (name == "replayed"), err
+        assert ("rlguard collect --obs-noise SIGMA" in err) == (name == "replayed")
