@@ -27,6 +27,7 @@ from typing import Any, Literal, SupportsFloat
 import gymnasium as gym
 import numpy as np
 import zenoh
+from numpy.typing import NDArray
 
 from protocol import (
     EpisodeStart,
@@ -97,6 +98,37 @@ def _alarm_truncates(on_alarm: OnAlarm, alarm: Score) -> bool:
         warnings.warn(str(AttackDetected(alarm)), stacklevel=3)
         return False
     return True
+
+
+def judge_lanes(guard: Guard, lanes: list[int], global_steps: list[int], scores: list[Score],
+                lost: bool, ending: NDArray[np.bool_], alarmed: NDArray[np.bool_],
+                on_alarm: OnAlarm) -> tuple[list[dict[str, Any]], list[int]]:
+    """A vector step's verdicts: each sub-env's report, and the sub-envs whose episode the
+    guard ends now (an alarm under "truncate", or a lost monitor under "halt"), sorted.
+
+    `lanes` had the rows of `global_steps`; `ending` says which sub-envs' episodes end by
+    themselves on this step; `alarmed` (updated) which already had their episode's alarm.
+    """
+    halt = lost and bool(lanes) and guard.monitor_loss_halts(global_steps[0])
+    row_of = dict(zip(lanes, global_steps, strict=True))
+    reports: list[dict[str, Any]] = []
+    to_reset: set[int] = set()
+    for i in range(len(ending)):
+        report: dict[str, Any] = {"episode": guard.lane_episode[i], "monitor_lost": False,
+                                  "alarm": False}
+        reports.append(report)
+        if i not in row_of:
+            continue
+        lane_scores = [sc for sc in scores if sc.lane == i]
+        found, alarm = _report(lane_scores, guard.lane_episode[i], row_of[i], lost)
+        report.update(found)
+        if halt and not ending[i]:
+            to_reset.add(i)
+        if alarm is not None and not alarmed[i]:
+            alarmed[i] = True
+            if _alarm_truncates(on_alarm, alarm) and not ending[i]:
+                to_reset.add(i)
+    return reports, sorted(to_reset)
 
 
 class Guard:
@@ -514,29 +546,11 @@ class MonitoredVectorEnv(gym.vector.VectorWrapper):
             lost, scores = got is None, got or []
         else:
             scores = self.guard.poll()
-        halt = lost and self.guard.monitor_loss_halts(global_steps[0])
-        row_of = dict(zip(lanes, global_steps, strict=True))
-        reports: list[dict[str, Any]] = []
-        to_reset: list[int] = []
-        for i in range(self.num_envs):
-            report: dict[str, Any] = {"episode": self.guard.lane_episode[i],
-                                      "monitor_lost": False, "alarm": False}
-            reports.append(report)
-            if i not in row_of:
-                continue
-            lane_scores = [sc for sc in scores if sc.lane == i]
-            found, alarm = _report(lane_scores, self.guard.lane_episode[i], row_of[i], lost)
-            report.update(found)
-            ending = bool(terminated[i] or truncated[i])
-            if halt and not ending:
-                to_reset.append(i)
-            if alarm is not None and not self._alarmed[i]:
-                self._alarmed[i] = True
-                if _alarm_truncates(self.on_alarm, alarm) and not ending:
-                    to_reset.append(i)
+        reports, to_reset = judge_lanes(self.guard, lanes, global_steps, scores, lost,
+                                        np.logical_or(terminated, truncated), self._alarmed,
+                                        self.on_alarm)
         self._restart = np.logical_or(terminated, truncated)
         if to_reset:
-            to_reset = sorted(set(to_reset))
             obs = self._restart_now(to_reset)
             truncated[to_reset] = True
         infos["rlguard"] = reports

@@ -34,9 +34,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help=f"a domain ({', '.join(sorted(DOMAINS))}) or a gymnasium env id")
     parser.add_argument(
         "--policy", default=None,
-        help="'victim' (the shipped agent; the default for our domains), 'random', or"
-        " 'module:callable' taking an observation and returning an action (importable from"
-        " the working directory)",
+        help="'victim' (the shipped agent; the default for our domains), 'random',"
+        " 'sb3:PATH.zip' (a Stable-Baselines3 checkpoint of any algorithm, deterministic"
+        " actions; pip install 'rlguard[sb3]'), or 'module:callable' taking an observation"
+        " and returning an action (importable from the working directory)",
     )
     parser.add_argument(
         "--episodes", type=int, default=200, help="H, episodes in all (default: the paper's 200)"
@@ -116,7 +117,7 @@ def _collect(args: argparse.Namespace) -> Any:
     is_domain = args.env in DOMAINS
     policy = args.policy or ("victim" if is_domain else None)
     if policy is None:
-        msg = f"--policy is needed for {args.env!r} (random or module:callable)"
+        msg = f"--policy is needed for {args.env!r} (random, sb3:PATH.zip or module:callable)"
         raise RlguardError(msg)
     if policy == "victim":
         if not is_domain:
@@ -141,13 +142,22 @@ def _collect(args: argparse.Namespace) -> Any:
         raise RlguardError(msg) from exc
     env = with_sensor_noise(env, args.obs_noise, args.seed)
     try:
+        identity = args.policy_name
         if policy == "random":
             held = random_policy(env, args.seed, args.hold)
             act, begin = held, held.begin_episode
+        elif policy.startswith("sb3:"):
+            from simulators.sb3 import load_sb3_policy
+
+            agent = load_sb3_policy(Path(policy.removeprefix("sb3:")), args.env,
+                                    env.observation_space, env.action_space)
+            act, begin = agent.act, None
+            identity = identity or agent.identity  # the checkpoint's sha256
         else:
             act, begin = load_callable(policy), None
         return collect_episodes(env, act, args.episodes, args.seed, args.env,
-                                progress=not args.no_progress, begin_episode=begin)
+                                progress=not args.no_progress, begin_episode=begin,
+                                identity=identity)
     finally:
         env.close()
 

@@ -1,0 +1,1 @@
+"""Guarded environments for training libraries' loops (optional extras: `rlguard[sb3]`)."""
