@@ -19,7 +19,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from simulators.errors import DomainError
+from simulators.errors import CheckpointError, DomainError
 from simulators.spaces import SpaceMismatchError, describe_space
 
 log = logging.getLogger(__name__)
@@ -33,7 +33,7 @@ ALGORITHMS: tuple[tuple[str, str], ...] = (
 )
 
 
-class Sb3PolicyError(DomainError):
+class Sb3PolicyError(CheckpointError):
     """An SB3 checkpoint that cannot act here: missing, unreadable, of another env's spaces."""
 
 
@@ -69,7 +69,8 @@ class Sb3Policy:
                    "'policy.pth' (an SB3 model's save())")
             raise Sb3PolicyError(msg)
         self.path = path
-        self.identity = hashlib.sha256(path.read_bytes()).hexdigest()
+        # The identity a batch and a partition record: the file's hash (as for torch: ones).
+        self.identity = f"sha256:{hashlib.sha256(path.read_bytes()).hexdigest()}"
         self.algorithm, self.model = self._load(path)
         where = f"sb3 checkpoint {path} ({self.algorithm})"
         for name, theirs, ours in (("observation_space", self.model.observation_space,
@@ -88,7 +89,7 @@ class Sb3Policy:
         for name, algorithm in algorithms:
             try:
                 return name, algorithm.load(path, device="cpu")
-            except Exception as exc:  # noqa: BLE001  (any failure: try the next algorithm)
+            except Exception as exc:  # any failure: try the next algorithm
                 errors.append(f"{name}: {type(exc).__name__}: {str(exc)[:120]}")
         tried = ", ".join(name for name, _ in algorithms)
         msg = (f"{path}: no algorithm the sb3 extra has loads this checkpoint (tried {tried};"

@@ -35,9 +35,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--policy", default=None,
         help="'victim' (the shipped agent; the default for our domains), 'random',"
-        " 'sb3:PATH.zip' (a Stable-Baselines3 checkpoint of any algorithm, deterministic"
-        " actions; pip install 'rlguard[sb3]'), or 'module:callable' taking an observation"
-        " and returning an action (importable from the working directory)",
+        " 'torch:PATH.pt' (a TorchScript module mapping an observation batch to action"
+        " preferences or actions), 'sb3:PATH.zip' (a Stable-Baselines3 checkpoint of any"
+        " algorithm, deterministic actions; pip install 'rlguard[sb3]'; simulators/policies.py"
+        " for both), or 'module:callable' taking an observation and returning an action"
+        " (importable from the working directory)",
     )
     parser.add_argument(
         "--episodes", type=int, default=200, help="H, episodes in all (default: the paper's 200)"
@@ -95,7 +97,8 @@ def load_callable(spec: str) -> Any:
         sys.path.insert(0, os.getcwd())
     module_name, _, attr = spec.partition(":")
     if not module_name or not attr:
-        msg = f"policy {spec!r}: use 'random', 'victim' or 'module:callable'"
+        msg = (f"policy {spec!r}: use 'random', 'victim', 'torch:PATH', 'sb3:PATH.zip' or"
+               " 'module:callable'")
         raise RlguardError(msg)
     try:
         target = getattr(importlib.import_module(module_name), attr)
@@ -113,11 +116,13 @@ def _collect(args: argparse.Namespace) -> Any:
 
     from simulators.collect import collect_episodes, random_policy, with_sensor_noise
     from simulators.domains import get_domain, make_env
+    from simulators.policies import is_policy_spec, load_policy
 
     is_domain = args.env in DOMAINS
     policy = args.policy or ("victim" if is_domain else None)
     if policy is None:
-        msg = f"--policy is needed for {args.env!r} (random, sb3:PATH.zip or module:callable)"
+        msg = (f"--policy is needed for {args.env!r} (random, torch:PATH, sb3:PATH.zip or"
+               " module:callable)")
         raise RlguardError(msg)
     if policy == "victim":
         if not is_domain:
@@ -146,13 +151,10 @@ def _collect(args: argparse.Namespace) -> Any:
         if policy == "random":
             held = random_policy(env, args.seed, args.hold)
             act, begin = held, held.begin_episode
-        elif policy.startswith("sb3:"):
-            from simulators.sb3 import load_sb3_policy
-
-            agent = load_sb3_policy(Path(policy.removeprefix("sb3:")), args.env,
-                                    env.observation_space, env.action_space)
-            act, begin = agent.act, None
-            identity = identity or agent.identity  # the checkpoint's sha256
+        elif is_policy_spec(policy):
+            act, begin = load_policy(policy, args.env, env.observation_space,
+                                     env.action_space), None
+            identity = identity or getattr(act, "identity", None)
         else:
             act, begin = load_callable(policy), None
         return collect_episodes(env, act, args.episodes, args.seed, args.env,

@@ -37,7 +37,7 @@ def test_collect_acts_as_the_checkpoint_deterministically(
                                                      deterministic=True)[0])
                          for s in batch.s], dtype=np.float64)
     assert np.allclose(batch.a, expected, atol=1e-6)
-    assert batch.policies == (hashlib.sha256(checkpoint.read_bytes()).hexdigest(),)
+    assert batch.policies == (f"sha256:{hashlib.sha256(checkpoint.read_bytes()).hexdigest()}",)
     made = gym.make(env)
     assert load_sb3_policy(checkpoint, env, made.observation_space,
                            made.action_space).algorithm == algorithm
