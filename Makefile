@@ -12,7 +12,8 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet "torch==2.13.0"
-	$(BIN)/pip install --quiet -e ".[dev]"
+	# The optional extras too: their tests (sb3 checkpoints, Minari datasets) run in CI.
+	$(BIN)/pip install --quiet -e ".[dev,sb3]"
 	touch $(STAMP)
 
 setup: $(STAMP)

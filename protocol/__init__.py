@@ -17,6 +17,8 @@ from protocol.messages import (
     Recovery,
     Score,
     ScoreBlock,
+    Spaces,
+    SpaceSpec,
     Transition,
     TransitionBlock,
 )
@@ -39,6 +41,8 @@ __all__ = [
     "RlguardError",
     "Score",
     "ScoreBlock",
+    "SpaceSpec",
+    "Spaces",
     "Transition",
     "TransitionBlock",
     "decode",

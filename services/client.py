@@ -27,6 +27,7 @@ from typing import Any, Literal, SupportsFloat
 import gymnasium as gym
 import numpy as np
 import zenoh
+from numpy.typing import NDArray
 
 from monitor.recovery import PerturbationBudget, Reconstructor, RecoveryStep
 from protocol import (
@@ -38,6 +39,7 @@ from protocol import (
     RlguardError,
     Score,
     ScoreBlock,
+    Spaces,
     Transition,
     TransitionBlock,
     decode,
@@ -45,7 +47,13 @@ from protocol import (
 from services.bus import Bus
 from services.recovery import domain_of, reconstructor_for, recovery_message
 from services.settings import GuardSettings
-from simulators.spaces import SPACES_KEY, action_value, check_spaces, flat_observation
+from simulators.spaces import (
+    SPACES_KEY,
+    action_value,
+    check_spaces,
+    describe_spaces,
+    flat_observation,
+)
 
 log = logging.getLogger(__name__)
 #: What an alarm does: end the episode, raise `AttackDetected`, only warn, or act on a
@@ -96,6 +104,38 @@ def _alarm_truncates(on_alarm: OnAlarm, alarm: Score) -> bool:
         warnings.warn(str(AttackDetected(alarm)), stacklevel=3)
         return False
     return True
+
+
+def judge_lanes(guard: Guard, lanes: list[int], global_steps: list[int], scores: list[Score],
+                lost: bool, ending: NDArray[np.bool_], alarmed: NDArray[np.bool_],
+                on_alarm: OnAlarm) -> tuple[list[dict[str, Any]], list[int]]:
+    """A vector step's verdicts: each sub-env's report, and the sub-envs whose episode the
+    guard ends now (an alarm under "truncate", or a lost monitor under "halt"), sorted.
+
+    `lanes` had the rows of `global_steps`; `ending` says which sub-envs' episodes end by
+    themselves on this step; `alarmed` (updated) which already had their episode's alarm.
+    """
+    halt = lost and bool(lanes) and guard.monitor_loss_halts(global_steps[0])
+    row_of = dict(zip(lanes, global_steps, strict=True))
+    reports: list[dict[str, Any]] = []
+    to_reset: set[int] = set()
+    for i in range(len(ending)):
+        report: dict[str, Any] = {"episode": guard.lane_episode[i], "monitor_lost": False,
+                                  "alarm": False}
+        reports.append(report)
+        if i not in row_of:
+            continue
+        lane_scores = [sc for sc in scores if sc.lane == i]
+        found, alarm = _report(lane_scores, guard.lane_episode[i], row_of[i], lost)
+        report.update(found)
+        if halt and not ending[i]:
+            to_reset.add(i)
+        if alarm is not None and not alarmed[i]:
+            alarmed[i] = True
+            # under "recover" the lane acts on its reconstruction instead (the caller's)
+            if on_alarm != "recover" and _alarm_truncates(on_alarm, alarm) and not ending[i]:
+                to_reset.add(i)
+    return reports, sorted(to_reset)
 
 
 class Guard:
@@ -206,13 +246,16 @@ class Guard:
         return self.bus
 
     # -- publishing --------------------------------------------------------------------------
-    def start_episode(self, observation: list[float], domain: str) -> int:
-        """Publish an episode start (the perceived s_0); returns the episode index."""
+    def start_episode(self, observation: list[float], domain: str,
+                      spaces: Spaces | None = None) -> int:
+        """Publish an episode start (the perceived s_0) of env `domain` (its id) with `spaces`
+        (a monitor of another env's partition refuses the run); returns the episode index."""
         self.episode += 1
         self.step = 0
         self._bus().publish(self.keys.perceived_stream, EpisodeStart(
             run_id=self.settings.run_id, episode=self.episode, global_step=self.global_step,
-            domain=domain[:64], observation=observation, policy=self.settings.policy))
+            domain=domain[:64], observation=observation, policy=self.settings.policy,
+            spaces=spaces))
         return self.episode
 
     def publish(self, s: list[float], a: int | list[float], s_next: list[float],
@@ -229,7 +272,8 @@ class Guard:
         self.global_step += 1
         return global_step
 
-    def start_lanes(self, observations: dict[int, list[float]], domain: str) -> list[int]:
+    def start_lanes(self, observations: dict[int, list[float]], domain: str,
+                    spaces: Spaces | None = None) -> list[int]:
         """Publish an episode start (the perceived s_0) for each lane given; their episodes."""
         episodes = []
         for lane, observation in observations.items():
@@ -238,7 +282,7 @@ class Guard:
             self._bus().publish(self.keys.perceived_stream, EpisodeStart(
                 run_id=self.settings.run_id, episode=episode, global_step=self.global_step,
                 domain=domain[:64], observation=observation, lane=lane,
-                policy=self.settings.policy))
+                policy=self.settings.policy, spaces=spaces))
             episodes.append(episode)
         return episodes
 
@@ -451,6 +495,7 @@ class MonitoredEnv(gym.Wrapper):
         self.guard.open()
         self._obs: list[float] = []
         self._alarmed = False
+        self._spaces = Spaces.model_validate(describe_spaces(env))
 
     def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
@@ -460,7 +505,8 @@ class MonitoredEnv(gym.Wrapper):
         self._alarmed = False
         if self.reconstructor is not None:
             self.reconstructor.reset(self._obs)
-        info["rlguard"] = {"episode": self.guard.start_episode(self._obs, self._domain)}
+        info["rlguard"] = {"episode": self.guard.start_episode(self._obs, self._domain,
+                                                                  self._spaces)}
         return obs, info
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
@@ -550,6 +596,7 @@ class MonitoredVectorEnv(gym.vector.VectorWrapper):
         self._obs: list[list[float]] = []
         self._restart = np.zeros(env.num_envs, dtype=bool)
         self._alarmed = np.zeros(env.num_envs, dtype=bool)
+        self._spaces = Spaces.model_validate(describe_spaces(_SingleSpaces(env)))
 
     def _flat(self, observations: Any, i: int) -> list[float]:
         return flat_observation(self.env.single_observation_space, observations[i]).tolist()
@@ -557,7 +604,7 @@ class MonitoredVectorEnv(gym.vector.VectorWrapper):
     def _start(self, lanes: list[int]) -> None:
         for i in lanes if self.reconstructors else ():
             self.reconstructors[i].reset(self._obs[i])
-        self.guard.start_lanes({i: self._obs[i] for i in lanes}, self._domain)
+        self.guard.start_lanes({i: self._obs[i] for i in lanes}, self._domain, self._spaces)
         self._restart[lanes] = False
         self._alarmed[lanes] = False
 
@@ -594,39 +641,23 @@ class MonitoredVectorEnv(gym.vector.VectorWrapper):
             lost, scores = got is None, got or []
         else:
             scores = self.guard.poll()
-        halt = lost and self.guard.monitor_loss_halts(global_steps[0])
-        row_of = dict(zip(lanes, global_steps, strict=True))
-        reports: list[dict[str, Any]] = []
-        to_reset: list[int] = []
+        ending = np.logical_or(terminated, truncated)
+        reports, to_reset = judge_lanes(self.guard, lanes, global_steps, scores, lost, ending,
+                                        self._alarmed, self.on_alarm)
         estimates: dict[int, RecoveryStep] = {}  # lanes given a reconstruction
-        for i in range(self.num_envs):
-            report: dict[str, Any] = {"episode": self.guard.lane_episode[i],
-                                      "monitor_lost": False, "alarm": False}
-            reports.append(report)
-            if i not in row_of:
+        for i, global_step in zip(lanes, global_steps, strict=True) if self.reconstructors \
+                else ():
+            rec = self._recover(i, [sc for sc in scores if sc.lane == i],
+                                action_value(space, actions[i]), s_next[i], global_step)
+            if rec is None:
                 continue
-            lane_scores = [sc for sc in scores if sc.lane == i]
-            found, alarm = _report(lane_scores, self.guard.lane_episode[i], row_of[i], lost)
-            report.update(found)
-            ending = bool(terminated[i] or truncated[i])
-            if halt and not ending:
-                to_reset.append(i)
-            if self.reconstructors:
-                rec = self._recover(i, lane_scores, action_value(space, actions[i]),
-                                    s_next[i], row_of[i])
-                if rec is not None:
-                    report["recovery"] = _recovery_report(rec)
-                    if rec.safe:
-                        estimates[i] = rec
-                    elif not ending:
-                        to_reset.append(i)
-            elif alarm is not None and not self._alarmed[i]:
-                self._alarmed[i] = True
-                if _alarm_truncates(self.on_alarm, alarm) and not ending:
-                    to_reset.append(i)
+            reports[i]["recovery"] = _recovery_report(rec)
+            if rec.safe:
+                estimates[i] = rec
+            elif not ending[i]:
+                to_reset = sorted({*to_reset, i})
         self._restart = np.logical_or(terminated, truncated)
         if to_reset:
-            to_reset = sorted(set(to_reset))
             obs = self._restart_now(to_reset)
             truncated[to_reset] = True
         kept = {i: rec for i, rec in estimates.items() if i not in to_reset}

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import os
 import sys
 from pathlib import Path
@@ -35,8 +36,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--policy", default=None,
         help="'victim' (the shipped agent; the default for our domains), 'random',"
         " 'torch:PATH.pt' (a TorchScript module mapping an observation batch to action"
-        " preferences or actions; simulators/policies.py), or 'module:callable' taking an"
-        " observation and returning an action (importable from the working directory)",
+        " preferences or actions), 'sb3:PATH.zip' (a Stable-Baselines3 checkpoint of any"
+        " algorithm, deterministic actions; pip install 'rlguard[sb3]'; simulators/policies.py"
+        " for both), or 'module:callable' taking an observation and returning an action"
+        " (importable from the working directory)",
     )
     parser.add_argument(
         "--episodes", type=int, default=200, help="H, episodes in all (default: the paper's 200)"
@@ -69,6 +72,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         " component's spread over the visited states (default 0.5)",
     )
     parser.add_argument(
+        "--obs-noise", type=float, default=0.0, metavar="SIGMA",
+        help="the deployment's expected sensor noise: Gaussian noise of this std (in the"
+        " observation's units) on every observation the policy sees and the batch records"
+        " (default 0; a deterministic agent in a deterministic env needs it, or its partition"
+        " flags the smallest sensor noise)",
+    )
+    parser.add_argument(
         "--policy-name", default=None,
         help="the policy's identity to record instead of its checkpoint hash (one checkpoint)",
     )
@@ -87,7 +97,8 @@ def load_callable(spec: str) -> Any:
         sys.path.insert(0, os.getcwd())
     module_name, _, attr = spec.partition(":")
     if not module_name or not attr:
-        msg = f"policy {spec!r}: use 'random', 'victim', 'torch:PATH' or 'module:callable'"
+        msg = (f"policy {spec!r}: use 'random', 'victim', 'torch:PATH', 'sb3:PATH.zip' or"
+               " 'module:callable'")
         raise RlguardError(msg)
     try:
         target = getattr(importlib.import_module(module_name), attr)
@@ -103,14 +114,15 @@ def load_callable(spec: str) -> Any:
 def _collect(args: argparse.Namespace) -> Any:
     import gymnasium as gym
 
-    from simulators.collect import collect_episodes, random_policy
+    from simulators.collect import collect_episodes, random_policy, with_sensor_noise
     from simulators.domains import get_domain, make_env
     from simulators.policies import is_policy_spec, load_policy
 
     is_domain = args.env in DOMAINS
     policy = args.policy or ("victim" if is_domain else None)
     if policy is None:
-        msg = f"--policy is needed for {args.env!r} (random, torch:PATH or module:callable)"
+        msg = (f"--policy is needed for {args.env!r} (random, torch:PATH, sb3:PATH.zip or"
+               " module:callable)")
         raise RlguardError(msg)
     if policy == "victim":
         if not is_domain:
@@ -133,6 +145,7 @@ def _collect(args: argparse.Namespace) -> Any:
     except gym.error.Error as exc:
         msg = f"cannot make env {args.env!r}: {exc}"
         raise RlguardError(msg) from exc
+    env = with_sensor_noise(env, args.obs_noise, args.seed)
     try:
         identity = args.policy_name
         if policy == "random":
@@ -174,7 +187,8 @@ def _collect_victims(args: argparse.Namespace) -> Any:
             starts = None if visited is None else PerturbedStarts(
                 args.env, visited, args.start_noise, args.seed + part)
             behaviours.append(Behaviour(identity, policy, episodes, starts))
-    return collect_mixture(behaviours, args.env, args.seed, progress=not args.no_progress)
+    return collect_mixture(behaviours, args.env, args.seed, progress=not args.no_progress,
+                           obs_noise=args.obs_noise)
 
 
 def _visited_states(args: argparse.Namespace) -> Any:
@@ -223,13 +237,18 @@ def run(args: argparse.Namespace) -> int:
     if any(not 0.0 <= e <= 1.0 for e in epsilons) or not args.start_noise >= 0.0:
         print("collect: --epsilon must be in [0, 1] and --start-noise >= 0", file=sys.stderr)
         return 2
+    if not (math.isfinite(args.obs_noise) and args.obs_noise >= 0.0):
+        print("collect: --obs-noise must be finite and >= 0", file=sys.stderr)
+        return 2
     try:
         batch = _collect(args)
         out = batch.save(args.out)
     except (RlguardError, OSError) as exc:
         print(f"collect: {exc}", file=sys.stderr)
         return 2
-    print(f"collected {len(batch)} clean transitions in {batch.n_episodes} episodes -> {out}")
+    noise = f" under sensor noise {args.obs_noise:g}" if args.obs_noise else ""
+    print(f"collected {len(batch)} clean transitions in {batch.n_episodes} episodes{noise}"
+          f" -> {out}")
     for identity in batch.policies:
         print(f"  policy {identity}")
     return 0
