@@ -114,10 +114,11 @@ class ProxyNode(Node):
             msg = f"transition of episode {true.episode} while relaying episode {self.episode}"
             raise ProtocolError(msg)
         obs_true = np.asarray(true.s_next, dtype=np.float64)
-        decision = self._decide(obs_true)
-        obs_perceived = perceive(obs_true, decision)
         # The victim experiences its own action, even when the env executed a swapped one.
         victim_action = self.victim_actions.pop((true.episode, true.step), true.a)
+        (self.attack if self.active else self.clean).see_transition(victim_action, true.r)
+        decision = self._decide(obs_true)
+        obs_perceived = perceive(obs_true, decision)
         perceived = true.model_copy(
             update={
                 "s": self.perceived_obs.tolist(),

@@ -139,6 +139,11 @@ class AttackStrategy(ABC):
             self._seed = seed
             self.rng = np.random.default_rng(seed)
 
+    def see_transition(self, action: int, reward: float) -> None:
+        """The victim's action on the last perceived observation and the true reward of the
+        transition that followed; called before the `decide` on its s'. Only detector-aware
+        attacks (`simulators.attacks.adaptive`), which rebuild what the monitor scores, use it."""
+
     @abstractmethod
     def decide(self, obs_true: NDArray[np.float64], victim: Victim) -> AttackDecision:
         """The decision for this step; `obs_true` is the env's true (next) observation."""

@@ -23,6 +23,9 @@ ATTACK_NAMES: tuple[str, ...] = (
     "mo-0.7",
     "fgsm",
     "pgd",
+    "evasive-greedy",
+    "evasive-offset",
+    "evasive-drift",
 )
 GRADIENT_ATTACKS: tuple[str, ...] = ("fgsm", "pgd")
 OPTIONS: frozenset[str] = frozenset(
@@ -39,6 +42,10 @@ OPTIONS: frozenset[str] = frozenset(
         "objective",
         "steps",  # fgsm, pgd
         "path",  # mo-*
+        "kappa",
+        "stealth",
+        "partition",
+        "detector",  # evasive-* (epsilon and state_std too)
     }
 )
 
@@ -151,6 +158,10 @@ def build_attack(
             "(a cell id has no gradient). Use uniform, strategic, qvalue or mo-* on grid."
         )
     ctx = domain_context(domain, **options)
+    if name.startswith("evasive-"):
+        from simulators.attacks.adaptive import build_adaptive
+
+        return build_adaptive(name, ctx, seed, victim, options)
     from simulators.attacks import timed
 
     if name == "none":

@@ -69,6 +69,8 @@ class AttackedEnv(gym.Wrapper):
         info = dict(info)
         info["executed_action"] = a
         info["reward_true"] = float(reward)
+        # The victim's own action (not a swapped one) is what the monitor sees.
+        self.strategy.see_transition(int(action), float(reward))
         perceived = self._observe(obs, info)
         return (
             perceived,
