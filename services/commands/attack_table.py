@@ -12,6 +12,8 @@ DOMAIN_ORDER = ("grid", "cartpole", "mountaincar", "acrobot")
 
 
 def register(subparsers: Any) -> None:
+    from evaluation.adaptive import ADAPTIVE_EPSILONS, PARTITION_KINDS
+    from simulators.attacks.adaptive import ADAPTIVE_ATTACKS, DEFAULT_KAPPA
     from simulators.attacks.evaluate import TABLE_ATTACKS, TABLE_SEED
 
     p = subparsers.add_parser(
@@ -31,7 +33,20 @@ def register(subparsers: Any) -> None:
     p.add_argument("--episodes", type=int, default=20, help="episodes per cell (default 20)")
     p.add_argument("--seed", type=int, default=TABLE_SEED, help="env and attack seed")
     p.add_argument("--domains", nargs="+", default=list(DOMAIN_ORDER), choices=DOMAIN_ORDER)
-    p.add_argument("--attacks", nargs="+", default=list(TABLE_ATTACKS), choices=TABLE_ATTACKS)
+    p.add_argument("--attacks", nargs="+", default=None, choices=TABLE_ATTACKS + ADAPTIVE_ATTACKS,
+                   help="default: every attack of the table (with --adaptive: every adaptive one)")
+    g = p.add_argument_group("adaptive (detector-aware) attackers, docs/attacks.md")
+    g.add_argument("--adaptive", action="store_true",
+                   help="domain x partition x adaptive attack x epsilon: clean, unguarded "
+                   "(no stealth) and guarded-undetected returns, detection rate, damage")
+    g.add_argument("--eps", nargs="+", type=float, default=list(ADAPTIVE_EPSILONS),
+                   help="budgets in clean std (default %(default)s)")
+    g.add_argument("--kappa", type=float, default=DEFAULT_KAPPA,
+                   help="stealth: statistic <= kappa x threshold (default %(default)s)")
+    g.add_argument("--partitions", nargs="+", default=list(PARTITION_KINDS),
+                   choices=PARTITION_KINDS, help="shipped <domain>.npz and/or <domain>-any.npz")
+    g.add_argument("--plot", type=Path, default=None, metavar="PNG",
+                   help="damage against epsilon, one panel a domain")
     p.set_defaults(func=run)
 
 
@@ -44,6 +59,16 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)
     if args.episodes < 1:
         print("rlguard attack-table: --episodes must be >= 1", file=sys.stderr)
+        return 2
+    if args.adaptive:
+        return run_adaptive(args)
+    from simulators.attacks.evaluate import TABLE_ATTACKS
+
+    if args.attacks is None:
+        args.attacks = list(TABLE_ATTACKS)
+    wrong = [a for a in args.attacks if a not in TABLE_ATTACKS]
+    if wrong:
+        print(f"rlguard attack-table: {', '.join(wrong)} need --adaptive", file=sys.stderr)
         return 2
 
     def show(rec: dict[str, Any]) -> None:
@@ -88,4 +113,41 @@ def run(args: argparse.Namespace) -> int:
         args.markdown.parent.mkdir(parents=True, exist_ok=True)
         args.markdown.write_text(markdown_table(records))
         print(f"wrote the table to {args.markdown}")
+    return 0
+
+
+def run_adaptive(args: argparse.Namespace) -> int:
+    from evaluation.adaptive import adaptive_table, judged_summary, plot_adaptive
+    from protocol.errors import RlguardError
+    from simulators.attacks.adaptive import ADAPTIVE_ATTACKS
+
+    attacks = list(ADAPTIVE_ATTACKS) if args.attacks is None else args.attacks
+    wrong = [a for a in attacks if a not in ADAPTIVE_ATTACKS]
+    if wrong:
+        print(f"rlguard attack-table: --adaptive takes adaptive attacks only "
+              f"({', '.join(ADAPTIVE_ATTACKS)}), not {', '.join(wrong)}", file=sys.stderr)
+        return 2
+
+    def show(r: dict[str, Any]) -> None:
+        print(f"{r['domain']:11s} {r['partition']:20s} {r['attack']:14s} eps {r['epsilon']:<5g} "
+              f"clean {r['clean_return']:8.2f} unguarded {r['unguarded_return']:8.2f} "
+              f"guarded {r['guarded_return']:8.2f} undetected {r['undetected_return']:8.2f} "
+              f"detected {r['detection_rate']:.0%} damage {r['unguarded_damage']:+.2f} -> "
+              f"{r['undetected_damage']:+.2f}", flush=True)
+
+    try:
+        records = adaptive_table(args.domains, attacks, args.eps, args.partitions,
+                                 args.episodes, args.seed, args.kappa, show)
+    except RlguardError as exc:
+        print(f"rlguard attack-table: {exc}", file=sys.stderr)
+        return 2
+    summary = judged_summary(records)
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps({"records": records, "judged": summary}, indent=1) + "\n")
+    print(f"judged cells (unguarded damage >= {summary['harmful']:.0%}): "
+          f"{summary['judged_cells']}, worst undetected damage {summary['worst_undetected_damage']}"
+          f", over the {summary['bar']:.0%} bar: {summary['cells_over_bar']}")
+    print(f"wrote {len(records)} records to {args.json}")
+    if args.plot is not None:
+        print(f"wrote {plot_adaptive(records, args.plot)}")
     return 0

@@ -280,36 +280,55 @@ class EvasiveAttack(AttackStrategy):
             d = np.clip(s + d, self.ctx.low, self.ctx.high) - s
         return d
 
+    def _now(self, seen: NDArray[np.float64], pending: tuple[int, float] | None
+             ) -> NDArray[np.float64] | None:
+        """The transition s~_t ends, known exactly (None at an episode's first observation)."""
+        if self.prev_perceived is None or pending is None:
+            return None
+        return self.shadow.row(self.prev_perceived, pending[0], seen, pending[1])
+
     def exposure(self, s: NDArray[np.float64], delta: NDArray[np.float64], victim: Victim,
-                 pending: tuple[int, float] | None) -> float:
-        """The largest statistic, over the transition s + delta ends and the one it starts (next
-        true state predicted, the delta kept or dropped there), relative to the limit."""
+                 pending: tuple[int, float] | None) -> tuple[float, float]:
+        """(statistic after the transition s + delta ends, exact; the smallest statistic after
+        the one it starts, with the next true state predicted and the delta kept, followed
+        along the model, or dropped there)."""
         seen = s + delta
         reward = pending[1] if pending is not None else self.reward_guess
         a_next = int(victim.act(seen))
         s_next = self.predictor.next_state(s, a_next)
         follow = self._clip(self.predictor.next_state(seen, a_next) - s_next, s_next)
         sh = self.shadow
+        now = self._now(seen, pending)
+        f = fork(sh.stream)
+        stat_now = -math.inf if now is None else f.score_one(now).statistic
         ahead = [sh.row(seen, a_next, s_next + d, reward)
                  for d in (delta, follow, np.zeros_like(delta))]
-        if self.prev_perceived is None or pending is None:
-            return min(sh.probe([x]) for x in ahead)
-        now = sh.row(self.prev_perceived, pending[0], seen, pending[1])
-        return min(sh.probe([now, x]) for x in ahead)
+        return stat_now, min(fork(f).score_one(x).statistic for x in ahead)
 
     def _choose(self, s: NDArray[np.float64], victim: Victim,
                 deltas: list[NDArray[np.float64]], pending: tuple[int, float] | None
                 ) -> NDArray[np.float64]:
+        """The first candidate whose transition now stays under the limit and whose look-ahead
+        does too, or is no worse than not attacking this step (the forward model's error
+        inflates every look-ahead alike); none hidden: the least exposed now."""
         if not self.stealth:
             return deltas[0]
-        best, best_stat = deltas[-1], math.inf
+        limit = self.shadow.limit
+        reference: float | None = None
+        best, best_now = deltas[-1], math.inf
         for d in deltas:
-            stat = self.exposure(s, d, victim, pending)
-            if stat <= self.shadow.limit:
-                return d
-            if stat < best_stat:
-                best, best_stat = d, stat
-        self.exposed_steps += 1
+            now, ahead = self.exposure(s, d, victim, pending)
+            if now <= limit:
+                if ahead <= limit:
+                    return d
+                if reference is None:
+                    reference = self.exposure(s, np.zeros_like(s), victim, pending)[1]
+                if ahead <= reference:
+                    return d
+            if now < best_now:
+                best, best_now = d, now
+        if best_now > limit:
+            self.exposed_steps += 1
         return best
 
 

@@ -1,0 +1,56 @@
+"""`python -m evaluation.catch [--json OUT] [DOMAIN ...]`: `monitor.sensitivity.catch_limits` of
+every shipped partition's deployed detector, on clean episodes of the shipped victim.
+
+The episodes are new ones (seed `CATCH_SEED`), not the partition's fit or calibration data.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+CATCH_SEED = 31_000
+CATCH_EPISODES = 30
+
+
+def measure(domain: str, kinds: tuple[str, ...] = ("policy", "any"),
+            episodes: int = CATCH_EPISODES, seed: int = CATCH_SEED) -> list[dict[str, Any]]:
+    from evaluation.adaptive import partition_path
+    from monitor.detector import Detector
+    from monitor.partition import Partition
+    from monitor.sensitivity import catch_limits
+    from simulators.attacks.domain_stats import DOMAIN_STATS
+    from simulators.collect import collect_clean
+    from simulators.victims import load_victim
+
+    batch = collect_clean(load_victim(domain), domain, episodes, seed, progress=False)
+    out = []
+    for kind in kinds:
+        path = partition_path(domain, kind)
+        part = Partition.load(path)
+        det = Detector(part)
+        X = part.layout.from_batch(batch)
+        sigma = DOMAIN_STATS[domain]["state_std"]
+        limits = catch_limits(det, X, batch.episode, sigma=sigma)  # type: ignore[arg-type]
+        print(f"{domain} {path.name}")
+        print("\n".join(limits.lines()), flush=True)
+        out.append({"domain": domain, "partition": path.name, **limits.to_dict()})
+    return out
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="python -m evaluation.catch", description=__doc__)
+    ap.add_argument("domains", nargs="*", default=["grid", "cartpole", "mountaincar", "acrobot"])
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args(argv)
+    records = [r for d in args.domains for r in measure(d)]
+    if args.json is not None:
+        args.json.write_text(json.dumps(records, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
