@@ -256,6 +256,13 @@ class ProxyNodeSettings(_NodeSettings):
     #: Episodes before this index are relayed clean; from it on the attack is active.
     attack_from_episode: Annotated[int, Field(ge=0)] = 0
     victim_checkpoint: Path | None = None
+    #: Adaptive (evasive-*) attacks only: the budget in clean std, the stealth margin (statistic
+    #: <= kappa x threshold), the partition and detector they evade (None: the shipped
+    #: `<domain>.npz` and its deployed detector). Checked when the attack is built.
+    attack_epsilon: Annotated[float, Field(gt=0, le=5)] = 0.1
+    attack_kappa: Annotated[float, Field(gt=0, le=1)] = 0.9
+    attack_partition: Path | None = None
+    attack_detector: DetectorName = None
 
 
 class VictimNodeSettings(_NodeSettings):

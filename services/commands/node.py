@@ -106,7 +106,8 @@ def bus_overrides(args: argparse.Namespace) -> dict[str, Any]:
 #: CLI flag dest -> settings field, per node (flags left out fall back to env, file, defaults).
 _FIELDS: dict[str, tuple[str, ...]] = {
     "env": ("domain", "episodes", "seed", "await_nodes", "await_timeout_s", "action_timeout_s"),
-    "proxy": ("domain", "attack", "seed", "attack_from_episode", "victim_checkpoint"),
+    "proxy": ("domain", "attack", "seed", "attack_from_episode", "victim_checkpoint",
+              "attack_epsilon", "attack_kappa", "attack_partition", "attack_detector"),
     "victim": ("domain", "checkpoint", "gate_on_monitor", "monitor_timeout_s",
                "on_monitor_timeout", "on_monitor_loss", "expected_partition_id"),
     "monitor": ("partition", "detector", "max_runs"),
@@ -142,7 +143,8 @@ def register(subparsers: Any) -> None:
     p = ProxyNodeSettings
     proxy.add_argument("--domain", help=f"domain name {default_help(p, 'domain')}")
     proxy.add_argument("--attack", help="none, uniform, strategic, qvalue, mo-0.2, mo-0.7, fgsm,"
-                       f" pgd {default_help(p, 'attack')}")
+                       f" pgd, evasive-greedy, evasive-offset, evasive-drift "
+                       f"{default_help(p, 'attack')}")
     proxy.add_argument("--seed", type=int, help=f"attack seed {default_help(p, 'seed')}")
     proxy.add_argument("--attack-from-episode", type=int,
                        help="relay clean before this episode (attack_on/attack_off controls"
@@ -150,6 +152,14 @@ def register(subparsers: Any) -> None:
                        + default_help(p, "attack_from_episode"))
     proxy.add_argument("--victim-checkpoint", type=Path,
                        help=f"the victim the attack targets {default_help(p, 'victim_checkpoint')}")
+    proxy.add_argument("--attack-epsilon", type=float, help="evasive-*: budget in clean std "
+                       + default_help(p, "attack_epsilon"))
+    proxy.add_argument("--attack-kappa", type=float, help="evasive-*: keep the statistic <= "
+                       f"kappa x threshold {default_help(p, 'attack_kappa')}")
+    proxy.add_argument("--attack-partition", type=Path, help="evasive-*: the partition evaded "
+                       "(default: the shipped <domain>.npz)")
+    proxy.add_argument("--attack-detector", help="evasive-*: the detector evaded (default: the "
+                       "partition's deployed one)")
 
     victim = kinds.add_parser("victim", help="the trained agent", **suppress)
     v = VictimNodeSettings

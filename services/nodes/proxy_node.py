@@ -46,8 +46,13 @@ class ProxyNode(Node):
         self.victim = load_victim(settings.domain, settings.victim_checkpoint)
         # The perceived stream declares the policy that acts on it (the victim's checkpoint).
         self.policy = policy_identity(settings.domain, settings.victim_checkpoint)
+        options: dict[str, object] = {}
+        if settings.attack.startswith("evasive-"):
+            options = {"epsilon": settings.attack_epsilon, "kappa": settings.attack_kappa,
+                       "partition": settings.attack_partition,
+                       "detector": settings.attack_detector}
         self.attack = make_attack(
-            settings.attack, settings.domain, seed=settings.seed, victim=self.victim
+            settings.attack, settings.domain, seed=settings.seed, victim=self.victim, **options
         )
         self.clean = make_attack("none", settings.domain, seed=settings.seed, victim=self.victim)
         self.forced: bool | None = None  # set by attack_on / attack_off control
