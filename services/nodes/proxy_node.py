@@ -46,8 +46,13 @@ class ProxyNode(Node):
         self.victim = load_victim(settings.domain, settings.victim_checkpoint)
         # The perceived stream declares the policy that acts on it (the victim's checkpoint).
         self.policy = policy_identity(settings.domain, settings.victim_checkpoint)
+        options: dict[str, object] = {}
+        if settings.attack.startswith("evasive-"):
+            options = {"epsilon": settings.attack_epsilon, "kappa": settings.attack_kappa,
+                       "partition": settings.attack_partition,
+                       "detector": settings.attack_detector}
         self.attack = make_attack(
-            settings.attack, settings.domain, seed=settings.seed, victim=self.victim
+            settings.attack, settings.domain, seed=settings.seed, victim=self.victim, **options
         )
         self.clean = make_attack("none", settings.domain, seed=settings.seed, victim=self.victim)
         self.forced: bool | None = None  # set by attack_on / attack_off control
@@ -114,10 +119,11 @@ class ProxyNode(Node):
             msg = f"transition of episode {true.episode} while relaying episode {self.episode}"
             raise ProtocolError(msg)
         obs_true = np.asarray(true.s_next, dtype=np.float64)
-        decision = self._decide(obs_true)
-        obs_perceived = perceive(obs_true, decision)
         # The victim experiences its own action, even when the env executed a swapped one.
         victim_action = self.victim_actions.pop((true.episode, true.step), true.a)
+        (self.attack if self.active else self.clean).see_transition(victim_action, true.r)
+        decision = self._decide(obs_true)
+        obs_perceived = perceive(obs_true, decision)
         perceived = true.model_copy(
             update={
                 "s": self.perceived_obs.tolist(),
