@@ -11,6 +11,10 @@ back, whose rows the guard reads as the `Score`s of the sub-envs.
 The fail-safe watches the monitor's liveliness token (`rlguard/<run>/alive/monitor/<partition>`):
 a gated step whose monitor is gone, or whose score does not come within `score_timeout_s`,
 halts the episode or goes on unguarded, as `GuardSettings.on_monitor_loss` says.
+
+A score is this session's verdict on a step only if it names the digest of the very bytes the
+guard published for that step (`Score.digest`); any other is counted and ignored, and the
+first verdict of a step is never replaced.
 """
 
 from __future__ import annotations
@@ -39,6 +43,8 @@ from protocol import (
     Transition,
     TransitionBlock,
     decode,
+    digest,
+    encode,
 )
 from services.bus import Bus
 from services.settings import GuardSettings
@@ -68,6 +74,8 @@ class AttackDetected(RlguardError):  # noqa: N818  (the name the issue asks for)
 #: session: one stamped earlier than that before `open` is an earlier session's, from a cache.
 _REPORT_SLACK_S = 5.0
 _NOT_REPORTED = {"kind", "v", "run_id", "timestamp", "lane"}
+#: Published steps whose digests are kept for their verdicts (the oldest go first).
+_MAX_SENT = 4096
 
 
 def _report(scores: list[Score], episode: int, global_step: int, lost: bool
@@ -129,6 +137,10 @@ class Guard:
         #: and the monitor's error reports on input that was not this session's.
         self.foreign_scores = 0
         self.foreign_errors = 0
+        #: Global step -> digest of the bytes published for it, until its verdict is taken.
+        self._sent: dict[int, str] = {}
+        #: Scores of this session naming other bytes than those published for their step.
+        self.mismatched_verdicts = 0
         self._opened_at = time.time()
         self._monitors: set[str] = set()  # keys of the monitor liveliness tokens seen alive
         self._liveliness: zenoh.Subscriber | None = None
@@ -214,10 +226,10 @@ class Guard:
         if self.episode < 0:
             raise GuardError("start_episode() must come before the first transition")
         global_step = self.global_step
-        self._bus().publish(self.keys.perceived_stream, Transition(
+        self._send(encode(Transition(
             run_id=self.settings.run_id, episode=self.episode, step=self.step,
             global_step=global_step, s=s, a=a, s_next=s_next, r=r,
-            terminated=terminated, truncated=truncated, session=self.session))
+            terminated=terminated, truncated=truncated, session=self.session)), [global_step])
         self.step += 1
         self.global_step += 1
         return global_step
@@ -253,11 +265,20 @@ class Guard:
             step=[self.lane_step[i] for i in lanes], global_step=global_steps, s=s,
             a=np.asarray(a, dtype=np.float64).reshape(len(lanes), -1), s_next=s_next, r=r,
             terminated=terminated, truncated=truncated, session=self.session)
-        self._bus().publish(self.keys.perceived_stream, block)
+        self._send(encode(block), global_steps)
         for lane in lanes:
             self.lane_step[lane] += 1
         self.global_step += len(lanes)
         return global_steps
+
+    def _send(self, payload: bytes, global_steps: list[int]) -> None:
+        """Publish a transition's (or block's) bytes; their digest awaits the verdicts."""
+        self._bus().publish_raw(self.keys.perceived_stream, payload)
+        judged = digest(payload)
+        for g in global_steps:
+            self._sent[g] = judged
+        while len(self._sent) > _MAX_SENT:
+            del self._sent[next(iter(self._sent))]
 
     # -- verdicts ----------------------------------------------------------------------------
     def _take(self, timeout_s: float) -> None:
@@ -275,12 +296,10 @@ class Guard:
             self.foreign_scores += 1 if isinstance(message, Score) else message.rows
             return
         if isinstance(message, Score):
-            if message.global_step > self._given_up:
-                self.scores[message.global_step] = message
+            self._keep(message)
         elif isinstance(message, ScoreBlock):
             for score in message.scores():
-                if score.global_step > self._given_up:
-                    self.scores[score.global_step] = score
+                self._keep(score)
         elif isinstance(message, ErrorReport):
             if self._reports_on_this_session(message):
                 self.monitor_errors.append(message)
@@ -288,6 +307,19 @@ class Guard:
                 self.foreign_errors += 1
                 log.info("guard: a monitor report of another session of run %s: %s",
                          self.settings.run_id, message.error)
+
+    def _keep(self, score: Score) -> None:
+        """A score of this session is a step's verdict if it names the bytes sent for it."""
+        g = score.global_step
+        if g <= self._given_up or g in self.scores:
+            return  # given up on, or the step's verdict is in already (never replaced)
+        if score.digest is None or self._sent.get(g) != score.digest:
+            self.mismatched_verdicts += 1
+            log.warning("guard: a score of step %d names other bytes than those published "
+                        "(%d such): ignored", g, self.mismatched_verdicts)
+            return
+        del self._sent[g]
+        self.scores[g] = score
 
     def _reports_on_this_session(self, report: ErrorReport) -> bool:
         """A report names this session; or it names none (input it could not read, a lost
@@ -324,6 +356,7 @@ class Guard:
                 # Given up: these steps' scores, now or when late, are of no use any more.
                 for g in global_steps:
                     self.scores.pop(g, None)
+                    self._sent.pop(g, None)
                 self._given_up = max(self._given_up, *global_steps)
                 return None
             self._take(_POLL_S)

@@ -273,6 +273,11 @@ class VictimNodeSettings(_NodeSettings):
     #: suspends the agent (and pauses the env) until one is back; `continue` acts unguarded and
     #: says so loudly once per episode.
     on_monitor_loss: Literal["halt", "continue"] = "halt"
+    #: Ungated (`gate_on_monitor` false): actions taken before their verdict, at most; the
+    #: next one waits for a verdict (a frozen monitor costs at most this many).
+    max_unscored: Annotated[int, Field(ge=1, le=1024)] = 16
+    #: An alarm stamped longer ago than this (or before the node started) is stale: ignored.
+    alarm_max_age_s: PositiveSeconds = 5.0
     #: The partition whose verdicts are trusted; None: the first monitor seen alive pins it.
     expected_partition_id: Annotated[str, Field(pattern=r"^[0-9a-f]{12}$")] | None = None
 

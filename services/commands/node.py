@@ -107,7 +107,7 @@ def bus_overrides(args: argparse.Namespace) -> dict[str, Any]:
 _FIELDS: dict[str, tuple[str, ...]] = {
     "env": ("domain", "episodes", "seed", "await_nodes", "await_timeout_s", "action_timeout_s"),
     "proxy": ("domain", "attack", "seed", "attack_from_episode", "victim_checkpoint"),
-    "victim": ("domain", "checkpoint", "gate_on_monitor", "monitor_timeout_s",
+    "victim": ("domain", "checkpoint", "gate_on_monitor", "max_unscored", "monitor_timeout_s",
                "on_monitor_timeout", "on_monitor_loss", "expected_partition_id"),
     "monitor": ("partition", "detector", "max_runs"),
 }
@@ -157,7 +157,11 @@ def register(subparsers: Any) -> None:
     victim.add_argument("--checkpoint", type=Path,
                         help=f"victim checkpoint {default_help(v, 'checkpoint')}")
     victim.add_argument("--no-gate", dest="gate_on_monitor", action="store_false",
-                        help="act without waiting for the monitor's score of each step")
+                        help="act without waiting for the monitor's score of each step (at"
+                        " most --max-unscored actions ahead of their verdicts)")
+    victim.add_argument("--max-unscored", type=int,
+                        help="with --no-gate: actions taken before their verdict, at most; the"
+                        " next waits " + default_help(v, "max_unscored"))
     victim.add_argument("--monitor-timeout", type=float, dest="monitor_timeout_s",
                         help=f"seconds to wait for a score {default_help(v, 'monitor_timeout_s')}")
     victim.add_argument("--on-monitor-timeout", choices=["halt", "act"],

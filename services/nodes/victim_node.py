@@ -9,6 +9,17 @@ The fail-safe latches: the victim watches the liveliness token of the monitors o
 without an episode) until such a monitor is back, then resumes both by itself; with `continue`
 it acts unguarded and logs it once per episode. Each change is published as a `NodeState` on
 `state/victim`. Scores and alarms of any other partition are rejected, counted and reported.
+
+A verdict is bound to the transition it judged (`Score.digest`, the digest of the bytes the
+monitor scored): the victim acts on a transition only after a score naming its own bytes, so
+a second transition for the same step cannot borrow the first one's verdict. A second
+transition for a step (the global step does not grow) is refused and counted, never replaces
+the first; a transition whose body contradicts its key (another run id, an action the domain
+does not have) is never acted on. Scores that come before their transition are kept, at most
+`MAX_EARLY_VERDICTS`. An alarm halts only if it is fresh and of the session acted on.
+
+Ungated (`--no-gate`), the victim acts at once but holds the next action while
+`max_unscored` actions still wait for their verdict: a frozen monitor costs at most that many.
 """
 
 from __future__ import annotations
@@ -30,7 +41,7 @@ from protocol import (
     Score,
     Transition,
 )
-from protocol.codec import decode_as
+from protocol.codec import decode_as, digest
 from services.bus import Bus, Delivery
 from services.nodes.base import Node, decode_stream
 from services.settings import VictimNodeSettings
@@ -38,6 +49,8 @@ from simulators.domains import get_domain
 from simulators.victims import load_victim
 
 log = logging.getLogger(__name__)
+#: Scores kept for transitions not seen yet (a score may overtake its transition).
+MAX_EARLY_VERDICTS = 64
 
 
 @dataclass(frozen=True)
@@ -48,6 +61,9 @@ class _PendingStep:
     deadline: float
     #: The session of the transition waited on: only a score echoing it is its verdict.
     session: str | None
+    #: The digest of the transition's bytes: only a score naming it is its verdict.
+    digest: str
+    global_step: int
 
 
 class VictimNode(Node):
@@ -66,8 +82,8 @@ class VictimNode(Node):
         self.suspended = False  # the whole agent: halted by an operator until `resume`
         self.waiting_start: EpisodeStart | None = None  # an episode start seen while not acting
         self.pending: dict[int, _PendingStep] = {}  # global_step -> step waiting for its score
-        #: Scores that arrived before their transition, by (global step, session): an earlier
-        #: session's score for the same step must not displace this session's.
+        #: Scores that arrived before their transition, by (global step, digest): a score
+        #: of other bytes for the same step (an earlier session's) does not displace it.
         self.early_scores: dict[tuple[int, str | None], Score] = {}
         #: The partition whose verdicts are trusted (pinned by the first monitor if not set).
         self.trusted_partition = settings.expected_partition_id
@@ -75,6 +91,18 @@ class VictimNode(Node):
         self.env_paused = False  # this victim paused the env when its monitor went
         self.rejected_verdicts = 0
         self.foreign_scores = 0  # scores of another session of this run id: not verdicts
+        #: The last global step seen in this episode: a transition must come after it.
+        self.last_global_step = -1
+        #: The session of the transitions acted on (an alarm must name it).
+        self.session: str | None = None
+        self.refused_transitions = 0  # a second one for a step, or a body against its key
+        self.mismatched_verdicts = 0  # scores naming other bytes than the step's transition
+        self.dropped_early = 0  # scores before their transition beyond MAX_EARLY_VERDICTS
+        self.stale_alarms = 0  # of another session, or stamped too long ago
+        #: Ungated: global step -> (digest, deadline) of actions taken before their verdict,
+        #: and the step held while `max_unscored` of them wait.
+        self.unscored: dict[int, tuple[str, float]] = {}
+        self.held: _PendingStep | None = None
         self.warned_episode = -1  # the last episode logged as acting unguarded
         bus.prepare(self.keys.action, self.keys.control("env"), self.keys.state(self.name),
                     self.keys.error(self.name))
@@ -116,10 +144,15 @@ class VictimNode(Node):
         match delivery.channel:
             case "stream":
                 message = decode_stream(delivery.payload, self.spec.state_dim)
+                if message.run_id != self.run_id:
+                    self.refused_transitions += 1
+                    msg = (f"{message.kind} of run {message.run_id!r} on run "
+                           f"{self.run_id!r}'s key: not acted on")
+                    raise ProtocolError(msg)
                 if isinstance(message, EpisodeStart):
                     self._on_start(message)
                 else:
-                    self._on_transition(message)
+                    self._on_transition(message, digest(delivery.payload))
             case "score":
                 score = decode_as(delivery.payload, Score)
                 self._check_verdict(score.partition_id)
@@ -127,6 +160,7 @@ class VictimNode(Node):
             case "alarm":
                 alarm = decode_as(delivery.payload, Alarm)
                 self._check_verdict(alarm.partition_id)
+                self._check_fresh(alarm)
                 if alarm.episode == self.episode:
                     value = alarm.distance if alarm.statistic is None else alarm.statistic
                     self._halt(f"alarm at step {alarm.step}: {value:.4g} "
@@ -146,6 +180,18 @@ class VictimNode(Node):
         trusted = self.trusted_partition or "none yet"
         msg = (f"verdict of partition {partition_id!r} rejected (trusted: {trusted}; "
                f"{self.rejected_verdicts} rejected)")
+        raise ProtocolError(msg)
+
+    def _check_fresh(self, alarm: Alarm) -> None:
+        """An alarm counts only if it is of the session acted on and not stamped long ago
+        (before this node started, or more than `alarm_max_age_s` before now)."""
+        age = time.time() - alarm.timestamp
+        if alarm.session == self.session and alarm.timestamp >= self.started_at and \
+                age <= self.settings.alarm_max_age_s:
+            return
+        self.stale_alarms += 1
+        msg = (f"stale alarm ignored (session {alarm.session}, acting on {self.session}; "
+               f"{age:.1f} s old; {self.stale_alarms} ignored)")
         raise ProtocolError(msg)
 
     def _on_monitor(self, key: str, *, gone: bool) -> None:
@@ -175,11 +221,16 @@ class VictimNode(Node):
             self._warn_unguarded(self.episode)
             pending = sorted(self.pending.items())
             self.pending.clear()
+            self.unscored.clear()
+            if self.held is not None:
+                pending.append((self.held.global_step, self.held))
+                self.held = None
             for _, step in pending:
                 self._act(step.episode, step.next_step, step.observation)
             return
         log.warning("victim: %s: agent suspended, env paused until it is back", reason)
         self.pending.clear()
+        self.held = None
         self.halted = True
         self.env_paused = True
         self.publish(self.keys.control("env"),
@@ -212,25 +263,45 @@ class VictimNode(Node):
         )
 
     def _on_start(self, start: EpisodeStart) -> None:
+        if start.episode <= self.episode:
+            self.refused_transitions += 1
+            msg = (f"episode start of episode {start.episode} while in episode {self.episode}:"
+                   " episodes only move forward")
+            raise ProtocolError(msg)
         if not self._acting():
             self.waiting_start = start
             return
         self.episode = start.episode
         self.halted = False
         self.pending.clear()
+        self.held = None
+        self.last_global_step = start.global_step - 1
         self.early_scores = {key: s for key, s in self.early_scores.items()
                              if key[0] >= start.global_step}
         if not self.guarded:
             self._warn_unguarded(start.episode)
         self._act(start.episode, 0, np.asarray(start.observation, dtype=np.float64))
 
-    def _on_transition(self, transition: Transition) -> None:
+    def _refuse(self, why: str) -> None:
+        self.refused_transitions += 1
+        msg = f"{why}: not acted on ({self.refused_transitions} refused)"
+        raise ProtocolError(msg)
+
+    def _on_transition(self, transition: Transition, judged: str) -> None:
+        if not isinstance(transition.a, int) or transition.a >= self.spec.n_actions:
+            self._refuse(f"transition {transition.global_step} carries the action "
+                         f"{transition.a!r}, the domain has {self.spec.n_actions} actions")
         if transition.episode != self.episode or self.halted or not self._acting():
             return
+        if transition.global_step <= self.last_global_step:
+            self._refuse(f"a second transition for step {transition.global_step} (the last "
+                         f"was {self.last_global_step})")
+        self.last_global_step = transition.global_step
+        self.session = transition.session
         if transition.terminated or transition.truncated:
             return  # the env ends the episode; nothing to act on
         observation = np.asarray(transition.s_next, dtype=np.float64)
-        if not self.settings.gate_on_monitor or not self.guarded:
+        if not self.guarded:
             self._act(transition.episode, transition.step + 1, observation)
             return
         pending = _PendingStep(
@@ -239,24 +310,73 @@ class VictimNode(Node):
             observation,
             time.monotonic() + self.settings.monitor_timeout_s,
             transition.session,
+            judged,
+            transition.global_step,
         )
-        score = self.early_scores.pop((transition.global_step, transition.session), None)
-        if score is None:
-            self.pending[transition.global_step] = pending
-        else:
-            self._resolve(pending, score)
+        if not self.settings.gate_on_monitor:
+            self._act_ungated(pending)
+            return
+        score = self.early_scores.pop((transition.global_step, judged), None)
+        self.pending[transition.global_step] = pending
+        if score is not None:
+            self._on_score(score)
+
+    def _act_ungated(self, step: _PendingStep) -> None:
+        """Act now, unless `max_unscored` actions already wait for their verdicts."""
+        if len(self.unscored) >= self.settings.max_unscored:
+            if self.held is not None:  # the env waits for the held step's action
+                self._refuse(f"a second transition while step {self.held.global_step} "
+                             "waits for a verdict")
+            self.held = step
+            return
+        self.unscored[step.global_step] = (step.digest, step.deadline)
+        self._act(step.episode, step.next_step, step.observation)
 
     def _on_score(self, score: Score) -> None:
+        if not self.settings.gate_on_monitor:
+            self._on_ungated_score(score)
+            return
         pending = self.pending.get(score.global_step)
         if pending is not None and score.session != pending.session:
             self.foreign_scores += 1  # an earlier session's, from a publisher's cache
             return
-        self.pending.pop(score.global_step, None)
         if pending is None:
-            if score.episode == self.episode and not self.halted:
-                self.early_scores[(score.global_step, score.session)] = score
+            if score.episode == self.episode and not self.halted and \
+                    score.global_step > self.last_global_step:
+                self._keep_early(score)
             return
+        if score.digest != pending.digest:
+            self.mismatched_verdicts += 1
+            msg = (f"score of step {score.global_step} names other bytes than its transition "
+                   f"({self.mismatched_verdicts} mismatched): still waiting")
+            raise ProtocolError(msg)
+        del self.pending[score.global_step]
         self._resolve(pending, score)
+
+    def _keep_early(self, score: Score) -> None:
+        key = (score.global_step, score.digest)
+        if key not in self.early_scores and len(self.early_scores) >= MAX_EARLY_VERDICTS:
+            self.dropped_early += 1
+            msg = (f"score of step {score.global_step} before its transition, beyond "
+                   f"{MAX_EARLY_VERDICTS} kept: dropped ({self.dropped_early} so far)")
+            raise ProtocolError(msg)
+        self.early_scores.setdefault(key, score)  # the first is kept, never overwritten
+
+    def _on_ungated_score(self, score: Score) -> None:
+        entry = self.unscored.get(score.global_step)
+        if entry is None or entry[0] != score.digest:
+            return  # not an action taken unscored (a held step's verdict comes after it)
+        del self.unscored[score.global_step]
+        if score.alarm and score.episode == self.episode:
+            value = score.distance if score.statistic is None else score.statistic
+            self._halt(f"score at step {score.step}: {value:.4g} "
+                       f"> {score.threshold:.4g} ({score.rule})")
+        self._release_held()
+
+    def _release_held(self) -> None:
+        held, self.held = self.held, None
+        if held is not None and not self.halted and held.episode == self.episode:
+            self._act_ungated(held)
 
     def _resolve(self, pending: _PendingStep, score: Score) -> None:
         if self.halted or pending.episode != self.episode:
@@ -273,6 +393,7 @@ class VictimNode(Node):
             return
         self.halted = True
         self.pending.clear()
+        self.held = None
         log.info("victim: halting episode %d: %s", self.episode, reason)
         self.publish(
             self.keys.control("env"),
@@ -305,6 +426,14 @@ class VictimNode(Node):
             else:
                 self._halt(f"no score for step {global_step} within "
                            f"{self.settings.monitor_timeout_s} s")
-        if expired:
-            msg = f"monitor did not score steps {expired} in time"
+        late = [g for g, (_, deadline) in self.unscored.items() if deadline < now]
+        for global_step in late:  # ungated: an action whose verdict did not come in time
+            del self.unscored[global_step]
+            if self.settings.on_monitor_timeout == "halt":
+                self._halt(f"no score for step {global_step} within "
+                           f"{self.settings.monitor_timeout_s} s")
+        if late:
+            self._release_held()
+        if expired or late:
+            msg = f"monitor did not score steps {sorted(expired + late)} in time"
             raise ProtocolError(msg)

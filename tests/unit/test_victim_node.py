@@ -6,6 +6,7 @@ Over a real bus, the same decisions are tested in tests/integration/test_failsaf
 from __future__ import annotations
 
 import queue
+import time
 from dataclasses import dataclass, field
 
 import pytest
@@ -22,10 +23,11 @@ from protocol import (
     ProtocolError,
     Score,
     Transition,
+    digest,
     encode,
 )
 from services.bus import Delivery, SampleLoss
-from services.nodes.victim_node import VictimNode
+from services.nodes.victim_node import MAX_EARLY_VERDICTS, VictimNode
 from services.settings import VictimNodeSettings
 
 RUN = "unit"
@@ -83,14 +85,17 @@ def _start(episode: int) -> EpisodeStart:
 def _transition(step: int, session: str | None = None) -> Transition:
     return Transition(run_id=RUN, episode=0, step=step, global_step=step, s=[0.0] * 4, a=0,
                       s_next=[0.0, 0.0, 0.01, 0.0], r=1.0, terminated=False, truncated=False,
-                      session=session)
+                      session=session, timestamp=1000.0 + step)  # fixed: the same bytes again
 
 
-def _score(step: int, alarm: bool, session: str | None = None) -> Score:
+def _score(step: int, alarm: bool, session: str | None = None,
+           judged: Transition | None = None) -> Score:
+    """The monitor's score of `judged` (default: `_transition(step, session)`)."""
+    judged = judged or _transition(step, session)
     return Score(run_id=RUN, episode=0, step=step, global_step=step, distance=0.1,
                  nearest_cluster=0, threshold=0.5, alarm=alarm, rule="calibrated",
                  paper_threshold=0.05, paper_alarm=True, partition_id=PARTITION,
-                 session=session)
+                 session=session, digest=digest(encode(judged)))
 
 
 def _actions(bus: RecordingBus) -> list[Action]:
@@ -261,3 +266,96 @@ def test_ungated_victim_also_suspends_when_its_monitor_goes() -> None:
     _feed(node, "stream", _start(1))
     assert [a.step for a in _actions(bus)] == [0, 1]
     assert [h.episode for h in _halts(bus)] == [None]
+
+
+# -- a verdict bound to the transition it judged (issue 18) ---------------------------------
+def _perturbed(step: int, **update: object) -> Transition:
+    return _transition(step).model_copy(update={"s_next": [0.3, 0.0, 0.2, 0.0], **update})
+
+
+def test_a_benign_terminated_transition_lends_its_verdict_to_no_other() -> None:
+    """The red team's attempt: for step g a benign terminated transition (scored clean, not
+    acted on), then a perturbed one whose body names another run, or a wrong action."""
+    for lie in ({"run_id": "other-run"}, {"a": [0.0, 1.0]}, {"a": 7}):
+        node, bus = _node()
+        _feed(node, "stream", _start(0))
+        benign = _transition(0).model_copy(update={"terminated": True})
+        _feed(node, "stream", benign)
+        _feed(node, "score", _score(0, alarm=False, judged=benign))
+        with pytest.raises(ProtocolError, match="not acted on"):
+            _feed(node, "stream", _perturbed(0, **lie))
+        _feed(node, "score", _score(0, alarm=False, judged=_perturbed(0, **lie)))
+        assert [a.step for a in _actions(bus)] == [0], lie  # only the episode's first action
+        assert node.refused_transitions == 1
+
+
+def test_a_second_transition_for_a_step_is_refused_and_never_overwrites() -> None:
+    node, bus = _node()
+    _feed(node, "stream", _start(0))
+    _feed(node, "stream", _transition(0))
+    with pytest.raises(ProtocolError, match="second transition for step 0"):
+        _feed(node, "stream", _perturbed(0))
+    with pytest.raises(ProtocolError, match="names other bytes"):
+        _feed(node, "score", _score(0, alarm=False, judged=_perturbed(0)))
+    assert [a.step for a in _actions(bus)] == [0] and node.mismatched_verdicts == 1
+    _feed(node, "score", _score(0, alarm=False))  # the verdict on the first, acted on
+    assert [a.step for a in _actions(bus)] == [0, 1]
+    assert node.refused_transitions == 1
+
+
+def test_an_early_score_of_other_bytes_is_no_verdict_and_early_ones_are_bounded() -> None:
+    node, bus = _node()
+    _feed(node, "stream", _start(0))
+    _feed(node, "score", _score(0, alarm=False, judged=_perturbed(0)))
+    _feed(node, "stream", _transition(0))
+    assert [a.step for a in _actions(bus)] == [0]  # still waiting for its own verdict
+    for step in range(1, MAX_EARLY_VERDICTS):  # with the one of other bytes: the bound
+        _feed(node, "score", _score(step, alarm=False))
+    with pytest.raises(ProtocolError, match="dropped"):
+        _feed(node, "score", _score(MAX_EARLY_VERDICTS, alarm=False))
+    assert len(node.early_scores) == MAX_EARLY_VERDICTS and node.dropped_early == 1
+
+
+def test_an_episode_start_moves_only_forward() -> None:
+    node, bus = _node()
+    _feed(node, "stream", _start(0))
+    _feed(node, "stream", _transition(0))
+    _feed(node, "score", _score(0, alarm=True))
+    assert len(_halts(bus)) == 1
+    with pytest.raises(ProtocolError, match="only move forward"):
+        _feed(node, "stream", _start(0))  # would lift the halt of episode 0
+    _feed(node, "stream", _transition(1))
+    assert [a.step for a in _actions(bus)] == [0]
+
+
+def _alarm(**update: object) -> Alarm:
+    fields: dict[str, object] = {"session": "s", **update}
+    return Alarm(run_id=RUN, episode=0, step=0, global_step=0, distance=9.0, threshold=0.5,
+                 rule="calibrated", partition_id=PARTITION, **fields)  # type: ignore[arg-type]
+
+
+def test_stale_alarms_are_counted_and_ignored() -> None:
+    node, bus = _node()
+    _feed(node, "stream", _start(0))
+    _feed(node, "stream", _transition(0, session="s"))
+    with pytest.raises(ProtocolError, match="stale alarm"):
+        _feed(node, "alarm", _alarm(session="earlier"))
+    with pytest.raises(ProtocolError, match="stale alarm"):
+        _feed(node, "alarm", _alarm(timestamp=time.time() - 9.0))  # re-sent, 9 s old
+    assert not _halts(bus) and node.stale_alarms == 2
+    _feed(node, "alarm", _alarm())
+    assert len(_halts(bus)) == 1
+
+
+def test_ungated_victim_acts_at_most_max_unscored_ahead_of_its_verdicts() -> None:
+    node, bus = _node(gate_on_monitor=False, max_unscored=3)
+    _feed(node, "stream", _start(0))
+    for step in range(4):
+        _feed(node, "stream", _transition(step))
+    assert [a.step for a in _actions(bus)] == [0, 1, 2, 3]  # s_0's action and 3 unscored
+    with pytest.raises(ProtocolError, match="second transition"):  # one held, never replaced
+        _feed(node, "stream", _transition(4))
+    _feed(node, "score", _score(1, alarm=False))  # a verdict frees one: the held step acts
+    assert [a.step for a in _actions(bus)] == [0, 1, 2, 3, 4]
+    _feed(node, "score", _score(0, alarm=True))
+    assert len(_halts(bus)) == 1
