@@ -78,6 +78,9 @@ class EpisodeStart(_Message):
     #: The lane whose episode begins (a sub-env of a vector env sending `TransitionBlock`s);
     #: None is lane 0, the run's per-step stream.
     lane: Count | None = None
+    #: The sending session (`SessionId`), as its transitions carry it: a monitor keeps each
+    #: session's evidence apart, and episodes move only forward within one.
+    session: SessionId | None = None
 
 
 class Transition(_Message):

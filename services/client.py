@@ -217,7 +217,8 @@ class Guard:
         self.step = 0
         self._bus().publish(self.keys.perceived_stream, EpisodeStart(
             run_id=self.settings.run_id, episode=self.episode, global_step=self.global_step,
-            domain=domain[:64], observation=observation, policy=self.settings.policy))
+            domain=domain[:64], observation=observation, policy=self.settings.policy,
+            session=self.session))
         return self.episode
 
     def publish(self, s: list[float], a: int | list[float], s_next: list[float],
@@ -243,7 +244,7 @@ class Guard:
             self._bus().publish(self.keys.perceived_stream, EpisodeStart(
                 run_id=self.settings.run_id, episode=episode, global_step=self.global_step,
                 domain=domain[:64], observation=observation, lane=lane,
-                policy=self.settings.policy))
+                policy=self.settings.policy, session=self.session))
             episodes.append(episode)
         return episodes
 

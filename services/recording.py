@@ -235,9 +235,7 @@ def replay(steps: list[ReplayStep], bus_settings: BusSettings, run_id: str, *,
                 due = started + (step.log_time_ns - origin_ns) / 1e9 / speed
                 while time.monotonic() < due:
                     drain(bus, min(0.05, max(0.0, due - time.monotonic())))
-            update: dict[str, str] = {"run_id": run_id}
-            if isinstance(step.message, Transition | TransitionBlock):
-                update["session"] = session
+            update = {"run_id": run_id, "session": session}  # episode starts too
             bus.publish(keys.perceived_stream, step.message.model_copy(update=update))
             report.sent += len(step.rows())
             while not bus.inbox.empty():

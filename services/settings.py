@@ -291,8 +291,14 @@ class MonitorNodeSettings(_NodeSettings):
     partition: Path
     #: Evidence restarts at every episode.
     detector: DetectorName = None
-    #: Runs whose detector state is kept at once (least recently active forgotten first).
+    #: Runs whose detector state is kept at once; a new run takes the place of one idle for
+    #: `run_idle_s` only, and is refused (reported) while all are active.
     max_runs: Annotated[int, Field(ge=1, le=1_000_000)] = 4096
+    #: Streams (lane, session) a run keeps at once, bounded as the runs are.
+    max_lanes: Annotated[int, Field(ge=1, le=65_536)] = 256
+    #: A run (or stream) without input for this long is idle: its publishers are released,
+    #: and a new one may take its place.
+    run_idle_s: PositiveSeconds = 60.0
     idle_timeout_s: PositiveSeconds = 3600.0
     #: Share the runs of the wildcard with the other sharing monitors alive (liveliness): each
     #: run is scored by one of them (rendezvous hashing on the run id), and moves when it dies.

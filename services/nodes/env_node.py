@@ -70,6 +70,7 @@ class EnvNode(Node):
                 global_step=self.global_step,
                 domain=self.settings.domain,
                 observation=np.asarray(self.obs, dtype=np.float64).tolist(),
+                session=self.session,
             ),
         )
 

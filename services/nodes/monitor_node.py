@@ -2,8 +2,12 @@
 
 One score message per transition (nothing skipped), and an alarm message when the detector
 fires. It watches one run or, with run id `*`, every run on the bus; each run has its own
-detector state, reset at its episode starts, and the state of at most `max_runs` runs is kept
-(the least recently active run is forgotten first, so many short runs cannot exhaust memory).
+detector state, reset at its episode starts. No traffic can erase a run's evidence: at most
+`max_runs` runs and `max_lanes` (lane, session) streams per run are kept, a new one takes the
+place of one idle for `run_idle_s` only, and is refused (counted, reported) while all are
+active. In a stream, episodes only move forward and global steps only grow: a second
+transition for a step, or an episode start repeating the current episode, is refused. A run
+idle for `run_idle_s` has its publishers released (their caches and heartbeats go with them).
 
 A `TransitionBlock` (many rows of a run's lanes: a vectorised env) is scored in one call and
 answered with one `ScoreBlock`, plus an `Alarm` per row that fired; each lane of a run has its
@@ -22,8 +26,9 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import time
 import uuid
-from collections import Counter, OrderedDict
+from dataclasses import dataclass
 
 import numpy as np
 from threadpoolctl import threadpool_limits
@@ -45,6 +50,7 @@ from protocol import (
 )
 from services.bus import Bus, Delivery
 from services.nodes.base import Node, decode_stream
+from services.nodes.capacity import BoundedTable
 from services.settings import MonitorNodeSettings
 
 log = logging.getLogger(__name__)
@@ -53,6 +59,32 @@ log = logging.getLogger(__name__)
 def _rendezvous(member_id: str, run_id: str) -> int:
     return int.from_bytes(hashlib.blake2b(f"{member_id}/{run_id}".encode(),
                                           digest_size=8).digest(), "big")
+
+
+#: A stream of a run: a lane (0: the per-step stream) of one sending session.
+LaneKey = tuple[int, str | None]
+_SWEEP_S = 1.0
+
+
+@dataclass
+class _Lane:
+    """One stream's detector state and the last global step it scored."""
+
+    stream: DetectorStream
+    last_global_step: int = -1
+
+
+@dataclass
+class _Run:
+    keys: Keys
+    lanes: BoundedTable[LaneKey, _Lane]
+    scored: int = 0
+    alarms: int = 0
+    #: The policy warning to set on the next score (once per run); `warned` once sent.
+    warning: str | None = None
+    warned: bool = False
+    #: Its score and alarm publishers are declared (released while the run is idle).
+    publishing: bool = False
 
 
 class MonitorNode(Node):
@@ -70,17 +102,16 @@ class MonitorNode(Node):
         # One BLAS thread: a (64 x 1024) product gains nothing from more, and idle BLAS threads
         # spin against the node's own on a shared machine.
         threadpool_limits(limits=1, user_api="blas")
-        #: Detector state per (run, lane); lane 0 is a run's per-step stream.
-        self.streams: OrderedDict[tuple[str, int], DetectorStream] = OrderedDict()
-        self.run_keys: OrderedDict[str, Keys] = OrderedDict()
-        self.scored: Counter[str] = Counter()
-        self.alarms: Counter[str] = Counter()
-        self.forgotten_runs = 0
+        #: Detector state per run, then per (lane, session); bounded, evicting only the idle.
+        self.runs: BoundedTable[str, _Run] = BoundedTable(settings.max_runs,
+                                                          settings.run_idle_s, "run")
+        #: Transitions and episode starts refused: a second one for a step, or going back.
+        self.refused_steps = 0
+        self._swept_at = time.monotonic()
         # A partition fitted on given policies warns, once per run, when another one is served.
         self.policies = frozenset(partition.meta.get("policies", ()))
         self.policy_specific = bool(partition.meta.get("policy_specific", True)) and bool(
             self.policies)
-        self.policy_warnings: OrderedDict[str, str | None] = OrderedDict()  # None: sent
         keys = Keys(settings.run_id)
         if settings.run_id != "*":  # a wildcard monitor's keys are known run by run
             bus.prepare(keys.score, keys.alarm, keys.error(self.name))
@@ -103,21 +134,56 @@ class MonitorNode(Node):
                  self.partition.partition_id, self.layout.describe(), self.partition.k,
                  self.detector.name, self.detector.threshold)
 
-    def _stream_for(self, run_id: str, lane: int = 0) -> DetectorStream:
-        stream = self.streams.get((run_id, lane))
-        if stream is None:
-            stream = self.streams[(run_id, lane)] = self.detector.stream()
-            if len(self.streams) > self.settings.max_runs:
-                self.streams.popitem(last=False)
-                self.forgotten_runs += 1
-        else:
-            self.streams.move_to_end((run_id, lane))
-        return stream
+    def _run(self, run_id: str) -> _Run:
+        """The run's state, admitted if new (`CapacityError` while every run is active)."""
+        run = self.runs.admit(run_id, lambda: _Run(Keys(run_id), BoundedTable(
+            self.settings.max_lanes, self.settings.run_idle_s, f"stream of run {run_id}")),
+            on_evict=self._release)
+        if not run.publishing:
+            run.publishing = True
+            if self.settings.run_id == "*":  # a single run's publishers are declared at start
+                self.bus.prepare(run.keys.score, run.keys.alarm)
+        return run
+
+    def _release(self, run_id: str, run: _Run) -> None:
+        if run.publishing and self.settings.run_id == "*":
+            self.bus.release(run.keys.score, run.keys.alarm)  # caches and heartbeats go
+        run.publishing = False
+
+    def _lane(self, run: _Run, lane: int, session: str | None) -> _Lane:
+        return run.lanes.admit((lane, session), lambda: _Lane(self.detector.stream()))
+
+    def _refuse(self, why: str) -> None:
+        self.refused_steps += 1
+        msg = f"{why}: refused ({self.refused_steps} so far)"
+        raise ProtocolError(msg)
+
+    def _check_step(self, lane: _Lane, episode: int, global_step: int,
+                    last: tuple[int | None, int] | None = None) -> None:
+        """Episodes only move forward and global steps only grow in a stream."""
+        current, last_step = last or (lane.stream.episode, lane.last_global_step)
+        if current is not None and episode < current:
+            self._refuse(f"a transition of episode {episode} after episode {current}")
+        if global_step <= last_step:
+            self._refuse(f"a second transition for step {global_step} (the last was "
+                         f"{last_step})")
+
+    def on_tick(self) -> None:
+        now = time.monotonic()
+        if now - self._swept_at < _SWEEP_S:
+            return
+        self._swept_at = now
+        for run_id, run in self.runs.idle(now):
+            if run.publishing:
+                self._release(run_id, run)
 
     def stop(self) -> None:
-        for run_id in sorted(self.scored):
+        for run_id, run in sorted(self.runs.items()):
             log.info("monitor: run %s: %d transitions scored, %d alarms", run_id,
-                     self.scored[run_id], self.alarms[run_id])
+                     run.scored, run.alarms)
+        if self.runs.refused or self.refused_steps:
+            log.warning("monitor: refused %d new runs at capacity and %d transitions or "
+                        "episode starts out of order", self.runs.refused, self.refused_steps)
 
     def handle(self, delivery: Delivery) -> None:
         if delivery.channel == "control":
@@ -136,15 +202,21 @@ class MonitorNode(Node):
         if message.run_id != run_id:
             msg = f"{message.kind} of run {message.run_id!r} published on run {run_id!r}'s key"
             raise ProtocolError(msg)
+        run = self._run(run_id)
         if isinstance(message, EpisodeStart):
             # Evidence is per episode, of the lane that starts one (lane 0: per-step stream).
-            self._stream_for(run_id, message.lane or 0).reset(message.episode)
-            self._check_policy(run_id, message.policy)
+            lane = self._lane(run, message.lane or 0, message.session)
+            if lane.stream.episode is not None and message.episode <= lane.stream.episode:
+                self._refuse(f"an episode start of episode {message.episode} in episode "
+                             f"{lane.stream.episode}")
+            lane.stream.reset(message.episode)
+            lane.last_global_step = max(lane.last_global_step, message.global_step - 1)
+            self._check_policy(run, message.policy)
             return
         if isinstance(message, TransitionBlock):
-            self._score_block(run_id, message, digest(delivery.payload))
+            self._score_block(run, message, digest(delivery.payload))
             return
-        self._score(run_id, message, digest(delivery.payload))
+        self._score(run, message, digest(delivery.payload))
 
     def _on_member(self, member_id: str, *, gone: bool) -> None:
         """A sharing monitor came or went: runs are re-dealt; state of runs that left goes."""
@@ -153,8 +225,9 @@ class MonitorNode(Node):
         elif not gone:
             self.members.add(member_id)
         self._owned.clear()
-        for key in [k for k in self.streams if not self._owns(k[0])]:
-            del self.streams[key]
+        for run_id, run in [(r, s) for r, s in self.runs.items() if not self._owns(r)]:
+            self.runs.pop(run_id)
+            self._release(run_id, run)
         log.info("monitor %s: %d sharing monitor(s) alive", self.member_id, len(self.members))
 
     def _owns(self, run_id: str) -> bool:
@@ -180,12 +253,15 @@ class MonitorNode(Node):
             raise ProtocolError(msg)
         self.finished = True
 
-    def _score(self, run_id: str, transition: Transition, judged: str) -> None:
+    def _score(self, run: _Run, transition: Transition, judged: str) -> None:
         row = self.layout.row(transition.s, transition.a, transition.s_next, transition.r)
-        stream = self._stream_for(run_id)
+        lane = self._lane(run, 0, transition.session)
+        self._check_step(lane, transition.episode, transition.global_step)
+        lane.last_global_step = transition.global_step
+        stream = lane.stream
         stream.enter(transition.episode)
         v = stream.score_one(row)
-        keys = self._keys(run_id)
+        keys, run_id = run.keys, run.keys.run_id
         # Every value is the detector's (finite, checked) or the validated transition's.
         common = {"run_id": run_id, "episode": transition.episode, "step": transition.step,
                   "global_step": transition.global_step, "distance": v.distance,
@@ -195,13 +271,13 @@ class MonitorNode(Node):
         self.publish_fields(keys.score, Score, **common, nearest_cluster=v.nearest,
                             alarm=v.alarm, paper_threshold=v.radius, paper_alarm=v.paper_alarm,
                             score=v.score, p_value=v.p_value,
-                            warning=self._pending_warning(run_id))
-        self.scored[run_id] += 1
+                            warning=self._pending_warning(run))
+        run.scored += 1
         if v.alarm:
-            self.alarms[run_id] += 1
+            run.alarms += 1
             self.publish_fields(keys.alarm, Alarm, **common)
 
-    def _score_block(self, run_id: str, block: TransitionBlock, judged: str) -> None:
+    def _score_block(self, run: _Run, block: TransitionBlock, judged: str) -> None:
         """Every row in one call; the rule row by row, in order, per lane."""
         cols = block.columns()
         if block.state_dim != self.layout.state_dim:
@@ -212,20 +288,27 @@ class MonitorNode(Node):
             msg = (f"transition block actions have {block.action_dim} components, "
                    f"expected {self.layout.action_dim}")
             raise ProtocolError(msg)
+        lanes_of = cols["lane"].tolist()
+        episodes, global_steps = cols["episode"].tolist(), cols["global_step"].tolist()
+        # Every row checked before any state moves: a refused block changes nothing.
+        streams = {i: self._lane(run, i, block.session) for i in set(lanes_of)}
+        last = {i: (s.stream.episode, s.last_global_step) for i, s in streams.items()}
+        for lane, episode, global_step in zip(lanes_of, episodes, global_steps, strict=True):
+            self._check_step(streams[lane], episode, global_step, last[lane])
+            last[lane] = (episode, global_step)
         # Columns are validated finite; an overflowing row fails the block (DetectorInputError).
         X = self.layout.vectorize(cols["s"], cols["a"], cols["s_next"], cols["r"])
         steps = self.detector.step_scores(X)
         values = self.detector.rule_inputs(steps).tolist()
         threshold = self.detector.threshold
         statistic = np.empty(block.rows)
-        for i, (lane, episode, value) in enumerate(zip(cols["lane"].tolist(),
-                                                       cols["episode"].tolist(), values,
-                                                       strict=True)):
-            stream = self._stream_for(run_id, lane)
-            stream.enter(episode)
-            statistic[i] = stream.update(value)
+        for i, (lane, episode, value) in enumerate(zip(lanes_of, episodes, values, strict=True)):
+            state = streams[lane]
+            state.stream.enter(episode)
+            state.last_global_step = global_steps[i]
+            statistic[i] = state.stream.update(value)
         alarm = statistic > threshold
-        keys = self._keys(run_id)
+        keys, run_id = run.keys, run.keys.run_id
         pid = self.partition.partition_id
         # Every column is the detector's (finite, p-values in [0, 1]) or the validated block's.
         self.publish_fields(
@@ -237,11 +320,11 @@ class MonitorNode(Node):
             statistic=statistic.tobytes(), score=steps.score.tobytes(),
             p_value=steps.p_value.tobytes(), alarm=alarm.astype(np.uint8).tobytes(),
             paper_alarm=(steps.distance > steps.radius).astype(np.uint8).tobytes(),
-            warning=self._pending_warning(run_id), session=block.session, digest=judged,
+            warning=self._pending_warning(run), session=block.session, digest=judged,
         )
-        self.scored[run_id] += block.rows
+        run.scored += block.rows
         for i in np.flatnonzero(alarm).tolist():
-            self.alarms[run_id] += 1
+            run.alarms += 1
             self.publish(keys.alarm, Alarm(
                 run_id=run_id, episode=int(cols["episode"][i]), step=int(cols["step"][i]),
                 global_step=int(cols["global_step"][i]), distance=float(steps.distance[i]),
@@ -249,33 +332,19 @@ class MonitorNode(Node):
                 partition_id=pid, lane=int(cols["lane"][i]), session=block.session,
                 digest=judged))
 
-    def _check_policy(self, run_id: str, policy: str | None) -> None:
+    def _check_policy(self, run: _Run, policy: str | None) -> None:
         if (not self.policy_specific or policy is None or policy in self.policies
-                or run_id in self.policy_warnings):
+                or run.warned or run.warning is not None):
             return
         warning = (f"partition {self.partition.partition_id} was fitted on other policies "
                    f"than {policy[:80]}: expect false halts; use a policy-independent "
                    "partition (<domain>-any.npz) or refit on this policy")
-        log.warning("monitor: run %s: %s", run_id, warning)
-        self.policy_warnings[run_id] = warning
-        if len(self.policy_warnings) > self.settings.max_runs:
-            self.policy_warnings.popitem(last=False)
+        log.warning("monitor: run %s: %s", run.keys.run_id, warning)
+        run.warning = warning
 
-    def _pending_warning(self, run_id: str) -> str | None:
+    def _pending_warning(self, run: _Run) -> str | None:
         """The run's policy warning, on its first score after the mismatch only."""
-        warning = self.policy_warnings.get(run_id)
+        warning, run.warning = run.warning, None
         if warning is not None:
-            self.policy_warnings[run_id] = None
+            run.warned = True
         return warning
-
-    def _keys(self, run_id: str) -> Keys:
-        """The run's keys, built once per run (not once per transition)."""
-        keys = self.run_keys.get(run_id)
-        if keys is None:
-            keys = self.run_keys[run_id] = Keys(run_id)
-            if len(self.run_keys) > self.settings.max_runs:
-                _, old = self.run_keys.popitem(last=False)
-                self.bus.release(old.score, old.alarm)  # publishers and caches are per run
-        else:
-            self.run_keys.move_to_end(run_id)
-        return keys
