@@ -217,6 +217,16 @@ class Bus:
     def publish_raw(self, key: str, payload: bytes) -> None:
         self._publisher(key).put(payload)
 
+    def publish_once(self, key: str, message: Message) -> None:
+        """Send on a key this node keeps no publisher for (a report on some run's input):
+        a plain put, so no cache or heartbeat outlives it; a declared publisher if any."""
+        publisher = self._publishers.get(key)
+        if publisher is not None:
+            publisher.put(encode(message))
+            return
+        self.session.put(key, encode(message), congestion_control=zenoh.CongestionControl.BLOCK,
+                         express=True)
+
     def prepare(self, *keys: str) -> None:
         """Declare the publishers of `keys` now, not at their first put.
 

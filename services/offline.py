@@ -49,6 +49,9 @@ class OfflineBus:
     def publish(self, key: str, message: Message) -> None:
         self.published.append((key, message))
 
+    def publish_once(self, key: str, message: Message) -> None:
+        self.published.append((key, message))
+
     def publish_raw(self, key: str, payload: bytes) -> None:
         """Bytes the node encoded itself (`Node.publish_fields`): kept as the message they
         decode to, validated as any receiver would."""

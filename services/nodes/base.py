@@ -192,4 +192,8 @@ class Node(ABC):
             error_count=self.stats.errors,
             session=session_of(payload),
         )
-        self.publish(Keys(run_id).error(self.name), report)
+        if run_id == self.run_id:
+            self.publish(Keys(run_id).error(self.name), report)
+        else:  # a wildcard node's report on some run: no publisher kept per run id
+            self.bus.publish_once(Keys(run_id).error(self.name), report)
+            self.stats.published += 1
