@@ -206,7 +206,10 @@ def test_record_score_replay_round_trip(hub: Hub, tmp_path: Path) -> None:
     (replay_session,) = {line["session"] for line in replayed}
     assert replay_session not in {line["session"] for line in live.values()}
     for line in replayed:
-        expected = dict(live[line["global_step"]], run_id="again", session=replay_session)
+        # Another run id and session are other bytes: the digest is of the replayed ones.
+        expected = dict(live[line["global_step"]], run_id="again", session=replay_session,
+                        digest=line["digest"])
+        assert line["digest"] != live[line["global_step"]]["digest"]
         assert {k: line[k] for k in expected} == expected
         assert line["label"] == offline[line["global_step"]]["label"]
 
