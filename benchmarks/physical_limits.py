@@ -22,12 +22,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from evaluation.adaptive import partition_path  # noqa: E402
-from monitor.detector import Detector  # noqa: E402
-from monitor.partition import Partition  # noqa: E402
-from simulators.attacks.domain_stats import DOMAIN_STATS  # noqa: E402
-from simulators.domains import make_env  # noqa: E402
-from simulators.victims import load_victim  # noqa: E402
+from evaluation.adaptive import partition_path
+from monitor.detector import Detector
+from monitor.partition import Partition
+from simulators.attacks.domain_stats import DOMAIN_STATS
+from simulators.domains import make_env
+from simulators.victims import load_victim
 
 SEED = 41_000
 

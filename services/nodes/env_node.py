@@ -83,6 +83,7 @@ class EnvNode(Node):
                 domain=self.settings.domain,
                 observation=np.asarray(self.obs, dtype=np.float64).tolist(),
                 spaces=self.spaces,
+                session=self.session,
             ),
         )
 

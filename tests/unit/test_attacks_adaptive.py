@@ -27,7 +27,7 @@ ANY = partition_path(DOMAIN, "any")
 
 
 @pytest.fixture(scope="module")
-def victim():  # noqa: ANN201
+def victim():
     import torch
 
     torch.set_num_threads(1)
