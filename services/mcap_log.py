@@ -57,6 +57,8 @@ class LoggedMessage:
     message: Message
     log_time_ns: int
     publish_time_ns: int
+    #: The bytes as received: a verdict's digest names them (`protocol.codec.digest`).
+    payload: bytes = b""
 
 
 class McapLog:
@@ -221,7 +223,8 @@ def read_log(path: str | Path) -> Recording:
                     recording.undecodable += 1
                     continue
                 recording.messages.append(
-                    LoggedMessage(channel.topic, message, record.log_time, record.publish_time))
+                    LoggedMessage(channel.topic, message, record.log_time, record.publish_time,
+                                  record.data))
         except (McapError, struct.error, EOFError, ValueError) as exc:
             if not recording.messages and stream.tell() <= 8:
                 msg = f"{path}: not an MCAP recording ({exc})"

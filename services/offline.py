@@ -67,16 +67,19 @@ class OfflineScores:
     errors: int
 
 
-def score_stream(stream: Iterable[tuple[str, StreamMessage]], partition: Partition,
-                 settings: MonitorNodeSettings) -> OfflineScores:
-    """Score `(key, message)` pairs of perceived streams in order, as the monitor node does.
+def score_stream(stream: Iterable[tuple[str, StreamMessage, bytes | None]],
+                 partition: Partition, settings: MonitorNodeSettings) -> OfflineScores:
+    """Score `(key, message, payload)` of perceived streams in order, as the monitor node does.
+
+    `payload` is the message's bytes as they were sent (a recording's), so that each verdict's
+    digest names what the live monitor judged; None encodes the message anew.
 
     A block's scores are its `ScoreBlock`'s rows (`ScoreBlock.scores`)."""
     bus = OfflineBus()
     node = MonitorNode(settings, bus, partition)  # type: ignore[arg-type]
     node.start()
-    for key, message in stream:
-        delivery = Delivery("stream", key, encode(message))
+    for key, message, payload in stream:
+        delivery = Delivery("stream", key, encode(message) if payload is None else payload)
         try:
             node.handle(delivery)
         except (RlguardError, ValidationError) as exc:  # the node loop's rule: count, go on

@@ -58,6 +58,9 @@ class ReplayStep:
     label: int | None = None
     adversarial: bool | None = None
     row_truth: tuple[tuple[int | None, bool | None], ...] = ()
+    #: The message's bytes as recorded (None: not recorded, an `.npz` batch's step): offline
+    #: scores then name the digest the live monitor's did.
+    payload: bytes | None = None
 
     def rows(self) -> dict[int, ReplayStep]:
         """The step's transitions by global step, each with its own ground truth."""
@@ -150,13 +153,16 @@ def recording_steps(recording: Recording, run_id: str) -> list[ReplayStep]:
         assert isinstance(message, EpisodeStart | Transition | TransitionBlock)
         if isinstance(message, Transition):
             label, attacked = truth.get(message.global_step, (None, None))
-            steps.append(ReplayStep(message, logged.log_time_ns, label, attacked))
+            steps.append(ReplayStep(message, logged.log_time_ns, label, attacked,
+                                     payload=logged.payload or None))
         elif isinstance(message, TransitionBlock):
             rows = tuple(truth.get(g, (None, None))
                          for g in message.columns()["global_step"].tolist())
-            steps.append(ReplayStep(message, logged.log_time_ns, row_truth=rows))
+            steps.append(ReplayStep(message, logged.log_time_ns, row_truth=rows,
+                                     payload=logged.payload or None))
         else:
-            steps.append(ReplayStep(message, logged.log_time_ns))
+            steps.append(ReplayStep(message, logged.log_time_ns,
+                                    payload=logged.payload or None))
     return steps
 
 

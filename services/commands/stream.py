@@ -157,7 +157,7 @@ def run_score(args: argparse.Namespace) -> int:
     source, steps = load_steps(args.recording, args.run_id)
     partition = Partition.load(args.partition)
     key = Keys(source).perceived_stream
-    stream = [(key, s.message) for s in steps]
+    stream = [(key, s.message, s.payload) for s in steps]
     result = score_stream(stream, partition,
                           _monitor_settings(args, source, BusSettings()))
     truth = {g: row for s in steps for g, row in s.rows().items()}

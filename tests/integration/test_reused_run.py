@@ -19,6 +19,7 @@ import pytest
 from monitor.partition import Partition
 from protocol import ErrorReport, Keys
 from services.client import Guard, GuardError
+from services.settings import MonitorNodeSettings
 
 from .conftest import Hub, wildcard_monitor
 
@@ -88,10 +89,13 @@ def test_a_new_session_is_not_answered_with_the_last_sessions_scores(
 
 
 def test_an_earlier_sessions_rejected_input_is_not_this_sessions_error(
-        hub: Hub, monitor: None, cartpole_partition: Path) -> None:
+        hub: Hub, cartpole_partition: Path) -> None:
     """The monitor's report on session 1's malformed transition ends session 1's wait with
-    the error; session 2 under the same run id is offered that report too (the monitor's
-    error publisher caches it), counts it as not its own and runs on."""
+    the error; session 2 under the same run id is offered that report too (the run's own
+    monitor's error publisher caches it; a wildcard monitor's reports are plain puts), counts
+    it as not its own and runs on."""
+    hub.start("monitor", MonitorNodeSettings(run_id=RUN, partition=cartpole_partition,
+                                             bus=hub.client(), idle_timeout_s=30))
     rows = _cartpole_rows(seed=3, noise=0.0)
     with Guard(run_id=RUN, connect=[hub.endpoint], score_timeout_s=10.0) as guard:
         guard.start_episode(rows[0][0], "cartpole")
