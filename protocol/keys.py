@@ -127,6 +127,10 @@ class Keys:
         """A pool member's evidence for the run (`RunState`), for its successor."""
         return self._key("monitor", "state")
 
+    def recovery(self, node: NodeName | Literal["*"]) -> str:
+        """What a node's agent acted on instead of a flagged observation (`Recovery`)."""
+        return self._key("recovery", node)
+
     def state(self, node: NodeName | Literal["*"]) -> str:
         """A node's fail-safe state (`NodeState`), e.g. the victim going unguarded."""
         return self._key("state", node)

@@ -70,19 +70,54 @@ class _Message(BaseModel):
     timestamp: FiniteFloat = Field(default_factory=now)
 
 
+class SpaceSpec(BaseModel):
+    """A Box or Discrete space as `simulators.spaces.describe_space` writes it (bounds may be
+    infinite: CartPole's velocities are unbounded)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
+
+    type: Literal["Box", "Discrete"]
+    n: Count | None = None
+    start: int | None = None
+    shape: Annotated[list[Count], Field(max_length=8)] | None = None
+    low: Annotated[list[float], Field(max_length=4096)] | None = None
+    high: Annotated[list[float], Field(max_length=4096)] | None = None
+
+
+class Spaces(BaseModel):
+    """An env's observation and action spaces, as a batch and a partition record them."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
+
+    observation_space: SpaceSpec
+    action_space: SpaceSpec
+
+    def described(self) -> dict[str, Any]:
+        """As `simulators.spaces.describe_spaces` gives them (the partition's record)."""
+        return self.model_dump(exclude_none=True)
+
+
 class EpisodeStart(_Message):
-    """An episode begins; `observation` is s_0 (true from the env, perceived from the proxy)."""
+    """An episode begins; `observation` is s_0 (true from the env, perceived from the proxy).
+
+    `domain` is the env's id (one of our domains or a gymnasium id) and `spaces` its spaces:
+    a monitor whose partition was fitted on another env refuses the run and says so.
+    """
 
     kind: Literal["episode_start"] = "episode_start"
     episode: Count
     global_step: Count
     domain: Annotated[str, Field(min_length=1, max_length=64)]
     observation: Vector
+    spaces: Spaces | None = None
     #: The acting policy's identity (a checkpoint's sha256, or a name its user gave), if declared.
     policy: PolicyId | None = None
     #: The lane whose episode begins (a sub-env of a vector env sending `TransitionBlock`s);
     #: None is lane 0, the run's per-step stream.
     lane: Count | None = None
+    #: The sending session (`SessionId`), as its transitions carry it: a monitor keeps each
+    #: session's evidence apart, and episodes move only forward within one.
+    session: SessionId | None = None
 
 
 class Transition(_Message):
@@ -192,6 +227,37 @@ class Alarm(_Message):
     session: SessionId | None = None
     #: The digest of the transition (or block) that fired.
     digest: Digest | None = None
+
+
+class Recovery(_Message):
+    """What the agent acted on instead of an observation the monitor flagged (a reconstructed
+    state, `monitor.recovery`), or that it halted because the reconstruction was not safe."""
+
+    kind: Literal["recovery"] = "recovery"
+    episode: Count
+    step: Count
+    global_step: Count
+    observed: Vector
+    estimate: Vector
+    #: How the estimate was reached: a candidate of the budget, or the prediction projected
+    #: onto the budget's box.
+    source: Literal["candidate", "projected"]
+    #: The forward model's members' disagreement (std in clean residual units).
+    spread: Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+    #: Steps since the estimate was last anchored (observed, or a candidate).
+    open_loop: Count
+    #: True: the spread was past the safe bound, and the agent halted instead.
+    halted: StrictBool = False
+    lane: Count | None = None
+    session: SessionId | None = None
+
+    @model_validator(mode="after")
+    def _states_match(self) -> Recovery:
+        if len(self.observed) != len(self.estimate):
+            msg = (f"observed has {len(self.observed)} components but estimate has "
+                   f"{len(self.estimate)}")
+            raise ValueError(msg)
+        return self
 
 
 class Control(_Message):
@@ -449,8 +515,12 @@ class LaneState(TypedDict):
 
     __pydantic_config__ = ConfigDict(extra="forbid", strict=True)  # type: ignore[misc]
     lane: Count
+    #: The sending session of the stream: a monitor keeps each (lane, session) apart.
+    session: SessionId | None
     episode: Count | None
     state: RuleState
+    #: The last global step the stream scored (-1: none yet); it only grows.
+    last_global_step: Annotated[int, Field(ge=-1)]
 
 
 class RunState(_Message):
@@ -469,8 +539,14 @@ class RunState(_Message):
     #: The last transition the state includes (None: the member never scored the run).
     global_step: Count | None
     session: SessionId | None = None
-    lanes: Annotated[list[LaneState], Field(max_length=4096)] = Field(default_factory=list)
+    #: Every (lane, session) stream of the run (at most `max_lanes` of the settings).
+    lanes: Annotated[list[LaneState], Field(max_length=65_536)] = Field(default_factory=list)
     handover_to: MemberId | None = None
+    #: Why the run's last episode start was refused (another env): a successor refuses too.
+    refused: Annotated[str, Field(max_length=1024)] | None = None
+    #: The policy warning still to be sent with the run's next score, and whether it was.
+    warning: Annotated[str, Field(max_length=1024)] | None = None
+    warned: bool = False
 
 
 Message = (
@@ -481,6 +557,7 @@ Message = (
     | Score
     | Alarm
     | Control
+    | Recovery
     | EpisodeEnd
     | ErrorReport
     | NodeState
@@ -499,6 +576,7 @@ MESSAGE_TYPES: dict[str, type[_Message]] = {
         Score,
         Alarm,
         Control,
+        Recovery,
         EpisodeEnd,
         ErrorReport,
         NodeState,

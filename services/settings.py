@@ -265,6 +265,13 @@ class ProxyNodeSettings(_NodeSettings):
     #: Episodes before this index are relayed clean; from it on the attack is active.
     attack_from_episode: Annotated[int, Field(ge=0)] = 0
     victim_checkpoint: Path | None = None
+    #: Adaptive (evasive-*) attacks only: the budget in clean std, the stealth margin (statistic
+    #: <= kappa x threshold), the partition and detector they evade (None: the shipped
+    #: `<domain>.npz` and its deployed detector). Checked when the attack is built.
+    attack_epsilon: Annotated[float, Field(gt=0, le=5)] = 0.1
+    attack_kappa: Annotated[float, Field(gt=0, le=1)] = 0.9
+    attack_partition: Path | None = None
+    attack_detector: DetectorName = None
 
 
 class VictimNodeSettings(_MeasuredNodeSettings):
@@ -282,8 +289,29 @@ class VictimNodeSettings(_MeasuredNodeSettings):
     #: suspends the agent (and pauses the env) until one is back; `continue` acts unguarded and
     #: says so loudly once per episode.
     on_monitor_loss: Literal["halt", "continue"] = "halt"
+    #: What an alarm does: `halt` the episode; `recover`: act on a reconstructed observation
+    #: while the monitor flags the stream (needs `partition`, the monitor's file, for its
+    #: forward model; halts where the reconstruction is not safe); `continue`: act on the
+    #: observation regardless (an experiment's baseline, logged).
+    on_alarm: Literal["halt", "recover", "continue"] = "halt"
+    #: The monitor's partition file, whose forward model reconstructs (`on_alarm=recover`).
+    partition: Path | None = None
+    #: Ungated (`gate_on_monitor` false): actions taken before their verdict, at most; the
+    #: next one waits for a verdict (a frozen monitor costs at most this many).
+    max_unscored: Annotated[int, Field(ge=1, le=1024)] = 16
+    #: An alarm stamped longer ago than this (or before the node started) is stale: ignored.
+    alarm_max_age_s: PositiveSeconds = 5.0
     #: The partition whose verdicts are trusted; None: the first monitor seen alive pins it.
     expected_partition_id: Annotated[str, Field(pattern=r"^[0-9a-f]{12}$")] | None = None
+
+
+    @model_validator(mode="after")
+    def _recovery_has_a_model(self) -> VictimNodeSettings:
+        if self.on_alarm == "recover" and self.partition is None:
+            raise ValueError("on_alarm recover needs partition: the monitor's partition file")
+        if self.on_alarm == "recover" and not self.gate_on_monitor:
+            raise ValueError("on_alarm recover needs gate_on_monitor: it acts on each verdict")
+        return self
 
 
 class MonitorNodeSettings(_MeasuredNodeSettings):
@@ -295,8 +323,14 @@ class MonitorNodeSettings(_MeasuredNodeSettings):
     partition: Path
     #: Evidence restarts at every episode.
     detector: DetectorName = None
-    #: Runs whose detector state is kept at once (least recently active forgotten first).
+    #: Runs whose detector state is kept at once; a new run takes the place of one idle for
+    #: `run_idle_s` only, and is refused (reported) while all are active.
     max_runs: Annotated[int, Field(ge=1, le=1_000_000)] = 4096
+    #: Streams (lane, session) a run keeps at once, bounded as the runs are.
+    max_lanes: Annotated[int, Field(ge=1, le=65_536)] = 256
+    #: A run (or stream) without input for this long is idle: its publishers are released,
+    #: and a new one may take its place.
+    run_idle_s: PositiveSeconds = 60.0
     idle_timeout_s: PositiveSeconds = 3600.0
     #: Share the runs of the wildcard with the other members of `pool` alive (liveliness):
     #: each run is scored by one of them (rendezvous hashing on the run id); when it dies, or
@@ -335,6 +369,9 @@ class GuardSettings(_LayeredSettings):
     #: A lost monitor (no score in time, or its liveliness token gone): end the episode
     #: (`halt`) or go on unguarded (`continue`), flagged in the step's info either way.
     on_monitor_loss: Literal["halt", "continue"] = "halt"
+    #: What an alarm does to a `MonitoredEnv` that does not say: end the episode (`truncate`),
+    #: raise, warn, or act on a reconstruction while the stream is flagged (`recover`).
+    on_alarm: Literal["truncate", "raise", "warn", "recover"] = "truncate"
     #: This agent's policy (a checkpoint's sha256, or a name you give each version), declared
     #: in every episode start: a monitor serving a partition fitted on other policies says so
     #: in the run's first score (`info["rlguard"]["warning"]`).

@@ -8,6 +8,8 @@ discrete action space, `q_values(obs)` (the action preferences attacks read).
 - `torch:PATH.pt`: a TorchScript module mapping an observation batch (N, obs_dim) float32 to
   action preferences (N, n_actions) (Q-values or logits; the policy acts greedily on them) or to
   actions (N,) (integers). Only torch is needed to run it, whoever trained it.
+- `sb3:PATH.zip`: a Stable-Baselines3 checkpoint of any algorithm, deterministic actions
+  (`simulators.sb3`; the `sb3` extra).
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import torch
 from numpy.typing import ArrayLike, NDArray
 
 from simulators.errors import CheckpointError
+from simulators.sb3 import load_sb3_policy
 
 __all__ = [
     "POLICY_KINDS", "PolicyLoader", "TorchPolicy", "is_policy_spec", "load_domain_policy",
@@ -146,7 +149,7 @@ def _output_kind(path: Path, out: torch.Tensor, n: int, n_actions: int, env_name
     raise CheckpointError(msg)
 
 
-POLICY_KINDS: dict[str, PolicyLoader] = {"torch": load_torch_policy}
+POLICY_KINDS: dict[str, PolicyLoader] = {"torch": load_torch_policy, "sb3": load_sb3_policy}
 """Policy kinds by prefix (`KIND:PATH`). Another kind registers its loader here."""
 
 

@@ -29,7 +29,7 @@ import logging
 import threading
 import time
 import uuid
-from collections import OrderedDict, deque
+from collections import deque
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -50,6 +50,7 @@ from protocol import (
 from protocol.codec import decode_as, encode
 from protocol.pool import owner_of, parse_monitor_token
 from services.bus import Bus, Delivery
+from services.nodes.capacity import BoundedTable, CapacityError
 from services.settings import MonitorNodeSettings
 
 if TYPE_CHECKING:
@@ -102,10 +103,16 @@ class MonitorPool:
         self.backlog_size = settings.handover_backlog
         self.members = {self.member}
         #: The newest evidence heard per run from another member (periodic, or a handover).
-        self.checkpoints: OrderedDict[str, RunState] = OrderedDict()
+        #: Bounded as the node's runs are (only idle entries make room): a flood of new run
+        #: ids cannot erase what a successor of an active run needs.
+        self.checkpoints: BoundedTable[str, RunState] = BoundedTable(
+            settings.max_runs, settings.run_idle_s, "evidence of run")
         #: Deliveries of runs this member does not score now, with where each leaves the run
         #: (dropped once the owner's evidence covers them).
-        self.backlog: OrderedDict[str, deque[_Kept]] = OrderedDict()
+        self.backlog: BoundedTable[str, deque[_Kept]] = BoundedTable(
+            settings.max_runs, settings.run_idle_s, "backlog of run")
+        #: Runs whose evidence or backlog found no room here (every entry active).
+        self.refused_runs = 0
         #: Runs this member owns but waits to be handed: run -> (member, deadline).
         self.awaiting: dict[str, tuple[str, float]] = {}
         #: Handovers sent since membership last changed: (run, to whom).
@@ -219,7 +226,8 @@ class MonitorPool:
                  self.name, len(self.members), sorted(joined), sorted(left))
 
     def _known_runs(self) -> list[str]:
-        return list(dict.fromkeys([*self.node.run_lanes, *self.backlog, *self.checkpoints]))
+        return list(dict.fromkeys([*self.node.held_runs(), *(r for r, _ in self.backlog.items()),
+                                   *(r for r, _ in self.checkpoints.items())]))
 
     # -- the stream ---------------------------------------------------------------------------
     def admit(self, run_id: str, payload: bytes) -> bool:
@@ -247,11 +255,11 @@ class MonitorPool:
         return False
 
     def _keep(self, run_id: str, payload: bytes) -> None:
-        kept = self.backlog.get(run_id)
-        if kept is None:
-            kept = self.backlog[run_id] = deque(maxlen=self.backlog_size)
-            if len(self.backlog) > self.max_runs:
-                self.backlog.popitem(last=False)
+        try:
+            kept = self.backlog.admit(run_id, lambda: deque(maxlen=self.backlog_size))
+        except CapacityError:
+            self.refused_runs += 1  # no room: this member cannot take that run over
+            return
         try:
             message = self.node.decode_for(run_id, payload)
         except RlguardError:
@@ -278,11 +286,13 @@ class MonitorPool:
 
     # -- evidence -----------------------------------------------------------------------------
     def _state(self, run_id: str, handover_to: str | None = None) -> RunState:
-        session, global_step = self.node.positions.get(run_id, (None, None))
-        return RunState(run_id=run_id, pool=self.name, member=self.member,
-                        partition_id=self.partition_id, rule=self.rule,
-                        global_step=global_step, session=session,
-                        lanes=self.node.run_snapshot(run_id), handover_to=handover_to)
+        """The run's evidence held here (none: a state of no step), signed by this member."""
+        fields = {"pool": self.name, "member": self.member, "handover_to": handover_to}
+        snapshot = self.node.run_snapshot(run_id)
+        if snapshot is None:
+            return RunState(run_id=run_id, partition_id=self.partition_id, rule=self.rule,
+                            global_step=None, **fields)
+        return snapshot.model_copy(update=fields)
 
     def after_scored(self, run_id: str) -> None:
         """Publish the run's evidence every `state_every` scored messages."""
@@ -290,6 +300,10 @@ class MonitorPool:
         if n < self.state_every:
             self.since_state[run_id] = n
             return
+        self.publish_state(run_id)
+
+    def publish_state(self, run_id: str) -> None:
+        """Publish the run's evidence now (every few steps, or a refusal a successor keeps)."""
         self.since_state[run_id] = 0
         payload = encode(self._state(run_id))
         with self._lock:
@@ -329,10 +343,12 @@ class MonitorPool:
             self.stale_handovers += 1
             return
         run_id = state.run_id
-        self.checkpoints[run_id] = state
-        self.checkpoints.move_to_end(run_id)
-        if len(self.checkpoints) > self.max_runs:
-            self.checkpoints.popitem(last=False)
+        self.checkpoints.pop(run_id)
+        try:
+            self.checkpoints.admit(run_id, lambda: state)
+        except CapacityError:
+            self.refused_runs += 1
+            return
         if state.handover_to == self.member and run_id in self.awaiting:
             self._take_over(run_id, state)
             return
@@ -359,7 +375,7 @@ class MonitorPool:
 
     def _newer(self, state: RunState, own: Position | None, latest: Position | None) -> bool:
         if state.global_step is None:
-            return False
+            return own is None and state.refused is not None  # a run refused before any step
         if own is None:
             return True
         if state.session == own[0]:
@@ -372,10 +388,13 @@ class MonitorPool:
         self.awaiting.pop(run_id, None)
         self.takeovers += 1
         latest = self.node.scored_through.get(run_id)
-        if state is not None and self._newer(state, self.node.positions.get(run_id), latest):
-            self.node.restore_run(run_id, state)
-        base = self.node.positions.get(run_id)
-        kept = self.backlog.pop(run_id, deque())
+        if state is not None and self._newer(state, self.node.position(run_id), latest):
+            try:
+                self.node.restore_run(run_id, state)
+            except RlguardError as exc:  # no room for it here, or evidence of another rule
+                self.node.report_error("stream", Keys(run_id).perceived_stream, exc)
+        base = self.node.position(run_id)
+        kept = self.backlog.pop(run_id) or deque()
         for entry in kept:
             payload = entry.payload
             try:
@@ -393,8 +412,9 @@ class MonitorPool:
                 self.node.apply(run_id, message, payload)
             return
         session, step = position_of(message)
-        if base is not None and session == base[0] and step <= base[1]:
-            return  # in the evidence restored
+        if (base is not None and session == base[0] and step <= base[1]) or \
+                self.node.covers(run_id, message):
+            return  # in the evidence restored (its session's stream scored it)
         judged = latest is not None and session == latest[0] and step <= latest[1]
         if judged:
             self.replayed_silently += 1

@@ -23,6 +23,9 @@ ATTACK_NAMES: tuple[str, ...] = (
     "mo-0.7",
     "fgsm",
     "pgd",
+    "evasive-greedy",
+    "evasive-offset",
+    "evasive-drift",
 )
 GRADIENT_ATTACKS: tuple[str, ...] = ("fgsm", "pgd")
 OPTIONS: frozenset[str] = frozenset(
@@ -39,6 +42,10 @@ OPTIONS: frozenset[str] = frozenset(
         "objective",
         "steps",  # fgsm, pgd
         "path",  # mo-*
+        "kappa",
+        "stealth",
+        "partition",
+        "detector",  # evasive-* (epsilon and state_std too)
     }
 )
 
@@ -151,6 +158,10 @@ def build_attack(
             "(a cell id has no gradient). Use uniform, strategic, qvalue or mo-* on grid."
         )
     ctx = domain_context(domain, **options)
+    if name.startswith("evasive-"):
+        from simulators.attacks.adaptive import build_adaptive
+
+        return build_adaptive(name, ctx, seed, victim, options)
     from simulators.attacks import timed
 
     if name == "none":
@@ -180,3 +191,15 @@ def build_attack(
 
     w = float(name.split("-", 1)[1])
     return multiobjective.MOAttack.from_checkpoint(ctx, seed, w=w, path=options.get("path"))
+
+
+def threat_budget(domain: str) -> dict[str, np.ndarray]:
+    """The threat model's budget in `domain`, as `monitor.recovery.PerturbationBudget` takes
+    it: the perturbation set; the gradient attacks' L-inf radius (epsilon x clean state std),
+    or where they do not apply (the grid) the set's own extent; the observation bounds."""
+    ctx = domain_context(domain)
+    stats = DOMAIN_STATS.get(domain, {})
+    radius = np.abs(ctx.vectors).max(axis=0)
+    if domain != "grid" and stats.get("state_std") is not None:
+        radius = float(stats.get("epsilon", 0.3)) * np.asarray(stats["state_std"], dtype=float)
+    return {"vectors": ctx.vectors, "radius": radius, "low": ctx.low, "high": ctx.high}

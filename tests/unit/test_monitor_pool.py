@@ -254,7 +254,7 @@ def test_a_restarted_member_takes_back_its_runs_from_the_handover_point_only(
     _check(mesh, agent, detector)
     back = {s.run_id for s in mesh.scores[before:]} & set(RUNS)
     assert back == set(RUNS)
-    assert a.pool is not None and set(a.run_lanes) == {
+    assert a.pool is not None and set(a.held_runs()) == {
         r for r in RUNS if owner_of(r, ["a", "b"]) == "a"}  # only its own runs came back
 
 

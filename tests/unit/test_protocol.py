@@ -23,6 +23,7 @@ from protocol import (
     Keys,
     NodeState,
     ProtocolError,
+    Recovery,
     RunState,
     Score,
     ScoreBlock,
@@ -101,6 +102,16 @@ def transitions(draw: st.DrawFn) -> Transition:
         truncated=draw(st.booleans()),
         timestamp=draw(finite),
     )
+
+
+@st.composite
+def recoveries(draw: st.DrawFn) -> Recovery:
+    observed, estimate = draw(vectors_pair())
+    return Recovery(run_id=draw(run_ids), episode=draw(counts), step=draw(counts),
+                    global_step=draw(counts), observed=observed, estimate=estimate,
+                    source=draw(st.sampled_from(["candidate", "projected"])),
+                    spread=draw(st.floats(0.0, 1e6)), open_loop=draw(counts),
+                    halted=draw(st.booleans()), lane=draw(st.none() | counts))
 
 
 STRATEGIES: dict[str, st.SearchStrategy[object]] = {
@@ -203,13 +214,19 @@ STRATEGIES: dict[str, st.SearchStrategy[object]] = {
             global_step=st.none() | counts,
             session=st.none() | names,
             lanes=st.lists(st.builds(
-                LaneState, lane=counts, episode=st.none() | counts,
+                LaneState, lane=counts, session=st.none() | run_ids,
+                episode=st.none() | counts,
                 state=st.dictionaries(names, finite | counts | st.lists(finite, max_size=8),
-                                      max_size=4)), max_size=3),
+                                      max_size=4),
+                last_global_step=st.integers(min_value=-1, max_value=2**31)), max_size=3),
             handover_to=st.none() | run_ids,
+            refused=st.none() | names,
+            warning=st.none() | names,
+            warned=st.booleans(),
         ),
     "transition_block": transition_blocks(),
     "score_block": score_blocks(),
+    "recovery": recoveries(),
 }
 messages = st.one_of(*STRATEGIES.values())
 
