@@ -54,7 +54,7 @@ from services.bus import Bus, Delivery
 from services.metrics import MonitorMetrics
 from services.nodes.base import Node, decode_stream
 from services.nodes.capacity import BoundedTable, CapacityError
-from services.nodes.pool import MonitorPool, Position, position_of
+from services.nodes.pool import MonitorPool, Position, position_of, positions_of
 from services.settings import MonitorNodeSettings
 from simulators.spaces import SPACES_KEY, env_mismatch
 
@@ -125,11 +125,11 @@ class MonitorNode(Node):
             bus.prepare(keys.score, keys.alarm, keys.error(self.name))
         bus.subscribe(keys.perceived_stream, "stream")
         bus.subscribe(keys.control("monitor"), "control")
-        #: Per run, the last transition anyone scored (this monitor, or a pool member seen):
-        #: in a pool, a transition of the same session at or before it is stale. Bounded as
-        #: the runs are: a run refused here has no entry (its steps are then not called stale).
-        self.scored_through: BoundedTable[str, Position] = BoundedTable(
-            settings.max_runs, settings.run_idle_s, "scored position of run")
+        #: Per (run, session), the last global step anyone scored (this monitor, or a pool
+        #: member seen): in a pool, a transition of that session at or before it is stale.
+        #: Bounded, evicting only the idle: without an entry a step meets the stream checks.
+        self.scored_through: BoundedTable[Position, int] = BoundedTable(
+            4 * settings.max_runs, settings.run_idle_s, "scored position of session")
         self.stale = 0
         #: The pool this monitor shares runs in (`share_runs`), None if it scores every run.
         self.pool = MonitorPool(self, settings, bus) if settings.share_runs else None
@@ -288,22 +288,34 @@ class MonitorNode(Node):
             self.pool.after_scored(run_id)
 
     def is_stale(self, run_id: str, position: Position) -> bool:
-        """Scored already: the same session (a sessionless stream is never stale) at a global
-        step no later than the last one scored."""
-        last = self.scored_through.get(run_id)
-        return (position[0] is not None and last is not None and last[0] == position[0]
-                and position[1] <= last[1])
+        """Scored already: a global step of its session (a sessionless stream is never stale)
+        no later than the last one scored of that session."""
+        session, global_step = position
+        if session is None:
+            return False
+        last = self.scored_through.get((run_id, session))
+        return last is not None and global_step <= last
 
     def mark_scored(self, run_id: str, position: Position) -> None:
-        """Someone scored the run through `position` (a later step, or another session)."""
-        last = self.scored_through.get(run_id)
-        if last is not None and last[0] == position[0] and position[1] <= last[1]:
+        """Someone scored the run's session `position[0]` through global step `position[1]`."""
+        session, global_step = position
+        key = (run_id, session)
+        last = self.scored_through.get(key)
+        if session is None or (last is not None and global_step <= last):
             return
         try:
-            self.scored_through.pop(run_id)
-            self.scored_through.admit(run_id, lambda: position)
+            self.scored_through.pop(key)
+            self.scored_through.admit(key, lambda: global_step)
         except CapacityError:
-            pass  # every entry active: this run's stale steps meet the stream checks instead
+            pass  # every entry active: this session's stale steps meet the stream checks
+
+    def session_positions(self, run_id: str) -> dict[str | None, int]:
+        """Per session, the last global step the run's held evidence includes."""
+        run = self.runs.get(run_id)
+        if run is None or not run.held:
+            return {}
+        return positions_of(((session, state.last_global_step)
+                             for (_, session), state in run.lanes.items()))
 
     # -- a run's evidence, for a pool's handovers ---------------------------------------------
     def position(self, run_id: str) -> Position | None:
@@ -345,7 +357,9 @@ class MonitorNode(Node):
         run.refused, run.warning, run.warned = state.refused, state.warning, state.warned
         if state.global_step is not None:
             run.position = (state.session, state.global_step)
-            self.mark_scored(run_id, run.position)
+        for session, global_step in positions_of(
+                (lane["session"], lane["last_global_step"]) for lane in state.lanes).items():
+            self.mark_scored(run_id, (session, global_step))
 
     def drop_run(self, run_id: str) -> None:
         """Forget the run's evidence (another member scores it now). The entry stays, idle:

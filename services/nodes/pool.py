@@ -30,6 +30,7 @@ import threading
 import time
 import uuid
 from collections import deque
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -71,11 +72,11 @@ class _Kept:
     payload: bytes
     start: bool = False
 
-    def covered_by(self, session: str | None, global_step: int) -> bool:
-        """Whether evidence through (session, global_step) includes it."""
-        if self.start:
-            return self.global_step <= global_step
-        return self.session == session and self.global_step <= global_step
+    def covered_by(self, positions: dict[str | None, int]) -> bool:
+        """Whether evidence through `positions` (per session, its last global step) includes
+        it (an episode start: its first transition)."""
+        last = positions.get(self.session)
+        return last is not None and self.global_step <= last
 
 
 def position_of(message: Transition | TransitionBlock) -> Position:
@@ -83,6 +84,20 @@ def position_of(message: Transition | TransitionBlock) -> Position:
     if isinstance(message, TransitionBlock):
         return message.session, int(message.columns()["global_step"].max())
     return message.session, message.global_step
+
+
+def positions_of(pairs: Iterable[tuple[str | None, int]]) -> dict[str | None, int]:
+    """Per session, the last global step of its (lane, session) streams: a session's global
+    steps count across its lanes, so the furthest stream is where the session is."""
+    out: dict[str | None, int] = {}
+    for session, global_step in pairs:
+        if global_step >= 0 and global_step > out.get(session, -1):
+            out[session] = global_step
+    return out
+
+
+def state_positions(state: RunState) -> dict[str | None, int]:
+    return positions_of((lane["session"], lane["last_global_step"]) for lane in state.lanes)
 
 
 class MonitorPool:
@@ -267,7 +282,7 @@ class MonitorPool:
             return
         if isinstance(message, EpisodeStart):
             # Covered once the evidence includes the episode's first transition.
-            kept.append(_Kept(None, message.global_step, payload, start=True))
+            kept.append(_Kept(message.session, message.global_step, payload, start=True))
         else:
             kept.append(_Kept(*position_of(message), payload))
 
@@ -354,8 +369,9 @@ class MonitorPool:
             return
         # Deliveries the owner's evidence includes are not needed to take the run over.
         kept = self.backlog.get(run_id)
-        if kept is not None and state.global_step is not None:
-            while kept and kept[0].covered_by(state.session, state.global_step):
+        positions = state_positions(state)
+        if kept is not None and positions:
+            while kept and kept[0].covered_by(positions):
                 kept.popleft()
 
     def _on_score(self, payload: bytes) -> None:
@@ -373,49 +389,47 @@ class MonitorPool:
             msg = f"a {message.kind} message on a score key"
             raise ProtocolError(msg)
 
-    def _newer(self, state: RunState, own: Position | None, latest: Position | None) -> bool:
-        if state.global_step is None:
-            return own is None and state.refused is not None  # a run refused before any step
-        if own is None:
-            return True
-        if state.session == own[0]:
-            return state.global_step > own[1]
-        return latest is not None and state.session == latest[0]
+    def _newer(self, run_id: str, state: RunState) -> bool:
+        """Whether `state` includes a step of some session that this member's evidence does
+        not (by each session's own sequence, no clock)."""
+        if not self.node.holds(run_id):
+            return state.global_step is not None or state.refused is not None
+        own = self.node.session_positions(run_id)
+        return any(step > own.get(session, -1)
+                   for session, step in state_positions(state).items())
 
     def _take_over(self, run_id: str, state: RunState | None) -> None:
         """Own the run from the first step nobody scored: restore the newest evidence, replay
         the backlog after it (silently up to the last step seen scored)."""
         self.awaiting.pop(run_id, None)
         self.takeovers += 1
-        latest = self.node.scored_through.get(run_id)
-        if state is not None and self._newer(state, self.node.position(run_id), latest):
+        if state is not None and self._newer(run_id, state):
             try:
                 self.node.restore_run(run_id, state)
             except RlguardError as exc:  # no room for it here, or evidence of another rule
                 self.node.report_error("stream", Keys(run_id).perceived_stream, exc)
-        base = self.node.position(run_id)
+        base = self.node.position(run_id)  # for the log
         kept = self.backlog.pop(run_id) or deque()
         for entry in kept:
             payload = entry.payload
             try:
-                self._replay(run_id, payload, base, latest)
+                self._replay(run_id, payload)
             except RlguardError as exc:  # bad input on the way: counted, the rest goes on
                 self.node.report_error("stream", Keys(run_id).perceived_stream, exc, payload)
         log.info("monitor %s: took run %s over after step %s (%d kept deliveries)",
                  self.member, run_id, None if base is None else base[1], len(kept))
 
-    def _replay(self, run_id: str, payload: bytes, base: Position | None,
-                latest: Position | None) -> None:
+    def _replay(self, run_id: str, payload: bytes) -> None:
         message = self.node.decode_for(run_id, payload)
+        held = self.node.session_positions(run_id)
         if isinstance(message, EpisodeStart):
-            if base is None or message.global_step > base[1]:
-                self.node.apply(run_id, message, payload)
+            if message.global_step > held.get(message.session, -1):
+                self.node.apply(run_id, message, payload)  # stale if its first step is scored
             return
-        session, step = position_of(message)
-        if (base is not None and session == base[0] and step <= base[1]) or \
-                self.node.covers(run_id, message):
+        if self.node.covers(run_id, message):
             return  # in the evidence restored (its session's stream scored it)
-        judged = latest is not None and session == latest[0] and step <= latest[1]
+        # Scored by someone (the scores are the record): replayed into the evidence only.
+        judged = self.node.is_stale(run_id, position_of(message))
         if judged:
             self.replayed_silently += 1
         self.node.apply(run_id, message, payload, publish=not judged)

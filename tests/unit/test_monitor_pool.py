@@ -66,6 +66,9 @@ class _Bus:
     def publish_raw(self, key: str, payload: bytes) -> None:
         self.mesh.route(self, key, payload)
 
+    def publish_once(self, key: str, message: Message) -> None:
+        self.publish_raw(key, encode(message))
+
 
 @dataclass
 class _Mesh:
@@ -73,11 +76,13 @@ class _Mesh:
     nodes: dict[str, MonitorNode] = field(default_factory=dict)
     buses: dict[str, _Bus] = field(default_factory=dict)
     scores: list[Score] = field(default_factory=list)
+    #: Error reports published (input a member rejected while taking a run over).
+    errors: list[Message] = field(default_factory=list)
 
-    def join(self, member: str, partition: Partition) -> MonitorNode:
+    def join(self, member: str, partition: Partition, **overrides: Any) -> MonitorNode:
         bus = _Bus(self)
         settings = MonitorNodeSettings(partition=PARTITION, detector=DETECTOR, share_runs=True,
-                                       member_id=member)
+                                       member_id=member, **overrides)
         node = MonitorNode(settings, bus, partition)  # type: ignore[arg-type]
         self.alive.append(bus)
         self.nodes[member], self.buses[member] = node, bus
@@ -105,6 +110,9 @@ class _Mesh:
             channel = "pool_score"
         elif key.endswith("/monitor/state"):
             channel = "run_state"
+        elif key.endswith("/error/monitor"):
+            self.errors.append(decode(payload))
+            return
         else:
             return  # alarms, errors: nobody in the pool reads them
         for bus in self.alive:
@@ -144,7 +152,7 @@ class _Agent:
         if step == 0:
             mesh.send(keys.perceived_stream, EpisodeStart(
                 run_id=run_id, episode=episode, global_step=g, domain="cartpole",
-                observation=s))
+                observation=s, session=f"session-{run_id}"))
         mesh.send(keys.perceived_stream, Transition(
             run_id=run_id, episode=episode, step=step, global_step=g, s=s, a=a, s_next=s_next,
             r=r, terminated=False, truncated=False, session=f"session-{run_id}"))
@@ -267,3 +275,102 @@ def test_a_member_of_another_rule_is_refused(partition: Partition) -> None:
                      partition_id=partition.partition_id, rule="centroid/step", global_step=3)
     with pytest.raises(ProtocolError, match="cannot be resumed"):
         node.handle(Delivery("run_state", Keys("run-0").run_state, encode(state)))
+
+
+def _owned_by(member: str, members: list[str], n: int) -> list[str]:
+    runs = [f"run-{i}" for i in range(64)]
+    return [r for r in runs if owner_of(r, members) == member][:n]
+
+
+def test_a_successor_resumes_every_session_of_a_run_apart(
+        partition: Partition, rows: list[tuple[list[float], int, list[float], float]]) -> None:
+    """Two sessions of one run (an agent restarted under its run id, its old session's steps
+    still coming) are two streams: both are handed over, each with its own statistic and
+    last global step."""
+    mesh = _Mesh()
+    detector = Detector(partition, DETECTOR)
+    mesh.join("a", partition)
+    mesh.join("b", partition)
+    mesh.pump()
+    (run_id,) = _owned_by("a", ["a", "b"], 1)
+    keys = Keys(run_id)
+    sent: dict[str, list[list[float]]] = {"old": [], "new": []}
+
+    def step(session: str, g: int) -> None:
+        s, a, s_next, r = rows[(g + (7 if session == "new" else 0)) % len(rows)]
+        if g == 0:
+            mesh.send(keys.perceived_stream, EpisodeStart(
+                run_id=run_id, episode=0, global_step=0, domain="cartpole", observation=s,
+                session=session))
+        mesh.send(keys.perceived_stream, Transition(
+            run_id=run_id, episode=0, step=g, global_step=g, s=s, a=a, s_next=s_next, r=r,
+            terminated=False, truncated=False, session=session))
+        sent[session].append(partition.layout.row(s, a, s_next, r).tolist())
+
+    for g in range(23):  # 46 scored messages: the last state 2 behind the last step
+        step("old", g)
+        step("new", g)
+        mesh.pump()
+    mesh.kill("a")
+    mesh.pump()
+    for g in range(23, 40):
+        step("old", g)
+        step("new", g)
+        mesh.pump()
+    for session, X in sent.items():
+        expected = detector.score_episodes(np.asarray(X), np.zeros(len(X), int)).statistic
+        got = sorted((s.global_step, s.statistic) for s in mesh.scores if s.session == session)
+        assert [g for g, _ in got] == list(range(40)), f"{session}: a step lost or doubled"
+        assert [v for _, v in got] == expected.tolist(), f"{session}: statistics differ"
+    b = mesh.nodes["b"]
+    assert b.pool is not None and b.pool.takeovers >= 1 and b.refused_steps == 0
+
+
+def test_a_run_refused_for_its_env_stays_refused_on_its_successor(
+        partition: Partition, rows: list[tuple[list[float], int, list[float], float]]) -> None:
+    """The owner refuses a run of another env; its successor, whose backlog no longer holds
+    that episode start, refuses the run too (the refusal is part of the evidence)."""
+    from protocol import ProtocolError
+
+    mesh = _Mesh()
+    mesh.join("a", partition, handover_backlog=16)
+    mesh.join("b", partition, handover_backlog=16)
+    mesh.pump()
+    (run_id,) = _owned_by("a", ["a", "b"], 1)
+    keys = Keys(run_id)
+    refused = 0
+
+    def deliver() -> None:
+        nonlocal refused
+        for member, node in list(mesh.nodes.items()):
+            inbox = mesh.buses[member].inbox
+            while not inbox.empty():
+                try:
+                    node.handle(inbox.get())
+                except ProtocolError as exc:
+                    assert "refused" in str(exc)
+                    refused += 1
+
+    s = rows[0][0]
+    mesh.send(keys.perceived_stream, EpisodeStart(
+        run_id=run_id, episode=0, global_step=0, domain="Acrobot-v1", observation=s,
+        session="x"))
+    for g in range(40):  # more than b keeps: the episode start is out of its backlog
+        s, a, s_next, r = rows[g]
+        mesh.send(keys.perceived_stream, Transition(
+            run_id=run_id, episode=0, step=g, global_step=g, s=s, a=a, s_next=s_next, r=r,
+            terminated=False, truncated=False, session="x"))
+        deliver()
+    # Each refused: raised, or reported if met in a's takeover of the run (from b, empty).
+    assert refused + len(mesh.errors) == 41 and not mesh.scores
+    mesh.kill("a")
+    refused, mesh.errors = 0, []
+    deliver()
+    for g in range(40, 50):
+        s, a, s_next, r = rows[g]
+        mesh.send(keys.perceived_stream, Transition(
+            run_id=run_id, episode=0, step=g, global_step=g, s=s, a=a, s_next=s_next, r=r,
+            terminated=False, truncated=False, session="x"))
+        deliver()
+    assert refused == 10 and not mesh.scores  # b scored none of them
+    assert all("refused" in str(e) for e in mesh.errors)
