@@ -281,11 +281,11 @@ class MonitorNode(Node):
             self._score(run, message, digest(payload), publish=publish)
         if publish and self.monitor_metrics is not None:
             self.monitor_metrics.latency.observe(time.perf_counter() - began)
-        position = position_of(message)
-        run.position = position
-        self.mark_scored(run_id, position)
-        if publish and self.pool is not None:
-            self.pool.after_scored(run_id)
+        if self.pool is not None:  # where the run is, for a successor and for staleness
+            run.position = position_of(message)
+            self.mark_scored(run_id, run.position)
+            if publish:
+                self.pool.after_scored(run_id)
 
     def is_stale(self, run_id: str, position: Position) -> bool:
         """Scored already: a global step of its session (a sessionless stream is never stale)

@@ -100,6 +100,15 @@ def state_positions(state: RunState) -> dict[str | None, int]:
     return positions_of((lane["session"], lane["last_global_step"]) for lane in state.lanes)
 
 
+def fresher(state: RunState, than: RunState) -> bool:
+    """Whether `state` includes a step of some session that `than` does not (or `than` is of
+    no step at all): by each session's own sequence, no clock."""
+    old = state_positions(than)
+    if not old:
+        return True
+    return any(step > old.get(session, -1) for session, step in state_positions(state).items())
+
+
 class MonitorPool:
     """One member's view of its pool: who is alive, whose runs, and their evidence."""
 
@@ -337,7 +346,12 @@ class MonitorPool:
         if len(self.offered) > self.max_runs:
             self.offered.clear()  # bounded; a second offer of a run is harmless
         self.offered.add((run_id, to))
-        self.bus.publish(Keys(run_id).run_state, self._state(run_id, handover_to=to))
+        state = self._state(run_id, handover_to=to)
+        self.bus.publish(Keys(run_id).run_state, state)
+        # Our own handover is the newest evidence of the run until its new owner publishes
+        # some: should that one go first, we take the run back from here, not from an older
+        # state of another member (a gap in the evidence: a restarted window).
+        self._checkpoint(state)
         self.handovers_sent += 1
         self.node.drop_run(run_id)
         self.awaiting.pop(run_id, None)
@@ -358,11 +372,11 @@ class MonitorPool:
             self.stale_handovers += 1
             return
         run_id = state.run_id
-        self.checkpoints.pop(run_id)
-        try:
-            self.checkpoints.admit(run_id, lambda: state)
-        except CapacityError:
-            self.refused_runs += 1
+        kept_state = self.checkpoints.get(run_id)
+        if state.handover_to != self.member and kept_state is not None and not fresher(
+                state, kept_state) and not (state.refused and not kept_state.refused):
+            return  # older than the evidence kept (a cache offering it late): not resumed
+        if not self._checkpoint(state):
             return
         if state.handover_to == self.member and run_id in self.awaiting:
             self._take_over(run_id, state)
@@ -373,6 +387,16 @@ class MonitorPool:
         if kept is not None and positions:
             while kept and kept[0].covered_by(positions):
                 kept.popleft()
+
+    def _checkpoint(self, state: RunState) -> bool:
+        """Keep `state` as the run's newest evidence; False if there is no room for it."""
+        self.checkpoints.pop(state.run_id)
+        try:
+            self.checkpoints.admit(state.run_id, lambda: state)
+        except CapacityError:
+            self.refused_runs += 1
+            return False
+        return True
 
     def _on_score(self, payload: bytes) -> None:
         """A verdict published (by anyone): the record of what was judged."""

@@ -374,3 +374,43 @@ def test_a_run_refused_for_its_env_stays_refused_on_its_successor(
         deliver()
     assert refused == 10 and not mesh.scores  # b scored none of them
     assert all("refused" in str(e) for e in mesh.errors)
+
+
+def test_a_member_that_dies_just_after_a_handover_gives_its_runs_back_exactly(
+        partition: Partition, rows: list[tuple[list[float], int, list[float], float]]) -> None:
+    """a restarts and is handed its runs, scores fewer steps than `state_every`, dies: b
+    takes them back from its own handover (the newest evidence), not from a's older state
+    of its first life, so no window restarts."""
+    mesh, agent = _Mesh(), _Agent(partition, rows)
+    detector = Detector(partition, DETECTOR)
+    mesh.join("a", partition)
+    mesh.join("b", partition)
+    mesh.pump()
+    g = 0
+    for _ in range(10):  # a publishes evidence of its runs (every 4 steps)
+        for run_id in RUNS:
+            agent.step(mesh, run_id, g)
+        mesh.pump()
+        g += 1
+    mesh.kill("a")
+    mesh.pump()
+    for _ in range(15):
+        for run_id in RUNS:
+            agent.step(mesh, run_id, g)
+        mesh.pump()
+        g += 1
+    mesh.join("a", partition)  # b hands a its runs back at step 24
+    mesh.pump()
+    for _ in range(2):  # a scores steps 25, 26: no evidence of its own published yet
+        for run_id in RUNS:
+            agent.step(mesh, run_id, g)
+        mesh.pump()
+        g += 1
+    mesh.kill("a")
+    mesh.pump()
+    for _ in range(20):
+        for run_id in RUNS:
+            agent.step(mesh, run_id, g)
+        mesh.pump()
+        g += 1
+    _check(mesh, agent, detector)
