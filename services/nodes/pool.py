@@ -143,6 +143,8 @@ class MonitorPool:
         self.offered: set[tuple[str, str]] = set()
         self.since_state: dict[str, int] = {}
         self.isolated = False
+        #: When to ask again who is alive, after a rejoin (monotonic), if due.
+        self._recheck_at: float | None = None
         self.handovers_sent = 0
         self.takeovers = 0
         self.replayed_silently = 0
@@ -219,11 +221,19 @@ class MonitorPool:
         """Our router is back: who is alive now, and the handovers of runs scored meanwhile."""
         self.isolated = False
         before = set(self.members)
-        self.members = {self.member} | self._alive_members() | self._alive_members()
+        # A liveliness query just after the link is back may not see every member yet (seen:
+        # none), and taking the others as gone would re-score their runs from our backlog.
+        # Nobody is taken as gone now; members still unseen HANDOVER_WAIT_S later are.
+        self.members = before | {self.member} | self._alive_members()
+        self._recheck_at = time.monotonic() + HANDOVER_WAIT_S
         log.info("monitor %s: back on the bus, %d member(s) alive", self.member,
                  len(self.members))
         # Everyone may have scored our runs while we were away: treat them all as joining.
         self._membership_changed(before - (self.members - {self.member}) | {self.member})
+        # Waits begun before or while cut off start over: their handovers could not come.
+        deadline = time.monotonic() + HANDOVER_WAIT_S
+        for run_id, (member, _) in list(self.awaiting.items()):
+            self.awaiting[run_id] = (member, deadline)
 
     def _membership_changed(self, before: set[str]) -> None:
         self.offered.clear()
@@ -298,7 +308,18 @@ class MonitorPool:
     def on_tick(self) -> None:
         if self.isolated and self.bus.connected_routers() > 0:
             self._rejoin()
-        if not self.awaiting:
+        if self._recheck_at is not None and time.monotonic() >= self._recheck_at and \
+                not self.isolated and self.bus.connected_routers() > 0:
+            self._recheck_at = None
+            alive = self._alive_members() | self._alive_members()  # one may miss some
+            for member in sorted(self.members - alive - {self.member}):
+                log.info("monitor %s: member %s not back after the heal: gone", self.member,
+                         member)
+                self._on_member(member, gone=True)
+        if not self.awaiting or self.isolated or self.bus.connected_routers() == 0:
+            # Cut off, the handover may be on its way behind the dead link: taking the run
+            # from the evidence at hand would score (into our caches, recovered after the heal)
+            # steps the other side scores too. The wait goes on until we are back.
             return
         now = time.monotonic()
         for run_id, (member, deadline) in list(self.awaiting.items()):
@@ -427,6 +448,10 @@ class MonitorPool:
         the backlog after it (silently up to the last step seen scored)."""
         self.awaiting.pop(run_id, None)
         self.takeovers += 1
+        # What we published of the run before (a handover to a member since gone, older
+        # evidence) is obsolete now: its cache must not offer it after a partition heals,
+        # where a handover that never arrived would hand the run over from a step long past.
+        self.bus.release(Keys(run_id).run_state)
         if state is not None and self._newer(run_id, state):
             try:
                 self.node.restore_run(run_id, state)
