@@ -41,6 +41,7 @@ class _Bus:
     inbox: queue.SimpleQueue[Delivery] = field(default_factory=queue.SimpleQueue)
     losses: queue.SimpleQueue[Any] = field(default_factory=queue.SimpleQueue)
     tokens_held: list[str] = field(default_factory=list)
+    routers: int = 1  # 0 while cut off from the mesh (`_Mesh.cut`)
 
     def subscribe(self, key_expr: str, channel: str) -> None: ...
     def watch_liveliness(self, key_expr: str, channel: str) -> None: ...
@@ -51,7 +52,7 @@ class _Bus:
     def announce(self, run_id: str, node: str, detail: str | None = None) -> None: ...
 
     def connected_routers(self) -> int:
-        return 1
+        return self.routers
 
     def tokens(self, key_expr: str, timeout_s: float = 1.0) -> list[str]:
         return [t for bus in self.mesh.alive for t in bus.tokens_held]
@@ -78,6 +79,8 @@ class _Mesh:
     scores: list[Score] = field(default_factory=list)
     #: Error reports published (input a member rejected while taking a run over).
     errors: list[Message] = field(default_factory=list)
+    #: Per member cut off, the stream messages it missed (the publishers' caches hold them).
+    missed: dict[str, list[tuple[str, bytes]]] = field(default_factory=dict)
 
     def join(self, member: str, partition: Partition, **overrides: Any) -> MonitorNode:
         bus = _Bus(self)
@@ -88,6 +91,33 @@ class _Mesh:
         self.nodes[member], self.buses[member] = node, bus
         node.start()
         return node
+
+    def cut(self, member: str) -> None:
+        """Its router dies: it and the others see each other's tokens go; nothing reaches it
+        (what its publishers put reaches nobody now)."""
+        bus = self.buses[member]
+        bus.routers = 0
+        self.alive.remove(bus)
+        for key in bus.tokens_held:
+            self.token(key, bus, gone=True)
+        for other in self.alive:
+            for key in other.tokens_held:
+                bus.inbox.put(Delivery("members", key, b"", gone=True))
+        self.missed[member] = []
+
+    def heal(self, member: str) -> None:
+        """Its router is back: the publishers' caches offer it the stream it missed first (as
+        zenoh's advanced subscribers recover it), then tokens are seen again both ways."""
+        bus = self.buses[member]
+        bus.routers = 1
+        for key, payload in self.missed.pop(member):
+            bus.inbox.put(Delivery("stream", key, payload))
+        for other in self.alive:
+            for key in other.tokens_held:
+                bus.inbox.put(Delivery("members", key, b"", gone=False))
+        self.alive.append(bus)
+        for key in bus.tokens_held:
+            self.token(key, bus, gone=False)
 
     def kill(self, member: str) -> None:
         """Gone with whatever it had received and not handled yet."""
@@ -121,6 +151,8 @@ class _Mesh:
     def send(self, key: str, message: Message) -> None:
         for bus in self.alive:
             bus.inbox.put(Delivery("stream", key, encode(message)))
+        for missed in self.missed.values():
+            missed.append((key, encode(message)))
 
     def pump(self, *, only: str | None = None) -> None:
         """Every member handles its inbox until all are empty (or only `only` does)."""
@@ -414,3 +446,61 @@ def test_a_member_that_dies_just_after_a_handover_gives_its_runs_back_exactly(
         mesh.pump()
         g += 1
     _check(mesh, agent, detector)
+
+
+def test_a_member_cut_off_and_back_scores_nothing_twice_and_loses_nothing(
+        partition: Partition, rows: list[tuple[list[float], int, list[float], float]],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """a's router dies while the agents go on through b; a's handover waits run out while it
+    is cut off. Back, a is offered the whole stream it missed first (the publishers' caches):
+    it takes its runs back by b's handovers, scoring none of that history."""
+    import time
+
+    from services.nodes import pool
+
+    monkeypatch.setattr(pool, "HANDOVER_WAIT_S", 0.05)
+    mesh, agent = _Mesh(), _Agent(partition, rows)
+    detector = Detector(partition, DETECTOR)
+    mesh.join("a", partition)
+    mesh.join("b", partition)
+    mesh.pump()
+    g = 0
+    for _ in range(10):
+        for run_id in RUNS:
+            agent.step(mesh, run_id, g)
+        mesh.pump()
+        g += 1
+    mesh.kill("a")  # a restarts: b hands its runs back, a is cut off before the handovers
+    mesh.pump()
+    for _ in range(5):
+        for run_id in RUNS:
+            agent.step(mesh, run_id, g)
+        mesh.pump()
+        g += 1
+    a = mesh.join("a", partition)
+    for run_id in RUNS:  # a delivery of each run reaches a first: its runs' waits begin
+        agent.step(mesh, run_id, g)
+    mesh.pump(only="a")
+    mesh.cut("a")
+    mesh.pump()
+    g += 1
+    for _ in range(30):  # b scores every run meanwhile
+        for run_id in RUNS:
+            agent.step(mesh, run_id, g)
+        mesh.pump()
+        g += 1
+    time.sleep(0.1)  # a's waits run out while it is cut off
+    mesh.pump()
+    before = len(mesh.scores)
+    mesh.heal("a")
+    mesh.pump()
+    assert len(mesh.scores) == before  # none of the history scored again
+    time.sleep(0.1)  # past the re-check of who is alive
+    for _ in range(20):
+        for run_id in RUNS:
+            agent.step(mesh, run_id, g)
+        mesh.pump()
+        g += 1
+    _check(mesh, agent, detector)
+    assert a.pool is not None and set(a.held_runs()) == {
+        r for r in RUNS if owner_of(r, ["a", "b"]) == "a"}
