@@ -92,7 +92,7 @@ class _Run:
     position: Position | None = None
     #: This monitor scores the run (False once handed to another pool member: the entry
     #: stays, idle, until its publishers are released and it is evicted).
-    held: bool = True
+    held: bool = False
 
 
 class MonitorNode(Node):
@@ -115,6 +115,7 @@ class MonitorNode(Node):
                                                           settings.run_idle_s, "run")
         #: Transitions and episode starts refused: a second one for a step, or going back.
         self.refused_steps = 0
+        self.runs_held = 0
         self._swept_at = time.monotonic()
         # A partition fitted on given policies warns, once per run, when another one is served.
         self.policies = frozenset(partition.meta.get("policies", ()))
@@ -135,7 +136,8 @@ class MonitorNode(Node):
         self.pool = MonitorPool(self, settings, bus) if settings.share_runs else None
         self.monitor_metrics: MonitorMetrics | None = None
         if settings.metrics_port is not None:
-            self.monitor_metrics = MonitorMetrics(lambda: len(self.runs))
+            # Runs with evidence here (in a pool, not those handed to another member).
+            self.monitor_metrics = MonitorMetrics(lambda: self.runs_held)
             self.serve_metrics(self.monitor_metrics, settings.metrics_port,
                                settings.metrics_address)
 
@@ -163,7 +165,9 @@ class MonitorNode(Node):
         run = self.runs.admit(run_id, lambda: _Run(Keys(run_id), BoundedTable(
             self.settings.max_lanes, self.settings.run_idle_s, f"stream of run {run_id}")),
             on_evict=self._evict)
-        run.held = True
+        if not run.held:
+            run.held = True
+            self.runs_held += 1
         if not run.publishing:
             run.publishing = True
             if self.settings.run_id == "*":  # a single run's publishers are declared at start
@@ -172,6 +176,7 @@ class MonitorNode(Node):
 
     def _evict(self, run_id: str, run: _Run) -> None:
         """An idle run makes room for a new one: its state and publishers go."""
+        self.runs_held -= int(run.held)
         self._release(run_id, run)
         if self.monitor_metrics is not None:
             self.monitor_metrics.forget(run_id)
@@ -371,6 +376,7 @@ class MonitorNode(Node):
         run.lanes = BoundedTable(self.settings.max_lanes, self.settings.run_idle_s,
                                  f"stream of run {run_id}")
         run.position, run.refused, run.warning, run.warned = None, None, None, False
+        self.runs_held -= int(run.held)
         run.held = False
 
     def covers(self, run_id: str, message: Transition | TransitionBlock) -> bool:
