@@ -295,18 +295,20 @@ class MonitorNode(Node):
     def is_stale(self, run_id: str, position: Position) -> bool:
         """Scored already: a global step of its session (a sessionless stream is never stale)
         no later than the last one scored of that session."""
-        session, global_step = position
-        if session is None:
-            return False
-        last = self.scored_through.get((run_id, session))
-        return last is not None and global_step <= last
+        return position[0] is not None and self.was_scored(run_id, position)
+
+    def was_scored(self, run_id: str, position: Position) -> bool:
+        """Whether anyone scored that step of the session (a sessionless stream too: a
+        takeover replays it silently)."""
+        last = self.scored_through.get((run_id, position[0]))
+        return last is not None and position[1] <= last
 
     def mark_scored(self, run_id: str, position: Position) -> None:
         """Someone scored the run's session `position[0]` through global step `position[1]`."""
         session, global_step = position
         key = (run_id, session)
         last = self.scored_through.get(key)
-        if session is None or (last is not None and global_step <= last):
+        if last is not None and global_step <= last:
             return
         try:
             self.scored_through.pop(key)

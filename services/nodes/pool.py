@@ -478,7 +478,7 @@ class MonitorPool:
         if self.node.covers(run_id, message):
             return  # in the evidence restored (its session's stream scored it)
         # Scored by someone (the scores are the record): replayed into the evidence only.
-        judged = self.node.is_stale(run_id, position_of(message))
+        judged = self.node.was_scored(run_id, position_of(message))
         if judged:
             self.replayed_silently += 1
         self.node.apply(run_id, message, payload, publish=not judged)
