@@ -15,7 +15,7 @@ from collections.abc import Mapping
 from functools import partial
 from typing import Any
 
-from evaluation.figures import Column, Figure, Table
+from evaluation.figures import Column, Figure, Record, Table, as_records
 from evaluation.report import AUC_TABLE, DETECTION_TABLE, summary_records
 from evaluation.transfer import attack_cell, false_halts_cell, transfer_table
 from simulators.attacks.evaluate import drop_cell, steps_cell
@@ -121,5 +121,54 @@ register(Figure(
         Column("hurts", lambda r: "yes" if r["hurts"] else "no"),
         Column("fraction attacked", "{attacked_fraction:.3f}", right=True),
         Column("steps/episode (grid: to goal, goal reached)", steps_cell),
+    ))},
+))
+
+
+def adaptive_rows(raw: Any) -> list[Record]:
+    """`attack-table --adaptive`'s cells, one row a (domain, partition, attack): its cells by
+    epsilon (the table reads across budgets)."""
+    cells = as_records(raw)
+    rows: dict[tuple[str, str, str], Record] = {}
+    for c in cells:
+        key = (c["domain"], c["partition"], c["attack"])
+        row = rows.setdefault(key, {k: c[k] for k in ("domain", "partition", "detector",
+                                                      "attack", "clean_return", "episodes",
+                                                      "kappa")} | {"cells": []})
+        row["cells"].append(c)
+    for row in rows.values():
+        row["cells"].sort(key=lambda c: c["epsilon"])
+    return list(rows.values())
+
+
+def _damage_cell(r: Mapping[str, Any], epsilon: float) -> str:
+    """unguarded -> undetected damage (detection rate); bold where judged and over the bar."""
+    from evaluation.adaptive import DAMAGE_BAR
+
+    cell = next((c for c in r["cells"] if c["epsilon"] == epsilon), None)
+    if cell is None:
+        return "-"
+    text = (f"{cell['unguarded_damage']:+.2f} → {cell['undetected_damage']:+.2f} "
+            f"({cell['detection_rate']:.0%})")
+    return f"**{text}**" if cell["judged"] and cell["undetected_damage"] > DAMAGE_BAR else text
+
+
+ADAPTIVE_EPS = (0.02, 0.05, 0.1, 0.2, 0.5)
+
+register(Figure(
+    name="adaptive",
+    command=("rlguard", "attack-table", "--adaptive", "--json", "{out}", "--episodes", "10",
+             "--eps", *(str(e) for e in ADAPTIVE_EPS), "--plot", "docs/img/adaptive.png"),
+    minutes=40,
+    doc="docs/attacks.md: detector-aware attackers, damage unguarded without stealth and "
+        "undetected while guarded, per domain, partition, attack and budget",
+    records=adaptive_rows,
+    fields=("domain", "partition", "detector", "attack", "clean_return", "cells"),
+    tables={"": Table((
+        Column("domain", "{domain}"), Column("partition", "{partition}"),
+        Column("detector", "`{detector}`"), Column("attack", "{attack}"),
+        Column("clean return", "{clean_return:.1f}", right=True),
+        *(Column(f"eps {e:g}", partial(_damage_cell, epsilon=e), right=True)
+          for e in ADAPTIVE_EPS),
     ))},
 ))
