@@ -66,6 +66,7 @@ class CatchLimits:
         head = f"smallest caught within {self.horizon} steps ({self.coverage:.0%} of " \
                f"{self.episodes} clean episodes), clean std, {self.detector}:"
         return [head,
+                "  dimension    " + " ".join(f"{d:9d}" for d in range(len(self.offset))),
                 "  offset       " + " ".join(fmt(v) for v in self.offset),
                 "  drift/step   " + " ".join(fmt(v) for v in self.drift)]
 

@@ -25,6 +25,12 @@ def candidate_rules(given: tuple[str, ...] | None, policy_independent: bool
     return POLICY_INDEPENDENT_RULES if policy_independent else DEFAULT_RULES
 
 
+#: Held-out episodes for the catch limits: enough for a 90% coverage to mean something, few
+#: enough that the bisection (~7 scorings of 15 rows an episode, per dimension and kind)
+#: stays a small part of the fit.
+CATCH_EPISODES = 200
+
+
 def _rules(text: str) -> tuple[str, ...]:
     from monitor.errors import MonitorError
     from monitor.rules import make_rule
@@ -105,6 +111,10 @@ def register(subparsers: Any) -> None:
                    help="k-means iterations per restart")
     p.add_argument("--env-id", default=None, help="env id to record (default: the batch's domain)")
     p.add_argument("--out", required=True, type=Path, help="partition file to write (.npz)")
+    p.add_argument("--catch-episodes", type=int, default=CATCH_EPISODES, metavar="N",
+                   help="held-out episodes on which to measure the deployed detector's "
+                   "smallest caught offset and drift per state dimension (monitor.sensitivity;"
+                   f" default {CATCH_EPISODES}, 0: skip)")
     p.set_defaults(func=run)
 
 
@@ -120,6 +130,9 @@ def run(args: argparse.Namespace) -> int:
             raise RlguardError(msg)
         if not 0.0 < args.target_rate < 1.0:
             msg = f"--target-rate must be in (0, 1), got {args.target_rate}"
+            raise RlguardError(msg)
+        if args.catch_episodes < 0:
+            msg = f"--catch-episodes must be >= 0, got {args.catch_episodes}"
             raise RlguardError(msg)
         if args.k < 1:
             msg = f"--k must be >= 1, got {args.k}"
@@ -156,7 +169,39 @@ def run(args: argparse.Namespace) -> int:
         print(f"rlguard fit: error: {exc}", file=sys.stderr)
         return 2
     _report(partition, args, layout, fit_mask, hold_mask, batch, seconds)
+    if args.catch_episodes:
+        _report_catch(partition, X[hold_mask], batch.episode[hold_mask], args.catch_episodes)
     return 0
+
+
+def catch_rows(X: np.ndarray, episode: np.ndarray, n_episodes: int
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """The rows of the first `n_episodes` episodes (in stream order) of held-out clean data."""
+    first = np.unique(episode, return_index=True)[1]
+    keep = np.isin(episode, episode[np.sort(first)[:n_episodes]])
+    return X[keep], episode[keep]
+
+
+def _report_catch(partition: Any, X: np.ndarray, episode: np.ndarray, n_episodes: int) -> None:
+    """What the deployed detector misses: the smallest persistent offset and drift per state
+    dimension it catches within 10 steps, in clean-std units, on held-out clean episodes (the
+    attack budget an undetected detector-aware attacker has; docs/attacks.md)."""
+    from monitor.detector import Detector
+    from monitor.errors import MonitorError
+    from monitor.sensitivity import CATCH_GRID, catch_limits
+
+    if partition.deployed is None:
+        return
+    rows, ep = catch_rows(X, episode, n_episodes)
+    t0 = time.perf_counter()
+    try:
+        limits = catch_limits(Detector(partition), rows, ep)
+    except MonitorError as exc:
+        print(f"  catch limits not measured: {exc}")
+        return
+    print("\n".join("  " + line for line in limits.lines())
+          + f"\n  ({time.perf_counter() - t0:.1f} s; never: not caught even at "
+          f"{CATCH_GRID[-1]:g} clean std; sigma: the held-out rows' s' std)")
 
 
 #: Below this share of distinct rows the clean data is one trace replayed (a deterministic

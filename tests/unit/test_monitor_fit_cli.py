@@ -211,3 +211,40 @@ def test_fit_warns_when_the_clean_data_repeats_itself(
         warned = "warning: only 7 of 84 clean transitions are distinct (1 distinct episodes of 12)"
         assert (warned in err) == (name == "replayed"), err
         assert ("rlguard collect --obs-noise SIGMA" in err) == (name == "replayed")
+
+
+def test_fit_prints_what_the_deployed_detector_catches(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The printed smallest offset and drift per dimension are `catch_limits` of the deployed
+    detector on the first --catch-episodes held-out episodes: recomputed here from the saved
+    partition and the same rows. A drift breaks s' - s and the dynamics score sees it; the
+    numbers are real ones, not placeholders. --catch-episodes 0 skips it, < 0 is refused."""
+    from monitor.detector import Detector
+    from monitor.sensitivity import catch_limits
+
+    batch = _batch(n_episodes=40, length=20, drift=0.3)
+    data = batch.save(tmp_path / "clean.npz")
+    out = tmp_path / "p.npz"
+    argv = ["fit", "--data", str(data), "--k", "8", "--holdout-fraction", "0.5",
+            "--target-rate", "0.1", "--rules", "step,window-4", "--deploy", "dynamics/step",
+            "--out", str(out), "--catch-episodes", "12"]
+    args = _parser().parse_args(argv)
+    assert args.func(args) == 0
+    printed = capsys.readouterr().out
+    p = Partition.load(out)
+    layout = TransitionLayout(2)
+    X = layout.from_batch(batch)
+    _, hold = episode_masks(batch.episode, (0.5, 0.5), 0)
+    rows, ep = fit.catch_rows(X[hold], batch.episode[hold], 12)
+    assert np.unique(ep).size == 12
+    want = catch_limits(Detector(p), rows, ep)
+    assert want.drift[0] is not None and want.drift[0] < 50  # the dynamics score sees a drift
+    assert "\n".join("  " + line for line in want.lines()) in printed
+    assert "smallest caught within 10 steps" in printed and "dynamics/step" in printed
+    args = _parser().parse_args([*argv[:-1], "0"])
+    assert args.func(args) == 0
+    assert "smallest caught" not in capsys.readouterr().out
+    args = _parser().parse_args([*argv[:-1], "-1"])
+    assert args.func(args) == 2
+    assert "--catch-episodes must be >= 0" in capsys.readouterr().err
