@@ -70,6 +70,9 @@ def test_every_name_is_known() -> None:
         "mo-0.7",
         "fgsm",
         "pgd",
+        "evasive-greedy",
+        "evasive-offset",
+        "evasive-drift",
     }
 
 
