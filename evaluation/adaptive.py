@@ -105,10 +105,12 @@ def _damage(clean: float, value: float) -> float:
 
 
 def adaptive_cell(domain: str, kind: str, attack: str, epsilon: float, victim: Any,
-                  clean: list[float], episodes: int, seed: int, kappa: float) -> dict[str, Any]:
-    """One record (see the module docstring)."""
+                  clean: list[float], episodes: int, seed: int, kappa: float,
+                  detector: str | None = None) -> dict[str, Any]:
+    """One record (see the module docstring); `detector`: the partition's detector both the
+    attacker and the monitor run (default the deployed one)."""
     path = partition_path(domain, kind)
-    common = {"partition": path, "epsilon": epsilon, "kappa": kappa}
+    common = {"partition": path, "epsilon": epsilon, "kappa": kappa, "detector": detector}
     loud = make_attack(attack, domain, seed=seed, victim=victim, stealth=False, **common)
     unguarded = run_guarded(domain, loud, victim, None, episodes, seed)
     quiet = make_attack(attack, domain, seed=seed, victim=victim, **common)
@@ -139,7 +141,7 @@ def adaptive_cell(domain: str, kind: str, attack: str, epsilon: float, victim: A
 def adaptive_table(domains: list[str], attacks: list[str], epsilons: list[float],
                    kinds: list[str], episodes: int, seed: int = ADAPTIVE_SEED,
                    kappa: float = 0.9, progress: Callable[[dict[str, Any]], None] | None = None,
-                   ) -> list[dict[str, Any]]:
+                   detector: str | None = None) -> list[dict[str, Any]]:
     from simulators.attacks.adaptive import check_budget, load_target
     from simulators.victims import load_victim
 
@@ -152,7 +154,7 @@ def adaptive_table(domains: list[str], attacks: list[str], epsilons: list[float]
         raise AttackConfigError(f"not adaptive attacks: {', '.join(unknown)}")
     for domain in domains:
         for kind in kinds:
-            load_target(domain, partition_path(domain, kind))
+            load_target(domain, partition_path(domain, kind), detector)
     records: list[dict[str, Any]] = []
     for domain in domains:
         victim = load_victim(domain)
@@ -162,7 +164,7 @@ def adaptive_table(domains: list[str], attacks: list[str], epsilons: list[float]
             for attack in attacks:
                 for eps in epsilons:
                     rec = adaptive_cell(domain, kind, attack, eps, victim, clean, episodes, seed,
-                                        kappa)
+                                        kappa, detector)
                     records.append(rec)
                     if progress is not None:
                         progress(rec)

@@ -59,6 +59,9 @@ def register(subparsers: Any) -> None:
                    help="stealth: statistic <= kappa x threshold (default %(default)s)")
     g.add_argument("--partitions", nargs="+", default=list(PARTITION_KINDS),
                    choices=PARTITION_KINDS, help="shipped <domain>.npz and/or <domain>-any.npz")
+    g.add_argument("--detector", default=None, metavar="SCORE/RULE",
+                   help="the partitions' detector the attackers target and the monitor runs "
+                   "(default: each partition's deployed one)")
     p.set_defaults(func=run)
 
 
@@ -78,6 +81,9 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if not args.recover and args.partition_dir is not None:
         print("rlguard attack-table: --partition-dir goes with --recover", file=sys.stderr)
+        return 2
+    if not args.adaptive and args.detector is not None:
+        print("rlguard attack-table: --detector goes with --adaptive", file=sys.stderr)
         return 2
     if not (args.recover or args.adaptive) and args.plot is not None:
         print("rlguard attack-table: --plot goes with --recover or --adaptive", file=sys.stderr)
@@ -205,7 +211,7 @@ def run_adaptive(args: argparse.Namespace) -> int:
 
     try:
         records = adaptive_table(args.domains, attacks, args.eps, args.partitions,
-                                 args.episodes, args.seed, args.kappa, show)
+                                 args.episodes, args.seed, args.kappa, show, args.detector)
     except RlguardError as exc:
         print(f"rlguard attack-table: {exc}", file=sys.stderr)
         return 2
