@@ -30,8 +30,10 @@ from monitor.errors import MonitorError
 
 if TYPE_CHECKING:
     from monitor.detector import Detector
+    from monitor.partition import Partition
 
-__all__ = ["CATCH_GRID", "CatchLimits", "catch_limits", "minimax_detector"]
+__all__ = ["CATCH_GRID", "CatchLimits", "admissible", "catch_limits", "minimax_choice",
+           "minimax_detector"]
 
 CATCH_GRID: tuple[float, ...] = tuple(float(v) for v in np.geomspace(0.001, 50.0, 48))
 Kind = Literal["offset", "drift"]
@@ -177,6 +179,40 @@ def minimax_detector(
     fit's choice (fh, #16); `options` go to `catch_limits`."""
     if not detectors:
         raise MonitorError("minimax_detector needs at least one detector")
-    limits = {d.name: catch_limits(d, X, episodes, **options) for d in detectors}
+    limits: dict[str, CatchLimits] = {}
+    for d in detectors:
+        try:
+            limits[d.name] = catch_limits(d, X, episodes, **options)
+        except MonitorError:  # it alarms on every clean episode before any attack: not a pick
+            continue
+    if not limits:
+        raise MonitorError("every detector alarmed on every clean episode before the onset")
+    # min keeps the first of equals: callers put their preferred detector first.
     best = min(limits, key=lambda k: (limits[k].worst("offset"), limits[k].worst("drift")))
     return best, limits
+
+
+def admissible(partition: Partition) -> list[str]:
+    """The fit's candidates whose threshold holds out of sample by the fit's own test
+    (`monitor.fitting.choice_key`: random halvings, and a left-out behaviour for a mixture, at
+    most twice the target rate), the deployed one first: a minimax choice among them cannot
+    raise the clean false halts the fit promised."""
+    from monitor.fitting import choice_key
+
+    table = partition.selection.get("candidates", {})
+    target = float(partition.selection.get("target_rate", 0.0))
+    names = [n for n, row in table.items() if n in partition.detector_names
+             and choice_key(row, target)[:2] == (0.0, False)]
+    return sorted(names, key=lambda n: n != partition.deployed)
+
+
+def minimax_choice(partition: Partition, X: ArrayLike, episodes: ArrayLike, **options: Any
+                   ) -> tuple[str | None, dict[str, CatchLimits]]:
+    """`minimax_detector` over `admissible(partition)` on clean rows `X` (None: no candidate
+    is admissible); ties keep the deployed detector."""
+    from monitor.detector import Detector
+
+    names = admissible(partition)
+    if not names:
+        return None, {}
+    return minimax_detector([Detector(partition, n) for n in names], X, episodes, **options)

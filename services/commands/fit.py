@@ -111,6 +111,13 @@ def register(subparsers: Any) -> None:
                    help="k-means iterations per restart")
     p.add_argument("--env-id", default=None, help="env id to record (default: the batch's domain)")
     p.add_argument("--out", required=True, type=Path, help="partition file to write (.npz)")
+    p.add_argument("--choose", choices=("synthetic", "minimax"), default="synthetic",
+                   help="how the deployed detector is chosen: `synthetic` (default) detects "
+                   "most synthetic perturbations; `minimax`: among the candidates whose "
+                   "threshold holds out of sample, the one whose worst case is smallest (the "
+                   "largest persistent offset, then drift, a state dimension can carry "
+                   "uncaught for 10 steps, on --catch-episodes held-out episodes; "
+                   "monitor.sensitivity, docs/attacks.md)")
     p.add_argument("--catch-episodes", type=int, default=CATCH_EPISODES, metavar="N",
                    help="held-out episodes on which to measure the deployed detector's "
                    "smallest caught offset and drift per state dimension (monitor.sensitivity;"
@@ -133,6 +140,9 @@ def run(args: argparse.Namespace) -> int:
             raise RlguardError(msg)
         if args.catch_episodes < 0:
             msg = f"--catch-episodes must be >= 0, got {args.catch_episodes}"
+            raise RlguardError(msg)
+        if args.choose == "minimax" and (args.deploy is not None or not args.catch_episodes):
+            msg = "--choose minimax needs --catch-episodes > 0 and no --deploy"
             raise RlguardError(msg)
         if args.k < 1:
             msg = f"--k must be >= 1, got {args.k}"
@@ -163,6 +173,9 @@ def run(args: argparse.Namespace) -> int:
             # A mixture's batches are its behaviours: the choice leaves each one out in turn.
             groups=behaviour[hold_mask] if args.policy_independent else None,
         )
+        if args.choose == "minimax":
+            partition = _choose_minimax(partition, X[hold_mask], batch.episode[hold_mask],
+                                        args.catch_episodes)
         seconds = time.perf_counter() - t0
         partition.save(args.out)
     except RlguardError as exc:
@@ -172,6 +185,30 @@ def run(args: argparse.Namespace) -> int:
     if args.catch_episodes:
         _report_catch(partition, X[hold_mask], batch.episode[hold_mask], args.catch_episodes)
     return 0
+
+
+def _choose_minimax(partition: Any, X: np.ndarray, episode: np.ndarray, n_episodes: int
+                    ) -> Any:
+    """The partition with the minimax detector deployed (`monitor.sensitivity.minimax_choice`
+    on the first `n_episodes` held-out episodes); the synthetic choice and every admissible
+    candidate's limits are kept in `selection`."""
+    from dataclasses import replace
+
+    from monitor.sensitivity import minimax_choice
+
+    rows, ep = catch_rows(X, episode, n_episodes)
+    print("rlguard fit: minimax choice (catch limits of every admissible candidate) ...",
+          file=sys.stderr, flush=True)
+    best, limits = minimax_choice(partition, rows, ep)
+    if best is None:
+        print("rlguard fit: warning: no candidate's threshold holds out of sample; the "
+              "synthetic choice stays deployed", file=sys.stderr, flush=True)
+        return partition
+    selection = {**partition.selection, "deployed": best, "synthetic_choice": partition.deployed,
+                 "chosen_by": "minimax: among candidates whose threshold holds out of sample, "
+                              "the smallest largest uncaught persistent offset, then drift",
+                 "minimax": {n: lim.to_dict() for n, lim in limits.items()}}
+    return replace(partition, deployed=best, selection=selection)
 
 
 def catch_rows(X: np.ndarray, episode: np.ndarray, n_episodes: int

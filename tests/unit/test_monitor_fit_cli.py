@@ -248,3 +248,43 @@ def test_fit_prints_what_the_deployed_detector_catches(
     args = _parser().parse_args([*argv[:-1], "-1"])
     assert args.func(args) == 2
     assert "--catch-episodes must be >= 0" in capsys.readouterr().err
+
+
+def test_fit_choose_minimax_deploys_the_smallest_worst_case(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--choose minimax deploys, among the candidates whose threshold holds out of sample, the
+    one whose largest uncaught offset (then drift) is smallest, recomputed here; the synthetic
+    choice is kept in the selection; a candidate failing the out-of-sample test is never
+    considered; --deploy with it is refused."""
+    from dataclasses import replace
+
+    from monitor.detector import Detector
+    from monitor.sensitivity import admissible, catch_limits, minimax_choice
+
+    batch = _batch(n_episodes=40, length=20, drift=0.3)
+    data = batch.save(tmp_path / "clean.npz")
+    out = tmp_path / "p.npz"
+    argv = ["fit", "--data", str(data), "--k", "8", "--target-rate", "0.1",
+            "--rules", "step,window-4", "--out", str(out), "--catch-episodes", "12"]
+    args = _parser().parse_args([*argv, "--choose", "minimax"])
+    assert args.func(args) == 0
+    p = Partition.load(out)
+    names = admissible(p)
+    assert names and p.deployed == names[0] and p.deployed in p.selection["minimax"]
+    assert p.selection["synthetic_choice"] in p.selection["candidates"]
+    X = TransitionLayout(2).from_batch(batch)
+    _, hold = episode_masks(batch.episode, (0.5, 0.5), 0)
+    rows, ep = fit.catch_rows(X[hold], batch.episode[hold], 12)
+    worst = {n: catch_limits(Detector(p, n), rows, ep) for n in names}
+    key = {n: (w.worst("offset"), w.worst("drift")) for n, w in worst.items()}
+    assert key[p.deployed] == min(key.values())
+    assert f"clean std, {p.deployed}:" in capsys.readouterr().out  # its limits are printed
+    # A candidate whose halvings halt too often is not admissible, whatever it catches.
+    bad = {n: dict(r) for n, r in p.selection["candidates"].items()}
+    bad[p.deployed]["cv_false_halt_rate"] = 1.0
+    q = replace(p, selection={**p.selection, "candidates": bad})
+    assert p.deployed not in admissible(q)
+    assert minimax_choice(q, rows, ep)[0] != p.deployed
+    args = _parser().parse_args([*argv, "--choose", "minimax", "--deploy", "dynamics/step"])
+    assert args.func(args) == 2
