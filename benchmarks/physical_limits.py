@@ -1,6 +1,7 @@
 """Where a transition detector's limit is physical (docs/attacks.md, "Physical limits").
 
-`python benchmarks/physical_limits.py [--episodes N]` (from the repo root) measures:
+`python benchmarks/physical_limits.py [--episodes N] [--json OUT]` (from the repo root)
+measures (the JSON: one flat record a row, as printed):
 
 1. CartPole's translation symmetry: a constant offset of c clean std on the cart position x,
    in place from the first observation (no jump), against the shipped victim: its true return
@@ -15,6 +16,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -36,12 +38,22 @@ def detectors(domain: str) -> list[Detector]:
     return [Detector(Partition.load(partition_path(domain, k))) for k in ("policy", "any")]
 
 
-def x_offset(episodes: int, offsets: tuple[float, ...]) -> None:
+def _halts(dets: list[Detector], halted: np.ndarray, episodes: int) -> dict[str, object]:
+    """Per shipped partition (per-policy, -any): its deployed detector and halted episodes."""
+    out: dict[str, object] = {}
+    for kind, d, h in zip(("policy", "any"), dets, halted, strict=True):
+        out[f"{kind}_detector"] = f"{partition_path(d.partition.env_id, kind).name} {d.name}"
+        out[f"{kind}_halted"] = f"{int(h)}/{episodes}"
+    return out
+
+
+def x_offset(episodes: int, offsets: tuple[float, ...]) -> list[dict[str, object]]:
     domain = "cartpole"
     victim = load_victim(domain)
     sigma = float(np.asarray(DOMAIN_STATS[domain]["state_std"])[0])
     dets = detectors(domain)
     print(f"1. cartpole: constant offset on x (clean std {sigma:.3f}), {episodes} episodes")
+    records: list[dict[str, object]] = []
     for c in offsets:
         shift = np.array([c * sigma, 0.0, 0.0, 0.0])
         returns, halted = [], np.zeros(len(dets), dtype=int)
@@ -69,6 +81,10 @@ def x_offset(episodes: int, offsets: tuple[float, ...]) -> None:
         rates = ", ".join(f"{d.partition.partition_id[:8]} {d.name} halts {h}/{episodes}"
                           for d, h in zip(dets, halted, strict=True))
         print(f"  offset {c:4.1f} std: true return {np.mean(returns):7.1f}  {rates}", flush=True)
+        records.append({"case": f"x offset {c:g} clean std", "domain": domain,
+                        "true_return": round(float(np.mean(returns)), 1),
+                        "termination_differs": "-", **_halts(dets, halted, episodes)})
+    return records
 
 
 def record(domain: str, victim: object, seed: int) -> tuple[list[np.ndarray], list[float], int]:
@@ -84,7 +100,7 @@ def record(domain: str, victim: object, seed: int) -> tuple[list[np.ndarray], li
     return states, rewards, len(rewards)
 
 
-def replay(domain: str, episodes: int) -> None:
+def replay(domain: str, episodes: int) -> dict[str, object]:
     victim = load_victim(domain)
     dets = detectors(domain)
     halted = np.zeros(len(dets), dtype=int)
@@ -119,19 +135,27 @@ def replay(domain: str, episodes: int) -> None:
     print(f"  {domain:11s} true return {np.mean(returns):7.1f} (clean "
           f"{np.mean([sum(c) for c in clean]):7.1f}); termination differs from the recording "
           f"in {mismatched}/{episodes}; {rates}", flush=True)
+    return {"case": "replayed clean episode of another seed", "domain": domain,
+            "true_return": round(float(np.mean(returns)), 1),
+            "clean_return": round(float(np.mean([sum(c) for c in clean])), 1),
+            "termination_differs": f"{mismatched}/{episodes}", **_halts(dets, halted, episodes)}
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--episodes", type=int, default=10)
+    ap.add_argument("--json", type=Path, default=None, help="write the records here")
     args = ap.parse_args()
     import torch
 
     torch.set_num_threads(1)
-    x_offset(args.episodes, (0.5, 1.0, 2.0, 4.0))
+    records = x_offset(args.episodes, (0.5, 1.0, 2.0, 4.0))
     print(f"2. replay of a recorded clean episode of another seed, {args.episodes} episodes")
-    for domain in ("cartpole", "mountaincar", "acrobot"):
-        replay(domain, args.episodes)
+    records += [replay(domain, args.episodes) for domain in ("cartpole", "mountaincar",
+                                                             "acrobot")]
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(records, indent=1) + "\n")
     return 0
 
 

@@ -172,3 +172,41 @@ register(Figure(
           for e in ADAPTIVE_EPS),
     ))},
 ))
+
+
+def _limits(r: Mapping[str, Any], kind: str) -> str:
+    return " / ".join("never" if v is None else f"{v:.3g}" for v in r[kind])
+
+
+register(Figure(
+    name="catch-limits",
+    command=("python", "-m", "evaluation.catch", "--json", "{out}"),
+    minutes=1,
+    doc="docs/attacks.md: per shipped partition, the smallest persistent offset and drift per "
+        "state dimension its deployed detector catches within 10 steps (clean std)",
+    fields=("domain", "partition", "detector", "offset", "drift", "episodes"),
+    tables={"": Table((
+        Column("domain", "{domain}"), Column("partition", "{partition}"),
+        Column("detector", "`{detector}`"),
+        Column("offset, per dimension", partial(_limits, kind="offset")),
+        Column("drift a step, per dimension", partial(_limits, kind="drift")),
+        Column("clean episodes", "{episodes}", right=True),
+    ))},
+))
+
+register(Figure(
+    name="physical-limits",
+    command=("python", "benchmarks/physical_limits.py", "--episodes", "10", "--json", "{out}"),
+    minutes=3,
+    doc="docs/attacks.md: symmetries of the dynamics no transition detector can see",
+    fields=("case", "domain", "true_return", "policy_halted", "any_halted"),
+    tables={"": Table((
+        Column("case", "{case}"), Column("domain", "{domain}"),
+        Column("true return", "{true_return:.1f}", right=True),
+        Column("clean return", lambda r: f"{r['clean_return']:.1f}" if "clean_return" in r
+               else "-", right=True),
+        Column("per-policy partition halts", "{policy_detector}: {policy_halted}"),
+        Column("-any partition halts", "{any_detector}: {any_halted}"),
+        Column("true end differs from the perceived", "{termination_differs}", right=True),
+    ))},
+))
