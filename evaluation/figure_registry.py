@@ -210,3 +210,33 @@ register(Figure(
         Column("true end differs from the perceived", "{termination_differs}", right=True),
     ))},
 ))
+
+
+def _verdict_adaptive(r: Mapping[str, Any]) -> str:
+    from evaluation.adaptive import DAMAGE_BAR
+
+    if not r["judged"]:
+        return "not judged (unguarded < 50%)"
+    return "within" if r["undetected_damage"] <= DAMAGE_BAR else "**over**"
+
+
+register(Figure(
+    name="adaptive-judged",
+    command=("rlguard", "attack-table", "--adaptive", "--json", "{out}", "--domains", "grid",
+             "mountaincar", "acrobot", "--attacks", "evasive-greedy", "--eps", "0.2", "0.5",
+             "--episodes", "30", "--seed", "21000"),
+    minutes=35,
+    doc="docs/attacks.md: the judged cells of `adaptive` (greedy at eps 0.2 and 0.5) on 30 "
+        "other episodes (seed 21000)",
+    fields=("domain", "partition", "attack", "epsilon", "undetected_damage", "judged"),
+    tables={"": Table((
+        Column("domain", "{domain}"), Column("partition", "{partition}"),
+        Column("detector", "`{detector}`"), Column("attack", "{attack}"),
+        Column("eps", "{epsilon:g}", right=True),
+        Column("clean return", "{clean_return:.1f}", right=True),
+        Column("unguarded damage", "{unguarded_damage:+.2f}", right=True),
+        Column("undetected damage", "{undetected_damage:+.2f}", right=True),
+        Column("halted", "{detection_rate:.0%}", right=True),
+        Column("bar (10%)", _verdict_adaptive),
+    ))},
+))
