@@ -172,3 +172,25 @@ def test_figures_of_the_shipped_partitions_were_made_with_the_shipped_files() ->
             assert r["partition_id"] == shipped[r["partition"]], (
                 f"{path.name} was made with another {r['partition']}: "
                 f"python -m evaluation.figures make {path.stem}")
+
+
+def test_the_adaptive_table_reads_across_budgets_and_marks_judged_cells_over_the_bar() -> None:
+    """One row a (domain, partition, attack), its cells by eps; bold only where the unguarded
+    damage is judged (>= 50%) and the undetected damage exceeds 10%; a missing eps is '-'."""
+    from evaluation.figure_registry import adaptive_rows
+
+    def cell(eps: float, unguarded: float, undetected: float) -> dict[str, object]:
+        return {"domain": "grid", "partition": "grid-any.npz", "detector": "dynamics/step",
+                "attack": "evasive-greedy", "clean_return": 10.0, "episodes": 10, "kappa": 0.9,
+                "epsilon": eps, "unguarded_damage": unguarded, "undetected_damage": undetected,
+                "detection_rate": 0.0, "judged": unguarded >= 0.5}
+
+    raw = {"records": [cell(0.5, 1.0, 1.0), cell(0.2, 0.0, 0.0), cell(0.1, 0.4, 0.3)],
+           "judged": {}}
+    rows = adaptive_rows(raw)
+    assert len(rows) == 1 and [c["epsilon"] for c in rows[0]["cells"]] == [0.1, 0.2, 0.5]
+    text = FIGURES["adaptive"].tables[""].render(rows)
+    line = text.splitlines()[-1]
+    assert "**+1.00 → +1.00 (0%)**" in line  # judged, over the bar
+    assert "+0.40 → +0.30 (0%)" in line and "**+0.40" not in line  # over 10%, not judged
+    assert line.count(" - |") == 2 or line.count("| - ") == 2  # eps 0.02 and 0.05 absent
