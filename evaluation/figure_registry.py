@@ -222,12 +222,11 @@ def _verdict_adaptive(r: Mapping[str, Any]) -> str:
 
 register(Figure(
     name="adaptive-judged",
-    command=("rlguard", "attack-table", "--adaptive", "--json", "{out}", "--domains", "grid",
-             "mountaincar", "acrobot", "--attacks", "evasive-greedy", "--eps", "0.2", "0.5",
-             "--episodes", "20", "--seed", "21000"),
+    command=("rlguard", "attack-table", "--adaptive", "--json", "{out}", "--domains",
+             "mountaincar", "acrobot", "--eps", "0.5", "--episodes", "20", "--seed", "21000"),
     minutes=15,
-    doc="docs/attacks.md: the judged cells of `adaptive` (greedy at eps 0.2 and 0.5) on 20 "
-        "other episodes (seed 21000)",
+    doc="docs/attacks.md: the judged gym cells of `adaptive` at eps 0.5, every adaptive attack, "
+        "on 20 other episodes (seed 21000)",
     fields=("domain", "partition", "attack", "epsilon", "undetected_damage", "judged"),
     tables={"": Table((
         Column("domain", "{domain}"), Column("partition", "{partition}"),
