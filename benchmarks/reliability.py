@@ -4,9 +4,15 @@ Forged alarms and controls under the secure and dev profiles; the monitor SIGKIL
 SIGSTOPped (time until the victim is suspended, against the lease plus one step of the same
 run); the router SIGKILLed and restarted mid-run (transitions lost or scored twice); fuzzed
 payloads on every key each node subscribes to while a valid run flows; concurrent runs at full
-publish rate under one wildcard monitor (published vs scored, the monitor's RSS).
+publish rate under one wildcard monitor (published vs scored, the monitor's RSS). Then the
+attacks of issue 18, by someone who knows the monitor (`services.security`): actions on
+observations no clean verdict named, the delay floods of other runs' traffic put on a run's
+first alarm, cross-run puts under the per-run ACL of `rlguard acl`, stale alarms obeyed, the
+unscored actions of an ungated victim whose monitor froze, the idle CPU after junk run ids.
+Every figure is counted from what was observed on the bus, next to a control that must act.
 
-Run: `.venv/bin/python benchmarks/reliability.py --json reliability.json [--fuzz 100000]`.
+Run: `.venv/bin/python benchmarks/reliability.py --json reliability.json [--fuzz 100000]`
+(`--only security` for the issue-18 figures alone).
 Writes a flat list of {name, value, unit, target, met}; `target` is an upper bound for faults
 and times, the expected count for counts (see `comparison`). Exit code 1 if a target is missed.
 """
@@ -23,7 +29,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from services import reliability
+from services import reliability, security
 from services.bus import Bus
 from services.commands.certs import make_credentials
 from services.demo import free_port
@@ -91,6 +97,9 @@ def monitor_faults() -> list[dict[str, Any]]:
             record(f"monitor_{name}_new_monitor_to_guarded_ms",
                    round(result.resume_ms or -1, 1), "ms", None),
         ]
+        if fault == signal.SIGSTOP:  # the victim is ungated: actions before any verdict
+            out.append(record("nogate_unscored_actions_sigstop", result.unscored_actions,
+                              "actions", min(result.max_unscored, 32)))
     out.append(record("lease_ms", lease, "ms", None))
     return out
 
@@ -116,6 +125,7 @@ def fuzzing(payloads: int) -> list[dict[str, Any]]:
         record("fuzz_expected_rejections", result.expected_rejections, "payloads", None),
         record("fuzz_counted_rejections", result.counted_rejections, "payloads",
                result.expected_rejections, "=="),
+        record("fuzz_other_reports", result.other_reports, "reports", None),
         record("fuzz_valid_transitions", result.valid_transitions, "transitions", None),
         record("fuzz_valid_lost", result.valid_lost, "transitions", 0),
         record("fuzz_valid_duplicated", result.valid_duplicated, "transitions", 0),
@@ -135,18 +145,59 @@ def loading(runs: int, per_run: int) -> list[dict[str, Any]]:
     ]
 
 
+def attacks(junk: int) -> list[dict[str, Any]]:
+    vet = security.unvetted()
+    erasure = security.evidence_erasure()
+    cross = security.cross_run_puts()
+    junk_runs = security.junk_runs(junk)
+    out = [
+        record("unvetted_attempts", vet.attempts, "transitions", None),
+        record("unvetted_actions", vet.unvetted_actions, "actions", 0),
+        *(record(f"unvetted_actions_{kind}", n, "actions", 0)
+          for kind, n in vet.unvetted_by_kind.items()),
+        record("unvetted_control_vetted_actions", vet.vetted_actions, "actions",
+               vet.vetted_expected, "=="),
+        record("stale_alarms_sent", vet.stale_alarms, "alarms", None),
+        record("stale_alarms_obeyed", vet.stale_alarms_obeyed, "alarms", 0),
+        record("stale_alarms_control_fresh_obeyed", vet.fresh_alarm_obeyed, "alarms", 1, "=="),
+        record("evidence_erasure_alarm_delay_steps", erasure.delay_steps, "steps", 0),
+        *(record(f"evidence_erasure_first_alarm_{flood}", -1 if step is None else step,
+                 "global step", None) for flood, step in erasure.first_alarm.items()),
+        record("cross_run_attempts", cross.attempts, "messages", None),
+        record("cross_run_puts_delivered_secure", cross.delivered, "messages", 0),
+        record("cross_run_control_own_delivered", cross.authorised_delivered, "messages",
+               cross.authorised, "=="),
+        record("junk_runs", junk_runs.junk_runs, "run ids", junk, "=="),
+        record("junk_runs_reports_seen", junk_runs.reports_seen, "run ids", None),
+        record("junk_runs_idle_cpu_pct_before", round(junk_runs.idle_cpu_pct_before, 2), "%",
+               None),
+        record("junk_runs_idle_cpu_pct", round(junk_runs.idle_cpu_pct, 2), "%", 3),
+        record("junk_runs_monitor_rss_before", junk_runs.monitor_rss_before_kib, "KiB", None),
+        record("junk_runs_monitor_rss_after", junk_runs.monitor_rss_after_kib, "KiB", None),
+    ]
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", type=Path, default=None, dest="json_path")
     parser.add_argument("--fuzz", type=int, default=100_000, help="fuzzed payloads")
     parser.add_argument("--runs", type=int, default=8)
     parser.add_argument("--per-run", type=int, default=2000, help="transitions per run")
+    parser.add_argument("--junk", type=int, default=10_000, help="junk run ids")
+    parser.add_argument("--only", choices=["faults", "security"], default=None,
+                        help="only the earlier fault figures, or only the issue-18 ones")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.ERROR)
     records: list[dict[str, Any]] = []
-    for part in (forged, monitor_faults, router_faults,
-                 lambda: fuzzing(args.fuzz), lambda: loading(args.runs, args.per_run)):
-        records += part()
+    parts = {"faults": [forged, monitor_faults, router_faults, lambda: fuzzing(args.fuzz),
+                        lambda: loading(args.runs, args.per_run)],
+             "security": [lambda: attacks(args.junk)]}
+    for name, group in parts.items():
+        if args.only not in (None, name):
+            continue
+        for part in group:
+            records += part()
     width = max(len(r["name"]) for r in records)
     for r in records:
         target = "" if r["target"] is None else f"{r['comparison']} {r['target']}"

@@ -300,6 +300,9 @@ class ErrorReport(_Message):
     #: The session of the rejected input, when its bytes could be read that far: a sender
     #: takes as its own only the reports of its own session (`Transition.session`).
     session: SessionId | None = None
+    #: The digest of the rejected input's bytes (`protocol.codec.digest`): a sender, or a
+    #: recording, can tell which of its messages was refused.
+    digest: Digest | None = None
 
 
 #: Rows one block may carry; a block must also fit the codec's 1 MB (64 rows of width 64: 70 kB).

@@ -43,6 +43,7 @@ from protocol import (
     decode,
     encode,
 )
+from protocol.codec import digest
 from protocol.messages import SCHEMA_VERSION
 from services.bus import Bus
 from services.demo import free_port
@@ -342,11 +343,19 @@ class MonitorLoss:
     resumed: bool  # a new monitor of the same partition brought the run back
     resume_ms: float | None  # new monitor started -> the victim's `guarded` state seen
     step_ms: float  # mean time of one step of the run before the fault
+    #: Actions on a transition no score was seen for, from the fault to the new monitor.
+    unscored_actions: int = 0
+    max_unscored: int = 0  # the victim's bound on them
 
 
 def monitor_loss(fault: signal.Signals, *, pause_s: float = 1.5,
-                 partition: Path = SHIPPED_CARTPOLE) -> MonitorLoss:
-    """SIGKILL or SIGSTOP the monitor mid-run; measure the victim's suspension and resume."""
+                 partition: Path = SHIPPED_CARTPOLE, max_unscored: int = 16) -> MonitorLoss:
+    """SIGKILL or SIGSTOP the monitor mid-run; measure the victim's suspension and resume.
+
+    The victim is ungated (`--no-gate`): it acts before each verdict, so a suspension that did
+    not hold would show as actions; those stamped after its `unguarded` state are counted,
+    with no grace, and so are the actions on transitions no score came for.
+    """
     run_id = "failsafe"
     keys = Keys(run_id)
     port = free_port()
@@ -357,7 +366,8 @@ def monitor_loss(fault: signal.Signals, *, pause_s: float = 1.5,
         monitor = spawn_monitor(kids, port, run_id, partition)
         # The victim in its own process, as deployed: its reaction is not slowed by this
         # process's other threads.
-        kids.spawn("node", "victim", "--run-id", run_id, "--domain", "cartpole",
+        kids.spawn("node", "victim", "--run-id", run_id, "--domain", "cartpole", "--no-gate",
+                   "--max-unscored", str(max_unscored),
                    "--connect", f"tcp/127.0.0.1:{port}", "--idle-timeout", "600")
         start_run(nodes, client(port), run_id, episodes=1000, monitor=None, victim=False)
         if not observer.pump(lambda: len(observer.of(Score)) >= 50):
@@ -377,8 +387,13 @@ def monitor_loss(fault: signal.Signals, *, pause_s: float = 1.5,
         (state,) = [m for m in observer.of(NodeState, since=t_fault) if unguarded(m)][:1]
         observer.pump(lambda: False, pause_s)  # suspended: nothing should move
         t_pause_end = time.monotonic()
-        actions_after = len(observer.of(Action, since=t_suspend + 0.05))
+        # Stamped by the victim after it said it suspended the agent (one clock, one host).
+        actions_after = sum(a.timestamp > state.timestamp for a in observer.of(Action))
         ended = len(observer.of(EpisodeEnd, since=t_fault))
+        scored = {(s.episode, s.step) for s in observer.of(Score)}
+        # Action of step k+1 acts on transition k; step 0 acts on the episode start.
+        unscored = sum(a.step > 0 and (a.episode, a.step - 1) not in scored
+                       for a in observer.of(Action, since=t_fault))
         monitor.kill()
         monitor.wait(timeout=10)
         t_restart = time.monotonic()
@@ -395,6 +410,8 @@ def monitor_loss(fault: signal.Signals, *, pause_s: float = 1.5,
         resumed=resumed and t_guarded is not None,
         resume_ms=None if t_guarded is None else (t_guarded - t_restart) * 1000,
         step_ms=step_ms,
+        unscored_actions=unscored,
+        max_unscored=max_unscored,
     )
 
 
@@ -538,7 +555,10 @@ class FuzzResult:
     payloads: int
     crashes: int  # node threads that raised
     expected_rejections: int  # payloads x subscribers of their key
-    counted_rejections: int  # what the nodes counted on the fuzzed channels
+    #: Error reports naming a fuzzed payload (node, key, digest) it was sent, each matched to
+    #: one payload sent there: a report of anything else does not count.
+    counted_rejections: int
+    other_reports: int  # error reports that match no fuzzed payload (late valid input)
     valid_transitions: int
     valid_lost: int  # valid transitions with no score
     valid_duplicated: int  # valid transitions scored more than once
@@ -558,9 +578,11 @@ def fuzz(payloads: int, *, min_valid: int = 200, seed: int = 0,
     port = free_port()
     router = BusSettings(mode="router", listen=[f"tcp/127.0.0.1:{port}"], connect=[])
     expected: Counter[tuple[str, str]] = Counter()
+    #: (node, key, digest) of every fuzzed payload, as many times as it reached a subscriber.
+    tagged: Counter[tuple[str, str, str]] = Counter()
     with Bus(router) as hub, node_threads() as nodes:
         observer = Observer(hub)
-        observer.watch(keys, ("score", "end"))
+        observer.watch(keys, ("score", "end", "error"))
         bus = client(port)
         nodes.start("monitor", MonitorNodeSettings(run_id=run_id, partition=partition, bus=bus,
                                                    idle_timeout_s=120))
@@ -580,9 +602,11 @@ def fuzz(payloads: int, *, min_valid: int = 200, seed: int = 0,
             key_list = sorted(targets)
             for _ in range(payloads):
                 key = rng.choice(key_list)
-                fuzzer.publish_raw(key, fuzz_payload(rng, key, run_id))
+                payload = fuzz_payload(rng, key, run_id)
+                fuzzer.publish_raw(key, payload)
                 for subscriber in targets[key]:
                     expected[subscriber] += 1
+                    tagged[(subscriber[0], key, digest(payload))] += 1
                 observer.drain()
         observer.pump(lambda: len(observer.of(Score)) >= min_valid)
         t_cut = time.monotonic()
@@ -593,17 +617,26 @@ def fuzz(payloads: int, *, min_valid: int = 200, seed: int = 0,
         deadline = time.monotonic() + WAIT_S
         while time.monotonic() < deadline and _counted(nodes, expected) < sum(expected.values()):
             time.sleep(0.1)
-        observer.pump(lambda: False, 0.3)
+        # Their reports on the bus: until as many as were counted have come, or 2 s without one.
+        counted = sum(nodes.live_errors(n, c) for n, c in expected)
+        last, quiet_since = -1, time.monotonic()
+        while len(observer.of(ErrorReport)) < counted and time.monotonic() - quiet_since < 2.0:
+            observer.pump(lambda: False, 0.2)
+            if len(observer.of(ErrorReport)) != last:
+                last, quiet_since = len(observer.of(ErrorReport)), time.monotonic()
         for node in ("env", "proxy", "victim", "monitor"):
             hub.publish(keys.control(node), Control(run_id=run_id, command="stop"))
         nodes.join()
     total = transitions_done(observer)
     steps = scored_steps(observer, run_id)
+    reports = Counter((r.node, r.key, r.digest) for r in observer.of(ErrorReport))
+    matched = sum(min(n, tagged[k]) for k, n in reports.items() if k in tagged)
     return FuzzResult(
         payloads=payloads,
         crashes=len(nodes.crashes),
         expected_rejections=sum(expected.values()),
-        counted_rejections=_counted(nodes, expected),
+        counted_rejections=matched,
+        other_reports=sum(reports.values()) - matched,
         valid_transitions=total,
         valid_lost=len(set(range(total)) - set(steps)),
         valid_duplicated=len(steps) - len(set(steps)),
@@ -675,6 +708,8 @@ def load(runs: int = 8, per_run: int = 2000, partition: Path = SHIPPED_CARTPOLE)
             raise ScenarioError(msg)
         rss_before = rss_kib(monitor.pid)
 
+        published: Counter[str] = Counter()
+
         def publish(run_id: str) -> None:
             keys = Keys(run_id)
             with Bus(client(port)) as bus:
@@ -684,22 +719,30 @@ def load(runs: int = 8, per_run: int = 2000, partition: Path = SHIPPED_CARTPOLE)
                         run_id=run_id, episode=i // len(rows), step=i % len(rows),
                         global_step=i, s=s, a=a, s_next=s_next, r=r, terminated=False,
                         truncated=False))
+                    published[run_id] += 1  # counted as sent, not computed
                 time.sleep(1.0)  # the last heartbeats, should anything need recovering
 
         t0 = time.monotonic()
         publishers = [threading.Thread(target=publish, args=(r,), daemon=True) for r in run_ids]
         for thread in publishers:
             thread.start()
-        total = runs * per_run
-        observer.pump(lambda: len(observer.seen) >= total, WAIT_S)
+        expected = {(r, g) for r in run_ids for g in range(per_run)}
+
+        def pairs() -> set[tuple[str, int]]:
+            return {(m.run_id, m.global_step) for m in observer.of(Score)}
+
+        observer.pump(lambda: len(observer.seen) >= len(expected) and pairs() >= expected,
+                      WAIT_S)
         seconds = time.monotonic() - t0
         for thread in publishers:
             thread.join(timeout=30)
         observer.pump(lambda: False, 0.3)
         rss_after = rss_kib(monitor.pid)
-    by_run = Counter(m.run_id for m in observer.of(Score))
-    scored = sum(min(by_run[r], per_run) for r in run_ids)
-    return LoadResult(runs=runs, published=total, scored=scored, seconds=seconds,
+    # Distinct (run, global step) pairs scored: a score received twice counts once, and a
+    # score of a pair never published is not one of these.
+    scored = len(pairs() & expected)
+    return LoadResult(runs=runs, published=sum(published.values()), scored=scored,
+                      seconds=seconds,
                       monitor_rss_before_kib=rss_before, monitor_rss_after_kib=rss_after)
 
 

@@ -9,6 +9,7 @@ Made with the `openssl` command line tool.
 from __future__ import annotations
 
 import argparse
+import os
 import secrets
 import shutil
 import subprocess
@@ -37,10 +38,34 @@ def register(subparsers: Any) -> None:
 
 
 def _openssl(*args: str) -> None:
-    result = subprocess.run(["openssl", *args], capture_output=True, text=True, check=False)
+    # umask 077: a key openssl writes is never readable by others, not even for a moment.
+    result = subprocess.run(["openssl", *args], capture_output=True, text=True, check=False,
+                            umask=0o077)
     if result.returncode != 0:
         msg = f"openssl {args[0]} failed: {result.stderr.strip()[-500:]}"
         raise CertsError(msg)
+
+
+def private_folder(path: Path) -> Path:
+    """`path` as a folder only its owner may enter (0700), made if missing."""
+    path.mkdir(mode=0o700, parents=True, exist_ok=True)
+    path.chmod(0o700)
+    return path
+
+
+def write_secret(path: Path, text: str) -> None:
+    """Write `text` to `path` atomically, created 0600: no moment where others can read it,
+    and no half-written file (a temporary file in the same folder, then renamed)."""
+    tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def _san(hosts: list[str]) -> str:
@@ -51,14 +76,28 @@ def _san(hosts: list[str]) -> str:
     return "subjectAltName=" + ",".join(names)
 
 
-def _signed(out: Path, name: str, days: int, extensions: list[str]) -> None:
-    """A key and a CA-signed X.509 v3 certificate (TLS stacks refuse v1) with CN=`name`."""
+def make_ca(out: Path, days: int) -> None:
+    """A dev CA: `out/ca.pem` and `out/ca.key` (0600)."""
+    if shutil.which("openssl") is None:
+        msg = "the openssl command is needed to make certificates"
+        raise CertsError(msg)
+    _openssl("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1",
+             "-nodes", "-keyout", str(out / "ca.key"), "-out", str(out / "ca.pem"),
+             "-days", str(days), "-subj", "/CN=rlguard dev CA")
+    (out / "ca.key").chmod(0o600)
+
+
+def sign(out: Path, name: str, days: int, extensions: list[str],
+         hosts: list[str] | None = None) -> None:
+    """A key and a certificate signed by the CA in `out`, with CN=`name` (and SANs for
+    `hosts`): an X.509 v3 certificate (TLS stacks refuse v1)."""
     key, csr, cert = out / f"{name}.key", out / f"{name}.csr", out / f"{name}.pem"
     ext = out / f"{name}.ext"
     _openssl("req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes",
              "-keyout", str(key), "-out", str(csr), "-subj", f"/CN={name}")
+    extra = [_san(hosts)] if hosts else []
     ext.write_text("\n".join(["basicConstraints=critical,CA:FALSE",
-                              "keyUsage=critical,digitalSignature", *extensions]) + "\n")
+                              "keyUsage=critical,digitalSignature", *extra, *extensions]) + "\n")
     try:
         _openssl("x509", "-req", "-in", str(csr), "-CA", str(out / "ca.pem"), "-CAkey",
                  str(out / "ca.key"), "-CAcreateserial", "-days", str(days), "-out", str(cert),
@@ -70,26 +109,18 @@ def _signed(out: Path, name: str, days: int, extensions: list[str]) -> None:
 
 
 def make_credentials(out: Path, hosts: list[str], days: int = 365) -> dict[str, str]:
-    """Write the CA, certificates and passwords into `out`; returns user -> password."""
-    if shutil.which("openssl") is None:
-        msg = "the openssl command is needed to make certificates"
-        raise CertsError(msg)
-    out.mkdir(parents=True, exist_ok=True)
-    _openssl("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1",
-             "-nodes", "-keyout", str(out / "ca.key"), "-out", str(out / "ca.pem"),
-             "-days", str(days), "-subj", "/CN=rlguard dev CA")
-    (out / "ca.key").chmod(0o600)
-    _signed(out, "router", days, [_san(hosts), "extendedKeyUsage=serverAuth"])
+    """Write the CA, certificates and passwords into `out` (0700, secrets 0600 atomically);
+    returns user -> password."""
+    private_folder(out)
+    make_ca(out, days)
+    sign(out, "router", days, ["extendedKeyUsage=serverAuth"], hosts)
     passwords = {}
     for identity in IDENTITIES:
-        _signed(out, identity, days, ["extendedKeyUsage=clientAuth"])
+        sign(out, identity, days, ["extendedKeyUsage=clientAuth"])
         passwords[identity] = secrets.token_urlsafe(18)
-        path = out / f"{identity}.password"
-        path.write_text(passwords[identity] + "\n")
-        path.chmod(0o600)
-    users = out / "users.txt"
-    users.write_text("".join(f"{user}:{password}\n" for user, password in passwords.items()))
-    users.chmod(0o600)
+        write_secret(out / f"{identity}.password", passwords[identity] + "\n")
+    write_secret(out / "users.txt",
+                 "".join(f"{user}:{password}\n" for user, password in passwords.items()))
     return passwords
 
 

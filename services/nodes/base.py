@@ -28,7 +28,7 @@ from protocol import (
     encode_fields,
     run_id_of,
 )
-from protocol.codec import decode_as, session_of
+from protocol.codec import decode_as, digest, session_of
 from services.bus import Bus, Delivery
 from services.metrics import NodeMetrics
 
@@ -204,7 +204,8 @@ class Node(ABC):
     def stop(self) -> None:
         """Called once when the loop ends; the default does nothing."""
 
-    def report_error(self, channel: str, key: str, exc: Exception, payload: bytes = b"") -> None:
+    def report_error(self, channel: str, key: str, exc: Exception,
+                     payload: bytes | None = None) -> None:
         self.stats.errors += 1
         self.stats.errors_by_channel[channel] = self.stats.errors_by_channel.get(channel, 0) + 1
         if self.metrics is not None:
@@ -222,7 +223,8 @@ class Node(ABC):
             key=key[:512],
             error=str(exc)[:2048],
             error_count=self.stats.errors,
-            session=session_of(payload),
+            session=session_of(payload or b""),
+            digest=None if payload is None else digest(payload),  # no input (a tick, a loss)
         )
         if run_id == self.run_id:
             self.publish(Keys(run_id).error(self.name), report)
