@@ -10,4 +10,8 @@ COPY monitor monitor
 COPY simulators simulators
 COPY services services
 RUN pip install --no-cache-dir "torch==2.13.0" && pip install --no-cache-dir .
+# Never root: a node needs no privilege (ports above 1024, its secrets mounted read-only).
+# docker-compose.yml runs it as the uid that owns ./secrets (RLGUARD_UID), else this one.
+RUN useradd --system --uid 10001 --no-create-home --shell /usr/sbin/nologin rlguard
+USER 10001:10001
 ENTRYPOINT ["rlguard"]

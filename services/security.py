@@ -263,7 +263,8 @@ FLOODS = ("none", "junk-runs-at-10", "junk-runs-every-8", "block-of-4096-lanes",
 
 
 def _first_alarm(flood: str, rows: list[tuple[list[float], int, list[float]]],
-                 detector: str, max_runs: int) -> tuple[int | None, int]:
+                 detector: str, max_runs: int, run_idle_s: float = 60.0
+                 ) -> tuple[int | None, int]:
     """Global step of the target run's first alarm under `flood`, and junk messages the
     monitor took in. The target's transitions go one at a time, each after the last's score
     (as a gated victim's would); the flood goes in between, and is processed before the next."""
@@ -275,7 +276,7 @@ def _first_alarm(flood: str, rows: list[tuple[list[float], int, list[float]]],
     with Bus(router) as hub, node_threads() as nodes:
         nodes.start("monitor", MonitorNodeSettings(
             run_id="*", partition=SHIPPED_CARTPOLE, bus=client(port), detector=detector,
-            max_runs=max_runs, idle_timeout_s=600))
+            max_runs=max_runs, run_idle_s=run_idle_s, idle_timeout_s=600))
         if hub.await_nodes("*", ["monitor"], timeout_s=60):
             msg = "the monitor did not come up"
             raise ScenarioError(msg)
@@ -348,10 +349,14 @@ class Erasure:
 
 
 def evidence_erasure(steps: int = 60, detector: str = "dynamics/cusum-1",
-                     max_runs: int = 8) -> Erasure:
-    """First alarm of an attacked run with and without each flood the red team tried."""
+                     max_runs: int = 8, run_idle_s: float = 60.0) -> Erasure:
+    """First alarm of an attacked run with and without each flood the red team tried.
+
+    `run_idle_s` tiny makes every run idle between two of its steps, so a flood may evict
+    the target's evidence: how a test shows this figure can fail."""
     rows = attacked_episode(steps)
-    first = {flood: _first_alarm(flood, rows, detector, max_runs)[0] for flood in FLOODS}
+    first = {flood: _first_alarm(flood, rows, detector, max_runs, run_idle_s)[0]
+             for flood in FLOODS}
     base = first["none"]
     if base is None:
         msg = f"the attacked run raised no alarm in {len(rows)} steps without a flood"

@@ -39,6 +39,9 @@ def test_frozen_monitor_is_caught_by_the_lease() -> None:
     # Frozen, its socket stays open: only the lease can tell, so not before ~3/4 of it.
     assert 0.5 * LEASE_MS <= result.suspend_ms <= LEASE_MS + STEP_BUDGET_MS
     assert result.actions_after_suspend == 0
+    # The victim is ungated: until the lease ran out it acted ahead of its verdicts, at most
+    # --max-unscored of them (at least one: it was acting, so the bound is what held it).
+    assert 1 <= result.unscored_actions <= result.max_unscored
     assert result.episodes_ended_while_suspended == 1
     assert result.resumed
 
