@@ -18,7 +18,10 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
+# The demo is the open dev profile (no authentication), on loopback only; docs/security.md
+# has the secure one.
 demo: $(STAMP)
+	@echo "make demo: dev profile (no authentication, no access control), bound to 127.0.0.1 only; for the secure profile see docs/security.md"
 	$(BIN)/rlguard demo --json demo-summary.json --plot demo-scores.png
 
 test: $(STAMP)
