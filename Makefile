@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet "torch==2.13.0"
 	# The optional extras too: their tests (sb3 checkpoints, Minari datasets) run in CI.
-	$(BIN)/pip install --quiet -e ".[dev,sb3]"
+	$(BIN)/pip install --quiet -e ".[dev,sb3,minari]"
 	touch $(STAMP)
 
 setup: $(STAMP)

@@ -126,3 +126,18 @@ def action_value(space: gym.Space[Any], action: Any) -> int | list[float]:
     if isinstance(space, gym.spaces.Discrete):
         return int(action)
     return np.asarray(action, dtype=np.float64).ravel().tolist()
+
+
+def make_space(description: dict[str, Any]) -> gym.Space[Any]:
+    """The gymnasium space `describe_space` described (a Box as float32, gymnasium's default:
+    the description keeps bounds, not the dtype)."""
+    if description.get("type") == "Discrete":
+        return gym.spaces.Discrete(int(description["n"]), start=int(description.get("start", 0)))
+    if description.get("type") == "Box":
+        shape = tuple(int(d) for d in description["shape"])
+        low = np.asarray(description["low"], dtype=np.float64).reshape(shape)
+        high = np.asarray(description["high"], dtype=np.float64).reshape(shape)
+        return gym.spaces.Box(low.astype(np.float32), high.astype(np.float32), shape=shape,
+                              dtype=np.float32)
+    msg = f"unsupported space description {description}: rlguard takes Box or Discrete spaces"
+    raise DomainError(msg)

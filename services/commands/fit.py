@@ -71,9 +71,13 @@ def register(subparsers: Any) -> None:
             "perturbations of clean episodes."
         ),
     )
-    p.add_argument("--data", required=True, type=Path, action="append",
+    p.add_argument("--data", type=Path, action="append", default=[],
                    help="clean transitions: a batch (.npz) or a recording (.mcap); repeatable:"
                    " the batches are joined, episodes numbered on (e.g. a mixture of behaviours)")
+    p.add_argument("--minari", action="append", default=[], metavar="DATASET_ID",
+                   help="clean transitions from a local Minari dataset (its every episode; "
+                   "MINARI_DATASETS_PATH says where they live; needs rlguard[minari]); "
+                   "repeatable, joined after the --data batches")
     p.add_argument("--run-id", default=None, help="the run to fit on, if a recording has several")
     p.add_argument("--k", type=int, default=defaults.k, help=f"clusters (default {defaults.k})")
     p.add_argument("--seed", type=int, default=defaults.seed, help="k-means and split seed")
@@ -137,7 +141,9 @@ def run(args: argparse.Namespace) -> int:
         if args.k < 1:
             msg = f"--k must be >= 1, got {args.k}"
             raise RlguardError(msg)
-        batch, behaviour = _load(args.data, args.run_id)
+        if not args.data and not args.minari:
+            raise RlguardError("no clean data: give --data PATH or --minari DATASET_ID")
+        batch, behaviour = _load(args.data, args.run_id, args.minari)
         layout = TransitionLayout(batch.state_dim, include_reward=not args.no_reward,
                                   action_dim=batch.action_dim)
         X = layout.from_batch(batch)
@@ -153,7 +159,8 @@ def run(args: argparse.Namespace) -> int:
         t0 = time.perf_counter()
         # The env's spaces, when the batch knows them: a client checks its env against them.
         meta = {key: batch.meta[key] for key in (SPACES_KEY,) if key in batch.meta}
-        meta.update({"data": ", ".join(p.name for p in args.data),
+        meta.update({"data": ", ".join([*(p.name for p in args.data),
+                                         *(f"minari:{d}" for d in args.minari)]),
                      "episodes": int(batch.n_episodes), "policies": list(batch.policies),
                      "policy_specific": not args.policy_independent})
         partition = fit_monitor(
@@ -224,15 +231,18 @@ def _warn_if_repetitive(X: np.ndarray, episode: np.ndarray) -> None:
 
 
 def _load(
-    paths: list[Path], run_id: str | None
+    paths: list[Path], run_id: str | None, minari_ids: list[str] | None = None
 ) -> tuple[TransitionBatch, np.ndarray]:
-    """The clean batches (or recordings) joined in order, episodes numbered on, and the index
-    of the batch each row comes from."""
+    """The clean batches (or recordings, then Minari datasets) joined in order, episodes
+    numbered on, and the index of the batch each row comes from."""
     from services.recording import load_batch
 
+    sources: list[tuple[Path | str, Any]] = [
+        (path, lambda path=path: load_batch(path, run_id)) for path in paths]
+    sources += [(f"minari:{d}", lambda d=d: _load_minari(d)) for d in minari_ids or ()]
     parts, first = [], 0
-    for path in paths:
-        part = load_batch(path, run_id)
+    for path, load in sources:
+        part = load()
         attacked = int(np.count_nonzero(part.label))
         if attacked:
             msg = f"{path}: {attacked} rows carry a nonzero label; fit needs clean episodes"
@@ -242,6 +252,14 @@ def _load(
     behaviour = np.concatenate([np.full(len(p.episode), i, dtype=np.int64)
                                 for i, p in enumerate(parts)])
     return (parts[0] if len(parts) == 1 else TransitionBatch.concatenate(parts)), behaviour
+
+
+def _load_minari(dataset_id: str) -> TransitionBatch:
+    try:
+        from services.integrations.minari import load_minari
+    except ImportError as exc:  # the optional extra is not installed
+        raise RlguardError(str(exc)) from exc
+    return load_minari(dataset_id)
 
 
 def _report(partition: Any, args: argparse.Namespace, layout: Any, fit_mask: Any,
