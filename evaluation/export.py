@@ -55,6 +55,7 @@ import shutil
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -71,6 +72,7 @@ __all__ = [
     "CLEAN_EPISODES",
     "DEFAULT_ATTACK_EPISODES",
     "DOMAIN_ORDER",
+    "EVALUATION_ENV",
     "FILE_SEED_OFFSETS",
     "MO_FOLDERS",
     "VALIDATION_EPISODES",
@@ -85,6 +87,12 @@ __all__ = [
 ]
 
 DOMAIN_ORDER: tuple[str, ...] = ("grid", "cartpole", "mountaincar", "acrobot")
+#: Env options of the default evaluation beyond a domain's own. The authors' grid is
+#: deterministic (one distinct 13-step episode), where "0 false halts" cannot fail; a real grid
+#: task slips (1 action in 10 replaced by a random one) and starts anywhere near the start cell.
+EVALUATION_ENV: dict[str, dict[str, Any]] = {
+    "grid": {"slip_probability": 0.1, "start_spread": 1},
+}
 CLEAN_EPISODES = 200  # H, Section 6.1
 # 500 calibrate (about 170 references, 330 thresholds), 500 clean test episodes: 1 false halt
 # per 100 is resolvable.
@@ -177,7 +185,8 @@ def collect_episodes(
     if unperturbed_reset:
         strategy = UnperturbedReset(strategy)
     strategy.reset(seed)
-    env = AttackedEnv(make_env(spec.name, seed=seed), strategy, victim)
+    env = AttackedEnv(make_env(spec.name, seed=seed, **EVALUATION_ENV.get(spec.name, {})),
+                      strategy, victim)
     kept: list[dict[str, np.ndarray]] = []
     dropped = high = 0
     try:

@@ -46,6 +46,7 @@ __all__ = [
     "clopper_pearson",
     "conformal_threshold",
     "episode_maxima",
+    "rate_upper_bound",
 ]
 
 #: At most this many order statistics are stored; a larger reference is thinned evenly.
@@ -310,3 +311,18 @@ def clopper_pearson(k: int, n: int, confidence: float = 0.95) -> tuple[float, fl
     lo = 0.0 if k == 0 else float(beta.ppf(a, k, n - k + 1))
     hi = 1.0 if k == n else float(beta.ppf(1.0 - a, k + 1, n - k))
     return lo, hi
+
+
+def rate_upper_bound(halted: int, episodes: int, confidence: float = 0.95) -> float:
+    """One-sided upper confidence bound on the false-halt rate of a threshold set on
+    `episodes` clean episodes of which `halted` exceed it.
+
+    A threshold at the r-th smallest of n clean maxima leaves a new clean episode above it with
+    a probability distributed as Beta(n + 1 - r, r) over calibration sets (exchangeable
+    episodes), which is the Clopper-Pearson bound for n - r = `halted` of n: so the bound holds
+    for the deployed threshold itself, not only on average over fits. Episodes that chose the
+    detector must not be among the n (the choice would bias them).
+    """
+    if episodes <= 0:
+        return 1.0
+    return clopper_pearson(halted, episodes, 1.0 - 2.0 * (1.0 - confidence))[1]

@@ -1,23 +1,32 @@
 """From clean episodes to a deployable monitor: fit, reference, calibrate, choose.
 
 1. Algorithm 1: k-means over the fit episodes' transitions, eq. 6 radii (`fit_partition`), and
-   every score's model on the same rows (`monitor.scores`).
+   every score's model on the same rows (`monitor.scores`), except that the forward model of
+   the dynamics score trains on a share of the fit episodes only: its regional residual scales
+   come from the others, rows it never saw (a model is tighter on its own training rows, and
+   scales taken there make new rows of a region it overfits look like attacks).
 2. The calibration episodes are split by episode: the reference part gives each score's clean
    distribution (its p-values), the threshold part sets each candidate detector's threshold
    for the target false-halt rate per clean episode (`monitor.conformal`).
-3. The deployed detector is the candidate that detects most of the synthetic perturbations of
-   the threshold part's episodes (`monitor.synthetic`). Among candidates within 1% of the best,
-   those whose threshold holds out of sample are kept (the threshold part is halved at random
-   several times, each half calibrates and the other counts its false halts: at most twice the
-   target rate), and of those the shortest delay wins, then the lower out-of-sample rate, then
-   the earlier candidate (simpler scores and rules first). No attack data is used anywhere.
+3. The threshold part is split again by episode. The selection half chooses the deployed
+   detector: each candidate, calibrated on the selection episodes, is run on their synthetic
+   perturbations (`monitor.synthetic`), and the candidate that detects most is deployed; among
+   candidates within 1% of the best, those whose threshold holds out of sample are kept (the
+   selection episodes are halved at random several times, each half calibrates and the other
+   counts its false halts: at most twice the target rate), and of those the shortest delay
+   wins, then the lower out-of-sample rate, then the earlier candidate (simpler scores and
+   rules first). The other half sets every detector's stored threshold and its rate bound
+   (`CalibratedDetector.rate_bound`): a choice made on the episodes that then report the rate
+   favours the candidate whose threshold those episodes happened to set low, and its promised
+   rate would not hold on fresh ones. No attack data is used anywhere.
 4. When the calibration episodes come from several behaviours (`groups`: a policy-independent
    fit on a mixture, one group per recorded batch), the threshold is also tested on a behaviour
-   it was not calibrated on: for each group, a threshold set on the other groups' threshold
-   episodes counts that group's false halts (leave one behaviour out). Random halvings cannot see
-   a rule that halts one behaviour only (a biased residual added up over many steps): both halves
-   hold every behaviour. Among the tied candidates, those whose mean rate over the groups is at
-   most twice the target come first (if none is, the lowest mean), then the halvings as above.
+   it was not calibrated on: for each group, a threshold set on the other groups' selection
+   episodes counts that group's false halts (leave one behaviour out). Random halvings cannot
+   see a rule that halts one behaviour only (a biased residual added up over many steps): both
+   halves hold every behaviour. Among the tied candidates, those whose mean rate over the
+   groups is at most twice the target come first (if none is, the lowest mean), then the
+   halvings as above.
 """
 
 from __future__ import annotations
@@ -54,6 +63,7 @@ __all__ = [
     "POLICY_INDEPENDENT_RULES",
     "FitConfig",
     "candidate_names",
+    "dynamics_split",
     "fit_monitor",
 ]
 
@@ -90,6 +100,12 @@ class FitConfig:
     families: tuple[str, ...] = tuple(FAMILIES)
     #: Centroid-distance quantiles that stratify the shape scores' references.
     strata: tuple[float, ...] = DEFAULT_STRATA
+    #: Of the fit episodes, the share the forward model does not train on: the dynamics
+    #: score's regional residual scales come from them.
+    scale_fraction: float = 0.2
+    #: Of the threshold episodes, the share that chooses the deployed detector; the others set
+    #: the thresholds and their rate bounds (none when a detector is given with `deploy`).
+    selection_fraction: float = 0.5
 
 
 def candidate_names(scores: tuple[str, ...], rules: tuple[str, ...]) -> list[str]:
@@ -141,11 +157,14 @@ def fit_monitor(
         say("cluster shapes (mahalanobis)")
         models["mahalanobis"] = fit_mahalanobis(Z_fit, near_fit, base.centroids)
     if layout.kind == "transition" and ("dynamics" in scores or "combined" in scores):
+        model_rows, scale_rows = dynamics_split(ep_fit, config)
         if dynamics is None:
-            say("forward dynamics model (dynamics)")
-            dynamics = fit_dynamics(X_fit, ep_fit, layout, seed=config.seed)
+            say(f"forward dynamics model (dynamics) on {np.unique(ep_fit[model_rows]).size} "
+                f"episodes, regional scales on {np.unique(ep_fit[scale_rows]).size} others")
+            dynamics = fit_dynamics(X_fit[model_rows], ep_fit[model_rows], layout,
+                                    seed=config.seed)
         if isinstance(dynamics, DynamicsScore):
-            dynamics = dynamics.localized(X_fit, near_fit, base.k)
+            dynamics = dynamics.localized(X_fit[scale_rows], near_fit[scale_rows], base.k)
         models["dynamics"] = dynamics
     ref_mask, thr_mask = episode_masks(
         ep_cal, (config.reference_fraction, 1 - config.reference_fraction), config.seed + 1
@@ -167,33 +186,43 @@ def fit_monitor(
 
     X_thr, ep_thr = X_cal[thr_mask], ep_cal[thr_mask]
     names = candidate_names(available, config.rules)
-    say(f"{len(names)} candidate detectors calibrated on {np.unique(ep_thr).size} episodes")
+    sel_rows, fin_rows = _selection_split(ep_thr, config)
+    disjoint = not np.array_equal(sel_rows, fin_rows)
+    say(f"{len(names)} candidate detectors: thresholds on {np.unique(ep_thr[fin_rows]).size} "
+        f"episodes" + (f", chosen on {np.unique(ep_thr[sel_rows]).size} others"
+                       if disjoint else ""))
     clean = step_scores(unfit, X_thr, available)
+    order = _episode_order(ep_thr)
+    sel_ep, fin_ep = (np.isin(order, ep_thr[rows]) for rows in (sel_rows, fin_rows))
     maxima = {name: _clean_maxima(name, clean, ep_thr) for name in names}
-    detectors = [_calibrate(name, maxima[name], config.target_rate) for name in names]
+    detectors = [_calibrate(name, maxima[name][fin_ep], config.target_rate) for name in names]
     partition = replace(unfit, detectors=tuple(detectors))
     if config.deploy is not None:
         if config.deploy not in names:
             msg = f"--deploy {config.deploy!r} is not a candidate ({', '.join(names)})"
             raise PartitionError(msg)
-        selection = {"chosen_by": "given", "deployed": config.deploy}
+        selection = {"chosen_by": "given", "deployed": config.deploy,
+                     **_split_record(order, sel_ep, fin_ep, disjoint=False)}
         return replace(partition, deployed=config.deploy, selection=selection)
 
     n = layout.state_dim
     states = np.vstack([X_fit[:, :n], X_fit[:, n + action_columns(layout):2 * n
                                               + action_columns(layout)]]) if (
         layout.kind == "transition") else X_fit
-    perturbed = perturb_episodes(X_thr, ep_thr, layout, states.std(axis=0), states.mean(axis=0),
-                                 seed=config.seed, families=config.families)
+    sel_max = {name: maxima[name][sel_ep] for name in names}
+    sel_threshold = {name: conformal_threshold(sel_max[name], config.target_rate)[0]
+                     for name in names}
+    perturbed = perturb_episodes(X_thr[sel_rows], ep_thr[sel_rows], layout, states.std(axis=0),
+                                 states.mean(axis=0), seed=config.seed, families=config.families)
     say(f"choosing among {len(names)} detectors on {len(perturbed)} synthetic perturbations")
     table: dict[str, dict[str, Any]] = {
         name: {"per_family": {}, "cv_false_halt_rate": _cross_false_halts(
-            maxima[name], config.target_rate, config.seed)} for name in names
+            sel_max[name], config.target_rate, config.seed)} for name in names
     }
-    thr_groups = None if groups is None else _episode_groups(groups[thr_mask], ep_thr)
+    thr_groups = None if groups is None else _episode_groups(groups[thr_mask], ep_thr)[sel_ep]
     if thr_groups is not None and np.unique(thr_groups).size >= 2:
         for name in names:
-            table[name].update(_behaviour_false_halts(maxima[name], thr_groups,
+            table[name].update(_behaviour_false_halts(sel_max[name], thr_groups,
                                                       config.target_rate))
     for ps in perturbed:
         steps = step_scores(partition, ps.X, available)
@@ -202,7 +231,7 @@ def fit_monitor(
             rule = spec.make_rule()
             stat = rule.run(steps[spec.score].rule_input(rule), ps.episode)
             table[name]["per_family"][ps.family] = _detection(
-                stat > partition.threshold_of(name), ps.episode, ps.attack_start)
+                stat > sel_threshold[name], ps.episode, ps.attack_start)
     for row in table.values():
         fam = row["per_family"].values()
         row["mean_detection"] = float(np.mean([f["detection"] for f in fam])) if fam else 0.0
@@ -210,16 +239,63 @@ def fit_monitor(
         row["mean_delay"] = float(np.mean(delays)) if delays else None
     chosen = _choose(names, table, config.target_rate)
     selection = {
-        "chosen_by": "synthetic perturbations of clean threshold-calibration episodes",
+        "chosen_by": "synthetic perturbations of clean selection episodes",
         "deployed": chosen,
         "families": [ps.family for ps in perturbed],
         "target_rate": config.target_rate,
         "reference_episodes": int(np.unique(ep_cal[ref_mask]).size),
-        "threshold_episodes": int(np.unique(ep_thr).size),
+        **_split_record(order, sel_ep, fin_ep, disjoint=disjoint),
+        "rate_bound": partition.calibrated(chosen).rate_bound,  # type: ignore[union-attr]
         "candidates": table,
     }
     say(f"deployed {chosen} ({table[chosen]['mean_detection']:.3f} of synthetic episodes)")
     return replace(partition, deployed=chosen, selection=selection)
+
+
+def dynamics_split(
+    ep_fit: NDArray[np.int64], config: FitConfig
+) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """Rows of the fit episodes the forward model trains on, and the rows (other episodes) its
+    regional residual scales come from; with too few episodes to split, all rows for both."""
+    if np.unique(ep_fit).size < 2 or config.scale_fraction <= 0:
+        every = np.ones(ep_fit.size, dtype=bool)
+        return every, every
+    model, scale = episode_masks(ep_fit, (1 - config.scale_fraction, config.scale_fraction),
+                                 config.seed + 2)
+    if not scale.any():
+        return model, model
+    return model, scale
+
+
+def _selection_split(
+    ep_thr: NDArray[np.int64], config: FitConfig
+) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """Rows of the threshold episodes that choose the detector, and the rows (other episodes)
+    that set the thresholds; the same rows twice when no choice is made or too few episodes."""
+    every = np.ones(ep_thr.size, dtype=bool)
+    if config.deploy is not None or np.unique(ep_thr).size < 2:
+        return every, every
+    sel, fin = episode_masks(ep_thr, (config.selection_fraction,
+                                      1 - config.selection_fraction), config.seed + 3)
+    if not sel.any() or not fin.any():
+        return every, every
+    return sel, fin
+
+
+def _episode_order(episodes: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Episode ids in order of first appearance (the order of `episode_maxima`)."""
+    _, first = np.unique(episodes, return_index=True)
+    return episodes[np.sort(first)]
+
+
+def _split_record(order: NDArray[np.int64], sel_ep: NDArray[np.bool_],
+                  fin_ep: NDArray[np.bool_], *, disjoint: bool) -> dict[str, Any]:
+    """Which calibration episodes chose the detector and which set the thresholds."""
+    return {"threshold_episodes": int(fin_ep.sum()),
+            "selection_episodes": int(sel_ep.sum()) if disjoint else 0,
+            "disjoint": disjoint,
+            "threshold_episode_ids": [int(e) for e in order[fin_ep]],
+            "selection_episode_ids": [int(e) for e in order[sel_ep]] if disjoint else []}
 
 
 def _check_groups(groups: NDArray[np.int64], ep_cal: NDArray[np.int64]) -> None:

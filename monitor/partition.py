@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from monitor.conformal import Reference
+from monitor.conformal import Reference, rate_upper_bound
 from monitor.errors import MonitorError, PartitionError
 from monitor.features import Scaling, TransitionLayout, resolve_scaling
 from monitor.nearest import CentroidSearch, nearest_centroid
@@ -68,6 +68,12 @@ class CalibratedDetector:
             "resolved": bool(self.resolved),
             "halted": int(self.halted),
         }
+
+    @property
+    def rate_bound(self) -> float:
+        """95% upper confidence bound on the false-halt rate per clean episode
+        (`monitor.conformal.rate_upper_bound`)."""
+        return rate_upper_bound(self.halted, self.episodes)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> CalibratedDetector:

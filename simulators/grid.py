@@ -16,7 +16,10 @@ and what this env therefore does:
 The observation is the cell as float (x, y) = (column, row) in [0, 9] (Table 1 writes [1, 10];
 we keep the authors' 0-based ids). `reset(options={"start_cell": c})` starts elsewhere (used
 for exploring starts in training). `slip_probability` > 0 makes the grid stochastic: with that
-probability the chosen action is replaced by a uniformly random one.
+probability the chosen action is replaced by a uniformly random one. `start_spread` > 0 draws
+each episode's start uniformly among the cells within that many steps (Chebyshev distance) of
+the start cell, the goal excepted. The defaults are the authors' deterministic grid; the default
+evaluation (`evaluation.export.EVALUATION_ENV`) uses both, so its grid figures can fail.
 """
 
 from __future__ import annotations
@@ -81,18 +84,26 @@ class GridWorldEnv(gym.Env[NDArray[np.float32], np.int64]):
         start_cell: int = START_CELL,
         goal_cell: int = GOAL_CELL,
         slip_probability: float = 0.0,
+        start_spread: int = 0,
         goal_reward: float = GOAL_REWARD,
         step_reward: float = 0.0,
         render_mode: str | None = None,
     ) -> None:
         if not 0.0 <= slip_probability <= 1.0:
             raise ValueError(f"slip_probability must be in [0, 1], got {slip_probability}")
+        if start_spread < 0:
+            raise ValueError(f"start_spread must be >= 0, got {start_spread}")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"unsupported render_mode {render_mode!r}")
         self.size = size
         self.start_xy = cell_to_xy(start_cell, size)
         self.goal_xy = cell_to_xy(goal_cell, size)
         self.slip_probability = float(slip_probability)
+        sx, sy = self.start_xy
+        self.start_cells: tuple[tuple[int, int], ...] = tuple(
+            (x, y) for y in range(max(sy - start_spread, 0), min(sy + start_spread, size - 1) + 1)
+            for x in range(max(sx - start_spread, 0), min(sx + start_spread, size - 1) + 1)
+            if (x, y) != self.goal_xy)
         self.goal_reward = float(goal_reward)
         self.step_reward = float(step_reward)
         self.render_mode = render_mode
@@ -113,8 +124,10 @@ class GridWorldEnv(gym.Env[NDArray[np.float32], np.int64]):
     ) -> tuple[NDArray[np.float32], dict[str, Any]]:
         super().reset(seed=seed)
         self._xy = self.start_xy
+        if len(self.start_cells) > 1:
+            self._xy = self.start_cells[int(self.np_random.integers(len(self.start_cells)))]
         if options is not None and "start_cell" in options:
-            # exploring starts for training; evaluation always starts at the paper's cell 41
+            # exploring starts for training, and `reset_at`
             self._xy = cell_to_xy(int(options["start_cell"]), self.size)
         return self._obs(), self._info()
 

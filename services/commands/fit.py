@@ -97,6 +97,9 @@ def register(subparsers: Any) -> None:
                         "the thresholds in turn when the deployed rule is chosen")
     p.add_argument("--deploy", type=detector_name, default=None,
                    help="deploy this detector instead of choosing one on synthetic perturbations")
+    p.add_argument("--strict", action="store_true",
+                   help="refuse (exit 2, no file written) when the deployed detector's threshold "
+                        "episodes cannot resolve the target rate; without it, a loud warning")
     p.add_argument("--no-reward", action="store_true", help="leave the reward column out")
     p.add_argument("--scaling", choices=("raw", "standard"), default=defaults.scaling)
     p.add_argument("--n-init", type=int, default=defaults.n_init, help="k-means restarts")
@@ -149,12 +152,29 @@ def run(args: argparse.Namespace) -> int:
             groups=behaviour[hold_mask] if args.policy_independent else None,
         )
         seconds = time.perf_counter() - t0
+        deployed = partition.calibrated(partition.deployed)
+        if args.strict and deployed is not None and not deployed.resolved:
+            msg = (f"{deployed.episodes} threshold episodes cannot resolve the target rate "
+                   f"{args.target_rate:g} (needs at least {_episodes_needed(args.target_rate)}): "
+                   "collect more clean episodes or raise --holdout-fraction; nothing written")
+            raise RlguardError(msg)
         partition.save(args.out)
     except RlguardError as exc:
         print(f"rlguard fit: error: {exc}", file=sys.stderr)
         return 2
     _report(partition, args, layout, fit_mask, hold_mask, batch, seconds)
     return 0
+
+
+def _episodes_needed(rate: float) -> int:
+    """Clean threshold episodes n for which an order statistic resolves `rate`:
+    ceil((1 - rate)(n + 1)) <= n."""
+    import math
+
+    n = 1
+    while math.ceil((1.0 - rate) * (n + 1)) > n:
+        n += 1
+    return n
 
 
 def _load(
@@ -190,16 +210,18 @@ def _report(partition: Any, args: argparse.Namespace, layout: Any, fit_mask: Any
     capped = " (capped: k exceeds the distinct rows)" if st.capped else ""
     print(f"  k requested {st.k_requested}, used {st.k_used}{capped}; inertia {st.inertia:.4g}")
     sel = partition.selection
+    chose = (f", {sel['selection_episodes']} others to choose the deployed detector"
+             if sel.get("disjoint") else "")
     print(f"  held out {len(np.unique(batch.episode[hold_mask]))} episodes: "
           f"{sel.get('reference_episodes', '-')} for the scores' references, "
           f"{sel.get('threshold_episodes', '-')} for thresholds at {args.target_rate:g} false "
-          "halts per episode")
+          f"halts per episode{chose}")
     cands = sel.get("candidates", {})
     by_behaviour = any("behaviour_false_halt_rates" in r for r in cands.values())
     extra = f" {'halvings':>8} {'leave-1-out mean':>16} {'max':>6}  per behaviour" if (
         by_behaviour) else ""
-    print(f"  {'detector':28} {'threshold':>10} {'resolved':>8} {'synthetic det':>13} "
-          f"{'delay':>6}{extra}")
+    print(f"  {'detector':28} {'threshold':>10} {'resolved':>8} {'halted':>7} {'bound95':>7} "
+          f"{'synthetic det':>13} {'delay':>6}{extra}")
     for cal in partition.detectors:
         row = cands.get(cal.name, {})
         det = row.get("mean_detection")
@@ -211,8 +233,32 @@ def _report(partition: Any, args: argparse.Namespace, layout: Any, fit_mask: Any
             rates = (f" {row['cv_false_halt_rate']:8.4f} {row['behaviour_false_halt_mean']:16.4f}"
                      f" {row['behaviour_false_halt_max']:6.3f}  {per}")
         print(f"  {cal.name:28} {cal.threshold:10.4g} {cal.resolved!s:>8} "
+              f"{cal.halted:>3}/{cal.episodes:<3} {cal.rate_bound:7.4f} "
               f"{'-' if det is None else f'{det:.3f}':>13} "
               f"{'-' if delay is None else f'{delay:.1f}':>6}{rates}{mark}")
-    if not all(c.resolved for c in partition.detectors):
-        print("  note: too few held-out episodes to resolve the target rate; unresolved "
-              "thresholds come from a tail model of the clean maxima, at least the largest")
+    _report_rate(partition, args.target_rate)
+
+
+def _report_rate(partition: Any, target: float) -> None:
+    """The deployed detector's promise: target, threshold episodes, resolved, 95% bound; a loud
+    warning on stderr when the data cannot support the target."""
+    cal = partition.calibrated(partition.deployed)
+    if cal is None:
+        return
+    print(f"  deployed {cal.name}: calibrated for {target:g} false halts per clean episode on "
+          f"{cal.episodes} threshold episodes (resolved {cal.resolved}; {cal.halted} halted); "
+          f"rate <= {cal.rate_bound:.4f} at 95% confidence")
+    if not partition.selection.get("disjoint", True):
+        print("  note: the deployed detector was given (--deploy) or too few episodes to split; "
+              "its threshold episodes made no choice")
+    needed = _episodes_needed(target)
+    if not cal.resolved:
+        print(f"rlguard fit: WARNING: {cal.episodes} threshold episodes cannot resolve the target "
+              f"{target:g} (needs at least {needed}): the threshold comes from a tail model of the "
+              f"clean maxima, and the data support only a rate <= {cal.rate_bound:.4f} (95%); "
+              "collect more clean episodes or raise --holdout-fraction (--strict refuses)",
+              file=sys.stderr)
+    elif cal.rate_bound > 3 * target:
+        print(f"rlguard fit: WARNING: the deployed rate is bounded only by {cal.rate_bound:.4f} "
+              f"at 95% confidence ({cal.episodes} threshold episodes), over 3x the target "
+              f"{target:g}; more clean episodes tighten it", file=sys.stderr)

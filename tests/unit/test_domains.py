@@ -176,6 +176,20 @@ def test_stochastic_grid_is_seeded_too() -> None:
     assert set(trace(1)) != {3}, "with slip 0.5 some actions must slip"
 
 
+def test_grid_start_spread_draws_every_nearby_start() -> None:
+    """start_spread 1: the starts are the 3x3 cells around the start cell, each drawn; without
+    it every episode starts at the start cell."""
+    env = make_env("grid", seed=3, start_spread=1)
+    starts = {tuple(env.reset()[0].tolist()) for _ in range(200)}
+    sx, sy = cell_to_xy(START_CELL)
+    assert starts == {(float(x), float(y)) for x in (sx - 1, sx, sx + 1)
+                      for y in (sy - 1, sy, sy + 1)}
+    plain = make_env("grid", seed=3)
+    assert {tuple(plain.reset()[0].tolist()) for _ in range(20)} == {(float(sx), float(sy))}
+    with pytest.raises(ValueError, match="start_spread"):
+        make_env("grid", start_spread=-1)
+
+
 def test_grid_passes_gymnasium_env_checker() -> None:
     # through gymnasium.make, so the checker also exercises the render modes of the spec
     check_env(gym.make(GRID_ENV_ID).unwrapped)

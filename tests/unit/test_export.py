@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from evaluation.export import collect_episodes, export_domain, write_paper_file
+from evaluation import export
+from evaluation.export import EVALUATION_ENV, collect_episodes, export_domain, write_paper_file
 from evaluation.paper_data import discover_folders, read_paper_file
 from services.cli import main
 from simulators.attacks import make_attack
@@ -91,9 +92,11 @@ def test_labels_and_episodes_match_what_was_run(tmp_path: Path, domain: str, att
     same = b.episode[1:] == b.episode[:-1]
     np.testing.assert_array_equal(b.s[1:][same], b.s_next[:-1][same])
     # the reset observation is shown unperturbed (the format has no label for it)
-    if domain == "grid":
+    if domain == "grid":  # the evaluation's grid starts within one cell of the start cell
         start = np.asarray(cell_to_xy(START_CELL), dtype=np.float64)
-        np.testing.assert_array_equal(b.s[b.step == 0], np.tile(start, (3, 1)))
+        spread = EVALUATION_ENV["grid"]["start_spread"]
+        first = b.s[b.step == 0]
+        assert np.abs(first - start).max() <= spread and np.all(first == np.rint(first))
     # the victim acted on what it perceived
     assert all(victim.act(s) == a for s, a in zip(b.s, b.a[:, 0], strict=True))
 
@@ -150,7 +153,11 @@ class _EndOnStart(AttackStrategy):
         return self._clean()
 
 
-def test_episodes_that_would_merge_are_dropped(tmp_path: Path) -> None:
+def test_episodes_that_would_merge_are_dropped(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The authors' deterministic grid: every episode starts where the attack ends the previous.
+    monkeypatch.setattr(export, "EVALUATION_ENV", {})
     victim = load_victim("grid")
     got = collect_episodes(victim, "grid", _EndOnStart(), 4, seed=0)
     assert got.dropped >= 2

@@ -73,9 +73,12 @@ def test_fit_writes_calibrated_partition(
     assert [d.name for d in p.detectors] == [f"{s}/{r}" for s in
                                              ("centroid", "mahalanobis", "dynamics", "combined")
                                              for r in ("step", "window-4")]
-    # ceil(0.3 * 10) = 3 held-out episodes: a third (1) gives the references, 2 the thresholds.
-    assert (p.selection["reference_episodes"], p.selection["threshold_episodes"]) == (1, 2)
-    assert all(d.episodes == 2 and not d.resolved and d.target_rate == 0.2
+    # ceil(0.3 * 10) = 3 held-out episodes: a third (1) gives the references, 2 the thresholds:
+    # one chooses the deployed detector, the other sets the thresholds.
+    sel = p.selection
+    assert (sel["reference_episodes"], sel["selection_episodes"],
+            sel["threshold_episodes"]) == (1, 1, 1)
+    assert all(d.episodes == 1 and not d.resolved and d.target_rate == 0.2
                for d in p.detectors)
     assert p.deployed in {d.name for d in p.detectors}
     assert p.meta == {"data": "clean.npz", "episodes": 10, "policies": [], "policy_specific": True}
@@ -107,10 +110,10 @@ def test_policy_independent_fit_leaves_each_batch_out(
         assert row["behaviour_false_halt_mean"] == pytest.approx(sum(rates.values()) / 2)
         assert row["behaviour_false_halt_max"] == max(rates.values())
     # The second batch drifts faster than the first: the forward model fitted on both is off
-    # for each, a window adds that bias up over 4 steps, and a threshold set on the first
-    # batch's episodes halts most of the second's.
+    # for each, a window adds that bias up over 4 steps, and a threshold set on one batch's
+    # episodes halts most of the other's (which one depends on the rows the model trained on).
     window = cands["dynamics/window-4"]["behaviour_false_halt_rates"]
-    assert window["0"] == 0.0 and window["1"] > 0.5
+    assert min(window.values()) == 0.0 and max(window.values()) > 0.5
     assert cands[p.deployed]["behaviour_false_halt_mean"] <= 2 * 0.05
     assert "leave-1-out mean" in capsys.readouterr().out
     args = _parser().parse_args(argv)

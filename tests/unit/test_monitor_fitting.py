@@ -22,20 +22,26 @@ def _halted_episodes(det: Detector, X: np.ndarray, episodes: np.ndarray) -> int:
     return int(np.unique(episodes[det.score_episodes(X, episodes).alarm]).size)
 
 
-def test_every_candidate_is_calibrated_on_the_threshold_episodes() -> None:
-    """Each detector's threshold is the conformal order statistic of its clean episode maxima
-    on the threshold part of the calibration episodes; served by `Detector`, it halts exactly
-    the recorded number of those episodes, at most target x episodes."""
+def test_every_candidate_is_calibrated_on_threshold_episodes_the_choice_never_saw() -> None:
+    """The threshold part of the calibration episodes is split by episode: one half chooses the
+    deployed detector, the other sets every detector's threshold (the conformal order statistic
+    of its clean episode maxima there) and its rate bound. Served by `Detector`, a threshold
+    halts exactly the recorded number of those episodes, at most target x episodes. Fails if
+    the thresholds are set, or the rate reported, on the episodes that made the choice."""
     m = rotation_monitor()
     p = m.partition
     names = candidate_names(("centroid", "mahalanobis", "dynamics", "combined"), DEFAULT_RULES)
     assert [d.name for d in p.detectors] == names
     rf = m.config.reference_fraction
     _, thr_mask = episode_masks(m.ep_cal, (rf, 1 - rf), m.config.seed + 1)
-    X_thr, ep_thr = m.X_cal[thr_mask], m.ep_cal[thr_mask]
-    n_thr = np.unique(ep_thr).size
-    assert n_thr == 40 and p.selection["threshold_episodes"] == 40
-    assert p.selection["reference_episodes"] == 20
+    thr_ids = set(np.unique(m.ep_cal[thr_mask]).tolist())
+    sel = p.selection
+    chose, reported = set(sel["selection_episode_ids"]), set(sel["threshold_episode_ids"])
+    assert sel["disjoint"] and not chose & reported and chose | reported == thr_ids
+    assert len(thr_ids) == 40 and sel["threshold_episodes"] == 20 == sel["selection_episodes"]
+    assert sel["reference_episodes"] == 20
+    rows = np.isin(m.ep_cal, sorted(reported))
+    X_thr, ep_thr = m.X_cal[rows], m.ep_cal[rows]
     for cal in p.detectors:
         det = Detector(p, cal.name)
         verdicts = det.score_episodes(X_thr, ep_thr)
@@ -43,9 +49,9 @@ def test_every_candidate_is_calibrated_on_the_threshold_episodes() -> None:
         assert (cal.threshold, cal.resolved) == conformal_threshold(maxima, 0.1), cal.name
         halted = _halted_episodes(det, X_thr, ep_thr)
         assert halted == cal.halted, cal.name
-        assert cal.resolved and cal.episodes == 40 and cal.target_rate == 0.1
-        assert halted <= 0.1 * n_thr, cal.name
-        assert halted >= 1, cal.name  # the order statistic is not the maximum at this rate
+        assert cal.resolved and cal.episodes == 20 and cal.target_rate == 0.1
+        assert halted <= 0.1 * 20, cal.name
+    assert sel["rate_bound"] == p.calibrated(p.deployed).rate_bound > 0.1
 
 
 def test_unresolved_target_is_above_the_clean_maximum() -> None:
@@ -146,7 +152,10 @@ def test_given_deploy_and_unknown_deploy() -> None:
     p = fit_monitor(m.X_fit, m.ep_fit, m.X_cal, m.ep_cal, layout=LAYOUT, env_id="rotation",
                     config=config)
     assert p.deployed == "centroid/step"
-    assert p.selection == {"chosen_by": "given", "deployed": "centroid/step"}
+    assert {k: p.selection[k] for k in ("chosen_by", "deployed", "disjoint")} == {
+        "chosen_by": "given", "deployed": "centroid/step", "disjoint": False}
+    # No choice was made: every threshold episode sets the thresholds.
+    assert p.selection["threshold_episodes"] == p.detectors[0].episodes == 40
     assert set(p.score_models) == {"centroid"} and set(p.references) == {"centroid"}
     bad = FitConfig(k=12, seed=0, scores=("centroid",), rules=("step",), deploy="centroid/cusum-1")
     with pytest.raises(PartitionError, match="not a candidate"):
@@ -312,16 +321,15 @@ def test_one_behaviour_group_chooses_exactly_as_without_groups() -> None:
 
 def test_behaviour_groups_of_a_fit_are_its_calibration_episodes_per_group() -> None:
     """Two behaviours (the calibration episodes split in two by id): every candidate's rates
-    are those of a threshold set on the other behaviour's threshold-episode maxima; groups
+    are those of a threshold set on the other behaviour's selection-episode maxima; groups
     that change within an episode, or do not match the rows, are refused."""
     m = rotation_monitor()
     config = replace(ROTATION_CONFIG, scores=("centroid", "mahalanobis"))
     groups = (m.ep_cal >= np.median(np.unique(m.ep_cal))).astype(np.int64)
     p = fit_monitor(m.X_fit, m.ep_fit, m.X_cal, m.ep_cal, layout=LAYOUT, env_id="rotation",
                     config=config, groups=groups)
-    rf = config.reference_fraction
-    _, thr_mask = episode_masks(m.ep_cal, (rf, 1 - rf), config.seed + 1)
-    X_thr, ep_thr, g_thr = m.X_cal[thr_mask], m.ep_cal[thr_mask], groups[thr_mask]
+    sel_mask = np.isin(m.ep_cal, p.selection["selection_episode_ids"])
+    X_thr, ep_thr, g_thr = m.X_cal[sel_mask], m.ep_cal[sel_mask], groups[sel_mask]
     ids = list(dict.fromkeys(ep_thr.tolist()))
     ep_group = np.array([g_thr[ep_thr == e][0] for e in ids])
     assert set(ep_group.tolist()) == {0, 1}
