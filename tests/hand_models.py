@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from monitor.features import TransitionLayout
-from monitor.fitting import FitConfig, fit_monitor
+from monitor.fitting import FitConfig, dynamics_split, fit_monitor
 from monitor.partition import Partition
 from monitor.scores import DynamicsScore, action_columns
 
@@ -94,7 +94,8 @@ def rotation_monitor() -> RotationMonitor:
     12 fit episodes, 60 calibration episodes (30 reference, 30 threshold), 40 steps each."""
     X_fit, ep_fit = rotation_episodes(12, 40, seed=10)
     X_cal, ep_cal = rotation_episodes(60, 40, seed=11, first_episode=100)
+    model_rows, _ = dynamics_split(ep_fit, ROTATION_CONFIG)  # what fit_monitor trains on
     partition = fit_monitor(X_fit, ep_fit, X_cal, ep_cal, layout=LAYOUT, env_id="rotation",
                             config=ROTATION_CONFIG, meta={"system": "rotation"},
-                            dynamics=linear_dynamics(X_fit, ep_fit))
+                            dynamics=linear_dynamics(X_fit[model_rows], ep_fit[model_rows]))
     return RotationMonitor(partition, ROTATION_CONFIG, X_fit, ep_fit, X_cal, ep_cal)

@@ -223,6 +223,30 @@ def test_synthetic_families_perturb_from_their_start() -> None:
         assert not np.array_equal(ps.X, X), ps.family
 
 
+def test_forward_model_scales_come_from_fit_episodes_it_never_trained_on() -> None:
+    """A real forward-model fit (the torch ensemble, small): fit_monitor localizes it with the
+    clean residuals of the fit episodes the model did not train on, never its training rows,
+    on which it is tighter."""
+    import torch
+
+    torch.set_num_threads(1)
+    X_fit, ep_fit = rotation_episodes(30, 40, seed=21)
+    X_cal, ep_cal = rotation_episodes(30, 40, seed=22, first_episode=100)
+    config = replace(ROTATION_CONFIG, scores=("dynamics",), rules=("step",))
+    model_rows, scale_rows = fitting.dynamics_split(ep_fit, config)
+    assert model_rows.any() and scale_rows.any() and not (model_rows & scale_rows).any()
+    model = fitting.fit_dynamics(X_fit[model_rows], ep_fit[model_rows], LAYOUT, seed=0,
+                                 max_epochs=30, max_seconds=30)
+    p = fit_monitor(X_fit, ep_fit, X_cal, ep_cal, layout=LAYOUT, env_id="rotation",
+                    config=config, dynamics=model)
+    near = p.nearest(p.transform(X_fit))[1]
+    served = p.score_models["dynamics"]
+    own = model.localized(X_fit[scale_rows], near[scale_rows], p.k).cluster_scale
+    trained = model.localized(X_fit[model_rows], near[model_rows], p.k).cluster_scale
+    np.testing.assert_array_equal(served.cluster_scale, own)
+    assert not np.array_equal(served.cluster_scale, trained)
+
+
 @pytest.mark.slow
 def test_fit_monitor_with_the_mlp_end_to_end(tmp_path) -> None:  # type: ignore[no-untyped-def]
     """The real thing: every score with the torch forward model; saved and loaded, the
