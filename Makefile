@@ -41,15 +41,17 @@ bench: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
-# The shipped partitions: Algorithm 1 (k = 1024) and its scores on 400 clean episodes of the
-# shipped victim, references on 200 more, every detector's threshold on another 400 for 0.5%
-# false halts per clean episode, the deployed one chosen on synthetic perturbations.
+# The shipped partitions: Algorithm 1 (k = 1024) on 400 clean episodes of the shipped victim
+# (the forward model trains on 320, its regional scales come from the other 80), references on
+# 533 more, the deployed detector chosen on synthetic perturbations of 534 others, and every
+# detector's threshold for 0.5% false halts per clean episode, with its 95% rate bound, on the
+# last 533, which the choice never saw (monitor/fitting.py).
 DOMAINS ?= grid cartpole mountaincar acrobot
 partitions: $(STAMP)
 	mkdir -p out
 	for d in $(DOMAINS); do \
-	  $(BIN)/rlguard collect --env $$d --episodes 1000 --seed 10000 --out out/$$d-clean.npz --no-progress && \
-	  $(BIN)/rlguard fit --data out/$$d-clean.npz --k 1024 --holdout-fraction 0.6 \
+	  $(BIN)/rlguard collect --env $$d --episodes 2000 --seed 10000 --out out/$$d-clean.npz --no-progress && \
+	  $(BIN)/rlguard fit --data out/$$d-clean.npz --k 1024 --holdout-fraction 0.8 \
 	    --target-rate 0.005 --out monitor/partitions/$$d.npz || exit 1; \
 	done
 
@@ -62,8 +64,9 @@ partitions: $(STAMP)
 # around the states parts 1-5 visited (300). Every part is collected for every domain; a domain's
 # shipped partition is fitted on the parts in ANY_PARTS_<domain> (parts 6-7 only where they
 # lowered the false halts of unseen agents, docs/transfer.md). Fitted with the physics score only
-# (dynamics), k = 1024, 40% of the episodes for the fit, the rest for references (a third) and
-# thresholds, for 0.5% false halts per clean episode.
+# (dynamics), k = 1024, 40% of the episodes for the fit, the rest for references (a third), the
+# choice of the deployed rule (half the others) and thresholds (the last), for 0.5% false halts
+# per clean episode.
 ANY_PARTS_grid := 1 2 3 4 5
 ANY_PARTS_cartpole := 1 2 3 4 5
 ANY_PARTS_mountaincar := 1 2 3 4 5
