@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from monitor.conformal import clopper_pearson
 from monitor.detector import Detector
 from monitor.features import TransitionLayout
 from monitor.partition import Partition
@@ -79,7 +80,46 @@ def test_shipped_detector_on_fresh_clean_and_offset_episodes(domain: str) -> Non
     assert eligible >= 15 and caught >= 0.95 * eligible, (domain, caught, eligible)
 
 
-@pytest.mark.parametrize("name", sorted(p.name for p in PARTITIONS.glob("*.npz")))
+def _fresh_halts(name: str, episodes: int, seed: int) -> tuple[Partition, int]:
+    """Clean episodes of the domain's shipped victim, at a seed no fit or calibration used
+    (`make partitions` collects at 10000, `make collect-any` at 40000-47999), scored by the
+    deployed detector: the partition and how many episodes it halted."""
+    p = Partition.load(PARTITIONS / name)
+    batch = collect_clean(load_victim(p.env_id), p.env_id, episodes, seed=seed, progress=False)
+    X, ep = p.layout.from_batch(batch), batch.episode
+    return p, int(np.unique(ep[Detector(p).score_episodes(X, ep).alarm]).size)
+
+
+def _agrees_with_its_bound(p: Partition, halted: int, episodes: int) -> None:
+    """The partition's own promise (its 95% rate bound, from threshold episodes its detector
+    choice never saw) is not refuted by fresh episodes: the fresh rate's 99% lower confidence
+    bound lies below the promised bound, and below the 1 per 100 bar."""
+    cal = p.calibrated(p.deployed)
+    assert cal is not None and cal.resolved
+    low = clopper_pearson(halted, episodes, 0.98)[0]
+    assert low <= cal.rate_bound and low <= 0.01, (p.env_id, halted, episodes, cal.rate_bound)
+
+
+SHIPPED = sorted(p.name for p in PARTITIONS.glob("*.npz"))
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_partition_holds_on_fresh_clean_episodes(name: str) -> None:
+    """CI size: 60 fresh clean episodes of the shipped victim per shipped file."""
+    p, halted = _fresh_halts(name, 60, seed=515151)
+    _agrees_with_its_bound(p, halted, 60)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_partition_holds_on_many_fresh_clean_episodes(name: str) -> None:
+    """600 fresh clean episodes per shipped file: enough that a rate of 2 per 100 (twice the
+    bar) is refuted with 99% confidence, and that the bound means something."""
+    p, halted = _fresh_halts(name, 600, seed=616161)
+    _agrees_with_its_bound(p, halted, 600)
+
+
+@pytest.mark.parametrize("name", SHIPPED)
 def test_shipped_partition_records_its_envs_spaces(name: str) -> None:
     """What `MonitoredEnv(partition=...)` checks: the domain's own env passes, another fails."""
     partition = Partition.load(PARTITIONS / name)
