@@ -4,8 +4,9 @@ PYTHON ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+comma := ,
 
-.PHONY: setup demo test test-all test-chaos lint clean partitions collect-any partitions-any transfer bench reliability
+.PHONY: setup demo test test-all test-chaos lint clean partitions collect-any partitions-any transfer agent-pool pool bench reliability figures render-figures
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -37,6 +38,17 @@ reliability: $(STAMP)
 # Figures, not pass/fail: ratios against a baseline measured in the same run.
 bench: $(STAMP)
 	$(BIN)/python benchmarks/run.py --json bench.json
+
+# Every figure README.md and docs/ publish (evaluation/figure_registry.py), each into
+# docs/figures/<name>.json with its meta, then the tables rendered from them. Long (about two
+# hours on 2 cores: `python -m evaluation.figures list`); not in CI, which checks only that
+# the committed tables equal the rendering of the committed JSON (tests/unit/test_figures.py).
+# FIGURES=name1,name2 makes only those.
+figures: $(STAMP)
+	$(BIN)/python -m evaluation.figures make $(subst $(comma), ,$(FIGURES))
+
+render-figures: $(STAMP)
+	$(BIN)/python -m evaluation.figures render
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
@@ -101,6 +113,17 @@ partitions-any: collect-any
 # Every partition against the shipped victim and the evaluation-only ones (docs/transfer.md).
 transfer: $(STAMP)
 	$(BIN)/rlguard transfer --json out/transfer.json
+
+# The validation and test agent pools from scratch (trains stable-baselines3 agents: minutes).
+agent-pool: $(STAMP)
+	$(BIN)/pip install --quiet -e ".[sb3]"
+	rm -rf simulators/checkpoints/pool
+	OMP_NUM_THREADS=1 $(BIN)/python benchmarks/agent_pool.py
+
+# The shipped partitions beside both agent pools, each pool reported apart (docs/agent-pool.md).
+pool: $(STAMP)
+	$(BIN)/rlguard pool $(foreach d,$(DOMAINS),--partition monitor/partitions/$(d).npz \
+	  --partition monitor/partitions/$(d)-any.npz) --json out/pool.json --png out/pool.png
 
 clean:
 	rm -rf $(VENV) build *.egg-info
