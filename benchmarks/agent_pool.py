@@ -114,7 +114,7 @@ LEARNED: tuple[Learned, ...] = (
     Learned("cartpole-dqn-32x32-s5", "cartpole", "test", "DQN", 5, 50_000,
             {**_ZOO_DQN_CARTPOLE, "learning_rate": 1e-3}, net_arch=(32, 32)),
     Learned("mountaincar-dqn-zoo-s1", "mountaincar", "validation", "DQN", 1, 120_000,
-            _ZOO_DQN_MOUNTAINCAR, net_arch=(256, 256)),
+            _ZOO_DQN_MOUNTAINCAR, net_arch=(128, 128)),
     Learned("mountaincar-dqn-64x64-s2", "mountaincar", "test", "DQN", 2, 120_000,
             _ZOO_DQN_MOUNTAINCAR, net_arch=(64, 64)),
     Learned("acrobot-dqn-zoo-s1", "acrobot", "validation", "DQN", 1, 100_000,
@@ -217,13 +217,20 @@ class _Preferences(nn.Module):
         return self.head(self.body(obs.flatten(1)))
 
 
-def _export_sb3(model: Any, algorithm: str) -> torch.jit.ScriptModule:
+def _script(module: nn.Module, width: int) -> torch.jit.ScriptModule:
+    """TorchScript by tracing: it reads no source file (scripting does, and a file edited
+    during a long run then fails to compile)."""
+    with torch.no_grad():
+        return torch.jit.trace(module.eval(), torch.zeros(2, width))
+
+
+def _export_sb3(model: Any, algorithm: str, width: int) -> torch.jit.ScriptModule:
     policy = model.policy.to("cpu").eval()
     if algorithm == "DQN":
         module = _Preferences(nn.Identity(), policy.q_net.q_net)
     else:
         module = _Preferences(policy.mlp_extractor.policy_net, policy.action_net)
-    return torch.jit.script(module.eval())
+    return _script(module, width)
 
 
 def _check_export(model: Any, module: torch.jit.ScriptModule, domain: str) -> float:
@@ -259,7 +266,7 @@ def train(agent: Learned, out: Path) -> dict[str, Any]:
                  policy_kwargs=policy_kwargs, **kwargs)
     model.learn(total_timesteps=agent.timesteps, progress_bar=False)
     seconds = time.perf_counter() - t0
-    module = _export_sb3(model, agent.algorithm)
+    module = _export_sb3(model, agent.algorithm, get_domain(agent.domain).state_dim)
     agreement = _check_export(model, module, agent.domain)
     if agreement < 1.0:
         sys.exit(f"agent_pool: {agent.name}: the export takes SB3's action on only "
@@ -285,7 +292,7 @@ def write_linear(agent: Linear, out: Path) -> dict[str, Any]:
     module = _LinearPreferences(torch.tensor(agent.weights, dtype=torch.float32),
                                 torch.tensor(agent.bias, dtype=torch.float32))
     out.parent.mkdir(parents=True, exist_ok=True)
-    torch.jit.script(module.eval()).save(str(out))
+    _script(module, get_domain(agent.domain).state_dim).save(str(out))
     return {"library": "rlguard (hand-written)", "algorithm": "linear controller",
             "description": agent.description, "weights": [list(w) for w in agent.weights],
             "bias": list(agent.bias)}

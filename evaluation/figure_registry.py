@@ -15,6 +15,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from evaluation.figures import Column, Figure, Table
+from evaluation.pool_transfer import DEFAULT_POOL_ATTACKS, pool_tables
 from evaluation.transfer import transfer_table
 
 
@@ -76,3 +77,15 @@ register(Figure(
     fields=("domain", "partition", "victim", "detector", "false_halts_per_100", "attacks"),
     tables={"": transfer_table(("strategic", "qvalue"))},
 ))
+
+for _domain, _minutes in (("grid", 3), ("cartpole", 20), ("mountaincar", 15), ("acrobot", 20)):
+    register(Figure(
+        name=f"pool-{_domain}",
+        command=("rlguard", "pool", "--partition", f"monitor/partitions/{_domain}.npz",
+                 "--partition", f"monitor/partitions/{_domain}-any.npz", "--json", "{out}",
+                 "--png", f"docs/img/pool_{_domain}.png"),
+        minutes=_minutes,
+        doc="docs/agent-pool.md: the shipped partitions beside the validation and test pools",
+        fields=("row", "domain", "partition", "pool", "false_halts", "clean_episodes", "attacks"),
+        tables=pool_tables(DEFAULT_POOL_ATTACKS),
+    ))

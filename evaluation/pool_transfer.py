@@ -14,7 +14,7 @@ over every stopped episode of the pool.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from evaluation.figures import Column, Table
 from evaluation.transfer import TransferConfig, VictimRef, evaluate_domain
 from monitor.conformal import clopper_pearson
 from monitor.partition import Partition
@@ -30,7 +31,7 @@ from simulators.pool import POOL_DIR, POOLS, PoolAgent, agent_policy, load_pool
 
 __all__ = [
     "DEFAULT_POOL_ATTACKS", "POOL_SEED", "PoolConfig", "evaluate_pools", "format_pool_tables",
-    "plot_pools", "pool_victims", "summarise_pools",
+    "plot_pools", "pool_records", "pool_tables", "pool_victims", "summarise_pools",
 ]
 
 DEFAULT_POOL_ATTACKS = ("uniform", "mo-0.7", "strategic", "qvalue")
@@ -94,7 +95,8 @@ def evaluate_pools(
 
 def summarise_pools(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     """Per (partition, pool): clean halts counted over every agent's episodes, with their 95%
-    interval, and per attack the episodes stopped and the median delay over all of them."""
+    interval, and per attack the episodes stopped (`detected`) and the median delay over all
+    of them. Field names are the agent records' own."""
     groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for r in records:
         groups.setdefault((r["partition"], r["pool"]), []).append(r)
@@ -109,53 +111,74 @@ def summarise_pools(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
             delays = [d for a in att for d in a["delays"]]
             attacks[name] = {
                 "attacked_episodes": sum(a["attacked_episodes"] for a in att),
-                "stopped": sum(a["detected"] for a in att),
+                "detected": sum(a["detected"] for a in att),
                 "pre_attack_halts": sum(a["pre_attack_halts"] for a in att),
                 "median_delay": float(np.median(delays)) if delays else None,
             }
         out.append({"domain": rows[0]["domain"], "partition": partition, "pool": pool,
                     "agents": len(rows), "agents_with_halts": sum(r["false_halts"] > 0
                                                                   for r in rows),
-                    "clean_episodes": episodes, "clean_halts": halts,
-                    "clean_halts_per_100": 100.0 * halts / episodes,
-                    "clean_halts_ci95": [100.0 * lo, 100.0 * hi], "attacks": attacks})
+                    "clean_episodes": episodes, "false_halts": halts,
+                    "false_halts_per_100": 100.0 * halts / episodes,
+                    "false_halts_ci95": [100.0 * lo, 100.0 * hi], "attacks": attacks})
     return out
 
 
-def _attack_cell(stopped: int, attacked: int, delay: float | None) -> str:
-    if attacked == 0:
+def _halts_cell(r: Mapping[str, Any]) -> str:
+    lo, hi = r["false_halts_ci95"]
+    return f"{r['false_halts']}/{r['clean_episodes']} [{lo:.1f}, {hi:.1f}]"
+
+
+def _stopped_cell(r: Mapping[str, Any], attack: str) -> str:
+    att = r["attacks"][attack]
+    if not att["attacked_episodes"]:
         return "-"
-    return f"{stopped}/{attacked} ({'-' if delay is None else f'{delay:g}'})"
+    delay = "-" if att["median_delay"] is None else f"{att['median_delay']:g}"
+    early = f", {att['pre_attack_halts']} before" if att["pre_attack_halts"] else ""
+    return f"{att['detected']}/{att['attacked_episodes']} ({delay}{early})"
 
 
-def format_pool_tables(records: Sequence[dict[str, Any]], summaries: Sequence[dict[str, Any]],
-                       attacks: Sequence[str]) -> str:
-    """Markdown: one table per pool (validation, then test), agents and the pool's total."""
-    head = ["partition", "agent", "clean return", "clean halts [95% CI /100]"]
-    head += [f"{a} stopped (median delay)" for a in attacks]
+def pool_tables(attacks: Sequence[str]) -> dict[str, Table]:
+    """The views of a pool run's records, one pool per table: "" and "validation" the pool
+    totals per partition of the test and the validation pool, "test-agents" and
+    "validation-agents" one row per (partition, agent)."""
+    stopped = tuple(Column(f"{a} stopped (median delay)", partial(_stopped_cell, attack=a),
+                           right=True) for a in attacks)
+    halts = Column("clean halts [95% CI /100]", _halts_cell, right=True)
+    tables: dict[str, Table] = {}
+    for pool in POOLS:
+        totals = Table((Column("domain", "{domain}"), Column("partition", "{partition}"),
+                        Column("agents (with halts)", "{agents} ({agents_with_halts})",
+                               right=True), halts, *stopped),
+                       where=partial(_row, kind="pool", pool=pool))
+        agents = Table((Column("partition", "{partition}"), Column("agent", "{victim}"),
+                        Column("clean return", "{clean_return:.1f}", right=True), halts,
+                        *stopped), where=partial(_row, kind="agent", pool=pool))
+        tables["" if pool == "test" else pool] = totals
+        tables[f"{pool}-agents"] = agents
+    return tables
+
+
+def _row(r: Mapping[str, Any], kind: str, pool: str) -> bool:
+    return r.get("row") == kind and r.get("pool") == pool
+
+
+def pool_records(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The flat records a pool run writes: the pool totals, then the agents, each tagged."""
+    return [*({**s, "row": "pool"} for s in summarise_pools(records)),
+            *({**r, "row": "agent"} for r in records)]
+
+
+def format_pool_tables(flat: Sequence[dict[str, Any]], attacks: Sequence[str]) -> str:
+    """What `rlguard pool` prints: per pool (validation, then test), its agents and totals."""
+    tables = pool_tables(attacks)
     parts: list[str] = []
     for pool in POOLS:
-        rows = [r for r in records if r["pool"] == pool]
-        if not rows:
+        if not any(_row(r, "agent", pool) for r in flat):
             continue
-        lines = [f"pool `{pool}`", "", "| " + " | ".join(head) + " |",
-                 "| " + " | ".join(["---"] * 2 + ["---:"] * (len(head) - 2)) + " |"]
-        for r in rows:
-            lo, hi = r["false_halts_ci95"]
-            cells = [r["partition"], r["victim"], f"{r['clean_return']:.1f}",
-                     f"{r['false_halts']}/{r['clean_episodes']} [{lo:.1f}, {hi:.1f}]"]
-            cells += [_attack_cell(r["attacks"][a]["detected"],
-                                   r["attacks"][a]["attacked_episodes"],
-                                   r["attacks"][a]["median_delay"]) for a in attacks]
-            lines.append("| " + " | ".join(cells) + " |")
-        for s in (s for s in summaries if s["pool"] == pool):
-            lo, hi = s["clean_halts_ci95"]
-            cells = [f"**{s['partition']}**", f"**all {s['agents']} agents**", "",
-                     f"**{s['clean_halts']}/{s['clean_episodes']} [{lo:.1f}, {hi:.1f}]**"]
-            cells += [_attack_cell(s["attacks"][a]["stopped"], s["attacks"][a][
-                "attacked_episodes"], s["attacks"][a]["median_delay"]) for a in attacks]
-            lines.append("| " + " | ".join(cells) + " |")
-        parts.append("\n".join(lines))
+        parts += [f"pool `{pool}`, per agent", tables[f"{pool}-agents"].render(flat),
+                  f"pool `{pool}`, all agents", tables["" if pool == "test" else pool]
+                  .render(flat)]
     return "\n\n".join(parts)
 
 

@@ -65,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
         evaluate_pools,
         format_pool_tables,
         plot_pools,
-        summarise_pools,
+        pool_records,
     )
     from protocol.errors import RlguardError
 
@@ -84,13 +84,13 @@ def run(args: argparse.Namespace) -> int:
     except (RlguardError, OSError) as exc:
         print(f"rlguard pool: error: {exc}", file=sys.stderr)
         return 2
-    summaries = summarise_pools(records)
+    flat = pool_records(records)
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         payload = {"config": {**vars(config), "partitions": [str(p) for p in args.partition]},
-                   "pools": summaries, "agents": records}
+                   "records": flat}
         args.json.write_text(json.dumps(payload, indent=1) + "\n")
     if args.png is not None:
         plot_pools(records, args.png)
-    print(format_pool_tables(records, summaries, config.attacks))
+    print(format_pool_tables(flat, config.attacks))
     return 0

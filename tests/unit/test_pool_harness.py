@@ -13,7 +13,13 @@ from torch import nn
 
 from evaluation.export import collect_episodes
 from evaluation.metrics import adversarial_mask, episode_outcomes
-from evaluation.pool_transfer import PoolConfig, evaluate_pools, format_pool_tables, summarise_pools
+from evaluation.pool_transfer import (
+    PoolConfig,
+    evaluate_pools,
+    format_pool_tables,
+    pool_records,
+    summarise_pools,
+)
 from evaluation.transfer import PARTITION_DIR
 from monitor.conformal import clopper_pearson
 from monitor.detector import Detector
@@ -125,17 +131,19 @@ def test_pool_totals_are_the_sums_of_their_agents_and_stay_apart(records: list[d
         rows = [r for r in records if (r["partition"], r["pool"]) == (s["partition"], s["pool"])]
         halts = sum(r["false_halts"] for r in rows)
         episodes = sum(r["clean_episodes"] for r in rows)
-        assert (s["clean_halts"], s["clean_episodes"], s["agents"]) == (halts, episodes,
+        assert (s["false_halts"], s["clean_episodes"], s["agents"]) == (halts, episodes,
                                                                        len(rows))
         lo, hi = clopper_pearson(halts, episodes)
-        assert s["clean_halts_ci95"] == pytest.approx([100 * lo, 100 * hi])
+        assert s["false_halts_ci95"] == pytest.approx([100 * lo, 100 * hi])
         for attack in CONFIG.attacks:
             stopped = sum(r["attacks"][attack]["detected"] for r in rows)
-            assert s["attacks"][attack]["stopped"] == stopped
+            assert s["attacks"][attack]["detected"] == stopped
             delays = [d for r in rows for d in r["attacks"][attack]["delays"]]
             assert len(delays) == stopped
-    table = format_pool_tables(records, summaries, CONFIG.attacks)
+    table = format_pool_tables(pool_records(records), CONFIG.attacks)
     assert table.index("pool `validation`") < table.index("pool `test`")
+    validation, test = table.split("pool `test`, per agent")
+    assert "test-" not in validation and "validation-" not in test
 
 
 def test_the_command_writes_json_and_png(pool_dir: Path, tmp_path: Path,
@@ -146,8 +154,8 @@ def test_the_command_writes_json_and_png(pool_dir: Path, tmp_path: Path,
                  "--attacks", "uniform", "--json", str(out), "--png", str(png)])
     assert code == 0, capsys.readouterr().err
     payload = json.loads(out.read_text())
-    assert {r["pool"] for r in payload["agents"]} == {"test"}
-    assert [s["clean_episodes"] for s in payload["pools"]] == [4]
+    assert {r["pool"] for r in payload["records"]} == {"test"}
+    assert [r["clean_episodes"] for r in payload["records"] if r["row"] == "pool"] == [4]
     assert png.read_bytes()[:4] == b"\x89PNG"
 
 
