@@ -103,6 +103,9 @@ class Noisy:
     hold: float = 1.0
 
 
+# Dropped below the pools' return bar (tests/unit/test_agent_pool.py): cartpole DQN-32x32 s5
+# (return 37 after 50k steps, 42 after 100k) and mountaincar linear-lead at epsilon 0.3 with
+# holds of 5 (-192 < -190); every pool keeps >= 4 agents of >= 2 kinds.
 LEARNED: tuple[Learned, ...] = (
     Learned("cartpole-ppo-zoo-s1", "cartpole", "validation", "PPO", 1, 100_000,
             dict(n_steps=32, batch_size=256, gae_lambda=0.8, gamma=0.98, n_epochs=20,
@@ -111,9 +114,8 @@ LEARNED: tuple[Learned, ...] = (
             _ZOO_DQN_CARTPOLE, net_arch=(256, 256)),
     Learned("cartpole-a2c-s3", "cartpole", "test", "A2C", 3, 100_000, {}, n_envs=8),
     Learned("cartpole-ppo-default-s4", "cartpole", "test", "PPO", 4, 100_000, {}),
-    Learned("cartpole-dqn-32x32-s5", "cartpole", "test", "DQN", 5, 50_000,
-            {**_ZOO_DQN_CARTPOLE, "learning_rate": 1e-3}, net_arch=(32, 32)),
-    Learned("mountaincar-dqn-zoo-s1", "mountaincar", "validation", "DQN", 1, 120_000,
+    # 120k steps never reached the flag (return -200); 200k
+    Learned("mountaincar-dqn-zoo-s1", "mountaincar", "validation", "DQN", 1, 200_000,
             _ZOO_DQN_MOUNTAINCAR, net_arch=(128, 128)),
     Learned("mountaincar-dqn-64x64-s2", "mountaincar", "test", "DQN", 2, 120_000,
             _ZOO_DQN_MOUNTAINCAR, net_arch=(64, 64)),
@@ -125,7 +127,8 @@ LEARNED: tuple[Learned, ...] = (
             _ZOO_DQN_ACROBOT, net_arch=(64, 64)),
     Learned("grid-ppo-s1", "grid", "validation", "PPO", 1, 30_000,
             dict(n_steps=256, ent_coef=0.01), n_envs=4),
-    Learned("grid-dqn-s2", "grid", "test", "DQN", 2, 30_000,
+    # 30k steps never reached the goal (return 0); 80k
+    Learned("grid-dqn-s2", "grid", "test", "DQN", 2, 80_000,
             dict(learning_starts=1000, exploration_fraction=0.3, target_update_interval=500,
                  train_freq=4), net_arch=(64, 64)),
 )
@@ -182,8 +185,6 @@ NOISY: tuple[Noisy, ...] = (
           "mountaincar-dqn-zoo-s1", 0.1),
     Noisy("mountaincar-dqn-64x64-s2-eps0.1", "mountaincar", "test",
           "mountaincar-dqn-64x64-s2", 0.1),
-    Noisy("mountaincar-linear-lead-eps0.3-hold5", "mountaincar", "test",
-          "mountaincar-linear-lead", 0.3, 5.0),
     Noisy("acrobot-linear-w2-eps0.2", "acrobot", "validation", "acrobot-linear-w2", 0.2),
     Noisy("acrobot-dqn-zoo-s1-eps0.1", "acrobot", "validation", "acrobot-dqn-zoo-s1", 0.1),
     Noisy("acrobot-ppo-s2-eps0.1", "acrobot", "test", "acrobot-ppo-s2", 0.1),
