@@ -52,7 +52,7 @@ same seed writes byte-identical files.
 from __future__ import annotations
 
 import shutil
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -169,8 +169,12 @@ def collect_episodes(
     *,
     unperturbed_reset: bool = True,
     tick: Tick | None = None,
+    env_kwargs: Mapping[str, Any] | None = None,
 ) -> Collected:
     """`episodes` episodes of `victim` under `strategy`, as the victim perceives them.
+
+    The env is the default evaluation's (`EVALUATION_ENV`: the grid slips) unless `env_kwargs`
+    names another; `{}` is the domain's own env, the one the shipped partitions are fitted on.
 
     One env seeded once with `seed` (its resets continue one stream), the strategy re-seeded with
     `seed`. The batch's label is the decision on each row's s'. An episode whose last s' equals the
@@ -185,8 +189,8 @@ def collect_episodes(
     if unperturbed_reset:
         strategy = UnperturbedReset(strategy)
     strategy.reset(seed)
-    env = AttackedEnv(make_env(spec.name, seed=seed, **EVALUATION_ENV.get(spec.name, {})),
-                      strategy, victim)
+    kwargs = EVALUATION_ENV.get(spec.name, {}) if env_kwargs is None else env_kwargs
+    env = AttackedEnv(make_env(spec.name, seed=seed, **kwargs), strategy, victim)
     kept: list[dict[str, np.ndarray]] = []
     dropped = high = 0
     try:

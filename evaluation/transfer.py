@@ -147,7 +147,9 @@ def evaluate_domain(
 ) -> list[dict[str, Any]]:
     """One flat record per (partition, victim): clean false halts and per-attack detection.
 
-    Episodes are collected once per victim and scored by every partition's deployed detector.
+    Episodes are collected once per victim and scored by every partition's deployed detector,
+    on the domain's own env (the shipped partitions' env: no grid slips, unlike the default
+    evaluation's).
     """
     say = progress or (lambda _m: None)
     victims = list(victims) if victims is not None else domain_victims(domain)
@@ -158,7 +160,8 @@ def evaluate_domain(
         victim = ref.load() if ref.load is not None else load_victim(domain, ref.path)
         say(f"{domain}: {ref.name}: {config.clean_episodes} clean episodes")
         clean = collect_episodes(victim, domain, make_attack("none", domain, seed=config.seed),
-                                 config.clean_episodes, config.seed, unperturbed_reset=False)
+                                 config.clean_episodes, config.seed, unperturbed_reset=False,
+                                 env_kwargs={})
         clean_return, clean_length = _episode_returns(clean)
         attacked: dict[str, Collected] = {}
         for i, name in enumerate(config.attacks, start=1):
@@ -168,7 +171,7 @@ def evaluate_domain(
             # The reset observation stays unperturbed: row labels describe each row's s', so a
             # perturbed s_0 would make the first row adversarial without saying so.
             attacked[name] = collect_episodes(victim, domain, strategy, config.attack_episodes,
-                                              seed)
+                                              seed, env_kwargs={})
         for path, detector in detectors:
             part = detector.partition
             record: dict[str, Any] = {

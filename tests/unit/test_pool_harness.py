@@ -82,7 +82,8 @@ def _recount(pool_dir: Path, name: str, partition: Path) -> dict:
     policy = agent_policy(agent, pool_dir, CONFIG.seed)
     detector = Detector(Partition.load(partition))
     clean = collect_episodes(policy, "grid", make_attack("none", "grid", seed=CONFIG.seed),
-                             CONFIG.clean_episodes, CONFIG.seed, unperturbed_reset=False)
+                             CONFIG.clean_episodes, CONFIG.seed, unperturbed_reset=False,
+                             env_kwargs={})
     X = detector.partition.layout.from_batch(clean.batch)
     alarm = detector.score_episodes(X, clean.batch.episode).alarm
     halted = {int(e) for e in clean.batch.episode[alarm]}
@@ -90,7 +91,8 @@ def _recount(pool_dir: Path, name: str, partition: Path) -> dict:
     for i, attack in enumerate(CONFIG.attacks, start=1):
         seed = CONFIG.seed + 1000 * i
         strategy = make_attack(attack, "grid", seed=seed, victim=policy)
-        batch = collect_episodes(policy, "grid", strategy, CONFIG.attack_episodes, seed).batch
+        batch = collect_episodes(policy, "grid", strategy, CONFIG.attack_episodes, seed,
+                                 env_kwargs={}).batch
         alarm = detector.score_episodes(detector.partition.layout.from_batch(batch),
                                         batch.episode).alarm
         stopped = episode_outcomes(alarm, adversarial_mask(batch.label, batch.episode),
