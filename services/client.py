@@ -11,6 +11,10 @@ back, whose rows the guard reads as the `Score`s of the sub-envs.
 The fail-safe watches the monitor's liveliness token (`rlguard/<run>/alive/monitor/<partition>`):
 a gated step whose monitor is gone, or whose score does not come within `score_timeout_s`,
 halts the episode or goes on unguarded, as `GuardSettings.on_monitor_loss` says.
+
+A score is this session's verdict on a step only if it names the digest of the very bytes the
+guard published for that step (`Score.digest`); any other is counted and ignored, and the
+first verdict of a step is never replaced.
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ from typing import Any, Literal, SupportsFloat
 import gymnasium as gym
 import numpy as np
 import zenoh
+from numpy.typing import NDArray
 
 from monitor.recovery import PerturbationBudget, Reconstructor, RecoveryStep
 from protocol import (
@@ -38,14 +43,23 @@ from protocol import (
     RlguardError,
     Score,
     ScoreBlock,
+    Spaces,
     Transition,
     TransitionBlock,
     decode,
+    digest,
+    encode,
 )
 from services.bus import Bus
 from services.recovery import domain_of, reconstructor_for, recovery_message
 from services.settings import GuardSettings
-from simulators.spaces import SPACES_KEY, action_value, check_spaces, flat_observation
+from simulators.spaces import (
+    SPACES_KEY,
+    action_value,
+    check_spaces,
+    describe_spaces,
+    flat_observation,
+)
 
 log = logging.getLogger(__name__)
 #: What an alarm does: end the episode, raise `AttackDetected`, only warn, or act on a
@@ -74,6 +88,8 @@ class AttackDetected(RlguardError):  # noqa: N818  (the name the issue asks for)
 #: session: one stamped earlier than that before `open` is an earlier session's, from a cache.
 _REPORT_SLACK_S = 5.0
 _NOT_REPORTED = {"kind", "v", "run_id", "timestamp", "lane"}
+#: Published steps whose digests are kept for their verdicts (the oldest go first).
+_MAX_SENT = 4096
 
 
 def _report(scores: list[Score], episode: int, global_step: int, lost: bool
@@ -96,6 +112,38 @@ def _alarm_truncates(on_alarm: OnAlarm, alarm: Score) -> bool:
         warnings.warn(str(AttackDetected(alarm)), stacklevel=3)
         return False
     return True
+
+
+def judge_lanes(guard: Guard, lanes: list[int], global_steps: list[int], scores: list[Score],
+                lost: bool, ending: NDArray[np.bool_], alarmed: NDArray[np.bool_],
+                on_alarm: OnAlarm) -> tuple[list[dict[str, Any]], list[int]]:
+    """A vector step's verdicts: each sub-env's report, and the sub-envs whose episode the
+    guard ends now (an alarm under "truncate", or a lost monitor under "halt"), sorted.
+
+    `lanes` had the rows of `global_steps`; `ending` says which sub-envs' episodes end by
+    themselves on this step; `alarmed` (updated) which already had their episode's alarm.
+    """
+    halt = lost and bool(lanes) and guard.monitor_loss_halts(global_steps[0])
+    row_of = dict(zip(lanes, global_steps, strict=True))
+    reports: list[dict[str, Any]] = []
+    to_reset: set[int] = set()
+    for i in range(len(ending)):
+        report: dict[str, Any] = {"episode": guard.lane_episode[i], "monitor_lost": False,
+                                  "alarm": False}
+        reports.append(report)
+        if i not in row_of:
+            continue
+        lane_scores = [sc for sc in scores if sc.lane == i]
+        found, alarm = _report(lane_scores, guard.lane_episode[i], row_of[i], lost)
+        report.update(found)
+        if halt and not ending[i]:
+            to_reset.add(i)
+        if alarm is not None and not alarmed[i]:
+            alarmed[i] = True
+            # under "recover" the lane acts on its reconstruction instead (the caller's)
+            if on_alarm != "recover" and _alarm_truncates(on_alarm, alarm) and not ending[i]:
+                to_reset.add(i)
+    return reports, sorted(to_reset)
 
 
 class Guard:
@@ -135,6 +183,10 @@ class Guard:
         #: and the monitor's error reports on input that was not this session's.
         self.foreign_scores = 0
         self.foreign_errors = 0
+        #: Global step -> digest of the bytes published for it, until its verdict is taken.
+        self._sent: dict[int, str] = {}
+        #: Scores of this session naming other bytes than those published for their step.
+        self.mismatched_verdicts = 0
         self._opened_at = time.time()
         self._monitors: set[str] = set()  # keys of the monitor liveliness tokens seen alive
         self._liveliness: zenoh.Subscriber | None = None
@@ -206,13 +258,16 @@ class Guard:
         return self.bus
 
     # -- publishing --------------------------------------------------------------------------
-    def start_episode(self, observation: list[float], domain: str) -> int:
-        """Publish an episode start (the perceived s_0); returns the episode index."""
+    def start_episode(self, observation: list[float], domain: str,
+                      spaces: Spaces | None = None) -> int:
+        """Publish an episode start (the perceived s_0) of env `domain` (its id) with `spaces`
+        (a monitor of another env's partition refuses the run); returns the episode index."""
         self.episode += 1
         self.step = 0
         self._bus().publish(self.keys.perceived_stream, EpisodeStart(
             run_id=self.settings.run_id, episode=self.episode, global_step=self.global_step,
-            domain=domain[:64], observation=observation, policy=self.settings.policy))
+            domain=domain[:64], observation=observation, policy=self.settings.policy,
+            spaces=spaces, session=self.session))
         return self.episode
 
     def publish(self, s: list[float], a: int | list[float], s_next: list[float],
@@ -221,15 +276,16 @@ class Guard:
         if self.episode < 0:
             raise GuardError("start_episode() must come before the first transition")
         global_step = self.global_step
-        self._bus().publish(self.keys.perceived_stream, Transition(
+        self._send(encode(Transition(
             run_id=self.settings.run_id, episode=self.episode, step=self.step,
             global_step=global_step, s=s, a=a, s_next=s_next, r=r,
-            terminated=terminated, truncated=truncated, session=self.session))
+            terminated=terminated, truncated=truncated, session=self.session)), [global_step])
         self.step += 1
         self.global_step += 1
         return global_step
 
-    def start_lanes(self, observations: dict[int, list[float]], domain: str) -> list[int]:
+    def start_lanes(self, observations: dict[int, list[float]], domain: str,
+                    spaces: Spaces | None = None) -> list[int]:
         """Publish an episode start (the perceived s_0) for each lane given; their episodes."""
         episodes = []
         for lane, observation in observations.items():
@@ -238,7 +294,7 @@ class Guard:
             self._bus().publish(self.keys.perceived_stream, EpisodeStart(
                 run_id=self.settings.run_id, episode=episode, global_step=self.global_step,
                 domain=domain[:64], observation=observation, lane=lane,
-                policy=self.settings.policy))
+                policy=self.settings.policy, spaces=spaces, session=self.session))
             episodes.append(episode)
         return episodes
 
@@ -260,7 +316,7 @@ class Guard:
             step=[self.lane_step[i] for i in lanes], global_step=global_steps, s=s,
             a=np.asarray(a, dtype=np.float64).reshape(len(lanes), -1), s_next=s_next, r=r,
             terminated=terminated, truncated=truncated, session=self.session)
-        self._bus().publish(self.keys.perceived_stream, block)
+        self._send(encode(block), global_steps)
         for lane in lanes:
             self.lane_step[lane] += 1
         self.global_step += len(lanes)
@@ -269,6 +325,15 @@ class Guard:
     def publish_recovery(self, message: Recovery) -> None:
         """Say what the agent acted on instead of a flagged observation (or that it halted)."""
         self._bus().publish(self.keys.recovery("agent"), message)
+
+    def _send(self, payload: bytes, global_steps: list[int]) -> None:
+        """Publish a transition's (or block's) bytes; their digest awaits the verdicts."""
+        self._bus().publish_raw(self.keys.perceived_stream, payload)
+        judged = digest(payload)
+        for g in global_steps:
+            self._sent[g] = judged
+        while len(self._sent) > _MAX_SENT:
+            del self._sent[next(iter(self._sent))]
 
     # -- verdicts ----------------------------------------------------------------------------
     def _take(self, timeout_s: float) -> None:
@@ -286,12 +351,10 @@ class Guard:
             self.foreign_scores += 1 if isinstance(message, Score) else message.rows
             return
         if isinstance(message, Score):
-            if message.global_step > self._given_up:
-                self.scores[message.global_step] = message
+            self._keep(message)
         elif isinstance(message, ScoreBlock):
             for score in message.scores():
-                if score.global_step > self._given_up:
-                    self.scores[score.global_step] = score
+                self._keep(score)
         elif isinstance(message, ErrorReport):
             if self._reports_on_this_session(message):
                 self.monitor_errors.append(message)
@@ -299,6 +362,19 @@ class Guard:
                 self.foreign_errors += 1
                 log.info("guard: a monitor report of another session of run %s: %s",
                          self.settings.run_id, message.error)
+
+    def _keep(self, score: Score) -> None:
+        """A score of this session is a step's verdict if it names the bytes sent for it."""
+        g = score.global_step
+        if g <= self._given_up or g in self.scores:
+            return  # given up on, or the step's verdict is in already (never replaced)
+        if score.digest is None or self._sent.get(g) != score.digest:
+            self.mismatched_verdicts += 1
+            log.warning("guard: a score of step %d names other bytes than those published "
+                        "(%d such): ignored", g, self.mismatched_verdicts)
+            return
+        del self._sent[g]
+        self.scores[g] = score
 
     def _reports_on_this_session(self, report: ErrorReport) -> bool:
         """A report names this session; or it names none (input it could not read, a lost
@@ -335,6 +411,7 @@ class Guard:
                 # Given up: these steps' scores, now or when late, are of no use any more.
                 for g in global_steps:
                     self.scores.pop(g, None)
+                    self._sent.pop(g, None)
                 self._given_up = max(self._given_up, *global_steps)
                 return None
             self._take(_POLL_S)
@@ -451,6 +528,7 @@ class MonitoredEnv(gym.Wrapper):
         self.guard.open()
         self._obs: list[float] = []
         self._alarmed = False
+        self._spaces = Spaces.model_validate(describe_spaces(env))
 
     def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
@@ -460,7 +538,8 @@ class MonitoredEnv(gym.Wrapper):
         self._alarmed = False
         if self.reconstructor is not None:
             self.reconstructor.reset(self._obs)
-        info["rlguard"] = {"episode": self.guard.start_episode(self._obs, self._domain)}
+        info["rlguard"] = {"episode": self.guard.start_episode(self._obs, self._domain,
+                                                                  self._spaces)}
         return obs, info
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
@@ -519,38 +598,46 @@ class MonitoredVectorEnv(gym.vector.VectorWrapper):
     An alarm under `on_alarm="truncate"` resets that sub-env only, at once (its `truncated` is
     True and its observation is the new episode's first); "raise" and "warn" and a lost
     monitor behave as in `MonitoredEnv`, a lost monitor under `on_monitor_loss="halt"`
-    resetting every sub-env that had a row.
+    resetting every sub-env that had a row. Under "recover" each lane has its own
+    reconstruction: a flagged row's sub-env is given the estimate (and resets where it is not
+    safe), the others their observations.
     """
 
     def __init__(self, env: gym.vector.VectorEnv, *, run_id: str | None = None,
-                 connect: list[str] | None = None, on_alarm: OnAlarm = "truncate",
+                 connect: list[str] | None = None, on_alarm: OnAlarm | None = None,
                  gate: bool = True, partition: str | Path | None = None,
-                 guard: Guard | None = None, **options: Any) -> None:
+                 guard: Guard | None = None, budget: PerturbationBudget | None = None,
+                 **options: Any) -> None:
         super().__init__(env)
         mode = env.metadata.get("autoreset_mode", gym.vector.AutoresetMode.NEXT_STEP)
         if mode != gym.vector.AutoresetMode.NEXT_STEP:
             msg = f"MonitoredVectorEnv needs autoreset mode next-step, the env has {mode}"
             raise GuardError(msg)
-        if on_alarm not in ("truncate", "raise", "warn"):
-            msg = f"on_alarm must be truncate, raise or warn, got {on_alarm!r}"
-            raise GuardError(msg)
         if partition is not None:
             check_partition_spaces(partition, _SingleSpaces(env))
-        self.on_alarm = on_alarm
         self.gate = gate
+        self._domain = _vector_domain(env)
         self._owns_guard = guard is None  # a guard the caller gave stays the caller's to close
         self.guard = guard or Guard(run_id=run_id, connect=connect, **options)
+        self.on_alarm: OnAlarm = on_alarm or self.guard.settings.on_alarm
+        _check_on_alarm(self.on_alarm, gate, partition, env.single_observation_space)
+        first, self._partition_id = _recoverer(self.on_alarm, partition, budget, self._domain)
+        #: One reconstruction per lane (under `recover`).
+        self.reconstructors = ([] if first is None else
+                               [first, *(first.fresh() for _ in range(env.num_envs - 1))])
         self.guard.open()
         self._obs: list[list[float]] = []
         self._restart = np.zeros(env.num_envs, dtype=bool)
         self._alarmed = np.zeros(env.num_envs, dtype=bool)
-        self._domain = _vector_domain(env)
+        self._spaces = Spaces.model_validate(describe_spaces(_SingleSpaces(env)))
 
     def _flat(self, observations: Any, i: int) -> list[float]:
         return flat_observation(self.env.single_observation_space, observations[i]).tolist()
 
     def _start(self, lanes: list[int]) -> None:
-        self.guard.start_lanes({i: self._obs[i] for i in lanes}, self._domain)
+        for i in lanes if self.reconstructors else ():
+            self.reconstructors[i].reset(self._obs[i])
+        self.guard.start_lanes({i: self._obs[i] for i in lanes}, self._domain, self._spaces)
         self._restart[lanes] = False
         self._alarmed[lanes] = False
 
@@ -587,33 +674,51 @@ class MonitoredVectorEnv(gym.vector.VectorWrapper):
             lost, scores = got is None, got or []
         else:
             scores = self.guard.poll()
-        halt = lost and self.guard.monitor_loss_halts(global_steps[0])
-        row_of = dict(zip(lanes, global_steps, strict=True))
-        reports: list[dict[str, Any]] = []
-        to_reset: list[int] = []
-        for i in range(self.num_envs):
-            report: dict[str, Any] = {"episode": self.guard.lane_episode[i],
-                                      "monitor_lost": False, "alarm": False}
-            reports.append(report)
-            if i not in row_of:
+        ending = np.logical_or(terminated, truncated)
+        reports, to_reset = judge_lanes(self.guard, lanes, global_steps, scores, lost, ending,
+                                        self._alarmed, self.on_alarm)
+        estimates: dict[int, RecoveryStep] = {}  # lanes given a reconstruction
+        for i, global_step in zip(lanes, global_steps, strict=True) if self.reconstructors \
+                else ():
+            rec = self._recover(i, [sc for sc in scores if sc.lane == i],
+                                action_value(space, actions[i]), s_next[i], global_step)
+            if rec is None:
                 continue
-            lane_scores = [sc for sc in scores if sc.lane == i]
-            found, alarm = _report(lane_scores, self.guard.lane_episode[i], row_of[i], lost)
-            report.update(found)
-            ending = bool(terminated[i] or truncated[i])
-            if halt and not ending:
-                to_reset.append(i)
-            if alarm is not None and not self._alarmed[i]:
-                self._alarmed[i] = True
-                if _alarm_truncates(self.on_alarm, alarm) and not ending:
-                    to_reset.append(i)
+            reports[i]["recovery"] = _recovery_report(rec)
+            if rec.safe:
+                estimates[i] = rec
+            elif not ending[i]:
+                to_reset = sorted({*to_reset, i})
         self._restart = np.logical_or(terminated, truncated)
         if to_reset:
-            to_reset = sorted(set(to_reset))
             obs = self._restart_now(to_reset)
             truncated[to_reset] = True
+        kept = {i: rec for i, rec in estimates.items() if i not in to_reset}
+        if kept:
+            obs = np.array(obs, copy=True)
+            space_one = self.env.single_observation_space
+            for i, rec in kept.items():
+                obs[i] = _acted_observation(space_one, rec)
         infos["rlguard"] = reports
         return obs, rewards, terminated, truncated, infos
+
+    def _recover(self, lane: int, scores: list[Score], action: int | list[float],
+                 s_next: list[float], global_step: int) -> RecoveryStep | None:
+        """Lane `lane`'s reconstruction step; the `RecoveryStep` when it is not the
+        observation (published as a `Recovery`), else None."""
+        if scores:
+            _check_scorer(scores[-1], self._partition_id)
+        rec = self.reconstructors[lane].step(action, s_next, any(sc.alarm for sc in scores))
+        if rec.source == "observed":
+            return None
+        self.guard.publish_recovery(recovery_message(
+            self.guard.settings.run_id, rec, np.asarray(s_next),
+            episode=self.guard.lane_episode[lane], step_index=self.guard.lane_step[lane] - 1,
+            global_step=global_step, lane=lane, session=self.guard.session))
+        if not rec.safe:
+            log.warning("guard: lane %d's reconstruction is not safe at step %d (spread %.3g):"
+                        " resetting it", lane, global_step, rec.spread)
+        return rec
 
     def _restart_now(self, lanes: list[int]) -> Any:
         """Reset these sub-envs now; their next episodes start on this step."""

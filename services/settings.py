@@ -265,6 +265,13 @@ class ProxyNodeSettings(_NodeSettings):
     #: Episodes before this index are relayed clean; from it on the attack is active.
     attack_from_episode: Annotated[int, Field(ge=0)] = 0
     victim_checkpoint: Path | None = None
+    #: Adaptive (evasive-*) attacks only: the budget in clean std, the stealth margin (statistic
+    #: <= kappa x threshold), the partition and detector they evade (None: the shipped
+    #: `<domain>.npz` and its deployed detector). Checked when the attack is built.
+    attack_epsilon: Annotated[float, Field(gt=0, le=5)] = 0.1
+    attack_kappa: Annotated[float, Field(gt=0, le=1)] = 0.9
+    attack_partition: Path | None = None
+    attack_detector: DetectorName = None
 
 
 class VictimNodeSettings(_MeasuredNodeSettings):
@@ -289,6 +296,11 @@ class VictimNodeSettings(_MeasuredNodeSettings):
     on_alarm: Literal["halt", "recover", "continue"] = "halt"
     #: The monitor's partition file, whose forward model reconstructs (`on_alarm=recover`).
     partition: Path | None = None
+    #: Ungated (`gate_on_monitor` false): actions taken before their verdict, at most; the
+    #: next one waits for a verdict (a frozen monitor costs at most this many).
+    max_unscored: Annotated[int, Field(ge=1, le=1024)] = 16
+    #: An alarm stamped longer ago than this (or before the node started) is stale: ignored.
+    alarm_max_age_s: PositiveSeconds = 5.0
     #: The partition whose verdicts are trusted; None: the first monitor seen alive pins it.
     expected_partition_id: Annotated[str, Field(pattern=r"^[0-9a-f]{12}$")] | None = None
 
@@ -311,8 +323,14 @@ class MonitorNodeSettings(_MeasuredNodeSettings):
     partition: Path
     #: Evidence restarts at every episode.
     detector: DetectorName = None
-    #: Runs whose detector state is kept at once (least recently active forgotten first).
+    #: Runs whose detector state is kept at once; a new run takes the place of one idle for
+    #: `run_idle_s` only, and is refused (reported) while all are active.
     max_runs: Annotated[int, Field(ge=1, le=1_000_000)] = 4096
+    #: Streams (lane, session) a run keeps at once, bounded as the runs are.
+    max_lanes: Annotated[int, Field(ge=1, le=65_536)] = 256
+    #: A run (or stream) without input for this long is idle: its publishers are released,
+    #: and a new one may take its place.
+    run_idle_s: PositiveSeconds = 60.0
     idle_timeout_s: PositiveSeconds = 3600.0
     #: Share the runs of the wildcard with the other sharing monitors alive (liveliness): each
     #: run is scored by one of them (rendezvous hashing on the run id), and moves when it dies.

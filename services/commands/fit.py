@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import itertools
 import sys
 import time
 from pathlib import Path
@@ -22,6 +23,12 @@ def candidate_rules(given: tuple[str, ...] | None, policy_independent: bool
     if given is not None:
         return given
     return POLICY_INDEPENDENT_RULES if policy_independent else DEFAULT_RULES
+
+
+#: Held-out episodes for the catch limits: enough for a 90% coverage to mean something, few
+#: enough that the bisection (~7 scorings of 15 rows an episode, per dimension and kind)
+#: stays a small part of the fit.
+CATCH_EPISODES = 200
 
 
 def _rules(text: str) -> tuple[str, ...]:
@@ -107,6 +114,10 @@ def register(subparsers: Any) -> None:
                    help="k-means iterations per restart")
     p.add_argument("--env-id", default=None, help="env id to record (default: the batch's domain)")
     p.add_argument("--out", required=True, type=Path, help="partition file to write (.npz)")
+    p.add_argument("--catch-episodes", type=int, default=CATCH_EPISODES, metavar="N",
+                   help="held-out episodes on which to measure the deployed detector's "
+                   "smallest caught offset and drift per state dimension (monitor.sensitivity;"
+                   f" default {CATCH_EPISODES}, 0: skip)")
     p.set_defaults(func=run)
 
 
@@ -123,6 +134,9 @@ def run(args: argparse.Namespace) -> int:
         if not 0.0 < args.target_rate < 1.0:
             msg = f"--target-rate must be in (0, 1), got {args.target_rate}"
             raise RlguardError(msg)
+        if args.catch_episodes < 0:
+            msg = f"--catch-episodes must be >= 0, got {args.catch_episodes}"
+            raise RlguardError(msg)
         if args.k < 1:
             msg = f"--k must be >= 1, got {args.k}"
             raise RlguardError(msg)
@@ -130,6 +144,7 @@ def run(args: argparse.Namespace) -> int:
         layout = TransitionLayout(batch.state_dim, include_reward=not args.no_reward,
                                   action_dim=batch.action_dim)
         X = layout.from_batch(batch)
+        _warn_if_repetitive(X, batch.episode)
         fit_mask, hold_mask = episode_masks(
             batch.episode, (1 - args.holdout_fraction, args.holdout_fraction), args.seed
         )
@@ -163,6 +178,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"rlguard fit: error: {exc}", file=sys.stderr)
         return 2
     _report(partition, args, layout, fit_mask, hold_mask, batch, seconds)
+    if args.catch_episodes:
+        _report_catch(partition, X[hold_mask], batch.episode[hold_mask], args.catch_episodes)
     return 0
 
 
@@ -175,6 +192,55 @@ def _episodes_needed(rate: float) -> int:
     while math.ceil((1.0 - rate) * (n + 1)) > n:
         n += 1
     return n
+
+
+def catch_rows(X: np.ndarray, episode: np.ndarray, n_episodes: int
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """The rows of the first `n_episodes` episodes (in stream order) of held-out clean data."""
+    first = np.unique(episode, return_index=True)[1]
+    keep = np.isin(episode, episode[np.sort(first)[:n_episodes]])
+    return X[keep], episode[keep]
+
+
+def _report_catch(partition: Any, X: np.ndarray, episode: np.ndarray, n_episodes: int) -> None:
+    """What the deployed detector misses: the smallest persistent offset and drift per state
+    dimension it catches within 10 steps, in clean-std units, on held-out clean episodes (the
+    attack budget an undetected detector-aware attacker has; docs/attacks.md)."""
+    from monitor.detector import Detector
+    from monitor.errors import MonitorError
+    from monitor.sensitivity import CATCH_GRID, catch_limits
+
+    if partition.deployed is None:
+        return
+    rows, ep = catch_rows(X, episode, n_episodes)
+    t0 = time.perf_counter()
+    try:
+        limits = catch_limits(Detector(partition), rows, ep)
+    except MonitorError as exc:
+        print(f"  catch limits not measured: {exc}")
+        return
+    print("\n".join("  " + line for line in limits.lines())
+          + f"\n  ({time.perf_counter() - t0:.1f} s; never: not caught even at "
+          f"{CATCH_GRID[-1]:g} clean std; sigma: the held-out rows' s' std)")
+
+
+#: Below this share of distinct rows the clean data is one trace replayed (a deterministic
+#: agent in a deterministic env): any deviation, sensor noise included, looks like an attack.
+_MIN_DISTINCT_SHARE = 0.5
+
+
+def _warn_if_repetitive(X: np.ndarray, episode: np.ndarray) -> None:
+    n_distinct = len(np.unique(X, axis=0))
+    if n_distinct >= _MIN_DISTINCT_SHARE * len(X):
+        return
+    ids, starts = np.unique(episode, return_index=True)
+    bounds = [*np.sort(starts).tolist(), len(X)]
+    traces = {X[a:b].tobytes() for a, b in itertools.pairwise(bounds)}
+    print(f"rlguard fit: warning: only {n_distinct} of {len(X)} clean transitions are distinct"
+          f" ({len(traces)} distinct episodes of {len(ids)}): the partition will flag any"
+          " deviation from them, the smallest sensor noise included. Collect the deployment's"
+          " expected sensor noise (rlguard collect --obs-noise SIGMA) or varied starts.",
+          file=sys.stderr, flush=True)
 
 
 def _load(

@@ -108,8 +108,9 @@ def bus_overrides(args: argparse.Namespace) -> dict[str, Any]:
 #: CLI flag dest -> settings field, per node (flags left out fall back to env, file, defaults).
 _FIELDS: dict[str, tuple[str, ...]] = {
     "env": ("domain", "episodes", "seed", "await_nodes", "await_timeout_s", "action_timeout_s"),
-    "proxy": ("domain", "attack", "seed", "attack_from_episode", "victim_checkpoint"),
-    "victim": ("domain", "checkpoint", "gate_on_monitor", "monitor_timeout_s",
+    "proxy": ("domain", "attack", "seed", "attack_from_episode", "victim_checkpoint",
+              "attack_epsilon", "attack_kappa", "attack_partition", "attack_detector"),
+    "victim": ("domain", "checkpoint", "gate_on_monitor", "max_unscored", "monitor_timeout_s",
                "on_monitor_timeout", "on_monitor_loss", "expected_partition_id", "on_alarm",
                "partition", "metrics_port", "metrics_address"),
     "monitor": ("partition", "detector", "max_runs", "metrics_port", "metrics_address"),
@@ -145,7 +146,8 @@ def register(subparsers: Any) -> None:
     p = ProxyNodeSettings
     proxy.add_argument("--domain", help=f"domain name {default_help(p, 'domain')}")
     proxy.add_argument("--attack", help="none, uniform, strategic, qvalue, mo-0.2, mo-0.7, fgsm,"
-                       f" pgd {default_help(p, 'attack')}")
+                       f" pgd, evasive-greedy, evasive-offset, evasive-drift "
+                       f"{default_help(p, 'attack')}")
     proxy.add_argument("--seed", type=int, help=f"attack seed {default_help(p, 'seed')}")
     proxy.add_argument("--attack-from-episode", type=int,
                        help="relay clean before this episode (attack_on/attack_off controls"
@@ -153,6 +155,14 @@ def register(subparsers: Any) -> None:
                        + default_help(p, "attack_from_episode"))
     proxy.add_argument("--victim-checkpoint", type=Path,
                        help=f"the victim the attack targets {default_help(p, 'victim_checkpoint')}")
+    proxy.add_argument("--attack-epsilon", type=float, help="evasive-*: budget in clean std "
+                       + default_help(p, "attack_epsilon"))
+    proxy.add_argument("--attack-kappa", type=float, help="evasive-*: keep the statistic <= "
+                       f"kappa x threshold {default_help(p, 'attack_kappa')}")
+    proxy.add_argument("--attack-partition", type=Path, help="evasive-*: the partition evaded "
+                       "(default: the shipped <domain>.npz)")
+    proxy.add_argument("--attack-detector", help="evasive-*: the detector evaded (default: the "
+                       "partition's deployed one)")
 
     victim = kinds.add_parser("victim", help="the trained agent", **suppress)
     v = VictimNodeSettings
@@ -160,7 +170,11 @@ def register(subparsers: Any) -> None:
     victim.add_argument("--checkpoint", type=Path,
                         help=f"victim checkpoint {default_help(v, 'checkpoint')}")
     victim.add_argument("--no-gate", dest="gate_on_monitor", action="store_false",
-                        help="act without waiting for the monitor's score of each step")
+                        help="act without waiting for the monitor's score of each step (at"
+                        " most --max-unscored actions ahead of their verdicts)")
+    victim.add_argument("--max-unscored", type=int,
+                        help="with --no-gate: actions taken before their verdict, at most; the"
+                        " next waits " + default_help(v, "max_unscored"))
     victim.add_argument("--monitor-timeout", type=float, dest="monitor_timeout_s",
                         help=f"seconds to wait for a score {default_help(v, 'monitor_timeout_s')}")
     victim.add_argument("--on-monitor-timeout", choices=["halt", "act"],
