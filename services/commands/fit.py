@@ -25,6 +25,12 @@ def candidate_rules(given: tuple[str, ...] | None, policy_independent: bool
     return POLICY_INDEPENDENT_RULES if policy_independent else DEFAULT_RULES
 
 
+#: Held-out episodes for the catch limits: enough for a 90% coverage to mean something, few
+#: enough that the bisection (~7 scorings of 15 rows an episode, per dimension and kind)
+#: stays a small part of the fit.
+CATCH_EPISODES = 200
+
+
 def _rules(text: str) -> tuple[str, ...]:
     from monitor.errors import MonitorError
     from monitor.rules import make_rule
@@ -98,6 +104,9 @@ def register(subparsers: Any) -> None:
                         "the thresholds in turn when the deployed rule is chosen")
     p.add_argument("--deploy", type=detector_name, default=None,
                    help="deploy this detector instead of choosing one on synthetic perturbations")
+    p.add_argument("--strict", action="store_true",
+                   help="refuse (exit 2, no file written) when the deployed detector's threshold "
+                        "episodes cannot resolve the target rate; without it, a loud warning")
     p.add_argument("--no-reward", action="store_true", help="leave the reward column out")
     p.add_argument("--scaling", choices=("raw", "standard"), default=defaults.scaling)
     p.add_argument("--n-init", type=int, default=defaults.n_init, help="k-means restarts")
@@ -105,6 +114,10 @@ def register(subparsers: Any) -> None:
                    help="k-means iterations per restart")
     p.add_argument("--env-id", default=None, help="env id to record (default: the batch's domain)")
     p.add_argument("--out", required=True, type=Path, help="partition file to write (.npz)")
+    p.add_argument("--catch-episodes", type=int, default=CATCH_EPISODES, metavar="N",
+                   help="held-out episodes on which to measure the deployed detector's "
+                   "smallest caught offset and drift per state dimension (monitor.sensitivity;"
+                   f" default {CATCH_EPISODES}, 0: skip)")
     p.set_defaults(func=run)
 
 
@@ -120,6 +133,9 @@ def run(args: argparse.Namespace) -> int:
             raise RlguardError(msg)
         if not 0.0 < args.target_rate < 1.0:
             msg = f"--target-rate must be in (0, 1), got {args.target_rate}"
+            raise RlguardError(msg)
+        if args.catch_episodes < 0:
+            msg = f"--catch-episodes must be >= 0, got {args.catch_episodes}"
             raise RlguardError(msg)
         if args.k < 1:
             msg = f"--k must be >= 1, got {args.k}"
@@ -151,12 +167,61 @@ def run(args: argparse.Namespace) -> int:
             groups=behaviour[hold_mask] if args.policy_independent else None,
         )
         seconds = time.perf_counter() - t0
+        deployed = partition.calibrated(partition.deployed)
+        if args.strict and deployed is not None and not deployed.resolved:
+            msg = (f"{deployed.episodes} threshold episodes cannot resolve the target rate "
+                   f"{args.target_rate:g} (needs at least {_episodes_needed(args.target_rate)}): "
+                   "collect more clean episodes or raise --holdout-fraction; nothing written")
+            raise RlguardError(msg)
         partition.save(args.out)
     except RlguardError as exc:
         print(f"rlguard fit: error: {exc}", file=sys.stderr)
         return 2
     _report(partition, args, layout, fit_mask, hold_mask, batch, seconds)
+    if args.catch_episodes:
+        _report_catch(partition, X[hold_mask], batch.episode[hold_mask], args.catch_episodes)
     return 0
+
+
+def _episodes_needed(rate: float) -> int:
+    """Clean threshold episodes n for which an order statistic resolves `rate`:
+    ceil((1 - rate)(n + 1)) <= n."""
+    import math
+
+    n = 1
+    while math.ceil((1.0 - rate) * (n + 1)) > n:
+        n += 1
+    return n
+
+
+def catch_rows(X: np.ndarray, episode: np.ndarray, n_episodes: int
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """The rows of the first `n_episodes` episodes (in stream order) of held-out clean data."""
+    first = np.unique(episode, return_index=True)[1]
+    keep = np.isin(episode, episode[np.sort(first)[:n_episodes]])
+    return X[keep], episode[keep]
+
+
+def _report_catch(partition: Any, X: np.ndarray, episode: np.ndarray, n_episodes: int) -> None:
+    """What the deployed detector misses: the smallest persistent offset and drift per state
+    dimension it catches within 10 steps, in clean-std units, on held-out clean episodes (the
+    attack budget an undetected detector-aware attacker has; docs/attacks.md)."""
+    from monitor.detector import Detector
+    from monitor.errors import MonitorError
+    from monitor.sensitivity import CATCH_GRID, catch_limits
+
+    if partition.deployed is None:
+        return
+    rows, ep = catch_rows(X, episode, n_episodes)
+    t0 = time.perf_counter()
+    try:
+        limits = catch_limits(Detector(partition), rows, ep)
+    except MonitorError as exc:
+        print(f"  catch limits not measured: {exc}")
+        return
+    print("\n".join("  " + line for line in limits.lines())
+          + f"\n  ({time.perf_counter() - t0:.1f} s; never: not caught even at "
+          f"{CATCH_GRID[-1]:g} clean std; sigma: the held-out rows' s' std)")
 
 
 #: Below this share of distinct rows the clean data is one trace replayed (a deterministic
@@ -211,16 +276,18 @@ def _report(partition: Any, args: argparse.Namespace, layout: Any, fit_mask: Any
     capped = " (capped: k exceeds the distinct rows)" if st.capped else ""
     print(f"  k requested {st.k_requested}, used {st.k_used}{capped}; inertia {st.inertia:.4g}")
     sel = partition.selection
+    chose = (f", {sel['selection_episodes']} others to choose the deployed detector"
+             if sel.get("disjoint") else "")
     print(f"  held out {len(np.unique(batch.episode[hold_mask]))} episodes: "
           f"{sel.get('reference_episodes', '-')} for the scores' references, "
           f"{sel.get('threshold_episodes', '-')} for thresholds at {args.target_rate:g} false "
-          "halts per episode")
+          f"halts per episode{chose}")
     cands = sel.get("candidates", {})
     by_behaviour = any("behaviour_false_halt_rates" in r for r in cands.values())
     extra = f" {'halvings':>8} {'leave-1-out mean':>16} {'max':>6}  per behaviour" if (
         by_behaviour) else ""
-    print(f"  {'detector':28} {'threshold':>10} {'resolved':>8} {'synthetic det':>13} "
-          f"{'delay':>6}{extra}")
+    print(f"  {'detector':28} {'threshold':>10} {'resolved':>8} {'halted':>7} {'bound95':>7} "
+          f"{'synthetic det':>13} {'delay':>6}{extra}")
     for cal in partition.detectors:
         row = cands.get(cal.name, {})
         det = row.get("mean_detection")
@@ -232,8 +299,32 @@ def _report(partition: Any, args: argparse.Namespace, layout: Any, fit_mask: Any
             rates = (f" {row['cv_false_halt_rate']:8.4f} {row['behaviour_false_halt_mean']:16.4f}"
                      f" {row['behaviour_false_halt_max']:6.3f}  {per}")
         print(f"  {cal.name:28} {cal.threshold:10.4g} {cal.resolved!s:>8} "
+              f"{cal.halted:>3}/{cal.episodes:<3} {cal.rate_bound:7.4f} "
               f"{'-' if det is None else f'{det:.3f}':>13} "
               f"{'-' if delay is None else f'{delay:.1f}':>6}{rates}{mark}")
-    if not all(c.resolved for c in partition.detectors):
-        print("  note: too few held-out episodes to resolve the target rate; unresolved "
-              "thresholds come from a tail model of the clean maxima, at least the largest")
+    _report_rate(partition, args.target_rate)
+
+
+def _report_rate(partition: Any, target: float) -> None:
+    """The deployed detector's promise: target, threshold episodes, resolved, 95% bound; a loud
+    warning on stderr when the data cannot support the target."""
+    cal = partition.calibrated(partition.deployed)
+    if cal is None:
+        return
+    print(f"  deployed {cal.name}: calibrated for {target:g} false halts per clean episode on "
+          f"{cal.episodes} threshold episodes (resolved {cal.resolved}; {cal.halted} halted); "
+          f"rate <= {cal.rate_bound:.4f} at 95% confidence")
+    if not partition.selection.get("disjoint", True):
+        print("  note: the deployed detector was given (--deploy) or too few episodes to split; "
+              "its threshold episodes made no choice")
+    needed = _episodes_needed(target)
+    if not cal.resolved:
+        print(f"rlguard fit: WARNING: {cal.episodes} threshold episodes cannot resolve the target "
+              f"{target:g} (needs at least {needed}): the threshold comes from a tail model of the "
+              f"clean maxima, and the data support only a rate <= {cal.rate_bound:.4f} (95%); "
+              "collect more clean episodes or raise --holdout-fraction (--strict refuses)",
+              file=sys.stderr)
+    elif cal.rate_bound > 3 * target:
+        print(f"rlguard fit: WARNING: the deployed rate is bounded only by {cal.rate_bound:.4f} "
+              f"at 95% confidence ({cal.episodes} threshold episodes), over 3x the target "
+              f"{target:g}; more clean episodes tighten it", file=sys.stderr)
