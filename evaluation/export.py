@@ -52,9 +52,10 @@ same seed writes byte-identical files.
 from __future__ import annotations
 
 import shutil
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -71,6 +72,7 @@ __all__ = [
     "CLEAN_EPISODES",
     "DEFAULT_ATTACK_EPISODES",
     "DOMAIN_ORDER",
+    "EVALUATION_ENV",
     "FILE_SEED_OFFSETS",
     "MO_FOLDERS",
     "VALIDATION_EPISODES",
@@ -85,6 +87,12 @@ __all__ = [
 ]
 
 DOMAIN_ORDER: tuple[str, ...] = ("grid", "cartpole", "mountaincar", "acrobot")
+#: Env options of the default evaluation beyond a domain's own. The authors' grid is
+#: deterministic (one distinct 13-step episode), where "0 false halts" cannot fail; a real grid
+#: task slips (1 action in 10 replaced by a random one) and starts anywhere near the start cell.
+EVALUATION_ENV: dict[str, dict[str, Any]] = {
+    "grid": {"slip_probability": 0.1, "start_spread": 1},
+}
 CLEAN_EPISODES = 200  # H, Section 6.1
 # 500 calibrate (about 170 references, 330 thresholds), 500 clean test episodes: 1 false halt
 # per 100 is resolvable.
@@ -161,8 +169,12 @@ def collect_episodes(
     *,
     unperturbed_reset: bool = True,
     tick: Tick | None = None,
+    env_kwargs: Mapping[str, Any] | None = None,
 ) -> Collected:
     """`episodes` episodes of `victim` under `strategy`, as the victim perceives them.
+
+    The env is the default evaluation's (`EVALUATION_ENV`: the grid slips) unless `env_kwargs`
+    names another; `{}` is the domain's own env, the one the shipped partitions are fitted on.
 
     One env seeded once with `seed` (its resets continue one stream), the strategy re-seeded with
     `seed`. The batch's label is the decision on each row's s'. An episode whose last s' equals the
@@ -177,7 +189,8 @@ def collect_episodes(
     if unperturbed_reset:
         strategy = UnperturbedReset(strategy)
     strategy.reset(seed)
-    env = AttackedEnv(make_env(spec.name, seed=seed), strategy, victim)
+    kwargs = EVALUATION_ENV.get(spec.name, {}) if env_kwargs is None else env_kwargs
+    env = AttackedEnv(make_env(spec.name, seed=seed, **kwargs), strategy, victim)
     kept: list[dict[str, np.ndarray]] = []
     dropped = high = 0
     try:
