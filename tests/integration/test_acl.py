@@ -16,12 +16,13 @@ from pathlib import Path
 
 import pytest
 
-from protocol import EpisodeEnd, ErrorReport, Keys, Score, decode
+from protocol import Alarm, EpisodeEnd, ErrorReport, Keys, Score, decode, encode
 from services import security
-from services.bus import Bus
+from services.bus import Bus, BusError
 from services.commands.acl import make_deployment
 from services.demo import free_port
 from services.settings import (
+    BusSettings,
     EnvNodeSettings,
     MonitorNodeSettings,
     ProxyNodeSettings,
@@ -89,3 +90,51 @@ def test_a_whole_run_works_under_its_per_run_identities(deployment: tuple[Hub, P
     assert end.outcome in ("terminated", "truncated")
     assert sorted(m.global_step for m in seen if isinstance(m, Score)) == list(range(end.steps))
     assert not [m for m in seen if isinstance(m, ErrorReport)]
+
+
+def test_under_mtls_the_identity_is_the_password_and_the_certificate_together(
+        tmp_path: Path) -> None:
+    """`rlguard acl --tls`: a subject matches only the user name and the certificate CN of
+    the same identity, so the proxy's certificate with the monitor's password is no monitor."""
+    folder = tmp_path / "deploy"
+    make_deployment(folder, ["run-a"], tls=True, hosts=["127.0.0.1"])
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    router_dir = folder / "router"
+    router = security.deployment_router(folder, endpoint).model_copy(update={
+        "tls_root_ca": router_dir / "ca.pem", "tls_certificate": router_dir / "router.pem",
+        "tls_private_key": router_dir / "router.key"})
+
+    def who(user: str, cert_of: str) -> BusSettings:
+        return BusSettings(profile="secure", connect=[endpoint], username=user,
+                           password_file=folder / user / "password",
+                           tls_root_ca=folder / cert_of / "ca.pem",
+                           tls_certificate=folder / cert_of / f"{cert_of}.pem",
+                           tls_private_key=folder / cert_of / f"{cert_of}.key",
+                           connect_timeout_s=5)
+
+    keys = Keys("run-a")
+    with Bus(router), Bus(who("observer", "observer")) as rx:
+        rx.subscribe(keys.alarm, "alarm")
+        time.sleep(0.3)
+        sent = []
+        for user, cert_of in (("monitor", "run-a.proxy"), ("monitor", "monitor")):
+            try:
+                bus = Bus(who(user, cert_of))
+            except BusError:
+                continue  # turned away at the door: not delivered either
+            with bus:
+                payload = encode(Alarm(run_id="run-a", episode=0, step=0, global_step=0,
+                                       distance=9.0, threshold=1.0, rule="calibrated",
+                                       partition_id="0123456789ab", session=cert_of))
+                sent.append((cert_of, payload))
+                time.sleep(0.3)
+                bus.publish_raw(keys.alarm, payload)
+                time.sleep(1.0)
+        got = set()
+        while True:
+            try:
+                got.add(rx.inbox.get(timeout=0.2).payload)
+            except queue.Empty:
+                break
+    delivered = {cert_of for cert_of, payload in sent if payload in got}
+    assert delivered == {"monitor"}
