@@ -103,6 +103,9 @@ class Noisy:
     hold: float = 1.0
 
 
+# Dropped below the pools' return bar (tests/unit/test_agent_pool.py): cartpole DQN-32x32 s5
+# (return 37 after 50k steps, 42 after 100k) and mountaincar linear-lead at epsilon 0.3 with
+# holds of 5 (-192 < -190); every pool keeps >= 4 agents of >= 2 kinds.
 LEARNED: tuple[Learned, ...] = (
     Learned("cartpole-ppo-zoo-s1", "cartpole", "validation", "PPO", 1, 100_000,
             dict(n_steps=32, batch_size=256, gae_lambda=0.8, gamma=0.98, n_epochs=20,
@@ -111,10 +114,9 @@ LEARNED: tuple[Learned, ...] = (
             _ZOO_DQN_CARTPOLE, net_arch=(256, 256)),
     Learned("cartpole-a2c-s3", "cartpole", "test", "A2C", 3, 100_000, {}, n_envs=8),
     Learned("cartpole-ppo-default-s4", "cartpole", "test", "PPO", 4, 100_000, {}),
-    Learned("cartpole-dqn-32x32-s5", "cartpole", "test", "DQN", 5, 50_000,
-            {**_ZOO_DQN_CARTPOLE, "learning_rate": 1e-3}, net_arch=(32, 32)),
-    Learned("mountaincar-dqn-zoo-s1", "mountaincar", "validation", "DQN", 1, 120_000,
-            _ZOO_DQN_MOUNTAINCAR, net_arch=(256, 256)),
+    # 120k steps never reached the flag (return -200); 200k
+    Learned("mountaincar-dqn-zoo-s1", "mountaincar", "validation", "DQN", 1, 200_000,
+            _ZOO_DQN_MOUNTAINCAR, net_arch=(128, 128)),
     Learned("mountaincar-dqn-64x64-s2", "mountaincar", "test", "DQN", 2, 120_000,
             _ZOO_DQN_MOUNTAINCAR, net_arch=(64, 64)),
     Learned("acrobot-dqn-zoo-s1", "acrobot", "validation", "DQN", 1, 100_000,
@@ -125,7 +127,8 @@ LEARNED: tuple[Learned, ...] = (
             _ZOO_DQN_ACROBOT, net_arch=(64, 64)),
     Learned("grid-ppo-s1", "grid", "validation", "PPO", 1, 30_000,
             dict(n_steps=256, ent_coef=0.01), n_envs=4),
-    Learned("grid-dqn-s2", "grid", "test", "DQN", 2, 30_000,
+    # 30k steps never reached the goal (return 0); 80k
+    Learned("grid-dqn-s2", "grid", "test", "DQN", 2, 80_000,
             dict(learning_starts=1000, exploration_fraction=0.3, target_update_interval=500,
                  train_freq=4), net_arch=(64, 64)),
 )
@@ -182,8 +185,6 @@ NOISY: tuple[Noisy, ...] = (
           "mountaincar-dqn-zoo-s1", 0.1),
     Noisy("mountaincar-dqn-64x64-s2-eps0.1", "mountaincar", "test",
           "mountaincar-dqn-64x64-s2", 0.1),
-    Noisy("mountaincar-linear-lead-eps0.3-hold5", "mountaincar", "test",
-          "mountaincar-linear-lead", 0.3, 5.0),
     Noisy("acrobot-linear-w2-eps0.2", "acrobot", "validation", "acrobot-linear-w2", 0.2),
     Noisy("acrobot-dqn-zoo-s1-eps0.1", "acrobot", "validation", "acrobot-dqn-zoo-s1", 0.1),
     Noisy("acrobot-ppo-s2-eps0.1", "acrobot", "test", "acrobot-ppo-s2", 0.1),
@@ -217,13 +218,20 @@ class _Preferences(nn.Module):
         return self.head(self.body(obs.flatten(1)))
 
 
-def _export_sb3(model: Any, algorithm: str) -> torch.jit.ScriptModule:
+def _script(module: nn.Module, width: int) -> torch.jit.ScriptModule:
+    """TorchScript by tracing: it reads no source file (scripting does, and a file edited
+    during a long run then fails to compile)."""
+    with torch.no_grad():
+        return torch.jit.trace(module.eval(), torch.zeros(2, width))
+
+
+def _export_sb3(model: Any, algorithm: str, width: int) -> torch.jit.ScriptModule:
     policy = model.policy.to("cpu").eval()
     if algorithm == "DQN":
         module = _Preferences(nn.Identity(), policy.q_net.q_net)
     else:
         module = _Preferences(policy.mlp_extractor.policy_net, policy.action_net)
-    return torch.jit.script(module.eval())
+    return _script(module, width)
 
 
 def _check_export(model: Any, module: torch.jit.ScriptModule, domain: str) -> float:
@@ -259,7 +267,7 @@ def train(agent: Learned, out: Path) -> dict[str, Any]:
                  policy_kwargs=policy_kwargs, **kwargs)
     model.learn(total_timesteps=agent.timesteps, progress_bar=False)
     seconds = time.perf_counter() - t0
-    module = _export_sb3(model, agent.algorithm)
+    module = _export_sb3(model, agent.algorithm, get_domain(agent.domain).state_dim)
     agreement = _check_export(model, module, agent.domain)
     if agreement < 1.0:
         sys.exit(f"agent_pool: {agent.name}: the export takes SB3's action on only "
@@ -285,7 +293,7 @@ def write_linear(agent: Linear, out: Path) -> dict[str, Any]:
     module = _LinearPreferences(torch.tensor(agent.weights, dtype=torch.float32),
                                 torch.tensor(agent.bias, dtype=torch.float32))
     out.parent.mkdir(parents=True, exist_ok=True)
-    torch.jit.script(module.eval()).save(str(out))
+    _script(module, get_domain(agent.domain).state_dim).save(str(out))
     return {"library": "rlguard (hand-written)", "algorithm": "linear controller",
             "description": agent.description, "weights": [list(w) for w in agent.weights],
             "bias": list(agent.bias)}

@@ -16,6 +16,7 @@ from functools import partial
 from typing import Any
 
 from evaluation.figures import Column, Figure, Record, Table, as_records
+from evaluation.pool_transfer import DEFAULT_POOL_ATTACKS, pool_tables
 from evaluation.report import AUC_TABLE, DETECTION_TABLE, summary_records
 from evaluation.transfer import attack_cell, false_halts_cell, transfer_table
 from simulators.attacks.evaluate import drop_cell, steps_cell
@@ -87,15 +88,6 @@ register(Figure(
 ))
 
 register(Figure(
-    name="transfer-stq",
-    command=("rlguard", "transfer", "--attacks", "strategic", "qvalue", "--json", "{out}"),
-    minutes=12,
-    doc="docs/transfer.md: the same pairs under the strategic and Q-value attacks",
-    fields=("domain", "partition", "victim", "detector", "false_halts_per_100", "attacks"),
-    tables={"": transfer_table(("strategic", "qvalue"))},
-))
-
-register(Figure(
     name="paper-data",
     command=("rlguard", "paper-data", "../shared/paper-data", "--json", "{out}",
              "--elbow-runs", "0"),
@@ -123,6 +115,18 @@ register(Figure(
         Column("steps/episode (grid: to goal, goal reached)", steps_cell),
     ))},
 ))
+
+for _domain, _minutes in (("grid", 3), ("cartpole", 20), ("mountaincar", 15), ("acrobot", 20)):
+    register(Figure(
+        name=f"pool-{_domain}",
+        command=("rlguard", "pool", "--partition", f"monitor/partitions/{_domain}.npz",
+                 "--partition", f"monitor/partitions/{_domain}-any.npz", "--json", "{out}",
+                 "--png", f"docs/img/pool_{_domain}.png"),
+        minutes=_minutes,
+        doc="docs/agent-pool.md: the shipped partitions beside the validation and test pools",
+        fields=("row", "domain", "partition", "pool", "false_halts", "clean_episodes", "attacks"),
+        tables=pool_tables(DEFAULT_POOL_ATTACKS),
+    ))
 
 
 def adaptive_rows(raw: Any) -> list[Record]:

@@ -71,9 +71,13 @@ def register(subparsers: Any) -> None:
             "perturbations of clean episodes."
         ),
     )
-    p.add_argument("--data", required=True, type=Path, action="append",
+    p.add_argument("--data", type=Path, action="append", default=[],
                    help="clean transitions: a batch (.npz) or a recording (.mcap); repeatable:"
                    " the batches are joined, episodes numbered on (e.g. a mixture of behaviours)")
+    p.add_argument("--minari", action="append", default=[], metavar="DATASET_ID",
+                   help="clean transitions from a local Minari dataset (its every episode; "
+                   "MINARI_DATASETS_PATH says where they live; needs rlguard[minari]); "
+                   "repeatable, joined after the --data batches")
     p.add_argument("--run-id", default=None, help="the run to fit on, if a recording has several")
     p.add_argument("--k", type=int, default=defaults.k, help=f"clusters (default {defaults.k})")
     p.add_argument("--seed", type=int, default=defaults.seed, help="k-means and split seed")
@@ -104,6 +108,9 @@ def register(subparsers: Any) -> None:
                         "the thresholds in turn when the deployed rule is chosen")
     p.add_argument("--deploy", type=detector_name, default=None,
                    help="deploy this detector instead of choosing one on synthetic perturbations")
+    p.add_argument("--strict", action="store_true",
+                   help="refuse (exit 2, no file written) when the deployed detector's threshold "
+                        "episodes cannot resolve the target rate; without it, a loud warning")
     p.add_argument("--no-reward", action="store_true", help="leave the reward column out")
     p.add_argument("--scaling", choices=("raw", "standard"), default=defaults.scaling)
     p.add_argument("--n-init", type=int, default=defaults.n_init, help="k-means restarts")
@@ -147,7 +154,9 @@ def run(args: argparse.Namespace) -> int:
         if args.k < 1:
             msg = f"--k must be >= 1, got {args.k}"
             raise RlguardError(msg)
-        batch, behaviour = _load(args.data, args.run_id)
+        if not args.data and not args.minari:
+            raise RlguardError("no clean data: give --data PATH or --minari DATASET_ID")
+        batch, behaviour = _load(args.data, args.run_id, args.minari)
         layout = TransitionLayout(batch.state_dim, include_reward=not args.no_reward,
                                   action_dim=batch.action_dim)
         X = layout.from_batch(batch)
@@ -163,7 +172,8 @@ def run(args: argparse.Namespace) -> int:
         t0 = time.perf_counter()
         # The env's spaces, when the batch knows them: a client checks its env against them.
         meta = {key: batch.meta[key] for key in (SPACES_KEY,) if key in batch.meta}
-        meta.update({"data": ", ".join(p.name for p in args.data),
+        meta.update({"data": ", ".join([*(p.name for p in args.data),
+                                         *(f"minari:{d}" for d in args.minari)]),
                      "episodes": int(batch.n_episodes), "policies": list(batch.policies),
                      "policy_specific": not args.policy_independent})
         partition = fit_monitor(
@@ -177,6 +187,12 @@ def run(args: argparse.Namespace) -> int:
             partition = _choose_minimax(partition, X[hold_mask], batch.episode[hold_mask],
                                         args.catch_episodes)
         seconds = time.perf_counter() - t0
+        deployed = partition.calibrated(partition.deployed)
+        if args.strict and deployed is not None and not deployed.resolved:
+            msg = (f"{deployed.episodes} threshold episodes cannot resolve the target rate "
+                   f"{args.target_rate:g} (needs at least {_episodes_needed(args.target_rate)}): "
+                   "collect more clean episodes or raise --holdout-fraction; nothing written")
+            raise RlguardError(msg)
         partition.save(args.out)
     except RlguardError as exc:
         print(f"rlguard fit: error: {exc}", file=sys.stderr)
@@ -209,6 +225,17 @@ def _choose_minimax(partition: Any, X: np.ndarray, episode: np.ndarray, n_episod
                               "the smallest largest uncaught persistent offset, then drift",
                  "minimax": {n: lim.to_dict() for n, lim in limits.items()}}
     return replace(partition, deployed=best, selection=selection)
+
+
+def _episodes_needed(rate: float) -> int:
+    """Clean threshold episodes n for which an order statistic resolves `rate`:
+    ceil((1 - rate)(n + 1)) <= n."""
+    import math
+
+    n = 1
+    while math.ceil((1.0 - rate) * (n + 1)) > n:
+        n += 1
+    return n
 
 
 def catch_rows(X: np.ndarray, episode: np.ndarray, n_episodes: int
@@ -261,15 +288,18 @@ def _warn_if_repetitive(X: np.ndarray, episode: np.ndarray) -> None:
 
 
 def _load(
-    paths: list[Path], run_id: str | None
+    paths: list[Path], run_id: str | None, minari_ids: list[str] | None = None
 ) -> tuple[TransitionBatch, np.ndarray]:
-    """The clean batches (or recordings) joined in order, episodes numbered on, and the index
-    of the batch each row comes from."""
+    """The clean batches (or recordings, then Minari datasets) joined in order, episodes
+    numbered on, and the index of the batch each row comes from."""
     from services.recording import load_batch
 
+    sources: list[tuple[Path | str, Any]] = [
+        (path, lambda path=path: load_batch(path, run_id)) for path in paths]
+    sources += [(f"minari:{d}", lambda d=d: _load_minari(d)) for d in minari_ids or ()]
     parts, first = [], 0
-    for path in paths:
-        part = load_batch(path, run_id)
+    for path, load in sources:
+        part = load()
         attacked = int(np.count_nonzero(part.label))
         if attacked:
             msg = f"{path}: {attacked} rows carry a nonzero label; fit needs clean episodes"
@@ -279,6 +309,14 @@ def _load(
     behaviour = np.concatenate([np.full(len(p.episode), i, dtype=np.int64)
                                 for i, p in enumerate(parts)])
     return (parts[0] if len(parts) == 1 else TransitionBatch.concatenate(parts)), behaviour
+
+
+def _load_minari(dataset_id: str) -> TransitionBatch:
+    try:
+        from services.integrations.minari import load_minari
+    except ImportError as exc:  # the optional extra is not installed
+        raise RlguardError(str(exc)) from exc
+    return load_minari(dataset_id)
 
 
 def _report(partition: Any, args: argparse.Namespace, layout: Any, fit_mask: Any,
@@ -293,16 +331,18 @@ def _report(partition: Any, args: argparse.Namespace, layout: Any, fit_mask: Any
     capped = " (capped: k exceeds the distinct rows)" if st.capped else ""
     print(f"  k requested {st.k_requested}, used {st.k_used}{capped}; inertia {st.inertia:.4g}")
     sel = partition.selection
+    chose = (f", {sel['selection_episodes']} others to choose the deployed detector"
+             if sel.get("disjoint") else "")
     print(f"  held out {len(np.unique(batch.episode[hold_mask]))} episodes: "
           f"{sel.get('reference_episodes', '-')} for the scores' references, "
           f"{sel.get('threshold_episodes', '-')} for thresholds at {args.target_rate:g} false "
-          "halts per episode")
+          f"halts per episode{chose}")
     cands = sel.get("candidates", {})
     by_behaviour = any("behaviour_false_halt_rates" in r for r in cands.values())
     extra = f" {'halvings':>8} {'leave-1-out mean':>16} {'max':>6}  per behaviour" if (
         by_behaviour) else ""
-    print(f"  {'detector':28} {'threshold':>10} {'resolved':>8} {'synthetic det':>13} "
-          f"{'delay':>6}{extra}")
+    print(f"  {'detector':28} {'threshold':>10} {'resolved':>8} {'halted':>7} {'bound95':>7} "
+          f"{'synthetic det':>13} {'delay':>6}{extra}")
     for cal in partition.detectors:
         row = cands.get(cal.name, {})
         det = row.get("mean_detection")
@@ -314,8 +354,32 @@ def _report(partition: Any, args: argparse.Namespace, layout: Any, fit_mask: Any
             rates = (f" {row['cv_false_halt_rate']:8.4f} {row['behaviour_false_halt_mean']:16.4f}"
                      f" {row['behaviour_false_halt_max']:6.3f}  {per}")
         print(f"  {cal.name:28} {cal.threshold:10.4g} {cal.resolved!s:>8} "
+              f"{cal.halted:>3}/{cal.episodes:<3} {cal.rate_bound:7.4f} "
               f"{'-' if det is None else f'{det:.3f}':>13} "
               f"{'-' if delay is None else f'{delay:.1f}':>6}{rates}{mark}")
-    if not all(c.resolved for c in partition.detectors):
-        print("  note: too few held-out episodes to resolve the target rate; unresolved "
-              "thresholds come from a tail model of the clean maxima, at least the largest")
+    _report_rate(partition, args.target_rate)
+
+
+def _report_rate(partition: Any, target: float) -> None:
+    """The deployed detector's promise: target, threshold episodes, resolved, 95% bound; a loud
+    warning on stderr when the data cannot support the target."""
+    cal = partition.calibrated(partition.deployed)
+    if cal is None:
+        return
+    print(f"  deployed {cal.name}: calibrated for {target:g} false halts per clean episode on "
+          f"{cal.episodes} threshold episodes (resolved {cal.resolved}; {cal.halted} halted); "
+          f"rate <= {cal.rate_bound:.4f} at 95% confidence")
+    if not partition.selection.get("disjoint", True):
+        print("  note: the deployed detector was given (--deploy) or too few episodes to split; "
+              "its threshold episodes made no choice")
+    needed = _episodes_needed(target)
+    if not cal.resolved:
+        print(f"rlguard fit: WARNING: {cal.episodes} threshold episodes cannot resolve the target "
+              f"{target:g} (needs at least {needed}): the threshold comes from a tail model of the "
+              f"clean maxima, and the data support only a rate <= {cal.rate_bound:.4f} (95%); "
+              "collect more clean episodes or raise --holdout-fraction (--strict refuses)",
+              file=sys.stderr)
+    elif cal.rate_bound > 3 * target:
+        print(f"rlguard fit: WARNING: the deployed rate is bounded only by {cal.rate_bound:.4f} "
+              f"at 95% confidence ({cal.episodes} threshold episodes), over 3x the target "
+              f"{target:g}; more clean episodes tighten it", file=sys.stderr)
