@@ -73,9 +73,12 @@ def test_fit_writes_calibrated_partition(
     assert [d.name for d in p.detectors] == [f"{s}/{r}" for s in
                                              ("centroid", "mahalanobis", "dynamics", "combined")
                                              for r in ("step", "window-4")]
-    # ceil(0.3 * 10) = 3 held-out episodes: a third (1) gives the references, 2 the thresholds.
-    assert (p.selection["reference_episodes"], p.selection["threshold_episodes"]) == (1, 2)
-    assert all(d.episodes == 2 and not d.resolved and d.target_rate == 0.2
+    # ceil(0.3 * 10) = 3 held-out episodes: a third (1) gives the references, 2 the thresholds:
+    # one chooses the deployed detector, the other sets the thresholds.
+    sel = p.selection
+    assert (sel["reference_episodes"], sel["selection_episodes"],
+            sel["threshold_episodes"]) == (1, 1, 1)
+    assert all(d.episodes == 1 and not d.resolved and d.target_rate == 0.2
                for d in p.detectors)
     assert p.deployed in {d.name for d in p.detectors}
     assert p.meta == {"data": "clean.npz", "episodes": 10, "policies": [], "policy_specific": True}
@@ -107,10 +110,10 @@ def test_policy_independent_fit_leaves_each_batch_out(
         assert row["behaviour_false_halt_mean"] == pytest.approx(sum(rates.values()) / 2)
         assert row["behaviour_false_halt_max"] == max(rates.values())
     # The second batch drifts faster than the first: the forward model fitted on both is off
-    # for each, a window adds that bias up over 4 steps, and a threshold set on the first
-    # batch's episodes halts most of the second's.
+    # for each, a window adds that bias up over 4 steps, and a threshold set on one batch's
+    # episodes halts most of the other's (which one depends on the rows the model trained on).
     window = cands["dynamics/window-4"]["behaviour_false_halt_rates"]
-    assert window["0"] == 0.0 and window["1"] > 0.5
+    assert min(window.values()) == 0.0 and max(window.values()) > 0.5
     assert cands[p.deployed]["behaviour_false_halt_mean"] <= 2 * 0.05
     assert "leave-1-out mean" in capsys.readouterr().out
     args = _parser().parse_args(argv)
@@ -211,3 +214,80 @@ def test_fit_warns_when_the_clean_data_repeats_itself(
         warned = "warning: only 7 of 84 clean transitions are distinct (1 distinct episodes of 12)"
         assert (warned in err) == (name == "replayed"), err
         assert ("rlguard collect --obs-noise SIGMA" in err) == (name == "replayed")
+
+
+def test_fit_prints_what_the_deployed_detector_catches(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The printed smallest offset and drift per dimension are `catch_limits` of the deployed
+    detector on the first --catch-episodes held-out episodes: recomputed here from the saved
+    partition and the same rows. A drift breaks s' - s and the dynamics score sees it; the
+    numbers are real ones, not placeholders. --catch-episodes 0 skips it, < 0 is refused."""
+    from monitor.detector import Detector
+    from monitor.sensitivity import catch_limits
+
+    batch = _batch(n_episodes=40, length=20, drift=0.3)
+    data = batch.save(tmp_path / "clean.npz")
+    out = tmp_path / "p.npz"
+    argv = ["fit", "--data", str(data), "--k", "8", "--holdout-fraction", "0.5",
+            "--target-rate", "0.1", "--rules", "step,window-4", "--deploy", "dynamics/step",
+            "--out", str(out), "--catch-episodes", "12"]
+    args = _parser().parse_args(argv)
+    assert args.func(args) == 0
+    printed = capsys.readouterr().out
+    p = Partition.load(out)
+    layout = TransitionLayout(2)
+    X = layout.from_batch(batch)
+    _, hold = episode_masks(batch.episode, (0.5, 0.5), 0)
+    rows, ep = fit.catch_rows(X[hold], batch.episode[hold], 12)
+    assert np.unique(ep).size == 12
+    want = catch_limits(Detector(p), rows, ep)
+    assert want.drift[0] is not None and want.drift[0] < 50  # the dynamics score sees a drift
+    assert "\n".join("  " + line for line in want.lines()) in printed
+    assert "smallest caught within 10 steps" in printed and "dynamics/step" in printed
+    args = _parser().parse_args([*argv[:-1], "0"])
+    assert args.func(args) == 0
+    assert "smallest caught" not in capsys.readouterr().out
+    args = _parser().parse_args([*argv[:-1], "-1"])
+    assert args.func(args) == 2
+    assert "--catch-episodes must be >= 0" in capsys.readouterr().err
+
+
+def test_fit_choose_minimax_deploys_the_smallest_worst_case(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--choose minimax deploys, among the candidates whose threshold holds out of sample, the
+    one whose largest uncaught offset (then drift) is smallest, recomputed here; the synthetic
+    choice is kept in the selection; a candidate failing the out-of-sample test is never
+    considered; --deploy with it is refused."""
+    from dataclasses import replace
+
+    from monitor.detector import Detector
+    from monitor.sensitivity import admissible, catch_limits, minimax_choice
+
+    batch = _batch(n_episodes=40, length=20, drift=0.3)
+    data = batch.save(tmp_path / "clean.npz")
+    out = tmp_path / "p.npz"
+    argv = ["fit", "--data", str(data), "--k", "8", "--target-rate", "0.1",
+            "--rules", "step,window-4", "--out", str(out), "--catch-episodes", "12"]
+    args = _parser().parse_args([*argv, "--choose", "minimax"])
+    assert args.func(args) == 0
+    p = Partition.load(out)
+    names = admissible(p)
+    assert names and p.deployed == names[0] and p.deployed in p.selection["minimax"]
+    assert p.selection["synthetic_choice"] in p.selection["candidates"]
+    X = TransitionLayout(2).from_batch(batch)
+    _, hold = episode_masks(batch.episode, (0.5, 0.5), 0)
+    rows, ep = fit.catch_rows(X[hold], batch.episode[hold], 12)
+    worst = {n: catch_limits(Detector(p, n), rows, ep) for n in names}
+    key = {n: (w.worst("offset"), w.worst("drift")) for n, w in worst.items()}
+    assert key[p.deployed] == min(key.values())
+    assert f"clean std, {p.deployed}:" in capsys.readouterr().out  # its limits are printed
+    # A candidate whose halvings halt too often is not admissible, whatever it catches.
+    bad = {n: dict(r) for n, r in p.selection["candidates"].items()}
+    bad[p.deployed]["cv_false_halt_rate"] = 1.0
+    q = replace(p, selection={**p.selection, "candidates": bad})
+    assert p.deployed not in admissible(q)
+    assert minimax_choice(q, rows, ep)[0] != p.deployed
+    args = _parser().parse_args([*argv, "--choose", "minimax", "--deploy", "dynamics/step"])
+    assert args.func(args) == 2
