@@ -92,13 +92,25 @@ _NOT_REPORTED = {"kind", "v", "run_id", "timestamp", "lane"}
 _MAX_SENT = 4096
 
 
-def _report(scores: list[Score], episode: int, global_step: int, lost: bool
-            ) -> tuple[dict[str, Any], Score | None]:
+#: What a single env's step report leaves out as well: the run's counters and stamps, so the
+#: same transition after the same seeded reset gets the same report (gymnasium's `check_env`
+#: compares them); `env.guard.episode` and `env.guard.global_step` hold the counters.
+_RUN_LEVEL = {"episode", "global_step", "session", "digest", "warning"}
+#: How long a guard waits for a monitor before it says it is waiting (and waits on).
+_SAY_WAITING_S = 0.5
+
+
+def _report(scores: list[Score], episode: int, global_step: int, lost: bool,
+            run_level: bool = True) -> tuple[dict[str, Any], Score | None]:
     """A step's `info["rlguard"]`: its last score's fields, and the alarm of the current
-    episode among `scores` (None if none fired)."""
-    report: dict[str, Any] = {"global_step": global_step, "monitor_lost": lost}
+    episode among `scores` (None if none fired); without `run_level`, the transition's own
+    verdict only (no episode, global step, session, digest or one-off warning)."""
+    report: dict[str, Any] = {"monitor_lost": lost}
+    if run_level:
+        report["global_step"] = global_step
     if scores:
-        report.update(scores[-1].model_dump(exclude=_NOT_REPORTED))
+        exclude = _NOT_REPORTED if run_level else _NOT_REPORTED | _RUN_LEVEL
+        report.update(scores[-1].model_dump(exclude=exclude))
     alarm = next((s for s in scores if s.alarm and s.episode == episode), None)
     report["alarm"] = alarm is not None
     return report, alarm
@@ -222,8 +234,16 @@ class Guard:
             self._liveliness = bus.session.liveliness().declare_subscriber(
                 self.keys.alive("monitor", "*"), on_token, history=True)
             wait_s = self.settings.await_monitor_s
-            if bus.await_nodes(self.settings.run_id, ["monitor"], wait_s) or \
-                    not bus.await_subscribers(self.keys.perceived_stream, wait_s):
+            deadline = time.monotonic() + wait_s
+            # A missing monitor is said at once; the wait goes on to `await_monitor_s`.
+            if bus.await_nodes(self.settings.run_id, ["monitor"], min(_SAY_WAITING_S, wait_s)):
+                log.warning("guard: no monitor for run %r yet: waiting up to %g s (start one: "
+                            "rlguard node monitor --partition P --run-id %s)",
+                            self.settings.run_id, wait_s, self.settings.run_id)
+            if bus.await_nodes(self.settings.run_id, ["monitor"],
+                               max(0.0, deadline - time.monotonic())) or \
+                    not bus.await_subscribers(self.keys.perceived_stream,
+                                              max(0.0, deadline - time.monotonic())):
                 msg = (f"no monitor for run {self.settings.run_id!r} within {wait_s} s "
                        f"(start one: rlguard node monitor --partition P)")
                 raise GuardError(msg)
@@ -257,11 +277,42 @@ class Guard:
             raise GuardError("the guard is not open: use it as a context manager")
         return self.bus
 
+    def await_monitor(self) -> None:
+        """Under `on_monitor_loss="halt"`, wait for a lost monitor to be back, up to
+        `await_monitor_s` (saying so at once), before a new episode starts: a halted episode
+        is not followed by a train of one-step ones. GuardError when it does not come back."""
+        if self.monitor_alive or self.settings.on_monitor_loss != "halt":
+            return
+        wait_s = self.settings.await_monitor_s
+        start = time.monotonic()
+        said = False
+        while not self.monitor_alive:
+            waited = time.monotonic() - start
+            if waited >= wait_s:
+                msg = (f"the monitor of run {self.settings.run_id!r} is lost and not back "
+                       f"within {wait_s:g} s: no episode starts unguarded under "
+                       "on_monitor_loss='halt' (restart the monitor, or 'continue')")
+                raise GuardError(msg)
+            if not said and waited >= min(_SAY_WAITING_S, wait_s / 2):
+                log.warning("guard: the monitor of run %r is lost: the next episode waits up "
+                            "to %g s for it (on_monitor_loss=halt)", self.settings.run_id,
+                            wait_s)
+                said = True
+            time.sleep(_POLL_S)
+        # Its token is declared after its subscription; through a router the two may cross.
+        self._bus().await_subscribers(self.keys.perceived_stream,
+                                      max(_SAY_WAITING_S, wait_s - (time.monotonic() - start)))
+        if said:
+            log.warning("guard: the monitor of run %r is back after %.1f s",
+                        self.settings.run_id, time.monotonic() - start)
+
     # -- publishing --------------------------------------------------------------------------
     def start_episode(self, observation: list[float], domain: str,
                       spaces: Spaces | None = None) -> int:
         """Publish an episode start (the perceived s_0) of env `domain` (its id) with `spaces`
-        (a monitor of another env's partition refuses the run); returns the episode index."""
+        (a monitor of another env's partition refuses the run); returns the episode index.
+        A lost monitor is waited for first (`await_monitor`)."""
+        self.await_monitor()
         self.episode += 1
         self.step = 0
         self._bus().publish(self.keys.perceived_stream, EpisodeStart(
@@ -286,7 +337,9 @@ class Guard:
 
     def start_lanes(self, observations: dict[int, list[float]], domain: str,
                     spaces: Spaces | None = None) -> list[int]:
-        """Publish an episode start (the perceived s_0) for each lane given; their episodes."""
+        """Publish an episode start (the perceived s_0) for each lane given; their episodes
+        (after waiting for a lost monitor, as `start_episode`)."""
+        self.await_monitor()
         episodes = []
         for lane, observation in observations.items():
             episode = self.lane_episode[lane] = self.lane_episode.get(lane, -1) + 1
@@ -491,7 +544,7 @@ def _recovery_report(step: RecoveryStep) -> dict[str, Any]:
             "safe": step.safe, "estimate": step.estimate.tolist()}
 
 
-class MonitoredEnv(gym.Wrapper):
+class MonitoredEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Any Box/Discrete-observation env with a Discrete or Box action, guarded by the monitor.
 
     `info["rlguard"]` of every step holds the score's fields (distance, threshold, alarm,
@@ -512,7 +565,13 @@ class MonitoredEnv(gym.Wrapper):
                  gate: bool = True, partition: str | Path | None = None,
                  guard: Guard | None = None, budget: PerturbationBudget | None = None,
                  **options: Any) -> None:
-        super().__init__(env)
+        # Its arguments go into the env's spec, so `gym.make(env.spec)` (gymnasium's
+        # check_env does) builds the same guarded env, with a guard of its own on the run.
+        gym.utils.RecordConstructorArgs.__init__(
+            self, run_id=run_id if guard is None else guard.settings.run_id, connect=connect,
+            on_alarm=on_alarm, gate=gate, partition=partition, budget=budget,
+            **(options if guard is None else {}))
+        gym.Wrapper.__init__(self, env)
         if partition is not None:
             check_partition_spaces(partition, env)
         flat_observation(env.observation_space, env.observation_space.sample())
@@ -529,6 +588,8 @@ class MonitoredEnv(gym.Wrapper):
         self._obs: list[float] = []
         self._alarmed = False
         self._spaces = Spaces.model_validate(describe_spaces(env))
+        #: The monitor's caveat on this run's verdicts (e.g. a policy it was not fitted on).
+        self.warning: str | None = None
 
     def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
@@ -555,7 +616,12 @@ class MonitoredEnv(gym.Wrapper):
             lost = score is None
         else:
             scores, lost = self.guard.poll(), False
-        info["rlguard"], alarm = _report(scores, self.guard.episode, global_step, lost)
+        info["rlguard"], alarm = _report(scores, self.guard.episode, global_step, lost,
+                                         run_level=False)
+        # The monitor says its caveat on the run's first score; every later report repeats it.
+        self.warning = next((s.warning for s in scores if s.warning), self.warning)
+        if self.warning is not None:
+            info["rlguard"]["warning"] = self.warning
         if lost and self.guard.monitor_loss_halts(global_step):
             truncated = True
         if self.reconstructor is not None:

@@ -349,7 +349,8 @@ class GuardSettings(_LayeredSettings):
     section = "agent"
     run_id: RunId = "run-0"
     bus: BusSettings = Field(default_factory=BusSettings)
-    #: Seconds to wait for the monitor's liveliness and subscription when the guard opens.
+    #: Seconds to wait for the monitor's liveliness and subscription when the guard opens
+    #: (and, under on_monitor_loss="halt", for a lost monitor before a new episode).
     await_monitor_s: PositiveSeconds = 30.0
     #: Seconds a gated step waits for its score before the monitor counts as lost.
     score_timeout_s: PositiveSeconds = 5.0

@@ -114,7 +114,7 @@ def test_the_client_declares_its_policy(hub: Hub, cartpole_partition: Path) -> N
         env.close()
     first, *rest = reports["retrained"]
     assert first is not None and "fitted on other policies than my-agent-v2" in first
-    assert rest == [None, None]
+    assert rest == [first, first]  # a single env's every report carries the run's caveat
     assert reports["fitted"] == [None] * 3 and reports["undeclared"] == [None] * 3
 
     envs = gym.vector.SyncVectorEnv([lambda: gym.make("CartPole-v1")] * 3)
