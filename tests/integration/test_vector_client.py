@@ -9,6 +9,7 @@ attack is a user's own wrapper, the example's observation noise, on one sub-env.
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -241,7 +242,8 @@ def test_a_lost_monitor_triggers_the_fail_safe(hub: Hub, pendulum_partition: Pat
     case = _pendulum(pendulum_partition)
     monitor = monitors("vlost", case.partition)
     env = MonitoredVectorEnv(_vector(case), run_id="vlost", connect=[hub.endpoint],
-                             on_monitor_loss=on_monitor_loss, score_timeout_s=3.0)
+                             on_monitor_loss=on_monitor_loss, score_timeout_s=3.0,
+                             await_monitor_s=2.0)
     try:
         env.reset(seed=3)
         for _ in range(5):
@@ -249,6 +251,15 @@ def test_a_lost_monitor_triggers_the_fail_safe(hub: Hub, pendulum_partition: Pat
             assert not any(r["monitor_lost"] for r in infos["rlguard"])
             assert not truncated.any()
         monitor.kill()
+        if on_monitor_loss == "halt":
+            # The halted sub-envs' next episodes wait for the monitor (2 s), then the step
+            # fails: no train of one-step episodes, none started unguarded.
+            start = time.monotonic()
+            with pytest.raises(GuardError, match="'vlost' is lost and not back within 2 s"):
+                env.step(env.action_space.sample())
+            assert time.monotonic() - start >= 2.0
+            assert [env.guard.lane_episode[i] for i in range(N_ENVS)] == [0] * N_ENVS
+            return
         _, _, _, truncated, infos = env.step(env.action_space.sample())
         assert all(r["monitor_lost"] and not r["alarm"] for r in infos["rlguard"])
         assert "distance" not in infos["rlguard"][0]  # no verdict came
