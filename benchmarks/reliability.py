@@ -150,6 +150,9 @@ def attacks(junk: int) -> list[dict[str, Any]]:
     erasure = security.evidence_erasure()
     cross = security.cross_run_puts()
     junk_runs = security.junk_runs(junk)
+    # Valid transitions on new run ids: runs admitted (publishers declared) up to max_runs;
+    # measured once the monitor's publisher_idle_s (10 s) has passed.
+    valid_junk = security.junk_runs(junk, valid=True, settle_s=13.0)
     out = [
         record("unvetted_attempts", vet.attempts, "transitions", None),
         record("unvetted_actions", vet.unvetted_actions, "actions", 0),
@@ -174,6 +177,10 @@ def attacks(junk: int) -> list[dict[str, Any]]:
         record("junk_runs_idle_cpu_pct", round(junk_runs.idle_cpu_pct, 2), "%", 3),
         record("junk_runs_monitor_rss_before", junk_runs.monitor_rss_before_kib, "KiB", None),
         record("junk_runs_monitor_rss_after", junk_runs.monitor_rss_after_kib, "KiB", None),
+        record("junk_valid_runs_answered", valid_junk.reports_seen, "run ids", junk, "=="),
+        record("junk_valid_runs_idle_cpu_pct", round(valid_junk.idle_cpu_pct, 2), "%", 3),
+        record("junk_valid_runs_monitor_rss_after", valid_junk.monitor_rss_after_kib, "KiB",
+               None),
     ]
     return out
 

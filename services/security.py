@@ -386,9 +386,15 @@ class JunkRuns:
     monitor_rss_after_kib: int
 
 
-def junk_runs(n: int = 10_000, window_s: float = 10.0) -> JunkRuns:
+def junk_runs(n: int = 10_000, window_s: float = 10.0, valid: bool = False,
+              settle_s: float = 2.0) -> JunkRuns:
     """One garbage message on each of `n` new run ids to a wildcard monitor; then the idle CPU
-    of the monitor and its router (both child processes) over `window_s`."""
+    of the monitor and its router (both child processes) over `window_s`.
+
+    `valid`: a valid transition instead, which the monitor scores (a run admitted, with its
+    score publisher, up to `max_runs`) or refuses at capacity; each is answered (a score or an
+    error report). `settle_s`: the wait before measuring (for valid junk, past the monitor's
+    `publisher_idle_s`, when the junk runs' publishers have gone)."""
     port = free_port()
     with children() as kids:
         router = spawn_router(kids, port)
@@ -412,8 +418,14 @@ def junk_runs(n: int = 10_000, window_s: float = 10.0) -> JunkRuns:
             before = idle_pct()
             rss_before = rss_kib(monitor.pid)
             rng = random.Random(1)
+            if valid:
+                bus.subscribe(Keys.any_run().score, "score")
             for i in range(n):  # plain puts: the attacker keeps no publisher per key
-                bus.session.put(Keys(f"junk-{i}").perceived_stream, rng.randbytes(24),
+                run = f"junk-{i}"
+                payload = rng.randbytes(24) if not valid else encode(Transition(
+                    run_id=run, episode=0, step=0, global_step=0, s=[0.0] * 4, a=0,
+                    s_next=[0.0] * 4, r=1.0, terminated=False, truncated=False))
+                bus.session.put(Keys(run).perceived_stream, payload,
                                 congestion_control=zenoh.CongestionControl.BLOCK)
                 if i % 500 == 499:
                     observer.drain()
@@ -421,15 +433,15 @@ def junk_runs(n: int = 10_000, window_s: float = 10.0) -> JunkRuns:
 
             def all_reported() -> bool:
                 nonlocal reports
-                reports = sum(isinstance(m, ErrorReport) for _, _, m in observer.seen)
+                reports = sum(isinstance(m, ErrorReport | Score) for _, _, m in observer.seen)
                 return reports >= n
 
             # Bounded, at the slowest rate seen on a loaded 2-core machine (~50 reports/s).
             observer.pump(lambda: len(observer.seen) >= n and all_reported(), max(WAIT_S, n / 50))
-            observer.pump(lambda: False, 2.0)  # settle: whatever the junk left behind runs now
+            observer.pump(lambda: False, settle_s)  # what the junk left behind runs now
             after = idle_pct()
             rss_after = rss_kib(monitor.pid)
-            reports = len({r.run_id for r in observer.of(ErrorReport)})
+            reports = len({r.run_id for r in observer.of((ErrorReport, Score))})
     return JunkRuns(junk_runs=n, reports_seen=reports, idle_cpu_pct=after,
                     idle_cpu_pct_before=before, monitor_rss_before_kib=rss_before,
                     monitor_rss_after_kib=rss_after)

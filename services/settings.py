@@ -331,6 +331,11 @@ class MonitorNodeSettings(_MeasuredNodeSettings):
     #: A run (or stream) without input for this long is idle: its publishers are released,
     #: and a new one may take its place.
     run_idle_s: PositiveSeconds = 60.0
+    #: A wildcard monitor's run without input for this long releases its score and alarm
+    #: publishers (their caches and 10 Hz heartbeats: junk run ids must not cost CPU for
+    #: `run_idle_s`), declared again at its next transition; its evidence stays. A router
+    #: outage longer than this loses the recovery of that run's last score.
+    publisher_idle_s: PositiveSeconds = 10.0
     idle_timeout_s: PositiveSeconds = 3600.0
     #: Share the runs of the wildcard with the other sharing monitors alive (liveliness): each
     #: run is scored by one of them (rendezvous hashing on the run id), and moves when it dies.

@@ -75,11 +75,14 @@ class BoundedTable(Generic[K, V]):
         item = self._items.pop(key, None)
         return None if item is None else item[0]
 
-    def idle(self, now: float | None = None) -> Iterator[tuple[K, V]]:
-        """Entries idle for `idle_s` or more, least recently active first."""
+    def idle(self, now: float | None = None, idle_s: float | None = None
+             ) -> Iterator[tuple[K, V]]:
+        """Entries idle for `idle_s` (default the table's) or more, least recently active
+        first."""
         now = time.monotonic() if now is None else now
+        idle_s = self.idle_s if idle_s is None else idle_s
         for key, (value, last) in self._items.items():
-            if now - last < self.idle_s:
+            if now - last < idle_s:
                 return
             yield key, value
 

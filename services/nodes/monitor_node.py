@@ -197,7 +197,7 @@ class MonitorNode(Node):
         if now - self._swept_at < _SWEEP_S:
             return
         self._swept_at = now
-        for run_id, run in self.runs.idle(now):
+        for run_id, run in self.runs.idle(now, self.settings.publisher_idle_s):
             if run.publishing:
                 self._release(run_id, run)
 

@@ -170,7 +170,7 @@ def test_an_episode_start_repeating_the_episode_or_a_second_transition_is_refuse
 
 
 def test_a_run_idle_for_run_idle_s_makes_room_and_releases_its_publishers() -> None:
-    node, _bus = _monitor_of(max_runs=1, run_idle_s=0.5)
+    node, _bus = _monitor_of(max_runs=1, run_idle_s=0.5, publisher_idle_s=0.5)
     _feed_all(node, "first", _stream_of("first", 2))
     assert _feed_all(node, "second", _stream_of("second", 2)) == 3  # first is active
     run = node.runs.get("first")
@@ -181,3 +181,22 @@ def test_a_run_idle_for_run_idle_s_makes_room_and_releases_its_publishers() -> N
     assert not run.publishing
     assert _feed_all(node, "second", _stream_of("second", 2)) == 0
     assert "first" not in node.runs
+
+
+def test_a_wildcard_runs_publishers_go_after_publisher_idle_s_and_its_evidence_stays() -> None:
+    """Junk run ids cost no heartbeats for `run_idle_s`: a run idle for `publisher_idle_s`
+    releases its publishers, keeps its detector state, and declares them again when it goes on."""
+    alone, bus_alone = _monitor_of()
+    _feed_all(alone, RUN, _stream_of(RUN, 20))
+    node, bus = _monitor_of(run_idle_s=60, publisher_idle_s=0.3)
+    real = _stream_of(RUN, 20)
+    _feed_all(node, RUN, real[:10])
+    run = node.runs.get(RUN)
+    assert run is not None and run.publishing
+    time.sleep(0.4)
+    node._swept_at = 0.0
+    node.on_tick()
+    assert not run.publishing and RUN in node.runs
+    assert _feed_all(node, RUN, real[10:]) == 0
+    assert run.publishing
+    assert _statistics(bus, RUN) == _statistics(bus_alone, RUN)
