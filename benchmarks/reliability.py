@@ -145,14 +145,15 @@ def loading(runs: int, per_run: int) -> list[dict[str, Any]]:
     ]
 
 
-def attacks(junk: int) -> list[dict[str, Any]]:
+def attacks(junk: int, valid_junk: int) -> list[dict[str, Any]]:
     vet = security.unvetted()
     erasure = security.evidence_erasure()
     cross = security.cross_run_puts()
     junk_runs = security.junk_runs(junk)
     # Valid transitions on new run ids: runs admitted (publishers declared) up to max_runs;
-    # measured once the monitor's publisher_idle_s (10 s) has passed.
-    valid_junk = security.junk_runs(junk, valid=True, settle_s=13.0)
+    # measured once the monitor's publisher_idle_s (10 s) has passed. Fewer than `junk`: at
+    # 10,000 the monitor was still declaring publishers after 200 s (docs/security.md).
+    valid = security.junk_runs(valid_junk, valid=True, settle_s=13.0)
     out = [
         record("unvetted_attempts", vet.attempts, "transitions", None),
         record("unvetted_actions", vet.unvetted_actions, "actions", 0),
@@ -177,10 +178,10 @@ def attacks(junk: int) -> list[dict[str, Any]]:
         record("junk_runs_idle_cpu_pct", round(junk_runs.idle_cpu_pct, 2), "%", 3),
         record("junk_runs_monitor_rss_before", junk_runs.monitor_rss_before_kib, "KiB", None),
         record("junk_runs_monitor_rss_after", junk_runs.monitor_rss_after_kib, "KiB", None),
-        record("junk_valid_runs_answered", valid_junk.reports_seen, "run ids", junk, "=="),
-        record("junk_valid_runs_idle_cpu_pct", round(valid_junk.idle_cpu_pct, 2), "%", 3),
-        record("junk_valid_runs_monitor_rss_after", valid_junk.monitor_rss_after_kib, "KiB",
-               None),
+        record("junk_valid_runs", valid.junk_runs, "run ids", None),
+        record("junk_valid_runs_answered", valid.reports_seen, "run ids", valid_junk, "=="),
+        record("junk_valid_runs_idle_cpu_pct", round(valid.idle_cpu_pct, 2), "%", 3),
+        record("junk_valid_runs_monitor_rss_after", valid.monitor_rss_after_kib, "KiB", None),
     ]
     return out
 
@@ -191,7 +192,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fuzz", type=int, default=100_000, help="fuzzed payloads")
     parser.add_argument("--runs", type=int, default=8)
     parser.add_argument("--per-run", type=int, default=2000, help="transitions per run")
-    parser.add_argument("--junk", type=int, default=10_000, help="junk run ids")
+    parser.add_argument("--junk", type=int, default=10_000, help="junk run ids (garbage)")
+    parser.add_argument("--valid-junk", type=int, default=2_000,
+                        help="junk run ids with a valid transition each")
     parser.add_argument("--only", choices=["faults", "security"], default=None,
                         help="only the earlier fault figures, or only the issue-18 ones")
     args = parser.parse_args(argv)
@@ -199,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
     records: list[dict[str, Any]] = []
     parts = {"faults": [forged, monitor_faults, router_faults, lambda: fuzzing(args.fuzz),
                         lambda: loading(args.runs, args.per_run)],
-             "security": [lambda: attacks(args.junk)]}
+             "security": [lambda: attacks(args.junk, args.valid_junk)]}
     for name, group in parts.items():
         if args.only not in (None, name):
             continue
