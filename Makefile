@@ -31,7 +31,8 @@ test: $(STAMP)
 test-all: $(STAMP)
 	$(BIN)/python -m pytest -q -m ""
 
-# The fault scenarios alone (also in the default suite).
+# The fault scenarios (killed, frozen and restarted processes, fuzz): timing-sensitive on a
+# loaded machine, so kept out of the default suite; the figures are benchmarks/reliability.py's.
 test-chaos: $(STAMP)
 	$(BIN)/python -m pytest -q -m chaos
 

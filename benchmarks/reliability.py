@@ -167,6 +167,7 @@ def pool_and_mesh() -> list[dict[str, Any]]:
         record("mesh_router_kill_junk_episodes", r.router_kill_junk_episodes, "episodes", 0),
         record("mesh_router_kill_cut_episodes", r.router_kill_cut_episodes, "episodes", None),
         record("mesh_heal_stale_scored", r.heal_stale_scored, "transitions", 0),
+        record("mesh_break_in_flight_scored", r.break_in_flight_scored, "transitions", None),
     ]
 
 

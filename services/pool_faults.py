@@ -87,7 +87,12 @@ class PoolFaults:
     statistic_mismatch_steps: int  # verdicts whose statistic differs from an unbroken stream
     router_kill_junk_episodes: int  # begun unserved, ended at their first step, unscored
     router_kill_cut_episodes: int  # episodes cut short by a step given up on
-    heal_stale_scored: int  # scores published for steps after their agent gave up on them
+    #: Scores stamped after the heal (the router back) for steps their agent gave up on before
+    #: it: transitions recovered from a cache and scored as live. Judged (0).
+    heal_stale_scored: int
+    #: Scores for steps given up on, stamped after the agent gave up but before the heal: the
+    #: step in flight at the break, which a member received before the link died (reported).
+    break_in_flight_scored: int
     router_outage_ms: float
     moved_runs: int  # runs the killed member owned
 
@@ -256,11 +261,13 @@ def pool_faults(*, runs: int = 8, step_s: float = 0.01, score_timeout_s: float =
                 _await(lambda: progressed(30, mark), 60, "the agents stalled after a's restart")
                 lost = sum(len(a.abandoned) for a in agents) - given_up
             outage_ms = 0.0
+            healed_at: float | None = None
             if "router" in faults:
                 router_pid = kids.procs[0].pid
                 t_kill = time.monotonic()
                 os.kill(router_pid, signal.SIGKILL)
                 time.sleep(score_timeout_s + 1.0)  # agents on it give their step up
+                healed_at = time.time()  # the scores' own (wall-clock) stamps
                 _spawn_router(kids, ports[0], ports[1])
                 outage_ms = (time.monotonic() - t_kill) * 1000
                 mark = {a.run_id: len(a.verdicts) for a in agents}
@@ -274,12 +281,17 @@ def pool_faults(*, runs: int = 8, step_s: float = 0.01, score_timeout_s: float =
             for watch in watches:
                 watch.close()
     duplicates = max(sum(n - 1 for n in w.seen.values() if n > 1) for w in watches)
-    stale = 0
+    stale = in_flight = 0
     for a in agents:
         for g, when in a.abandoned.items():
             stamp = next((w.stamps[k] for w in watches
                           if (k := (a.run_id, a.session, g)) in w.stamps), None)
-            stale += int(stamp is not None and stamp > when)
+            if stamp is None or stamp <= when:
+                continue
+            if healed_at is not None and stamp <= healed_at and when <= healed_at:
+                in_flight += 1  # scored at the break, before anything could be recovered
+            else:
+                stale += 1
     return PoolFaults(
         runs=runs,
         verdicts=sum(len(a.verdicts) for a in agents),
@@ -291,6 +303,7 @@ def pool_faults(*, runs: int = 8, step_s: float = 0.01, score_timeout_s: float =
         router_kill_junk_episodes=sum(a.junk_episodes for a in agents),
         router_kill_cut_episodes=sum(a.cut_episodes for a in agents),
         heal_stale_scored=stale,
+        break_in_flight_scored=in_flight,
         router_outage_ms=outage_ms,
         moved_runs=moved,
     )

@@ -34,5 +34,7 @@ def test_a_killed_then_restarted_router_leaves_no_junk_and_nothing_stale() -> No
     assert result.router_outage_ms > 2000  # longer than the agents' score timeout
     assert result.router_kill_junk_episodes == 0
     assert result.heal_stale_scored == 0
+    # at the break, at most the one step each agent had in flight reached a member
+    assert result.break_in_flight_scored <= result.runs
     assert result.duplicate_scores == 0
     assert result.statistic_mismatch_steps == 0
