@@ -57,8 +57,9 @@ def _episode(env: MonitoredEnv, seed: int) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--workdir", type=Path, default=Path("out/pendulum"))
-    parser.add_argument("--fit-episodes", type=int, default=200,
-                        help="clean episodes collected: half fit, half calibrate")
+    parser.add_argument("--fit-episodes", type=int, default=600,
+                        help="clean episodes collected: half fit, half calibrate (a third of "
+                        "those sets thresholds: 100 resolve the 0.01 target)")
     parser.add_argument("--k", type=int, default=128)
     parser.add_argument("--clean-episodes", type=int, default=10)
     parser.add_argument("--attack-episodes", type=int, default=5)

@@ -18,7 +18,7 @@ def test_pendulum_example_guards_clean_and_catches_noise(tmp_path: Path) -> None
     out = tmp_path / "summary.json"
     proc = subprocess.run(
         [sys.executable, "-m", "examples.pendulum.run", "--workdir", str(tmp_path),
-         "--fit-episodes", "100", "--clean-episodes", "3", "--attack-episodes", "2",
+         "--fit-episodes", "400", "--clean-episodes", "3", "--attack-episodes", "2",
          # No dynamics score: a default test trains no network.
          "--scores", "centroid,mahalanobis", "--json", str(out)],
         cwd=REPO, capture_output=True, text=True, timeout=240, check=False,
