@@ -185,3 +185,29 @@ register(Figure(
           for e in ADAPTIVE_EPS),
     ))},
 ))
+
+
+def _fresh_pvalues(r: Mapping[str, Any]) -> str:
+    """Per base score, the share of fresh per-step p-values below 0.01 (1% if calibrated)."""
+    return ", ".join(f"{s} {100 * v['p<0.01']:.2f}%" for s, v in r["p_values"].items())
+
+
+register(Figure(
+    name="fresh-halts",
+    command=("python", "benchmarks/fresh_halts.py", "--episodes", "400", "--seed", "77000",
+             "--json", "{out}"),
+    minutes=25,
+    doc="docs/calibration.md: every shipped partition on fresh clean episodes of its domain's "
+        "shipped victim beside the 95% rate bound its fit printed",
+    fields=("file", "deployed", "halted", "episodes", "ci95_per_100", "bound95_per_100",
+            "p_values"),
+    tables={"": Table((
+        Column("file", "`{file}`"), Column("deployed", "{deployed}"),
+        Column("halted", "{halted}/{episodes}", right=True),
+        Column("per 100 [95% CI]", lambda r: f"{r['per_100']:.2f} [{r['ci95_per_100'][0]:.2f}, "
+                                             f"{r['ci95_per_100'][1]:.2f}]", right=True),
+        Column("fit's 95% bound per 100", "{bound95_per_100:.2f}", right=True),
+        Column("threshold episodes", "{threshold_episodes}", right=True),
+        Column("per-step p < 0.01", _fresh_pvalues),
+    ))},
+))
