@@ -13,12 +13,15 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet "torch==2.13.0"
 	# The optional extras too: their tests (sb3 checkpoints, Minari datasets) run in CI.
-	$(BIN)/pip install --quiet -e ".[dev,sb3]"
+	$(BIN)/pip install --quiet -e ".[dev,sb3,minari]"
 	touch $(STAMP)
 
 setup: $(STAMP)
 
+# The demo is the open dev profile (no authentication), on loopback only; docs/security.md
+# has the secure one.
 demo: $(STAMP)
+	@echo "make demo: dev profile (no authentication, no access control), bound to 127.0.0.1 only; for the secure profile see docs/security.md"
 	$(BIN)/rlguard demo --json demo-summary.json --plot demo-scores.png
 
 test: $(STAMP)

@@ -88,15 +88,6 @@ register(Figure(
 ))
 
 register(Figure(
-    name="transfer-stq",
-    command=("rlguard", "transfer", "--attacks", "strategic", "qvalue", "--json", "{out}"),
-    minutes=12,
-    doc="docs/transfer.md: the same pairs under the strategic and Q-value attacks",
-    fields=("domain", "partition", "victim", "detector", "false_halts_per_100", "attacks"),
-    tables={"": transfer_table(("strategic", "qvalue"))},
-))
-
-register(Figure(
     name="paper-data",
     command=("rlguard", "paper-data", "../shared/paper-data", "--json", "{out}",
              "--elbow-runs", "0"),
@@ -209,5 +200,72 @@ register(Figure(
         Column("fit's 95% bound per 100", "{bound95_per_100:.2f}", right=True),
         Column("threshold episodes", "{threshold_episodes}", right=True),
         Column("per-step p < 0.01", _fresh_pvalues),
+    ))},
+))
+
+
+def _limits(r: Mapping[str, Any], kind: str) -> str:
+    return " / ".join("never" if v is None else f"{v:.3g}" for v in r[kind])
+
+
+register(Figure(
+    name="catch-limits",
+    command=("python", "-m", "evaluation.catch", "--json", "{out}"),
+    minutes=1,
+    doc="docs/attacks.md: per shipped partition, the smallest persistent offset and drift per "
+        "state dimension its deployed detector catches within 10 steps (clean std)",
+    fields=("domain", "partition", "detector", "offset", "drift", "episodes"),
+    tables={"": Table((
+        Column("domain", "{domain}"), Column("partition", "{partition}"),
+        Column("detector", "`{detector}`"),
+        Column("offset, per dimension", partial(_limits, kind="offset")),
+        Column("drift a step, per dimension", partial(_limits, kind="drift")),
+        Column("clean episodes", "{episodes}", right=True),
+    ))},
+))
+
+register(Figure(
+    name="physical-limits",
+    command=("python", "benchmarks/physical_limits.py", "--episodes", "10", "--json", "{out}"),
+    minutes=3,
+    doc="docs/attacks.md: symmetries of the dynamics no transition detector can see",
+    fields=("case", "domain", "true_return", "policy_halted", "any_halted"),
+    tables={"": Table((
+        Column("case", "{case}"), Column("domain", "{domain}"),
+        Column("true return", "{true_return:.1f}", right=True),
+        Column("clean return", lambda r: f"{r['clean_return']:.1f}" if "clean_return" in r
+               else "-", right=True),
+        Column("per-policy partition halts", "{policy_detector}: {policy_halted}"),
+        Column("-any partition halts", "{any_detector}: {any_halted}"),
+        Column("true end differs from the perceived", "{termination_differs}", right=True),
+    ))},
+))
+
+
+def _verdict_adaptive(r: Mapping[str, Any]) -> str:
+    from evaluation.adaptive import DAMAGE_BAR
+
+    if not r["judged"]:
+        return "not judged (unguarded < 50%)"
+    return "within" if r["undetected_damage"] <= DAMAGE_BAR else "**over**"
+
+
+register(Figure(
+    name="adaptive-judged",
+    command=("rlguard", "attack-table", "--adaptive", "--json", "{out}", "--domains",
+             "mountaincar", "acrobot", "--eps", "0.5", "--episodes", "20", "--seed", "21000"),
+    minutes=15,
+    doc="docs/attacks.md: the judged gym cells of `adaptive` at eps 0.5, every adaptive attack, "
+        "on 20 other episodes (seed 21000)",
+    fields=("domain", "partition", "attack", "epsilon", "undetected_damage", "judged"),
+    tables={"": Table((
+        Column("domain", "{domain}"), Column("partition", "{partition}"),
+        Column("detector", "`{detector}`"), Column("attack", "{attack}"),
+        Column("eps", "{epsilon:g}", right=True),
+        Column("clean return", "{clean_return:.1f}", right=True),
+        Column("unguarded damage", "{unguarded_damage:+.2f}", right=True),
+        Column("undetected damage", "{undetected_damage:+.2f}", right=True),
+        Column("halted", "{detection_rate:.0%}", right=True),
+        Column("bar (10%)", _verdict_adaptive),
     ))},
 ))

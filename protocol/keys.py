@@ -18,7 +18,7 @@ ANY_RUN = "*"
 RUN_ID_PATTERN = r"^[A-Za-z0-9_.\-]{1,128}$"
 _RUN_ID = re.compile(RUN_ID_PATTERN)
 NodeName = Literal[
-    "env", "victim", "proxy", "monitor", "demo", "recorder", "agent", "alarms", "watch"
+    "env", "victim", "proxy", "monitor", "demo", "recorder", "agent", "alarms", "watch", "router"
 ]
 
 
@@ -111,9 +111,21 @@ class Keys:
         """Every liveliness token of the run, with or without a detail."""
         return self._key("alive", "**")
 
-    def member(self, node: NodeName, member_id: str) -> str:
-        """A liveliness token naming one of several nodes sharing a wildcard's runs."""
-        return self._key("member", node, member_id)
+    def monitor_member(self, partition_id: str, pool: str, member: str) -> str:
+        """The liveliness token of one member of a monitor pool sharing a wildcard's runs
+        (`alive/monitor/<partition_id>/<pool>/<member>`): each member its own, so a victim
+        sees the owner of its run go, not only the last member of the pool."""
+        return self._key("alive", "monitor", partition_id, pool, member)
+
+    @property
+    def alive_monitors(self) -> str:
+        """Every monitor token of the run: single monitors' and pool members'."""
+        return self._key("alive", "monitor", "**")
+
+    @property
+    def run_state(self) -> str:
+        """A pool member's evidence for the run (`RunState`), for its successor."""
+        return self._key("monitor", "state")
 
     def recovery(self, node: NodeName | Literal["*"]) -> str:
         """What a node's agent acted on instead of a flagged observation (`Recovery`)."""
