@@ -138,8 +138,10 @@ def test_kernels_match_the_numpy_definitions(name: str) -> None:
     want_maha = np.sqrt((y * y).sum(axis=2).min(axis=1))
     np.testing.assert_allclose(maha.score(batch), want_maha, rtol=1e-12)
     dyn = p.score_models["dynamics"]
+    # `make partitions` fits 5-member ensembles with cluster scales; the test's ensemble
+    # stacks 5 perturbed copies of the shipped one
     assert (dyn.members, dyn.cluster_scale is not None) == (
-        (5, True) if name.startswith("ensemble-") else (1, False))
+        (25, True) if name.startswith("ensemble-") else (5, True))
     np.testing.assert_allclose(dyn.score(batch), _numpy_dynamics(dyn, X, cand), rtol=1e-9)
 
 

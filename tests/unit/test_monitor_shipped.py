@@ -43,14 +43,9 @@ def test_shipped_partition_deploys_a_resolved_detector(domain: str) -> None:
     assert Detector(p).threshold == cal.threshold
 
 
-# Known weakness, kept visible: Acrobot deploys `combined/step`, chosen for the synthetic
-# families overall, and a persistent 1-std offset of cos(theta1) that lands far from every
-# centroid is judged there among clean far-out rows; 9 of 20 episodes are caught
-# (`mahalanobis/cusum-1` catches 20). Strict: the test fails once it passes.
-@pytest.mark.parametrize("domain", [
-    pytest.param(d, marks=pytest.mark.xfail(strict=True, reason="acrobot: persistent offsets "
-                                             "far from the partition, see the comment"))
-    if d == "acrobot" else d for d in DOMAINS])
+# Acrobot's earlier file (combined/step) caught 9 of 20 of these offsets; the refitted one
+# (`make partitions`, dynamics/step) catches them, so the known-weakness xfail is gone.
+@pytest.mark.parametrize("domain", DOMAINS)
 def test_shipped_detector_on_fresh_clean_and_offset_episodes(domain: str) -> None:
     """20 fresh clean episodes: at most one halted (the target is 0.5 per 100). The same
     episodes perceived 1 clean std off in s_0 from o_(PUSH_STEP + 1) on: at least 95% of the

@@ -100,7 +100,10 @@ def test_members_disagreeing_past_the_bound_is_not_safe() -> None:
     rec.reset([-0.5, 0.0])
     step = rec.step(1, [-0.5, 0.001], True)
     assert step.spread > 10.0 and not step.safe
-    one = Reconstructor(model, budget, max_spread=10.0)
+    # the shipped model is an ensemble now: its first member alone
+    one = Reconstructor(replace(model, weights=[np.stack([w[0]]) for w in model.weights],
+                                biases=[np.stack([b[0, 0]]) for b in model.biases]),
+                        budget, max_spread=10.0)
     one.reset([-0.5, 0.0])
     step = one.step(1, [-0.5, 0.001], True)
     assert step.spread == 0.0 and step.safe
