@@ -185,6 +185,7 @@ def plot_adaptive(records: list[dict[str, Any]], path: Path) -> Path:
     """Damage against epsilon, unguarded (dashed) and undetected while guarded (solid), one
     panel a domain, one colour an attack, circles per-policy and squares -any partitions."""
     import matplotlib
+    import matplotlib.ticker
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -205,6 +206,10 @@ def plot_adaptive(records: list[dict[str, Any]], path: Path) -> Path:
                     color=colours.get(attack, "k"), label=f"{attack} ({part})")
         ax.axhline(DAMAGE_BAR, color="grey", lw=0.8, ls=":")
         ax.set_xscale("log")
+        # The budgets themselves as ticks (log-axis minor labels overprint each other).
+        budgets = sorted({r["epsilon"] for r in rows})
+        ax.set_xticks(budgets, [f"{e:g}" for e in budgets])
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_title(domain)
         ax.set_xlabel("epsilon (clean std)")
         ax.set_ylabel("damage (fraction of clean return)")
