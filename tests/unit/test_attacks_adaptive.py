@@ -142,6 +142,12 @@ def test_cli_refuses_bad_input_before_running(tmp_path: Path,
     assert main(["attack-table", "--adaptive", "--attacks", "uniform", "--json", str(out)]) == 2
     assert "adaptive attacks only" in capsys.readouterr().err
     assert main(["attack-table", "--attacks", "evasive-greedy", "--json", str(out)]) == 2
+    # --detector: one the partition has, and only with --adaptive.
+    assert main(["attack-table", "--adaptive", "--domains", DOMAIN, "--detector", "nope/step",
+                 "--json", str(out)]) == 2
+    assert "has no detector 'nope/step'" in capsys.readouterr().err
+    assert main(["attack-table", "--detector", "dynamics/step", "--json", str(out)]) == 2
+    assert "--detector goes with --adaptive" in capsys.readouterr().err
     assert not out.exists()
 
 
@@ -163,6 +169,12 @@ def test_attack_table_adaptive_one_domain_one_eps(tmp_path: Path) -> None:
     assert records[0]["unguarded_damage"] > 0.3
     assert data["judged"]["judged_cells"] == sum(r["judged"] for r in records)
     assert png.stat().st_size > 1000
+    # --detector: the attackers and the monitor run that detector, not the deployed one.
+    assert main(["attack-table", "--adaptive", "--domains", DOMAIN, "--eps", "0.2",
+                 "--episodes", "1", "--partitions", "any", "--attacks", "evasive-offset",
+                 "--detector", "dynamics/window-8", "--json", str(out)]) == 0
+    (rec,) = json.loads(out.read_text())["records"]
+    assert rec["detector"] == "dynamics/window-8" and rec["state_mismatches"] == 0
 
 
 def test_catch_limits_on_clean_episodes() -> None:
