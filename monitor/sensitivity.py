@@ -195,15 +195,18 @@ def minimax_detector(
 def admissible(partition: Partition) -> list[str]:
     """The fit's candidates whose threshold holds out of sample by the fit's own test
     (`monitor.fitting.choice_key`: random halvings, and a left-out behaviour for a mixture, at
-    most twice the target rate), the deployed one first: a minimax choice among them cannot
-    raise the clean false halts the fit promised."""
+    most twice the target rate), the deployed one first, then in the fit's order: a minimax
+    choice among them cannot raise the clean false halts the fit promised."""
     from monitor.fitting import choice_key
 
     table = partition.selection.get("candidates", {})
     target = float(partition.selection.get("target_rate", 0.0))
     names = [n for n, row in table.items() if n in partition.detector_names
              and choice_key(row, target)[:2] == (0.0, False)]
-    return sorted(names, key=lambda n: n != partition.deployed)
+    # Ties in the minimax keep the first: the deployed one, then the fit's own order (shorter
+    # synthetic delay, lower out-of-sample rate), not the table's.
+    return sorted(names, key=lambda n: (n != partition.deployed,
+                                        choice_key(table[n], target)))
 
 
 def minimax_choice(partition: Partition, X: ArrayLike, episodes: ArrayLike, **options: Any
