@@ -24,6 +24,7 @@ from pydantic import (
     StrictBytes,
     model_validator,
 )
+from typing_extensions import TypedDict
 
 from protocol.keys import RUN_ID_PATTERN
 
@@ -45,6 +46,10 @@ PartitionId = Annotated[str, Field(min_length=1, max_length=64)]
 #: publishers' caches offer it the earlier session's scores. Scores echo the session of the
 #: transitions they judge, so a receiver keeps only its own.
 SessionId = Annotated[str, Field(min_length=1, max_length=64)]
+#: A monitor pool's name, or one member's id in it: one key chunk each.
+MemberId = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")]
+#: A detector stream's rule state (`monitor.rules.Rule.state`): numbers, or a list of them.
+RuleState = dict[str, FiniteFloat | int | list[FiniteFloat]]
 #: What a verdict judged: blake2b-128 of the transition's (or block's) payload bytes as
 #: received, in hex (`protocol.codec.digest`). A receiver acts on a verdict only if it names
 #: the very bytes it is about to act on: a second transition for a step cannot borrow it.
@@ -276,6 +281,8 @@ class NodeState(_Message):
     #: Scores and alarms rejected so far because they came from another partition.
     rejected_verdicts: Count = 0
     reason: Annotated[str, Field(max_length=512)] = ""
+    #: `<pool>/<member>` of the monitor that owns the run now, if a pool serves it.
+    owner: Annotated[str, Field(min_length=1, max_length=256)] | None = None
 
 
 class EpisodeEnd(_Message):
@@ -505,6 +512,46 @@ class ScoreBlock(_Message):
                 for i in range(self.rows)]
 
 
+class LaneState(TypedDict):
+    """One lane's detector stream (`monitor.detector.DetectorStream.snapshot`); a plain map
+    on the wire, like every other field."""
+
+    __pydantic_config__ = ConfigDict(extra="forbid", strict=True)  # type: ignore[misc]
+    lane: Count
+    #: The sending session of the stream: a monitor keeps each (lane, session) apart.
+    session: SessionId | None
+    episode: Count | None
+    state: RuleState
+    #: The last global step the stream scored (-1: none yet); it only grows.
+    last_global_step: Annotated[int, Field(ge=-1)]
+
+
+class RunState(_Message):
+    """A pool member's evidence for one run: each lane's rule state after `global_step`.
+
+    The run's owner publishes it every few scored transitions, and a successor resumes from
+    the newest it holds (`handover_to` set: the owner hands the run to a member that joined,
+    with its state after the last step it scored, and scores the run no more).
+    """
+
+    kind: Literal["run_state"] = "run_state"
+    pool: MemberId
+    member: MemberId
+    partition_id: PartitionId
+    rule: Annotated[str, Field(min_length=1, max_length=64)]
+    #: The last transition the state includes (None: the member never scored the run).
+    global_step: Count | None
+    session: SessionId | None = None
+    #: Every (lane, session) stream of the run (at most `max_lanes` of the settings).
+    lanes: Annotated[list[LaneState], Field(max_length=65_536)] = Field(default_factory=list)
+    handover_to: MemberId | None = None
+    #: Why the run's last episode start was refused (another env): a successor refuses too.
+    refused: Annotated[str, Field(max_length=1024)] | None = None
+    #: The policy warning still to be sent with the run's next score, and whether it was.
+    warning: Annotated[str, Field(max_length=1024)] | None = None
+    warned: bool = False
+
+
 Message = (
     EpisodeStart
     | Transition
@@ -519,6 +566,7 @@ Message = (
     | NodeState
     | TransitionBlock
     | ScoreBlock
+    | RunState
 )
 
 MESSAGE_TYPES: dict[str, type[_Message]] = {
@@ -537,5 +585,6 @@ MESSAGE_TYPES: dict[str, type[_Message]] = {
         NodeState,
         TransitionBlock,
         ScoreBlock,
+        RunState,
     )
 }

@@ -30,7 +30,7 @@ from pydantic.fields import FieldInfo
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 from protocol.errors import RlguardError
-from protocol.messages import PolicyId, RunId
+from protocol.messages import MemberId, PolicyId, RunId
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 Endpoint = Annotated[str, Field(pattern=r"^(tcp|udp|tls|quic|unixsock-stream)/.+$")]
@@ -331,15 +331,33 @@ class MonitorNodeSettings(_MeasuredNodeSettings):
     #: A run (or stream) without input for this long is idle: its publishers are released,
     #: and a new one may take its place.
     run_idle_s: PositiveSeconds = 60.0
+    #: A wildcard monitor's run without input for this long releases its score and alarm
+    #: publishers (their caches and 10 Hz heartbeats: junk run ids must not cost CPU for
+    #: `run_idle_s`), declared again at its next transition; its evidence stays. A router
+    #: outage longer than this loses the recovery of that run's last score.
+    publisher_idle_s: PositiveSeconds = 10.0
     idle_timeout_s: PositiveSeconds = 3600.0
-    #: Share the runs of the wildcard with the other sharing monitors alive (liveliness): each
-    #: run is scored by one of them (rendezvous hashing on the run id), and moves when it dies.
+    #: Share the runs of the wildcard with the other members of `pool` alive (liveliness):
+    #: each run is scored by one of them (rendezvous hashing on the run id); when it dies, or
+    #: a member joins, the run is handed over with its evidence at the first step not scored.
     share_runs: bool = False
+    #: The pool's name: members of one pool share runs (one partition per pool).
+    pool: MemberId = "default"
+    #: This member's id in the pool. Give it (one per monitor, kept across restarts) so a
+    #: restarted monitor takes back only its own runs; None draws a random one at start.
+    member_id: MemberId | None = None
+    #: Publish a run's evidence (`RunState`) for a successor every this many scored messages.
+    state_every: Annotated[int, Field(ge=1, le=10_000)] = 4
+    #: Deliveries kept per run this member does not score, for taking the run over from the
+    #: first step its owner did not score (its evidence at most `state_every` behind).
+    handover_backlog: Annotated[int, Field(ge=8, le=1_000_000)] = 512
 
     @model_validator(mode="after")
     def _shares_a_wildcard(self) -> MonitorNodeSettings:
         if self.share_runs and self.run_id != "*":
             raise ValueError("share_runs needs the wildcard run id '*'")
+        if self.handover_backlog <= 2 * self.state_every:
+            raise ValueError("handover_backlog must exceed twice state_every")
         return self
 
 
@@ -349,7 +367,8 @@ class GuardSettings(_LayeredSettings):
     section = "agent"
     run_id: RunId = "run-0"
     bus: BusSettings = Field(default_factory=BusSettings)
-    #: Seconds to wait for the monitor's liveliness and subscription when the guard opens.
+    #: Seconds to wait for the monitor's liveliness and subscription when the guard opens
+    #: (and, under on_monitor_loss="halt", for a lost monitor before a new episode).
     await_monitor_s: PositiveSeconds = 30.0
     #: Seconds a gated step waits for its score before the monitor counts as lost.
     score_timeout_s: PositiveSeconds = 5.0

@@ -15,19 +15,19 @@ own detector state, updated row by row in order, so a row's verdict is the one i
 as a single `Transition` (lane 0 is the run's per-step stream). An `EpisodeStart` with a
 `lane` resets that lane's state only.
 
-With `share_runs`, several wildcard monitors split the runs: each declares a member token
-(`rlguard/*/member/monitor/<id>`), watches the others', and scores a run only when it has the
-highest rendezvous hash with the run id among the members alive. When a member dies its token
-goes (within the session lease) and its runs fall to the others, whose evidence for them starts
-afresh; while members join or leave, a run's samples may briefly reach two or none.
+With `share_runs`, the wildcard monitors of one pool split the runs (`services.nodes.pool`):
+each declares its own member token, a run is scored by the member `protocol.pool.owner_of`
+names among those alive, and when a member dies or joins, its runs are handed over with their
+evidence (every (lane, session) stream, its last global step, the run's env refusal and policy
+warning) from the first step nobody scored: no verdict lost or doubled (docs/scale-out.md).
+In a pool, a transition (or episode start) of a session at or before the last step anyone
+scored is stale, a publisher's cache offering it again: dropped and counted, never scored.
 """
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import time
-import uuid
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,6 +41,7 @@ from protocol import (
     EpisodeStart,
     Keys,
     ProtocolError,
+    RunState,
     Score,
     ScoreBlock,
     Transition,
@@ -48,19 +49,16 @@ from protocol import (
     digest,
     run_id_of,
 )
+from protocol.messages import LaneState
 from services.bus import Bus, Delivery
 from services.metrics import MonitorMetrics
 from services.nodes.base import Node, decode_stream
-from services.nodes.capacity import BoundedTable
+from services.nodes.capacity import BoundedTable, CapacityError
+from services.nodes.pool import MonitorPool, Position, position_of, positions_of
 from services.settings import MonitorNodeSettings
 from simulators.spaces import SPACES_KEY, env_mismatch
 
 log = logging.getLogger(__name__)
-
-
-def _rendezvous(member_id: str, run_id: str) -> int:
-    return int.from_bytes(hashlib.blake2b(f"{member_id}/{run_id}".encode(),
-                                          digest_size=8).digest(), "big")
 
 
 #: A stream of a run: a lane (0: the per-step stream) of one sending session.
@@ -89,6 +87,12 @@ class _Run:
     publishing: bool = False
     #: Why its last episode start was refused (another env than the partition's), if it was.
     refused: str | None = None
+    #: (session, global step) of the last transition its streams include (scored, published
+    #: or replayed silently in a takeover); None before any.
+    position: Position | None = None
+    #: This monitor scores the run (False once handed to another pool member: the entry
+    #: stays, idle, until its publishers are released and it is evicted).
+    held: bool = False
 
 
 class MonitorNode(Node):
@@ -111,6 +115,7 @@ class MonitorNode(Node):
                                                           settings.run_idle_s, "run")
         #: Transitions and episode starts refused: a second one for a step, or going back.
         self.refused_steps = 0
+        self.runs_held = 0
         self._swept_at = time.monotonic()
         # A partition fitted on given policies warns, once per run, when another one is served.
         self.policies = frozenset(partition.meta.get("policies", ()))
@@ -121,24 +126,27 @@ class MonitorNode(Node):
             bus.prepare(keys.score, keys.alarm, keys.error(self.name))
         bus.subscribe(keys.perceived_stream, "stream")
         bus.subscribe(keys.control("monitor"), "control")
-        #: Sharing monitors alive (this one included), and which runs are this one's.
-        self.member_id = uuid.uuid4().hex[:12]
-        self.members = {self.member_id}
-        self._owned: dict[str, bool] = {}
-        self.not_owned = 0
-        if settings.share_runs:
-            bus.watch_liveliness(Keys.any_run().member(self.name, "*"), "members")
+        #: Per (run, session), the last global step anyone scored (this monitor, or a pool
+        #: member seen): in a pool, a transition of that session at or before it is stale.
+        #: Bounded, evicting only the idle: without an entry a step meets the stream checks.
+        self.scored_through: BoundedTable[Position, int] = BoundedTable(
+            4 * settings.max_runs, settings.run_idle_s, "scored position of session")
+        self.stale = 0
+        #: The pool this monitor shares runs in (`share_runs`), None if it scores every run.
+        self.pool = MonitorPool(self, settings, bus) if settings.share_runs else None
         self.monitor_metrics: MonitorMetrics | None = None
         if settings.metrics_port is not None:
-            self.monitor_metrics = MonitorMetrics(lambda: len(self.runs))
+            # Runs with evidence here (in a pool, not those handed to another member).
+            self.monitor_metrics = MonitorMetrics(lambda: self.runs_held)
             self.serve_metrics(self.monitor_metrics, settings.metrics_port,
                                settings.metrics_address)
 
     def start(self) -> None:
-        if self.settings.share_runs:
-            self.bus.declare_token(Keys.any_run().member(self.name, self.member_id))
-        # The token names the partition: victims trust only verdicts of the one they expect.
-        self.bus.announce(self.settings.run_id, self.name, self.partition.partition_id)
+        if self.pool is not None:
+            self.pool.start()  # its own member token: victims watch their run's owner
+        else:
+            # The token names the partition: victims trust only verdicts of the one they expect.
+            self.bus.announce(self.settings.run_id, self.name, self.partition.partition_id)
         log.info("monitor: partition %s (%s, k=%d), detector %s (threshold %.6g)",
                  self.partition.partition_id, self.layout.describe(), self.partition.k,
                  self.detector.name, self.detector.threshold)
@@ -157,6 +165,9 @@ class MonitorNode(Node):
         run = self.runs.admit(run_id, lambda: _Run(Keys(run_id), BoundedTable(
             self.settings.max_lanes, self.settings.run_idle_s, f"stream of run {run_id}")),
             on_evict=self._evict)
+        if not run.held:
+            run.held = True
+            self.runs_held += 1
         if not run.publishing:
             run.publishing = True
             if self.settings.run_id == "*":  # a single run's publishers are declared at start
@@ -165,6 +176,7 @@ class MonitorNode(Node):
 
     def _evict(self, run_id: str, run: _Run) -> None:
         """An idle run makes room for a new one: its state and publishers go."""
+        self.runs_held -= int(run.held)
         self._release(run_id, run)
         if self.monitor_metrics is not None:
             self.monitor_metrics.forget(run_id)
@@ -193,11 +205,13 @@ class MonitorNode(Node):
                          f"{last_step})")
 
     def on_tick(self) -> None:
+        if self.pool is not None:
+            self.pool.on_tick()
         now = time.monotonic()
         if now - self._swept_at < _SWEEP_S:
             return
         self._swept_at = now
-        for run_id, run in self.runs.idle(now):
+        for run_id, run in self.runs.idle(now, self.settings.publisher_idle_s):
             if run.publishing:
                 self._release(run_id, run)
 
@@ -215,20 +229,44 @@ class MonitorNode(Node):
             if control is not None:
                 self._on_control(delivery.key, control)
             return
-        if delivery.channel == "members":
-            self._on_member(delivery.key.rsplit("/", 1)[-1], gone=delivery.gone)
+        if self.pool is not None and self.pool.handles(delivery):
             return
         run_id = run_id_of(delivery.key)
-        if self.settings.share_runs and not self._owns(run_id):
-            self.not_owned += 1
-            return
-        message = decode_stream(delivery.payload, self.layout.state_dim, blocks=True)
+        if self.pool is not None and not self.pool.admit(run_id, delivery.payload):
+            return  # another member's run, or one this member waits to be handed
+        self.apply(run_id, self.decode_for(run_id, delivery.payload), delivery.payload)
+
+    def decode_for(self, run_id: str, payload: bytes
+                   ) -> EpisodeStart | Transition | TransitionBlock:
+        """A delivery of the run's perceived stream, checked to be of that run."""
+        message = decode_stream(payload, self.layout.state_dim, blocks=True)
         if message.run_id != run_id:
             msg = f"{message.kind} of run {message.run_id!r} published on run {run_id!r}'s key"
             raise ProtocolError(msg)
+        return message
+
+    def apply(self, run_id: str, message: EpisodeStart | Transition | TransitionBlock,
+              payload: bytes, *, publish: bool = True) -> None:
+        """Update the run's evidence with one message; publish its verdicts unless a takeover
+        replays what the previous owner scored already (`publish=False`)."""
+        if self.pool is not None and publish:
+            position = ((message.session, message.global_step)
+                        if isinstance(message, EpisodeStart) else position_of(message))
+            if self.is_stale(run_id, position):
+                # A publisher's cache offered it again (a heal, a handover): scored once
+                # already, and an old episode start must not reset a later episode.
+                self.stale += 1
+                log.debug("monitor: run %s: %s at step %d of session %s scored already",
+                          run_id, message.kind, position[1], position[0])
+                return
         run = self._run(run_id)
         if isinstance(message, EpisodeStart):
-            self._check_env(run, message)
+            try:
+                self._check_env(run, message)
+            except ProtocolError:
+                if self.pool is not None and publish:
+                    self.pool.publish_state(run_id)  # a successor refuses the run too
+                raise
             # Evidence is per episode, of the lane that starts one (lane 0: per-step stream).
             lane = self._lane(run, message.lane or 0, message.session)
             if lane.stream.episode is not None and message.episode <= lane.stream.episode:
@@ -243,33 +281,130 @@ class MonitorNode(Node):
             raise ProtocolError(msg)
         began = time.perf_counter()
         if isinstance(message, TransitionBlock):
-            self._score_block(run, message, digest(delivery.payload))
+            self._score_block(run, message, digest(payload), publish=publish)
         else:
-            self._score(run, message, digest(delivery.payload))
-        if self.monitor_metrics is not None:
+            self._score(run, message, digest(payload), publish=publish)
+        if publish and self.monitor_metrics is not None:
             self.monitor_metrics.latency.observe(time.perf_counter() - began)
+        if self.pool is not None:  # where the run is, for a successor and for staleness
+            run.position = position_of(message)
+            self.mark_scored(run_id, run.position)
+            if publish:
+                self.pool.after_scored(run_id)
 
-    def _on_member(self, member_id: str, *, gone: bool) -> None:
-        """A sharing monitor came or went: runs are re-dealt; state of runs that left goes."""
-        if gone and member_id != self.member_id:
-            self.members.discard(member_id)
-        elif not gone:
-            self.members.add(member_id)
-        self._owned.clear()
-        for run_id, run in [(r, s) for r, s in self.runs.items() if not self._owns(r)]:
-            self.runs.pop(run_id)
-            self._evict(run_id, run)
-        log.info("monitor %s: %d sharing monitor(s) alive", self.member_id, len(self.members))
+    def is_stale(self, run_id: str, position: Position) -> bool:
+        """Scored already: a global step of its session (a sessionless stream is never stale)
+        no later than the last one scored of that session."""
+        return position[0] is not None and self.was_scored(run_id, position)
 
-    def _owns(self, run_id: str) -> bool:
-        """Rendezvous hashing: the run is scored by the member with the highest hash with it."""
-        owned = self._owned.get(run_id)
-        if owned is None:
-            owner = max(self.members, key=lambda m: (_rendezvous(m, run_id), m))
-            owned = self._owned[run_id] = owner == self.member_id
-            if len(self._owned) > self.settings.max_runs:
-                self._owned.clear()
-        return owned
+    def was_scored(self, run_id: str, position: Position) -> bool:
+        """Whether anyone scored that step of the session (a sessionless stream too: a
+        takeover replays it silently)."""
+        last = self.scored_through.get((run_id, position[0]))
+        return last is not None and position[1] <= last
+
+    def mark_scored(self, run_id: str, position: Position) -> None:
+        """Someone scored the run's session `position[0]` through global step `position[1]`."""
+        session, global_step = position
+        key = (run_id, session)
+        last = self.scored_through.get(key)
+        if last is not None and global_step <= last:
+            return
+        try:
+            self.scored_through.pop(key)
+            self.scored_through.admit(key, lambda: global_step)
+        except CapacityError:
+            pass  # every entry active: this session's stale steps meet the stream checks
+
+    def session_positions(self, run_id: str) -> dict[str | None, int]:
+        """Per session, the last global step the run's held evidence includes."""
+        run = self.runs.get(run_id)
+        if run is None or not run.held:
+            return {}
+        return positions_of(((session, state.last_global_step)
+                             for (_, session), state in run.lanes.items()))
+
+    # -- a run's evidence, for a pool's handovers ---------------------------------------------
+    def position(self, run_id: str) -> Position | None:
+        """(session, global step) of the last transition the run's held evidence includes."""
+        run = self.runs.get(run_id)
+        return None if run is None or not run.held else run.position
+
+    def run_snapshot(self, run_id: str) -> RunState | None:
+        """The run's evidence: each (lane, session) stream's detector state and last global
+        step, and the run's refusal and policy warning (None if not held here). Pool fields
+        are the pool's to fill."""
+        run = self.runs.get(run_id)
+        if run is None or not run.held:
+            return None
+        lanes = []
+        for (lane, session), state in run.lanes.items():
+            snap = state.stream.snapshot()
+            lanes.append(LaneState(lane=lane, session=session, episode=snap["episode"],
+                                   state=snap["state"],
+                                   last_global_step=state.last_global_step))
+        session, global_step = run.position or (None, None)
+        return RunState(run_id=run_id, pool="-", member="-",
+                        partition_id=self.partition.partition_id, rule=self.detector.name,
+                        global_step=global_step, session=session, lanes=lanes,
+                        refused=run.refused and run.refused[:1024],
+                        warning=run.warning and run.warning[:1024], warned=run.warned)
+
+    def restore_run(self, run_id: str, state: RunState) -> None:
+        """Resume the run from a member's evidence: its streams, through its global step
+        (`CapacityError` if this monitor has no room for the run or its streams)."""
+        self.drop_run(run_id)
+        run = self._run(run_id)
+        rule = self.detector.spec.make_rule().label
+        for lane in state.lanes:
+            restored = self._lane(run, lane["lane"], lane["session"])
+            restored.stream.restore({"rule": rule, "episode": lane["episode"],
+                                     "state": dict(lane["state"])})
+            restored.last_global_step = lane["last_global_step"]
+        run.refused, run.warning, run.warned = state.refused, state.warning, state.warned
+        if state.global_step is not None:
+            run.position = (state.session, state.global_step)
+        for session, global_step in positions_of(
+                (lane["session"], lane["last_global_step"]) for lane in state.lanes).items():
+            self.mark_scored(run_id, (session, global_step))
+
+    def drop_run(self, run_id: str) -> None:
+        """Forget the run's evidence (another member scores it now). The entry stays, idle:
+        its publishers' caches still answer a late subscriber, and are released when the
+        run has been idle for `run_idle_s` (`on_tick`), as any run's."""
+        run = self.runs.get(run_id)
+        if run is None:
+            return
+        run.lanes = BoundedTable(self.settings.max_lanes, self.settings.run_idle_s,
+                                 f"stream of run {run_id}")
+        run.position, run.refused, run.warning, run.warned = None, None, None, False
+        self.runs_held -= int(run.held)
+        run.held = False
+
+    def covers(self, run_id: str, message: Transition | TransitionBlock) -> bool:
+        """Whether the run's held evidence includes every row of `message` already (its
+        (lane, session) stream scored that global step or a later one)."""
+        run = self.runs.get(run_id)
+        if run is None or not run.held:
+            return False
+        if isinstance(message, Transition):
+            rows = [(0, message.global_step)]
+        else:
+            cols = message.columns()
+            rows = list(zip(cols["lane"].tolist(), cols["global_step"].tolist(), strict=True))
+        for lane, global_step in rows:
+            state = run.lanes.get((lane, message.session))
+            if state is None or state.last_global_step < global_step:
+                return False
+        return True
+
+    def holds(self, run_id: str) -> bool:
+        """Whether this monitor has evidence of the run (it scores it, or did)."""
+        run = self.runs.get(run_id)
+        return run is not None and run.held
+
+    def held_runs(self) -> list[str]:
+        return [run_id for run_id, run in self.runs.items() if run.held]
 
     def _on_control(self, key: str, control: Control) -> None:
         """`stop` ends the monitor only if addressed to all it watches.
@@ -284,7 +419,8 @@ class MonitorNode(Node):
             raise ProtocolError(msg)
         self.finished = True
 
-    def _score(self, run: _Run, transition: Transition, judged: str) -> None:
+    def _score(self, run: _Run, transition: Transition, judged: str, *,
+               publish: bool = True) -> None:
         row = self.layout.row(transition.s, transition.a, transition.s_next, transition.r)
         lane = self._lane(run, 0, transition.session)
         self._check_step(lane, transition.episode, transition.global_step)
@@ -292,6 +428,8 @@ class MonitorNode(Node):
         stream = lane.stream
         stream.enter(transition.episode)
         v = stream.score_one(row)
+        if not publish:
+            return
         keys, run_id = run.keys, run.keys.run_id
         # Every value is the detector's (finite, checked) or the validated transition's.
         common = {"run_id": run_id, "episode": transition.episode, "step": transition.step,
@@ -310,7 +448,8 @@ class MonitorNode(Node):
         if self.monitor_metrics is not None:
             self.monitor_metrics.scored_rows(run_id, [v.statistic], [v.p_value], int(v.alarm))
 
-    def _score_block(self, run: _Run, block: TransitionBlock, judged: str) -> None:
+    def _score_block(self, run: _Run, block: TransitionBlock, judged: str, *,
+                     publish: bool = True) -> None:
         """Every row in one call; the rule row by row, in order, per lane."""
         cols = block.columns()
         if block.state_dim != self.layout.state_dim:
@@ -340,6 +479,8 @@ class MonitorNode(Node):
             state.stream.enter(episode)
             state.last_global_step = global_steps[i]
             statistic[i] = state.stream.update(value)
+        if not publish:
+            return
         alarm = statistic > threshold
         keys, run_id = run.keys, run.keys.run_id
         pid = self.partition.partition_id

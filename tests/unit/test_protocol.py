@@ -24,6 +24,7 @@ from protocol import (
     NodeState,
     ProtocolError,
     Recovery,
+    RunState,
     Score,
     ScoreBlock,
     Transition,
@@ -34,7 +35,7 @@ from protocol import (
     encode_fields,
     run_id_of,
 )
-from protocol.messages import MESSAGE_TYPES
+from protocol.messages import MESSAGE_TYPES, LaneState
 
 run_ids = st.from_regex(r"[A-Za-z0-9_.\-]{1,20}", fullmatch=True)
 finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
@@ -201,6 +202,27 @@ STRATEGIES: dict[str, st.SearchStrategy[object]] = {
             partition_id=st.none() | names,
             rejected_verdicts=counts,
             reason=st.text(max_size=40),
+            owner=st.none() | names,
+        ),
+    "run_state": st.builds(
+            RunState,
+            run_id=run_ids,
+            pool=run_ids,
+            member=run_ids,
+            partition_id=names,
+            rule=names,
+            global_step=st.none() | counts,
+            session=st.none() | names,
+            lanes=st.lists(st.builds(
+                LaneState, lane=counts, session=st.none() | run_ids,
+                episode=st.none() | counts,
+                state=st.dictionaries(names, finite | counts | st.lists(finite, max_size=8),
+                                      max_size=4),
+                last_global_step=st.integers(min_value=-1, max_value=2**31)), max_size=3),
+            handover_to=st.none() | run_ids,
+            refused=st.none() | names,
+            warning=st.none() | names,
+            warned=st.booleans(),
         ),
     "transition_block": transition_blocks(),
     "score_block": score_blocks(),
