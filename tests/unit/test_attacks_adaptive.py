@@ -62,7 +62,7 @@ def monitored(attack: EvasiveAttack, victim: object, detector: Detector, episode
 @pytest.mark.parametrize(("name", "detector"), [
     ("evasive-greedy", "dynamics/step"),
     ("evasive-offset", "dynamics/window-8"),
-    ("evasive-drift", "dynamics/cusum-1"),
+    ("evasive-drift", "dynamics/window-8"),  # -any files calibrate bounded-memory rules only
 ])
 def test_each_attack_stays_under_kappa_times_the_threshold_it_targets(
         victim: object, name: str, detector: str) -> None:
