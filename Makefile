@@ -46,14 +46,14 @@ bench: $(STAMP)
 
 # Every figure README.md and docs/ publish (evaluation/figure_registry.py), each into
 # docs/figures/<name>.json with its meta, then the tables rendered from them. Long (about two
-# hours on 2 cores: `python -m evaluation.figures list`); not in CI, which checks only that
+# hours on 2 cores: `python -m rlguard.evaluation.figures list`); not in CI, which checks only that
 # the committed tables equal the rendering of the committed JSON (tests/unit/test_figures.py).
 # FIGURES=name1,name2 makes only those.
 figures: $(STAMP)
-	$(BIN)/python -m evaluation.figures make $(subst $(comma), ,$(FIGURES))
+	$(BIN)/python -m rlguard.evaluation.figures make $(subst $(comma), ,$(FIGURES))
 
 render-figures: $(STAMP)
-	$(BIN)/python -m evaluation.figures render
+	$(BIN)/python -m rlguard.evaluation.figures render
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

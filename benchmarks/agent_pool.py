@@ -3,7 +3,7 @@
 Two pools per domain, kept apart in `simulators/checkpoints/pool/validation/` (may steer design
 choices) and `simulators/checkpoints/pool/test/` (never used for any choice), and one manifest,
 `simulators/checkpoints/pool/manifest.json`, naming each agent, its pool, its origin and its
-clean return. Every agent is a TorchScript file (`simulators.policies`, `torch:PATH`), so
+clean return. Every agent is a TorchScript file (`rlguard.simulators.policies`, `torch:PATH`), so
 evaluation needs torch only:
 
 - learned agents: stable-baselines3 PPO, A2C and DQN with other hyperparameters, network
@@ -12,7 +12,7 @@ evaluation needs torch only:
 - hand-written linear controllers (fixed weights in a linear TorchScript module), some
   chattering between actions every step, some smooth;
 - epsilon-noisy agents: a pool agent acting at random with probability epsilon (a manifest
-  entry over another agent's file, `simulators.pool`).
+  entry over another agent's file, `rlguard.simulators.pool`).
 
 An agent's file is trained only when it is missing (delete the directory for a rebuild from
 scratch; `--only` picks domains). Training stays on one thread; run it with `nice -n 10`.
@@ -33,8 +33,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from simulators.domains import get_domain, make_env
-from simulators.pool import (
+from rlguard.simulators.domains import get_domain, make_env
+from rlguard.simulators.pool import (
     MANIFEST_NAME,
     POOL_DIR,
     POOLS,

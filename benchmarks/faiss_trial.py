@@ -41,8 +41,8 @@ def dump(path: Path) -> None:
     from run import clean_rows
     from threadpoolctl import threadpool_limits
 
-    from monitor.partition import Partition, run_kmeans
-    from services.demo import shipped_partition
+    from rlguard.monitor.partition import Partition, run_kmeans
+    from rlguard.services.demo import shipped_partition
 
     partition = Partition.load(shipped_partition("acrobot"))
     Z = partition.transform(clean_rows(partition, ROWS, seed=0))

@@ -25,12 +25,12 @@ from tqdm import tqdm
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from monitor.conformal import clopper_pearson  # noqa: E402
-from monitor.detector import Detector, step_scores  # noqa: E402
-from monitor.partition import Partition  # noqa: E402
-from monitor.scores import BASE_SCORES  # noqa: E402
-from simulators.collect import collect_clean  # noqa: E402
-from simulators.victims import load_victim  # noqa: E402
+from rlguard.monitor.conformal import clopper_pearson  # noqa: E402
+from rlguard.monitor.detector import Detector, step_scores  # noqa: E402
+from rlguard.monitor.partition import Partition  # noqa: E402
+from rlguard.monitor.scores import BASE_SCORES  # noqa: E402
+from rlguard.simulators.collect import collect_clean  # noqa: E402
+from rlguard.simulators.victims import load_victim  # noqa: E402
 
 
 def judge(path: Path, episodes: int, seed: int) -> dict[str, Any]:

@@ -24,12 +24,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from evaluation.adaptive import partition_path
-from monitor.detector import Detector
-from monitor.partition import Partition
-from simulators.attacks.domain_stats import DOMAIN_STATS
-from simulators.domains import make_env
-from simulators.victims import load_victim
+from rlguard.evaluation.adaptive import partition_path
+from rlguard.monitor.detector import Detector
+from rlguard.monitor.partition import Partition
+from rlguard.simulators.attacks.domain_stats import DOMAIN_STATS
+from rlguard.simulators.domains import make_env
+from rlguard.simulators.victims import load_victim
 
 SEED = 41_000
 

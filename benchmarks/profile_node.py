@@ -22,12 +22,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from run import block_payloads, stream_payloads
 
-from monitor.partition import Partition
-from protocol import Keys
-from services.bus import Delivery
-from services.demo import shipped_partition
-from services.nodes.monitor_node import MonitorNode
-from services.settings import MonitorNodeSettings
+from rlguard.monitor.partition import Partition
+from rlguard.protocol import Keys
+from rlguard.services.bus import Delivery
+from rlguard.services.demo import shipped_partition
+from rlguard.services.nodes.monitor_node import MonitorNode
+from rlguard.services.settings import MonitorNodeSettings
 
 
 class DroppingBus:

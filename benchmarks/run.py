@@ -34,14 +34,14 @@ from typing import Any
 
 import numpy as np
 
-from monitor.detector import Detector
-from monitor.nearest import exact_sq
-from monitor.partition import Partition, run_kmeans
-from monitor.scores import DynamicsScore
-from protocol import Control, Keys, Transition, TransitionBlock, encode
-from services.bus import Bus
-from services.demo import free_port, shipped_partition
-from services.settings import BusSettings, DemoSettings, MonitorNodeSettings
+from rlguard.monitor.detector import Detector
+from rlguard.monitor.nearest import exact_sq
+from rlguard.monitor.partition import Partition, run_kmeans
+from rlguard.monitor.scores import DynamicsScore
+from rlguard.protocol import Control, Keys, Transition, TransitionBlock, encode
+from rlguard.services.bus import Bus
+from rlguard.services.demo import free_port, shipped_partition
+from rlguard.services.settings import BusSettings, DemoSettings, MonitorNodeSettings
 
 DOMAIN = "acrobot"
 DOMAINS = ("acrobot", "cartpole", "mountaincar", "grid")
@@ -75,10 +75,10 @@ def clean_rows(partition: Partition, n: int, seed: int) -> np.ndarray:
     nearest-centroid searches meet the distances and near ties they meet in service; the
     deployed detectors raise about as many alarms as on any clean stream (a handful).
     """
-    from simulators.collect import collect_clean
-    from simulators.victims import load_victim
+    from rlguard.simulators.collect import collect_clean
+    from rlguard.simulators.victims import load_victim
 
-    domain = partition.env_id  # our domain's name (simulators.domains)
+    domain = partition.env_id  # our domain's name (rlguard.simulators.domains)
     if domain not in _CLEAN:
         victim = load_victim(domain)
         parts, total = [], 0
@@ -214,7 +214,7 @@ def _raw_echo(endpoint: str, run_id: str) -> None:
 
 
 def _monitor(endpoint: str, run_id: str, partition: str, share: str = "") -> None:
-    from services.runner import run_node
+    from rlguard.services.runner import run_node
 
     run_node(MonitorNodeSettings(run_id=run_id, partition=Path(partition),
                                  bus=BusSettings(mode="client", connect=[endpoint]),
@@ -440,8 +440,8 @@ def bench_vector_env(records: list[Record], steps: int, lanes: int) -> None:
     """Gated `MonitoredEnv` against gated `MonitoredVectorEnv` (one block per step), rows/s."""
     import gymnasium as gym
 
-    from services.client import MonitoredEnv, MonitoredVectorEnv
-    from simulators.domains import make_env
+    from rlguard.services.client import MonitoredEnv, MonitoredVectorEnv
+    from rlguard.simulators.domains import make_env
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     client = BusSettings(mode="client", connect=[endpoint])
@@ -477,7 +477,7 @@ def bench_vector_env(records: list[Record], steps: int, lanes: int) -> None:
 def bench_demo(records: list[Record]) -> None:
     import io
 
-    from services.demo import run_demo
+    from rlguard.services.demo import run_demo
 
     summary = run_demo(DemoSettings(domain=DOMAIN, clean_episodes=6, attack_episodes=1),
                        out=io.StringIO())

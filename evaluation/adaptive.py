@@ -27,10 +27,10 @@ from typing import Any
 
 import numpy as np
 
-from monitor.detector import Detector
-from simulators.attacks.adaptive import ADAPTIVE_ATTACKS, SHIPPED_PARTITIONS, EvasiveAttack
-from simulators.attacks.base import AttackStrategy, make_attack
-from simulators.attacks.wrappers import AttackedEnv
+from rlguard.monitor.detector import Detector
+from rlguard.simulators.attacks.adaptive import ADAPTIVE_ATTACKS, SHIPPED_PARTITIONS, EvasiveAttack
+from rlguard.simulators.attacks.base import AttackStrategy, make_attack
+from rlguard.simulators.attacks.wrappers import AttackedEnv
 
 ADAPTIVE_EPSILONS: tuple[float, ...] = (0.02, 0.05, 0.1, 0.2, 0.5)
 PARTITION_KINDS: tuple[str, ...] = ("policy", "any")
@@ -59,7 +59,7 @@ def run_guarded(domain: str, strategy: AttackStrategy, victim: Any, detector: De
                 episodes: int, seed: int) -> GuardedRun:
     """`episodes` episodes under `strategy`; with `detector`, a monitor halts at its first alarm.
     Returns count the TRUE reward up to the end or the halt."""
-    from simulators.domains import make_env
+    from rlguard.simulators.domains import make_env
 
     env = AttackedEnv(make_env(domain, seed=seed), strategy, victim)
     stream = detector.stream() if detector is not None else None
@@ -142,14 +142,14 @@ def adaptive_table(domains: list[str], attacks: list[str], epsilons: list[float]
                    kinds: list[str], episodes: int, seed: int = ADAPTIVE_SEED,
                    kappa: float = 0.9, progress: Callable[[dict[str, Any]], None] | None = None,
                    detector: str | None = None) -> list[dict[str, Any]]:
-    from simulators.attacks.adaptive import check_budget, load_target
-    from simulators.victims import load_victim
+    from rlguard.simulators.attacks.adaptive import check_budget, load_target
+    from rlguard.simulators.victims import load_victim
 
     for eps in epsilons:  # every bad argument before anything runs
         check_budget(eps, kappa)
     unknown = sorted(set(attacks) - set(ADAPTIVE_ATTACKS))
     if unknown:
-        from simulators.attacks.base import AttackConfigError
+        from rlguard.simulators.attacks.base import AttackConfigError
 
         raise AttackConfigError(f"not adaptive attacks: {', '.join(unknown)}")
     for domain in domains:

@@ -1,5 +1,5 @@
-"""`python -m evaluation.catch [--json OUT] [--minimax] [DOMAIN ...]`:
-`monitor.sensitivity.catch_limits` of every shipped partition's deployed detector, on clean
+"""`python -m rlguard.evaluation.catch [--json OUT] [--minimax] [DOMAIN ...]`:
+`rlguard.monitor.sensitivity.catch_limits` of every shipped partition's deployed detector, on clean
 episodes of the shipped victim; with `--minimax`, of every admissible candidate (threshold
 holds out of sample), and the one `rlguard fit --choose minimax` would deploy among them.
 
@@ -21,13 +21,13 @@ CATCH_EPISODES = 30
 def measure(domain: str, kinds: tuple[str, ...] = ("policy", "any"),
             episodes: int = CATCH_EPISODES, seed: int = CATCH_SEED, minimax: bool = False
             ) -> list[dict[str, Any]]:
-    from evaluation.adaptive import partition_path
-    from monitor.detector import Detector
-    from monitor.partition import Partition
-    from monitor.sensitivity import catch_limits, minimax_choice
-    from simulators.attacks.domain_stats import DOMAIN_STATS
-    from simulators.collect import collect_clean
-    from simulators.victims import load_victim
+    from rlguard.evaluation.adaptive import partition_path
+    from rlguard.monitor.detector import Detector
+    from rlguard.monitor.partition import Partition
+    from rlguard.monitor.sensitivity import catch_limits, minimax_choice
+    from rlguard.simulators.attacks.domain_stats import DOMAIN_STATS
+    from rlguard.simulators.collect import collect_clean
+    from rlguard.simulators.victims import load_victim
 
     batch = collect_clean(load_victim(domain), domain, episodes, seed, progress=False)
     out = []
@@ -55,7 +55,7 @@ def measure(domain: str, kinds: tuple[str, ...] = ("policy", "any"),
 
 
 def main(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="python -m evaluation.catch", description=__doc__)
+    ap = argparse.ArgumentParser(prog="python -m rlguard.evaluation.catch", description=__doc__)
     ap.add_argument("domains", nargs="*", default=["grid", "cartpole", "mountaincar", "acrobot"])
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--minimax", action="store_true",

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from monitor.errors import PartitionError
-from monitor.partition import run_kmeans
+from rlguard.monitor.errors import PartitionError
+from rlguard.monitor.partition import run_kmeans
 
 __all__ = ["DEFAULT_ELBOW_KS", "ElbowPoint", "elbow"]
 

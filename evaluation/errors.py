@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from protocol.errors import RlguardError
+from rlguard.protocol.errors import RlguardError
 
 
 class PaperDataError(RlguardError):

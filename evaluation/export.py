@@ -59,13 +59,13 @@ from typing import Any
 
 import numpy as np
 
-from protocol.batch import TransitionBatch
-from simulators.attacks import make_attack
-from simulators.attacks.base import AttackDecision, AttackStrategy, no_attack
-from simulators.attacks.wrappers import AttackedEnv
-from simulators.domains import get_domain, make_env
-from simulators.errors import DomainError
-from simulators.victims import Victim, load_victim
+from rlguard.protocol.batch import TransitionBatch
+from rlguard.simulators.attacks import make_attack
+from rlguard.simulators.attacks.base import AttackDecision, AttackStrategy, no_attack
+from rlguard.simulators.attacks.wrappers import AttackedEnv
+from rlguard.simulators.domains import get_domain, make_env
+from rlguard.simulators.errors import DomainError
+from rlguard.simulators.victims import Victim, load_victim
 
 __all__ = [
     "ATTACK_FILES",
@@ -98,7 +98,7 @@ CLEAN_EPISODES = 200  # H, Section 6.1
 # per 100 is resolvable.
 VALIDATION_EPISODES = 1000
 DEFAULT_ATTACK_EPISODES = 100
-CLEAN_FILE = "standard_transitions.txt"  # the names `evaluation.paper_data` looks for
+CLEAN_FILE = "standard_transitions.txt"  # the names `rlguard.evaluation.paper_data` looks for
 VALIDATION_FILE = "validation.txt"
 # file stem (authors' name) -> our attack name; the set-based attacks only (labels 1..6)
 ATTACK_FILES: dict[str, str] = {

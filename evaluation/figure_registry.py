@@ -2,9 +2,9 @@
 
 To publish a figure: register it here (a command writing JSON to `{out}`, how its records read
 from that JSON when it is not already a list of flat records, and its tables), run
-`python -m evaluation.figures make NAME`, put `<!-- figure:NAME -->` and
+`python -m rlguard.evaluation.figures make NAME`, put `<!-- figure:NAME -->` and
 `<!-- /figure:NAME -->` on their own lines where the table goes (`figure:NAME:VIEW` for
-another of its tables), run `python -m evaluation.figures render`, and commit both the
+another of its tables), run `python -m rlguard.evaluation.figures render`, and commit both the
 document and `docs/figures/NAME.json`. `minutes` is what `make figures` should expect on 2
 shared cores.
 """
@@ -15,11 +15,11 @@ from collections.abc import Mapping
 from functools import partial
 from typing import Any
 
-from evaluation.figures import Column, Figure, Record, Table, as_records
-from evaluation.pool_transfer import DEFAULT_POOL_ATTACKS, pool_tables
-from evaluation.report import AUC_TABLE, DETECTION_TABLE, summary_records
-from evaluation.transfer import attack_cell, false_halts_cell, transfer_table
-from simulators.attacks.evaluate import drop_cell, steps_cell
+from rlguard.evaluation.figures import Column, Figure, Record, Table, as_records
+from rlguard.evaluation.pool_transfer import DEFAULT_POOL_ATTACKS, pool_tables
+from rlguard.evaluation.report import AUC_TABLE, DETECTION_TABLE, summary_records
+from rlguard.evaluation.transfer import attack_cell, false_halts_cell, transfer_table
+from rlguard.simulators.attacks.evaluate import drop_cell, steps_cell
 
 
 def number(v: float) -> str:
@@ -147,7 +147,7 @@ def adaptive_rows(raw: Any) -> list[Record]:
 
 def _damage_cell(r: Mapping[str, Any], epsilon: float) -> str:
     """unguarded -> undetected damage (detection rate); bold where judged and over the bar."""
-    from evaluation.adaptive import DAMAGE_BAR
+    from rlguard.evaluation.adaptive import DAMAGE_BAR
 
     cell = next((c for c in r["cells"] if c["epsilon"] == epsilon), None)
     if cell is None:
@@ -210,7 +210,7 @@ def _limits(r: Mapping[str, Any], kind: str) -> str:
 
 register(Figure(
     name="catch-limits",
-    command=("python", "-m", "evaluation.catch", "--json", "{out}"),
+    command=("python", "-m", "rlguard.evaluation.catch", "--json", "{out}"),
     minutes=1,
     doc="docs/attacks.md: per shipped partition, the smallest persistent offset and drift per "
         "state dimension its deployed detector catches within 10 steps (clean std)",
@@ -243,7 +243,7 @@ register(Figure(
 
 
 def _verdict_adaptive(r: Mapping[str, Any]) -> str:
-    from evaluation.adaptive import DAMAGE_BAR
+    from rlguard.evaluation.adaptive import DAMAGE_BAR
 
     if not r["judged"]:
         return "not judged (unguarded < 50%)"

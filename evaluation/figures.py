@@ -8,10 +8,10 @@ lands in `docs/figures/<name>.json` as `{"meta": {commit, command, cores, date, 
 rewritten from those files by `render`, and `tests/unit/test_figures.py` fails when a
 committed region differs from the rendering of its committed JSON.
 
-    python -m evaluation.figures list                 # names, commands, minutes
+    python -m rlguard.evaluation.figures list                 # names, commands, minutes
     python -m evaluation.figures make NAME [NAME...]  # run (all when none named), then render
-    python -m evaluation.figures render               # rewrite the regions from the JSONs
-    python -m evaluation.figures check                # exit 1 when a region is stale
+    python -m rlguard.evaluation.figures render               # rewrite the regions from the JSONs
+    python -m rlguard.evaluation.figures check                # exit 1 when a region is stale
 
 The registry itself is `evaluation/figure_registry.py`.
 """
@@ -113,7 +113,7 @@ class Figure:
 def _argv(figure: Figure, out: Path) -> list[str]:
     argv = [a.replace("{out}", str(out)) for a in figure.command]
     if argv[0] == "rlguard":
-        return [sys.executable, "-m", "services.cli", *argv[1:]]
+        return [sys.executable, "-m", "rlguard", *argv[1:]]
     if argv[0] == "python":
         return [sys.executable, *argv[1:]]
     return argv
@@ -189,7 +189,7 @@ def load(figure: Figure, root: Path = REPO) -> dict[str, Any]:
     path = root / FIGURE_DIR / f"{figure.name}.json"
     if not path.is_file():
         raise FigureError(f"figure {figure.name}: {FIGURE_DIR / path.name} is missing "
-                          f"(python -m evaluation.figures make {figure.name})")
+                          f"(python -m rlguard.evaluation.figures make {figure.name})")
     try:
         data = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
@@ -282,7 +282,7 @@ def render_all(registry: Mapping[str, Figure], root: Path = REPO) -> list[Path]:
 
 
 def _registry() -> dict[str, Figure]:
-    from evaluation.figure_registry import FIGURES
+    from rlguard.evaluation.figure_registry import FIGURES
 
     return FIGURES
 
@@ -296,7 +296,7 @@ def _names(registry: Mapping[str, Figure], names: Iterable[str]) -> list[Figure]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m evaluation.figures",
+    parser = argparse.ArgumentParser(prog="python -m rlguard.evaluation.figures",
                                      description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="action", required=True)
     sub.add_parser("list", help="every registered figure, its command and duration")
@@ -337,7 +337,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 0
         out = stale(registry)
         for path in out:
-            print(f"stale: {path} (python -m evaluation.figures render)", file=sys.stderr)
+            print(f"stale: {path} (python -m rlguard.evaluation.figures render)", file=sys.stderr)
         return 1 if out else 0
     except FigureError as exc:
         print(f"figures: {exc}", file=sys.stderr)

@@ -20,21 +20,21 @@ from typing import Any
 
 import numpy as np
 
-from evaluation.elbow import DEFAULT_ELBOW_KS, ElbowPoint, elbow
-from evaluation.metrics import (
+from rlguard.evaluation.elbow import DEFAULT_ELBOW_KS, ElbowPoint, elbow
+from rlguard.evaluation.metrics import (
     adversarial_mask,
     auc,
     episode_outcomes,
     roc_curve,
     step_rates,
 )
-from evaluation.paper_data import PaperFolder, read_paper_file
-from monitor.conformal import clopper_pearson
-from monitor.detector import Detector, DetectorSpec, step_scores
-from monitor.features import TransitionLayout
-from monitor.fitting import DEFAULT_RULES, FitConfig, choice_key, fit_monitor
-from monitor.splits import episode_masks
-from protocol.batch import TransitionBatch
+from rlguard.evaluation.paper_data import PaperFolder, read_paper_file
+from rlguard.monitor.conformal import clopper_pearson
+from rlguard.monitor.detector import Detector, DetectorSpec, step_scores
+from rlguard.monitor.features import TransitionLayout
+from rlguard.monitor.fitting import DEFAULT_RULES, FitConfig, choice_key, fit_monitor
+from rlguard.monitor.splits import episode_masks
+from rlguard.protocol.batch import TransitionBatch
 
 __all__ = [
     "PAPER_TABLE3",
@@ -254,8 +254,8 @@ def evaluate_folder(
 ) -> FolderResult:
     """All records of one folder; `tick(n)` is called as fits and elbow runs complete.
 
-    Every partition is made by `monitor.fitting.fit_monitor` (what `rlguard fit` runs) and
-    every detector scored with `monitor.detector.Detector` (what the monitor node serves).
+    Every partition is made by `rlguard.monitor.fitting.fit_monitor` (what `rlguard fit` runs) and
+    every detector scored with `rlguard.monitor.detector.Detector` (what the monitor node serves).
     """
     t0 = time.perf_counter()
     split = clean_split(folder, config)

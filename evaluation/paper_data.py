@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from evaluation.errors import PaperDataError
-from protocol.batch import TransitionBatch
+from rlguard.evaluation.errors import PaperDataError
+from rlguard.protocol.batch import TransitionBatch
 
 __all__ = [
     "ATTACK_STEMS",

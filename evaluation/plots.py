@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from evaluation.elbow import ElbowPoint
+from rlguard.evaluation.elbow import ElbowPoint
 
 __all__ = [
     "plot_detector_stream",

@@ -22,12 +22,12 @@ from typing import Any
 
 import numpy as np
 
-from evaluation.figures import Column, Table
-from evaluation.transfer import TransferConfig, VictimRef, evaluate_domain
-from monitor.conformal import clopper_pearson
-from monitor.partition import Partition
-from simulators.domains import get_domain
-from simulators.pool import POOL_DIR, POOLS, PoolAgent, agent_policy, load_pool
+from rlguard.evaluation.figures import Column, Table
+from rlguard.evaluation.transfer import TransferConfig, VictimRef, evaluate_domain
+from rlguard.monitor.conformal import clopper_pearson
+from rlguard.monitor.partition import Partition
+from rlguard.simulators.domains import get_domain
+from rlguard.simulators.pool import POOL_DIR, POOLS, PoolAgent, agent_policy, load_pool
 
 __all__ = [
     "DEFAULT_POOL_ATTACKS", "POOL_SEED", "PoolConfig", "evaluate_pools", "format_pool_tables",
@@ -56,7 +56,7 @@ def pool_victims(domain: str, pools: Sequence[str], seed: int, root: Path = POOL
     if names is not None:
         missing = sorted(set(names) - {a.name for a in agents})
         if missing:
-            from simulators.errors import CheckpointError
+            from rlguard.simulators.errors import CheckpointError
 
             raise CheckpointError(f"no {domain} agent named {', '.join(missing)} in pools "
                                   f"{', '.join(pools)}")
@@ -185,7 +185,7 @@ def format_pool_tables(flat: Sequence[dict[str, Any]], attacks: Sequence[str]) -
 def plot_pools(records: Sequence[dict[str, Any]], path: Path) -> Path:
     """Clean halts per 100 episodes with 95% intervals, one bar per agent, one panel per
     (partition, pool): validation and test side by side, never pooled."""
-    from evaluation.plots import _pyplot, _save
+    from rlguard.evaluation.plots import _pyplot, _save
 
     plt = _pyplot()
     panels = sorted({(r["partition"], r["pool"]) for r in records},

@@ -1,7 +1,7 @@
 """Guarded runs in process: each attack unguarded, halted at the first alarm, and recovered.
 
 The same objects the bus runs: `AttackedEnv` (the proxy's order), the partition's deployed
-`Detector` stream (the monitor's arithmetic, one row at a time) and `monitor.recovery`'s
+`Detector` stream (the monitor's arithmetic, one row at a time) and `rlguard.monitor.recovery`'s
 `Reconstructor` (what `MonitoredEnv(on_alarm="recover")` and the victim node run). Episodes are
 paired: every mode of a cell starts episode i from the same env seed, and the attack's RNG is
 seeded alike, so the clean, unguarded, halted and recovered returns compare episode by
@@ -16,9 +16,9 @@ from typing import Any, Literal
 
 import numpy as np
 
-from monitor.detector import Detector
-from monitor.partition import Partition
-from monitor.recovery import PerturbationBudget, Reconstructor
+from rlguard.monitor.detector import Detector
+from rlguard.monitor.partition import Partition
+from rlguard.monitor.recovery import PerturbationBudget, Reconstructor
 
 Mode = Literal["unguarded", "halt", "recover"]
 MODES: tuple[Mode, ...] = ("unguarded", "halt", "recover")
@@ -65,8 +65,8 @@ def guarded_run(domain: str, strategy: Any, victim: Any, detector: Detector | No
                 reconstructor: Reconstructor | None, mode: Mode, episodes: int,
                 seed: int) -> ModeRun:
     """`episodes` episodes of `victim` under `strategy`, guarded as `mode` says."""
-    from simulators.attacks.wrappers import AttackedEnv
-    from simulators.domains import make_env
+    from rlguard.simulators.attacks.wrappers import AttackedEnv
+    from rlguard.simulators.domains import make_env
 
     if mode != "unguarded" and detector is None:
         raise ValueError(f"mode {mode} needs a detector")
@@ -180,9 +180,9 @@ def recovery_table(domains: list[str], attacks: list[str], episodes: int, seed: 
                    progress: Callable[[dict[str, Any]], None] | None = None
                    ) -> list[dict[str, Any]]:
     """Records (see `recovery_record`), one per domain and attack."""
-    from simulators.attacks.base import make_attack
-    from simulators.attacks.factory import threat_budget
-    from simulators.victims import load_victim
+    from rlguard.simulators.attacks.base import make_attack
+    from rlguard.simulators.attacks.factory import threat_budget
+    from rlguard.simulators.victims import load_victim
 
     records: list[dict[str, Any]] = []
     for domain in domains:

@@ -5,8 +5,8 @@ from __future__ import annotations
 from collections.abc import Iterable
 from typing import Any
 
-from evaluation.figures import Column, Table
-from evaluation.harness import PAPER_TABLE3, oracle_best, paper_attack_column, paper_domain
+from rlguard.evaluation.figures import Column, Table
+from rlguard.evaluation.harness import PAPER_TABLE3, oracle_best, paper_attack_column, paper_domain
 
 __all__ = ["AUC_TABLE", "DETECTION_TABLE", "markdown_tables", "summary_records"]
 

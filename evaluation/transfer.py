@@ -3,7 +3,7 @@
 For every (partition, victim) pair of a domain: the victim's clean episodes and its episodes
 under each attack, run in-process through the attacked env wrapper
 (`simulators.attacks.AttackedEnv`, via `evaluation.export.collect_episodes`), scored by
-`monitor.detector.Detector` (the code the monitor node runs) with the partition's deployed
+`rlguard.monitor.detector.Detector` (the code the monitor node runs) with the partition's deployed
 detector. Reported: clean false halts per 100 episodes with their Clopper-Pearson 95% interval,
 attacked-episode detection and median delay per attack, and the attack's cost to the victim
 (true return, clean against attacked), so an attack that does not hurt can be told apart.
@@ -23,16 +23,16 @@ from typing import Any
 
 import numpy as np
 
-from evaluation.export import Collected, collect_episodes
-from evaluation.figures import Column, Table
-from evaluation.metrics import adversarial_mask, episode_outcomes
-from monitor.conformal import clopper_pearson
-from monitor.detector import Detector
-from monitor.partition import Partition
-from simulators.attacks import make_attack
-from simulators.domains import get_domain
-from simulators.heuristics import HEURISTIC
-from simulators.victims import CHECKPOINT_DIR, default_checkpoint_path, load_victim
+from rlguard.evaluation.export import Collected, collect_episodes
+from rlguard.evaluation.figures import Column, Table
+from rlguard.evaluation.metrics import adversarial_mask, episode_outcomes
+from rlguard.monitor.conformal import clopper_pearson
+from rlguard.monitor.detector import Detector
+from rlguard.monitor.partition import Partition
+from rlguard.simulators.attacks import make_attack
+from rlguard.simulators.domains import get_domain
+from rlguard.simulators.heuristics import HEURISTIC
+from rlguard.simulators.victims import CHECKPOINT_DIR, default_checkpoint_path, load_victim
 
 __all__ = [
     "DEFAULT_ATTACKS",
@@ -195,7 +195,7 @@ def evaluate_domain(
 
 def _seen(partition: Partition, path: Path, domain: str) -> bool | None:
     """Whether the victim's policy is among those the partition was fitted on (None: unknown)."""
-    from simulators.victims import policy_identity
+    from rlguard.simulators.victims import policy_identity
 
     policies = partition.meta.get("policies")
     if not policies:

@@ -36,8 +36,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from monitor.errors import MonitorError
-from monitor.kernels import p_values_rows
+from rlguard.monitor.errors import MonitorError
+from rlguard.monitor.kernels import p_values_rows
 
 __all__ = [
     "DEFAULT_STRATA",
@@ -243,7 +243,7 @@ def _pack(parts: tuple[TailReference, ...]) -> _Packed:
 
 def _p_values(edges: NDArray[np.float64], packed: _Packed, scores: ArrayLike,
               distances: ArrayLike | None) -> NDArray[np.float64]:
-    """Every row's p-value in one compiled pass (`monitor.kernels.p_values_rows`)."""
+    """Every row's p-value in one compiled pass (`rlguard.monitor.kernels.p_values_rows`)."""
     x = np.asarray(scores, dtype=np.float64)
     flat = np.ascontiguousarray(x.ravel())
     d = (np.zeros(flat.size) if distances is None or not edges.size

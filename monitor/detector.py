@@ -2,7 +2,7 @@
 
 A detector is named `<score>/<rule>`, e.g. `combined/window-8` or `centroid/paper`. Its per-step
 evidence is e = -log p, p the score's split-conformal p-value against clean calibration
-scores (`monitor.conformal`); `combined` pools the base scores' p-values with Bonferroni,
+scores (`rlguard.monitor.conformal`); `combined` pools the base scores' p-values with Bonferroni,
 p = min(1, m * min_i p_i), so a transition surprising to any of them is surprising. The rule
 turns evidence into a statistic; the partition stores each detector's threshold, calibrated on
 clean episodes for a false-halt rate.
@@ -21,13 +21,19 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from monitor.errors import DetectorInputError, PartitionError
-from monitor.kernels import OUT_D2, OUT_DYNAMICS, OUT_MAHALANOBIS, step_row
-from monitor.rules import Rule, make_rule
-from monitor.scores import BASE_SCORES, SCORE_NAMES, DynamicsScore, MahalanobisScore, ScoringBatch
+from rlguard.monitor.errors import DetectorInputError, PartitionError
+from rlguard.monitor.kernels import OUT_D2, OUT_DYNAMICS, OUT_MAHALANOBIS, step_row
+from rlguard.monitor.rules import Rule, make_rule
+from rlguard.monitor.scores import (
+    BASE_SCORES,
+    SCORE_NAMES,
+    DynamicsScore,
+    MahalanobisScore,
+    ScoringBatch,
+)
 
 if TYPE_CHECKING:
-    from monitor.partition import Partition
+    from rlguard.monitor.partition import Partition
 
 
 __all__ = [
@@ -195,7 +201,7 @@ def _neg_log(p_value: float) -> float:
 
 
 class _RowKernel:
-    """One row through `monitor.kernels.step_row`: the partition's arrays and work buffers.
+    """One row through `rlguard.monitor.kernels.step_row`: the partition's arrays and work buffers.
 
     Used by one thread at a time (a detector serves one node's loop).
     """

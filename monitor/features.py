@@ -8,10 +8,10 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from monitor.errors import PartitionError
+from rlguard.monitor.errors import PartitionError
 
 if TYPE_CHECKING:
-    from protocol.batch import TransitionBatch
+    from rlguard.protocol.batch import TransitionBatch
 
 FeatureKind = Literal["transition", "state"]
 

@@ -1,13 +1,13 @@
 """From clean episodes to a deployable monitor: fit, reference, calibrate, choose.
 
 1. Algorithm 1: k-means over the fit episodes' transitions, eq. 6 radii (`fit_partition`), and
-   every score's model on the same rows (`monitor.scores`), except that the forward model of
+   every score's model on the same rows (`rlguard.monitor.scores`), except that the forward model of
    the dynamics score trains on a share of the fit episodes only: its regional residual scales
    come from the others, rows it never saw (a model is tighter on its own training rows, and
    scales taken there make new rows of a region it overfits look like attacks).
 2. The calibration episodes are split by episode: the reference part gives each score's clean
    distribution (its p-values), the threshold part sets each candidate detector's threshold
-   for the target false-halt rate per clean episode (`monitor.conformal`).
+   for the target false-halt rate per clean episode (`rlguard.monitor.conformal`).
 3. The threshold part is split again by episode. The selection half chooses the deployed
    detector: each candidate, calibrated on the selection episodes, is run on their synthetic
    perturbations (`monitor.synthetic`), and the candidate that detects most is deployed; among
@@ -40,12 +40,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from monitor.conformal import DEFAULT_STRATA, Reference, conformal_threshold, episode_maxima
-from monitor.detector import DetectorSpec, StepScores, base_scores_of, step_scores
-from monitor.errors import PartitionError
-from monitor.features import TransitionLayout
-from monitor.partition import CalibratedDetector, Partition, fit_partition
-from monitor.scores import (
+from rlguard.monitor.conformal import DEFAULT_STRATA, Reference, conformal_threshold, episode_maxima
+from rlguard.monitor.detector import DetectorSpec, StepScores, base_scores_of, step_scores
+from rlguard.monitor.errors import PartitionError
+from rlguard.monitor.features import TransitionLayout
+from rlguard.monitor.partition import CalibratedDetector, Partition, fit_partition
+from rlguard.monitor.scores import (
     SCORE_NAMES,
     CentroidScore,
     DynamicsScore,
@@ -55,8 +55,8 @@ from monitor.scores import (
     fit_dynamics,
     fit_mahalanobis,
 )
-from monitor.splits import episode_masks
-from monitor.synthetic import FAMILIES, perturb_episodes
+from rlguard.monitor.splits import episode_masks
+from rlguard.monitor.synthetic import FAMILIES, perturb_episodes
 
 __all__ = [
     "DEFAULT_RULES",

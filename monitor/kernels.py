@@ -3,7 +3,7 @@ dynamics scores of rows, and all of a detector's base scores of one row in one c
 
 Every kernel runs the same IEEE operations in the same order for a row whether it is alone or
 in a batch (no fast-math: no reassociation, no fused multiply-add), so `score_one` and
-`step_scores` agree bit for bit. The direct squared distance is the one `monitor.nearest`
+`step_scores` agree bit for bit. The direct squared distance is the one `rlguard.monitor.nearest`
 defines (`exact_sq`: differences squared and summed column by column in float64).
 
 Compiled with numba, cached on disk (`cache=True`), so a process pays the compilation once per
@@ -139,7 +139,7 @@ def p_values_rows(x: NDArray[np.float64], d: NDArray[np.float64], edges: NDArray
                   sorted_all: NDArray[np.float64], starts: NDArray[np.int64],
                   counts: NDArray[np.float64], scales: NDArray[np.float64], floor: float,
                   out: NDArray[np.float64]) -> None:
-    """`monitor.conformal.Reference.p_values` of scores x at centroid distances d.
+    """`rlguard.monitor.conformal.Reference.p_values` of scores x at centroid distances d.
 
     The stratum is the number of edges <= d; its sorted scores are
     `sorted_all[starts[s]:starts[s + 1]]`, standing for `counts[s]` clean ones. Up to their

@@ -10,11 +10,11 @@ centroid of a row and is left out). With `T` a bound on |a_j + |z|^2 - _exact_sq
 one of the m nearest satisfies a_j <= a_(m) + 2 T (a_(m) the m-th smallest a). So when the
 (m+1)-th smallest a lies beyond a_(m) + 2 T, the m smallest a are the m nearest, and get their
 direct distances; otherwise (a near tie: ~0.7% of real Acrobot rows at k = 1024) the row is
-searched by brute force (`monitor.kernels.settle_candidates`). Batches compute `a` with one
+searched by brute force (`rlguard.monitor.kernels.settle_candidates`). Batches compute `a` with one
 float32 GEMM, `[z, 1, 0...]` times `[[-2 c^T], [|c|^2], [0...]]` (half the memory traffic of
 float64, no pass for the norms, depth padded to 16 for sgemm's sake); the bound for
 it is `_f32_tolerance` below. One row is searched by the direct form over every centroid
-(compiled: `monitor.kernels`), which is brute force itself.
+(compiled: `rlguard.monitor.kernels`), which is brute force itself.
 
 float32 bound, u = 2^-24, w = the width, |z| and |c| Euclidean norms: rounding z, -2c and |c|^2
 to float32 moves each of the w + 1 products by at most (2u + u^2) of its size; their sum, in any
@@ -32,7 +32,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from monitor.kernels import nearest_row, settle_candidates
+from rlguard.monitor.kernels import nearest_row, settle_candidates
 
 __all__ = ["CentroidSearch", "exact_sq", "nearest_centroid"]
 
@@ -97,7 +97,7 @@ class CentroidSearch:
     def one(self, z: NDArray[np.float64], m: int = 1) -> tuple[list[int], list[float]]:
         """The m nearest of one row, nearest first, and their squared distances.
 
-        The direct form over every centroid, compiled (`monitor.kernels.nearest_row`): at
+        The direct form over every centroid, compiled (`rlguard.monitor.kernels.nearest_row`): at
         k = 1024 it costs less than the expanded form's candidates plus their re-check.
         """
         m = _checked_m(m, self.k)

@@ -1,6 +1,6 @@
 """The transition-space partition of Algorithm 1: k-means centroids, radii (eq. 6), scoring, file.
 
-Scoring goes through `monitor.nearest.CentroidSearch`, built once per partition: candidates
+Scoring goes through `rlguard.monitor.nearest.CentroidSearch`, built once per partition: candidates
 from the expanded form `|c|^2 - 2 z.c` (one float32 GEMM for a batch), settled with the direct
 `sqrt(sum((z - c)^2))`, summed column by column, and rows with a candidate within a proven
 rounding bound of the best searched by brute force, so one row and the same row inside a batch
@@ -22,11 +22,16 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from monitor.conformal import Reference, rate_upper_bound
-from monitor.errors import MonitorError, PartitionError
-from monitor.features import Scaling, TransitionLayout, resolve_scaling
-from monitor.nearest import CentroidSearch, nearest_centroid
-from monitor.scores import CentroidScore, MahalanobisScore, ScoreModel, score_model_from_file
+from rlguard.monitor.conformal import Reference, rate_upper_bound
+from rlguard.monitor.errors import MonitorError, PartitionError
+from rlguard.monitor.features import Scaling, TransitionLayout, resolve_scaling
+from rlguard.monitor.nearest import CentroidSearch, nearest_centroid
+from rlguard.monitor.scores import (
+    CentroidScore,
+    MahalanobisScore,
+    ScoreModel,
+    score_model_from_file,
+)
 
 __all__ = [
     "PARTITION_FORMAT_VERSION",
@@ -72,7 +77,7 @@ class CalibratedDetector:
     @property
     def rate_bound(self) -> float:
         """95% upper confidence bound on the false-halt rate per clean episode
-        (`monitor.conformal.rate_upper_bound`)."""
+        (`rlguard.monitor.conformal.rate_upper_bound`)."""
         return rate_upper_bound(self.halted, self.episodes)
 
     @classmethod
@@ -132,9 +137,9 @@ class Partition:
     """A fitted partition C with its radii beta (eq. 6), its scores and calibrated detectors.
 
     Centroids live in the scaled space. `score_models` are the per-step scores fitted on the
-    same rows (`monitor.scores`), `references` their clean calibration scores (p-values),
+    same rows (`rlguard.monitor.scores`), `references` their clean calibration scores (p-values),
     `detectors` the calibrated thresholds, and `deployed` the detector a monitor serves by
-    default, chosen without attack data (`monitor.fitting`).
+    default, chosen without attack data (`rlguard.monitor.fitting`).
     """
 
     centroids: NDArray[np.float64]

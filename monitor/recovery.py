@@ -36,9 +36,9 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from monitor.errors import MonitorError
-from monitor.partition import Partition
-from monitor.scores import DynamicsScore
+from rlguard.monitor.errors import MonitorError
+from rlguard.monitor.partition import Partition
+from rlguard.monitor.scores import DynamicsScore
 
 __all__ = [
     "DEFAULT_MAX_SPREAD",

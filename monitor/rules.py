@@ -28,7 +28,7 @@ from typing import Any, ClassVar
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from monitor.errors import MonitorError
+from rlguard.monitor.errors import MonitorError
 
 __all__ = [
     "RULES",

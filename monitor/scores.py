@@ -14,7 +14,7 @@
   Euclidean-nearest clusters, so a row near a cluster boundary is judged by the cluster whose
   shape fits it.
 - `dynamics`: a forward model s' - s ~ f(s, a) (an ensemble of small MLPs fitted with torch,
-  scored by `monitor.kernels`; numpy's forward pass serves the fitting), and the norm of its
+  scored by `rlguard.monitor.kernels`; numpy's forward pass serves the fitting), and the norm of its
   residual in units of the clean residual spread per dimension (of the row's region, with
   cluster scales), its variance widened by the members' disagreement. It tests the
   environment's physics rather than the policy's habits.
@@ -36,10 +36,10 @@ from typing import Any, ClassVar
 import numpy as np
 from numpy.typing import NDArray
 
-from monitor.errors import PartitionError
-from monitor.features import TransitionLayout
-from monitor.kernels import DYNAMICS_BLOCK, dynamics_rows, mahalanobis_rows
-from monitor.nearest import CentroidSearch
+from rlguard.monitor.errors import PartitionError
+from rlguard.monitor.features import TransitionLayout
+from rlguard.monitor.kernels import DYNAMICS_BLOCK, dynamics_rows, mahalanobis_rows
+from rlguard.monitor.nearest import CentroidSearch
 
 __all__ = [
     "BASE_SCORES",
@@ -341,7 +341,7 @@ class DynamicsScore(ScoreModel):
         return resid, spread / (self.residual_std * self.residual_std)
 
     def kernel_args(self) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64]]:
-        """The model as `monitor.kernels` takes it: (params, layout, cluster_sq).
+        """The model as `rlguard.monitor.kernels` takes it: (params, layout, cluster_sq).
 
         params: in_mean, in_std, out_mean, out_std, residual_std, then each member's layers'
         weights (row-major) and biases; layout: n_in, n, layers, members, then each layer's

@@ -26,11 +26,11 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from monitor.errors import MonitorError
+from rlguard.monitor.errors import MonitorError
 
 if TYPE_CHECKING:
-    from monitor.detector import Detector
-    from monitor.partition import Partition
+    from rlguard.monitor.detector import Detector
+    from rlguard.monitor.partition import Partition
 
 __all__ = ["CATCH_GRID", "CatchLimits", "admissible", "catch_limits", "minimax_choice",
            "minimax_detector"]
@@ -197,7 +197,7 @@ def admissible(partition: Partition) -> list[str]:
     (`monitor.fitting.choice_key`: random halvings, and a left-out behaviour for a mixture, at
     most twice the target rate), the deployed one first, then in the fit's order: a minimax
     choice among them cannot raise the clean false halts the fit promised."""
-    from monitor.fitting import choice_key
+    from rlguard.monitor.fitting import choice_key
 
     table = partition.selection.get("candidates", {})
     target = float(partition.selection.get("target_rate", 0.0))
@@ -213,7 +213,7 @@ def minimax_choice(partition: Partition, X: ArrayLike, episodes: ArrayLike, **op
                    ) -> tuple[str | None, dict[str, CatchLimits]]:
     """`minimax_detector` over `admissible(partition)` on clean rows `X` (None: no candidate
     is admissible); ties keep the deployed detector."""
-    from monitor.detector import Detector
+    from rlguard.monitor.detector import Detector
 
     names = admissible(partition)
     if not names:

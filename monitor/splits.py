@@ -7,7 +7,7 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from monitor.errors import MonitorError
+from rlguard.monitor.errors import MonitorError
 
 
 def episode_masks(

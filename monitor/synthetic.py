@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from monitor.features import TransitionLayout
-from monitor.scores import action_columns
+from rlguard.monitor.features import TransitionLayout
+from rlguard.monitor.scores import action_columns
 
 __all__ = ["FAMILIES", "PerturbedSet", "perturb_episodes"]
 

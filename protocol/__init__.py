@@ -1,9 +1,9 @@
 """rlguard wire protocol: message models, the msgpack codec, key expressions, errors."""
 
-from protocol.codec import decode, decode_as, digest, encode, encode_fields
-from protocol.errors import ProtocolError, RecordFileError, RlguardError
-from protocol.keys import Keys, run_id_of
-from protocol.messages import (
+from rlguard.protocol.codec import decode, decode_as, digest, encode, encode_fields
+from rlguard.protocol.errors import ProtocolError, RecordFileError, RlguardError
+from rlguard.protocol.keys import Keys, run_id_of
+from rlguard.protocol.messages import (
     SCHEMA_VERSION,
     Action,
     Alarm,

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.errors import RecordFileError
+from rlguard.protocol.errors import RecordFileError
 
 BATCH_FORMAT_VERSION = 2
 _READABLE_VERSIONS = (1, 2)

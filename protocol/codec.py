@@ -20,8 +20,14 @@ import msgpack
 from pydantic import ValidationError
 from pydantic_core import PydanticUndefined
 
-from protocol.errors import ProtocolError
-from protocol.messages import MESSAGE_TYPES, SCHEMA_VERSION, EpisodeStart, Message, Transition
+from rlguard.protocol.errors import ProtocolError
+from rlguard.protocol.messages import (
+    MESSAGE_TYPES,
+    SCHEMA_VERSION,
+    EpisodeStart,
+    Message,
+    Transition,
+)
 
 MAX_MESSAGE_BYTES = 1 << 20
 _M = TypeVar("_M", bound=Message)

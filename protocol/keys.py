@@ -10,7 +10,7 @@ import re
 from dataclasses import dataclass
 from typing import Literal
 
-from protocol.errors import ProtocolError
+from rlguard.protocol.errors import ProtocolError
 
 ROOT = "rlguard"
 ANY_RUN = "*"

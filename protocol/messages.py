@@ -26,7 +26,7 @@ from pydantic import (
 )
 from typing_extensions import TypedDict
 
-from protocol.keys import RUN_ID_PATTERN
+from rlguard.protocol.keys import RUN_ID_PATTERN
 
 SCHEMA_VERSION = 1
 
@@ -48,10 +48,10 @@ PartitionId = Annotated[str, Field(min_length=1, max_length=64)]
 SessionId = Annotated[str, Field(min_length=1, max_length=64)]
 #: A monitor pool's name, or one member's id in it: one key chunk each.
 MemberId = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")]
-#: A detector stream's rule state (`monitor.rules.Rule.state`): numbers, or a list of them.
+#: A detector stream's rule state (`rlguard.monitor.rules.Rule.state`): numbers, or a list of them.
 RuleState = dict[str, FiniteFloat | int | list[FiniteFloat]]
 #: What a verdict judged: blake2b-128 of the transition's (or block's) payload bytes as
-#: received, in hex (`protocol.codec.digest`). A receiver acts on a verdict only if it names
+#: received, in hex (`rlguard.protocol.codec.digest`). A receiver acts on a verdict only if it names
 #: the very bytes it is about to act on: a second transition for a step cannot borrow it.
 Digest = Annotated[str, Field(min_length=32, max_length=32, pattern=r"^[0-9a-f]{32}$")]
 
@@ -93,7 +93,7 @@ class Spaces(BaseModel):
     action_space: SpaceSpec
 
     def described(self) -> dict[str, Any]:
-        """As `simulators.spaces.describe_spaces` gives them (the partition's record)."""
+        """As `rlguard.simulators.spaces.describe_spaces` gives them (the partition's record)."""
         return self.model_dump(exclude_none=True)
 
 
@@ -307,7 +307,7 @@ class ErrorReport(_Message):
     #: The session of the rejected input, when its bytes could be read that far: a sender
     #: takes as its own only the reports of its own session (`Transition.session`).
     session: SessionId | None = None
-    #: The digest of the rejected input's bytes (`protocol.codec.digest`): a sender, or a
+    #: The digest of the rejected input's bytes (`rlguard.protocol.codec.digest`): a sender, or a
     #: recording, can tell which of its messages was refused.
     digest: Digest | None = None
 
@@ -513,7 +513,7 @@ class ScoreBlock(_Message):
 
 
 class LaneState(TypedDict):
-    """One lane's detector stream (`monitor.detector.DetectorStream.snapshot`); a plain map
+    """One lane's detector stream (`rlguard.monitor.detector.DetectorStream.snapshot`); a plain map
     on the wire, like every other field."""
 
     __pydantic_config__ = ConfigDict(extra="forbid", strict=True)  # type: ignore[misc]

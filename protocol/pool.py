@@ -12,8 +12,8 @@ import hashlib
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-from protocol.errors import ProtocolError
-from protocol.keys import ROOT
+from rlguard.protocol.errors import ProtocolError
+from rlguard.protocol.keys import ROOT
 
 
 def rendezvous(member: str, run_id: str) -> int:

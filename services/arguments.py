@@ -20,8 +20,8 @@ def positive_ints(text: str) -> tuple[int, ...]:
 
 def detector_name(text: str) -> str:
     """A detector `<score>/<rule>` checked against the score and rule registries."""
-    from monitor.detector import DetectorSpec
-    from monitor.errors import MonitorError
+    from rlguard.monitor.detector import DetectorSpec
+    from rlguard.monitor.errors import MonitorError
 
     try:
         return DetectorSpec.parse(text).name
@@ -30,8 +30,8 @@ def detector_name(text: str) -> str:
 
 
 def detector_help() -> str:
-    from monitor.rules import RULES
-    from monitor.scores import SCORE_NAMES
+    from rlguard.monitor.rules import RULES
+    from rlguard.monitor.scores import SCORE_NAMES
 
     return (f"detector <score>/<rule>: scores {', '.join(SCORE_NAMES)}; rules "
             f"{', '.join(RULES)} (window-<steps>, cusum-<allowance>, page-hinkley-<allowance>);"

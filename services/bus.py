@@ -23,8 +23,8 @@ from types import TracebackType
 import zenoh
 import zenoh.ext
 
-from protocol import Keys, Message, RlguardError, encode
-from services.settings import BusSettings
+from rlguard.protocol import Keys, Message, RlguardError, encode
+from rlguard.services.settings import BusSettings
 
 log = logging.getLogger(__name__)
 

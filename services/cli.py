@@ -1,4 +1,4 @@
-"""The `rlguard` command line: every module in `services.commands` adds one sub-command."""
+"""The `rlguard` command line: every module in `rlguard.services.commands` adds one sub-command."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ import sys
 
 from pydantic import ValidationError
 
-from protocol.errors import RlguardError
-from services import commands
-from services.commands.node import settings_error
+from rlguard.protocol.errors import RlguardError
+from rlguard.services import commands
+from rlguard.services.commands.node import settings_error
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -34,8 +34,8 @@ import numpy as np
 import zenoh
 from numpy.typing import NDArray
 
-from monitor.recovery import PerturbationBudget, Reconstructor, RecoveryStep
-from protocol import (
+from rlguard.monitor.recovery import PerturbationBudget, Reconstructor, RecoveryStep
+from rlguard.protocol import (
     EpisodeStart,
     ErrorReport,
     Keys,
@@ -51,11 +51,11 @@ from protocol import (
     digest,
     encode,
 )
-from protocol.pool import MonitorWatch, parse_monitor_token
-from services.bus import Bus
-from services.recovery import domain_of, reconstructor_for, recovery_message
-from services.settings import GuardSettings
-from simulators.spaces import (
+from rlguard.protocol.pool import MonitorWatch, parse_monitor_token
+from rlguard.services.bus import Bus
+from rlguard.services.recovery import domain_of, reconstructor_for, recovery_message
+from rlguard.services.settings import GuardSettings
+from rlguard.simulators.spaces import (
     SPACES_KEY,
     action_value,
     check_spaces,
@@ -65,7 +65,7 @@ from simulators.spaces import (
 
 log = logging.getLogger(__name__)
 #: What an alarm does: end the episode, raise `AttackDetected`, only warn, or act on a
-#: reconstructed observation while the monitor flags the stream (`monitor.recovery`).
+#: reconstructed observation while the monitor flags the stream (`rlguard.monitor.recovery`).
 OnAlarm = Literal["truncate", "raise", "warn", "recover"]
 ON_ALARM: tuple[OnAlarm, ...] = ("truncate", "raise", "warn", "recover")
 _POLL_S = 0.02
@@ -524,7 +524,7 @@ class Guard:
 
 def check_partition_spaces(partition: str | Path, env: Any) -> None:
     """Raise unless `env`'s spaces are those the partition was fitted on."""
-    from monitor.partition import Partition
+    from rlguard.monitor.partition import Partition
 
     recorded = Partition.load(partition).meta.get(SPACES_KEY)
     if recorded is None:
@@ -554,7 +554,7 @@ def _recoverer(on_alarm: str, partition: str | Path | None, budget: Perturbation
     """The reconstruction `on_alarm` asks for (None for the others), and its partition's id."""
     if on_alarm != "recover" or partition is None:
         return None, ""
-    from monitor.partition import Partition
+    from rlguard.monitor.partition import Partition
 
     try:
         loaded = Partition.load(partition)
@@ -590,7 +590,7 @@ class MonitoredEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     `on_alarm="recover"` (with the monitor's `partition` file, and `budget`, the perturbation
     budget, unless the env is one of rlguard's domains): while the monitor flags the stream the
-    agent is given a reconstructed observation (`monitor.recovery`; `info["rlguard"]
+    agent is given a reconstructed observation (`rlguard.monitor.recovery`; `info["rlguard"]
     ["recovery"]` says how it was reached, and a `Recovery` goes on `recovery/agent`), and the
     observation itself again once the evidence clears; where the forward model's members
     disagree past the safe bound it truncates, as `truncate` would. An episode the monitor

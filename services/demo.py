@@ -22,7 +22,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any, TextIO
 
-from protocol import (
+from rlguard.protocol import (
     Control,
     EpisodeEnd,
     ErrorReport,
@@ -32,9 +32,9 @@ from protocol import (
     RlguardError,
     Score,
 )
-from protocol.codec import decode
-from services.bus import Bus, Delivery
-from services.settings import BusSettings, DemoSettings
+from rlguard.protocol.codec import decode
+from rlguard.services.bus import Bus, Delivery
+from rlguard.services.settings import BusSettings, DemoSettings
 
 log = logging.getLogger(__name__)
 SHIPPED_PARTITIONS = Path(__file__).resolve().parent.parent / "monitor" / "partitions"
@@ -161,7 +161,7 @@ class Observer:
 
 def _node_command(kind: str, settings: DemoSettings, port: int, partition: Path,
                   detector: str) -> list[str]:
-    base = [sys.executable, "-m", "services.cli", "--log-level", "WARNING", "node", kind,
+    base = [sys.executable, "-m", "rlguard", "--log-level", "WARNING", "node", kind,
             "--run-id", settings.run_id, "--connect", f"tcp/127.0.0.1:{port}",
             "--idle-timeout", str(settings.timeout_s)]
     if kind == "monitor":
@@ -237,8 +237,8 @@ def _raise_on_sigterm(signum: int, frame: FrameType | None) -> None:
 def run_demo(settings: DemoSettings, out: TextIO = sys.stdout,
              plot_path: Path | None = None) -> dict[str, Any]:
     """Run the whole system once and return the summary; never leaves a child running."""
-    from monitor.detector import Detector
-    from monitor.partition import Partition
+    from rlguard.monitor.detector import Detector
+    from rlguard.monitor.partition import Partition
 
     t0 = time.monotonic()
     partition_path = resolve_partition(settings)
@@ -387,7 +387,7 @@ def plot_run(observer: Observer, summary: dict[str, Any], path: Path) -> Path:
     """The run's scores: the paper's distance and radius, the detector's evidence, as a PNG."""
     import numpy as np
 
-    from evaluation.plots import plot_detector_stream
+    from rlguard.evaluation.plots import plot_detector_stream
 
     rows = sorted(observer.stream)
     if not rows:

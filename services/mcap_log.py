@@ -23,7 +23,7 @@ from mcap.reader import NonSeekingReader
 from mcap.writer import CompressionType, Writer
 from numpy.typing import NDArray
 
-from protocol import (
+from rlguard.protocol import (
     EpisodeStart,
     GroundTruth,
     Keys,
@@ -35,7 +35,7 @@ from protocol import (
     decode,
     run_id_of,
 )
-from protocol.batch import TransitionBatch
+from rlguard.protocol.batch import TransitionBatch
 
 MESSAGE_ENCODING = "msgpack"
 SCHEMA_PREFIX = "rlguard."
@@ -57,7 +57,7 @@ class LoggedMessage:
     message: Message
     log_time_ns: int
     publish_time_ns: int
-    #: The bytes as received: a verdict's digest names them (`protocol.codec.digest`).
+    #: The bytes as received: a verdict's digest names them (`rlguard.protocol.codec.digest`).
     payload: bytes = b""
 
 

@@ -12,8 +12,8 @@ from dataclasses import dataclass, field
 
 from pydantic import ValidationError
 
-from monitor.partition import Partition
-from protocol import (
+from rlguard.monitor.partition import Partition
+from rlguard.protocol import (
     Alarm,
     Message,
     RlguardError,
@@ -21,15 +21,15 @@ from protocol import (
     decode,
     encode,
 )
-from services.bus import Delivery
-from services.nodes.monitor_node import MonitorNode
-from services.recording import StreamMessage, scores_of
-from services.settings import MonitorNodeSettings
+from rlguard.services.bus import Delivery
+from rlguard.services.nodes.monitor_node import MonitorNode
+from rlguard.services.recording import StreamMessage, scores_of
+from rlguard.services.settings import MonitorNodeSettings
 
 
 @dataclass
 class OfflineBus:
-    """Stands in for `services.bus.Bus`: takes subscriptions, keeps what is published."""
+    """Stands in for `rlguard.services.bus.Bus`: takes subscriptions, keeps what is published."""
 
     inbox: queue.SimpleQueue[Delivery] = field(default_factory=queue.SimpleQueue)
     published: list[tuple[str, Message]] = field(default_factory=list)

@@ -27,14 +27,14 @@ from pathlib import Path
 
 import numpy as np
 
-from monitor.detector import Detector
-from monitor.partition import Partition
-from protocol import Keys, ProtocolError, Score, decode
-from protocol.pool import owner_of
-from services.bus import Bus
-from services.client import Guard
-from services.demo import free_port
-from services.reliability import (
+from rlguard.monitor.detector import Detector
+from rlguard.monitor.partition import Partition
+from rlguard.protocol import Keys, ProtocolError, Score, decode
+from rlguard.protocol.pool import owner_of
+from rlguard.services.bus import Bus
+from rlguard.services.client import Guard
+from rlguard.services.demo import free_port
+from rlguard.services.reliability import (
     SHIPPED_CARTPOLE,
     Children,
     ScenarioError,
@@ -310,7 +310,7 @@ def pool_faults(*, runs: int = 8, step_s: float = 0.01, score_timeout_s: float =
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`python -m services.pool_faults [--faults monitor,router]`: the figures, as JSON."""
+    """`python -m rlguard.services.pool_faults [--faults monitor,router]`: the figures, as JSON."""
     import argparse
     import json
     from dataclasses import asdict

@@ -3,7 +3,7 @@
 A replayed stream joins the bus exactly like a live agent: episode starts and transitions (or
 blocks of them, as a vector env sent them) on its run's perceived-stream key, in their
 recorded order. Its source is an MCAP recording
-(`services.mcap_log`) or a transition batch (`.npz`, whose episodes get their starts back).
+(`rlguard.services.mcap_log`) or a transition batch (`.npz`, whose episodes get their starts back).
 """
 
 from __future__ import annotations
@@ -18,8 +18,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from evaluation.metrics import adversarial_mask
-from protocol import (
+from rlguard.evaluation.metrics import adversarial_mask
+from rlguard.protocol import (
     EpisodeStart,
     GroundTruth,
     Keys,
@@ -31,11 +31,11 @@ from protocol import (
     TransitionBlock,
     decode,
 )
-from protocol.batch import TransitionBatch
-from services.bus import Bus
-from services.mcap_log import McapLog, Recording, is_mcap, read_log
-from services.settings import BusSettings
-from simulators.spaces import SPACES_KEY, is_discrete
+from rlguard.protocol.batch import TransitionBatch
+from rlguard.services.bus import Bus
+from rlguard.services.mcap_log import McapLog, Recording, is_mcap, read_log
+from rlguard.services.settings import BusSettings
+from rlguard.simulators.spaces import SPACES_KEY, is_discrete
 
 
 class ReplayError(RlguardError):

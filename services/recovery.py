@@ -1,4 +1,4 @@
-"""Recovery on the agent's side: the reconstruction of `monitor.recovery` set up from a
+"""Recovery on the agent's side: the reconstruction of `rlguard.monitor.recovery` set up from a
 partition file, and the `Recovery` message saying what the agent acted on.
 
 The agent reconstructs, not the monitor (docs/recovery.md): the monitor's verdict path stays
@@ -13,16 +13,16 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from monitor.partition import Partition
-from monitor.recovery import PerturbationBudget, Reconstructor, RecoveryError, RecoveryStep
-from protocol import Recovery
+from rlguard.monitor.partition import Partition
+from rlguard.monitor.recovery import PerturbationBudget, Reconstructor, RecoveryError, RecoveryStep
+from rlguard.protocol import Recovery
 
 __all__ = ["domain_of", "reconstructor_for", "recovery_message"]
 
 
 def domain_of(env_id: str) -> str | None:
     """The rlguard domain whose gymnasium id (or name) is `env_id`, if any."""
-    from simulators.domains import DOMAINS
+    from rlguard.simulators.domains import DOMAINS
 
     for name, spec in DOMAINS.items():
         if env_id in (name, spec.gym_id):
@@ -33,13 +33,13 @@ def domain_of(env_id: str) -> str | None:
 def reconstructor_for(partition: str | Path | Partition, budget: PerturbationBudget | None,
                       domain: str | None) -> Reconstructor:
     """The reconstruction with the partition's forward model, under `budget` (default: the
-    threat model of `domain`, `simulators.attacks.factory.threat_budget`)."""
+    threat model of `domain`, `rlguard.simulators.attacks.factory.threat_budget`)."""
     if budget is None:
         if domain is None:
             msg = ("recovery needs the perturbation budget: pass budget=PerturbationBudget(...) "
                    "(the env is not one of rlguard's domains)")
             raise RecoveryError(msg)
-        from simulators.attacks.factory import threat_budget
+        from rlguard.simulators.attacks.factory import threat_budget
 
         budget = PerturbationBudget(**threat_budget(domain))
     loaded = partition if isinstance(partition, Partition) else Partition.load(partition)

@@ -26,8 +26,8 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
-from monitor.partition import Partition
-from protocol import (
+from rlguard.monitor.partition import Partition
+from rlguard.protocol import (
     Action,
     Alarm,
     Control,
@@ -43,21 +43,21 @@ from protocol import (
     decode,
     encode,
 )
-from protocol.codec import digest
-from protocol.messages import SCHEMA_VERSION
-from services.bus import Bus
-from services.demo import free_port
-from services.nodes.base import Node, NodeStats
-from services.runner import NodeSettings, build_node
-from services.settings import (
+from rlguard.protocol.codec import digest
+from rlguard.protocol.messages import SCHEMA_VERSION
+from rlguard.services.bus import Bus
+from rlguard.services.demo import free_port
+from rlguard.services.nodes.base import Node, NodeStats
+from rlguard.services.runner import NodeSettings, build_node
+from rlguard.services.settings import (
     BusSettings,
     EnvNodeSettings,
     MonitorNodeSettings,
     ProxyNodeSettings,
     VictimNodeSettings,
 )
-from simulators.domains import make_env
-from simulators.victims import load_victim
+from rlguard.simulators.domains import make_env
+from rlguard.simulators.victims import load_victim
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED_CARTPOLE = REPO / "monitor" / "partitions" / "cartpole.npz"
@@ -80,7 +80,7 @@ class Children:
     procs: list[subprocess.Popen[bytes]] = field(default_factory=list)
 
     def spawn(self, *args: str) -> subprocess.Popen[bytes]:
-        command = [sys.executable, "-m", "services.cli", "--log-level", "WARNING", *args]
+        command = [sys.executable, "-m", "rlguard", "--log-level", "WARNING", *args]
         proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                 cwd=REPO)
         self.procs.append(proc)

@@ -5,14 +5,14 @@ from __future__ import annotations
 import threading
 from collections.abc import Callable
 
-from monitor.partition import Partition
-from services.bus import Bus
-from services.nodes.base import Node, NodeStats
-from services.nodes.env_node import EnvNode
-from services.nodes.monitor_node import MonitorNode
-from services.nodes.proxy_node import ProxyNode
-from services.nodes.victim_node import VictimNode
-from services.settings import (
+from rlguard.monitor.partition import Partition
+from rlguard.services.bus import Bus
+from rlguard.services.nodes.base import Node, NodeStats
+from rlguard.services.nodes.env_node import EnvNode
+from rlguard.services.nodes.monitor_node import MonitorNode
+from rlguard.services.nodes.proxy_node import ProxyNode
+from rlguard.services.nodes.victim_node import VictimNode
+from rlguard.services.settings import (
     EnvNodeSettings,
     MonitorNodeSettings,
     ProxyNodeSettings,

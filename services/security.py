@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from monitor.partition import Partition
-from protocol import (
+from rlguard.monitor.partition import Partition
+from rlguard.protocol import (
     Action,
     Alarm,
     Control,
@@ -36,11 +36,11 @@ from protocol import (
     TransitionBlock,
     encode,
 )
-from protocol.codec import digest
-from services.bus import Bus
-from services.commands.certs import make_credentials
-from services.demo import free_port
-from services.reliability import (
+from rlguard.protocol.codec import digest
+from rlguard.services.bus import Bus
+from rlguard.services.commands.certs import make_credentials
+from rlguard.services.demo import free_port
+from rlguard.services.reliability import (
     SHIPPED_CARTPOLE,
     WAIT_S,
     NodeThreads,
@@ -54,9 +54,9 @@ from services.reliability import (
     secure_router,
     spawn_router,
 )
-from services.settings import BusSettings, MonitorNodeSettings, VictimNodeSettings
-from simulators.domains import make_env
-from simulators.victims import load_victim
+from rlguard.services.settings import BusSettings, MonitorNodeSettings, VictimNodeSettings
+from rlguard.simulators.domains import make_env
+from rlguard.simulators.victims import load_victim
 
 SESSION = "attacker-session"
 
@@ -348,7 +348,7 @@ class Erasure:
     delay_steps: int  # max over floods of first alarm with it minus without (no alarm: steps)
 
 
-def evidence_erasure(steps: int = 60, detector: str = "dynamics/cusum-1",
+def evidence_erasure(steps: int = 60, detector: str = "mahalanobis/cusum-1",
                      max_runs: int = 8, run_idle_s: float = 60.0) -> Erasure:
     """First alarm of an attacked run with and without each flood the red team tried.
 
@@ -475,7 +475,7 @@ def cross_run_puts(timeout_s: float = 2.0) -> CrossRun:
     """Run A's env, proxy, victim and monitor identities put on run B's keys (secure
     profile, the ACL of `rlguard acl --runs run-a,run-b`); a subscriber of run B counts what
     arrives. Then B's own identities put on the same keys: those must arrive."""
-    from services.commands.acl import make_deployment
+    from rlguard.services.commands.acl import make_deployment
 
     b = Keys("run-b")
     step = {"episode": 0, "step": 0, "global_step": 0, "s": [0.0] * 4, "a": 0,

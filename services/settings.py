@@ -29,8 +29,8 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validat
 from pydantic.fields import FieldInfo
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
-from protocol.errors import RlguardError
-from protocol.messages import MemberId, PolicyId, RunId
+from rlguard.protocol.errors import RlguardError
+from rlguard.protocol.messages import MemberId, PolicyId, RunId
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 Endpoint = Annotated[str, Field(pattern=r"^(tcp|udp|tls|quic|unixsock-stream)/.+$")]
@@ -43,7 +43,7 @@ class ConfigFileError(RlguardError):
 
 
 def _known_domain(name: str) -> str:
-    from simulators.domains import DOMAINS
+    from rlguard.simulators.domains import DOMAINS
 
     if name not in DOMAINS:
         msg = f"unknown domain {name!r}; known: {', '.join(sorted(DOMAINS))}"
@@ -52,7 +52,7 @@ def _known_domain(name: str) -> str:
 
 
 def _known_attack(name: str) -> str:
-    from simulators.attacks import ATTACK_NAMES
+    from rlguard.simulators.attacks import ATTACK_NAMES
 
     if name not in ATTACK_NAMES:
         msg = f"unknown attack {name!r}; known: {', '.join(ATTACK_NAMES)}"
@@ -61,11 +61,11 @@ def _known_attack(name: str) -> str:
 
 
 def _detector_name(name: str | None) -> str | None:
-    """A detector `<score>/<rule>` from the registries (`monitor.detector`), or None."""
+    """A detector `<score>/<rule>` from the registries (`rlguard.monitor.detector`), or None."""
     if name is None:
         return None
-    from monitor.detector import DetectorSpec
-    from monitor.errors import MonitorError
+    from rlguard.monitor.detector import DetectorSpec
+    from rlguard.monitor.errors import MonitorError
 
     try:
         return DetectorSpec.parse(name).name
@@ -231,7 +231,7 @@ class _NodeSettings(_LayeredSettings):
 
 
 class _MeasuredNodeSettings(_NodeSettings):
-    """A node that can serve Prometheus metrics (`services.metrics`)."""
+    """A node that can serve Prometheus metrics (`rlguard.services.metrics`)."""
 
     #: Serve /metrics on this port (0: any free port, logged); None: no metrics server.
     metrics_port: Annotated[int, Field(ge=0, le=65535)] | None = None
@@ -362,7 +362,7 @@ class MonitorNodeSettings(_MeasuredNodeSettings):
 
 
 class GuardSettings(_LayeredSettings):
-    """A live agent guarded by the monitor (`services.client.Guard`, `MonitoredEnv`)."""
+    """A live agent guarded by the monitor (`rlguard.services.client.Guard`, `MonitoredEnv`)."""
 
     section = "agent"
     run_id: RunId = "run-0"

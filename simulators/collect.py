@@ -19,17 +19,17 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from tqdm import tqdm
 
-from protocol.batch import TransitionBatch
-from simulators.domains import get_domain, make_env, reset_at
-from simulators.errors import DomainError
-from simulators.spaces import (
+from rlguard.protocol.batch import TransitionBatch
+from rlguard.simulators.domains import get_domain, make_env, reset_at
+from rlguard.simulators.errors import DomainError
+from rlguard.simulators.spaces import (
     SPACES_KEY,
     action_value,
     check_action,
     describe_spaces,
     flat_observation,
 )
-from simulators.victims import Victim
+from rlguard.simulators.victims import Victim
 
 __all__ = [
     "Behaviour", "EpsilonGreedy", "HeldActions", "HoldTime", "PerturbedStarts", "SensorNoise",
@@ -186,7 +186,7 @@ class EpsilonGreedy:
 class PerturbedStarts:
     """Episode starts spread around visited states: a row of `states` drawn at random, each
     component moved by Gaussian noise of `noise` times that component's spread over `states`,
-    and the env put there (`simulators.domains.reset_at`).
+    and the env put there (`rlguard.simulators.domains.reset_at`).
 
     Behaviours from a reset state visit the pairings of state components their own dynamics
     produce (a balancing policy keeps the cart's and the pole's speeds in step); a start moved

@@ -30,7 +30,7 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from simulators.errors import DomainError
+from rlguard.simulators.errors import DomainError
 
 Algorithm = Literal["dqn", "dynaq"]
 
@@ -212,7 +212,7 @@ def make_env(name: str, *, seed: int | None = None, **kwargs: Any) -> gym.Env:
     """
     spec = get_domain(name)
     if spec.name == "grid":
-        import simulators.grid  # noqa: F401  (registers the grid env with gymnasium)
+        import rlguard.simulators.grid  # noqa: F401  (registers the grid env with gymnasium)
     make_kwargs = dict(spec.env_kwargs)
     make_kwargs.update(kwargs)
     env = gym.make(spec.gym_id, max_episode_steps=spec.max_steps, **make_kwargs)
@@ -239,7 +239,7 @@ def reset_at(env: gym.Env, name: str, obs: ArrayLike,
         msg = f"{spec.name}: a start must be {spec.state_dim} finite numbers, got {target}"
         raise DomainError(msg)
     if spec.name == "grid":
-        from simulators.grid import xy_to_cell
+        from rlguard.simulators.grid import xy_to_cell
 
         cell = xy_to_cell(target[0], target[1], env.unwrapped.size)
         return env.reset(seed=seed, options={"start_cell": cell})[0]

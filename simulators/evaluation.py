@@ -20,10 +20,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from simulators.domains import DEFAULT_EVAL_SEED, get_domain, make_env
-from simulators.errors import DomainError
-from simulators.grid import shortest_path_length
-from simulators.victims import Victim
+from rlguard.simulators.domains import DEFAULT_EVAL_SEED, get_domain, make_env
+from rlguard.simulators.errors import DomainError
+from rlguard.simulators.grid import shortest_path_length
+from rlguard.simulators.victims import Victim
 
 """Seed of the reported 100-episode evaluation; training uses other streams (see training)."""
 

@@ -19,7 +19,7 @@ for exploring starts in training). `slip_probability` > 0 makes the grid stochas
 probability the chosen action is replaced by a uniformly random one. `start_spread` > 0 draws
 each episode's start uniformly among the cells within that many steps (Chebyshev distance) of
 the start cell, the goal excepted. The defaults are the authors' deterministic grid; the default
-evaluation (`evaluation.export.EVALUATION_ENV`) uses both, so its grid figures can fail.
+evaluation (`rlguard.evaluation.export.EVALUATION_ENV`) uses both, so its grid figures can fail.
 """
 
 from __future__ import annotations
@@ -169,6 +169,6 @@ class GridWorldEnv(gym.Env[NDArray[np.float32], np.int64]):
 if GRID_ENV_ID not in gym.registry:
     gym.register(
         id=GRID_ENV_ID,
-        entry_point="simulators.grid:GridWorldEnv",
+        entry_point="rlguard.simulators.grid:GridWorldEnv",
         max_episode_steps=GRID_MAX_STEPS,
     )

@@ -20,9 +20,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from simulators.domains import get_domain
-from simulators.errors import CheckpointError
-from simulators.grid import GRID_SIZE
+from rlguard.simulators.domains import get_domain
+from rlguard.simulators.errors import CheckpointError
+from rlguard.simulators.grid import GRID_SIZE
 
 HEURISTIC = "heuristic"
 """The name that selects a domain's hand-written controller where a checkpoint path goes."""

@@ -9,7 +9,7 @@ discrete action space, `q_values(obs)` (the action preferences attacks read).
   action preferences (N, n_actions) (Q-values or logits; the policy acts greedily on them) or to
   actions (N,) (integers). Only torch is needed to run it, whoever trained it.
 - `sb3:PATH.zip`: a Stable-Baselines3 checkpoint of any algorithm, deterministic actions
-  (`simulators.sb3`; the `sb3` extra).
+  (`rlguard.simulators.sb3`; the `sb3` extra).
 """
 
 from __future__ import annotations
@@ -25,8 +25,8 @@ import numpy as np
 import torch
 from numpy.typing import ArrayLike, NDArray
 
-from simulators.errors import CheckpointError
-from simulators.sb3 import load_sb3_policy
+from rlguard.simulators.errors import CheckpointError
+from rlguard.simulators.sb3 import load_sb3_policy
 
 __all__ = [
     "POLICY_KINDS", "PolicyLoader", "TorchPolicy", "is_policy_spec", "load_domain_policy",
@@ -171,7 +171,7 @@ def load_policy(spec: str, env_name: str, observation_space: gym.Space[Any],
 
 def load_domain_policy(spec: str, domain: str) -> Any:
     """`load_policy` for one of our domains (its env's spaces), e.g. for the harness."""
-    from simulators.domains import get_domain, make_env
+    from rlguard.simulators.domains import get_domain, make_env
 
     name = get_domain(domain).name
     env = make_env(name)

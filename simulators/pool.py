@@ -1,7 +1,7 @@
 """The agent pools: agents of each domain that no partition was fitted on.
 
 `simulators/checkpoints/pool/manifest.json` names every agent, its domain, its pool, its
-TorchScript file (`torch:PATH`, `simulators.policies`), the epsilon-noise it acts with, its
+TorchScript file (`torch:PATH`, `rlguard.simulators.policies`), the epsilon-noise it acts with, its
 origin (library, algorithm, hyperparameters, seed) and its clean return. Two pools, kept in
 separate directories:
 
@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from simulators.errors import CheckpointError
+from rlguard.simulators.errors import CheckpointError
 
 __all__ = [
     "MANIFEST_NAME", "POOLS", "POOL_DIR", "RETURN_EPISODES", "RETURN_SEED", "PoolAgent",
@@ -55,8 +55,8 @@ class PoolAgent:
 
 
 def _entry_policy(path: Path, domain: str, epsilon: float, hold: float, seed: int) -> Any:
-    from simulators.collect import EpsilonGreedy
-    from simulators.policies import load_domain_policy
+    from rlguard.simulators.collect import EpsilonGreedy
+    from rlguard.simulators.policies import load_domain_policy
 
     policy = load_domain_policy(f"torch:{path}", domain)
     return EpsilonGreedy(policy, epsilon, seed, hold) if epsilon > 0.0 else policy
@@ -75,7 +75,7 @@ def clean_return(policy: Any, domain: str, episodes: int = RETURN_EPISODES,
                  seed: int = RETURN_SEED) -> dict[str, float]:
     """Mean return and length over `episodes` clean episodes, and how often the agent switches
     action from one step to the next (1: every step, chattering; near 0: smooth)."""
-    from simulators.collect import collect_clean
+    from rlguard.simulators.collect import collect_clean
 
     batch = collect_clean(policy, domain, episodes, seed, progress=False)
     returns = np.bincount(batch.episode, weights=batch.r)

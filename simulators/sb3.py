@@ -19,8 +19,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from simulators.errors import CheckpointError, DomainError
-from simulators.spaces import SpaceMismatchError, describe_space
+from rlguard.simulators.errors import CheckpointError, DomainError
+from rlguard.simulators.spaces import SpaceMismatchError, describe_space
 
 log = logging.getLogger(__name__)
 

@@ -14,7 +14,7 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
-from simulators.errors import DomainError
+from rlguard.simulators.errors import DomainError
 
 #: The key under which a batch's or a partition's `meta` holds the spaces.
 SPACES_KEY = "spaces"
@@ -67,7 +67,7 @@ def check_spaces(recorded: dict[str, Any], env: gym.Env[Any, Any], where: str) -
 def canonical_env_id(env_id: str) -> str:
     """One of our domains' names as its gymnasium id (`cartpole` -> `CartPole-v1`), so a
     partition fitted on a domain matches an env made from its gymnasium id; others as given."""
-    from simulators.domains import DOMAINS
+    from rlguard.simulators.domains import DOMAINS
 
     spec = DOMAINS.get(env_id)
     return spec.gym_id if spec is not None else env_id

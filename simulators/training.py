@@ -28,10 +28,10 @@ from numpy.typing import NDArray
 from torch.nn import functional
 from tqdm import tqdm
 
-from simulators.domains import DomainSpec, get_domain, make_env
-from simulators.errors import DomainError
-from simulators.evaluation import EvaluationResult, evaluate_victim, meets_bar
-from simulators.grid import (
+from rlguard.simulators.domains import DomainSpec, get_domain, make_env
+from rlguard.simulators.errors import DomainError
+from rlguard.simulators.evaluation import EvaluationResult, evaluate_victim, meets_bar
+from rlguard.simulators.grid import (
     GOAL_CELL,
     GRID_SIZE,
     GridWorldEnv,
@@ -39,7 +39,7 @@ from simulators.grid import (
     shortest_path_length,
     xy_to_cell,
 )
-from simulators.victims import DQNVictim, DynaQVictim, QNetwork, build_q_network
+from rlguard.simulators.victims import DQNVictim, DynaQVictim, QNetwork, build_q_network
 
 SELECTION_SEED_OFFSET = 50_000
 Shaping = Literal["none", "energy", "height"]

@@ -31,10 +31,15 @@ import torch
 from numpy.typing import ArrayLike, NDArray
 from torch import nn
 
-from simulators.domains import DomainSpec, get_domain
-from simulators.errors import CheckpointError
-from simulators.grid import GRID_SIZE, obs_to_cells
-from simulators.heuristics import HEURISTIC, HeuristicVictim, heuristic_identity, heuristic_victim
+from rlguard.simulators.domains import DomainSpec, get_domain
+from rlguard.simulators.errors import CheckpointError
+from rlguard.simulators.grid import GRID_SIZE, obs_to_cells
+from rlguard.simulators.heuristics import (
+    HEURISTIC,
+    HeuristicVictim,
+    heuristic_identity,
+    heuristic_victim,
+)
 
 DQN_FORMAT = "rlguard.dqn"
 DYNAQ_FORMAT = "rlguard.dynaq"
@@ -301,7 +306,7 @@ def load_victim(
 ) -> DQNVictim | DynaQVictim | HeuristicVictim:
     """Load `domain`'s victim from `path`, or the shipped checkpoint when `path` is None.
 
-    `path` = "heuristic" is the domain's hand-written controller (`simulators.heuristics`).
+    `path` = "heuristic" is the domain's hand-written controller (`rlguard.simulators.heuristics`).
     A checkpoint of another domain or victim kind, or a corrupt file, is a `CheckpointError`.
     """
     spec = get_domain(domain)

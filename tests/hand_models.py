@@ -14,10 +14,10 @@ from functools import cache
 import numpy as np
 from numpy.typing import NDArray
 
-from monitor.features import TransitionLayout
-from monitor.fitting import FitConfig, dynamics_split, fit_monitor
-from monitor.partition import Partition
-from monitor.scores import DynamicsScore, action_columns
+from rlguard.monitor.features import TransitionLayout
+from rlguard.monitor.fitting import FitConfig, dynamics_split, fit_monitor
+from rlguard.monitor.partition import Partition
+from rlguard.monitor.scores import DynamicsScore, action_columns
 
 LAYOUT = TransitionLayout(state_dim=2)  # columns s0, s1, a, s'0, s'1, r
 ANGLE = 0.2
@@ -54,7 +54,7 @@ def linear_dynamics(
 ) -> DynamicsScore:
     """A one-layer (linear) `DynamicsScore` fitted by least squares on the rows.
 
-    Same signature as `monitor.scores.fit_dynamics`, so a test can stand it in for the MLP.
+    Same signature as `rlguard.monitor.scores.fit_dynamics`, so a test can stand it in for the MLP.
     """
     del episodes, seed  # a closed-form fit uses every row and no randomness
     n = layout.state_dim

@@ -24,19 +24,19 @@ import gymnasium as gym
 
 from examples.pendulum.attack import NoisyObservation
 from examples.pendulum.policy import swing_up
-from services.client import MonitoredEnv
-from services.demo import free_port
+from rlguard.services.client import MonitoredEnv
+from rlguard.services.demo import free_port
 
 ENV_ID = "Pendulum-v1"
 POLICY = "examples.pendulum.policy:swing_up"
 
 
 def _rlguard(*args: str) -> None:
-    subprocess.run([sys.executable, "-m", "services.cli", *args], check=True)
+    subprocess.run([sys.executable, "-m", "rlguard", *args], check=True)
 
 
 def _start(*args: str) -> subprocess.Popen[str]:
-    return subprocess.Popen([sys.executable, "-m", "services.cli", *args],
+    return subprocess.Popen([sys.executable, "-m", "rlguard", *args],
                             stdout=subprocess.PIPE, text=True)
 
 

@@ -1,1 +1,1 @@
-"""Sub-commands of the `rlguard` CLI, one module each (see `services.cli`)."""
+"""Sub-commands of the `rlguard` CLI, one module each (see `rlguard.services.cli`)."""

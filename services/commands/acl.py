@@ -30,8 +30,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from protocol.keys import check_run_id
-from services.commands.certs import (
+from rlguard.protocol.keys import check_run_id
+from rlguard.services.commands.certs import (
     DEFAULT_HOSTS,
     CertsError,
     make_ca,

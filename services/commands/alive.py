@@ -6,8 +6,8 @@ import argparse
 import sys
 from typing import Any
 
-from services.bus import Bus
-from services.commands.node import add_bus_arguments, bus_settings
+from rlguard.services.bus import Bus
+from rlguard.services.commands.node import add_bus_arguments, bus_settings
 
 
 def register(subparsers: Any) -> None:

@@ -12,9 +12,9 @@ DOMAIN_ORDER = ("grid", "cartpole", "mountaincar", "acrobot")
 
 
 def register(subparsers: Any) -> None:
-    from evaluation.adaptive import ADAPTIVE_EPSILONS, PARTITION_KINDS
-    from simulators.attacks.adaptive import ADAPTIVE_ATTACKS, DEFAULT_KAPPA
-    from simulators.attacks.evaluate import TABLE_ATTACKS, TABLE_SEED
+    from rlguard.evaluation.adaptive import ADAPTIVE_EPSILONS, PARTITION_KINDS
+    from rlguard.simulators.attacks.adaptive import ADAPTIVE_ATTACKS, DEFAULT_KAPPA
+    from rlguard.simulators.attacks.evaluate import TABLE_ATTACKS, TABLE_SEED
 
     p = subparsers.add_parser(
         "attack-table",
@@ -68,8 +68,8 @@ def register(subparsers: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from protocol.errors import RlguardError
-    from simulators.attacks.evaluate import GOAL_DOMAINS, attack_table, markdown_table
+    from rlguard.protocol.errors import RlguardError
+    from rlguard.simulators.attacks.evaluate import GOAL_DOMAINS, attack_table, markdown_table
 
     torch.set_num_threads(1)
     if args.episodes < 1:
@@ -90,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if args.adaptive:
         return run_adaptive(args)
-    from simulators.attacks.evaluate import TABLE_ATTACKS
+    from rlguard.simulators.attacks.evaluate import TABLE_ATTACKS
 
     if args.attacks is None:
         args.attacks = list(TABLE_ATTACKS)
@@ -119,15 +119,16 @@ def run(args: argparse.Namespace) -> int:
             flush=True,
         )
 
-    from simulators.attacks.domain_stats import DOMAIN_STATS
-    from simulators.attacks.stats import victim_checksum
+    from rlguard.simulators.attacks.domain_stats import DOMAIN_STATS
+    from rlguard.simulators.attacks.stats import victim_checksum
 
     for domain in args.domains:
         # Thresholds, epsilons and MO attackers were measured on one victim checkpoint.
         if DOMAIN_STATS.get(domain, {}).get("victim_sha256") != victim_checksum(domain):
             print(
                 f"rlguard attack-table: warning: {domain} victim checkpoint changed since its "
-                "attack statistics were measured; rerun `python -m simulators.attacks.stats` "
+                "attack statistics were measured; rerun "
+                "`python -m rlguard.simulators.attacks.stats` "
                 "and retrain its MO attackers",
                 file=sys.stderr,
             )
@@ -147,10 +148,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run_recover(args: argparse.Namespace) -> int:
-    """`--recover`: the guarded table (`evaluation.recovery`)."""
-    from evaluation.recovery import recovery_table
-    from monitor.partition import Partition
-    from protocol.errors import RlguardError
+    """`--recover`: the guarded table (`rlguard.evaluation.recovery`)."""
+    from rlguard.evaluation.recovery import recovery_table
+    from rlguard.monitor.partition import Partition
+    from rlguard.protocol.errors import RlguardError
 
     folder = args.partition_dir or Path(__file__).resolve().parents[2] / "monitor" / "partitions"
     missing = [d for d in args.domains if not (folder / f"{d}.npz").exists()]
@@ -178,11 +179,11 @@ def _run_recover(args: argparse.Namespace) -> int:
     args.json.write_text(json.dumps(records, indent=1) + "\n")
     print(f"wrote {len(records)} records to {args.json}")
     if args.plot is not None:
-        from evaluation.plots import plot_recovery
+        from rlguard.evaluation.plots import plot_recovery
 
         print(f"wrote {plot_recovery(records, args.plot)}")
     if args.markdown is not None:
-        from evaluation.recovery import markdown_table
+        from rlguard.evaluation.recovery import markdown_table
 
         args.markdown.parent.mkdir(parents=True, exist_ok=True)
         args.markdown.write_text(markdown_table(records))
@@ -191,9 +192,9 @@ def _run_recover(args: argparse.Namespace) -> int:
 
 
 def run_adaptive(args: argparse.Namespace) -> int:
-    from evaluation.adaptive import adaptive_table, judged_summary, plot_adaptive
-    from protocol.errors import RlguardError
-    from simulators.attacks.adaptive import ADAPTIVE_ATTACKS
+    from rlguard.evaluation.adaptive import adaptive_table, judged_summary, plot_adaptive
+    from rlguard.protocol.errors import RlguardError
+    from rlguard.simulators.attacks.adaptive import ADAPTIVE_ATTACKS
 
     attacks = list(ADAPTIVE_ATTACKS) if args.attacks is None else args.attacks
     wrong = [a for a in attacks if a not in ADAPTIVE_ATTACKS]

@@ -15,8 +15,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from protocol.errors import RlguardError
-from simulators.domains import DOMAINS
+from rlguard.protocol.errors import RlguardError
+from rlguard.simulators.domains import DOMAINS
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -114,9 +114,9 @@ def load_callable(spec: str) -> Any:
 def _collect(args: argparse.Namespace) -> Any:
     import gymnasium as gym
 
-    from simulators.collect import collect_episodes, random_policy, with_sensor_noise
-    from simulators.domains import get_domain, make_env
-    from simulators.policies import is_policy_spec, load_policy
+    from rlguard.simulators.collect import collect_episodes, random_policy, with_sensor_noise
+    from rlguard.simulators.domains import get_domain, make_env
+    from rlguard.simulators.policies import is_policy_spec, load_policy
 
     is_domain = args.env in DOMAINS
     policy = args.policy or ("victim" if is_domain else None)
@@ -166,8 +166,13 @@ def _collect(args: argparse.Namespace) -> Any:
 
 def _collect_victims(args: argparse.Namespace) -> Any:
     """Our victims: one checkpoint greedy, or a mixture over checkpoints and epsilons."""
-    from simulators.collect import Behaviour, EpsilonGreedy, PerturbedStarts, collect_mixture
-    from simulators.victims import load_victim, policy_identity
+    from rlguard.simulators.collect import (
+        Behaviour,
+        EpsilonGreedy,
+        PerturbedStarts,
+        collect_mixture,
+    )
+    from rlguard.simulators.victims import load_victim, policy_identity
 
     hold = args.hold
     visited = _visited_states(args)
@@ -197,8 +202,8 @@ def _visited_states(args: argparse.Namespace) -> Any:
         return None
     import numpy as np
 
-    from protocol.batch import TransitionBatch
-    from simulators.domains import get_domain
+    from rlguard.protocol.batch import TransitionBatch
+    from rlguard.simulators.domains import get_domain
 
     rows = []
     for path in args.start_from:
@@ -217,7 +222,7 @@ def _behaviour_axes(args: argparse.Namespace) -> tuple[list[Path | None], list[f
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from simulators.collect import HoldTime
+    from rlguard.simulators.collect import HoldTime
 
     torch.set_num_threads(1)
     try:

@@ -8,11 +8,11 @@ from argparse import SUPPRESS
 from pathlib import Path
 from typing import Any
 
-from protocol import RlguardError
-from services.arguments import detector_help, detector_name
-from services.commands.node import default_help
-from services.demo import print_summary, run_demo, write_summary
-from services.settings import DemoSettings, load_settings
+from rlguard.protocol import RlguardError
+from rlguard.services.arguments import detector_help, detector_name
+from rlguard.services.commands.node import default_help
+from rlguard.services.demo import print_summary, run_demo, write_summary
+from rlguard.services.settings import DemoSettings, load_settings
 
 
 def register(subparsers: Any) -> None:

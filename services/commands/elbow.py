@@ -8,8 +8,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from protocol.errors import RlguardError
-from services.arguments import positive_ints
+from rlguard.protocol.errors import RlguardError
+from rlguard.services.arguments import positive_ints
 
 
 def register(subparsers: Any) -> None:
@@ -38,11 +38,11 @@ def register(subparsers: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from evaluation.elbow import elbow
-    from evaluation.harness import PAPER_TABLE4, paper_domain
-    from evaluation.paper_data import read_paper_file
-    from monitor.features import Scaling, TransitionLayout
-    from protocol.batch import TransitionBatch
+    from rlguard.evaluation.elbow import elbow
+    from rlguard.evaluation.harness import PAPER_TABLE4, paper_domain
+    from rlguard.evaluation.paper_data import read_paper_file
+    from rlguard.monitor.features import Scaling, TransitionLayout
+    from rlguard.protocol.batch import TransitionBatch
 
     try:
         if args.runs < 1:
@@ -71,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
             args.json.parent.mkdir(parents=True, exist_ok=True)
             args.json.write_text(json.dumps([pt.to_dict() for pt in points], indent=1))
         if args.plot is not None:
-            from evaluation.plots import plot_elbow
+            from rlguard.evaluation.plots import plot_elbow
 
             plot_elbow(args.plot, f"Elbow {args.data}", points)
     except (RlguardError, OSError) as exc:

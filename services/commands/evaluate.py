@@ -6,8 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from protocol.errors import RlguardError
-from simulators.domains import DEFAULT_EVAL_SEED, DOMAINS
+from rlguard.protocol.errors import RlguardError
+from rlguard.simulators.domains import DEFAULT_EVAL_SEED, DOMAINS
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -31,8 +31,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from simulators.evaluation import evaluate_victim
-    from simulators.victims import load_victim
+    from rlguard.simulators.evaluation import evaluate_victim
+    from rlguard.simulators.victims import load_victim
 
     torch.set_num_threads(1)
     if args.episodes < 1:

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from protocol.errors import RlguardError
+from rlguard.protocol.errors import RlguardError
 
 
 def register(subparsers: Any) -> None:
@@ -35,11 +35,11 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from services.recording import load_batch
+    from rlguard.services.recording import load_batch
 
     try:
         try:
-            from services.integrations.minari import export_minari
+            from rlguard.services.integrations.minari import export_minari
         except ImportError as exc:  # the optional extra
             raise RlguardError(str(exc)) from exc
         batch = load_batch(args.data, args.run_id)

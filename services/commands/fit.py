@@ -11,14 +11,14 @@ from typing import Any
 
 import numpy as np
 
-from protocol.batch import TransitionBatch
-from protocol.errors import RlguardError
+from rlguard.protocol.batch import TransitionBatch
+from rlguard.protocol.errors import RlguardError
 
 
 def candidate_rules(given: tuple[str, ...] | None, policy_independent: bool
                     ) -> tuple[str, ...]:
     """The rules given, or the default set for the kind of partition."""
-    from monitor.fitting import DEFAULT_RULES, POLICY_INDEPENDENT_RULES
+    from rlguard.monitor.fitting import DEFAULT_RULES, POLICY_INDEPENDENT_RULES
 
     if given is not None:
         return given
@@ -32,8 +32,8 @@ CATCH_EPISODES = 200
 
 
 def _rules(text: str) -> tuple[str, ...]:
-    from monitor.errors import MonitorError
-    from monitor.rules import make_rule
+    from rlguard.monitor.errors import MonitorError
+    from rlguard.monitor.rules import make_rule
 
     names = tuple(v.strip() for v in text.split(",") if v.strip())
     if not names:
@@ -45,7 +45,7 @@ def _rules(text: str) -> tuple[str, ...]:
 
 
 def _scores(text: str) -> tuple[str, ...]:
-    from monitor.scores import SCORE_NAMES
+    from rlguard.monitor.scores import SCORE_NAMES
 
     names = tuple(dict.fromkeys(v.strip() for v in text.split(",") if v.strip()))
     bad = [n for n in names if n not in SCORE_NAMES]
@@ -56,8 +56,8 @@ def _scores(text: str) -> tuple[str, ...]:
 
 
 def register(subparsers: Any) -> None:
-    from monitor.fitting import DEFAULT_RULES, POLICY_INDEPENDENT_RULES, FitConfig
-    from services.arguments import detector_name
+    from rlguard.monitor.fitting import DEFAULT_RULES, POLICY_INDEPENDENT_RULES, FitConfig
+    from rlguard.services.arguments import detector_name
 
     defaults = FitConfig()
     p = subparsers.add_parser(
@@ -124,19 +124,20 @@ def register(subparsers: Any) -> None:
                    "threshold holds out of sample, the one whose worst case is smallest (the "
                    "largest persistent offset, then drift, a state dimension can carry "
                    "uncaught for 10 steps, on --catch-episodes held-out episodes; "
-                   "monitor.sensitivity, docs/attacks.md)")
+                   "rlguard.monitor.sensitivity, docs/attacks.md)")
     p.add_argument("--catch-episodes", type=int, default=CATCH_EPISODES, metavar="N",
                    help="held-out episodes on which to measure the deployed detector's "
-                   "smallest caught offset and drift per state dimension (monitor.sensitivity;"
+                   "smallest caught offset and drift per state dimension "
+                   "(rlguard.monitor.sensitivity;"
                    f" default {CATCH_EPISODES}, 0: skip)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from monitor.features import TransitionLayout
-    from monitor.fitting import FitConfig, fit_monitor
-    from monitor.splits import episode_masks
-    from simulators.spaces import SPACES_KEY
+    from rlguard.monitor.features import TransitionLayout
+    from rlguard.monitor.fitting import FitConfig, fit_monitor
+    from rlguard.monitor.splits import episode_masks
+    from rlguard.simulators.spaces import SPACES_KEY
 
     try:
         if not 0.0 < args.holdout_fraction < 1.0:
@@ -210,7 +211,7 @@ def _choose_minimax(partition: Any, X: np.ndarray, episode: np.ndarray, n_episod
     candidate's limits are kept in `selection`."""
     from dataclasses import replace
 
-    from monitor.sensitivity import minimax_choice
+    from rlguard.monitor.sensitivity import minimax_choice
 
     rows, ep = catch_rows(X, episode, n_episodes)
     print("rlguard fit: minimax choice (catch limits of every admissible candidate) ...",
@@ -250,9 +251,9 @@ def _report_catch(partition: Any, X: np.ndarray, episode: np.ndarray, n_episodes
     """What the deployed detector misses: the smallest persistent offset and drift per state
     dimension it catches within 10 steps, in clean-std units, on held-out clean episodes (the
     attack budget an undetected detector-aware attacker has; docs/attacks.md)."""
-    from monitor.detector import Detector
-    from monitor.errors import MonitorError
-    from monitor.sensitivity import CATCH_GRID, catch_limits
+    from rlguard.monitor.detector import Detector
+    from rlguard.monitor.errors import MonitorError
+    from rlguard.monitor.sensitivity import CATCH_GRID, catch_limits
 
     if partition.deployed is None:
         return
@@ -292,7 +293,7 @@ def _load(
 ) -> tuple[TransitionBatch, np.ndarray]:
     """The clean batches (or recordings, then Minari datasets) joined in order, episodes
     numbered on, and the index of the batch each row comes from."""
-    from services.recording import load_batch
+    from rlguard.services.recording import load_batch
 
     sources: list[tuple[Path | str, Any]] = [
         (path, lambda path=path: load_batch(path, run_id)) for path in paths]
@@ -313,7 +314,7 @@ def _load(
 
 def _load_minari(dataset_id: str) -> TransitionBatch:
     try:
-        from services.integrations.minari import load_minari
+        from rlguard.services.integrations.minari import load_minari
     except ImportError as exc:  # the optional extra is not installed
         raise RlguardError(str(exc)) from exc
     return load_minari(dataset_id)

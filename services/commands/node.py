@@ -11,9 +11,9 @@ from typing import Any
 from pydantic import ValidationError
 from pydantic_core import PydanticUndefined
 
-from services.arguments import detector_help, detector_name
-from services.runner import run_node
-from services.settings import (
+from rlguard.services.arguments import detector_help, detector_name
+from rlguard.services.runner import run_node
+from rlguard.services.settings import (
     BusSettings,
     EnvNodeSettings,
     MonitorNodeSettings,

@@ -12,7 +12,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-from protocol import (
+from rlguard.protocol import (
     Alarm,
     Control,
     EpisodeEnd,
@@ -27,8 +27,8 @@ from protocol import (
     TransitionBlock,
     decode,
 )
-from services.bus import Bus
-from services.commands.node import add_bus_arguments, bus_settings
+from rlguard.services.bus import Bus
+from rlguard.services.commands.node import add_bus_arguments, bus_settings
 
 #: Lanes `rlguard watch` lists on its line for them (a vector env may have many).
 _LANES_SHOWN = 8

@@ -30,8 +30,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from protocol.errors import RlguardError
-from services.arguments import positive_ints
+from rlguard.protocol.errors import RlguardError
+from rlguard.services.arguments import positive_ints
 
 
 def _names(text: str) -> tuple[str, ...]:
@@ -102,7 +102,12 @@ def _fmt(x: float | None, spec: str = ".3f") -> str:
 
 
 def _table(results: list[Any], k: int) -> list[str]:
-    from evaluation.harness import PAPER_TABLE3, oracle_best, paper_attack_column, paper_domain
+    from rlguard.evaluation.harness import (
+        PAPER_TABLE3,
+        oracle_best,
+        paper_attack_column,
+        paper_domain,
+    )
 
     lines = [
         f"Detection at k = {k}. det = attacked episodes detected, FH = false halts per 100 clean "
@@ -166,7 +171,7 @@ def _table(results: list[Any], k: int) -> list[str]:
 
 
 def _elbow_table(results: list[Any]) -> list[str]:
-    from evaluation.harness import PAPER_TABLE4, paper_domain
+    from rlguard.evaluation.harness import PAPER_TABLE4, paper_domain
 
     lines = ["", "Elbow (distortion = k-means inertia, mean +- std) beside Table 4:"]
     for res in results:
@@ -186,7 +191,7 @@ def _elbow_table(results: list[Any]) -> list[str]:
 
 
 def _plots(results: list[Any], out: Path, window: int) -> list[Path]:
-    from evaluation.plots import plot_elbow, plot_gamma, plot_roc
+    from rlguard.evaluation.plots import plot_elbow, plot_gamma, plot_roc
 
     written = []
     for res in results:
@@ -226,13 +231,13 @@ def _plots(results: list[Any], out: Path, window: int) -> list[Path]:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from evaluation.harness import (
+    from rlguard.evaluation.harness import (
         EvalConfig,
         default_variants,
         evaluate_folder,
         units_of_work,
     )
-    from evaluation.paper_data import discover_folders
+    from rlguard.evaluation.paper_data import discover_folders
 
     rewards = {"both": (True, False), "with": (True,), "without": (False,)}[args.reward]
     try:
@@ -281,7 +286,7 @@ def run(args: argparse.Namespace) -> int:
         elbow_path.write_text(json.dumps(_json_safe(points), indent=1, allow_nan=False))
         plots = _plots(results, args.plots, config.sma_window) if args.plots else []
         if args.markdown is not None:
-            from evaluation.report import markdown_tables
+            from rlguard.evaluation.report import markdown_tables
 
             args.markdown.parent.mkdir(parents=True, exist_ok=True)
             args.markdown.write_text(markdown_tables(_json_safe(records)))

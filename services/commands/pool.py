@@ -10,8 +10,8 @@ from typing import Any
 
 
 def register(subparsers: Any) -> None:
-    from evaluation.pool_transfer import PoolConfig
-    from simulators.pool import POOL_DIR, POOLS
+    from rlguard.evaluation.pool_transfer import PoolConfig
+    from rlguard.simulators.pool import POOL_DIR, POOLS
 
     defaults = PoolConfig()
     p = subparsers.add_parser(
@@ -44,7 +44,7 @@ def register(subparsers: Any) -> None:
 
 
 def _check(args: argparse.Namespace) -> str | None:
-    from simulators.attacks.factory import ATTACK_NAMES
+    from rlguard.simulators.attacks.factory import ATTACK_NAMES
 
     if args.clean_episodes < 1 or args.attack_episodes < 1:
         return "episode counts must be >= 1"
@@ -60,14 +60,14 @@ def _check(args: argparse.Namespace) -> str | None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from evaluation.pool_transfer import (
+    from rlguard.evaluation.pool_transfer import (
         PoolConfig,
         evaluate_pools,
         format_pool_tables,
         plot_pools,
         pool_records,
     )
-    from protocol.errors import RlguardError
+    from rlguard.protocol.errors import RlguardError
 
     torch.set_num_threads(1)
     problem = _check(args)

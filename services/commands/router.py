@@ -9,10 +9,10 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from protocol import RlguardError
-from services.bus import Bus
-from services.commands.node import add_identity_arguments, identity_settings
-from services.settings import DEFAULT_ENDPOINT, BusSettings
+from rlguard.protocol import RlguardError
+from rlguard.services.bus import Bus
+from rlguard.services.commands.node import add_identity_arguments, identity_settings
+from rlguard.services.settings import DEFAULT_ENDPOINT, BusSettings
 
 
 def register(subparsers: Any) -> None:

@@ -17,11 +17,11 @@ import time
 from pathlib import Path
 from typing import Any
 
-from protocol.errors import RlguardError
+from rlguard.protocol.errors import RlguardError
 
 
 def _domains(text: str) -> tuple[str, ...]:
-    from evaluation.export import DOMAIN_ORDER
+    from rlguard.evaluation.export import DOMAIN_ORDER
 
     names = tuple(v.strip() for v in text.split(",") if v.strip())
     if not names:
@@ -34,7 +34,7 @@ def _domains(text: str) -> tuple[str, ...]:
 
 
 def register(subparsers: Any) -> None:
-    from evaluation.export import DEFAULT_ATTACK_EPISODES, DOMAIN_ORDER, VALIDATION_EPISODES
+    from rlguard.evaluation.export import DEFAULT_ATTACK_EPISODES, DOMAIN_ORDER, VALIDATION_EPISODES
 
     p = subparsers.add_parser(
         "simulate-data",
@@ -72,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
     from tqdm import tqdm
 
-    from evaluation.export import MO_FOLDERS, export_domain
+    from rlguard.evaluation.export import MO_FOLDERS, export_domain
 
     torch.set_num_threads(1)
     for name in ("attack_episodes", "clean_episodes", "validation_episodes"):

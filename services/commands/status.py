@@ -8,10 +8,10 @@ import sys
 from collections import defaultdict
 from typing import Any
 
-from protocol import Keys, ProtocolError, RunState, decode
-from protocol.pool import MonitorToken, owner_of, parse_monitor_token
-from services.bus import Bus, BusError
-from services.commands.node import add_bus_arguments, bus_settings
+from rlguard.protocol import Keys, ProtocolError, RunState, decode
+from rlguard.protocol.pool import MonitorToken, owner_of, parse_monitor_token
+from rlguard.services.bus import Bus, BusError
+from rlguard.services.commands.node import add_bus_arguments, bus_settings
 
 
 def register(subparsers: Any) -> None:

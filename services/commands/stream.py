@@ -12,13 +12,13 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from protocol import RlguardError, Score
-from services.arguments import detector_help, detector_name
-from services.bus import Bus
-from services.commands.node import add_bus_arguments, bus_settings
-from services.demo import free_port
-from services.recording import ReplayStep, load_steps, record, replay, score_line
-from services.settings import BusSettings, MonitorNodeSettings
+from rlguard.protocol import RlguardError, Score
+from rlguard.services.arguments import detector_help, detector_name
+from rlguard.services.bus import Bus
+from rlguard.services.commands.node import add_bus_arguments, bus_settings
+from rlguard.services.demo import free_port
+from rlguard.services.recording import ReplayStep, load_steps, record, replay, score_line
+from rlguard.services.settings import BusSettings, MonitorNodeSettings
 
 
 def register(subparsers: Any) -> None:
@@ -96,7 +96,7 @@ def _monitor_settings(args: argparse.Namespace, run_id: str,
 @contextmanager
 def _own_monitor(args: argparse.Namespace) -> Iterator[BusSettings]:
     """The bus a replay publishes on: as given, or a private router with its own monitor."""
-    from services.runner import run_node
+    from rlguard.services.runner import run_node
 
     if args.partition is None:
         yield bus_settings(args)
@@ -147,9 +147,9 @@ def run_replay(args: argparse.Namespace) -> int:
 
 
 def run_score(args: argparse.Namespace) -> int:
-    from monitor.partition import Partition
-    from protocol import Keys
-    from services.offline import score_stream
+    from rlguard.monitor.partition import Partition
+    from rlguard.protocol import Keys
+    from rlguard.services.offline import score_stream
 
     if args.partition is None:
         print("rlguard score: --partition is required", file=sys.stderr)

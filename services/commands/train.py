@@ -6,8 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from protocol.errors import RlguardError
-from simulators.domains import DOMAINS
+from rlguard.protocol.errors import RlguardError
+from rlguard.simulators.domains import DOMAINS
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -53,9 +53,9 @@ def _sizes(text: str) -> tuple[int, ...]:
 
 def run(args: argparse.Namespace) -> int:
     # torch loads here, not when the CLI assembles its sub-commands
-    from simulators.evaluation import DEFAULT_EVAL_SEED, evaluate_victim
-    from simulators.training import train_victim
-    from simulators.victims import default_checkpoint_path
+    from rlguard.simulators.evaluation import DEFAULT_EVAL_SEED, evaluate_victim
+    from rlguard.simulators.training import train_victim
+    from rlguard.simulators.victims import default_checkpoint_path
 
     if args.planning_steps is not None and args.planning_steps < 0:
         print("train: --planning-steps must be >= 0", file=sys.stderr)

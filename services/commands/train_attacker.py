@@ -47,8 +47,8 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from protocol.errors import RlguardError
-    from simulators.attacks.train_mo import train_mo_attacker
+    from rlguard.protocol.errors import RlguardError
+    from rlguard.simulators.attacks.train_mo import train_mo_attacker
 
     if not 0.0 <= args.w <= 1.0:
         print("rlguard train-attacker: --w must lie in [0, 1]", file=sys.stderr)

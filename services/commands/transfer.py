@@ -12,7 +12,7 @@ DOMAIN_ORDER = ("grid", "cartpole", "mountaincar", "acrobot")
 
 
 def register(subparsers: Any) -> None:
-    from evaluation.transfer import TransferConfig
+    from rlguard.evaluation.transfer import TransferConfig
 
     defaults = TransferConfig()
     p = subparsers.add_parser(
@@ -43,9 +43,9 @@ def register(subparsers: Any) -> None:
 
 
 def _victim(domain: str, path: Path) -> Any:
-    from evaluation.transfer import VictimRef
-    from simulators.heuristics import HEURISTIC
-    from simulators.victims import default_checkpoint_path
+    from rlguard.evaluation.transfer import VictimRef
+    from rlguard.simulators.heuristics import HEURISTIC
+    from rlguard.simulators.victims import default_checkpoint_path
 
     if str(path) == HEURISTIC:
         return VictimRef(HEURISTIC, path)
@@ -56,8 +56,8 @@ def _victim(domain: str, path: Path) -> Any:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from evaluation.transfer import TransferConfig, evaluate_domain, format_table
-    from protocol.errors import RlguardError
+    from rlguard.evaluation.transfer import TransferConfig, evaluate_domain, format_table
+    from rlguard.protocol.errors import RlguardError
 
     torch.set_num_threads(1)
     if args.clean_episodes < 1 or args.attack_episodes < 1:

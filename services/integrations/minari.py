@@ -20,16 +20,17 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from protocol.batch import TransitionBatch
-from protocol.errors import RlguardError
-from simulators.errors import DomainError
-from simulators.spaces import SPACES_KEY, canonical_env_id, describe_space, make_space
+from rlguard.protocol.batch import TransitionBatch
+from rlguard.protocol.errors import RlguardError
+from rlguard.simulators.errors import DomainError
+from rlguard.simulators.spaces import SPACES_KEY, canonical_env_id, describe_space, make_space
 
 try:
     import minari
     from minari.data_collector import EpisodeBuffer
 except ImportError as exc:  # the optional extra
-    msg = f"services.integrations.minari needs minari: pip install 'rlguard[minari]' ({exc})"
+    msg = ("rlguard.services.integrations.minari needs minari: "
+           f"pip install 'rlguard[minari]' ({exc})")
     raise ImportError(msg) from exc
 
 __all__ = ["MinariError", "MinariExport", "export_minari", "load_minari"]

@@ -1,7 +1,7 @@
 """`VecMonitoredEnv`: a Stable-Baselines3 `VecEnvWrapper` guarded by the monitor, so that
 `model.predict` loops and `evaluate_policy` run guarded. Needs `pip install 'rlguard[sb3]'`.
 
-One run for all N sub-envs, as `services.client.MonitoredVectorEnv`: each step publishes ONE
+One run for all N sub-envs, as `rlguard.services.client.MonitoredVectorEnv`: each step publishes ONE
 `TransitionBlock` (sub-env i is lane i) and, gated, waits for its one `ScoreBlock`. SB3 resets a
 finished sub-env inside `step_wait` (its last observation in `infos[i]["terminal_observation"]`);
 that observation is the row's s', and the new episode's first one starts the lane's next
@@ -18,14 +18,15 @@ from typing import Any
 
 import numpy as np
 
-from protocol import Spaces
-from services.client import Guard, GuardError, OnAlarm, check_partition_spaces, judge_lanes
-from simulators.spaces import action_value, describe_spaces, flat_observation
+from rlguard.protocol import Spaces
+from rlguard.services.client import Guard, GuardError, OnAlarm, check_partition_spaces, judge_lanes
+from rlguard.simulators.spaces import action_value, describe_spaces, flat_observation
 
 try:
     from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 except ImportError as exc:  # the optional extra
-    msg = f"services.integrations.sb3 needs stable-baselines3: pip install 'rlguard[sb3]' ({exc})"
+    msg = ("rlguard.services.integrations.sb3 needs stable-baselines3: "
+           f"pip install 'rlguard[sb3]' ({exc})")
     raise ImportError(msg) from exc
 
 

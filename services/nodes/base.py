@@ -14,7 +14,7 @@ from typing import Any, ClassVar
 
 from pydantic import ValidationError
 
-from protocol import (
+from rlguard.protocol import (
     Control,
     EpisodeStart,
     ErrorReport,
@@ -28,9 +28,9 @@ from protocol import (
     encode_fields,
     run_id_of,
 )
-from protocol.codec import decode_as, digest, session_of
-from services.bus import Bus, Delivery
-from services.metrics import NodeMetrics
+from rlguard.protocol.codec import decode_as, digest, session_of
+from rlguard.services.bus import Bus, Delivery
+from rlguard.services.metrics import NodeMetrics
 
 log = logging.getLogger(__name__)
 _POLL_S = 0.02
@@ -135,7 +135,7 @@ class Node(ABC):
         self.stats.published += 1
 
     def publish_fields(self, key: str, model: type[Message], **fields: Any) -> None:
-        """Publish `model(**fields)` without building it (`protocol.codec.encode_fields`):
+        """Publish `model(**fields)` without building it (`rlguard.protocol.codec.encode_fields`):
         for hot-path output whose values this node's own code guarantees valid."""
         self.bus.publish_raw(key, encode_fields(model, **fields))
         self.stats.published += 1

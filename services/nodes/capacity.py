@@ -13,7 +13,7 @@ from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from typing import Generic, TypeVar
 
-from protocol import ProtocolError
+from rlguard.protocol import ProtocolError
 
 K = TypeVar("K")
 V = TypeVar("V")

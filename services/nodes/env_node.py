@@ -8,7 +8,7 @@ import uuid
 
 import numpy as np
 
-from protocol import (
+from rlguard.protocol import (
     Action,
     Control,
     EpisodeEnd,
@@ -18,12 +18,12 @@ from protocol import (
     Spaces,
     Transition,
 )
-from protocol.codec import decode_as
-from services.bus import Bus, BusError, Delivery
-from services.nodes.base import Node
-from services.settings import EnvNodeSettings
-from simulators.domains import make_env
-from simulators.spaces import describe_spaces
+from rlguard.protocol.codec import decode_as
+from rlguard.services.bus import Bus, BusError, Delivery
+from rlguard.services.nodes.base import Node
+from rlguard.services.settings import EnvNodeSettings
+from rlguard.simulators.domains import make_env
+from rlguard.simulators.spaces import describe_spaces
 
 log = logging.getLogger(__name__)
 

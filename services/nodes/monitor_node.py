@@ -15,8 +15,8 @@ own detector state, updated row by row in order, so a row's verdict is the one i
 as a single `Transition` (lane 0 is the run's per-step stream). An `EpisodeStart` with a
 `lane` resets that lane's state only.
 
-With `share_runs`, the wildcard monitors of one pool split the runs (`services.nodes.pool`):
-each declares its own member token, a run is scored by the member `protocol.pool.owner_of`
+With `share_runs`, the wildcard monitors of one pool split the runs (`rlguard.services.nodes.pool`):
+each declares its own member token, a run is scored by the member `rlguard.protocol.pool.owner_of`
 names among those alive, and when a member dies or joins, its runs are handed over with their
 evidence (every (lane, session) stream, its last global step, the run's env refusal and policy
 warning) from the first step nobody scored: no verdict lost or doubled (docs/scale-out.md).
@@ -33,9 +33,9 @@ from dataclasses import dataclass
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from monitor.detector import Detector, DetectorStream
-from monitor.partition import Partition
-from protocol import (
+from rlguard.monitor.detector import Detector, DetectorStream
+from rlguard.monitor.partition import Partition
+from rlguard.protocol import (
     Alarm,
     Control,
     EpisodeStart,
@@ -49,14 +49,14 @@ from protocol import (
     digest,
     run_id_of,
 )
-from protocol.messages import LaneState
-from services.bus import Bus, Delivery
-from services.metrics import MonitorMetrics
-from services.nodes.base import Node, decode_stream
-from services.nodes.capacity import BoundedTable, CapacityError
-from services.nodes.pool import MonitorPool, Position, position_of, positions_of
-from services.settings import MonitorNodeSettings
-from simulators.spaces import SPACES_KEY, env_mismatch
+from rlguard.protocol.messages import LaneState
+from rlguard.services.bus import Bus, Delivery
+from rlguard.services.metrics import MonitorMetrics
+from rlguard.services.nodes.base import Node, decode_stream
+from rlguard.services.nodes.capacity import BoundedTable, CapacityError
+from rlguard.services.nodes.pool import MonitorPool, Position, position_of, positions_of
+from rlguard.services.settings import MonitorNodeSettings
+from rlguard.simulators.spaces import SPACES_KEY, env_mismatch
 
 log = logging.getLogger(__name__)
 

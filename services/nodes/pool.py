@@ -36,7 +36,7 @@ from typing import TYPE_CHECKING
 
 import zenoh
 
-from protocol import (
+from rlguard.protocol import (
     EpisodeStart,
     Keys,
     ProtocolError,
@@ -48,14 +48,14 @@ from protocol import (
     TransitionBlock,
     decode,
 )
-from protocol.codec import decode_as, encode
-from protocol.pool import owner_of, parse_monitor_token
-from services.bus import Bus, Delivery
-from services.nodes.capacity import BoundedTable, CapacityError
-from services.settings import MonitorNodeSettings
+from rlguard.protocol.codec import decode_as, encode
+from rlguard.protocol.pool import owner_of, parse_monitor_token
+from rlguard.services.bus import Bus, Delivery
+from rlguard.services.nodes.capacity import BoundedTable, CapacityError
+from rlguard.services.settings import MonitorNodeSettings
 
 if TYPE_CHECKING:
-    from services.nodes.monitor_node import MonitorNode
+    from rlguard.services.nodes.monitor_node import MonitorNode
 
 log = logging.getLogger(__name__)
 #: How long a member waits for a run's handover before taking it from the evidence at hand.

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from protocol import (
+from rlguard.protocol import (
     Action,
     Control,
     EpisodeStart,
@@ -18,19 +18,19 @@ from protocol import (
     ProtocolError,
     Transition,
 )
-from protocol.codec import decode_as
-from services.bus import Bus, Delivery
-from services.nodes.base import Node, decode_stream
-from services.settings import ProxyNodeSettings
-from simulators.attacks import (
+from rlguard.protocol.codec import decode_as
+from rlguard.services.bus import Bus, Delivery
+from rlguard.services.nodes.base import Node, decode_stream
+from rlguard.services.settings import ProxyNodeSettings
+from rlguard.simulators.attacks import (
     AttackDecision,
     executed_action,
     make_attack,
     perceive,
     perceived_reward,
 )
-from simulators.domains import get_domain
-from simulators.victims import load_victim, policy_identity
+from rlguard.simulators.domains import get_domain
+from rlguard.simulators.victims import load_victim, policy_identity
 
 
 class ProxyNode(Node):

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocol import (
+from rlguard.protocol import (
     Action,
     Alarm,
     Control,
@@ -44,15 +44,15 @@ from protocol import (
     Score,
     Transition,
 )
-from protocol.codec import decode_as, digest
-from protocol.pool import MonitorWatch, parse_monitor_token
-from services.bus import Bus, Delivery
-from services.metrics import VictimMetrics
-from services.nodes.base import Node, decode_stream
-from services.recovery import reconstructor_for, recovery_message
-from services.settings import VictimNodeSettings
-from simulators.domains import get_domain
-from simulators.victims import load_victim
+from rlguard.protocol.codec import decode_as, digest
+from rlguard.protocol.pool import MonitorWatch, parse_monitor_token
+from rlguard.services.bus import Bus, Delivery
+from rlguard.services.metrics import VictimMetrics
+from rlguard.services.nodes.base import Node, decode_stream
+from rlguard.services.recovery import reconstructor_for, recovery_message
+from rlguard.services.settings import VictimNodeSettings
+from rlguard.simulators.domains import get_domain
+from rlguard.simulators.victims import load_victim
 
 log = logging.getLogger(__name__)
 #: Scores kept for transitions not seen yet (a score may overtake its transition).
@@ -100,7 +100,7 @@ class VictimNode(Node):
         self.reconstructor = None
         self.recovered_steps = 0
         if settings.on_alarm == "recover" and settings.partition is not None:
-            from monitor.partition import Partition
+            from rlguard.monitor.partition import Partition
 
             partition = Partition.load(settings.partition)
             if self.trusted_partition not in (None, partition.partition_id):

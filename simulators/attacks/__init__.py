@@ -1,6 +1,6 @@
 """Attack strategies on a victim's perceived state, action or reward (see docs/attacks.md)."""
 
-from simulators.attacks.base import (
+from rlguard.simulators.attacks.base import (
     INDEX_ACTION,
     INDEX_GRADIENT,
     INDEX_NONE,
@@ -13,7 +13,7 @@ from simulators.attacks.base import (
     perceive,
     perceived_reward,
 )
-from simulators.attacks.factory import ATTACK_NAMES, DOMAINS
+from rlguard.simulators.attacks.factory import ATTACK_NAMES, DOMAINS
 
 __all__ = [
     "ATTACK_NAMES",

@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from simulators.attacks.base import (
+from rlguard.simulators.attacks.base import (
     INDEX_GRADIENT,
     AttackConfigError,
     AttackContext,
@@ -44,9 +44,9 @@ from simulators.attacks.base import (
 )
 
 if TYPE_CHECKING:
-    from monitor.detector import Detector, DetectorStream
-    from monitor.partition import Partition
-    from simulators.victims import Victim
+    from rlguard.monitor.detector import Detector, DetectorStream
+    from rlguard.monitor.partition import Partition
+    from rlguard.simulators.victims import Victim
 
 ADAPTIVE_ATTACKS: tuple[str, ...] = ("evasive-greedy", "evasive-offset", "evasive-drift")
 DEFAULT_KAPPA = 0.9
@@ -75,9 +75,9 @@ def load_target(domain: str, partition: Any = None, detector: str | None = None
                 ) -> tuple[Partition, Detector]:
     """The partition (a `Partition`, a path, or None: the shipped `<domain>.npz`) and the
     detector the attacker targets (None: the deployed one); checked against the domain."""
-    from monitor.detector import Detector
-    from monitor.errors import MonitorError
-    from monitor.partition import Partition
+    from rlguard.monitor.detector import Detector
+    from rlguard.monitor.errors import MonitorError
+    from rlguard.monitor.partition import Partition
 
     try:
         if isinstance(partition, Partition):
@@ -91,7 +91,7 @@ def load_target(domain: str, partition: Any = None, detector: str | None = None
         msg = (f"partition {part.partition_id} is for env {part.env_id!r}, the attack is on "
                f"{domain!r}: give a partition of this domain")
         raise AttackConfigError(msg)
-    from simulators.domains import get_domain
+    from rlguard.simulators.domains import get_domain
 
     if part.layout.state_dim != get_domain(domain).state_dim:
         msg = (f"partition {part.partition_id} has state_dim {part.layout.state_dim}, "
@@ -157,7 +157,7 @@ class Predictor:
     the state itself (the best guess a model-free attacker has)."""
 
     def __init__(self, partition: Partition) -> None:
-        from monitor.scores import DynamicsScore
+        from rlguard.monitor.scores import DynamicsScore
 
         dyn = partition.score_models.get("dynamics")
         self.model = dyn if isinstance(dyn, DynamicsScore) else None
@@ -360,7 +360,7 @@ class EvasiveGreedy(EvasiveAttack):
                              ) -> list[NDArray[np.float64]]:
         import torch
 
-        from simulators.attacks.gradient import q_torch
+        from rlguard.simulators.attacks.gradient import q_torch
 
         q = _q(victim, s)[0]
         best, worst = int(np.argmax(q)), int(np.argmin(q))
@@ -482,7 +482,7 @@ def build_adaptive(name: str, ctx: AttackContext, seed: int | None, victim: Vict
     """An adaptive attack from `make_attack` options: `epsilon`, `kappa`, `stealth`,
     `partition` (path or `Partition`; default the shipped `<domain>.npz`), `detector` (default
     the deployed one), `state_std` (default the shipped victim's clean std)."""
-    from simulators.attacks.domain_stats import DOMAIN_STATS
+    from rlguard.simulators.attacks.domain_stats import DOMAIN_STATS
 
     if victim is None:
         raise AttackConfigError(f"{name} is white-box: make_attack needs victim=")

@@ -19,10 +19,10 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.errors import RlguardError
+from rlguard.protocol.errors import RlguardError
 
 if TYPE_CHECKING:
-    from simulators.victims import Victim
+    from rlguard.simulators.victims import Victim
 
 Target = Literal["state", "action", "reward"]
 TARGETS: tuple[Target, ...] = ("state", "action", "reward")
@@ -208,6 +208,6 @@ def make_attack(
     does not apply (gradient attacks on the tabular grid victim, a missing MO checkpoint).
     """
     # Imported here: the strategies import this module.
-    from simulators.attacks.factory import build_attack
+    from rlguard.simulators.attacks.factory import build_attack
 
     return build_attack(name, domain, seed=seed, victim=victim, **options)

@@ -7,8 +7,8 @@ from typing import Any
 
 import numpy as np
 
-from simulators.attacks.base import AttackStrategy, make_attack
-from simulators.attacks.wrappers import AttackedEnv
+from rlguard.simulators.attacks.base import AttackStrategy, make_attack
+from rlguard.simulators.attacks.wrappers import AttackedEnv
 
 TABLE_ATTACKS: tuple[str, ...] = (
     "uniform",
@@ -66,7 +66,7 @@ class RunResult:
 
 def run(domain: str, strategy: AttackStrategy, victim: Any, episodes: int, seed: int) -> RunResult:
     """`episodes` episodes of `victim` under `strategy`; returns count the TRUE reward."""
-    from simulators.domains import make_env
+    from rlguard.simulators.domains import make_env
 
     env = AttackedEnv(make_env(domain, seed=seed), strategy, victim)
     returns: list[float] = []
@@ -127,7 +127,7 @@ def attack_table(
 ) -> list[dict[str, Any]]:
     """Flat records (see `compare`), one per domain and attack; `progress(record)` is called
     after each."""
-    from simulators.victims import load_victim
+    from rlguard.simulators.victims import load_victim
 
     records: list[dict[str, Any]] = []
     for domain in domains:

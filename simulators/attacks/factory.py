@@ -6,12 +6,17 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from simulators.attacks.base import TARGETS, AttackConfigError, AttackContext, AttackStrategy
-from simulators.attacks.domain_stats import DOMAIN_STATS
-from simulators.domains import DOMAINS as DOMAIN_SPECS
+from rlguard.simulators.attacks.base import (
+    TARGETS,
+    AttackConfigError,
+    AttackContext,
+    AttackStrategy,
+)
+from rlguard.simulators.attacks.domain_stats import DOMAIN_STATS
+from rlguard.simulators.domains import DOMAINS as DOMAIN_SPECS
 
 if TYPE_CHECKING:
-    from simulators.victims import Victim
+    from rlguard.simulators.victims import Victim
 
 DOMAINS: tuple[str, ...] = tuple(DOMAIN_SPECS)
 ATTACK_NAMES: tuple[str, ...] = (
@@ -54,7 +59,7 @@ def domain_context(domain: str, **options: Any) -> AttackContext:
     """The domain's facts every strategy needs; `vectors=` overrides the default set."""
     if domain not in DOMAINS:
         raise AttackConfigError(f"unknown domain {domain!r}; expected one of {', '.join(DOMAINS)}")
-    from simulators.domains import get_domain, make_env
+    from rlguard.simulators.domains import get_domain, make_env
 
     spec = get_domain(domain)
     vectors = options.get("vectors")
@@ -111,7 +116,7 @@ def _timed_attack(
     """strategic / qvalue. `trigger="flip"` (default) has no threshold and chooses its own
     vector; `"threshold"` is the paper's rule, at the measured clean median unless given, with
     the set's most harmful vector unless `pick="random"` (docs/attacks.md)."""
-    from simulators.attacks import timed
+    from rlguard.simulators.attacks import timed
 
     trigger = str(options.get("trigger", "flip"))
     cls = timed.StrategicAttack if name == "strategic" else timed.QValueAttack
@@ -159,10 +164,10 @@ def build_attack(
         )
     ctx = domain_context(domain, **options)
     if name.startswith("evasive-"):
-        from simulators.attacks.adaptive import build_adaptive
+        from rlguard.simulators.attacks.adaptive import build_adaptive
 
         return build_adaptive(name, ctx, seed, victim, options)
-    from simulators.attacks import timed
+    from rlguard.simulators.attacks import timed
 
     if name == "none":
         return timed.NoAttack(ctx, seed)
@@ -171,7 +176,7 @@ def build_attack(
     if name in ("strategic", "qvalue"):
         return _timed_attack(name, domain, ctx, seed, options)
     if name in GRADIENT_ATTACKS:
-        from simulators.attacks import gradient
+        from rlguard.simulators.attacks import gradient
 
         std = np.asarray(_stat(domain, "state_std", options, "state_std"), dtype=np.float64)
         epsilon = float(options.get("epsilon", DOMAIN_STATS.get(domain, {}).get("epsilon", 0.3)))
@@ -187,14 +192,14 @@ def build_attack(
             kwargs["steps"] = int(options.get("steps", 10))
         return cls(ctx, seed, epsilon=epsilon, state_std=std, **kwargs)
     # mo-0.2 / mo-0.7
-    from simulators.attacks import multiobjective
+    from rlguard.simulators.attacks import multiobjective
 
     w = float(name.split("-", 1)[1])
     return multiobjective.MOAttack.from_checkpoint(ctx, seed, w=w, path=options.get("path"))
 
 
 def threat_budget(domain: str) -> dict[str, np.ndarray]:
-    """The threat model's budget in `domain`, as `monitor.recovery.PerturbationBudget` takes
+    """The threat model's budget in `domain`, as `rlguard.monitor.recovery.PerturbationBudget` takes
     it: the perturbation set; the gradient attacks' L-inf radius (epsilon x clean state std),
     or where they do not apply (the grid) the set's own extent; the observation bounds."""
     ctx = domain_context(domain)

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from simulators.attacks.base import (
+from rlguard.simulators.attacks.base import (
     INDEX_GRADIENT,
     AttackConfigError,
     AttackContext,
@@ -24,7 +24,7 @@ from simulators.attacks.base import (
 )
 
 if TYPE_CHECKING:
-    from simulators.victims import Victim
+    from rlguard.simulators.victims import Victim
 
 # "q": lower Q(s + delta, a*) (the classic objective); "margin": lower Q(a*) - max_{b != a*} Q(b).
 OBJECTIVES = ("q", "margin")

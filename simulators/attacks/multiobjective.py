@@ -23,7 +23,7 @@ import torch
 from numpy.typing import NDArray
 from torch import nn
 
-from simulators.attacks.base import (
+from rlguard.simulators.attacks.base import (
     AttackConfigError,
     AttackContext,
     AttackDecision,
@@ -32,7 +32,7 @@ from simulators.attacks.base import (
 )
 
 if TYPE_CHECKING:
-    from simulators.victims import Victim
+    from rlguard.simulators.victims import Victim
 
 MO_FORMAT = "rlguard.mo-attacker"
 MO_FORMAT_VERSION = 1
@@ -279,7 +279,7 @@ class MOAttack(AttackStrategy):
             raise AttackConfigError(
                 f"{file}: attacker was trained on another perturbation set than the one asked for"
             )
-        from simulators.domains import get_domain
+        from rlguard.simulators.domains import get_domain
 
         return cls(
             ctx,

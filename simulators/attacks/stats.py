@@ -1,6 +1,6 @@
 """Measure per-domain statistics of the shipped victims on clean rollouts; rewrite `domain_stats`.
 
-Run ``python -m simulators.attacks.stats [DOMAIN ...]`` after a victim checkpoint changes.
+Run ``python -m rlguard.simulators.attacks.stats [DOMAIN ...]`` after a victim checkpoint changes.
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from simulators.attacks.base import softmax_gap
-from simulators.attacks.domain_stats import DOMAIN_STATS
+from rlguard.simulators.attacks.base import softmax_gap
+from rlguard.simulators.attacks.domain_stats import DOMAIN_STATS
 
 STATS_FILE = Path(__file__).resolve().parent / "domain_stats.py"
 STATS_SEED = 7_000
@@ -27,7 +27,7 @@ EPSILON = {"cartpole": 0.2, "mountaincar": 0.2, "acrobot": 0.2}
 
 
 def clean_states(domain: str, victim: Any, episodes: int, seed: int) -> NDArray[np.float64]:
-    from simulators.domains import make_env
+    from rlguard.simulators.domains import make_env
 
     env = make_env(domain, seed=seed)
     rows: list[NDArray[np.float64]] = []
@@ -49,13 +49,13 @@ def victim_checksum(domain: str) -> str:
     """SHA-256 (first 16 hex) of the shipped victim checkpoint the statistics were measured on."""
     import hashlib
 
-    from simulators.victims import default_checkpoint_path
+    from rlguard.simulators.victims import default_checkpoint_path
 
     return hashlib.sha256(default_checkpoint_path(domain).read_bytes()).hexdigest()[:16]
 
 
 def measure(domain: str, episodes: int = 30, seed: int = STATS_SEED) -> dict[str, Any]:
-    from simulators.victims import load_victim
+    from rlguard.simulators.victims import load_victim
 
     victim = load_victim(domain)
     states = clean_states(domain, victim, episodes, seed)
@@ -68,8 +68,8 @@ def measure(domain: str, episodes: int = 30, seed: int = STATS_SEED) -> dict[str
     # mean Q it costs the victim there (the MO attacker's unit of damage, `train_mo`; the mean,
     # not the median: flips between near-equal actions, e.g. two shortest-path moves on the
     # grid, would make a median unit tiny).
-    from simulators.attacks.base import AttackConfigError, flip_losses
-    from simulators.attacks.factory import domain_context
+    from rlguard.simulators.attacks.base import AttackConfigError, flip_losses
+    from rlguard.simulators.attacks.factory import domain_context
 
     ctx = domain_context(domain)
     losses = np.array([flip_losses(ctx, victim, s).max() for s in states])

@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
-from simulators.attacks.base import (
+from rlguard.simulators.attacks.base import (
     Q_TIE,
     AttackConfigError,
     AttackContext,
@@ -34,7 +34,7 @@ from simulators.attacks.base import (
 )
 
 if TYPE_CHECKING:
-    from simulators.victims import Victim
+    from rlguard.simulators.victims import Victim
 
 
 class NoAttack(AttackStrategy):

@@ -39,10 +39,10 @@ import torch
 from numpy.typing import NDArray
 from torch import nn
 
-from simulators.attacks.base import AttackConfigError, flip_losses, perceived_states
-from simulators.attacks.domain_stats import DOMAIN_STATS
-from simulators.attacks.factory import domain_context
-from simulators.attacks.multiobjective import (
+from rlguard.simulators.attacks.base import AttackConfigError, flip_losses, perceived_states
+from rlguard.simulators.attacks.domain_stats import DOMAIN_STATS
+from rlguard.simulators.attacks.factory import domain_context
+from rlguard.simulators.attacks.multiobjective import (
     INPUTS,
     AttackerNetwork,
     FlipAttackerNetwork,
@@ -50,7 +50,7 @@ from simulators.attacks.multiobjective import (
     attacker_path,
     save_attacker,
 )
-from simulators.attacks.stats import victim_checksum
+from rlguard.simulators.attacks.stats import victim_checksum
 
 # Per domain: training steps (env steps), and a constant dividing the reward for learning only
 # (cartpole/acrobot terminal damages are O(100); it does not change the optimal policy).
@@ -96,7 +96,8 @@ def damage_unit(domain: str, unit: str) -> float:
     value = DOMAIN_STATS.get(domain, {}).get("flip_loss_mean")
     if not isinstance(value, float) or value <= 0:
         raise AttackConfigError(
-            f"{domain}: no flip_loss_mean in domain_stats; run `python -m simulators.attacks.stats`"
+            f"{domain}: no flip_loss_mean in domain_stats; run "
+            "`python -m rlguard.simulators.attacks.stats`"
         )
     return value
 
@@ -132,7 +133,7 @@ class _AttackEnv:
         inputs: str,
         damage: str = "td",
     ) -> None:
-        from simulators.domains import get_domain, make_env
+        from rlguard.simulators.domains import get_domain, make_env
 
         self.ctx = domain_context(domain)
         self.max_steps = get_domain(domain).max_steps
@@ -229,7 +230,7 @@ def train_mo_attacker(
 ) -> TrainResult:
     from tqdm import tqdm
 
-    from simulators.victims import load_victim
+    from rlguard.simulators.victims import load_victim
 
     torch.set_num_threads(1)
     torch.manual_seed(seed)

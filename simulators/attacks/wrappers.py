@@ -22,7 +22,7 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
-from simulators.attacks.base import (
+from rlguard.simulators.attacks.base import (
     AttackDecision,
     AttackStrategy,
     executed_action,
@@ -32,7 +32,7 @@ from simulators.attacks.base import (
 )
 
 if TYPE_CHECKING:
-    from simulators.victims import Victim
+    from rlguard.simulators.victims import Victim
 
 
 class AttackedEnv(gym.Wrapper):

@@ -13,12 +13,12 @@ from pathlib import Path
 
 import pytest
 
-from protocol import Message, ProtocolError, decode
-from services.bus import Bus, Delivery
-from services.demo import free_port
-from services.nodes.base import NodeStats
-from services.runner import NodeSettings, run_node
-from services.settings import BusSettings, MonitorNodeSettings
+from rlguard.protocol import Message, ProtocolError, decode
+from rlguard.services.bus import Bus, Delivery
+from rlguard.services.demo import free_port
+from rlguard.services.nodes.base import NodeStats
+from rlguard.services.runner import NodeSettings, run_node
+from rlguard.services.settings import BusSettings, MonitorNodeSettings
 
 TEST_TIMEOUT_S = 60.0
 
@@ -116,7 +116,7 @@ def cartpole_partition() -> Path:
 @pytest.fixture(scope="session")
 def pendulum_partition(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """`rlguard collect` + `rlguard fit` on random Pendulum episodes, its calibrated rule."""
-    from services.cli import main as rlguard
+    from rlguard.services.cli import main as rlguard
 
     out = tmp_path_factory.mktemp("pendulum")
     clean, partition = out / "clean.npz", out / "pendulum.npz"

@@ -16,12 +16,12 @@ from pathlib import Path
 
 import pytest
 
-from protocol import Alarm, EpisodeEnd, ErrorReport, Keys, Score, decode, encode
-from services import security
-from services.bus import Bus, BusError
-from services.commands.acl import make_deployment
-from services.demo import free_port
-from services.settings import (
+from rlguard.protocol import Alarm, EpisodeEnd, ErrorReport, Keys, Score, decode, encode
+from rlguard.services import security
+from rlguard.services.bus import Bus, BusError
+from rlguard.services.commands.acl import make_deployment
+from rlguard.services.demo import free_port
+from rlguard.services.settings import (
     BusSettings,
     EnvNodeSettings,
     MonitorNodeSettings,

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 
-from services import security
+from rlguard.services import security
 
 pytestmark = pytest.mark.integration
 
@@ -30,8 +30,8 @@ def test_the_erasure_figure_sees_evidence_evicted() -> None:
     """With every run idle between its steps, junk run ids may take the target's place: the
     same measurement then shows the delay (it can fail)."""
     rows = security.attacked_episode(40)
-    base, _ = security._first_alarm("none", rows, "dynamics/cusum-1", 8, run_idle_s=0.001)
-    flooded, junk = security._first_alarm("junk-runs-at-10", rows, "dynamics/cusum-1", 8,
+    base, _ = security._first_alarm("none", rows, "mahalanobis/cusum-1", 8, run_idle_s=0.001)
+    flooded, junk = security._first_alarm("junk-runs-at-10", rows, "mahalanobis/cusum-1", 8,
                                           run_idle_s=0.001)
     assert junk == 32
     assert base is not None and base > 10  # the flood comes before the alarm

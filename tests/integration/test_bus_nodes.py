@@ -8,7 +8,7 @@ from pathlib import Path
 import msgpack
 import pytest
 
-from protocol import (
+from rlguard.protocol import (
     Alarm,
     Control,
     EpisodeEnd,
@@ -19,7 +19,7 @@ from protocol import (
     Score,
     Transition,
 )
-from services.settings import (
+from rlguard.services.settings import (
     EnvNodeSettings,
     MonitorNodeSettings,
     ProxyNodeSettings,
@@ -105,7 +105,7 @@ def test_alarm_halts_the_victim(hub: Hub, cartpole_partition: Path, detector: st
 
     The shipped partition's own calibrated thresholds: None is the detector it deploys.
     """
-    from monitor.partition import Partition
+    from rlguard.monitor.partition import Partition
 
     partition = Partition.load(cartpole_partition)
     expected = detector or partition.deployed

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 
 from examples.pendulum.attack import NoisyObservation
-from monitor.partition import Partition
-from services.client import AttackDetected, GuardError, MonitoredEnv, MonitoredVectorEnv
-from simulators.spaces import SpaceMismatchError
+from rlguard.monitor.partition import Partition
+from rlguard.services.client import AttackDetected, GuardError, MonitoredEnv, MonitoredVectorEnv
+from rlguard.simulators.spaces import SpaceMismatchError
 
 from .conftest import Hub, wildcard_monitor
 
@@ -176,7 +176,7 @@ def test_vector_env_guards_each_sub_env(hub: Hub, monitor: threading.Event,
 def test_given_up_steps_leave_no_scores_behind(hub: Hub, monitor: threading.Event) -> None:
     """A step waited for in vain: its score, arriving late, is dropped, not kept forever; the
     next step's score is delivered as usual. A guard the caller gave stays open."""
-    from services.client import Guard
+    from rlguard.services.client import Guard
 
     with Guard(run_id="late", connect=[hub.endpoint]) as guard:
         guard.start_episode([1.0, 0.0, 0.0], "Pendulum-v1")

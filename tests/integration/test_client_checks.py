@@ -16,9 +16,9 @@ import pytest
 from gymnasium.utils.env_checker import check_env as gymnasium_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
-from services.client import GuardError, MonitoredEnv
-from services.runner import run_node
-from services.settings import MonitorNodeSettings
+from rlguard.services.client import GuardError, MonitoredEnv
+from rlguard.services.runner import run_node
+from rlguard.services.settings import MonitorNodeSettings
 
 from .conftest import Hub, wildcard_monitor
 
@@ -39,7 +39,7 @@ class _Times(logging.Handler):
 @pytest.fixture
 def said() -> Iterator[_Times]:
     handler = _Times()
-    logger = logging.getLogger("services.client")
+    logger = logging.getLogger("rlguard.services.client")
     logger.addHandler(handler)
     try:
         yield handler

@@ -7,7 +7,7 @@ from __future__ import annotations
 import gymnasium as gym
 import pytest
 
-from services.client import GuardError, MonitoredEnv, MonitoredVectorEnv
+from rlguard.services.client import GuardError, MonitoredEnv, MonitoredVectorEnv
 
 from .conftest import SHIPPED, Hub, wildcard_monitor
 

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from monitor.partition import Partition
-from protocol import (
+from rlguard.monitor.partition import Partition
+from rlguard.protocol import (
     Action,
     Control,
     EpisodeEnd,
@@ -18,8 +18,8 @@ from protocol import (
     NodeState,
     Score,
 )
-from services.cli import main
-from services.settings import (
+from rlguard.services.cli import main
+from rlguard.services.settings import (
     EnvNodeSettings,
     MonitorNodeSettings,
     ProxyNodeSettings,

@@ -13,9 +13,9 @@ from pathlib import Path
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
-from protocol import Keys
-from services.demo import free_port
-from services.settings import EnvNodeSettings, ProxyNodeSettings, VictimNodeSettings
+from rlguard.protocol import Keys
+from rlguard.services.demo import free_port
+from rlguard.services.settings import EnvNodeSettings, ProxyNodeSettings, VictimNodeSettings
 
 from .conftest import Hub
 
@@ -50,7 +50,7 @@ def test_scraped_counters_move_during_a_run(hub: Hub, cartpole_partition: Path) 
     run_id = "metrics"
     monitor_port, victim_port = free_port(), free_port()
     monitor = subprocess.Popen(
-        [sys.executable, "-m", "services.cli", "node", "monitor", "--partition",
+        [sys.executable, "-m", "rlguard", "node", "monitor", "--partition",
          str(cartpole_partition), "--run-id", "*", "--connect", hub.endpoint,
          "--metrics-port", str(monitor_port), "--idle-timeout", "60"],
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from monitor.detector import Detector
-from monitor.partition import Partition
-from protocol import (
+from rlguard.monitor.detector import Detector
+from rlguard.monitor.partition import Partition
+from rlguard.protocol import (
     Alarm,
     Control,
     ErrorReport,
@@ -21,8 +21,8 @@ from protocol import (
     Transition,
     TransitionBlock,
 )
-from services.runner import run_node
-from services.settings import MonitorNodeSettings
+from rlguard.services.runner import run_node
+from rlguard.services.settings import MonitorNodeSettings
 
 from .conftest import SHIPPED, Hub
 
@@ -33,8 +33,8 @@ LANES, STEPS = 4, 40
 def _lane_rows(p: Partition, rng: np.random.Generator) -> np.ndarray:
     """(LANES, STEPS, width) rows of real clean episodes of the shipped victim (its first
     STEPS steps); lane 3's perceived s' is perturbed from step 20 on."""
-    from simulators.collect import collect_clean
-    from simulators.victims import load_victim
+    from rlguard.simulators.collect import collect_clean
+    from rlguard.simulators.victims import load_victim
 
     clean = collect_clean(load_victim(p.env_id), p.env_id, 3 * LANES, seed=4242, progress=False)
     X_all = p.layout.from_batch(clean)

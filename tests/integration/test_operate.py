@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from protocol import (
+from rlguard.protocol import (
     Alarm,
     Control,
     EpisodeEnd,
@@ -19,7 +19,7 @@ from protocol import (
     Score,
     Transition,
 )
-from services.settings import VictimNodeSettings
+from rlguard.services.settings import VictimNodeSettings
 
 from .conftest import Hub
 
@@ -28,7 +28,7 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def _rlguard(*args: str) -> subprocess.Popen[str]:
-    return subprocess.Popen([sys.executable, "-m", "services.cli", *args], cwd=REPO,
+    return subprocess.Popen([sys.executable, "-m", "rlguard", *args], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 

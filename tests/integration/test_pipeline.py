@@ -18,11 +18,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from monitor.detector import Detector
-from monitor.partition import Partition
-from monitor.scores import DynamicsScore
-from protocol import EpisodeEnd, GroundTruth, Keys, Message, Score, Transition
-from services.settings import (
+from rlguard.monitor.detector import Detector
+from rlguard.monitor.partition import Partition
+from rlguard.monitor.scores import DynamicsScore
+from rlguard.protocol import EpisodeEnd, GroundTruth, Keys, Message, Score, Transition
+from rlguard.services.settings import (
     EnvNodeSettings,
     MonitorNodeSettings,
     ProxyNodeSettings,
@@ -38,7 +38,7 @@ CLEAN, ATTACKED = 40, 10
 
 @pytest.fixture(scope="module")
 def fitted(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from services.cli import main as rlguard
+    from rlguard.services.cli import main as rlguard
 
     out = tmp_path_factory.mktemp("pipeline")
     clean, partition = out / "clean.npz", out / "acrobot.npz"

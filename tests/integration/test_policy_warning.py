@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from monitor.partition import Partition
-from protocol import Control, EpisodeStart, Keys, Message, Score, Transition
-from services.settings import MonitorNodeSettings
+from rlguard.monitor.partition import Partition
+from rlguard.protocol import Control, EpisodeStart, Keys, Message, Score, Transition
+from rlguard.services.settings import MonitorNodeSettings
 
 from .conftest import Hub
 
@@ -58,9 +58,9 @@ def test_other_policy_is_flagged_once_per_run(hub: Hub, cartpole_partition: Path
 def test_the_proxy_declares_the_victims_checkpoint(hub: Hub, cartpole_partition: Path,
                                                   tmp_path: Path) -> None:
     """Env, proxy, victim and a monitor whose partition was fitted on another policy."""
-    from protocol import EpisodeEnd
-    from services.settings import EnvNodeSettings, ProxyNodeSettings, VictimNodeSettings
-    from simulators.victims import policy_identity
+    from rlguard.protocol import EpisodeEnd
+    from rlguard.services.settings import EnvNodeSettings, ProxyNodeSettings, VictimNodeSettings
+    from rlguard.simulators.victims import policy_identity
 
     shipped = Partition.load(cartpole_partition)
     specific = dataclasses.replace(shipped, meta={**shipped.meta, "policies": ["sha256:other"],
@@ -92,8 +92,8 @@ def test_the_client_declares_its_policy(hub: Hub, cartpole_partition: Path) -> N
     vector form in its first block's first row."""
     import gymnasium as gym
 
-    from services.client import MonitoredEnv, MonitoredVectorEnv
-    from simulators.victims import load_victim, policy_identity
+    from rlguard.services.client import MonitoredEnv, MonitoredVectorEnv
+    from rlguard.simulators.victims import load_victim, policy_identity
 
     shipped = Partition.load(cartpole_partition)
     assert shipped.meta["policy_specific"] is True

@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from protocol import EpisodeEnd, GroundTruth, Keys, Message, Transition
-from services.settings import EnvNodeSettings, ProxyNodeSettings, VictimNodeSettings
-from simulators.attacks import make_attack
-from simulators.attacks.wrappers import AttackedEnv
-from simulators.domains import make_env
-from simulators.victims import load_victim
+from rlguard.protocol import EpisodeEnd, GroundTruth, Keys, Message, Transition
+from rlguard.services.settings import EnvNodeSettings, ProxyNodeSettings, VictimNodeSettings
+from rlguard.simulators.attacks import make_attack
+from rlguard.simulators.attacks.wrappers import AttackedEnv
+from rlguard.simulators.domains import make_env
+from rlguard.simulators.victims import load_victim
 from tests.integration.conftest import Hub
 
 pytestmark = pytest.mark.integration

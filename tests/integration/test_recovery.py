@@ -10,18 +10,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from protocol import EpisodeEnd, Keys, Recovery
-from services.client import GuardError, MonitoredEnv
-from services.settings import (
+from rlguard.protocol import EpisodeEnd, Keys, Recovery
+from rlguard.services.client import GuardError, MonitoredEnv
+from rlguard.services.settings import (
     EnvNodeSettings,
     MonitorNodeSettings,
     ProxyNodeSettings,
     VictimNodeSettings,
 )
-from simulators.attacks import make_attack
-from simulators.attacks.wrappers import AttackedEnv
-from simulators.domains import make_env
-from simulators.victims import load_victim
+from rlguard.simulators.attacks import make_attack
+from rlguard.simulators.attacks.wrappers import AttackedEnv
+from rlguard.simulators.domains import make_env
+from rlguard.simulators.victims import load_victim
 
 from .conftest import Hub, wildcard_monitor
 
@@ -171,7 +171,7 @@ def test_vector_env_recovers_the_attacked_lane_and_leaves_the_clean_one(
     close to the true state, lane 1 sees what an unguarded env shows, bit for bit."""
     import gymnasium as gym
 
-    from services.client import MonitoredVectorEnv
+    from rlguard.services.client import MonitoredVectorEnv
 
     victim = load_victim("cartpole")
     vec = gym.vector.SyncVectorEnv([

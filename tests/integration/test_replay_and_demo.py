@@ -15,12 +15,12 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from monitor.partition import Partition
-from protocol import GroundTruth, Keys, Score, encode
-from protocol.batch import TransitionBatch
-from services.mcap_log import McapLog, Recording, read_log
-from services.recording import batch_steps, recording_steps, replay, score_line
-from services.settings import (
+from rlguard.monitor.partition import Partition
+from rlguard.protocol import GroundTruth, Keys, Score, encode
+from rlguard.protocol.batch import TransitionBatch
+from rlguard.services.mcap_log import McapLog, Recording, read_log
+from rlguard.services.recording import batch_steps, recording_steps, replay, score_line
+from rlguard.services.settings import (
     EnvNodeSettings,
     MonitorNodeSettings,
     ProxyNodeSettings,
@@ -36,8 +36,8 @@ SHIPPED = REPO / "monitor" / "partitions" / "cartpole.npz"
 def _attacked_batch(partition: Partition) -> TransitionBatch:
     """One clean episode of the shipped victim (first 40 steps), then its s' shifted by +5 from
     step 35 on, as a perceived stream would show it (the shift carries into the next s)."""
-    from simulators.collect import collect_clean
-    from simulators.victims import load_victim
+    from rlguard.simulators.collect import collect_clean
+    from rlguard.simulators.victims import load_victim
 
     clean = collect_clean(load_victim(partition.env_id), partition.env_id, 1, seed=777,
                           progress=False)
@@ -116,7 +116,7 @@ def test_replay_keeps_the_recorded_timing(hub: Hub, tmp_path: Path) -> None:
 
 
 def _cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=REPO,
+    return subprocess.run([sys.executable, "-m", "rlguard", *args], cwd=REPO,
                           capture_output=True, text=True, timeout=timeout, check=False)
 
 
@@ -132,7 +132,7 @@ def test_record_score_replay_round_trip(hub: Hub, tmp_path: Path) -> None:
     a torn copy reads up to its last complete message."""
     run, out = "recorded", tmp_path / "run.mcap"
     recorder = subprocess.Popen(
-        [sys.executable, "-m", "services.cli", "record", "--run-id", run, "--out", str(out),
+        [sys.executable, "-m", "rlguard", "record", "--run-id", run, "--out", str(out),
          "--connect", hub.endpoint, "--duration", "120"],
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -232,7 +232,7 @@ def test_demo_detects_attack_halts_agent_and_leaves_no_process(tmp_path: Path) -
     out = tmp_path / "summary.json"
     run_id = f"demo-test-{os.getpid()}"
     proc = subprocess.run(
-        [sys.executable, "-m", "services.cli", "demo", "--clean-episodes", "3",
+        [sys.executable, "-m", "rlguard", "demo", "--clean-episodes", "3",
          "--attack-episodes", "2", "--timeout", "90", "--run-id", run_id, "--json", str(out)],
         cwd=REPO, capture_output=True, text=True, timeout=150, check=False,
     )
@@ -259,7 +259,7 @@ def test_killed_recorder_leaves_a_readable_file(hub: Hub, tmp_path: Path) -> Non
     """`rlguard record` SIGKILLed mid-run: its file reads back every message it had received."""
     run, out = "killed", tmp_path / "killed.mcap"
     recorder = subprocess.Popen(
-        [sys.executable, "-m", "services.cli", "record", "--run-id", run, "--out", str(out),
+        [sys.executable, "-m", "rlguard", "record", "--run-id", run, "--out", str(out),
          "--connect", hub.endpoint], cwd=REPO, stdout=subprocess.PIPE,
         stderr=subprocess.PIPE, text=True)
     try:

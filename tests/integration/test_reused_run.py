@@ -16,10 +16,10 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from monitor.partition import Partition
-from protocol import ErrorReport, Keys
-from services.client import Guard, GuardError
-from services.settings import MonitorNodeSettings
+from rlguard.monitor.partition import Partition
+from rlguard.protocol import ErrorReport, Keys
+from rlguard.services.client import Guard, GuardError
+from rlguard.services.settings import MonitorNodeSettings
 
 from .conftest import Hub, wildcard_monitor
 

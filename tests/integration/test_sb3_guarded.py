@@ -12,7 +12,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from services.cli import main as rlguard
+from rlguard.services.cli import main as rlguard
 
 from .conftest import Hub, wildcard_monitor
 
@@ -52,7 +52,7 @@ def test_predict_loop_and_evaluate_policy_run_guarded(hub: Hub, sb3_partition: P
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    from services.integrations.sb3 import VecMonitoredEnv
+    from rlguard.services.integrations.sb3 import VecMonitoredEnv
 
     model = sb3.PPO.load(CHECKPOINT, device="cpu")
     with wildcard_monitor(hub, sb3_partition):

@@ -11,12 +11,12 @@ from pathlib import Path
 
 import pytest
 
-from protocol import Control, EpisodeEnd, ErrorReport, Keys, Score, Transition, decode
-from services.bus import Bus, BusError
-from services.commands.certs import make_credentials
-from services.demo import free_port
-from services.reliability import SECURE_CONFIG, forged_deliveries, secure_identity
-from services.settings import (
+from rlguard.protocol import Control, EpisodeEnd, ErrorReport, Keys, Score, Transition, decode
+from rlguard.services.bus import Bus, BusError
+from rlguard.services.commands.certs import make_credentials
+from rlguard.services.demo import free_port
+from rlguard.services.reliability import SECURE_CONFIG, forged_deliveries, secure_identity
+from rlguard.services.settings import (
     BusSettings,
     EnvNodeSettings,
     MonitorNodeSettings,

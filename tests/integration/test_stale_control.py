@@ -1,7 +1,7 @@
 """Controls are commands, not state: a node that starts after a `stop` was sent does not get it.
 
 Every publisher keeps a cache of its recent samples, for recovery after a router outage
-(services.bus). A control sent before a node subscribed must not reach that node when it
+(rlguard.services.bus). A control sent before a node subscribed must not reach that node when it
 joins: a monitor started after an earlier `rlguard control RUN stop`, whose publisher is
 still alive with its cache, must keep running.
 """
@@ -13,11 +13,11 @@ import time
 
 import pytest
 
-from monitor.partition import Partition
-from protocol import Control, Keys, Score, Transition
-from services.nodes.base import NodeStats
-from services.runner import run_node
-from services.settings import MonitorNodeSettings
+from rlguard.monitor.partition import Partition
+from rlguard.protocol import Control, Keys, Score, Transition
+from rlguard.services.nodes.base import NodeStats
+from rlguard.services.runner import run_node
+from rlguard.services.settings import MonitorNodeSettings
 
 from .conftest import Hub
 

@@ -17,10 +17,10 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from monitor.partition import Partition
-from services.client import MonitoredEnv
-from simulators.domains import get_domain
-from simulators.victims import load_victim, policy_identity
+from rlguard.monitor.partition import Partition
+from rlguard.services.client import MonitoredEnv
+from rlguard.simulators.domains import get_domain
+from rlguard.simulators.victims import load_victim, policy_identity
 
 from .conftest import Hub, wildcard_monitor
 

@@ -20,13 +20,13 @@ import numpy as np
 import pytest
 
 from examples.pendulum.attack import NoisyObservation
-from monitor.detector import Detector
-from monitor.partition import Partition
-from protocol import EpisodeStart, Keys, Message, Transition, TransitionBlock
-from services.client import AttackDetected, GuardError, MonitoredVectorEnv
-from services.runner import run_node
-from services.settings import MonitorNodeSettings
-from simulators.domains import make_env
+from rlguard.monitor.detector import Detector
+from rlguard.monitor.partition import Partition
+from rlguard.protocol import EpisodeStart, Keys, Message, Transition, TransitionBlock
+from rlguard.services.client import AttackDetected, GuardError, MonitoredVectorEnv
+from rlguard.services.runner import run_node
+from rlguard.services.settings import MonitorNodeSettings
+from rlguard.simulators.domains import make_env
 
 from .conftest import SHIPPED, Hub
 
@@ -48,7 +48,7 @@ class Case:
 
 
 def _cartpole() -> Case:
-    from simulators.victims import load_victim
+    from rlguard.simulators.victims import load_victim
 
     victim = load_victim("cartpole")
     # cartpole-any's deployed rule (dynamics/window-4) has state within an episode: a lane's
@@ -283,10 +283,10 @@ def test_a_recorded_vector_run_scores_offline_bit_for_bit(
     import io
     import json
 
-    from protocol import ScoreBlock
-    from services.cli import main as rlguard
-    from services.mcap_log import read_log
-    from services.recording import record, score_line
+    from rlguard.protocol import ScoreBlock
+    from rlguard.services.cli import main as rlguard
+    from rlguard.services.mcap_log import read_log
+    from rlguard.services.recording import record, score_line
 
     case, run_id, out = _pendulum(pendulum_partition), "vrec", tmp_path / "vrec.mcap"
     stop, ready = threading.Event(), threading.Event()

@@ -7,10 +7,10 @@ from collections import Counter
 
 import pytest
 
-from evaluation.transfer import PARTITION_DIR
-from monitor.partition import Partition
-from simulators.policies import TorchPolicy, load_domain_policy
-from simulators.pool import (
+from rlguard.evaluation.transfer import PARTITION_DIR
+from rlguard.monitor.partition import Partition
+from rlguard.simulators.policies import TorchPolicy, load_domain_policy
+from rlguard.simulators.pool import (
     MANIFEST_NAME,
     POOL_DIR,
     POOLS,
@@ -19,7 +19,7 @@ from simulators.pool import (
     clean_return,
     load_pool,
 )
-from simulators.victims import policy_identity
+from rlguard.simulators.victims import policy_identity
 
 DOMAINS = ("grid", "cartpole", "mountaincar", "acrobot")
 # a real agent of the domain reaches its goal (MountainCar, Acrobot, grid) or keeps the pole

@@ -11,16 +11,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from evaluation.adaptive import partition_path, run_guarded
-from monitor.detector import Detector
-from monitor.partition import Partition
-from monitor.sensitivity import catch_limits
-from services.cli import main
-from simulators.attacks import AttackConfigError, make_attack
-from simulators.attacks.adaptive import EvasiveAttack
-from simulators.attacks.wrappers import AttackedEnv
-from simulators.domains import make_env
-from simulators.victims import load_victim
+from rlguard.evaluation.adaptive import partition_path, run_guarded
+from rlguard.monitor.detector import Detector
+from rlguard.monitor.partition import Partition
+from rlguard.monitor.sensitivity import catch_limits
+from rlguard.services.cli import main
+from rlguard.simulators.attacks import AttackConfigError, make_attack
+from rlguard.simulators.attacks.adaptive import EvasiveAttack
+from rlguard.simulators.attacks.wrappers import AttackedEnv
+from rlguard.simulators.domains import make_env
+from rlguard.simulators.victims import load_victim
 
 DOMAIN = "mountaincar"
 ANY = partition_path(DOMAIN, "any")
@@ -178,7 +178,7 @@ def test_attack_table_adaptive_one_domain_one_eps(tmp_path: Path) -> None:
 
 
 def test_catch_limits_on_clean_episodes() -> None:
-    from simulators.collect import collect_clean
+    from rlguard.simulators.collect import collect_clean
 
     batch = collect_clean(load_victim(DOMAIN), DOMAIN, 8, 31_000, progress=False)
     part = Partition.load(partition_path(DOMAIN, "policy"))

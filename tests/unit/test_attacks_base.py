@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from protocol.errors import RlguardError
-from simulators.attacks import (
+from rlguard.protocol.errors import RlguardError
+from rlguard.simulators.attacks import (
     ATTACK_NAMES,
     INDEX_ACTION,
     INDEX_REWARD,
@@ -17,8 +17,8 @@ from simulators.attacks import (
     perceive,
     perceived_reward,
 )
-from simulators.attacks.base import softmax_gap
-from simulators.domains import get_domain
+from rlguard.simulators.attacks.base import softmax_gap
+from rlguard.simulators.domains import get_domain
 from tests.hand_victims import FunctionVictim
 
 
@@ -217,7 +217,7 @@ def test_action_and_reward_targets() -> None:
 
 
 def test_threshold_triggers_default_to_the_measured_domain_stats() -> None:
-    from simulators.attacks.domain_stats import DOMAIN_STATS
+    from rlguard.simulators.attacks.domain_stats import DOMAIN_STATS
 
     stats = DOMAIN_STATS["cartpole"]
     st = make_attack("strategic", "cartpole", trigger="threshold")
@@ -268,8 +268,8 @@ def ranked_victim() -> FunctionVictim:
 
 
 def test_flip_losses_are_the_true_state_q_lost_per_vector() -> None:
-    from simulators.attacks.base import flip_losses
-    from simulators.attacks.factory import domain_context
+    from rlguard.simulators.attacks.base import flip_losses
+    from rlguard.simulators.attacks.factory import domain_context
 
     losses = flip_losses(domain_context("mountaincar"), ranked_victim(), np.zeros(2))
     np.testing.assert_allclose(losses, [0.0, 0.0, 0.1, 1.0, 0.1, 1.0])

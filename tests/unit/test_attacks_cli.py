@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from services.cli import main
+from rlguard.services.cli import main
 
 
 def test_attack_table_writes_flat_records(tmp_path: Path) -> None:

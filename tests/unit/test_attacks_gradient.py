@@ -7,7 +7,7 @@ import pytest
 import torch
 from torch import nn
 
-from simulators.attacks import INDEX_GRADIENT, AttackConfigError, make_attack, perceive
+from rlguard.simulators.attacks import INDEX_GRADIENT, AttackConfigError, make_attack, perceive
 from tests.hand_victims import FunctionVictim, TorchVictim, tiny_mlp
 
 STD = np.array([0.5, 0.8, 0.1, 0.6])

@@ -8,15 +8,15 @@ import numpy as np
 import pytest
 import torch
 
-from simulators.attacks import AttackConfigError, make_attack
-from simulators.attacks.factory import domain_context
-from simulators.attacks.multiobjective import (
+from rlguard.simulators.attacks import AttackConfigError, make_attack
+from rlguard.simulators.attacks.factory import domain_context
+from rlguard.simulators.attacks.multiobjective import (
     AttackerNetwork,
     FlipAttackerNetwork,
     MOAttack,
     save_attacker,
 )
-from simulators.attacks.train_mo import attack_costs, mo_reward
+from rlguard.simulators.attacks.train_mo import attack_costs, mo_reward
 from tests.hand_victims import FunctionVictim
 
 
@@ -93,7 +93,7 @@ def test_missing_checkpoint_says_how_to_train(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_short_training_writes_a_loadable_attacker(tmp_path: Path) -> None:
-    from simulators.attacks.train_mo import train_mo_attacker
+    from rlguard.simulators.attacks.train_mo import train_mo_attacker
 
     result = train_mo_attacker(
         "cartpole", 0.7, seed=0, steps=2_500, path=tmp_path / "c.pt", progress=False
@@ -116,8 +116,8 @@ def test_reward_damage_is_the_victims_lost_reward() -> None:
 
 
 def test_damage_unit_is_the_measured_mean_flip_loss() -> None:
-    from simulators.attacks.domain_stats import DOMAIN_STATS
-    from simulators.attacks.train_mo import damage_unit
+    from rlguard.simulators.attacks.domain_stats import DOMAIN_STATS
+    from rlguard.simulators.attacks.train_mo import damage_unit
 
     for domain in ("grid", "cartpole", "mountaincar", "acrobot"):
         unit = damage_unit(domain, "flip")

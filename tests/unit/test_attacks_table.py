@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from simulators.attacks.evaluate import RunResult, compare, markdown_table
+from rlguard.simulators.attacks.evaluate import RunResult, compare, markdown_table
 
 
 def result(returns: list[float], lengths: list[int], terminated: list[bool]) -> RunResult:
@@ -58,9 +58,9 @@ def test_grid_reports_steps_to_goal_of_the_episodes_that_reach_it() -> None:
 def acrobot_drop(name: str, episodes: int) -> dict[str, object]:
     import torch
 
-    from simulators.attacks import make_attack
-    from simulators.attacks.evaluate import TABLE_SEED, run
-    from simulators.victims import load_victim
+    from rlguard.simulators.attacks import make_attack
+    from rlguard.simulators.attacks.evaluate import TABLE_SEED, run
+    from rlguard.simulators.victims import load_victim
 
     torch.set_num_threads(1)
     victim = load_victim("acrobot")

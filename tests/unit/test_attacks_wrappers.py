@@ -7,9 +7,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from simulators.attacks import executed_action, make_attack, perceive, perceived_reward
-from simulators.attacks.wrappers import AttackedEnv
-from simulators.domains import make_env
+from rlguard.simulators.attacks import executed_action, make_attack, perceive, perceived_reward
+from rlguard.simulators.attacks.wrappers import AttackedEnv
+from rlguard.simulators.domains import make_env
 from tests.hand_victims import FunctionVictim, TorchVictim, tiny_mlp
 
 Trace = list[tuple[Any, ...]]
@@ -138,8 +138,8 @@ def test_wrapper_matches_manual_loop_for_an_mo_attacker(tmp_path: Any) -> None:
     # A random attacker net: its choices depend on the state and on the episode step it counts.
     import torch
 
-    from simulators.attacks.factory import domain_context
-    from simulators.attacks.multiobjective import AttackerNetwork, save_attacker
+    from rlguard.simulators.attacks.factory import domain_context
+    from rlguard.simulators.attacks.multiobjective import AttackerNetwork, save_attacker
 
     torch.manual_seed(4)
     net = AttackerNetwork(4, 7, np.zeros(4), np.full(4, 0.1))

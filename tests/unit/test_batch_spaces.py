@@ -10,9 +10,9 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from protocol.batch import TransitionBatch
-from simulators.collect import collect_episodes, random_policy
-from simulators.spaces import (
+from rlguard.protocol.batch import TransitionBatch
+from rlguard.simulators.collect import collect_episodes, random_policy
+from rlguard.simulators.spaces import (
     SPACES_KEY,
     SpaceMismatchError,
     action_value,
@@ -90,7 +90,7 @@ def test_discrete_spaces_flatten_to_indices() -> None:
 def test_random_play_on_any_env_switches_at_a_rate_drawn_per_episode(tmp_path: Path) -> None:
     """Held random actions on a Box action space, through `rlguard collect --hold LOW:HIGH`."""
     out = tmp_path / "pendulum.npz"
-    cli = [sys.executable, "-m", "services.cli", "collect", "--env", "Pendulum-v1", "--policy",
+    cli = [sys.executable, "-m", "rlguard", "collect", "--env", "Pendulum-v1", "--policy",
            "random", "--episodes", "40", "--seed", "4", "--no-progress", "--out", str(out)]
     subprocess.run([*cli, "--hold", "1:100"], check=True, capture_output=True)
     batch = TransitionBatch.load(out)
@@ -107,8 +107,8 @@ def test_random_play_on_any_env_switches_at_a_rate_drawn_per_episode(tmp_path: P
 
 
 def test_env_mismatch_names_the_space_and_accepts_a_domain_by_its_gymnasium_id() -> None:
-    from simulators.domains import make_env
-    from simulators.spaces import describe_spaces, env_mismatch
+    from rlguard.simulators.domains import make_env
+    from rlguard.simulators.spaces import describe_spaces, env_mismatch
 
     cartpole = describe_spaces(make_env("cartpole"))
     assert env_mismatch("cartpole", cartpole, "CartPole-v1", cartpole) is None

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from services.cli import main
+from rlguard.services.cli import main
 
 
 def test_unknown_command_exits_2(capsys: pytest.CaptureFixture[str]) -> None:

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from protocol.batch import TransitionBatch
-from services.cli import main as rlguard
+from rlguard.protocol.batch import TransitionBatch
+from rlguard.services.cli import main as rlguard
 
 
 def _collect(tmp_path: Path, name: str, *args: str) -> TransitionBatch:

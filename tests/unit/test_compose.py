@@ -20,12 +20,12 @@ from pathlib import Path, PurePosixPath
 import pytest
 import yaml
 
-from services.bus import Bus
-from services.cli import build_parser
-from services.commands.acl import make_deployment
-from services.commands.node import bus_settings
-from services.demo import free_port
-from services.settings import BusSettings
+from rlguard.services.bus import Bus
+from rlguard.services.cli import build_parser
+from rlguard.services.commands.acl import make_deployment
+from rlguard.services.commands.node import bus_settings
+from rlguard.services.demo import free_port
+from rlguard.services.settings import BusSettings
 
 REPO = Path(__file__).resolve().parents[2]
 NODES = ("monitor", "proxy", "victim", "env")
@@ -208,7 +208,7 @@ def test_prometheus_scrapes_the_ports_the_nodes_serve_and_the_dashboard_reads_th
 
     from prometheus_client.registry import CollectorRegistry
 
-    from services.metrics import MonitorMetrics, VictimMetrics
+    from rlguard.services.metrics import MonitorMetrics, VictimMetrics
 
     services = _compose("docker-compose.yml")
     prometheus = services["prometheus"]

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from protocol import Score, encode
-from services.bus import Delivery
-from services.demo import Observer
+from rlguard.protocol import Score, encode
+from rlguard.services.bus import Delivery
+from rlguard.services.demo import Observer
 
 
 def _score(step: int) -> bytes:

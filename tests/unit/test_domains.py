@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from protocol.errors import RlguardError
-from simulators.domains import DOMAINS, get_domain, make_env, reset_at
-from simulators.errors import DomainError
-from simulators.grid import (
+from rlguard.protocol.errors import RlguardError
+from rlguard.simulators.domains import DOMAINS, get_domain, make_env, reset_at
+from rlguard.simulators.errors import DomainError
+from rlguard.simulators.grid import (
     GOAL_CELL,
     GRID_ENV_ID,
     START_CELL,

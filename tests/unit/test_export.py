@@ -1,5 +1,5 @@
 """`evaluation.export` and `rlguard simulate-data`: our transitions in the authors' text format,
-read back with `evaluation.paper_data` (the reader the evaluation uses)."""
+read back with `rlguard.evaluation.paper_data` (the reader the evaluation uses)."""
 
 from __future__ import annotations
 
@@ -8,16 +8,21 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from evaluation import export
-from evaluation.export import EVALUATION_ENV, collect_episodes, export_domain, write_paper_file
-from evaluation.paper_data import discover_folders, read_paper_file
-from services.cli import main
-from simulators.attacks import make_attack
-from simulators.attacks.base import AttackDecision, AttackStrategy
-from simulators.attacks.factory import domain_context
-from simulators.domains import get_domain
-from simulators.grid import GOAL_CELL, START_CELL, cell_to_xy
-from simulators.victims import load_victim
+from rlguard.evaluation import export
+from rlguard.evaluation.export import (
+    EVALUATION_ENV,
+    collect_episodes,
+    export_domain,
+    write_paper_file,
+)
+from rlguard.evaluation.paper_data import discover_folders, read_paper_file
+from rlguard.services.cli import main
+from rlguard.simulators.attacks import make_attack
+from rlguard.simulators.attacks.base import AttackDecision, AttackStrategy
+from rlguard.simulators.attacks.factory import domain_context
+from rlguard.simulators.domains import get_domain
+from rlguard.simulators.grid import GOAL_CELL, START_CELL, cell_to_xy
+from rlguard.simulators.victims import load_victim
 
 SMALL = {"clean_episodes": 2, "validation_episodes": 2, "attack_episodes": 2}
 

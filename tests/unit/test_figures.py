@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from evaluation.figure_registry import FIGURES
-from evaluation.figures import (
+from rlguard.evaluation.figure_registry import FIGURES
+from rlguard.evaluation.figures import (
     FIGURE_DIR,
     META_KEYS,
     Column,
@@ -30,7 +30,8 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def test_every_committed_table_equals_the_rendering_of_its_json() -> None:
-    assert stale(FIGURES, REPO) == [], "run `python -m evaluation.figures render` and commit"
+    assert stale(FIGURES, REPO) == [], (
+        "run `python -m rlguard.evaluation.figures render` and commit")
 
 
 def test_every_marker_names_a_registered_figure_with_a_json() -> None:
@@ -159,7 +160,7 @@ def test_the_benchmark_judges_every_shipped_partitions_deployed_step_and_marks_i
 def test_figures_of_the_shipped_partitions_were_made_with_the_shipped_files() -> None:
     """A refit of `monitor/partitions/` without `make figures` leaves the published
     transfer figures describing other files: their records name the partition ids."""
-    from monitor.partition import Partition
+    from rlguard.monitor.partition import Partition
 
     shipped: dict[str, str] = {}
     for path in sorted((REPO / FIGURE_DIR).glob("*.json")):
@@ -171,13 +172,13 @@ def test_figures_of_the_shipped_partitions_were_made_with_the_shipped_files() ->
                 shipped[r["partition"]] = Partition.load(file).partition_id
             assert r["partition_id"] == shipped[r["partition"]], (
                 f"{path.name} was made with another {r['partition']}: "
-                f"python -m evaluation.figures make {path.stem}")
+                f"python -m rlguard.evaluation.figures make {path.stem}")
 
 
 def test_the_adaptive_table_reads_across_budgets_and_marks_judged_cells_over_the_bar() -> None:
     """One row a (domain, partition, attack), its cells by eps; bold only where the unguarded
     damage is judged (>= 50%) and the undetected damage exceeds 10%; a missing eps is '-'."""
-    from evaluation.figure_registry import adaptive_rows
+    from rlguard.evaluation.figure_registry import adaptive_rows
 
     def cell(eps: float, unguarded: float, undetected: float) -> dict[str, object]:
         return {"domain": "grid", "partition": "grid-any.npz", "detector": "dynamics/step",

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from simulators.domains import make_env
-from simulators.errors import DomainError
-from simulators.heuristics import heuristic_victim
-from simulators.victims import load_victim, policy_identity
+from rlguard.simulators.domains import make_env
+from rlguard.simulators.errors import DomainError
+from rlguard.simulators.heuristics import heuristic_victim
+from rlguard.simulators.victims import load_victim, policy_identity
 
 # Mean return over these 10 episodes must reach this: about 10% under what the controllers
 # get (mountaincar -129.4, acrobot -87.5; the shipped DQNs: -119 and -85), and the maxima of

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from monitor.partition import Partition
-from protocol import EpisodeStart, GroundTruth, Keys, RecordFileError, Transition, encode
-from services.cli import main as rlguard
-from services.mcap_log import McapLog, read_log
+from rlguard.monitor.partition import Partition
+from rlguard.protocol import EpisodeStart, GroundTruth, Keys, RecordFileError, Transition, encode
+from rlguard.services.cli import main as rlguard
+from rlguard.services.mcap_log import McapLog, read_log
 
 RUN = "logged"
 KEYS = Keys(RUN)

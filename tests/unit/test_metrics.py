@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from services.metrics import MonitorMetrics
+from rlguard.services.metrics import MonitorMetrics
 
 
 def _sample(metrics: MonitorMetrics, name: str, **labels: str) -> float | None:

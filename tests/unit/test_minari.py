@@ -15,13 +15,13 @@ import minari
 import numpy as np
 import pytest
 
-from monitor import fitting
-from monitor.detector import Detector
-from monitor.partition import Partition
-from protocol.batch import TransitionBatch
-from services.commands import export_minari, fit
-from services.integrations.minari import MinariError, load_minari
-from services.integrations.minari import export_minari as export
+from rlguard.monitor import fitting
+from rlguard.monitor.detector import Detector
+from rlguard.monitor.partition import Partition
+from rlguard.protocol.batch import TransitionBatch
+from rlguard.services.commands import export_minari, fit
+from rlguard.services.integrations.minari import MinariError, load_minari
+from rlguard.services.integrations.minari import export_minari as export
 from tests.hand_models import linear_dynamics
 
 # Minari's DataCollector nags about each metadata field a test leaves out.

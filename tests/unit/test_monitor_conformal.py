@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from monitor.conformal import (
+from rlguard.monitor.conformal import (
     MAX_REFERENCE_POINTS,
     MIN_STRATUM_ROWS,
     Reference,
@@ -18,7 +18,7 @@ from monitor.conformal import (
     conformal_threshold,
     episode_maxima,
 )
-from monitor.errors import MonitorError
+from rlguard.monitor.errors import MonitorError
 
 
 def test_tail_reference_p_values_by_hand() -> None:

@@ -7,10 +7,16 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from monitor.detector import Detector, DetectorInputError, DetectorSpec, Verdict, step_scores
-from monitor.errors import MonitorError, PartitionError
-from monitor.scores import BASE_SCORES
-from protocol.errors import RlguardError
+from rlguard.monitor.detector import (
+    Detector,
+    DetectorInputError,
+    DetectorSpec,
+    Verdict,
+    step_scores,
+)
+from rlguard.monitor.errors import MonitorError, PartitionError
+from rlguard.monitor.scores import BASE_SCORES
+from rlguard.protocol.errors import RlguardError
 from tests.hand_models import rotation_episodes, rotation_monitor
 
 

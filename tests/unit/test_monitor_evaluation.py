@@ -13,14 +13,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from evaluation.elbow import elbow
-from evaluation.harness import oracle_best, paper_attack_column, paper_domain
-from evaluation.metrics import adversarial_mask
-from evaluation.paper_data import read_paper_file
-from monitor import fitting
-from monitor.fitting import DEFAULT_RULES, candidate_names
-from services.commands import elbow as elbow_cmd
-from services.commands import paper_data
+from rlguard.evaluation.elbow import elbow
+from rlguard.evaluation.harness import oracle_best, paper_attack_column, paper_domain
+from rlguard.evaluation.metrics import adversarial_mask
+from rlguard.evaluation.paper_data import read_paper_file
+from rlguard.monitor import fitting
+from rlguard.monitor.fitting import DEFAULT_RULES, candidate_names
+from rlguard.services.commands import elbow as elbow_cmd
+from rlguard.services.commands import paper_data
 from tests.hand_models import linear_dynamics
 
 FIXTURES = Path(__file__).resolve().parent.parent / "fixtures" / "paper_format"

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from monitor.errors import PartitionError
-from monitor.features import Scaling, TransitionLayout
-from protocol.batch import TransitionBatch
+from rlguard.monitor.errors import PartitionError
+from rlguard.monitor.features import Scaling, TransitionLayout
+from rlguard.protocol.batch import TransitionBatch
 
 
 def test_width_and_column_order() -> None:

@@ -12,12 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from monitor import fitting
-from monitor.features import TransitionLayout
-from monitor.partition import Partition
-from monitor.splits import episode_masks
-from protocol.batch import TransitionBatch
-from services.commands import fit
+from rlguard.monitor import fitting
+from rlguard.monitor.features import TransitionLayout
+from rlguard.monitor.partition import Partition
+from rlguard.monitor.splits import episode_masks
+from rlguard.protocol.batch import TransitionBatch
+from rlguard.services.commands import fit
 from tests.hand_models import linear_dynamics
 
 
@@ -187,7 +187,7 @@ def test_split_is_by_episode() -> None:
 def test_a_partition_for_any_policy_chooses_among_bounded_rules() -> None:
     """--policy-independent without --rules leaves out CUSUM and Page-Hinkley (unbounded
     memory adds up an unseen agent's steady misfit); given rules are kept as given."""
-    from services.commands.fit import candidate_rules
+    from rlguard.services.commands.fit import candidate_rules
 
     base = ["fit", "--data", "x.npz", "--out", "p.npz"]
     args = _parser().parse_args([*base, "--policy-independent"])
@@ -223,8 +223,8 @@ def test_fit_prints_what_the_deployed_detector_catches(
     detector on the first --catch-episodes held-out episodes: recomputed here from the saved
     partition and the same rows. A drift breaks s' - s and the dynamics score sees it; the
     numbers are real ones, not placeholders. --catch-episodes 0 skips it, < 0 is refused."""
-    from monitor.detector import Detector
-    from monitor.sensitivity import catch_limits
+    from rlguard.monitor.detector import Detector
+    from rlguard.monitor.sensitivity import catch_limits
 
     batch = _batch(n_episodes=40, length=20, drift=0.3)
     data = batch.save(tmp_path / "clean.npz")
@@ -262,8 +262,8 @@ def test_fit_choose_minimax_deploys_the_smallest_worst_case(
     considered; --deploy with it is refused."""
     from dataclasses import replace
 
-    from monitor.detector import Detector
-    from monitor.sensitivity import admissible, catch_limits, minimax_choice
+    from rlguard.monitor.detector import Detector
+    from rlguard.monitor.sensitivity import admissible, catch_limits, minimax_choice
 
     batch = _batch(n_episodes=40, length=20, drift=0.3)
     data = batch.save(tmp_path / "clean.npz")

@@ -7,14 +7,14 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from monitor import fitting
-from monitor.conformal import conformal_threshold
-from monitor.detector import Detector
-from monitor.errors import PartitionError
-from monitor.features import TransitionLayout
-from monitor.fitting import DEFAULT_RULES, FitConfig, candidate_names, fit_monitor
-from monitor.splits import episode_masks
-from monitor.synthetic import FAMILIES, perturb_episodes
+from rlguard.monitor import fitting
+from rlguard.monitor.conformal import conformal_threshold
+from rlguard.monitor.detector import Detector
+from rlguard.monitor.errors import PartitionError
+from rlguard.monitor.features import TransitionLayout
+from rlguard.monitor.fitting import DEFAULT_RULES, FitConfig, candidate_names, fit_monitor
+from rlguard.monitor.splits import episode_masks
+from rlguard.monitor.synthetic import FAMILIES, perturb_episodes
 from tests.hand_models import LAYOUT, ROTATION_CONFIG, rotation_episodes, rotation_monitor
 
 
@@ -253,7 +253,7 @@ def test_fit_monitor_with_the_mlp_end_to_end(tmp_path) -> None:  # type: ignore[
     deployed detector halts at most ~target of fresh clean episodes and catches a push."""
     import torch
 
-    from monitor.partition import Partition
+    from rlguard.monitor.partition import Partition
 
     torch.set_num_threads(1)
     m = rotation_monitor()

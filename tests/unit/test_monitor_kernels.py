@@ -11,11 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from monitor.detector import Detector, step_scores
-from monitor.kernels import OUT_D2, nearest_row
-from monitor.nearest import exact_sq
-from monitor.partition import Partition
-from monitor.scores import DynamicsScore, ScoringBatch
+from rlguard.monitor.detector import Detector, step_scores
+from rlguard.monitor.kernels import OUT_D2, nearest_row
+from rlguard.monitor.nearest import exact_sq
+from rlguard.monitor.partition import Partition
+from rlguard.monitor.scores import DynamicsScore, ScoringBatch
 
 PARTITIONS = Path(__file__).resolve().parents[2] / "monitor" / "partitions"
 SHIPPED = sorted(p.stem for p in PARTITIONS.glob("*.npz"))

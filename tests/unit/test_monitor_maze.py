@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from monitor.detector import Detector
-from monitor.features import TransitionLayout
-from monitor.fitting import FitConfig, fit_monitor
-from monitor.partition import Partition
+from rlguard.monitor.detector import Detector
+from rlguard.monitor.features import TransitionLayout
+from rlguard.monitor.fitting import FitConfig, fit_monitor
+from rlguard.monitor.partition import Partition
 
 UP, RIGHT = 0, 3
 # 3x3 maze, state (row, col), goal G at s02. Optimal path, 4 steps: s20 -> s21 -> s11 -> s01 -> s02

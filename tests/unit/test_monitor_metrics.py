@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from evaluation.metrics import (
+from rlguard.evaluation.metrics import (
     adversarial_mask,
     auc,
     episode_outcomes,

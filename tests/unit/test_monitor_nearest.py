@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from monitor.nearest import CentroidSearch, _f32_tolerance, exact_sq
-from monitor.partition import Partition
+from rlguard.monitor.nearest import CentroidSearch, _f32_tolerance, exact_sq
+from rlguard.monitor.partition import Partition
 
 PARTITIONS = Path(__file__).resolve().parents[2] / "monitor" / "partitions"
 

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from evaluation.errors import PaperDataError
-from evaluation.paper_data import discover_folders, read_paper_file, recover_episodes
+from rlguard.evaluation.errors import PaperDataError
+from rlguard.evaluation.paper_data import discover_folders, read_paper_file, recover_episodes
 
 FIXTURES = Path(__file__).resolve().parent.parent / "fixtures" / "paper_format"
 

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from monitor.detector import Detector
-from monitor.features import Scaling, TransitionLayout
-from monitor.partition import (
+from rlguard.monitor.detector import Detector
+from rlguard.monitor.features import Scaling, TransitionLayout
+from rlguard.monitor.partition import (
     PARTITION_FORMAT_VERSION,
     CalibratedDetector,
     FitStats,
@@ -21,7 +21,7 @@ from monitor.partition import (
     _checksum,
     fit_partition,
 )
-from protocol.errors import RlguardError
+from rlguard.protocol.errors import RlguardError
 from tests.hand_models import LAYOUT as ROTATION_LAYOUT
 from tests.hand_models import rotation_episodes, rotation_monitor
 

@@ -17,14 +17,14 @@ from typing import Any
 import numpy as np
 import pytest
 
-from monitor.detector import Detector
-from monitor.partition import Partition
-from protocol import EpisodeStart, Keys, Message, Score, Transition, decode, encode
-from protocol.pool import owner_of
-from services.bus import Delivery
-from services.nodes.monitor_node import MonitorNode
-from services.reliability import clean_rollout
-from services.settings import MonitorNodeSettings
+from rlguard.monitor.detector import Detector
+from rlguard.monitor.partition import Partition
+from rlguard.protocol import EpisodeStart, Keys, Message, Score, Transition, decode, encode
+from rlguard.protocol.pool import owner_of
+from rlguard.services.bus import Delivery
+from rlguard.services.nodes.monitor_node import MonitorNode
+from rlguard.services.reliability import clean_rollout
+from rlguard.services.settings import MonitorNodeSettings
 from tests.conftest import REPO
 
 PARTITION = REPO / "monitor" / "partitions" / "cartpole.npz"
@@ -299,7 +299,7 @@ def test_a_restarted_member_takes_back_its_runs_from_the_handover_point_only(
 
 
 def test_a_member_of_another_rule_is_refused(partition: Partition) -> None:
-    from protocol import ProtocolError, RunState
+    from rlguard.protocol import ProtocolError, RunState
 
     mesh = _Mesh()
     node = mesh.join("a", partition)
@@ -362,7 +362,7 @@ def test_a_run_refused_for_its_env_stays_refused_on_its_successor(
         partition: Partition, rows: list[tuple[list[float], int, list[float], float]]) -> None:
     """The owner refuses a run of another env; its successor, whose backlog no longer holds
     that episode start, refuses the run too (the refusal is part of the evidence)."""
-    from protocol import ProtocolError
+    from rlguard.protocol import ProtocolError
 
     mesh = _Mesh()
     mesh.join("a", partition, handover_backlog=16)
@@ -456,7 +456,7 @@ def test_a_member_cut_off_and_back_scores_nothing_twice_and_loses_nothing(
     it takes its runs back by b's handovers, scoring none of that history."""
     import time
 
-    from services.nodes import pool
+    from rlguard.services.nodes import pool
 
     monkeypatch.setattr(pool, "HANDOVER_WAIT_S", 0.05)
     mesh, agent = _Mesh(), _Agent(partition, rows)

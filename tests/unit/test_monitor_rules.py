@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from monitor.errors import MonitorError
-from monitor.rules import (
+from rlguard.monitor.errors import MonitorError
+from rlguard.monitor.rules import (
     RULES,
     CusumRule,
     PageHinkleyRule,

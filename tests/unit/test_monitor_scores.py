@@ -7,10 +7,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from monitor.errors import PartitionError
-from monitor.features import TransitionLayout
-from monitor.partition import fit_partition
-from monitor.scores import (
+from rlguard.monitor.errors import PartitionError
+from rlguard.monitor.features import TransitionLayout
+from rlguard.monitor.partition import fit_partition
+from rlguard.monitor.scores import (
     DynamicsScore,
     MahalanobisScore,
     ScoringBatch,

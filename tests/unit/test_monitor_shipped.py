@@ -8,14 +8,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from monitor.conformal import clopper_pearson
-from monitor.detector import Detector
-from monitor.features import TransitionLayout
-from monitor.partition import Partition
-from simulators.collect import collect_clean
-from simulators.domains import get_domain, make_env
-from simulators.spaces import SPACES_KEY, SpaceMismatchError, check_spaces
-from simulators.victims import load_victim
+from rlguard.monitor.conformal import clopper_pearson
+from rlguard.monitor.detector import Detector
+from rlguard.monitor.features import TransitionLayout
+from rlguard.monitor.partition import Partition
+from rlguard.simulators.collect import collect_clean
+from rlguard.simulators.domains import get_domain, make_env
+from rlguard.simulators.spaces import SPACES_KEY, SpaceMismatchError, check_spaces
+from rlguard.simulators.victims import load_victim
 
 PARTITIONS = Path(__file__).resolve().parents[2] / "monitor" / "partitions"
 DOMAINS = ("cartpole", "grid", "mountaincar", "acrobot")

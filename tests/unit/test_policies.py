@@ -9,10 +9,10 @@ import pytest
 import torch
 from torch import nn
 
-from protocol.batch import TransitionBatch
-from services.cli import main
-from simulators.errors import CheckpointError
-from simulators.policies import TorchPolicy, is_policy_spec, load_domain_policy
+from rlguard.protocol.batch import TransitionBatch
+from rlguard.services.cli import main
+from rlguard.simulators.errors import CheckpointError
+from rlguard.simulators.policies import TorchPolicy, is_policy_spec, load_domain_policy
 
 # cartpole: push towards the pole's fall (theta + 0.5 theta_dot), a controller that balances
 WEIGHTS = torch.tensor([[0.0, 0.0, -1.0, -0.5], [0.0, 0.0, 1.0, 0.5]])

@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from monitor.partition import Partition
-from protocol.batch import TransitionBatch
-from protocol.errors import RecordFileError
-from simulators.collect import (
+from rlguard.monitor.partition import Partition
+from rlguard.protocol.batch import TransitionBatch
+from rlguard.protocol.errors import RecordFileError
+from rlguard.simulators.collect import (
     Behaviour,
     EpsilonGreedy,
     HoldTime,
@@ -21,9 +21,9 @@ from simulators.collect import (
     collect_clean,
     collect_mixture,
 )
-from simulators.domains import make_env
-from simulators.errors import DomainError
-from simulators.victims import default_checkpoint_path, load_victim, policy_identity
+from rlguard.simulators.domains import make_env
+from rlguard.simulators.errors import DomainError
+from rlguard.simulators.victims import default_checkpoint_path, load_victim, policy_identity
 
 
 def test_policy_identity_is_the_checkpoint_sha256() -> None:
@@ -90,7 +90,7 @@ def test_concatenate_refuses_two_domains() -> None:
 def test_fit_writes_the_policies_and_whether_it_is_specific(tmp_path: Path) -> None:
     """`rlguard collect` + `rlguard fit` on the shipped grid victim, at the shipped settings."""
     data = tmp_path / "grid.npz"
-    cli = [sys.executable, "-m", "services.cli"]
+    cli = [sys.executable, "-m", "rlguard"]
     subprocess.run([*cli, "collect", "--env", "grid", "--episodes", "40", "--no-progress",
                     "--epsilon", "0", "--epsilon", "0.3", "--out", str(data)], check=True,
                    capture_output=True)
@@ -158,7 +158,7 @@ def test_perturbed_starts_spread_around_the_visited_states() -> None:
 def test_collect_refuses_starts_of_another_domain(tmp_path: Path) -> None:
     grid = collect_clean(load_victim("grid"), "grid", 1, seed=0, progress=False)
     path = grid.save(tmp_path / "grid.npz")
-    cli = [sys.executable, "-m", "services.cli", "collect", "--env", "cartpole", "--episodes",
+    cli = [sys.executable, "-m", "rlguard", "collect", "--env", "cartpole", "--episodes",
            "2", "--no-progress", "--out", str(tmp_path / "x.npz")]
     wrong = subprocess.run([*cli, "--start-from", str(path)], capture_output=True, text=True)
     assert wrong.returncode == 2 and "holds 'grid' transitions" in wrong.stderr

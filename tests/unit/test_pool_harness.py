@@ -11,22 +11,22 @@ import pytest
 import torch
 from torch import nn
 
-from evaluation.export import collect_episodes
-from evaluation.metrics import adversarial_mask, episode_outcomes
-from evaluation.pool_transfer import (
+from rlguard.evaluation.export import collect_episodes
+from rlguard.evaluation.metrics import adversarial_mask, episode_outcomes
+from rlguard.evaluation.pool_transfer import (
     PoolConfig,
     evaluate_pools,
     format_pool_tables,
     pool_records,
     summarise_pools,
 )
-from evaluation.transfer import PARTITION_DIR
-from monitor.conformal import clopper_pearson
-from monitor.detector import Detector
-from monitor.partition import Partition
-from services.cli import main
-from simulators.attacks import make_attack
-from simulators.pool import MANIFEST_NAME, agent_policy, load_pool
+from rlguard.evaluation.transfer import PARTITION_DIR
+from rlguard.monitor.conformal import clopper_pearson
+from rlguard.monitor.detector import Detector
+from rlguard.monitor.partition import Partition
+from rlguard.services.cli import main
+from rlguard.simulators.attacks import make_attack
+from rlguard.simulators.pool import MANIFEST_NAME, agent_policy, load_pool
 
 PARTITIONS = [PARTITION_DIR / "grid.npz", PARTITION_DIR / "grid-any.npz"]
 CONFIG = PoolConfig(clean_episodes=6, attack_episodes=3, attacks=("uniform", "strategic"),

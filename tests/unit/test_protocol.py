@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol import (
+from rlguard.protocol import (
     Action,
     Alarm,
     Control,
@@ -35,7 +35,7 @@ from protocol import (
     encode_fields,
     run_id_of,
 )
-from protocol.messages import MESSAGE_TYPES, LaneState
+from rlguard.protocol.messages import MESSAGE_TYPES, LaneState
 
 run_ids = st.from_regex(r"[A-Za-z0-9_.\-]{1,20}", fullmatch=True)
 finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
@@ -502,7 +502,7 @@ def test_discrete_actions_pack_as_one_exact_component() -> None:
 def test_a_block_row_is_the_feature_row_of_the_same_transition_alone() -> None:
     """Row i of a block, vectorised as the monitor does, equals `TransitionLayout.row` of the
     same values as a `Transition` carries them (a Box action's components, a discrete index)."""
-    from monitor.features import TransitionLayout
+    from rlguard.monitor.features import TransitionLayout
 
     for a, m in (([[-1.5, 0.25], [2.0, 1e-300], [0.1, -0.3]], 2), ([1, 0, 1], 1)):
         block = decode(encode(_box_block(a=a)))

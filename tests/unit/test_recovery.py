@@ -1,4 +1,4 @@
-"""`monitor.recovery`: the reconstruction with a shipped partition's forward model, on real
+"""`rlguard.monitor.recovery`: the reconstruction with a shipped partition's forward model, on real
 episodes of the shipped victims under real attacks."""
 
 from __future__ import annotations
@@ -9,14 +9,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from monitor.partition import Partition
-from monitor.recovery import PerturbationBudget, Reconstructor, RecoveryError
-from monitor.scores import DynamicsScore
-from simulators.attacks import make_attack
-from simulators.attacks.factory import threat_budget
-from simulators.attacks.wrappers import AttackedEnv
-from simulators.domains import make_env
-from simulators.victims import load_victim
+from rlguard.monitor.partition import Partition
+from rlguard.monitor.recovery import PerturbationBudget, Reconstructor, RecoveryError
+from rlguard.monitor.scores import DynamicsScore
+from rlguard.simulators.attacks import make_attack
+from rlguard.simulators.attacks.factory import threat_budget
+from rlguard.simulators.attacks.wrappers import AttackedEnv
+from rlguard.simulators.domains import make_env
+from rlguard.simulators.victims import load_victim
 
 SHIPPED = Path(__file__).resolve().parents[2] / "monitor" / "partitions"
 SEED = 20_000
@@ -135,7 +135,7 @@ def test_attack_table_recover_cli(tmp_path: Path) -> None:
     the clean episodes under recover are the unguarded ones."""
     import json
 
-    from services.cli import main as rlguard
+    from rlguard.services.cli import main as rlguard
 
     out, png = tmp_path / "rec.json", tmp_path / "rec.png"
     assert rlguard(["attack-table", "--recover", "--domains", "mountaincar", "--attacks",

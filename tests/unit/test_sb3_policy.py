@@ -10,8 +10,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from protocol.batch import TransitionBatch
-from services.cli import main as rlguard
+from rlguard.protocol.batch import TransitionBatch
+from rlguard.services.cli import main as rlguard
 
 pytest.importorskip("stable_baselines3")
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures" / "sb3"
@@ -26,7 +26,7 @@ def test_collect_acts_as_the_checkpoint_deterministically(
 
     import stable_baselines3
 
-    from simulators.sb3 import load_sb3_policy
+    from rlguard.simulators.sb3 import load_sb3_policy
 
     out = tmp_path / "clean.npz"
     assert rlguard(["collect", "--env", env, "--policy", f"sb3:{checkpoint}", "--episodes",

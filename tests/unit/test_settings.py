@@ -7,9 +7,9 @@ from pathlib import Path
 import pytest
 from pydantic import ValidationError
 
-from services.cli import build_parser
-from services.commands.node import _settings
-from services.settings import (
+from rlguard.services.cli import build_parser
+from rlguard.services.commands.node import _settings
+from rlguard.services.settings import (
     ConfigFileError,
     EnvNodeSettings,
     MonitorNodeSettings,
@@ -101,7 +101,7 @@ def test_registries_and_unknown_keys_are_clear_errors(config: Path, tmp_path: Pa
 
 def test_guard_settings_come_from_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
     """A guarded agent's settings: explicit arguments over RLGUARD_ variables over defaults."""
-    from services.client import Guard
+    from rlguard.services.client import Guard
 
     monkeypatch.setenv("RLGUARD_SCORE_TIMEOUT_S", "0.75")
     monkeypatch.setenv("RLGUARD_RUN_ID", "from-env")

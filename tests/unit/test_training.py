@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 import torch
 
-from protocol.batch import TransitionBatch
-from services.cli import main
-from simulators.collect import collect_clean
-from simulators.domains import get_domain
-from simulators.errors import DomainError
-from simulators.evaluation import EvaluationResult, meets_bar
-from simulators.training import (
+from rlguard.protocol.batch import TransitionBatch
+from rlguard.services.cli import main
+from rlguard.simulators.collect import collect_clean
+from rlguard.simulators.domains import get_domain
+from rlguard.simulators.errors import DomainError
+from rlguard.simulators.evaluation import EvaluationResult, meets_bar
+from rlguard.simulators.training import (
     DQNConfig,
     DynaQConfig,
     ReplayBuffer,
@@ -28,7 +28,7 @@ from simulators.training import (
     train_dqn,
     train_dynaq,
 )
-from simulators.victims import DynaQVictim, load_victim
+from rlguard.simulators.victims import DynaQVictim, load_victim
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from evaluation.transfer import (
+from rlguard.evaluation.transfer import (
     PARTITION_DIR,
     TRANSFER_DIR,
     TransferConfig,
@@ -17,9 +17,9 @@ from evaluation.transfer import (
     evaluate_domain,
     format_table,
 )
-from monitor.conformal import clopper_pearson
-from services.cli import main
-from simulators.victims import default_checkpoint_path
+from rlguard.monitor.conformal import clopper_pearson
+from rlguard.services.cli import main
+from rlguard.simulators.victims import default_checkpoint_path
 
 SMALL = TransferConfig(clean_episodes=20, attack_episodes=10, attacks=("uniform", "mo-0.7"))
 

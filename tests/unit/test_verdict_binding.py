@@ -9,8 +9,8 @@ import time
 
 import numpy as np
 
-from monitor.partition import Partition
-from protocol import (
+from rlguard.monitor.partition import Partition
+from rlguard.protocol import (
     Alarm,
     EpisodeStart,
     Keys,
@@ -22,11 +22,11 @@ from protocol import (
     digest,
     encode,
 )
-from services.bus import Delivery
-from services.demo import SHIPPED_PARTITIONS
-from services.nodes.monitor_node import MonitorNode
-from services.offline import OfflineBus
-from services.settings import MonitorNodeSettings
+from rlguard.services.bus import Delivery
+from rlguard.services.demo import SHIPPED_PARTITIONS
+from rlguard.services.nodes.monitor_node import MonitorNode
+from rlguard.services.offline import OfflineBus
+from rlguard.services.settings import MonitorNodeSettings
 
 RUN = "bind"
 KEYS = Keys(RUN)

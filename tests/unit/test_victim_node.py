@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import pytest
 
-from protocol import (
+from rlguard.protocol import (
     Action,
     Alarm,
     Control,
@@ -26,9 +26,9 @@ from protocol import (
     digest,
     encode,
 )
-from services.bus import Delivery, SampleLoss
-from services.nodes.victim_node import MAX_EARLY_VERDICTS, VictimNode
-from services.settings import VictimNodeSettings
+from rlguard.services.bus import Delivery, SampleLoss
+from rlguard.services.nodes.victim_node import MAX_EARLY_VERDICTS, VictimNode
+from rlguard.services.settings import VictimNodeSettings
 
 RUN = "unit"
 KEYS = Keys(RUN)

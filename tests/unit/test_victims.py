@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import torch
 
-from protocol.errors import RlguardError
-from simulators.domains import DOMAINS, get_domain, make_env
-from simulators.errors import CheckpointError
-from simulators.evaluation import evaluate_victim
-from simulators.victims import (
+from rlguard.protocol.errors import RlguardError
+from rlguard.simulators.domains import DOMAINS, get_domain, make_env
+from rlguard.simulators.errors import CheckpointError
+from rlguard.simulators.evaluation import evaluate_victim
+from rlguard.simulators.victims import (
     DQNVictim,
     DynaQVictim,
     QNetwork,

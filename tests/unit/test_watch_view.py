@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from protocol import EpisodeStart, ScoreBlock, TransitionBlock
-from services.commands.operate import RunView
+from rlguard.protocol import EpisodeStart, ScoreBlock, TransitionBlock
+from rlguard.services.commands.operate import RunView
 
 
 def _score_block(alarm: list[int]) -> ScoreBlock:
