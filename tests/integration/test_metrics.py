@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
+from rlguard.monitor.partition import Partition
 from rlguard.protocol import Keys
 from rlguard.services.demo import free_port
 from rlguard.services.settings import EnvNodeSettings, ProxyNodeSettings, VictimNodeSettings
@@ -104,7 +105,9 @@ def test_scraped_counters_move_during_a_run(hub: Hub, cartpole_partition: Path) 
     # SIGTERM stops it cleanly, after it said at start-up what it serves.
     assert monitor.returncode == 0, err[-2000:]
     first, *_, last = out.strip().splitlines()
-    assert first.startswith("monitor node: partition 16b2122ec07c (")
-    assert f"threshold 16.0958, run *, bus {hub.endpoint}" in first
+    served = Partition.load(cartpole_partition)
+    threshold = served.threshold_of(served.deployed)
+    assert first.startswith(f"monitor node: partition {served.partition_id} (")
+    assert f"{served.deployed} threshold {threshold:.6g}, run *, bus {hub.endpoint}" in first
     assert f"metrics http://127.0.0.1:{monitor_port}/metrics" in first
     assert last.startswith("monitor node done: received")
