@@ -30,7 +30,6 @@ from rlguard.simulators.attacks import (
     perceived_reward,
 )
 from rlguard.simulators.domains import get_domain
-from rlguard.simulators.victims import load_victim, policy_identity
 
 
 class ProxyNode(Node):
@@ -43,6 +42,9 @@ class ProxyNode(Node):
         self.settings = settings
         self.keys = Keys(settings.run_id)
         self.spec = get_domain(settings.domain)
+        # torch (the victim's network) loads with the proxy, not with every CLI command.
+        from rlguard.simulators.victims import load_victim, policy_identity
+
         self.victim = load_victim(settings.domain, settings.victim_checkpoint)
         # The perceived stream declares the policy that acts on it (the victim's checkpoint).
         self.policy = policy_identity(settings.domain, settings.victim_checkpoint)

@@ -52,7 +52,6 @@ from rlguard.services.nodes.base import Node, decode_stream
 from rlguard.services.recovery import reconstructor_for, recovery_message
 from rlguard.services.settings import VictimNodeSettings
 from rlguard.simulators.domains import get_domain
-from rlguard.simulators.victims import load_victim
 
 log = logging.getLogger(__name__)
 #: Scores kept for transitions not seen yet (a score may overtake its transition).
@@ -84,6 +83,8 @@ class VictimNode(Node):
         self.settings = settings
         self.keys = Keys(settings.run_id)
         self.spec = get_domain(settings.domain)
+        from rlguard.simulators.victims import load_victim  # torch loads with a victim only
+
         self.victim = load_victim(settings.domain, settings.checkpoint)
         self.episode = -1
         self.halted = False  # this episode: stopped by an alarm or a halt

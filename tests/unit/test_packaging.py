@@ -39,6 +39,16 @@ def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return built
 
 
+def test_the_node_runner_loads_without_torch() -> None:
+    """A monitor node scores with numpy: torch (the victims' networks) loads only with a
+    proxy or victim node that holds a victim, not with the runner every node starts from."""
+    code = ("import sys, rlguard.services.runner, rlguard.services.nodes.monitor_node; "
+            "print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, timeout=120)
+    assert out.stdout.strip() == "False"
+
+
 def test_wheel_top_level_is_rlguard_alone(wheel: Path) -> None:
     with zipfile.ZipFile(wheel) as archive:
         names = archive.namelist()
