@@ -25,7 +25,9 @@ import json
 import multiprocessing
 import os
 import queue
+import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import replace
@@ -194,6 +196,33 @@ def bench_fit(records: list[Record], rows: int, k: int, max_iter: int) -> None:
         if not suffix:
             record(records, "sklearn_fit_inertia", km.inertia_, "")
             record(records, "fit_inertia", inertia, "")
+
+
+
+def bench_fit_pendulum(records: list[Record], workdir: Path) -> None:
+    """The README's fit as a user runs it (issue #23): `rlguard collect` of 200 random
+    Pendulum-v1 episodes, then `rlguard fit --k 128 --scaling standard --holdout-fraction 0.5`
+    (20,000 fit transitions), timed as a whole process; beside it the k-means alone on the same
+    rows, the paper's whole fit."""
+    data, out = workdir / "pendulum-clean.npz", workdir / "pendulum.npz"
+    rlguard = [sys.executable, "-m", "rlguard"]
+    subprocess.run([*rlguard, "collect", "--env", "Pendulum-v1", "--policy", "random",
+                    "--episodes", "200", "--seed", "0", "--out", str(data), "--no-progress"],
+                   check=True, capture_output=True, timeout=600)
+    t0 = time.perf_counter()
+    subprocess.run([*rlguard, "fit", "--data", str(data), "--k", "128", "--scaling", "standard",
+                    "--holdout-fraction", "0.5", "--target-rate", "0.01", "--out", str(out)],
+                   check=True, capture_output=True, timeout=1800)
+    record(records, "fit_pendulum_s", time.perf_counter() - t0, "s")
+    with np.load(data) as z:
+        fit_eps = np.unique(z["episode"])[:100]
+        keep = np.isin(z["episode"], fit_eps)
+        X = np.column_stack([z["s"], z["a"].reshape(len(z["episode"]), -1), z["s_next"],
+                             z["r"]])[keep]
+    X = (X - X.mean(axis=0)) / X.std(axis=0)
+    t0 = time.perf_counter()
+    run_kmeans(X, 128, seed=0)
+    record(records, "fit_pendulum_kmeans_s", time.perf_counter() - t0, "s", rows=len(X))
 
 
 # -- the bus ----------------------------------------------------------------------------------
@@ -567,6 +596,8 @@ def main() -> int:
         bench_scoring(records, args.rows, args.single)
     if "fit" not in args.skip:
         bench_fit(records, args.rows, 1024, args.fit_iter)
+        with tempfile.TemporaryDirectory() as tmp:
+            bench_fit_pendulum(records, Path(tmp))
     if "bus" not in args.skip:
         lost = bench_bus(records, args.transitions, args.pings, args.batched, args.block_rows,
                          args.repeats)
