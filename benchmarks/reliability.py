@@ -176,9 +176,9 @@ def attacks(junk: int, valid_junk: int) -> list[dict[str, Any]]:
     erasure = security.evidence_erasure()
     cross = security.cross_run_puts()
     junk_runs = security.junk_runs(junk)
-    # Valid transitions on new run ids: runs admitted (publishers declared) up to max_runs;
-    # measured once the monitor's publisher_idle_s (10 s) has passed. Fewer than `junk`: at
-    # 10,000 the monitor was still declaring publishers after 200 s (docs/security.md).
+    # Valid transitions on new run ids: each admitted (up to max_runs) and scored, its
+    # verdict a plain put (a run declares publishers after `publisher_after_rows`); measured
+    # once the monitor's publisher_idle_s (10 s) has passed.
     valid = security.junk_runs(valid_junk, valid=True, settle_s=13.0)
     out = [
         record("unvetted_attempts", vet.attempts, "transitions", None),
@@ -219,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs", type=int, default=8)
     parser.add_argument("--per-run", type=int, default=2000, help="transitions per run")
     parser.add_argument("--junk", type=int, default=10_000, help="junk run ids (garbage)")
-    parser.add_argument("--valid-junk", type=int, default=2_000,
+    parser.add_argument("--valid-junk", type=int, default=10_000,
                         help="junk run ids with a valid transition each")
     parser.add_argument("--only", choices=["faults", "pool", "security"], default=None,
                         help="only the earlier fault figures, the pool's (issue 22), or the "

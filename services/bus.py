@@ -230,11 +230,15 @@ class Bus:
     def publish_once(self, key: str, message: Message) -> None:
         """Send on a key this node keeps no publisher for (a report on some run's input):
         a plain put, so no cache or heartbeat outlives it; a declared publisher if any."""
+        self.publish_once_raw(key, encode(message))
+
+    def publish_once_raw(self, key: str, payload: bytes) -> None:
+        """`publish_once` of encoded bytes."""
         publisher = self._publishers.get(key)
         if publisher is not None:
-            publisher.put(encode(message))
+            publisher.put(payload)
             return
-        self.session.put(key, encode(message), congestion_control=zenoh.CongestionControl.BLOCK,
+        self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK,
                          express=True)
 
     def prepare(self, *keys: str) -> None:

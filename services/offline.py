@@ -33,6 +33,8 @@ class OfflineBus:
 
     inbox: queue.SimpleQueue[Delivery] = field(default_factory=queue.SimpleQueue)
     published: list[tuple[str, Message]] = field(default_factory=list)
+    #: Keys whose publishers were declared (`prepare`) and not released since.
+    declared: set[str] = field(default_factory=set)
 
     def subscribe(self, key_expr: str, channel: str) -> None:
         """Nothing to subscribe to: deliveries are handed to the node directly."""
@@ -41,16 +43,21 @@ class OfflineBus:
         """No liveliness without a bus."""
 
     def prepare(self, *keys: str) -> None:
-        """No publishers to declare."""
+        """No publishers to declare: their keys are noted."""
+        self.declared.update(keys)
 
     def release(self, *keys: str) -> None:
-        """No publishers to undeclare."""
+        """No publishers to undeclare: their keys are forgotten."""
+        self.declared.difference_update(keys)
 
     def publish(self, key: str, message: Message) -> None:
         self.published.append((key, message))
 
     def publish_once(self, key: str, message: Message) -> None:
         self.published.append((key, message))
+
+    def publish_once_raw(self, key: str, payload: bytes) -> None:
+        self.publish_raw(key, payload)
 
     def publish_raw(self, key: str, payload: bytes) -> None:
         """Bytes the node encoded itself (`Node.publish_fields`): kept as the message they

@@ -336,6 +336,12 @@ class MonitorNodeSettings(_MeasuredNodeSettings):
     #: `run_idle_s`), declared again at its next transition; its evidence stays. A router
     #: outage longer than this loses the recovery of that run's last score.
     publisher_idle_s: PositiveSeconds = 10.0
+    #: A wildcard monitor sends a new run's first scores and alarms as plain puts and declares
+    #: the run's (cached, heartbeating) publishers once it has scored this many of its rows: a
+    #: flood of one-transition run ids then declares nothing (each declaration costs the router
+    #: and every wildcard subscriber work that grows with the publishers declared). A router
+    #: outage within a run's first rows loses those verdicts (the client's fail-safe applies).
+    publisher_after_rows: Annotated[int, Field(ge=0, le=1_000_000)] = 8
     idle_timeout_s: PositiveSeconds = 3600.0
     #: Share the runs of the wildcard with the other members of `pool` alive (liveliness):
     #: each run is scored by one of them (rendezvous hashing on the run id); when it dies, or

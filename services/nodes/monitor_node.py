@@ -29,6 +29,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from threadpoolctl import threadpool_limits
@@ -40,6 +41,7 @@ from rlguard.protocol import (
     Control,
     EpisodeStart,
     Keys,
+    Message,
     ProtocolError,
     RunState,
     Score,
@@ -47,6 +49,7 @@ from rlguard.protocol import (
     Transition,
     TransitionBlock,
     digest,
+    encode_fields,
     run_id_of,
 )
 from rlguard.protocol.messages import LaneState
@@ -168,11 +171,21 @@ class MonitorNode(Node):
         if not run.held:
             run.held = True
             self.runs_held += 1
-        if not run.publishing:
+        if self.settings.run_id != "*":  # a single run's publishers are declared at start
             run.publishing = True
-            if self.settings.run_id == "*":  # a single run's publishers are declared at start
-                self.bus.prepare(run.keys.score, run.keys.alarm)
+        elif not run.publishing and run.scored >= self.settings.publisher_after_rows:
+            run.publishing = True
+            self.bus.prepare(run.keys.score, run.keys.alarm)
         return run
+
+    def _emit(self, run: _Run, key: str, model: type[Message], **fields: Any) -> None:
+        """One verdict of the run: on its declared publisher, or (its first rows on a
+        wildcard monitor, `publisher_after_rows`) a plain put that declares nothing."""
+        if run.publishing:
+            self.publish_fields(key, model, **fields)
+            return
+        self.bus.publish_once_raw(key, encode_fields(model, **fields))
+        self.stats.published += 1
 
     def _evict(self, run_id: str, run: _Run) -> None:
         """An idle run makes room for a new one: its state and publishers go."""
@@ -437,14 +450,14 @@ class MonitorNode(Node):
                   "threshold": v.threshold, "rule": self.detector.name,
                   "partition_id": self.partition.partition_id, "statistic": v.statistic,
                   "session": transition.session, "digest": judged}
-        self.publish_fields(keys.score, Score, **common, nearest_cluster=v.nearest,
+        self._emit(run, keys.score, Score, **common, nearest_cluster=v.nearest,
                             alarm=v.alarm, paper_threshold=v.radius, paper_alarm=v.paper_alarm,
                             score=v.score, p_value=v.p_value,
                             warning=self._pending_warning(run))
         run.scored += 1
         if v.alarm:
             run.alarms += 1
-            self.publish_fields(keys.alarm, Alarm, **common)
+            self._emit(run, keys.alarm, Alarm, **common)
         if self.monitor_metrics is not None:
             self.monitor_metrics.scored_rows(run_id, [v.statistic], [v.p_value], int(v.alarm))
 
@@ -485,8 +498,8 @@ class MonitorNode(Node):
         keys, run_id = run.keys, run.keys.run_id
         pid = self.partition.partition_id
         # Every column is the detector's (finite, p-values in [0, 1]) or the validated block's.
-        self.publish_fields(
-            keys.score, ScoreBlock,
+        self._emit(
+            run, keys.score, ScoreBlock,
             run_id=run_id, rows=block.rows, rule=self.detector.name, partition_id=pid,
             threshold=threshold, lane=block.lane, episode=block.episode, step=block.step,
             global_step=block.global_step, nearest_cluster=steps.nearest.tobytes(),
@@ -502,12 +515,13 @@ class MonitorNode(Node):
                                              int(alarm.sum()))
         for i in np.flatnonzero(alarm).tolist():
             run.alarms += 1
-            self.publish(keys.alarm, Alarm(
+            self._emit(
+                run, keys.alarm, Alarm,
                 run_id=run_id, episode=int(cols["episode"][i]), step=int(cols["step"][i]),
                 global_step=int(cols["global_step"][i]), distance=float(steps.distance[i]),
                 threshold=threshold, statistic=float(statistic[i]), rule=self.detector.name,
                 partition_id=pid, lane=int(cols["lane"][i]), session=block.session,
-                digest=judged))
+                digest=judged)
 
     def _check_env(self, run: _Run, start: EpisodeStart) -> None:
         """Refuse a run of another env (its id or spaces) than the partition was fitted on:

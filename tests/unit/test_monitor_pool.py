@@ -67,6 +67,9 @@ class _Bus:
     def publish_raw(self, key: str, payload: bytes) -> None:
         self.mesh.route(self, key, payload)
 
+    def publish_once_raw(self, key: str, payload: bytes) -> None:
+        self.mesh.route(self, key, payload)
+
     def publish_once(self, key: str, message: Message) -> None:
         self.publish_raw(key, encode(message))
 

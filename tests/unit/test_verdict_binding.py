@@ -169,12 +169,31 @@ def test_an_episode_start_repeating_the_episode_or_a_second_transition_is_refuse
     assert node.refused_steps == 3
 
 
+def test_a_new_runs_first_rows_declare_no_publisher_and_every_verdict_is_sent() -> None:
+    """A flood of short-lived run ids must not declare publishers (each declaration costs the
+    router and every wildcard subscriber): a run's first `publisher_after_rows` verdicts go
+    as plain puts, then its publishers are declared; no verdict is missing either way."""
+    node, bus = _monitor_of(publisher_after_rows=8)
+    for i in range(50):
+        _feed_all(node, f"junk-{i}", _stream_of(f"junk-{i}", 1))
+    assert bus.declared == set()
+    assert sum(isinstance(m, Score) for _, m in bus.published) == 50
+    _feed_all(node, RUN, _stream_of(RUN, 8))
+    assert bus.declared == set()  # 8 rows scored, the 9th declares
+    _feed_all(node, RUN, _stream_of(RUN, 9)[-1:])
+    assert bus.declared == {Keys(RUN).score, Keys(RUN).alarm}
+    assert sorted(m.global_step for _, m in bus.published
+                  if isinstance(m, Score) and m.run_id == RUN) == list(range(9))
+
+
 def test_a_run_idle_for_run_idle_s_makes_room_and_releases_its_publishers() -> None:
-    node, _bus = _monitor_of(max_runs=1, run_idle_s=0.5, publisher_idle_s=0.5)
+    node, bus = _monitor_of(max_runs=1, run_idle_s=0.5, publisher_idle_s=0.5,
+                            publisher_after_rows=1)
     _feed_all(node, "first", _stream_of("first", 2))
     assert _feed_all(node, "second", _stream_of("second", 2)) == 3  # first is active
     run = node.runs.get("first")
     assert run is not None and run.publishing
+    assert Keys("first").score in bus.declared
     time.sleep(0.6)
     node._swept_at = 0.0  # the next tick sweeps
     node.on_tick()
@@ -192,11 +211,11 @@ def test_a_wildcard_runs_publishers_go_after_publisher_idle_s_and_its_evidence_s
     real = _stream_of(RUN, 20)
     _feed_all(node, RUN, real[:10])
     run = node.runs.get(RUN)
-    assert run is not None and run.publishing
+    assert run is not None and run.publishing and Keys(RUN).score in bus.declared
     time.sleep(0.4)
     node._swept_at = 0.0
     node.on_tick()
-    assert not run.publishing and RUN in node.runs
+    assert not run.publishing and RUN in node.runs and not bus.declared
     assert _feed_all(node, RUN, real[10:]) == 0
     assert run.publishing
     assert _statistics(bus, RUN) == _statistics(bus_alone, RUN)
