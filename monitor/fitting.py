@@ -125,6 +125,7 @@ def fit_monitor(
     progress: Callable[[str], None] | None = None,
     dynamics: ScoreModel | None = None,
     groups: NDArray[np.int64] | None = None,
+    on_epoch: Callable[[int, int, float], None] | None = None,
 ) -> Partition:
     """A partition with its scores, references, calibrated detectors and the deployed one.
 
@@ -133,6 +134,7 @@ def fit_monitor(
     `groups`: the behaviour each calibration row comes from (one value per episode, aligned
     with `ep_cal`), for a fit on a mixture of behaviours; with two or more groups among the
     threshold episodes the choice also weighs leave-one-behaviour-out false halts.
+    `on_epoch`: told after each epoch of the forward model's training (`fit_dynamics`).
     """
     say = progress or (lambda _msg: None)
     cal_ids = np.unique(ep_cal)
@@ -162,7 +164,7 @@ def fit_monitor(
             say(f"forward dynamics model (dynamics) on {np.unique(ep_fit[model_rows]).size} "
                 f"episodes, regional scales on {np.unique(ep_fit[scale_rows]).size} others")
             dynamics = fit_dynamics(X_fit[model_rows], ep_fit[model_rows], layout,
-                                    seed=config.seed)
+                                    seed=config.seed, on_epoch=on_epoch)
         if isinstance(dynamics, DynamicsScore):
             dynamics = dynamics.localized(X_fit[scale_rows], near_fit[scale_rows], base.k)
         models["dynamics"] = dynamics

@@ -29,6 +29,7 @@ from __future__ import annotations
 import math
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from itertools import pairwise
 from typing import Any, ClassVar
@@ -448,6 +449,7 @@ def fit_dynamics(
     lr_patience: int = 3,
     max_seconds: float = 300.0,
     member_share: float = 0.8,
+    on_epoch: Callable[[int, int, float], None] | None = None,
 ) -> DynamicsScore:
     """Fit an ensemble of `members` MLPs on 90% of the episodes; early stopping and residual
     spread on the other 10%.
@@ -458,6 +460,7 @@ def fit_dynamics(
     learning rate drops (x0.3) when the held-out error stalls for `lr_patience` epochs: a
     deterministic env's residual floor is the optimiser's noise at a fixed rate, and a tighter
     floor is what lets the score see small perturbations. Each member keeps its own best epoch.
+    `on_epoch(epoch, max_epochs, held-out mse)` is told after every epoch (a progress bar).
     """
     import torch  # only fitting needs torch; scoring is numpy
 
@@ -523,7 +526,7 @@ def fit_dynamics(
     best_val = np.full(members, np.inf)
     best = [p.detach().clone() for p in params]
     best_mean, stale, epochs, t0 = math.inf, 0, 0, time.perf_counter()
-    for epochs in range(1, max_epochs + 1):  # noqa: B007 (epochs is reported)
+    for epochs in range(1, max_epochs + 1):
         order = torch.stack([torch.randperm(size, generator=gen) for _ in range(members)])
         batches = torch.gather(rows, 1, order)
         for i in range(0, size, batch_size):
@@ -539,6 +542,8 @@ def fit_dynamics(
                 b[torch.from_numpy(improved)] = p.detach()[torch.from_numpy(improved)]
             best_val = np.where(improved, val, best_val)
         mean_val = float(val.mean())
+        if on_epoch is not None:
+            on_epoch(epochs, max_epochs, mean_val)
         sched.step(mean_val)
         if mean_val < best_mean * (1 - 1e-4):
             best_mean, stale = mean_val, 0

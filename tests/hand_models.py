@@ -51,6 +51,7 @@ def linear_dynamics(
     layout: TransitionLayout = LAYOUT,
     *,
     seed: int = 0,
+    on_epoch: object = None,  # fit_dynamics' progress hook: a closed form has no epochs
 ) -> DynamicsScore:
     """A one-layer (linear) `DynamicsScore` fitted by least squares on the rows.
 

@@ -133,6 +133,30 @@ def register(subparsers: Any) -> None:
     p.set_defaults(func=run)
 
 
+class _EpochBar:
+    """A progress bar over the forward model's epochs (training stops early: the bar ends at
+    the epoch it stopped at), on stderr, only where a terminal shows it."""
+
+    def __init__(self) -> None:
+        self._bar: Any = None
+
+    def __enter__(self) -> _EpochBar:
+        return self
+
+    def update(self, epoch: int, max_epochs: int, val_mse: float) -> None:
+        if self._bar is None:
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=max_epochs, desc="rlguard fit: forward model epochs",
+                             file=sys.stderr, disable=not sys.stderr.isatty(), leave=False)
+        self._bar.update(epoch - self._bar.n)
+        self._bar.set_postfix(val_mse=f"{val_mse:.3g}", refresh=False)
+
+    def __exit__(self, *exc: object) -> None:
+        if self._bar is not None:
+            self._bar.close()
+
+
 def run(args: argparse.Namespace) -> int:
     from rlguard.monitor.features import TransitionLayout
     from rlguard.monitor.fitting import FitConfig, fit_monitor
@@ -177,13 +201,15 @@ def run(args: argparse.Namespace) -> int:
                                          *(f"minari:{d}" for d in args.minari)]),
                      "episodes": int(batch.n_episodes), "policies": list(batch.policies),
                      "policy_specific": not args.policy_independent})
-        partition = fit_monitor(
-            X[fit_mask], batch.episode[fit_mask], X[hold_mask], batch.episode[hold_mask],
-            layout=layout, env_id=args.env_id or batch.domain, config=config, meta=meta,
-            progress=lambda m: print(f"rlguard fit: {m} ...", file=sys.stderr, flush=True),
-            # A mixture's batches are its behaviours: the choice leaves each one out in turn.
-            groups=behaviour[hold_mask] if args.policy_independent else None,
-        )
+        with _EpochBar() as epochs:
+            partition = fit_monitor(
+                X[fit_mask], batch.episode[fit_mask], X[hold_mask], batch.episode[hold_mask],
+                layout=layout, env_id=args.env_id or batch.domain, config=config, meta=meta,
+                progress=lambda m: print(f"rlguard fit: {m} ...", file=sys.stderr, flush=True),
+                # A mixture's batches are its behaviours: the choice leaves each one out in turn.
+                groups=behaviour[hold_mask] if args.policy_independent else None,
+                on_epoch=epochs.update,
+            )
         if args.choose == "minimax":
             partition = _choose_minimax(partition, X[hold_mask], batch.episode[hold_mask],
                                         args.catch_episodes)

@@ -339,6 +339,17 @@ def test_fit_dynamics_learns_the_rotation() -> None:
     assert np.median(attacked) > 4 * np.median(clean)
 
 
+
+def test_fit_dynamics_tells_each_epoch() -> None:
+    """`rlguard fit`'s progress bar: one call per epoch trained, in order, with the held-out
+    error of that epoch."""
+    X, episodes = rotation_episodes(12, 20, seed=3)
+    seen: list[tuple[int, int, float]] = []
+    model = fit_dynamics(X, episodes, LAYOUT, seed=0, max_epochs=4,
+                         on_epoch=lambda e, n, v: seen.append((e, n, v)))
+    assert [e for e, _, _ in seen] == list(range(1, model.fit_info["epochs"] + 1))
+    assert all(n == 4 and np.isfinite(v) and v > 0 for _, n, v in seen)
+
 def test_localized_scales_by_hand() -> None:
     """Per cluster: sqrt((sum r^2 + n0 * pooled mean r^2) / (count + n0)), per dimension.
     The rows here are noisier than the model's unit: clusters of 3x-noisy rows get their own
