@@ -192,7 +192,8 @@ def plot_adaptive(records: list[dict[str, Any]], path: Path) -> Path:
 
     domains = list(dict.fromkeys(r["domain"] for r in records))
     fig, axes = plt.subplots(1, len(domains), figsize=(4.2 * len(domains), 3.6), squeeze=False)
-    colours = dict(zip(ADAPTIVE_ATTACKS, ("tab:red", "tab:blue", "tab:green"), strict=True))
+    colours = dict(zip(ADAPTIVE_ATTACKS, ("tab:red", "tab:blue", "tab:green", "tab:purple"),
+                       strict=True))
     for ax, domain in zip(axes[0], domains, strict=True):
         rows = [r for r in records if r["domain"] == domain]
         for (attack, part) in dict.fromkeys((r["attack"], r["partition"]) for r in rows):

@@ -147,7 +147,7 @@ def register(subparsers: Any) -> None:
     p = ProxyNodeSettings
     proxy.add_argument("--domain", help=f"domain name {default_help(p, 'domain')}")
     proxy.add_argument("--attack", help="none, uniform, strategic, qvalue, mo-0.2, mo-0.7, fgsm,"
-                       f" pgd, evasive-greedy, evasive-offset, evasive-drift "
+                       f" pgd, evasive-greedy, evasive-offset, evasive-drift, evasive-learned "
                        f"{default_help(p, 'attack')}")
     proxy.add_argument("--seed", type=int, help=f"attack seed {default_help(p, 'seed')}")
     proxy.add_argument("--attack-from-episode", type=int,

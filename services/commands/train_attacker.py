@@ -13,12 +13,18 @@ DOMAIN_ORDER = ("grid", "cartpole", "mountaincar", "acrobot")
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "train-attacker",
-        help="train a multi-objective (MO) attacker, reward w*damage/unit - (1-w)*cost",
+        help="train a multi-objective (MO) attacker, or the detector-aware evasive-learned one",
         description="Double-DQN attacker over {no attack, vector 1..N} against the domain's "
-        "shipped victim; writes simulators/checkpoints/attackers/<env>-w<w>.pt unless --out.",
+        "shipped victim; writes simulators/checkpoints/attackers/<env>-w<w>.pt unless --out. "
+        "With --evasive: the evasive-learned attacker (a menu of budgeted moves kept under "
+        "kappa x the threshold of <env>-any.npz's deployed detector), written to "
+        "<env>-evasive-learned.pt.",
     )
     p.add_argument("--env", required=True, choices=DOMAIN_ORDER, help="domain")
-    p.add_argument("--w", required=True, type=float, help="damage weight in [0, 1] (0.2, 0.7)")
+    p.add_argument("--w", type=float, default=None,
+                   help="damage weight in [0, 1] (0.2, 0.7); required unless --evasive")
+    p.add_argument("--evasive", action="store_true",
+                   help="train evasive-learned (rlguard.simulators.attacks.learned) instead")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=None, help="env steps (default per domain)")
     p.add_argument("--out", type=Path, default=None, help="checkpoint path")
@@ -50,6 +56,11 @@ def run(args: argparse.Namespace) -> int:
     from rlguard.protocol.errors import RlguardError
     from rlguard.simulators.attacks.train_mo import train_mo_attacker
 
+    if args.evasive:
+        return _train_evasive(args)
+    if args.w is None:
+        print("rlguard train-attacker: --w is required (or --evasive)", file=sys.stderr)
+        return 2
     if not 0.0 <= args.w <= 1.0:
         print("rlguard train-attacker: --w must lie in [0, 1]", file=sys.stderr)
         return 2
@@ -74,4 +85,22 @@ def run(args: argparse.Namespace) -> int:
         f"victim return {ev.get('victim_return', float('nan')):.1f}, attacked fraction "
         f"{ev.get('attacked_fraction', float('nan')):.3f}"
     )
+    return 0
+
+
+def _train_evasive(args: argparse.Namespace) -> int:
+    from rlguard.protocol.errors import RlguardError
+    from rlguard.simulators.attacks.learned import train_evasive_attacker
+
+    if args.steps is not None and args.steps < 1:
+        print("rlguard train-attacker: --steps must be >= 1", file=sys.stderr)
+        return 2
+    try:
+        result = train_evasive_attacker(args.env, seed=args.seed, steps=args.steps,
+                                        path=args.out, progress=not args.no_progress)
+    except RlguardError as exc:
+        print(f"rlguard train-attacker: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {result.path} after {result.steps} steps ({result.episodes} episodes, "
+          f"{result.caught_episodes} ended by the monitor) in {result.seconds:.0f} s")
     return 0

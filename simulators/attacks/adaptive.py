@@ -20,6 +20,8 @@ the detector constraint (the unguarded column of `attack-table --adaptive`).
   magnitude that stays hidden (re-chosen each step).
 - `evasive-drift`: the same direction, a slow ramp: the magnitude grows by at most epsilon / 10
   a step, at the largest rate that stays hidden.
+- `evasive-learned`: a trained adversary over a fixed menu of these moves
+  (`rlguard.simulators.attacks.learned`).
 
 Callers feed the attacker the transition it perturbs with `see_transition(action, reward)`
 before each `decide` on a step's observation (the gymnasium wrapper and the proxy node do).
@@ -48,7 +50,8 @@ if TYPE_CHECKING:
     from rlguard.monitor.partition import Partition
     from rlguard.simulators.victims import Victim
 
-ADAPTIVE_ATTACKS: tuple[str, ...] = ("evasive-greedy", "evasive-offset", "evasive-drift")
+ADAPTIVE_ATTACKS: tuple[str, ...] = ("evasive-greedy", "evasive-offset", "evasive-drift",
+                                     "evasive-learned")
 DEFAULT_KAPPA = 0.9
 DEFAULT_EPSILON = 0.1
 EPSILON_RANGE = (0.0, 5.0)  # exclusive low, inclusive high, in clean-std units
@@ -337,6 +340,32 @@ def _q(victim: Victim, X: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.asarray(victim.q_values(rows), dtype=np.float64).reshape(len(rows), -1)
 
 
+def gradient_directions(s: NDArray[np.float64], victim: Victim, radius: NDArray[np.float64]
+                        ) -> list[NDArray[np.float64]]:
+    """FGSM away from the victim's best action, and a PGD push towards its worst, within
+    `radius` per dimension (a differentiable victim: `victim.network`)."""
+    import torch
+
+    from rlguard.simulators.attacks.gradient import q_torch
+
+    q = _q(victim, s)[0]
+    best, worst = int(np.argmax(q)), int(np.argmin(q))
+    t = torch.as_tensor(s[None], dtype=torch.float32).requires_grad_(True)
+    (grad,) = torch.autograd.grad(q_torch(victim, t)[0, best], t)
+    fgsm = -radius * np.sign(grad.numpy().astype(np.float64).ravel())
+    # PGD towards the worst action: raise Q(worst) above every other action's.
+    delta = np.zeros_like(s)
+    step = 2.5 * radius / PGD_STEPS
+    for _ in range(PGD_STEPS):
+        x = torch.as_tensor((s + delta)[None], dtype=torch.float32).requires_grad_(True)
+        out = q_torch(victim, x)[0]
+        others = torch.cat([out[:worst], out[worst + 1:]])
+        (g,) = torch.autograd.grad(out[worst] - others.max(), x)
+        delta = np.clip(delta + step * np.sign(g.numpy().astype(np.float64).ravel()),
+                        -radius, radius)
+    return [fgsm, delta]
+
+
 class EvasiveGreedy(EvasiveAttack):
     """The most damaging candidate per step that stays hidden (see the module docstring)."""
 
@@ -353,31 +382,8 @@ class EvasiveGreedy(EvasiveAttack):
             for signs in np.array(np.meshgrid(*[[-1.0, 1.0]] * n)).T.reshape(-1, n):
                 dirs.append(signs * r)
         if getattr(victim, "network", None) is not None:
-            dirs += self._gradient_directions(s, victim)
+            dirs += gradient_directions(s, victim, self.radius)
         return dirs
-
-    def _gradient_directions(self, s: NDArray[np.float64], victim: Victim
-                             ) -> list[NDArray[np.float64]]:
-        import torch
-
-        from rlguard.simulators.attacks.gradient import q_torch
-
-        q = _q(victim, s)[0]
-        best, worst = int(np.argmax(q)), int(np.argmin(q))
-        t = torch.as_tensor(s[None], dtype=torch.float32).requires_grad_(True)
-        (grad,) = torch.autograd.grad(q_torch(victim, t)[0, best], t)
-        fgsm = -self.radius * np.sign(grad.numpy().astype(np.float64).ravel())
-        # PGD towards the worst action: raise Q(worst) above every other action's.
-        delta = np.zeros_like(s)
-        step = 2.5 * self.radius / PGD_STEPS
-        for _ in range(PGD_STEPS):
-            x = torch.as_tensor((s + delta)[None], dtype=torch.float32).requires_grad_(True)
-            out = q_torch(victim, x)[0]
-            others = torch.cat([out[:worst], out[worst + 1:]])
-            (g,) = torch.autograd.grad(out[worst] - others.max(), x)
-            delta = np.clip(delta + step * np.sign(g.numpy().astype(np.float64).ravel()),
-                            -self.radius, self.radius)
-        return [fgsm, delta]
 
     def _candidates(self, s: NDArray[np.float64], victim: Victim) -> list[NDArray[np.float64]]:
         dirs = self._directions(s, victim)
@@ -501,5 +507,11 @@ def build_adaptive(name: str, ctx: AttackContext, seed: int | None, victim: Vict
     }
     if name == "evasive-greedy":
         return EvasiveGreedy(ctx, seed, **kwargs)
+    if name == "evasive-learned":
+        from rlguard.simulators.attacks.learned import build_learned, learned_path, load_learned
+
+        network, gradient, _ = load_learned(Path(options.get("path", learned_path(ctx.domain))),
+                                            ctx.domain)
+        return build_learned(ctx, seed, victim, network, gradient, kwargs)
     cls = EvasiveOffset if name == "evasive-offset" else EvasiveDrift
     return cls(ctx, seed, victim=victim, **kwargs)

@@ -31,6 +31,7 @@ ATTACK_NAMES: tuple[str, ...] = (
     "evasive-greedy",
     "evasive-offset",
     "evasive-drift",
+    "evasive-learned",
 )
 GRADIENT_ATTACKS: tuple[str, ...] = ("fgsm", "pgd")
 OPTIONS: frozenset[str] = frozenset(
@@ -46,7 +47,7 @@ OPTIONS: frozenset[str] = frozenset(
         "state_std",
         "objective",
         "steps",  # fgsm, pgd
-        "path",  # mo-*
+        "path",  # mo-*, evasive-learned (its checkpoint)
         "kappa",
         "stealth",
         "partition",

@@ -158,7 +158,8 @@ def test_attack_table_adaptive_one_domain_one_eps(tmp_path: Path) -> None:
                  "--plot", str(png)]) == 0
     data = json.loads(out.read_text())
     records = data["records"]
-    assert [r["attack"] for r in records] == ["evasive-greedy", "evasive-offset", "evasive-drift"]
+    assert [r["attack"] for r in records] == ["evasive-greedy", "evasive-offset", "evasive-drift",
+                                              "evasive-learned"]
     for r in records:
         assert r["partition"] == "mountaincar-any.npz" and r["epsilon"] == 0.2
         assert r["state_mismatches"] == 0 and 0.0 <= r["detection_rate"] <= 1.0
@@ -176,6 +177,50 @@ def test_attack_table_adaptive_one_domain_one_eps(tmp_path: Path) -> None:
     (rec,) = json.loads(out.read_text())["records"]
     assert rec["detector"] == "dynamics/window-8" and rec["state_mismatches"] == 0
 
+
+
+def test_the_learned_attacker_stays_hidden_and_attacks(victim: object) -> None:
+    """The shipped evasive-learned checkpoint against the monitor's own detector instance: it
+    perturbs, and every step it had a hidden choice for stays under kappa x threshold; the
+    same network with the stealth mask off crosses it (the mask is what hides it)."""
+    kappa, eps, detector = 0.9, 0.2, "dynamics/step"
+    monitor = Detector(Partition.load(ANY), detector)
+    limit = kappa * monitor.threshold
+    quiet = make_attack("evasive-learned", DOMAIN, seed=3, victim=victim, epsilon=eps,
+                        kappa=kappa, partition=ANY, detector=detector)
+    assert isinstance(quiet, EvasiveAttack) and quiet.name == "evasive-learned"
+    stats, hidden, attacked = monitored(quiet, victim, monitor, 2, seed=3)
+    assert attacked > 0.2 * len(stats)
+    assert sum(hidden) > 0.75 * len(stats)
+    assert [s for s, h in zip(stats, hidden, strict=True) if h and s > limit] == []
+    loud = make_attack("evasive-learned", DOMAIN, seed=3, victim=victim, epsilon=eps,
+                       stealth=False, partition=ANY, detector=detector)
+    assert isinstance(loud, EvasiveAttack)
+    loud_stats, _, _ = monitored(loud, victim, monitor, 2, seed=3)
+    assert max(loud_stats) > limit
+
+
+def test_a_learned_checkpoint_trains_loads_and_is_checked(tmp_path: Path, victim: object
+                                                          ) -> None:
+    from rlguard.simulators.attacks.learned import load_learned, train_evasive_attacker
+
+    path = tmp_path / "mc.pt"
+    result = train_evasive_attacker(DOMAIN, steps=300, path=path, progress=False)
+    assert result.steps == 300 and result.episodes >= 1
+    net, gradient, meta = load_learned(path, DOMAIN)
+    assert gradient and net.n_choices == 2 * 2 + 2 + 3
+    assert meta["partition_id"] == Partition.load(ANY).partition_id
+    attack = make_attack("evasive-learned", DOMAIN, seed=0, victim=victim, path=path,
+                         partition=ANY)
+    assert isinstance(attack, EvasiveAttack)
+    with pytest.raises(AttackConfigError, match="trained for 'mountaincar', not 'cartpole'"):
+        load_learned(path, "cartpole")
+    with pytest.raises(AttackConfigError, match="train-attacker --env mountaincar --evasive"):
+        make_attack("evasive-learned", DOMAIN, victim=victim, path=tmp_path / "none.pt",
+                    partition=ANY)
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(AttackConfigError, match="not a readable evasive-learned"):
+        load_learned(tmp_path / "junk.pt", DOMAIN)
 
 def test_catch_limits_on_clean_episodes() -> None:
     from rlguard.simulators.collect import collect_clean
