@@ -269,10 +269,13 @@ def episode_maxima(values: ArrayLike, episodes: ArrayLike) -> NDArray[np.float64
     return out[np.argsort(first)]  # unique() sorts the ids; back to first appearance
 
 
-def conformal_threshold(maxima: ArrayLike, alpha: float) -> tuple[float, bool]:
+def conformal_threshold(maxima: ArrayLike, alpha: float, *,
+                        tail_confidence: float | None = None) -> tuple[float, bool]:
     """(threshold, resolved): P(new clean maximum > threshold) <= alpha when resolved.
 
-    Unresolved (too few episodes for alpha): the tail-model extrapolation, at least the largest.
+    Unresolved (too few episodes for alpha): the tail-model extrapolation, at least the largest;
+    with `tail_confidence`, from the upper confidence bound of the tail's scale rather than its
+    estimate (a deployed threshold: the estimate from a dozen maxima falls short half the time).
     """
     a = float(alpha)
     if not 0.0 < a < 1.0 or math.isnan(a):
@@ -285,19 +288,27 @@ def conformal_threshold(maxima: ArrayLike, alpha: float) -> tuple[float, bool]:
         raise MonitorError("clean statistics contain NaN or inf")
     rank = math.ceil((1.0 - a) * (m.size + 1))  # 1-based
     if rank > m.size:
-        return _tail_threshold(m, a), False
+        return _tail_threshold(m, a, tail_confidence), False
     return float(m[rank - 1]), True
 
 
-def _tail_threshold(m: NDArray[np.float64], alpha: float) -> float:
+def _tail_threshold(m: NDArray[np.float64], alpha: float,
+                    confidence: float | None = None) -> float:
     """u + beta * log(k / (n alpha)): where an exponential tail above the k-th largest puts
-    the exceedance probability at alpha."""
+    the exceedance probability at alpha. `confidence`: beta at its one-sided upper bound (the
+    k excesses' sum is Gamma(k, beta): 2 sum / beta ~ chi-squared with 2k degrees)."""
     n = m.size
     k = min(n, max(5, n // 5))
     if k < 2:
         return float(m[-1])
     u = float(m[n - k])
     beta = float(np.mean(m[n - k :] - u))
+    if confidence is not None:
+        from scipy.stats import chi2  # scipy comes with scikit-learn
+
+        if not 0.0 < confidence < 1.0:
+            raise MonitorError(f"tail confidence must be in (0, 1), got {confidence}")
+        beta *= 2 * k / float(chi2.ppf(1.0 - confidence, 2 * k))
     return max(float(m[-1]), u + beta * math.log(k / (n * alpha)))
 
 

@@ -76,6 +76,9 @@ DEFAULT_RULES = ("step", "window-4", "window-8", "window-16", "cusum-1", "page-h
 POLICY_INDEPENDENT_RULES = ("step", "window-4", "window-8", "window-16")
 _TIE = 0.01  # detection rates this close are a tie, broken by out-of-sample false halts
 _HALVINGS = 16
+#: Where the threshold episodes cannot resolve the target, a deployed threshold comes from the
+#: tail scale's upper bound at this confidence (the choice's own calibrations use its estimate).
+DEPLOYED_TAIL_CONFIDENCE = 0.95
 
 
 @dataclass(frozen=True)
@@ -362,7 +365,9 @@ def _cross_false_halts(maxima: NDArray[np.float64], rate: float, seed: int) -> f
 
 
 def _calibrate(name: str, maxima: NDArray[np.float64], rate: float) -> CalibratedDetector:
-    threshold, resolved = conformal_threshold(maxima, rate)
+    # The deployed promise: an unresolved target takes the tail scale's 95% upper bound.
+    threshold, resolved = conformal_threshold(maxima, rate,
+                                              tail_confidence=DEPLOYED_TAIL_CONFIDENCE)
     return CalibratedDetector(name=name, threshold=threshold, target_rate=rate,
                               episodes=int(maxima.size), resolved=resolved,
                               halted=int(np.sum(maxima > threshold)))

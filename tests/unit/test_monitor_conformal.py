@@ -185,6 +185,25 @@ def test_conformal_threshold_is_valid_and_tight(n: int, alpha: float) -> None:
         assert thr == pytest.approx(max(n - 1.0, tail), rel=1e-12, abs=1e-12)
 
 
+
+def test_an_unresolved_deployed_threshold_holds_where_the_tail_estimate_does_not() -> None:
+    """67 clean episode maxima against a target of 0.005 (unresolved: 199 needed), exponential
+    clean tails, so each threshold's true exceedance is exp(-t): the tail scale's estimate puts
+    the rate above the target in about half the calibration sets, its 95% upper bound in about
+    one in eight."""
+    rng = np.random.default_rng(11)
+    alpha, over_estimate, over_bound = 0.005, 0, 0
+    draws = 400
+    for _ in range(draws):
+        m = rng.exponential(1.0, size=67)
+        t_est, resolved = conformal_threshold(m, alpha)
+        t_up, _ = conformal_threshold(m, alpha, tail_confidence=0.95)
+        assert not resolved and t_up >= t_est
+        over_estimate += math.exp(-t_est) > alpha
+        over_bound += math.exp(-t_up) > alpha
+    assert over_estimate > 0.3 * draws
+    assert over_bound < 0.2 * draws  # the threshold u of the tail varies too: ~12% here
+
 def test_conformal_threshold_rejects_bad_input() -> None:
     for alpha in (0.0, 1.0, -0.1, float("nan")):
         with pytest.raises(MonitorError, match="in \\(0, 1\\)"):
