@@ -88,6 +88,15 @@ register(Figure(
 ))
 
 register(Figure(
+    name="transfer-stq",
+    command=("rlguard", "transfer", "--attacks", "strategic", "qvalue", "--json", "{out}"),
+    minutes=3,
+    doc="docs/transfer.md: the same pairs under the strategic and Q-value attacks",
+    fields=("domain", "partition", "victim", "detector", "false_halts_per_100", "attacks"),
+    tables={"": transfer_table(("strategic", "qvalue"))},
+))
+
+register(Figure(
     name="paper-data",
     command=("rlguard", "paper-data", "../shared/paper-data", "--json", "{out}",
              "--elbow-runs", "0"),
