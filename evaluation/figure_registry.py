@@ -16,7 +16,12 @@ from functools import partial
 from typing import Any
 
 from rlguard.evaluation.figures import Column, Figure, Record, Table, as_records
-from rlguard.evaluation.pool_transfer import DEFAULT_POOL_ATTACKS, pool_tables
+from rlguard.evaluation.pool_transfer import (
+    DEFAULT_POOL_ATTACKS,
+    halts_cell,
+    pool_tables,
+    stopped_cell,
+)
 from rlguard.evaluation.report import AUC_TABLE, DETECTION_TABLE, summary_records
 from rlguard.evaluation.transfer import attack_cell, false_halts_cell, transfer_table
 from rlguard.simulators.attacks.evaluate import drop_cell, steps_cell
@@ -203,6 +208,50 @@ register(Figure(
     ))},
 ))
 
+
+register(Figure(
+    name="own-fit",
+    command=("python", "benchmarks/own_fit.py", "--json", "{out}"),
+    minutes=12,
+    doc="docs/calibration.md: the test pool's learned agents, each with its own partition "
+        "(rlguard collect --episodes 400, rlguard fit --k 1024), on fresh clean and attacked "
+        "episodes",
+    fields=("domain", "victim", "deployed", "false_halts", "clean_episodes", "bound95_per_100",
+            "attacks"),
+    tables={"": Table((
+        Column("domain", "{domain}"), Column("agent (test pool)", "{victim}"),
+        Column("deployed", "`{deployed}`"),
+        Column("threshold episodes", "{threshold_episodes}", right=True),
+        Column("fit's 95% bound /100", "{bound95_per_100:.2f}", right=True),
+        Column("fresh clean halts [95% CI /100]", halts_cell, right=True),
+        *(Column(f"{a} stopped (median delay)", partial(stopped_cell, attack=a), right=True)
+          for a in DEFAULT_POOL_ATTACKS),
+    ))},
+))
+
+
+def _target_cell(r: Mapping[str, Any]) -> str:
+    return "" if r["target"] is None else f"{r['comparison']} {r['target']:g}"
+
+
+def _met_cell(r: Mapping[str, Any]) -> str:
+    return {True: "met", False: "**missed**", None: ""}[r["met"]]
+
+
+RELIABILITY_TABLE = Table((
+    Column("figure", "`{name}`"), Column("value", lambda r: f"{r['value']:g}", right=True),
+    Column("unit", "{unit}"), Column("target", _target_cell), Column("", _met_cell),
+))
+
+for _suite, _minutes, _doc in (
+        ("security", 8, "docs/security.md: attacks of someone who knows the monitor (issue 18)"),
+        ("pool", 6, "docs/scale-out.md: the monitor pool's failover (issue 22)")):
+    register(Figure(
+        name=f"reliability-{_suite}",
+        command=("python", "benchmarks/reliability.py", "--only", _suite, "--json", "{out}"),
+        minutes=_minutes, doc=_doc, fields=("name", "value", "unit", "target", "met"),
+        tables={"": RELIABILITY_TABLE},
+    ))
 
 def _limits(r: Mapping[str, Any], kind: str) -> str:
     return " / ".join("never" if v is None else f"{v:.3g}" for v in r[kind])

@@ -124,12 +124,12 @@ def summarise_pools(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
-def _halts_cell(r: Mapping[str, Any]) -> str:
+def halts_cell(r: Mapping[str, Any]) -> str:
     lo, hi = r["false_halts_ci95"]
     return f"{r['false_halts']}/{r['clean_episodes']} [{lo:.1f}, {hi:.1f}]"
 
 
-def _stopped_cell(r: Mapping[str, Any], attack: str) -> str:
+def stopped_cell(r: Mapping[str, Any], attack: str) -> str:
     att = r["attacks"][attack]
     if not att["attacked_episodes"]:
         return "-"
@@ -142,9 +142,9 @@ def pool_tables(attacks: Sequence[str]) -> dict[str, Table]:
     """The views of a pool run's records, one pool per table: "" and "validation" the pool
     totals per partition of the test and the validation pool, "test-agents" and
     "validation-agents" one row per (partition, agent)."""
-    stopped = tuple(Column(f"{a} stopped (median delay)", partial(_stopped_cell, attack=a),
+    stopped = tuple(Column(f"{a} stopped (median delay)", partial(stopped_cell, attack=a),
                            right=True) for a in attacks)
-    halts = Column("clean halts [95% CI /100]", _halts_cell, right=True)
+    halts = Column("clean halts [95% CI /100]", halts_cell, right=True)
     tables: dict[str, Table] = {}
     for pool in POOLS:
         totals = Table((Column("domain", "{domain}"), Column("partition", "{partition}"),
