@@ -105,6 +105,17 @@ register(Figure(
 ))
 
 register(Figure(
+    name="simulated",
+    command=("python", "benchmarks/simulated.py", "--json", "{out}"),
+    minutes=20,
+    doc="docs/evaluation.md: the paper's evaluation on our four simulators (rlguard "
+        "simulate-data --validation-episodes 400, then rlguard paper-data)",
+    records=summary_records,
+    fields=("folder", "attack", "deployed", "detection", "false_halts_per_100"),
+    tables={"": DETECTION_TABLE, "auc": AUC_TABLE},
+))
+
+register(Figure(
     name="attack-table",
     command=("rlguard", "attack-table", "--json", "{out}", "--episodes", "20"),
     minutes=6,
