@@ -50,12 +50,14 @@ __all__ = [
 
 #: The members' disagreement (standard deviation, in clean residual units, largest dimension)
 #: past which the prediction is not trusted and the agent halts.
-DEFAULT_MAX_SPREAD = 25.0
+DEFAULT_MAX_SPREAD = 1.0
 
 Source = Literal["observed", "candidate", "projected"]
 #: Prior probability that an unflagged previous observation was perturbed after all (shared by
 #: its candidates) when the first flagged step judges it again.
 REJUDGE_PRIOR = 0.1
+#: Prior of each face of the box per dimension (the rest: inside it), see `_box`.
+FACE_PRIOR = 0.25
 
 
 
@@ -154,8 +156,19 @@ class Reconstructor:
         self._observed_prev: NDArray[np.float64] | None = None
         #: The estimate's own uncertainty per dimension (raw units squared).
         self._variance = np.zeros(model.state_dim)
-        self._was_observed = True
+        self._tracking = False
         self._open_loop = 0
+        r = budget.radius
+        extent = (np.abs(budget.vectors).max(axis=0) if len(budget.vectors)
+                  else np.zeros_like(r))
+        #: What a member disagreement is measured against, per dimension: the radius the
+        #: attacker may move it by (else the set's extent, else the model's own residual).
+        self._reference = np.where(r > 0, r, np.where(extent > 0, extent, self._unit))
+        #: The box's vertices and face centres (each dimension -r, 0 or +r; the origin, the
+        #: observation as it came, is left out): where an L-inf attacker puts its offsets.
+        axes = [np.unique([-x, 0.0, x]) for x in r.tolist()]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, r.size)
+        self._lattice = grid[np.abs(grid).sum(axis=1) > 0]
 
     @classmethod
     def from_partition(cls, partition: Partition, budget: PerturbationBudget, *,
@@ -183,54 +196,69 @@ class Reconstructor:
         self._estimate = obs
         self._observed_prev = obs
         self._variance = np.zeros_like(obs)
-        self._was_observed = True
+        self._tracking = False
         self._open_loop = 0
 
     def step(self, action: ArrayLike, observation: ArrayLike, flagged: bool) -> RecoveryStep:
         """The estimate of the state after `action`, observed as `observation`: the
-        observation itself unless `flagged` (the monitor's verdict on this transition)."""
+        observation itself unless `flagged` (the monitor's verdict on this transition) or
+        the reconstruction is still tracking an attack it found (see the module doc)."""
         if self._estimate is None or self._observed_prev is None:
             raise RecoveryError("reset() must come before the first step")
         obs = self._state(observation)
         a = self._action(action)
-        if not flagged:
-            self._estimate, self._observed_prev = obs, obs
-            self._variance = np.zeros_like(obs)
-            self._was_observed, self._open_loop = True, 0
-            return RecoveryStep(obs.copy(), "observed", 0.0, 0.0, 0, True)
-        # The previous state is judged again if it was taken as observed (see the module doc).
-        if self._was_observed:
-            starts = self.budget.candidates(self._observed_prev)
+        if not flagged and not self._tracking:
+            return self._follow(obs)
+        # The previous state is judged again if it was taken as observed (see the module doc):
+        # exactly as it came, within the box of it, or less a vector of the set.
+        if not self._tracking:
+            cands_prev = self.budget.candidates(self._observed_prev)
+            lattice = self.budget._bounded(self._observed_prev[None, :] - self._lattice)
+            starts = np.vstack([cands_prev, lattice])
             start_var = np.zeros_like(starts)
+            m, v = len(cands_prev) - 1, len(lattice)
+            log_start = np.array([math.log(1.0 - REJUDGE_PRIOR)]
+                                 + [math.log(REJUDGE_PRIOR / 2 / max(m, 1))] * m
+                                 + [math.log(REJUDGE_PRIOR / 2 / max(v, 1))] * v)
         else:
             starts, start_var = self._estimate[None, :], self._variance[None, :]
+            log_start = np.zeros(1)
         pred, spread = self._predict(starts, a)
+        # The members' disagreement against what the attacker may hide (the budget): past
+        # max_spread the prediction cannot tell the state from the observation.
+        spread_b = (np.sqrt(spread) * self._unit / self._reference).max(axis=1)  # (s,)
+        safe = spread_b <= self.max_spread
         # The prediction's spread in raw units: the model's clean residual widened by the
         # members' disagreement, plus what the start itself was uncertain by.
         scale = np.sqrt(self._unit * self._unit * (1.0 + spread) + start_var)  # (s, n)
         cands = self.budget.candidates(obs)  # (c, n)
+        # Densities in raw units (the Jacobian of each start's own scale counted), so a start
+        # whose prediction is wide is not preferred for being wide.
         z = (cands[None, :, :] - pred[:, None, :]) / scale[:, None, :]  # (s, c, n)
-        log_c = _log_student(z).sum(axis=2)
-        lo = (obs - self.budget.radius - pred) / scale  # (s, n): the box in the same units
-        hi = (obs + self.budget.radius - pred) / scale
-        log_box = _log_uniform_box(lo, hi)  # (s,)
+        log_c = (_log_student(z) - np.log(scale)[:, None, :]).sum(axis=2)  # (s, c)
+        box_mean, box_var, log_box = self._box(pred, scale, obs)
         log_w = np.concatenate([log_c, log_box[:, None]], axis=1)  # (s, c + 1)
-        if len(starts) > 1:  # unflagged, the previous observation is likelier as it came
-            log_w[0] += math.log(1.0 - REJUDGE_PRIOR)
-            log_w[1:] += math.log(REJUDGE_PRIOR / (len(starts) - 1))
+        log_w += log_start[:, None]
+        if not flagged:  # tracking, the monitor content: the observation is likelier as it came
+            log_w[:, 0] += math.log(1.0 - REJUDGE_PRIOR)
+            log_w[:, 1:] += math.log(REJUDGE_PRIOR / len(cands))
+        if safe.any():  # an untrusted prediction is no evidence while a trusted one exists
+            log_w[~safe] = -np.inf
         w = np.exp(log_w - log_w.max())
         w /= w.sum()
-        box_mean = self.budget.project(pred, obs)  # (s, n): the prediction, within budget
-        box_var = np.minimum(scale * scale, (2.0 * self.budget.radius) ** 2 / 12.0)
         points = np.concatenate([np.broadcast_to(cands, (len(starts), *cands.shape)),
                                  box_mean[:, None, :]], axis=1)  # (s, c + 1, n)
         flat_w, flat_p = w.reshape(-1), points.reshape(-1, obs.size)
         best = int(np.argmax(flat_w))
         estimate = flat_p[best].copy()
+        i, k = np.unravel_index(best, w.shape)
+        spread_i = float(spread_b[i])
+        if not flagged and (k == 0 or not safe[i]):
+            # The observation explains itself (or the model cannot say otherwise): back to it.
+            return self._follow(obs)
         own_var = np.concatenate([np.zeros((len(starts), len(cands), obs.size)),
                                   box_var[:, None, :]], axis=1).reshape(-1, obs.size)
         self._variance = flat_w @ (own_var + (flat_p - estimate) ** 2)
-        i, k = np.unravel_index(best, w.shape)
         if k < len(cands):
             source: Source = "candidate"
             self._open_loop = 0
@@ -238,12 +266,54 @@ class Reconstructor:
             source = "projected"
             self._open_loop += 1
         distance = float(np.sqrt((((estimate - pred[i]) / scale[i]) ** 2).mean()))
-        spread_i = float(np.sqrt(spread[i].max()))
         self._estimate = estimate
         self._observed_prev = obs
-        self._was_observed = False
+        self._tracking = True
         return RecoveryStep(estimate.copy(), source, spread_i, distance, self._open_loop,
-                            spread_i <= self.max_spread)
+                            bool(safe[i]))
+
+    def _follow(self, obs: NDArray[np.float64]) -> RecoveryStep:
+        """Act on the observation as it came."""
+        self._estimate, self._observed_prev = obs, obs
+        self._variance = np.zeros_like(obs)
+        self._tracking, self._open_loop = False, 0
+        return RecoveryStep(obs.copy(), "observed", 0.0, 0.0, 0, True)
+
+    def _box(self, pred: NDArray[np.float64], scale: NDArray[np.float64],
+             obs: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64],
+                                                NDArray[np.float64]]:
+        """The continuous budget's hypothesis per start: the true state lies within the
+        box of radius r around the observation, each dimension on one of its two faces (an
+        L-inf attacker's optimum of a locally linear objective is a vertex: FGSM, most PGD
+        iterates) or inside it. Per dimension the likelier of the three: a face the
+        prediction lands near is taken exactly (no open-loop drift), else the prediction
+        clipped to the box. Returns the estimate (s, n), its variance (s, n) and the
+        hypothesis' log-likelihood (s,) in raw units."""
+        r = self.budget.radius
+        faces = np.stack([self.budget._bounded(obs - r), self.budget._bounded(obs + r)])  # (2, n)
+        zf = (faces[None, :, :] - pred[:, None, :]) / scale[:, None, :]  # (s, 2, n)
+        log_face = (_log_student(zf) - np.log(scale)[:, None, :]
+                    + math.log(FACE_PRIOR))  # (s, 2, n)
+        inside = self.budget.project(pred, obs)  # (s, n)
+        log_in = _log_box_mass(obs - r, obs + r, pred, scale) + math.log(1.0 - 2 * FACE_PRIOR)
+        flat = r <= 0  # no budget in that dimension: the observation's point alone
+        if flat.any():
+            z0 = (obs - pred) / scale
+            log_in = np.where(flat, _log_student(z0) - np.log(scale), log_in)
+            log_face[:, :, flat] = -np.inf
+        comp = np.concatenate([log_face, log_in[:, None, :]], axis=1)  # (s, 3, n)
+        top = comp.max(axis=1)
+        log_box = (top + np.log(np.exp(comp - top[:, None, :]).sum(axis=1))).sum(axis=1)
+        choice = comp.argmax(axis=1)  # (s, n)
+        means = np.concatenate([np.broadcast_to(faces, (len(pred), 2, obs.size)),
+                                inside[:, None, :]], axis=1)  # (s, 3, n)
+        est = np.take_along_axis(means, choice[:, None, :], axis=1)[:, 0, :]
+        post = np.exp(comp - top[:, None, :])
+        post /= post.sum(axis=1, keepdims=True)
+        comp_var = np.zeros_like(means)
+        comp_var[:, 2, :] = np.minimum(scale * scale, (2.0 * r) ** 2 / 12.0)
+        var = (post * (comp_var + (means - est[:, None, :]) ** 2)).sum(axis=1)
+        return est, var, log_box
 
     def _predict(self, states: NDArray[np.float64], a: NDArray[np.float64]
                  ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -291,23 +361,26 @@ def _log_student(z: NDArray[np.float64]) -> NDArray[np.float64]:
 _LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 
 
-def _log_uniform_box(lo: NDArray[np.float64], hi: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Log-likelihood, per start (rows), that the true state lies uniformly in the box whose
-    dimensions span [lo, hi] in units of the prediction's spread: per dimension the mass of
-    the prediction's normal inside it over the box's length; a box of no width (no budget in
-    that dimension) is the normal's density at its point."""
-    out = np.zeros(lo.shape[0])
-    for row in range(lo.shape[0]):
-        total = 0.0
-        for a, b in zip(lo[row].tolist(), hi[row].tolist(), strict=True):
-            if b - a <= 1e-12:
-                total += -0.5 * a * a - _LOG_SQRT_2PI
-                continue
-            mass = 0.5 * (math.erf(b / _SQRT2) - math.erf(a / _SQRT2))
-            if mass <= 1e-300:  # the prediction is far outside: the nearest edge's density
-                edge = a if a > 0 else b
-                total += -0.5 * edge * edge - _LOG_SQRT_2PI - math.log(b - a)
-            else:
-                total += math.log(mass) - math.log(b - a)
-        out[row] = total
-    return out
+def _log_box_mass(lo: NDArray[np.float64], hi: NDArray[np.float64], pred: NDArray[np.float64],
+                  scale: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Per start (rows) and dimension: log of the prediction's normal mass inside [lo, hi]
+    over the interval's length (the density of "uniform inside", raw units). Far outside,
+    the tail's Mills-ratio approximation keeps it finite."""
+    a = (lo[None, :] - pred) / scale
+    b = (hi[None, :] - pred) / scale
+    length = np.maximum(hi - lo, 1e-300)
+    out = np.empty_like(a)
+    for idx in np.ndindex(a.shape):
+        x, y = float(a[idx]), float(b[idx])
+        if x > 0:  # the whole interval above the prediction: upper tails, accurately
+            mass = 0.5 * (math.erfc(x / _SQRT2) - math.erfc(y / _SQRT2))
+        elif y < 0:
+            mass = 0.5 * (math.erfc(-y / _SQRT2) - math.erfc(-x / _SQRT2))
+        else:
+            mass = 0.5 * (math.erf(y / _SQRT2) - math.erf(x / _SQRT2))
+        if mass > 1e-300:
+            out[idx] = math.log(mass)
+        else:
+            edge = max(min(abs(x), abs(y)), 1.0)
+            out[idx] = -0.5 * edge * edge - _LOG_SQRT_2PI - math.log(edge)
+    return out - np.log(length)[None, :]
