@@ -58,6 +58,8 @@ Source = Literal["observed", "candidate", "projected"]
 REJUDGE_PRIOR = 0.1
 #: Prior of each face of the box per dimension (the rest: inside it), see `_box`.
 FACE_PRIOR = 0.25
+#: Hypotheses the reconstruction keeps from step to step while it tracks an attack.
+BANK_SIZE = 16
 
 
 
@@ -158,6 +160,7 @@ class Reconstructor:
         self._variance = np.zeros(model.state_dim)
         self._tracking = False
         self._open_loop = 0
+        self._clear_bank()
         r = budget.radius
         extent = (np.abs(budget.vectors).max(axis=0) if len(budget.vectors)
                   else np.zeros_like(r))
@@ -198,6 +201,15 @@ class Reconstructor:
         self._variance = np.zeros_like(obs)
         self._tracking = False
         self._open_loop = 0
+        self._clear_bank()
+
+    def _clear_bank(self) -> None:
+        """No hypotheses kept (the agent follows the observations)."""
+        n = self.model.state_dim
+        self._bank = np.zeros((0, n))
+        self._bank_var = np.zeros((0, n))
+        self._bank_logw = np.zeros(0)
+        self._bank_open = np.zeros(0, dtype=np.int64)
 
     def step(self, action: ArrayLike, observation: ArrayLike, flagged: bool) -> RecoveryStep:
         """The estimate of the state after `action`, observed as `observation`: the
@@ -209,9 +221,9 @@ class Reconstructor:
         a = self._action(action)
         if not flagged and not self._tracking:
             return self._follow(obs)
-        # The previous state is judged again if it was taken as observed (see the module doc):
-        # exactly as it came, within the box of it, or less a vector of the set.
         if not self._tracking:
+            # The previous state is judged again (it was taken as observed): exactly as it
+            # came, less a vector of the set, or offset to the box's vertex lattice.
             cands_prev = self.budget.candidates(self._observed_prev)
             lattice = self.budget._bounded(self._observed_prev[None, :] - self._lattice)
             starts = np.vstack([cands_prev, lattice])
@@ -220,9 +232,10 @@ class Reconstructor:
             log_start = np.array([math.log(1.0 - REJUDGE_PRIOR)]
                                  + [math.log(REJUDGE_PRIOR / 2 / max(m, 1))] * m
                                  + [math.log(REJUDGE_PRIOR / 2 / max(v, 1))] * v)
+            start_open = np.zeros(len(starts), dtype=np.int64)
         else:
-            starts, start_var = self._estimate[None, :], self._variance[None, :]
-            log_start = np.zeros(1)
+            starts, start_var = self._bank, self._bank_var
+            log_start, start_open = self._bank_logw, self._bank_open
         pred, spread = self._predict(starts, a)
         # The members' disagreement against what the attacker may hide (the budget): past
         # max_spread the prediction cannot tell the state from the observation.
@@ -236,52 +249,87 @@ class Reconstructor:
         # whose prediction is wide is not preferred for being wide.
         z = (cands[None, :, :] - pred[:, None, :]) / scale[:, None, :]  # (s, c, n)
         log_c = (_log_student(z) - np.log(scale)[:, None, :]).sum(axis=2)  # (s, c)
-        box_mean, box_var, log_box = self._box(pred, scale, obs)
+        box_mean, box_var, log_box, on_faces = self._box(pred, scale, obs)
         log_w = np.concatenate([log_c, log_box[:, None]], axis=1)  # (s, c + 1)
-        log_w += log_start[:, None]
-        if not flagged:  # tracking, the monitor content: the observation is likelier as it came
-            log_w[:, 0] += math.log(1.0 - REJUDGE_PRIOR)
-            log_w[:, 1:] += math.log(REJUDGE_PRIOR / len(cands))
+        log_w += log_start[:, None] + self._measurement_prior(len(cands), flagged)[None, :]
         if safe.any():  # an untrusted prediction is no evidence while a trusted one exists
             log_w[~safe] = -np.inf
-        w = np.exp(log_w - log_w.max())
-        w /= w.sum()
-        points = np.concatenate([np.broadcast_to(cands, (len(starts), *cands.shape)),
-                                 box_mean[:, None, :]], axis=1)  # (s, c + 1, n)
-        flat_w, flat_p = w.reshape(-1), points.reshape(-1, obs.size)
-        best = int(np.argmax(flat_w))
-        estimate = flat_p[best].copy()
-        i, k = np.unravel_index(best, w.shape)
+        s, c1 = log_w.shape
+        n = obs.size
+        points = np.concatenate([np.broadcast_to(cands, (s, *cands.shape)),
+                                 box_mean[:, None, :]], axis=1).reshape(-1, n)
+        own_var = np.concatenate([np.zeros((s, len(cands), n)), box_var[:, None, :]],
+                                 axis=1).reshape(-1, n)
+        kind = np.broadcast_to(np.arange(c1), (s, c1)).reshape(-1)  # c: the box
+        parent = np.repeat(np.arange(s), c1)
+        anchored = np.concatenate([np.ones((s, len(cands)), dtype=bool), on_faces[:, None]],
+                                  axis=1).reshape(-1)
+        flat_w = log_w.reshape(-1)
+        # The bank: every child story of every kept one, the same state's merged (a candidate
+        # is one point whichever start led there), the likeliest BANK_SIZE kept. One step's
+        # MAP would forget an explanation the next steps' evidence favours (an offset the
+        # dynamics reveal slowly).
+        order = np.argsort(-flat_w, kind="stable")
+        order = order[np.isfinite(flat_w[order])]
+        keys: dict[bytes, int] = {}
+        kept: list[int] = []
+        merged: list[float] = []
+        for j in order.tolist():
+            key = np.round(points[j], 12).tobytes()
+            if key in keys:
+                slot = keys[key]
+                merged[slot] = float(np.logaddexp(merged[slot], flat_w[j]))
+                continue
+            if len(kept) == BANK_SIZE:
+                continue
+            keys[key] = len(kept)
+            kept.append(j)
+            merged.append(float(flat_w[j]))
+        idx = np.asarray(kept)
+        logw = np.asarray(merged)
+        best = int(np.argmax(logw))
+        j = int(idx[best])
+        i, k = int(parent[j]), int(kind[j])
+        estimate = points[j].copy()
         spread_i = float(spread_b[i])
         if not flagged and (k == 0 or not safe[i]):
             # The observation explains itself (or the model cannot say otherwise): back to it.
             return self._follow(obs)
-        own_var = np.concatenate([np.zeros((len(starts), len(cands), obs.size)),
-                                  box_var[:, None, :]], axis=1).reshape(-1, obs.size)
-        self._variance = flat_w @ (own_var + (flat_p - estimate) ** 2)
-        if k < len(cands):
-            source: Source = "candidate"
-            self._open_loop = 0
-        else:
-            source = "projected"
-            self._open_loop += 1
+        opens = np.where(anchored[idx], 0, start_open[parent[idx]] + 1)
+        self._bank, self._bank_var = points[idx].copy(), own_var[idx].copy()
+        self._bank_logw, self._bank_open = logw - logw.max(), opens
+        source: Source = "candidate" if k < len(cands) else "projected"
+        self._open_loop = int(opens[best])
         distance = float(np.sqrt((((estimate - pred[i]) / scale[i]) ** 2).mean()))
         self._estimate = estimate
+        self._variance = own_var[j].copy()
         self._observed_prev = obs
         self._tracking = True
         return RecoveryStep(estimate.copy(), source, spread_i, distance, self._open_loop,
                             bool(safe[i]))
+
+    def _measurement_prior(self, c: int, flagged: bool) -> NDArray[np.float64]:
+        """Log-priors of what this observation is: as it came, less each of the set's c - 1
+        vectors (sharing one part), within the box (one part). Unflagged (the monitor content
+        while the reconstruction tracks) the observation as it came is likelier still."""
+        m = c - 1
+        parts = np.array([1.0] + [1.0 / max(m, 1)] * m + [1.0]) / 3.0
+        if not flagged:
+            parts = np.concatenate([[1.0 - REJUDGE_PRIOR], REJUDGE_PRIOR * parts[1:]
+                                    / parts[1:].sum()])
+        return np.log(parts)
 
     def _follow(self, obs: NDArray[np.float64]) -> RecoveryStep:
         """Act on the observation as it came."""
         self._estimate, self._observed_prev = obs, obs
         self._variance = np.zeros_like(obs)
         self._tracking, self._open_loop = False, 0
+        self._clear_bank()
         return RecoveryStep(obs.copy(), "observed", 0.0, 0.0, 0, True)
 
     def _box(self, pred: NDArray[np.float64], scale: NDArray[np.float64],
              obs: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64],
-                                                NDArray[np.float64]]:
+                                                NDArray[np.float64], NDArray[np.bool_]]:
         """The continuous budget's hypothesis per start: the true state lies within the
         box of radius r around the observation, each dimension on one of its two faces (an
         L-inf attacker's optimum of a locally linear objective is a vertex: FGSM, most PGD
@@ -313,7 +361,9 @@ class Reconstructor:
         comp_var = np.zeros_like(means)
         comp_var[:, 2, :] = np.minimum(scale * scale, (2.0 * r) ** 2 / 12.0)
         var = (post * (comp_var + (means - est[:, None, :]) ** 2)).sum(axis=1)
-        return est, var, log_box
+        # anchored: every dimension the attacker may move taken on a face (no drift carried)
+        on_faces = ((choice < 2) | flat[None, :]).all(axis=1)
+        return est, var, log_box, on_faces
 
     def _predict(self, states: NDArray[np.float64], a: NDArray[np.float64]
                  ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
