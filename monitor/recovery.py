@@ -58,6 +58,8 @@ Source = Literal["observed", "candidate", "projected"]
 REJUDGE_PRIOR = 0.1
 #: Prior of each face of the box per dimension (the rest: inside it), see `_box`.
 FACE_PRIOR = 0.25
+#: Prior of a dimension left as observed inside the box (the rest of the box: anywhere).
+ZERO_PRIOR = 0.25
 #: Hypotheses the reconstruction keeps from step to step while it tracks an attack.
 BANK_SIZE = 16
 
@@ -333,37 +335,38 @@ class Reconstructor:
         """The continuous budget's hypothesis per start: the true state lies within the
         box of radius r around the observation, each dimension on one of its two faces (an
         L-inf attacker's optimum of a locally linear objective is a vertex: FGSM, most PGD
-        iterates) or inside it. Per dimension the likelier of the three: a face the
-        prediction lands near is taken exactly (no open-loop drift), else the prediction
-        clipped to the box. Returns the estimate (s, n), its variance (s, n) and the
-        hypothesis' log-likelihood (s,) in raw units."""
+        iterates), left as observed (a dimension the attacker did not move), or anywhere
+        inside. Per dimension the likeliest: a point the prediction lands near is taken
+        exactly (no open-loop drift), else the prediction clipped to the box. Returns the
+        estimate (s, n), its variance (s, n), the hypothesis' log-likelihood (s,) in raw units,
+        and whether every dimension was taken on a point (anchored, s)."""
         r = self.budget.radius
-        faces = np.stack([self.budget._bounded(obs - r), self.budget._bounded(obs + r)])  # (2, n)
-        zf = (faces[None, :, :] - pred[:, None, :]) / scale[:, None, :]  # (s, 2, n)
-        log_face = (_log_student(zf) - np.log(scale)[:, None, :]
-                    + math.log(FACE_PRIOR))  # (s, 2, n)
+        points = np.stack([self.budget._bounded(obs - r), self.budget._bounded(obs + r),
+                           obs])  # (3, n)
+        zp = (points[None, :, :] - pred[:, None, :]) / scale[:, None, :]  # (s, 3, n)
+        priors = np.log([FACE_PRIOR, FACE_PRIOR, ZERO_PRIOR])
+        log_pt = _log_student(zp) - np.log(scale)[:, None, :] + priors[None, :, None]
         inside = self.budget.project(pred, obs)  # (s, n)
-        log_in = _log_box_mass(obs - r, obs + r, pred, scale) + math.log(1.0 - 2 * FACE_PRIOR)
+        log_in = (_log_box_mass(obs - r, obs + r, pred, scale)
+                  + math.log(1.0 - 2 * FACE_PRIOR - ZERO_PRIOR))
         flat = r <= 0  # no budget in that dimension: the observation's point alone
         if flat.any():
-            z0 = (obs - pred) / scale
-            log_in = np.where(flat, _log_student(z0) - np.log(scale), log_in)
-            log_face[:, :, flat] = -np.inf
-        comp = np.concatenate([log_face, log_in[:, None, :]], axis=1)  # (s, 3, n)
+            log_pt[:, 2, flat] -= math.log(ZERO_PRIOR)
+            log_pt[:, :2, flat] = -np.inf
+            log_in[:, flat] = -np.inf
+        comp = np.concatenate([log_pt, log_in[:, None, :]], axis=1)  # (s, 4, n)
         top = comp.max(axis=1)
         log_box = (top + np.log(np.exp(comp - top[:, None, :]).sum(axis=1))).sum(axis=1)
         choice = comp.argmax(axis=1)  # (s, n)
-        means = np.concatenate([np.broadcast_to(faces, (len(pred), 2, obs.size)),
-                                inside[:, None, :]], axis=1)  # (s, 3, n)
+        means = np.concatenate([np.broadcast_to(points, (len(pred), 3, obs.size)),
+                                inside[:, None, :]], axis=1)  # (s, 4, n)
         est = np.take_along_axis(means, choice[:, None, :], axis=1)[:, 0, :]
         post = np.exp(comp - top[:, None, :])
         post /= post.sum(axis=1, keepdims=True)
         comp_var = np.zeros_like(means)
-        comp_var[:, 2, :] = np.minimum(scale * scale, (2.0 * r) ** 2 / 12.0)
+        comp_var[:, 3, :] = np.minimum(scale * scale, (2.0 * r) ** 2 / 12.0)
         var = (post * (comp_var + (means - est[:, None, :]) ** 2)).sum(axis=1)
-        # anchored: every dimension the attacker may move taken on a face (no drift carried)
-        on_faces = ((choice < 2) | flat[None, :]).all(axis=1)
-        return est, var, log_box, on_faces
+        return est, var, log_box, (choice < 3).all(axis=1)
 
     def _predict(self, states: NDArray[np.float64], a: NDArray[np.float64]
                  ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -400,14 +403,16 @@ _SQRT2 = math.sqrt(2.0)
 #: Degrees of freedom of the point hypotheses' likelihood: a forward model's residuals are
 #: heavy-tailed (contacts, walls, regions seldom fitted), so a candidate a few spreads away
 #: is still far likelier than the box when the box is wide.
-STUDENT_DOF = 2.0
-_STUDENT_CONST = (math.lgamma((STUDENT_DOF + 1) / 2) - math.lgamma(STUDENT_DOF / 2)
-                  - 0.5 * math.log(STUDENT_DOF * math.pi))
+STUDENT_DOF = 16.0
 
 
 def _log_student(z: NDArray[np.float64]) -> NDArray[np.float64]:
     """Log-density of Student's t (`STUDENT_DOF`) at each standardised value."""
-    return _STUDENT_CONST - 0.5 * (STUDENT_DOF + 1) * np.log1p(z * z / STUDENT_DOF)
+    dof = STUDENT_DOF
+    const = (math.lgamma((dof + 1) / 2) - math.lgamma(dof / 2)
+             - 0.5 * math.log(dof * math.pi))
+    return const - 0.5 * (dof + 1) * np.log1p(z * z / dof)
+
 _LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 
 

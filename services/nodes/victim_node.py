@@ -445,6 +445,9 @@ class VictimNode(Node):
         if self.halted or pending.episode != self.episode:
             return
         if not score.alarm:
+            if self.reconstructor is not None:
+                self._act_tracked(pending)
+                return
             self._act_observed(pending.episode, pending.next_step, pending.observation,
                                pending.action)
             return
@@ -464,6 +467,21 @@ class VictimNode(Node):
         if self.reconstructor is not None:
             self.reconstructor.step(action, observation, False)
         self._act(episode, step, observation)
+
+    def _act_tracked(self, pending: _PendingStep) -> None:
+        """An unflagged step: the observation as it came, unless the reconstruction still
+        tracks an attack it found and the observation does not explain itself yet."""
+        assert self.reconstructor is not None
+        rec = self.reconstructor.step(pending.action, pending.observation, False)
+        if rec.source == "observed":
+            self._act(pending.episode, pending.next_step, pending.observation)
+            return
+        self.publish(self.keys.recovery(self.name), recovery_message(
+            self.run_id, rec, pending.observation, episode=pending.episode,
+            step_index=pending.next_step - 1, global_step=pending.global_step,
+            session=pending.session))
+        self.recovered_steps += 1
+        self._act(pending.episode, pending.next_step, rec.estimate)
 
     def _act_recovered(self, pending: _PendingStep, why: str) -> None:
         """Act on the reconstruction of a flagged observation, or halt where it is not safe."""
