@@ -116,6 +116,36 @@ register(Figure(
     ))},
 ))
 
+def _recovered_cell(r: Mapping[str, Any]) -> str:
+    return f"{r['recovered_return']:.1f}" + ("" if r["meets_bar"] else " **(< 90%)**")
+
+
+register(Figure(
+    name="recovery",
+    # Seed 93000 was never used for a choice (the mechanism was chosen on the table's 20000).
+    command=("rlguard", "attack-table", "--recover", "--json", "{out}", "--episodes", "50",
+             "--seed", "93000", "--plot", "docs/img/recovery.png"),
+    minutes=8,
+    doc="docs/recovery.md: per domain and paper attack, clean / unguarded / halted / recovered "
+        "return on paired episodes (on_alarm=recover against today's halt)",
+    fields=("domain", "attack", "episodes", "clean_return", "unguarded_return", "halted_return",
+            "recovered_return", "meets_bar", "clean_identical"),
+    tables={"": Table((
+        Column("domain", "{domain}"), Column("attack", "{attack}"),
+        Column("clean", "{clean_return:.1f}", right=True),
+        Column("unguarded", "{unguarded_return:.1f}", right=True),
+        Column("halted", "{halted_return:.1f}", right=True),
+        Column("recovered", _recovered_cell, right=True),
+        Column(">= 90% of clean", lambda r: "yes" if r["meets_bar"] else "**no**"),
+        Column("halts/ep (halt -> recover)",
+               "{halts_per_episode:.2f} -> {recover_halts_per_episode:.2f}"),
+        Column("reconstructed / steps", "{reconstructed_steps:.1f} / {steps:.1f}", right=True),
+        Column("wrong actions", "{wrong_action_fraction:.3f}", right=True),
+        Column("clean identical", lambda r: "yes" if r["clean_identical"] else "**no**"),
+    ))},
+))
+
+
 for _domain, _minutes in (("grid", 3), ("cartpole", 20), ("mountaincar", 15), ("acrobot", 20)):
     register(Figure(
         name=f"pool-{_domain}",

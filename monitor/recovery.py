@@ -1,30 +1,34 @@
 """Reconstruct attacked observations so the agent can keep going (docs/recovery.md).
 
 While the monitor flags the stream, the agent acts on a secure state estimate instead of the
-observation: the partition's forward-model ensemble predicts the next state from the last
-estimate and the action taken, and the prediction is fused with the observation under the
+observation: the partition's forward-model ensemble predicts the next state from each kept
+hypothesis and the action taken, and the prediction is fused with the observation under the
 perturbation budget (the threat model: the true state is the observation less one of a finite
 set of perturbation vectors, or anywhere in an L-inf box of a given radius around it):
 
-1. hypotheses: the true state is the observation itself, or the observation less one vector
-   of the set (each a point), or anywhere in the box (uniform);
-2. each is weighed by its likelihood under the prediction, a normal of the model's clean
-   residual spread widened by the members' disagreement and by the last estimate's own
-   uncertainty: a point hypothesis by a heavy-tailed (Student t) density there, the box by the
-   normal's mass
-   inside it over its volume (so a precise model that lands on a candidate undoes the attack
-   exactly, and one that lands on none keeps to the box);
-3. the estimate is the posterior mean: the candidates, and for the box the prediction
-   projected onto it (the nearest point of the set the true state must lie in). Its spread is
-   carried to the next prediction, so an open-loop chain knows it is uncertain.
+1. what the observation is: as it came, less one vector of the set (each a point), or within
+   the box, each dimension on one of its two faces (an L-inf attacker's optimum of a locally
+   linear objective is a vertex), left as observed, or anywhere inside (the prediction clipped
+   to the box), the likeliest per dimension;
+2. each is weighed by its prior and its likelihood under the prediction, a Student t of the
+   model's clean residual spread widened by the members' disagreement and by the start's own
+   uncertainty, in raw units (a wide prediction is not preferred for being wide);
+3. a bank of the BANK_SIZE likeliest stories is kept from step to step, their weights
+   accumulating, so an offset the dynamics reveal only over several steps wins when they have;
+   the agent acts on the likeliest.
 
 The first flagged step after an unflagged one also re-judges the state before it (it was
-acted on as observed, and an attack that shifts two states alike may have gone unflagged): each
-of its candidates is propagated and the most consistent pair wins.
+acted on as observed, and an attack that shifts two states alike may have gone unflagged): as
+it came, less each vector, or offset to each point of the box's vertex lattice. After a flag the
+reconstruction keeps tracking on unflagged steps until the observation as it came is the
+likeliest story again (a detector's verdicts come and go under a persistent attack); on a
+clean episode that is the first unflagged step after a false alarm.
 
-Where the ensemble's members disagree past `max_spread` (the estimate has left what the model
-saw fitted, so its prediction is a guess), the step is not safe: the caller halts as it would
-without recovery. Pure numpy, deterministic: the same stream gives the same estimates.
+Where the ensemble's members disagree past `max_spread` budget radii (the estimate has left
+what the model saw fitted, so its prediction cannot tell the state from the observation), a
+flagged step is not safe: the caller halts as it would without recovery; an untrusted
+prediction is no evidence while a trusted one exists. Pure numpy, deterministic: the same
+stream gives the same estimates.
 """
 
 from __future__ import annotations
@@ -48,8 +52,9 @@ __all__ = [
     "RecoveryStep",
 ]
 
-#: The members' disagreement (standard deviation, in clean residual units, largest dimension)
-#: past which the prediction is not trusted and the agent halts.
+#: The members' disagreement (standard deviation in units of the budget's radius, largest
+#: dimension) past which the prediction is not trusted and the agent halts: more than the
+#: attacker may move a state by, and the prediction cannot undo the move.
 DEFAULT_MAX_SPREAD = 1.0
 
 Source = Literal["observed", "candidate", "projected"]
@@ -62,7 +67,6 @@ FACE_PRIOR = 0.25
 ZERO_PRIOR = 0.25
 #: Hypotheses the reconstruction keeps from step to step while it tracks an attack.
 BANK_SIZE = 16
-
 
 
 class RecoveryError(MonitorError):
@@ -127,7 +131,7 @@ class RecoveryStep:
 
     estimate: NDArray[np.float64]
     source: Source
-    #: The members' disagreement at the prediction (std, residual units, largest dimension).
+    #: The members' disagreement at the prediction (std in budget radii, largest dimension).
     spread: float
     #: The estimate's distance from the prediction (RMS, in units of the prediction's spread;
     #: 0 if observed).

@@ -242,7 +242,7 @@ class Recovery(_Message):
     #: How the estimate was reached: a candidate of the budget, or the prediction projected
     #: onto the budget's box.
     source: Literal["candidate", "projected"]
-    #: The forward model's members' disagreement (std in clean residual units).
+    #: The forward model's members' disagreement (std in units of the budget's radius).
     spread: Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
     #: Steps since the estimate was last anchored (observed, or a candidate).
     open_loop: Count

@@ -152,3 +152,66 @@ def test_attack_table_recover_cli(tmp_path: Path) -> None:
     assert rec["reconstructed_steps"] > 0.9 * rec["attacked_steps"]
     assert png.stat().st_size > 0
     assert rlguard(["attack-table", "--plot", str(png), "--json", str(out)]) == 2
+
+
+def _run_episode(domain: str, attack: str, rec: Reconstructor, flag_at: set[int] | None,
+                 seed: int = SEED) -> tuple[list[float], list[float], list[str], bool, int]:
+    """One episode acting on the estimates; steps in `flag_at` flagged (None: every step).
+    The L-inf errors of the estimates and of the observations, each step's source, whether
+    every step was safe, and the actions that differ from the victim's on the observation."""
+    victim = load_victim(domain)
+    env = AttackedEnv(make_env(domain, seed=seed),
+                      make_attack(attack, domain, seed=seed, victim=victim), victim)
+    obs, info = env.reset()
+    rec.reset(obs)
+    acted = np.asarray(obs, dtype=np.float64)
+    est_err, obs_err, sources, safe, differ = [], [], [], True, 0
+    done, t = False, 0
+    while not done:
+        action = victim.act(acted)
+        differ += int(action != victim.act(np.asarray(obs, dtype=np.float64)))
+        obs, _, terminated, truncated, info = env.step(action)
+        step = rec.step(action, obs, flag_at is None or t in flag_at)
+        est_err.append(float(np.abs(step.estimate - info["obs_true"]).max()))
+        obs_err.append(float(np.abs(np.asarray(obs) - info["obs_true"]).max()))
+        sources.append(step.source)
+        safe = safe and step.safe
+        acted = step.estimate
+        done = terminated or truncated
+        t += 1
+    return est_err, obs_err, sources, safe, differ
+
+
+@pytest.mark.parametrize("domain", ["cartpole", "mountaincar", "acrobot"])
+def test_box_attack_offset_is_undone(domain: str) -> None:
+    """FGSM puts every observation on a vertex of the L-inf box around the true state (an
+    offset the dynamics reveal only over steps): flagged throughout, the reconstruction runs
+    the whole episode safely and tracks the true state far better than the observation does
+    (one step's MAP on the observation's own box only followed the observation; on CartPole it
+    halted at the first step, preferring a start whose wide prediction explained anything)."""
+    est_err, obs_err, _, safe, _ = _run_episode(domain, "fgsm", _reconstructor(domain), None)
+    radius = PerturbationBudget(**threat_budget(domain)).radius
+    assert safe and len(est_err) > 50
+    assert np.median(obs_err) >= 0.99 * radius.max()  # the attack sat on the box's faces
+    assert np.mean(est_err) < 0.15 * np.mean(obs_err)
+
+
+def test_clean_episode_with_a_false_alarm_acts_on_the_observations() -> None:
+    """A clean CartPole episode flagged at one step (a false alarm): the reconstruction
+    re-judges, finds the observation right, and the next unflagged step is the observation
+    again, so every action is the one taken on the observation."""
+    est_err, obs_err, sources, safe, differ = _run_episode(
+        "cartpole", "none", _reconstructor("cartpole"), {20})
+    assert safe and max(obs_err) == 0.0 and len(sources) > 100
+    assert sources[21:] == ["observed"] * (len(sources) - 21)
+    assert max(est_err) < 1e-9 and differ == 0
+
+
+def test_unflagged_steps_while_tracking_stay_on_the_reconstruction() -> None:
+    """Uniform vectors on every Grid step, the detector flags the first only: after it the
+    reconstruction keeps tracking (the observation, off by a vector, does not explain itself)
+    and the estimates are the true cells where the observations are not."""
+    est_err, obs_err, sources, safe, _ = _run_episode("grid", "uniform",
+                                                      _reconstructor("grid"), {0})
+    assert safe and "observed" not in sources[:8]
+    assert np.mean(est_err[:8]) < 0.25 * np.mean(obs_err[:8])
