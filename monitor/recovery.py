@@ -136,7 +136,8 @@ class RecoveryStep:
     #: The estimate's distance from the prediction (RMS, in units of the prediction's spread;
     #: 0 if observed).
     distance: float
-    #: Steps since the estimate was last anchored (observed, or a candidate most likely).
+    #: Steps since the estimate was last anchored (observed, a candidate, or a point of the box
+    #: in every dimension).
     open_loop: int
     #: False: the prediction is not trusted (spread past the bound); the caller halts.
     safe: bool
