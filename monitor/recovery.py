@@ -39,6 +39,7 @@ from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.special import log_ndtr  # scipy comes with scikit-learn, a dependency
 
 from rlguard.monitor.errors import MonitorError
 from rlguard.monitor.partition import Partition
@@ -278,22 +279,13 @@ class Reconstructor:
         # dynamics reveal slowly).
         order = np.argsort(-flat_w, kind="stable")
         order = order[np.isfinite(flat_w[order])]
-        keys: dict[bytes, int] = {}
-        kept: list[int] = []
-        merged: list[float] = []
-        for j in order.tolist():
-            key = np.round(points[j], 12).tobytes()
-            if key in keys:
-                slot = keys[key]
-                merged[slot] = float(np.logaddexp(merged[slot], flat_w[j]))
-                continue
-            if len(kept) == BANK_SIZE:
-                continue
-            keys[key] = len(kept)
-            kept.append(j)
-            merged.append(float(flat_w[j]))
-        idx = np.asarray(kept)
-        logw = np.asarray(merged)
+        _, first, inverse = np.unique(np.round(points[order], 12), axis=0,
+                                      return_index=True, return_inverse=True)
+        merged = np.full(len(first), -np.inf)
+        np.logaddexp.at(merged, inverse.ravel(), flat_w[order])
+        rank = np.argsort(first, kind="stable")[:BANK_SIZE]  # by each state's best story
+        idx = order[first[rank]]
+        logw = merged[rank]
         best = int(np.argmax(logw))
         j = int(idx[best])
         i, k = int(parent[j]), int(kind[j])
@@ -404,7 +396,6 @@ class Reconstructor:
 
 
 
-_SQRT2 = math.sqrt(2.0)
 #: Degrees of freedom of the point hypotheses' likelihood: a forward model's residuals are
 #: heavy-tailed (contacts, walls, regions seldom fitted), so a candidate a few spreads away
 #: is still far likelier than the box when the box is wide.
@@ -418,29 +409,23 @@ def _log_student(z: NDArray[np.float64]) -> NDArray[np.float64]:
              - 0.5 * math.log(dof * math.pi))
     return const - 0.5 * (dof + 1) * np.log1p(z * z / dof)
 
-_LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 
 
 def _log_box_mass(lo: NDArray[np.float64], hi: NDArray[np.float64], pred: NDArray[np.float64],
                   scale: NDArray[np.float64]) -> NDArray[np.float64]:
     """Per start (rows) and dimension: log of the prediction's normal mass inside [lo, hi]
-    over the interval's length (the density of "uniform inside", raw units). Far outside,
-    the tail's Mills-ratio approximation keeps it finite."""
+    over the interval's length (the density of "uniform inside", raw units). Vectorised (the
+    re-judged step weighs every point of the vertex lattice: 3^n starts) and accurate far in
+    the tails: an interval above the prediction is mirrored below it, where log_ndtr is."""
     a = (lo[None, :] - pred) / scale
     b = (hi[None, :] - pred) / scale
+    above = a > 0
+    a, b = np.where(above, -b, a), np.where(above, -a, b)
+    upper, lower = log_ndtr(b), log_ndtr(a)
+    with np.errstate(divide="ignore"):
+        mass = upper + np.log1p(-np.exp(np.minimum(lower - upper, 0.0)))
+    # An interval of no width in raw units (a dimension without budget) is handled by the
+    # caller; keep the value finite here.
+    mass = np.where(np.isfinite(mass), mass, upper - 700.0)
     length = np.maximum(hi - lo, 1e-300)
-    out = np.empty_like(a)
-    for idx in np.ndindex(a.shape):
-        x, y = float(a[idx]), float(b[idx])
-        if x > 0:  # the whole interval above the prediction: upper tails, accurately
-            mass = 0.5 * (math.erfc(x / _SQRT2) - math.erfc(y / _SQRT2))
-        elif y < 0:
-            mass = 0.5 * (math.erfc(-y / _SQRT2) - math.erfc(-x / _SQRT2))
-        else:
-            mass = 0.5 * (math.erf(y / _SQRT2) - math.erf(x / _SQRT2))
-        if mass > 1e-300:
-            out[idx] = math.log(mass)
-        else:
-            edge = max(min(abs(x), abs(y)), 1.0)
-            out[idx] = -0.5 * edge * edge - _LOG_SQRT_2PI - math.log(edge)
-    return out - np.log(length)[None, :]
+    return mass - np.log(length)[None, :]
