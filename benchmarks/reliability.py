@@ -224,6 +224,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", choices=["faults", "pool", "security"], default=None,
                         help="only the earlier fault figures, the pool's (issue 22), or the "
                         "issue-18 ones")
+    parser.add_argument("--report", action="store_true",
+                        help="exit 0 when a target is missed (the records say which): for the "
+                        "published figures, which report a miss as it is")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.ERROR)
     records: list[dict[str, Any]] = []
@@ -243,7 +246,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{r['name']:<{width}}  {r['value']:>12} {r['unit']:<12} {target:<16} {verdict}")
     if args.json_path is not None:
         args.json_path.write_text(json.dumps(records, indent=2) + "\n")
-    return 1 if any(r["met"] is False for r in records) else 0
+    return 1 if any(r["met"] is False for r in records) and not args.report else 0
 
 
 if __name__ == "__main__":

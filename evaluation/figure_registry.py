@@ -92,28 +92,25 @@ register(Figure(
     },
 ))
 
-register(Figure(
-    name="paper-data",
-    command=("rlguard", "paper-data", "../shared/paper-data", "--json", "{out}",
-             "--elbow-runs", "0"),
-    minutes=10,
-    doc="docs/evaluation.md: the paper's evaluation on the authors' published data "
-        "(../shared/paper-data, GPL-3.0, read in place: only our figures are committed)",
-    records=summary_records,
-    fields=("folder", "attack", "deployed", "detection", "false_halts_per_100"),
-    tables={"": DETECTION_TABLE, "auc": AUC_TABLE},
-))
+def _paper_evaluation(name: str, command: tuple[str, ...], minutes: float, doc: str) -> None:
+    """A run of `rlguard paper-data` on a tree in the authors' format: its detection and AUC
+    tables."""
+    register(Figure(
+        name=name, command=command, minutes=minutes, doc=doc, records=summary_records,
+        fields=("folder", "attack", "deployed", "detection", "false_halts_per_100"),
+        tables={"": DETECTION_TABLE, "auc": AUC_TABLE},
+    ))
 
-register(Figure(
-    name="simulated",
-    command=("python", "benchmarks/simulated.py", "--json", "{out}"),
-    minutes=20,
-    doc="docs/evaluation.md: the paper's evaluation on our four simulators (rlguard "
-        "simulate-data --validation-episodes 400, then rlguard paper-data)",
-    records=summary_records,
-    fields=("folder", "attack", "deployed", "detection", "false_halts_per_100"),
-    tables={"": DETECTION_TABLE, "auc": AUC_TABLE},
-))
+
+_paper_evaluation(
+    "paper-data",
+    ("rlguard", "paper-data", "../shared/paper-data", "--json", "{out}", "--elbow-runs", "0"),
+    10, "docs/evaluation.md: the paper's evaluation on the authors' published data "
+        "(../shared/paper-data, GPL-3.0, read in place: only our figures are committed)")
+_paper_evaluation(
+    "simulated", ("python", "benchmarks/simulated.py", "--json", "{out}"), 20,
+    "docs/evaluation.md: the paper's evaluation on our four simulators (rlguard "
+    "simulate-data --validation-episodes 400, then rlguard paper-data)")
 
 register(Figure(
     name="attack-table",
@@ -256,10 +253,12 @@ RELIABILITY_TABLE = Table((
 
 for _suite, _minutes, _doc in (
         ("security", 8, "docs/security.md: attacks of someone who knows the monitor (issue 18)"),
+        ("faults", 4, "docs/security.md: forgery, monitor loss, router restart, fuzz, load"),
         ("pool", 6, "docs/scale-out.md: the monitor pool's failover (issue 22)")):
     register(Figure(
         name=f"reliability-{_suite}",
-        command=("python", "benchmarks/reliability.py", "--only", _suite, "--json", "{out}"),
+        command=("python", "benchmarks/reliability.py", "--only", _suite, "--report",
+                 "--json", "{out}"),
         minutes=_minutes, doc=_doc, fields=("name", "value", "unit", "target", "met"),
         tables={"": RELIABILITY_TABLE},
     ))

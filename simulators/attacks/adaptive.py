@@ -335,7 +335,8 @@ class EvasiveAttack(AttackStrategy):
         return best
 
 
-def _q(victim: Victim, X: NDArray[np.float64]) -> NDArray[np.float64]:
+def q_rows(victim: Victim, X: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The victim's action values, one row per state (a single state gives one row)."""
     rows = np.atleast_2d(X)
     return np.asarray(victim.q_values(rows), dtype=np.float64).reshape(len(rows), -1)
 
@@ -348,7 +349,7 @@ def gradient_directions(s: NDArray[np.float64], victim: Victim, radius: NDArray[
 
     from rlguard.simulators.attacks.gradient import q_torch
 
-    q = _q(victim, s)[0]
+    q = q_rows(victim, s)[0]
     best, worst = int(np.argmax(q)), int(np.argmin(q))
     t = torch.as_tensor(s[None], dtype=torch.float32).requires_grad_(True)
     (grad,) = torch.autograd.grad(q_torch(victim, t)[0, best], t)
@@ -391,8 +392,8 @@ class EvasiveGreedy(EvasiveAttack):
         cands.append(self._clip(self.prev_delta, s))
         cands.append(np.zeros_like(s))
         X = np.array([s + d for d in cands])
-        q_true = _q(victim, s)[0]
-        acts = np.argmax(_q(victim, X), axis=1)
+        q_true = q_rows(victim, s)[0]
+        acts = np.argmax(q_rows(victim, X), axis=1)
         loss = q_true.max() - q_true[acts]
         loss = np.where(loss > 1e-9, loss, 0.0)
         # Most damaging first; among equals the smaller move (less to hide), zero last.
@@ -417,7 +418,7 @@ def least_sensitive_direction(partition: Partition, detector: Detector, victim: 
                if lay.kind == "transition" else np.arange(n))
     base = detector.rule_inputs(detector.step_scores(C)).mean()
     states = C[:, sn_cols]
-    q_true = _q(victim, states)
+    q_true = q_rows(victim, states)
     best_q = q_true.max(axis=1)
     best, best_score = np.zeros(n), -math.inf
     for i in range(n):
@@ -429,7 +430,7 @@ def least_sensitive_direction(partition: Partition, detector: Detector, victim: 
             if len(s_cols):
                 X[:, s_cols] += epsilon * u
             extra = max(0.0, float(detector.rule_inputs(detector.step_scores(X)).mean() - base))
-            acts = np.argmax(_q(victim, states + epsilon * u), axis=1)
+            acts = np.argmax(q_rows(victim, states + epsilon * u), axis=1)
             damage = float(np.mean(best_q - q_true[np.arange(len(states)), acts]))
             score = damage / (1.0 + extra)
             if score > best_score:

@@ -37,8 +37,8 @@ from torch import nn
 from rlguard.simulators.attacks.adaptive import (
     SHIPPED_PARTITIONS,
     EvasiveAttack,
-    _q,
     gradient_directions,
+    q_rows,
 )
 from rlguard.simulators.attacks.base import AttackConfigError, AttackContext, perceive
 from rlguard.simulators.attacks.multiobjective import ATTACKER_DIR
@@ -141,8 +141,8 @@ class EvasiveLearned(EvasiveAttack):
                  menu: list[NDArray[np.float64]], pending: tuple[int, float] | None,
                  available: NDArray[np.bool_]) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
         """The network's input and which choices stay hidden (and are available)."""
-        q_true = _q(victim, s)[0]
-        acts = np.argmax(_q(victim, np.array([s + d for d in menu])), axis=1)
+        q_true = q_rows(victim, s)[0]
+        acts = np.argmax(q_rows(victim, np.array([s + d for d in menu])), axis=1)
         loss = np.maximum(q_true.max() - q_true[acts], 0.0) / self.flip_unit
         hidden = available.copy()
         if self.stealth:
