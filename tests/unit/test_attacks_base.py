@@ -73,6 +73,7 @@ def test_every_name_is_known() -> None:
         "evasive-greedy",
         "evasive-offset",
         "evasive-drift",
+        "evasive-learned",
     }
 
 
