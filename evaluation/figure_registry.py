@@ -101,28 +101,26 @@ register(Figure(
     tables={"": transfer_table(("strategic", "qvalue"))},
 ))
 
-register(Figure(
-    name="paper-data",
-    command=("rlguard", "paper-data", "../shared/paper-data", "--json", "{out}",
-             "--elbow-runs", "0"),
-    minutes=10,
-    doc="docs/evaluation.md: the paper's evaluation on the authors' published data "
-        "(../shared/paper-data, GPL-3.0, read in place: only our figures are committed)",
-    records=summary_records,
-    fields=("folder", "attack", "deployed", "detection", "false_halts_per_100"),
-    tables={"": DETECTION_TABLE, "auc": AUC_TABLE},
-))
 
-register(Figure(
-    name="simulated",
-    command=("python", "benchmarks/simulated.py", "--json", "{out}"),
-    minutes=20,
-    doc="docs/evaluation.md: the paper's evaluation on our four simulators (rlguard "
-        "simulate-data --validation-episodes 400, then rlguard paper-data)",
-    records=summary_records,
-    fields=("folder", "attack", "deployed", "detection", "false_halts_per_100"),
-    tables={"": DETECTION_TABLE, "auc": AUC_TABLE},
-))
+def _paper_evaluation(name: str, command: tuple[str, ...], minutes: float, doc: str) -> None:
+    """A run of `rlguard paper-data` on a tree in the authors' format: its detection and AUC
+    tables."""
+    register(Figure(
+        name=name, command=command, minutes=minutes, doc=doc, records=summary_records,
+        fields=("folder", "attack", "deployed", "detection", "false_halts_per_100"),
+        tables={"": DETECTION_TABLE, "auc": AUC_TABLE},
+    ))
+
+
+_paper_evaluation(
+    "paper-data",
+    ("rlguard", "paper-data", "../shared/paper-data", "--json", "{out}", "--elbow-runs", "0"),
+    10, "docs/evaluation.md: the paper's evaluation on the authors' published data "
+        "(../shared/paper-data, GPL-3.0, read in place: only our figures are committed)")
+_paper_evaluation(
+    "simulated", ("python", "benchmarks/simulated.py", "--json", "{out}"), 20,
+    "docs/evaluation.md: the paper's evaluation on our four simulators (rlguard "
+    "simulate-data --validation-episodes 400, then rlguard paper-data)")
 
 register(Figure(
     name="attack-table",
@@ -140,6 +138,36 @@ register(Figure(
         Column("steps/episode (grid: to goal, goal reached)", steps_cell),
     ))},
 ))
+
+def _recovered_cell(r: Mapping[str, Any]) -> str:
+    return f"{r['recovered_return']:.1f}" + ("" if r["meets_bar"] else " **(< 90%)**")
+
+
+register(Figure(
+    name="recovery",
+    # Seed 93000 was never used for a choice (the mechanism was chosen on the table's 20000).
+    command=("rlguard", "attack-table", "--recover", "--json", "{out}", "--episodes", "50",
+             "--seed", "93000", "--plot", "docs/img/recovery.png"),
+    minutes=8,
+    doc="docs/recovery.md: per domain and paper attack, clean / unguarded / halted / recovered "
+        "return on paired episodes (on_alarm=recover against today's halt)",
+    fields=("domain", "attack", "episodes", "clean_return", "unguarded_return", "halted_return",
+            "recovered_return", "meets_bar", "clean_identical"),
+    tables={"": Table((
+        Column("domain", "{domain}"), Column("attack", "{attack}"),
+        Column("clean", "{clean_return:.1f}", right=True),
+        Column("unguarded", "{unguarded_return:.1f}", right=True),
+        Column("halted", "{halted_return:.1f}", right=True),
+        Column("recovered", _recovered_cell, right=True),
+        Column(">= 90% of clean", lambda r: "yes" if r["meets_bar"] else "**no**"),
+        Column("halts/ep (halt -> recover)",
+               "{halts_per_episode:.2f} -> {recover_halts_per_episode:.2f}"),
+        Column("reconstructed / steps", "{reconstructed_steps:.1f} / {steps:.1f}", right=True),
+        Column("wrong actions", "{wrong_action_fraction:.3f}", right=True),
+        Column("clean identical", lambda r: "yes" if r["clean_identical"] else "**no**"),
+    ))},
+))
+
 
 for _domain, _minutes in (("grid", 3), ("cartpole", 20), ("mountaincar", 15), ("acrobot", 20)):
     register(Figure(
@@ -265,10 +293,12 @@ RELIABILITY_TABLE = Table((
 
 for _suite, _minutes, _doc in (
         ("security", 8, "docs/security.md: attacks of someone who knows the monitor (issue 18)"),
+        ("faults", 4, "docs/security.md: forgery, monitor loss, router restart, fuzz, load"),
         ("pool", 6, "docs/scale-out.md: the monitor pool's failover (issue 22)")):
     register(Figure(
         name=f"reliability-{_suite}",
-        command=("python", "benchmarks/reliability.py", "--only", _suite, "--json", "{out}"),
+        command=("python", "benchmarks/reliability.py", "--only", _suite, "--report",
+                 "--json", "{out}"),
         minutes=_minutes, doc=_doc, fields=("name", "value", "unit", "target", "met"),
         tables={"": RELIABILITY_TABLE},
     ))

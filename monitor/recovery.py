@@ -1,30 +1,34 @@
 """Reconstruct attacked observations so the agent can keep going (docs/recovery.md).
 
 While the monitor flags the stream, the agent acts on a secure state estimate instead of the
-observation: the partition's forward-model ensemble predicts the next state from the last
-estimate and the action taken, and the prediction is fused with the observation under the
+observation: the partition's forward-model ensemble predicts the next state from each kept
+hypothesis and the action taken, and the prediction is fused with the observation under the
 perturbation budget (the threat model: the true state is the observation less one of a finite
 set of perturbation vectors, or anywhere in an L-inf box of a given radius around it):
 
-1. hypotheses: the true state is the observation itself, or the observation less one vector
-   of the set (each a point), or anywhere in the box (uniform);
-2. each is weighed by its likelihood under the prediction, a normal of the model's clean
-   residual spread widened by the members' disagreement and by the last estimate's own
-   uncertainty: a point hypothesis by a heavy-tailed (Student t) density there, the box by the
-   normal's mass
-   inside it over its volume (so a precise model that lands on a candidate undoes the attack
-   exactly, and one that lands on none keeps to the box);
-3. the estimate is the posterior mean: the candidates, and for the box the prediction
-   projected onto it (the nearest point of the set the true state must lie in). Its spread is
-   carried to the next prediction, so an open-loop chain knows it is uncertain.
+1. what the observation is: as it came, less one vector of the set (each a point), or within
+   the box, each dimension on one of its two faces (an L-inf attacker's optimum of a locally
+   linear objective is a vertex), left as observed, or anywhere inside (the prediction clipped
+   to the box), the likeliest per dimension;
+2. each is weighed by its prior and its likelihood under the prediction, a Student t of the
+   model's clean residual spread widened by the members' disagreement and by the start's own
+   uncertainty, in raw units (a wide prediction is not preferred for being wide);
+3. a bank of the BANK_SIZE likeliest stories is kept from step to step, their weights
+   accumulating, so an offset the dynamics reveal only over several steps wins when they have;
+   the agent acts on the likeliest.
 
 The first flagged step after an unflagged one also re-judges the state before it (it was
-acted on as observed, and an attack that shifts two states alike may have gone unflagged): each
-of its candidates is propagated and the most consistent pair wins.
+acted on as observed, and an attack that shifts two states alike may have gone unflagged): as
+it came, less each vector, or offset to each point of the box's vertex lattice. After a flag the
+reconstruction keeps tracking on unflagged steps until the observation as it came is the
+likeliest story again (a detector's verdicts come and go under a persistent attack); on a
+clean episode that is the first unflagged step after a false alarm.
 
-Where the ensemble's members disagree past `max_spread` (the estimate has left what the model
-saw fitted, so its prediction is a guess), the step is not safe: the caller halts as it would
-without recovery. Pure numpy, deterministic: the same stream gives the same estimates.
+Where the ensemble's members disagree past `max_spread` budget radii (the estimate has left
+what the model saw fitted, so its prediction cannot tell the state from the observation), a
+flagged step is not safe: the caller halts as it would without recovery; an untrusted
+prediction is no evidence while a trusted one exists. Pure numpy, deterministic: the same
+stream gives the same estimates.
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.special import log_ndtr  # scipy comes with scikit-learn, a dependency
 
 from rlguard.monitor.errors import MonitorError
 from rlguard.monitor.partition import Partition
@@ -48,15 +53,21 @@ __all__ = [
     "RecoveryStep",
 ]
 
-#: The members' disagreement (standard deviation, in clean residual units, largest dimension)
-#: past which the prediction is not trusted and the agent halts.
-DEFAULT_MAX_SPREAD = 25.0
+#: The members' disagreement (standard deviation in units of the budget's radius, largest
+#: dimension) past which the prediction is not trusted and the agent halts: more than the
+#: attacker may move a state by, and the prediction cannot undo the move.
+DEFAULT_MAX_SPREAD = 1.0
 
 Source = Literal["observed", "candidate", "projected"]
 #: Prior probability that an unflagged previous observation was perturbed after all (shared by
 #: its candidates) when the first flagged step judges it again.
 REJUDGE_PRIOR = 0.1
-
+#: Prior of each face of the box per dimension (the rest: inside it), see `_box`.
+FACE_PRIOR = 0.25
+#: Prior of a dimension left as observed inside the box (the rest of the box: anywhere).
+ZERO_PRIOR = 0.25
+#: Hypotheses the reconstruction keeps from step to step while it tracks an attack.
+BANK_SIZE = 16
 
 
 class RecoveryError(MonitorError):
@@ -121,12 +132,13 @@ class RecoveryStep:
 
     estimate: NDArray[np.float64]
     source: Source
-    #: The members' disagreement at the prediction (std, residual units, largest dimension).
+    #: The members' disagreement at the prediction (std in budget radii, largest dimension).
     spread: float
     #: The estimate's distance from the prediction (RMS, in units of the prediction's spread;
     #: 0 if observed).
     distance: float
-    #: Steps since the estimate was last anchored (observed, or a candidate most likely).
+    #: Steps since the estimate was last anchored (observed, a candidate, or a point of the box
+    #: in every dimension).
     open_loop: int
     #: False: the prediction is not trusted (spread past the bound); the caller halts.
     safe: bool
@@ -154,8 +166,20 @@ class Reconstructor:
         self._observed_prev: NDArray[np.float64] | None = None
         #: The estimate's own uncertainty per dimension (raw units squared).
         self._variance = np.zeros(model.state_dim)
-        self._was_observed = True
+        self._tracking = False
         self._open_loop = 0
+        self._clear_bank()
+        r = budget.radius
+        extent = (np.abs(budget.vectors).max(axis=0) if len(budget.vectors)
+                  else np.zeros_like(r))
+        #: What a member disagreement is measured against, per dimension: the radius the
+        #: attacker may move it by (else the set's extent, else the model's own residual).
+        self._reference = np.where(r > 0, r, np.where(extent > 0, extent, self._unit))
+        #: The box's vertices and face centres (each dimension -r, 0 or +r; the origin, the
+        #: observation as it came, is left out): where an L-inf attacker puts its offsets.
+        axes = [np.unique([-x, 0.0, x]) for x in r.tolist()]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, r.size)
+        self._lattice = grid[np.abs(grid).sum(axis=1) > 0]
 
     @classmethod
     def from_partition(cls, partition: Partition, budget: PerturbationBudget, *,
@@ -183,67 +207,163 @@ class Reconstructor:
         self._estimate = obs
         self._observed_prev = obs
         self._variance = np.zeros_like(obs)
-        self._was_observed = True
+        self._tracking = False
         self._open_loop = 0
+        self._clear_bank()
+
+    def _clear_bank(self) -> None:
+        """No hypotheses kept (the agent follows the observations)."""
+        n = self.model.state_dim
+        self._bank = np.zeros((0, n))
+        self._bank_var = np.zeros((0, n))
+        self._bank_logw = np.zeros(0)
+        self._bank_open = np.zeros(0, dtype=np.int64)
 
     def step(self, action: ArrayLike, observation: ArrayLike, flagged: bool) -> RecoveryStep:
         """The estimate of the state after `action`, observed as `observation`: the
-        observation itself unless `flagged` (the monitor's verdict on this transition)."""
+        observation itself unless `flagged` (the monitor's verdict on this transition) or
+        the reconstruction is still tracking an attack it found (see the module doc)."""
         if self._estimate is None or self._observed_prev is None:
             raise RecoveryError("reset() must come before the first step")
         obs = self._state(observation)
         a = self._action(action)
-        if not flagged:
-            self._estimate, self._observed_prev = obs, obs
-            self._variance = np.zeros_like(obs)
-            self._was_observed, self._open_loop = True, 0
-            return RecoveryStep(obs.copy(), "observed", 0.0, 0.0, 0, True)
-        # The previous state is judged again if it was taken as observed (see the module doc).
-        if self._was_observed:
-            starts = self.budget.candidates(self._observed_prev)
+        if not flagged and not self._tracking:
+            return self._follow(obs)
+        if not self._tracking:
+            # The previous state is judged again (it was taken as observed): exactly as it
+            # came, less a vector of the set, or offset to the box's vertex lattice.
+            cands_prev = self.budget.candidates(self._observed_prev)
+            lattice = self.budget._bounded(self._observed_prev[None, :] - self._lattice)
+            starts = np.vstack([cands_prev, lattice])
             start_var = np.zeros_like(starts)
+            m, v = len(cands_prev) - 1, len(lattice)
+            log_start = np.array([math.log(1.0 - REJUDGE_PRIOR)]
+                                 + [math.log(REJUDGE_PRIOR / 2 / max(m, 1))] * m
+                                 + [math.log(REJUDGE_PRIOR / 2 / max(v, 1))] * v)
+            start_open = np.zeros(len(starts), dtype=np.int64)
         else:
-            starts, start_var = self._estimate[None, :], self._variance[None, :]
+            starts, start_var = self._bank, self._bank_var
+            log_start, start_open = self._bank_logw, self._bank_open
         pred, spread = self._predict(starts, a)
+        # The members' disagreement against what the attacker may hide (the budget): past
+        # max_spread the prediction cannot tell the state from the observation.
+        spread_b = (np.sqrt(spread) * self._unit / self._reference).max(axis=1)  # (s,)
+        safe = spread_b <= self.max_spread
         # The prediction's spread in raw units: the model's clean residual widened by the
         # members' disagreement, plus what the start itself was uncertain by.
         scale = np.sqrt(self._unit * self._unit * (1.0 + spread) + start_var)  # (s, n)
         cands = self.budget.candidates(obs)  # (c, n)
+        # Densities in raw units (the Jacobian of each start's own scale counted), so a start
+        # whose prediction is wide is not preferred for being wide.
         z = (cands[None, :, :] - pred[:, None, :]) / scale[:, None, :]  # (s, c, n)
-        log_c = _log_student(z).sum(axis=2)
-        lo = (obs - self.budget.radius - pred) / scale  # (s, n): the box in the same units
-        hi = (obs + self.budget.radius - pred) / scale
-        log_box = _log_uniform_box(lo, hi)  # (s,)
+        log_c = (_log_student(z) - np.log(scale)[:, None, :]).sum(axis=2)  # (s, c)
+        box_mean, box_var, log_box, on_faces = self._box(pred, scale, obs)
         log_w = np.concatenate([log_c, log_box[:, None]], axis=1)  # (s, c + 1)
-        if len(starts) > 1:  # unflagged, the previous observation is likelier as it came
-            log_w[0] += math.log(1.0 - REJUDGE_PRIOR)
-            log_w[1:] += math.log(REJUDGE_PRIOR / (len(starts) - 1))
-        w = np.exp(log_w - log_w.max())
-        w /= w.sum()
-        box_mean = self.budget.project(pred, obs)  # (s, n): the prediction, within budget
-        box_var = np.minimum(scale * scale, (2.0 * self.budget.radius) ** 2 / 12.0)
-        points = np.concatenate([np.broadcast_to(cands, (len(starts), *cands.shape)),
-                                 box_mean[:, None, :]], axis=1)  # (s, c + 1, n)
-        flat_w, flat_p = w.reshape(-1), points.reshape(-1, obs.size)
-        best = int(np.argmax(flat_w))
-        estimate = flat_p[best].copy()
-        own_var = np.concatenate([np.zeros((len(starts), len(cands), obs.size)),
-                                  box_var[:, None, :]], axis=1).reshape(-1, obs.size)
-        self._variance = flat_w @ (own_var + (flat_p - estimate) ** 2)
-        i, k = np.unravel_index(best, w.shape)
-        if k < len(cands):
-            source: Source = "candidate"
-            self._open_loop = 0
-        else:
-            source = "projected"
-            self._open_loop += 1
+        log_w += log_start[:, None] + self._measurement_prior(len(cands), flagged)[None, :]
+        if safe.any():  # an untrusted prediction is no evidence while a trusted one exists
+            log_w[~safe] = -np.inf
+        s, c1 = log_w.shape
+        n = obs.size
+        points = np.concatenate([np.broadcast_to(cands, (s, *cands.shape)),
+                                 box_mean[:, None, :]], axis=1).reshape(-1, n)
+        own_var = np.concatenate([np.zeros((s, len(cands), n)), box_var[:, None, :]],
+                                 axis=1).reshape(-1, n)
+        kind = np.broadcast_to(np.arange(c1), (s, c1)).reshape(-1)  # c: the box
+        parent = np.repeat(np.arange(s), c1)
+        anchored = np.concatenate([np.ones((s, len(cands)), dtype=bool), on_faces[:, None]],
+                                  axis=1).reshape(-1)
+        flat_w = log_w.reshape(-1)
+        # The bank: every child story of every kept one, the same state's merged (a candidate
+        # is one point whichever start led there), the likeliest BANK_SIZE kept. One step's
+        # MAP would forget an explanation the next steps' evidence favours (an offset the
+        # dynamics reveal slowly).
+        order = np.argsort(-flat_w, kind="stable")
+        order = order[np.isfinite(flat_w[order])]
+        _, first, inverse = np.unique(np.round(points[order], 12), axis=0,
+                                      return_index=True, return_inverse=True)
+        merged = np.full(len(first), -np.inf)
+        np.logaddexp.at(merged, inverse.ravel(), flat_w[order])
+        rank = np.argsort(first, kind="stable")[:BANK_SIZE]  # by each state's best story
+        idx = order[first[rank]]
+        logw = merged[rank]
+        best = int(np.argmax(logw))
+        j = int(idx[best])
+        i, k = int(parent[j]), int(kind[j])
+        estimate = points[j].copy()
+        spread_i = float(spread_b[i])
+        if not flagged and (k == 0 or not safe[i]):
+            # The observation explains itself (or the model cannot say otherwise): back to it.
+            return self._follow(obs)
+        opens = np.where(anchored[idx], 0, start_open[parent[idx]] + 1)
+        self._bank, self._bank_var = points[idx].copy(), own_var[idx].copy()
+        self._bank_logw, self._bank_open = logw - logw.max(), opens
+        source: Source = "candidate" if k < len(cands) else "projected"
+        self._open_loop = int(opens[best])
         distance = float(np.sqrt((((estimate - pred[i]) / scale[i]) ** 2).mean()))
-        spread_i = float(np.sqrt(spread[i].max()))
         self._estimate = estimate
+        self._variance = own_var[j].copy()
         self._observed_prev = obs
-        self._was_observed = False
+        self._tracking = True
         return RecoveryStep(estimate.copy(), source, spread_i, distance, self._open_loop,
-                            spread_i <= self.max_spread)
+                            bool(safe[i]))
+
+    def _measurement_prior(self, c: int, flagged: bool) -> NDArray[np.float64]:
+        """Log-priors of what this observation is: as it came, less each of the set's c - 1
+        vectors (sharing one part), within the box (one part). Unflagged (the monitor content
+        while the reconstruction tracks) the observation as it came is likelier still."""
+        m = c - 1
+        parts = np.array([1.0] + [1.0 / max(m, 1)] * m + [1.0]) / 3.0
+        if not flagged:
+            parts = np.concatenate([[1.0 - REJUDGE_PRIOR], REJUDGE_PRIOR * parts[1:]
+                                    / parts[1:].sum()])
+        return np.log(parts)
+
+    def _follow(self, obs: NDArray[np.float64]) -> RecoveryStep:
+        """Act on the observation as it came."""
+        self._estimate, self._observed_prev = obs, obs
+        self._variance = np.zeros_like(obs)
+        self._tracking, self._open_loop = False, 0
+        self._clear_bank()
+        return RecoveryStep(obs.copy(), "observed", 0.0, 0.0, 0, True)
+
+    def _box(self, pred: NDArray[np.float64], scale: NDArray[np.float64],
+             obs: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64],
+                                                NDArray[np.float64], NDArray[np.bool_]]:
+        """The continuous budget's hypothesis per start: the true state lies within the
+        box of radius r around the observation, each dimension on one of its two faces (an
+        L-inf attacker's optimum of a locally linear objective is a vertex: FGSM, most PGD
+        iterates), left as observed (a dimension the attacker did not move), or anywhere
+        inside. Per dimension the likeliest: a point the prediction lands near is taken
+        exactly (no open-loop drift), else the prediction clipped to the box. Returns the
+        estimate (s, n), its variance (s, n), the hypothesis' log-likelihood (s,) in raw units,
+        and whether every dimension was taken on a point (anchored, s)."""
+        r = self.budget.radius
+        points = np.stack([self.budget._bounded(obs - r), self.budget._bounded(obs + r),
+                           obs])  # (3, n)
+        zp = (points[None, :, :] - pred[:, None, :]) / scale[:, None, :]  # (s, 3, n)
+        priors = np.log([FACE_PRIOR, FACE_PRIOR, ZERO_PRIOR])
+        log_pt = _log_student(zp) - np.log(scale)[:, None, :] + priors[None, :, None]
+        inside = self.budget.project(pred, obs)  # (s, n)
+        log_in = (_log_box_mass(obs - r, obs + r, pred, scale)
+                  + math.log(1.0 - 2 * FACE_PRIOR - ZERO_PRIOR))
+        flat = r <= 0  # no budget in that dimension: the observation's point alone
+        if flat.any():
+            log_pt[:, 2, flat] -= math.log(ZERO_PRIOR)
+            log_pt[:, :2, flat] = -np.inf
+            log_in[:, flat] = -np.inf
+        comp = np.concatenate([log_pt, log_in[:, None, :]], axis=1)  # (s, 4, n)
+        top = comp.max(axis=1)
+        log_box = (top + np.log(np.exp(comp - top[:, None, :]).sum(axis=1))).sum(axis=1)
+        choice = comp.argmax(axis=1)  # (s, n)
+        means = np.concatenate([np.broadcast_to(points, (len(pred), 3, obs.size)),
+                                inside[:, None, :]], axis=1)  # (s, 4, n)
+        est = np.take_along_axis(means, choice[:, None, :], axis=1)[:, 0, :]
+        post = np.exp(comp - top[:, None, :])
+        post /= post.sum(axis=1, keepdims=True)
+        comp_var = np.zeros_like(means)
+        comp_var[:, 3, :] = np.minimum(scale * scale, (2.0 * r) ** 2 / 12.0)
+        var = (post * (comp_var + (means - est[:, None, :]) ** 2)).sum(axis=1)
+        return est, var, log_box, (choice < 3).all(axis=1)
 
     def _predict(self, states: NDArray[np.float64], a: NDArray[np.float64]
                  ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -276,38 +396,36 @@ class Reconstructor:
 
 
 
-_SQRT2 = math.sqrt(2.0)
 #: Degrees of freedom of the point hypotheses' likelihood: a forward model's residuals are
 #: heavy-tailed (contacts, walls, regions seldom fitted), so a candidate a few spreads away
 #: is still far likelier than the box when the box is wide.
-STUDENT_DOF = 2.0
-_STUDENT_CONST = (math.lgamma((STUDENT_DOF + 1) / 2) - math.lgamma(STUDENT_DOF / 2)
-                  - 0.5 * math.log(STUDENT_DOF * math.pi))
+STUDENT_DOF = 16.0
 
 
 def _log_student(z: NDArray[np.float64]) -> NDArray[np.float64]:
     """Log-density of Student's t (`STUDENT_DOF`) at each standardised value."""
-    return _STUDENT_CONST - 0.5 * (STUDENT_DOF + 1) * np.log1p(z * z / STUDENT_DOF)
-_LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
+    dof = STUDENT_DOF
+    const = (math.lgamma((dof + 1) / 2) - math.lgamma(dof / 2)
+             - 0.5 * math.log(dof * math.pi))
+    return const - 0.5 * (dof + 1) * np.log1p(z * z / dof)
 
 
-def _log_uniform_box(lo: NDArray[np.float64], hi: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Log-likelihood, per start (rows), that the true state lies uniformly in the box whose
-    dimensions span [lo, hi] in units of the prediction's spread: per dimension the mass of
-    the prediction's normal inside it over the box's length; a box of no width (no budget in
-    that dimension) is the normal's density at its point."""
-    out = np.zeros(lo.shape[0])
-    for row in range(lo.shape[0]):
-        total = 0.0
-        for a, b in zip(lo[row].tolist(), hi[row].tolist(), strict=True):
-            if b - a <= 1e-12:
-                total += -0.5 * a * a - _LOG_SQRT_2PI
-                continue
-            mass = 0.5 * (math.erf(b / _SQRT2) - math.erf(a / _SQRT2))
-            if mass <= 1e-300:  # the prediction is far outside: the nearest edge's density
-                edge = a if a > 0 else b
-                total += -0.5 * edge * edge - _LOG_SQRT_2PI - math.log(b - a)
-            else:
-                total += math.log(mass) - math.log(b - a)
-        out[row] = total
-    return out
+
+def _log_box_mass(lo: NDArray[np.float64], hi: NDArray[np.float64], pred: NDArray[np.float64],
+                  scale: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Per start (rows) and dimension: log of the prediction's normal mass inside [lo, hi]
+    over the interval's length (the density of "uniform inside", raw units). Vectorised (the
+    re-judged step weighs every point of the vertex lattice: 3^n starts) and accurate far in
+    the tails: an interval above the prediction is mirrored below it, where log_ndtr is."""
+    a = (lo[None, :] - pred) / scale
+    b = (hi[None, :] - pred) / scale
+    above = a > 0
+    a, b = np.where(above, -b, a), np.where(above, -a, b)
+    upper, lower = log_ndtr(b), log_ndtr(a)
+    with np.errstate(divide="ignore"):
+        mass = upper + np.log1p(-np.exp(np.minimum(lower - upper, 0.0)))
+    # An interval of no width in raw units (a dimension without budget) is handled by the
+    # caller; keep the value finite here.
+    mass = np.where(np.isfinite(mass), mass, upper - 700.0)
+    length = np.maximum(hi - lo, 1e-300)
+    return mass - np.log(length)[None, :]
