@@ -274,17 +274,21 @@ def _concrete(run_id: str) -> str:
     return "bench" if run_id == "*" else run_id
 
 
-def stream_payloads(partition: Partition, run_id: str, n: int) -> list[bytes]:
+def stream_payloads(partition: Partition, run_id: str, n: int,
+                    session: str | None = None) -> list[bytes]:
+    """`n` transitions of one stream. A monitor scores a (session, step) once and refuses it
+    again: each turn of a benchmark sends its own session."""
     X = clean_rows(partition, n, seed=4)
     sd = partition.layout.state_dim
     return [encode(Transition(run_id=run_id, episode=0, step=i, global_step=i,
                               s=x[:sd].tolist(), a=round(x[sd]),
                               s_next=x[sd + 1 : 2 * sd + 1].tolist(), r=-1.0,
-                              terminated=False, truncated=False))
+                              terminated=False, truncated=False, session=session))
             for i, x in enumerate(X)]
 
 
-def block_payloads(partition: Partition, run_id: str, n: int, lanes: int) -> list[bytes]:
+def block_payloads(partition: Partition, run_id: str, n: int, lanes: int,
+                   session: str | None = None) -> list[bytes]:
     """Blocks of `lanes` rows, one per lane: a vectorised env's steps, `n` rows in all."""
     X = clean_rows(partition, n, seed=5)
     sd = partition.layout.state_dim
@@ -296,7 +300,7 @@ def block_payloads(partition: Partition, run_id: str, n: int, lanes: int) -> lis
             run_id, lane=np.arange(lanes), episode=np.zeros(lanes), step=np.full(lanes, step),
             global_step=np.full(lanes, step), s=x[:, :sd], a=x[:, sd],
             s_next=x[:, sd + 1 : 2 * sd + 1], r=x[:, 2 * sd + 1],
-            terminated=np.zeros(lanes), truncated=np.zeros(lanes))))
+            terminated=np.zeros(lanes), truncated=np.zeros(lanes), session=session)))
     return out
 
 
@@ -315,9 +319,10 @@ def drain(bus: Bus, expected: int, timeout_s: float, channel: str, rows: int = 1
     return got
 
 
-def throughput_and_rtt(bus: Bus, key: str, payloads: list[bytes], pings: int, channel: str
-                       ) -> tuple[float, np.ndarray, int]:
-    """(replies/s over a burst, round trips in us one at a time, lost)."""
+def throughput_and_rtt(bus: Bus, key: str, payloads: list[bytes], pings: list[bytes],
+                       channel: str) -> tuple[float, np.ndarray, int]:
+    """(replies/s over a burst, round trips in us one at a time, lost); `pings` are the
+    stream's next steps."""
     t0 = time.perf_counter()
     for payload in payloads:
         bus.publish_raw(key, payload)
@@ -325,7 +330,7 @@ def throughput_and_rtt(bus: Bus, key: str, payloads: list[bytes], pings: int, ch
     rate = got / (time.perf_counter() - t0)
     lost = len(payloads) - got
     rtts = []
-    for payload in payloads[:pings]:
+    for payload in pings:
         t1 = time.perf_counter()
         bus.publish_raw(key, payload)
         if drain(bus, 1, timeout_s=10, channel=channel) != 1:
@@ -348,10 +353,11 @@ def bench_batched(records: list[Record], endpoint: str, bus: Bus, n: int, lanes:
     if bus.await_nodes(run_id, ["monitor"], timeout_s=60):
         raise RuntimeError("batched: the monitor did not come up")
     bus.await_subscribers(keys.perceived_stream, timeout_s=20)
-    payloads = block_payloads(partition, run_id, n, lanes)
+    turns = [block_payloads(partition, run_id, n, lanes, session=f"turn-{k}")
+             for k in range(repeats)]
     rate, lost = 0.0, 0
     try:
-        for _ in range(repeats):  # the best turn, as for its raw echo baseline
+        for payloads in turns:  # the best turn, as for its raw echo baseline
             t0 = time.perf_counter()
             for payload in payloads:
                 bus.publish_raw(keys.perceived_stream, payload)
@@ -382,7 +388,7 @@ def bench_scaleout(records: list[Record], endpoint: str, bus: Bus, n: int, lanes
             run_ids = [f"fleet{procs}-{i}" for i in range(runs)]
             nodes = [Served(_monitor, (endpoint, second)[i % 2], "*", path, "share")
                      for i in range(procs)]
-            member_key = Keys.any_run().member("monitor", "*")
+            member_key = Keys.any_run().monitor_member("*", "*", "*")
             deadline = time.monotonic() + 60
             # Exactly these members: a stopped one still counted would keep its runs unscored.
             while len(list(bus.session.liveliness().get(member_key, timeout=1))) != procs:
@@ -432,8 +438,9 @@ def bench_bus(records: list[Record], n: int, pings: int, batched: int, lanes: in
                 run_id = f"bench-{label.replace('_', '-')}"
                 keys = Keys(run_id)
                 args = (endpoint, run_id) if target is _raw_echo else (endpoint, run_id, path)
-                served[label] = (Served(target, *args), keys,
-                                 stream_payloads(partition, run_id, n))
+                served[label] = (Served(target, *args), keys, [
+                    stream_payloads(partition, run_id, n + pings, session=f"turn-{k}")
+                    for k in range(repeats)])
                 bus.subscribe(keys.score, label)
                 bus.prepare(keys.perceived_stream, keys.control("monitor"))
                 if bus.await_nodes(run_id, ["monitor"], timeout_s=60):
@@ -441,10 +448,10 @@ def bench_bus(records: list[Record], n: int, pings: int, batched: int, lanes: in
                     raise RuntimeError(msg)
                 bus.await_subscribers(keys.perceived_stream, timeout_s=20)
             best: dict[str, list[float]] = {}
-            for _ in range(repeats):
-                for label, (_, keys, payloads) in served.items():
+            for k in range(repeats):
+                for label, (_, keys, turns) in served.items():
                     rate, rtts, lost = throughput_and_rtt(bus, keys.perceived_stream,
-                                                          payloads, pings, label)
+                                                          turns[k][:n], turns[k][n:], label)
                     lost_total += lost
                     figures = [rate, float(np.median(rtts)), float(np.percentile(rtts, 99))]
                     old = best.get(label)
