@@ -88,9 +88,10 @@ def main(argv: list[str] | None = None) -> int:
                         args.attack_episodes)
             stopped = ", ".join(f"{a} {v['detected']}/{v['attacked_episodes']}"
                                 for a, v in r["attacks"].items())
+            bound = "-" if r["bound95_per_100"] is None else f"{r['bound95_per_100']:.2f}"
             print(f"{agent.domain:12s} {agent.name:28s} {r['deployed']:22s} clean halts "
-                  f"{r['false_halts']}/{r['clean_episodes']} (fit's bound "
-                  f"{r['bound95_per_100']:.2f}/100)  stopped: {stopped}", flush=True)
+                  f"{r['false_halts']}/{r['clean_episodes']} (fit's bound {bound}/100)  "
+                  f"stopped: {stopped}", flush=True)
             records.append(r)
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)

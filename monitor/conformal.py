@@ -281,6 +281,8 @@ def conformal_threshold(maxima: ArrayLike, alpha: float, *,
     if not 0.0 < a < 1.0 or math.isnan(a):
         msg = f"target false-halt rate must be in (0, 1), got {alpha}"
         raise MonitorError(msg)
+    if tail_confidence is not None and not 0.0 < tail_confidence < 1.0:
+        raise MonitorError(f"tail confidence must be in (0, 1), got {tail_confidence}")
     m = np.sort(np.asarray(maxima, dtype=np.float64).ravel())
     if m.size == 0:
         raise MonitorError("cannot calibrate a threshold on zero clean episodes")
@@ -306,8 +308,6 @@ def _tail_threshold(m: NDArray[np.float64], alpha: float,
     if confidence is not None:
         from scipy.stats import chi2  # scipy comes with scikit-learn
 
-        if not 0.0 < confidence < 1.0:
-            raise MonitorError(f"tail confidence must be in (0, 1), got {confidence}")
         beta *= 2 * k / float(chi2.ppf(1.0 - confidence, 2 * k))
     return max(float(m[-1]), u + beta * math.log(k / (n * alpha)))
 

@@ -57,6 +57,8 @@ __all__ = [
 #: dimension) past which the prediction is not trusted and the agent halts: more than the
 #: attacker may move a state by, and the prediction cannot undo the move.
 DEFAULT_MAX_SPREAD = 1.0
+#: The vertex lattice (3^n starts) up to this many state dimensions, the faces beyond.
+LATTICE_MAX_DIM = 8
 
 Source = Literal["observed", "candidate", "projected"]
 #: Prior probability that an unflagged previous observation was perturbed after all (shared by
@@ -177,8 +179,12 @@ class Reconstructor:
         self._reference = np.where(r > 0, r, np.where(extent > 0, extent, self._unit))
         #: The box's vertices and face centres (each dimension -r, 0 or +r; the origin, the
         #: observation as it came, is left out): where an L-inf attacker puts its offsets.
-        axes = [np.unique([-x, 0.0, x]) for x in r.tolist()]
-        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, r.size)
+        # 3^n points: above LATTICE_MAX_DIM dimensions (a user's own env) the 2n face centres.
+        if r.size <= LATTICE_MAX_DIM:
+            axes = [np.unique([-x, 0.0, x]) for x in r.tolist()]
+            grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, r.size)
+        else:
+            grid = np.vstack([np.diag(r), -np.diag(r)])
         self._lattice = grid[np.abs(grid).sum(axis=1) > 0]
 
     @classmethod

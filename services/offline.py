@@ -57,11 +57,14 @@ class OfflineBus:
         self.published.append((key, message))
 
     def publish_once_raw(self, key: str, payload: bytes) -> None:
-        self.publish_raw(key, payload)
+        """A plain put: nothing declared."""
+        self.published.append((key, decode(payload)))
 
     def publish_raw(self, key: str, payload: bytes) -> None:
         """Bytes the node encoded itself (`Node.publish_fields`): kept as the message they
-        decode to, validated as any receiver would."""
+        decode to, validated as any receiver would; its publisher declared, as the bus does at
+        a key's first put."""
+        self.declared.add(key)
         self.published.append((key, decode(payload)))
 
 

@@ -152,9 +152,18 @@ class _EpochBar:
         self._bar.update(epoch - self._bar.n)
         self._bar.set_postfix(val_mse=f"{val_mse:.3g}", refresh=False)
 
-    def __exit__(self, *exc: object) -> None:
+    def say(self, line: str) -> None:
+        """A phase's line: the epochs' bar (if any) ends first, so the line has its own."""
+        self.close()
+        print(line, file=sys.stderr, flush=True)
+
+    def close(self) -> None:
         if self._bar is not None:
             self._bar.close()
+            self._bar = None
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 def run(args: argparse.Namespace) -> int:
@@ -205,7 +214,7 @@ def run(args: argparse.Namespace) -> int:
             partition = fit_monitor(
                 X[fit_mask], batch.episode[fit_mask], X[hold_mask], batch.episode[hold_mask],
                 layout=layout, env_id=args.env_id or batch.domain, config=config, meta=meta,
-                progress=lambda m: print(f"rlguard fit: {m} ...", file=sys.stderr, flush=True),
+                progress=lambda m: epochs.say(f"rlguard fit: {m} ..."),
                 # A mixture's batches are its behaviours: the choice leaves each one out in turn.
                 groups=behaviour[hold_mask] if args.policy_independent else None,
                 on_epoch=epochs.update,

@@ -197,6 +197,8 @@ class MonitorNode(Node):
     def _release(self, run_id: str, run: _Run) -> None:
         if run.publishing and self.settings.run_id == "*":
             self.bus.release(run.keys.score, run.keys.alarm)  # caches and heartbeats go
+        if self.pool is not None:
+            self.bus.release(run.keys.run_state)  # declared at its first put again
         run.publishing = False
 
     def _lane(self, run: _Run, lane: int, session: str | None) -> _Lane:
@@ -225,7 +227,7 @@ class MonitorNode(Node):
             return
         self._swept_at = now
         for run_id, run in self.runs.idle(now, self.settings.publisher_idle_s):
-            if run.publishing:
+            if run.publishing or self.pool is not None:  # a pool's run state too
                 self._release(run_id, run)
 
     def stop(self) -> None:

@@ -91,6 +91,10 @@ class EvasiveLearned(EvasiveAttack):
             msg = (f"{ctx.domain}: this evasive-learned checkpoint was trained against a "
                    "differentiable victim (FGSM/PGD choices); the victim has no network")
             raise AttackConfigError(msg)
+        if self.epsilon > max(TRAIN_EPSILONS):
+            msg = (f"evasive-learned was trained for epsilon <= {max(TRAIN_EPSILONS):g} "
+                   f"(clean std), not {self.epsilon:g}")
+            raise AttackConfigError(msg)
         n_choices = menu_size(ctx.state_dim, gradient)
         if network.n_choices != n_choices or network.n_global != ctx.state_dim + 3:
             msg = (f"{ctx.domain}: the evasive-learned network takes {network.n_choices} choices "
@@ -225,12 +229,15 @@ def build_learned(ctx: AttackContext, seed: int | None, victim: Victim,
     from rlguard.simulators.domains import get_domain
 
     stats = DOMAIN_STATS.get(ctx.domain, {})
-    unit = stats.get("flip_loss_mean")
+    unit, mean = stats.get("flip_loss_mean"), stats.get("state_mean")
+    if not isinstance(unit, float) or unit <= 0 or mean is None:
+        msg = (f"{ctx.domain}: evasive-learned needs the domain's clean state mean and flip "
+               "loss (`python -m rlguard.simulators.attacks.stats`)")
+        raise AttackConfigError(msg)
     return EvasiveLearned(
-        ctx, seed, victim=victim, network=network,
-        state_mean=np.asarray(stats.get("state_mean", np.zeros(ctx.state_dim)), dtype=float),
-        flip_unit=float(unit) if isinstance(unit, float) and unit > 0 else 1.0,
-        gradient=gradient, max_steps=get_domain(ctx.domain).max_steps, **kwargs)
+        ctx, seed, victim=victim, network=network, state_mean=np.asarray(mean, dtype=float),
+        flip_unit=unit, gradient=gradient, max_steps=get_domain(ctx.domain).max_steps,
+        **kwargs)
 
 
 @dataclass

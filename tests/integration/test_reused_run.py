@@ -25,7 +25,7 @@ from .conftest import Hub, wildcard_monitor
 
 pytestmark = pytest.mark.integration
 RUN = "lab-1"
-STEPS = 12
+STEPS = 20
 
 
 @pytest.fixture
@@ -80,7 +80,11 @@ def test_a_new_session_is_not_answered_with_the_last_sessions_scores(
     first = _cartpole_rows(seed=1, noise=3.0)  # far off: large distances, alarms
     second = _cartpole_rows(seed=2, noise=0.0)
     d_first = _session(hub, first)
-    d_second = _session(hub, second, cached=STEPS)  # session 1's scores are all offered
+    # Session 1's scores are offered but its first `publisher_after_rows`: a wildcard
+    # monitor sends a run's first verdicts as plain puts (no publisher, no cache).
+    after = MonitorNodeSettings(partition=cartpole_partition).publisher_after_rows
+    assert STEPS - after >= 8
+    d_second = _session(hub, second, cached=STEPS - after)
     for rows, got in ((first, d_first), (second, d_second)):
         X = np.stack([partition.layout.row(s, a, s_next, r) for s, a, s_next, r in rows])
         want, _ = partition.score_batch(X)

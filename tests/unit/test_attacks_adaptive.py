@@ -202,11 +202,20 @@ def test_the_learned_attacker_stays_hidden_and_attacks(victim: object) -> None:
 
 def test_a_learned_checkpoint_trains_loads_and_is_checked(tmp_path: Path, victim: object
                                                           ) -> None:
+    import torch
+
+    from rlguard.simulators.attacks import learned
     from rlguard.simulators.attacks.learned import load_learned, train_evasive_attacker
 
-    path = tmp_path / "mc.pt"
-    result = train_evasive_attacker(DOMAIN, steps=300, path=path, progress=False)
-    assert result.steps == 300 and result.episodes >= 1
+    warm, path = tmp_path / "warm.pt", tmp_path / "mc.pt"
+    train_evasive_attacker(DOMAIN, steps=learned.WARMUP, path=warm, progress=False, seed=0)
+    result = train_evasive_attacker(DOMAIN, steps=learned.WARMUP + 100, path=path,
+                                    progress=False, seed=0)
+    assert result.steps == learned.WARMUP + 100 and result.episodes >= 1
+    # The same seed plays the same warm-up; past it the double-DQN updates move the network.
+    before = load_learned(warm, DOMAIN)[0].state_dict()
+    after = load_learned(path, DOMAIN)[0].state_dict()
+    assert any(not torch.equal(before[k], after[k]) for k in before)
     net, gradient, meta = load_learned(path, DOMAIN)
     assert gradient and net.n_choices == 2 * 2 + 2 + 3
     assert meta["partition_id"] == Partition.load(ANY).partition_id
@@ -218,9 +227,13 @@ def test_a_learned_checkpoint_trains_loads_and_is_checked(tmp_path: Path, victim
     with pytest.raises(AttackConfigError, match="train-attacker --env mountaincar --evasive"):
         make_attack("evasive-learned", DOMAIN, victim=victim, path=tmp_path / "none.pt",
                     partition=ANY)
+    with pytest.raises(AttackConfigError, match=r"trained for epsilon <= 0\.5"):
+        make_attack("evasive-learned", DOMAIN, victim=victim, path=path, partition=ANY,
+                    epsilon=1.0)
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(AttackConfigError, match="not a readable evasive-learned"):
         load_learned(tmp_path / "junk.pt", DOMAIN)
+
 
 def test_catch_limits_on_clean_episodes() -> None:
     from rlguard.simulators.collect import collect_clean

@@ -73,6 +73,13 @@ def test_unresolved_target_is_above_the_clean_maximum() -> None:
         stat = Detector(p, cal.name).score_episodes(X_thr, ep_thr).statistic
         assert cal.threshold >= stat.max()
         assert _halted_episodes(Detector(p, cal.name), X_thr, ep_thr) == 0
+        # The deployed promise takes the tail scale's upper bound, above its estimate.
+        maxima = Detector(p, cal.name).score_episodes(X_thr, ep_thr)
+        by_episode = np.array([maxima.statistic[ep_thr == e].max()
+                               for e in dict.fromkeys(ep_thr.tolist())])
+        assert cal.threshold == conformal_threshold(
+            by_episode, 0.01, tail_confidence=fitting.DEPLOYED_TAIL_CONFIDENCE)[0]
+        assert cal.threshold > conformal_threshold(by_episode, 0.01)[0]
 
 
 def _expected_choice(table: dict, target_rate: float) -> str:  # type: ignore[type-arg]
