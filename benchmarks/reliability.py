@@ -6,7 +6,7 @@ run); the router SIGKILLed and restarted mid-run (transitions lost or scored twi
 payloads on every key each node subscribes to while a valid run flows; concurrent runs at full
 publish rate under one wildcard monitor (published vs scored, the monitor's RSS); a pool of two
 monitors behind a mesh of two routers under kill -9 of each (`pool_*`, `mesh_*`). Then the
-attacks of issue 18, by someone who knows the monitor (`rlguard.services.security`): actions on
+attacks of issue 18, by someone who knows the monitor (`tests/harness/security.py`): actions on
 observations no clean verdict named, the delay floods of other runs' traffic put on a run's
 first alarm, cross-run puts under the per-run ACL of `rlguard acl`, stale alarms obeyed, the
 unscored actions of an ungated victim whose monitor froze, the idle CPU after junk run ids.
@@ -30,11 +30,14 @@ import time
 from pathlib import Path
 from typing import Any
 
-from rlguard.services import reliability, security
-from rlguard.services.bus import Bus
-from rlguard.services.commands.certs import make_credentials
-from rlguard.services.demo import free_port
-from rlguard.services.settings import BusSettings
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # the shared scenarios live with the tests
+
+from rlguard.services.bus import Bus  # noqa: E402
+from rlguard.services.commands.certs import make_credentials  # noqa: E402
+from rlguard.services.demo import free_port  # noqa: E402
+from rlguard.services.settings import BusSettings  # noqa: E402
+from tests.harness import reliability, security  # noqa: E402
 
 
 def record(name: str, value: float, unit: str, target: float | None,
@@ -148,8 +151,8 @@ def loading(runs: int, per_run: int) -> list[dict[str, Any]]:
 
 def pool_and_mesh() -> list[dict[str, Any]]:
     """Two pooled monitors behind two routers, 8 runs: kill -9 a monitor, restart it, kill -9
-    a router, restart it (`rlguard.services.pool_faults`, docs/scale-out.md)."""
-    from rlguard.services.pool_faults import pool_faults
+    a router, restart it (`tests.harness.pool_faults`, docs/scale-out.md)."""
+    from tests.harness.pool_faults import pool_faults
 
     lease = BusSettings().lease_ms
     r = pool_faults()

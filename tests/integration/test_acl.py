@@ -17,7 +17,6 @@ from pathlib import Path
 import pytest
 
 from rlguard.protocol import Alarm, EpisodeEnd, ErrorReport, Keys, Score, decode, encode
-from rlguard.services import security
 from rlguard.services.bus import Bus, BusError
 from rlguard.services.commands.acl import make_deployment
 from rlguard.services.demo import free_port
@@ -28,6 +27,7 @@ from rlguard.services.settings import (
     ProxyNodeSettings,
     VictimNodeSettings,
 )
+from tests.harness import security
 
 from .conftest import Hub
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 
-from rlguard.services import security
+from tests.harness import security
 
 pytestmark = pytest.mark.integration
 

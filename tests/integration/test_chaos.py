@@ -15,10 +15,10 @@ import time
 
 import pytest
 
-from rlguard.services import reliability
 from rlguard.services.bus import Bus, BusError
 from rlguard.services.demo import free_port
 from rlguard.services.settings import BusSettings
+from tests.harness import reliability
 
 pytestmark = [pytest.mark.integration, pytest.mark.chaos]
 LEASE_MS = BusSettings().lease_ms

@@ -1,6 +1,6 @@
 """A monitor pool behind a mesh of two routers, all real processes, under kill -9.
 
-Each test runs `rlguard.services.pool_faults.pool_faults` (2 routers, 2 pooled monitors, 8 guarded
+Each test runs `tests.harness.pool_faults.pool_faults` (2 routers, 2 pooled monitors, 8 guarded
 agents half on each router) with one fault, and asserts what issue 22 asks: the run's owner
 seen gone within the lease and one step, no verdict lost, none doubled, every statistic that of
 an unbroken stream, no one-step junk episode, nothing an agent gave up on scored as live.
@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import pytest
 
-from rlguard.services.pool_faults import pool_faults
 from rlguard.services.settings import BusSettings
+from tests.harness.pool_faults import pool_faults
 
 pytestmark = [pytest.mark.integration, pytest.mark.chaos]
 #: One step of a run, with room for a loaded 2-core machine.

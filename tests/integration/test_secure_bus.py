@@ -15,7 +15,6 @@ from rlguard.protocol import Control, EpisodeEnd, ErrorReport, Keys, Score, Tran
 from rlguard.services.bus import Bus, BusError
 from rlguard.services.commands.certs import make_credentials
 from rlguard.services.demo import free_port
-from rlguard.services.reliability import SECURE_CONFIG, forged_deliveries, secure_identity
 from rlguard.services.settings import (
     BusSettings,
     EnvNodeSettings,
@@ -23,6 +22,7 @@ from rlguard.services.settings import (
     ProxyNodeSettings,
     VictimNodeSettings,
 )
+from tests.harness.reliability import SECURE_CONFIG, forged_deliveries, secure_identity
 
 from .conftest import Hub, running_hub
 

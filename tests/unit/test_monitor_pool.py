@@ -23,9 +23,9 @@ from rlguard.protocol import EpisodeStart, Keys, Message, Score, Transition, dec
 from rlguard.protocol.pool import owner_of
 from rlguard.services.bus import Delivery
 from rlguard.services.nodes.monitor_node import MonitorNode
-from rlguard.services.reliability import clean_rollout
 from rlguard.services.settings import MonitorNodeSettings
 from tests.conftest import REPO
+from tests.harness.reliability import clean_rollout
 
 PARTITION = REPO / "monitor" / "partitions" / "cartpole.npz"
 DETECTOR = "mahalanobis/window-16"

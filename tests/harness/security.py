@@ -40,7 +40,10 @@ from rlguard.protocol.codec import digest
 from rlguard.services.bus import Bus
 from rlguard.services.commands.certs import make_credentials
 from rlguard.services.demo import free_port
-from rlguard.services.reliability import (
+from rlguard.services.settings import BusSettings, MonitorNodeSettings, VictimNodeSettings
+from rlguard.simulators.domains import make_env
+from rlguard.simulators.victims import load_victim
+from tests.harness.reliability import (
     SHIPPED_CARTPOLE,
     WAIT_S,
     NodeThreads,
@@ -54,9 +57,6 @@ from rlguard.services.reliability import (
     secure_router,
     spawn_router,
 )
-from rlguard.services.settings import BusSettings, MonitorNodeSettings, VictimNodeSettings
-from rlguard.simulators.domains import make_env
-from rlguard.simulators.victims import load_victim
 
 SESSION = "attacker-session"
 

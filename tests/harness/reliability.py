@@ -59,7 +59,7 @@ from rlguard.services.settings import (
 from rlguard.simulators.domains import make_env
 from rlguard.simulators.victims import load_victim
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 SHIPPED_CARTPOLE = REPO / "monitor" / "partitions" / "cartpole.npz"
 SECURE_CONFIG = REPO / "config" / "router-secure.json5"
 #: Upper bound of any single wait in a scenario.

@@ -34,7 +34,7 @@ from rlguard.protocol.pool import owner_of
 from rlguard.services.bus import Bus
 from rlguard.services.client import Guard
 from rlguard.services.demo import free_port
-from rlguard.services.reliability import (
+from tests.harness.reliability import (
     SHIPPED_CARTPOLE,
     Children,
     ScenarioError,
@@ -310,7 +310,7 @@ def pool_faults(*, runs: int = 8, step_s: float = 0.01, score_timeout_s: float =
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`python -m rlguard.services.pool_faults [--faults monitor,router]`: the figures, as JSON."""
+    """`python -m tests.harness.pool_faults [--faults monitor,router]`: the figures, as JSON."""
     import argparse
     import json
     from dataclasses import asdict
