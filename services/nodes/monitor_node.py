@@ -453,9 +453,8 @@ class MonitorNode(Node):
                   "partition_id": self.partition.partition_id, "statistic": v.statistic,
                   "session": transition.session, "digest": judged}
         self._emit(run, keys.score, Score, **common, nearest_cluster=v.nearest,
-                            alarm=v.alarm, paper_threshold=v.radius, paper_alarm=v.paper_alarm,
-                            score=v.score, p_value=v.p_value,
-                            warning=self._pending_warning(run))
+                   alarm=v.alarm, paper_threshold=v.radius, paper_alarm=v.paper_alarm,
+                   score=v.score, p_value=v.p_value, warning=self._pending_warning(run))
         run.scored += 1
         if v.alarm:
             run.alarms += 1
