@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import logging
 import queue
+import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -35,6 +36,8 @@ class BusError(RlguardError):
 
 #: How often an advanced publisher sends its last sequence number (a lost last sample is seen).
 HEARTBEAT_S = 0.1
+#: The longest a node's shutdown waits for the zenoh session to close.
+CLOSE_TIMEOUT_S = 10.0
 
 
 def _read_secret(path: Path, what: str) -> str:
@@ -172,6 +175,16 @@ class Bus:
         self.close()
 
     def close(self) -> None:
+        """Undeclare everything and close the session, waiting at most `CLOSE_TIMEOUT_S`: a
+        node's shutdown stays bounded even if the bus stalls (then it says so and goes on)."""
+        closer = threading.Thread(target=self._close, name="bus-close", daemon=True)
+        closer.start()
+        closer.join(CLOSE_TIMEOUT_S)
+        if closer.is_alive():
+            log.warning("bus: closing the zenoh session took more than %g s; left to finish "
+                        "on its own", CLOSE_TIMEOUT_S)
+
+    def _close(self) -> None:
         for token in self._tokens:
             token.undeclare()
         for listener in self._listeners:
