@@ -214,6 +214,17 @@ def rows() -> list[tuple[list[float], int, list[float], float]]:
     return clean_rollout(400)
 
 
+
+def _play(mesh: _Mesh, agent: _Agent, steps: range) -> int:
+    """Every run takes each of `steps` in turn, the mesh delivering after each; the next
+    global step."""
+    for g in steps:
+        for run_id in RUNS:
+            agent.step(mesh, run_id, g)
+        mesh.pump()
+    return steps.stop
+
+
 def _check(mesh: _Mesh, agent: _Agent, detector: Detector) -> None:
     """Every step sent scored once, with the unbroken stream's statistic."""
     judged = [(s.run_id, s.global_step) for s in mesh.scores]
@@ -234,10 +245,8 @@ def test_a_killed_members_runs_go_on_exactly_from_the_first_step_it_did_not_scor
     mesh.pump()
     moved = [r for r in RUNS if owner_of(r, ["a", "b"]) == "a"]
     assert 0 < len(moved) < len(RUNS)
-    for g in range(27):  # mid-episode, the window full, evidence 3 steps past a's last state
-        for run_id in RUNS:
-            agent.step(mesh, run_id, g)
-        mesh.pump()
+    # Mid-episode, the window full, evidence 3 steps past a's last state.
+    _play(mesh, agent, range(27))
     for run_id in RUNS:  # in flight: both received step 27, only b handled it
         agent.step(mesh, run_id, 27)
     mesh.pump(only="b")
@@ -265,17 +274,11 @@ def test_a_restarted_member_takes_back_its_runs_from_the_handover_point_only(
     mesh.join("a", partition)
     mesh.join("b", partition)
     mesh.pump()
-    for g in range(10):
-        for run_id in RUNS:
-            agent.step(mesh, run_id, g)
-        mesh.pump()
+    _play(mesh, agent, range(10))
     mesh.kill("a")
     mesh.pump()
     history: list[tuple[str, Message]] = []
-    for g in range(10, 33):
-        for run_id in RUNS:
-            agent.step(mesh, run_id, g)
-        mesh.pump()
+    _play(mesh, agent, range(10, 33))
     # The same member id comes back; the publishers' caches offer it the runs' history first.
     for run_id in RUNS:
         for g, episode, _ in agent.sent[run_id]:
@@ -290,10 +293,7 @@ def test_a_restarted_member_takes_back_its_runs_from_the_handover_point_only(
         mesh.buses["a"].inbox.put(Delivery("stream", key, encode(message)))
     mesh.pump()
     assert len(mesh.scores) == before  # no history scored, by anyone
-    for g in range(33, 60):
-        for run_id in RUNS:
-            agent.step(mesh, run_id, g)
-        mesh.pump()
+    _play(mesh, agent, range(33, 60))
     _check(mesh, agent, detector)
     back = {s.run_id for s in mesh.scores[before:]} & set(RUNS)
     assert back == set(RUNS)
@@ -422,32 +422,17 @@ def test_a_member_that_dies_just_after_a_handover_gives_its_runs_back_exactly(
     mesh.join("b", partition)
     mesh.pump()
     g = 0
-    for _ in range(10):  # a publishes evidence of its runs (every 4 steps)
-        for run_id in RUNS:
-            agent.step(mesh, run_id, g)
-        mesh.pump()
-        g += 1
+    g = _play(mesh, agent, range(g, g + 10))  # a publishes evidence of its runs (every 4 steps)
     mesh.kill("a")
     mesh.pump()
-    for _ in range(15):
-        for run_id in RUNS:
-            agent.step(mesh, run_id, g)
-        mesh.pump()
-        g += 1
+    g = _play(mesh, agent, range(g, g + 15))
     mesh.join("a", partition)  # b hands a its runs back at step 24
     mesh.pump()
-    for _ in range(2):  # a scores steps 25, 26: no evidence of its own published yet
-        for run_id in RUNS:
-            agent.step(mesh, run_id, g)
-        mesh.pump()
-        g += 1
+    # a scores steps 25, 26: no evidence of its own published yet.
+    g = _play(mesh, agent, range(g, g + 2))
     mesh.kill("a")
     mesh.pump()
-    for _ in range(20):
-        for run_id in RUNS:
-            agent.step(mesh, run_id, g)
-        mesh.pump()
-        g += 1
+    g = _play(mesh, agent, range(g, g + 20))
     _check(mesh, agent, detector)
 
 
@@ -468,18 +453,10 @@ def test_a_member_cut_off_and_back_scores_nothing_twice_and_loses_nothing(
     mesh.join("b", partition)
     mesh.pump()
     g = 0
-    for _ in range(10):
-        for run_id in RUNS:
-            agent.step(mesh, run_id, g)
-        mesh.pump()
-        g += 1
+    g = _play(mesh, agent, range(g, g + 10))
     mesh.kill("a")  # a restarts: b hands its runs back, a is cut off before the handovers
     mesh.pump()
-    for _ in range(5):
-        for run_id in RUNS:
-            agent.step(mesh, run_id, g)
-        mesh.pump()
-        g += 1
+    g = _play(mesh, agent, range(g, g + 5))
     a = mesh.join("a", partition)
     for run_id in RUNS:  # a delivery of each run reaches a first: its runs' waits begin
         agent.step(mesh, run_id, g)
@@ -487,11 +464,7 @@ def test_a_member_cut_off_and_back_scores_nothing_twice_and_loses_nothing(
     mesh.cut("a")
     mesh.pump()
     g += 1
-    for _ in range(30):  # b scores every run meanwhile
-        for run_id in RUNS:
-            agent.step(mesh, run_id, g)
-        mesh.pump()
-        g += 1
+    g = _play(mesh, agent, range(g, g + 30))  # b scores every run meanwhile
     time.sleep(0.1)  # a's waits run out while it is cut off
     mesh.pump()
     before = len(mesh.scores)
@@ -499,11 +472,7 @@ def test_a_member_cut_off_and_back_scores_nothing_twice_and_loses_nothing(
     mesh.pump()
     assert len(mesh.scores) == before  # none of the history scored again
     time.sleep(0.1)  # past the re-check of who is alive
-    for _ in range(20):
-        for run_id in RUNS:
-            agent.step(mesh, run_id, g)
-        mesh.pump()
-        g += 1
+    g = _play(mesh, agent, range(g, g + 20))
     _check(mesh, agent, detector)
     assert a.pool is not None and set(a.held_runs()) == {
         r for r in RUNS if owner_of(r, ["a", "b"]) == "a"}
