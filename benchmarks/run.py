@@ -8,11 +8,16 @@ the bus on loopback: a raw echo (bytes republished undecoded, the bus's limit in
 monitor one message per transition, the monitor on batches of transitions in one and two
 processes; the gated demo (steps/s as the demo itself reports it: over its running loop). `lost`
 is published minus scored over every throughput run. The raw echo and the monitor are measured
-in turns, best of `--repeats` each.
+in turns.
+
+Every figure is measured in `--rounds` rounds (3): a ratio is taken between the figure and its
+baseline of the same round, and summarised over the rounds as its median (`value`, what the
+target is judged on), `min`, `max` and `runs`.
 
 Run: `.venv/bin/python benchmarks/run.py --json bench.json [--transitions 5000]`.
-Writes a flat list of {name, value, unit} measurements, then one {name, value, unit, target,
-met} per target (a ratio against its baseline, or the figure itself), and prints both. The
+Writes a flat list of {name, value, unit[, min, max, runs]} measurements, then one {name,
+value, unit, min, max, runs, target, met} per target (a ratio against its baseline, or the
+figure itself), and prints both. The
 per-step target is judged on every shipped partition's deployed detector
 (`deployed_step_us_<partition>`), the ensemble's ratio on each -any partition's deployed
 detector against its first member alone (`one_member_step_us_<domain>-any`).
@@ -25,6 +30,7 @@ import json
 import multiprocessing
 import os
 import queue
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -51,8 +57,16 @@ SHIPPED = (*DOMAINS, *(f"{d}-any" for d in DOMAINS))  # every file in monitor/pa
 Record = dict[str, Any]
 
 
+class Records(list[Record]):
+    """The raw measurements of a run, each tagged with the round it belongs to (`round`): a
+    ratio is taken between figures of one round, then summarised over the rounds."""
+
+    round: int = 0
+
+
 def record(records: list[Record], name: str, value: float, unit: str, **extra: Any) -> float:
-    records.append({"name": name, "value": float(value), "unit": unit, **extra})
+    tag = {"round": records.round} if isinstance(records, Records) else {}
+    records.append({"name": name, "value": float(value), "unit": unit, **tag, **extra})
     return float(value)
 
 
@@ -203,12 +217,13 @@ def bench_fit_pendulum(records: list[Record], workdir: Path) -> None:
     """The README's fit as a user runs it (issue #23): `rlguard collect` of 200 random
     Pendulum-v1 episodes, then `rlguard fit --k 128 --scaling standard --holdout-fraction 0.5`
     (20,000 fit transitions), timed as a whole process; beside it the k-means alone on the same
-    rows, the paper's whole fit."""
+    rows, the paper's whole fit. The episodes are collected once a run (not timed)."""
     data, out = workdir / "pendulum-clean.npz", workdir / "pendulum.npz"
     rlguard = [sys.executable, "-m", "rlguard"]
-    subprocess.run([*rlguard, "collect", "--env", "Pendulum-v1", "--policy", "random",
-                    "--episodes", "200", "--seed", "0", "--out", str(data), "--no-progress"],
-                   check=True, capture_output=True, timeout=600)
+    if not data.exists():
+        subprocess.run([*rlguard, "collect", "--env", "Pendulum-v1", "--policy", "random",
+                        "--episodes", "200", "--seed", "0", "--out", str(data),
+                        "--no-progress"], check=True, capture_output=True, timeout=600)
     t0 = time.perf_counter()
     subprocess.run([*rlguard, "fit", "--data", str(data), "--k", "128", "--scaling", "standard",
                     "--holdout-fraction", "0.5", "--target-rate", "0.01", "--out", str(out)],
@@ -340,10 +355,10 @@ def throughput_and_rtt(bus: Bus, key: str, payloads: list[bytes], pings: list[by
     return rate, np.asarray(rtts), lost
 
 
-def bench_batched(records: list[Record], endpoint: str, bus: Bus, n: int, lanes: int,
-                  repeats: int) -> int:
-    """The monitor on blocks of `lanes` transitions: rows scored per second (the best of
-    `repeats` turns), rows lost."""
+def bench_batched(records: Records, endpoint: str, bus: Bus, n: int, lanes: int,
+                  rounds: int) -> int:
+    """The monitor on blocks of `lanes` transitions: rows scored per second (one turn a
+    round), rows lost."""
     partition = Partition.load(shipped_partition(DOMAIN))
     run_id = "bench-batched"
     keys = Keys(run_id)
@@ -354,30 +369,32 @@ def bench_batched(records: list[Record], endpoint: str, bus: Bus, n: int, lanes:
         raise RuntimeError("batched: the monitor did not come up")
     bus.await_subscribers(keys.perceived_stream, timeout_s=20)
     turns = [block_payloads(partition, run_id, n, lanes, session=f"turn-{k}")
-             for k in range(repeats)]
-    rate, lost = 0.0, 0
+             for k in range(rounds)]
+    lost = 0
     try:
-        for payloads in turns:  # the best turn, as for its raw echo baseline
+        for k, payloads in enumerate(turns):
+            records.round = k
             t0 = time.perf_counter()
             for payload in payloads:
                 bus.publish_raw(keys.perceived_stream, payload)
             got = drain(bus, len(payloads) * lanes, timeout_s=10, channel="batched", rows=lanes)
-            rate = max(rate, got / (time.perf_counter() - t0))
+            record(records, "monitor_batched_per_s", got / (time.perf_counter() - t0),
+                   "transitions/s")
             lost += len(payloads) * lanes - got
     finally:
         node.stop(bus, run_id)
         bus.release(keys.perceived_stream)
-    record(records, "monitor_batched_per_s", rate, "transitions/s")
     record(records, "monitor_batched_block_rows", lanes, "rows")
     return lost
 
 
-def bench_scaleout(records: list[Record], endpoint: str, bus: Bus, n: int, lanes: int,
-                   runs: int) -> int:
+def bench_scaleout(records: Records, endpoint: str, bus: Bus, n: int, lanes: int,
+                   runs: int, rounds: int) -> int:
     """Sharing wildcard monitors (1, then 2 processes) behind a mesh of two routers: rows/s.
 
     Monitor i connects to router i % 2 (the second router connects to the first), the client
-    to the first; `runs` runs send blocks in turn, each run scored by one monitor.
+    to the first; `runs` runs send blocks in turn, each run scored by one monitor; one turn
+    a round, each turn its own session.
     """
     partition = Partition.load(shipped_partition(DOMAIN))
     path = str(shipped_partition(DOMAIN))
@@ -402,30 +419,32 @@ def bench_scaleout(records: list[Record], endpoint: str, bus: Bus, n: int, lanes
                 bus.await_subscribers(Keys(run_id).perceived_stream, timeout_s=20)
             time.sleep(1.0)  # every member has seen the others' tokens
             per_run = max(lanes, n // runs)
-            payloads = {r: block_payloads(partition, r, per_run, lanes) for r in run_ids}
-            sent = sum(len(p) for p in payloads.values()) * lanes
+            name = "monitor_2proc_batched_per_s" if procs == 2 else "monitor_mesh_batched_per_s"
             try:
-                t0 = time.perf_counter()
-                for i in range(max(len(p) for p in payloads.values())):
-                    for run_id in run_ids:
-                        bus.publish_raw(Keys(run_id).perceived_stream, payloads[run_id][i])
-                got = drain(bus, sent, timeout_s=10, channel=f"fleet{procs}", rows=lanes)
-                rate = got / (time.perf_counter() - t0)
+                for k in range(rounds):
+                    records.round = k
+                    payloads = {r: block_payloads(partition, r, per_run, lanes,
+                                                  session=f"turn-{k}") for r in run_ids}
+                    sent = sum(len(p) for p in payloads.values()) * lanes
+                    t0 = time.perf_counter()
+                    for i in range(max(len(p) for p in payloads.values())):
+                        for run_id in run_ids:
+                            bus.publish_raw(Keys(run_id).perceived_stream, payloads[run_id][i])
+                    got = drain(bus, sent, timeout_s=10, channel=f"fleet{procs}", rows=lanes)
+                    record(records, name, got / (time.perf_counter() - t0), "transitions/s")
+                    lost += sent - got
             finally:
                 for node in nodes:
                     node.stop(bus, "*")
                 bus.release(*(Keys(r).perceived_stream for r in run_ids))
-            lost += sent - got
-            name = "monitor_2proc_batched_per_s" if procs == 2 else "monitor_mesh_batched_per_s"
-            record(records, name, rate, "transitions/s")
     return lost
 
 
-def bench_bus(records: list[Record], n: int, pings: int, batched: int, lanes: int,
-              repeats: int) -> int:
-    """The raw echo and the monitor up together, measured in turn `repeats` times: each
-    figure is the best of its runs (the least disturbed, as `best_time`; the machine is
-    shared and its load moves within seconds)."""
+def bench_bus(records: Records, n: int, pings: int, batched: int, lanes: int,
+              rounds: int) -> int:
+    """The raw echo and the monitor up together, measured in turn once a round: each round's
+    ratio compares two turns a few seconds apart (the machine is shared and its load moves
+    within seconds)."""
     partition = Partition.load(shipped_partition(DOMAIN))
     path = str(shipped_partition(DOMAIN))
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -440,35 +459,29 @@ def bench_bus(records: list[Record], n: int, pings: int, batched: int, lanes: in
                 args = (endpoint, run_id) if target is _raw_echo else (endpoint, run_id, path)
                 served[label] = (Served(target, *args), keys, [
                     stream_payloads(partition, run_id, n + pings, session=f"turn-{k}")
-                    for k in range(repeats)])
+                    for k in range(rounds)])
                 bus.subscribe(keys.score, label)
                 bus.prepare(keys.perceived_stream, keys.control("monitor"))
                 if bus.await_nodes(run_id, ["monitor"], timeout_s=60):
                     msg = f"{label}: the node did not come up"
                     raise RuntimeError(msg)
                 bus.await_subscribers(keys.perceived_stream, timeout_s=20)
-            best: dict[str, list[float]] = {}
-            for k in range(repeats):
+            for k in range(rounds):
+                records.round = k
                 for label, (_, keys, turns) in served.items():
                     rate, rtts, lost = throughput_and_rtt(bus, keys.perceived_stream,
                                                           turns[k][:n], turns[k][n:], label)
                     lost_total += lost
-                    figures = [rate, float(np.median(rtts)), float(np.percentile(rtts, 99))]
-                    old = best.get(label)
-                    best[label] = figures if old is None else [
-                        max(figures[0], old[0]), min(figures[1], old[1]),
-                        min(figures[2], old[2])]
+                    record(records, f"{label}_per_s", rate, "transitions/s")
+                    record(records, f"{label}_rtt_p50_us", float(np.median(rtts)), "us")
+                    record(records, f"{label}_rtt_p99_us", float(np.percentile(rtts, 99)), "us")
         finally:
             for node, keys, _ in served.values():
                 node.stop(bus, keys.run_id)
                 bus.release(keys.perceived_stream)
-        for label, (rate, p50, p99) in best.items():
-            record(records, f"{label}_per_s", rate, "transitions/s")
-            record(records, f"{label}_rtt_p50_us", p50, "us")
-            record(records, f"{label}_rtt_p99_us", p99, "us")
-        record(records, "bus_repeats", repeats, "runs")
-        lost_total += bench_batched(records, endpoint, bus, batched, lanes, repeats)
-        lost_total += bench_scaleout(records, endpoint, bus, batched, lanes, runs=8)
+        lost_total += bench_batched(records, endpoint, bus, batched, lanes, rounds)
+        lost_total += bench_scaleout(records, endpoint, bus, batched, lanes, runs=8,
+                                     rounds=rounds)
     return lost_total
 
 
@@ -526,11 +539,12 @@ def bench_demo(records: list[Record]) -> None:
 # -- report -----------------------------------------------------------------------------------
 
 RATIOS = (
-    ("monitor_per_s", "raw_echo_per_s", ">=", 0.5),
+    # Issue #21's judged set.
+    ("monitor_per_s", "raw_echo_per_s", ">=", 0.6),
     ("monitor_rtt_p99_us", "raw_echo_rtt_p99_us", "<=", 1.5),
-    ("monitor_batched_per_s", "raw_echo_per_s", ">=", 5.0),
+    ("monitor_batched_per_s", "raw_echo_per_s", ">=", 6.0),
     ("monitor_2proc_batched_per_s", "monitor_mesh_batched_per_s", ">=", 1.0),
-    ("score_batch_per_s", "sklearn_predict_batch_per_s", ">=", 2.0),
+    ("score_batch_per_s", "sklearn_predict_batch_per_s", ">=", 2.2),
     ("fit_s", "sklearn_fit_s", "<=", 1.0),
     ("fit_1thread_s", "sklearn_fit_1thread_s", "<=", 1.0),
     ("fit_inertia", "sklearn_fit_inertia", "<=", 1.01),
@@ -546,34 +560,78 @@ ABSOLUTE = (
 )
 
 
-def judge(records: list[Record]) -> list[Record]:
-    """One record per target whose figures were measured: the value (a ratio against its
-    baseline of the same run, or the figure itself), the target and whether it is met."""
-    values = {r["name"]: r["value"] for r in records if "target" not in r}
+def spread(values: list[float]) -> dict[str, Any]:
+    """The median of a figure's rounds (its `value`), and their min, max and count."""
+    return {"value": float(statistics.median(values)), "min": float(min(values)),
+            "max": float(max(values)), "runs": len(values)}
+
+
+def by_round(raw: list[Record]) -> dict[str, dict[int, float]]:
+    """name -> round -> value of the raw, round-tagged measurements."""
+    out: dict[str, dict[int, float]] = {}
+    for r in raw:
+        out.setdefault(r["name"], {})[r.get("round", 0)] = r["value"]
+    return out
+
+
+def summarize(raw: list[Record]) -> list[Record]:
+    """One record per figure, in the order first measured: the median over its rounds as
+    `value`, with `min`, `max` and `runs` (a figure measured once has only its value)."""
+    rounds = by_round(raw)
     out: list[Record] = []
+    for r in raw:
+        if any(o["name"] == r["name"] for o in out):
+            continue
+        extra = {k: v for k, v in r.items() if k not in ("value", "round")}
+        values = list(rounds[r["name"]].values())
+        out.append({**extra, **(spread(values) if len(values) > 1 else {"value": r["value"]})})
+    return out
+
+
+def _at(rounds: dict[str, dict[int, float]], name: str, k: int) -> float | None:
+    """The figure of round `k`, or the figure itself when it was measured once a run."""
+    values = rounds.get(name, {})
+    return values.get(k, next(iter(values.values())) if len(values) == 1 else None)
+
+
+def judge(raw: list[Record]) -> list[Record]:
+    """One record per target whose figures were measured: each round's value (a ratio against
+    its baseline of the same round, or the figure itself), summarised as `spread` (median,
+    min, max); the target is judged on the median."""
+    rounds = by_round(raw)
+    ks = sorted({k for values in rounds.values() for k in values})
+    out: list[Record] = []
+
+    def verdict(name: str, values: list[float], unit: str, op: str, target: float) -> None:
+        if not values:
+            return
+        s = spread(values) if len(values) > 1 else {"value": values[0]}
+        met = s["value"] >= target if op == ">=" else s["value"] <= target
+        out.append({"name": name, "unit": unit, **s, "target": f"{op} {target:g}",
+                    "met": bool(met)})
+
     for name, base, op, target in RATIOS:
-        if name in values and base in values and values[base]:
-            ratio = values[name] / values[base]
-            met = ratio >= target if op == ">=" else ratio <= target
-            out.append({"name": f"{name}/{base}", "value": ratio, "unit": "ratio",
-                        "target": f"{op} {target:g}", "met": bool(met)})
+        pairs = [(_at(rounds, name, k), _at(rounds, base, k)) for k in ks]
+        ratios = [a / b for a, b in pairs if a is not None and b]
+        verdict(f"{name}/{base}", ratios, "ratio", op, target)
     for name, op, target in ABSOLUTE:
-        if name in values:
-            met = values[name] >= target if op == ">=" else values[name] <= target
-            unit = next(r["unit"] for r in records if r["name"] == name)
-            out.append({"name": name, "value": values[name], "unit": unit,
-                        "target": f"{op} {target:g}", "met": bool(met)})
+        if name in rounds:
+            unit = next(r["unit"] for r in raw if r["name"] == name)
+            verdict(name, list(rounds[name].values()), unit, op, target)
     return out
 
 
 def report(records: list[Record]) -> None:
+    def shown(r: Record) -> str:
+        return f"  [{r['min']:,.2f} .. {r['max']:,.2f}]" if "min" in r else ""
+
     for r in records:
         if "target" not in r:
-            print(f"{r['name']:44s} {r['value']:14,.2f} {r['unit']}")
+            print(f"{r['name']:44s} {r['value']:14,.2f} {r['unit']}{shown(r)}")
     print()
     for r in records:
         if "target" in r:
-            print(f"{r['name']} = {r['value']:,.2f}  (target {r['target']})  "
+            print(f"{r['name']} = {r['value']:,.2f}{shown(r)}  (target {r['target']})  "
                   f"{'met' if r['met'] else 'MISSED'}")
 
 
@@ -587,8 +645,9 @@ def main() -> int:
                         help="rows a block carries (and sub-envs of the guarded vector env)")
     parser.add_argument("--vector-steps", type=int, default=300,
                         help="steps of the guarded env and vector env")
-    parser.add_argument("--repeats", type=int, default=3,
-                        help="turns of the raw echo and the monitor; the best of each is kept")
+    parser.add_argument("--rounds", type=int, default=3,
+                        help="rounds of every figure: each ratio is taken within a round, the "
+                             "median judged, min and max reported")
     parser.add_argument("--rows", type=int, default=25_000)
     parser.add_argument("--single", type=int, default=2000)
     parser.add_argument("--fit-iter", type=int, default=100)
@@ -596,24 +655,33 @@ def main() -> int:
                         choices=["scoring", "fit", "bus", "vector", "demo"])
     args = parser.parse_args()
     os.environ.setdefault("RUST_LOG", "error")
-    records: list[Record] = []
-    record(records, "cpu_count", os.cpu_count() or 0, "cores")
-    record(records, "load_average_1min", os.getloadavg()[0], "")
+    raw = Records()
+    record(raw, "cpu_count", os.cpu_count() or 0, "cores")
+
+    def rounds(bench: Callable[[], object]) -> None:
+        """`bench` once a round, each round's figures tagged with it (the load beside them)."""
+        for k in range(args.rounds):
+            raw.round = k
+            record(raw, "load_average_1min", os.getloadavg()[0], "")
+            bench()
+
     if "scoring" not in args.skip:
-        bench_scoring(records, args.rows, args.single)
+        rounds(lambda: bench_scoring(raw, args.rows, args.single))
     if "fit" not in args.skip:
-        bench_fit(records, args.rows, 1024, args.fit_iter)
         with tempfile.TemporaryDirectory() as tmp:
-            bench_fit_pendulum(records, Path(tmp))
+            rounds(lambda: (bench_fit(raw, args.rows, 1024, args.fit_iter),
+                            bench_fit_pendulum(raw, Path(tmp))))
     if "bus" not in args.skip:
-        lost = bench_bus(records, args.transitions, args.pings, args.batched, args.block_rows,
-                         args.repeats)
-        record(records, "lost", lost, "transitions")
+        lost = bench_bus(raw, args.transitions, args.pings, args.batched, args.block_rows,
+                         args.rounds)
+        raw.round = 0
+        record(raw, "lost", lost, "transitions")  # over every round: one figure
     if "vector" not in args.skip:
-        bench_vector_env(records, args.vector_steps, args.block_rows)
+        rounds(lambda: bench_vector_env(raw, args.vector_steps, args.block_rows))
     if "demo" not in args.skip:
-        bench_demo(records)
-    records += judge(records)
+        rounds(lambda: bench_demo(raw))
+    record(raw, "rounds", args.rounds, "runs")
+    records = summarize(raw) + judge(raw)
     report(records)
     if args.json is not None:
         args.json.write_text(json.dumps(records, indent=1) + "\n")

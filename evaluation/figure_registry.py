@@ -40,6 +40,13 @@ def _value(r: Mapping[str, Any]) -> str:
     return f"{number(r['value'])} {unit}".rstrip()
 
 
+def _spread(r: Mapping[str, Any]) -> str:
+    """min - max over a figure's rounds (`benchmarks/run.py --rounds`); blank if measured once."""
+    if "min" not in r:
+        return ""
+    return f"{number(r['min'])} - {number(r['max'])}"
+
+
 def _verdict(r: Mapping[str, Any]) -> str:
     return "met" if r["met"] else "**missed**"
 
@@ -61,10 +68,13 @@ register(Figure(
     doc="docs/performance.md: every performance figure against its baseline of the same run",
     fields=("name", "value", "unit"),
     tables={
-        "": Table((Column("record", "`{name}`"), Column("value", _value, right=True),
-                   Column("target", "{target}"), Column("verdict", _verdict)),
+        # The value is the median of the rounds; the spread their min - max.
+        "": Table((Column("record", "`{name}`"), Column("median", _value, right=True),
+                   Column("spread", _spread, right=True), Column("target", "{target}"),
+                   Column("verdict", _verdict)),
                   where=lambda r: "target" in r),
-        "values": Table((Column("record", "`{name}`"), Column("value", _value, right=True)),
+        "values": Table((Column("record", "`{name}`"), Column("median", _value, right=True),
+                         Column("spread", _spread, right=True)),
                         where=lambda r: "target" not in r),
     },
 ))

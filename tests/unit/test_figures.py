@@ -155,6 +155,21 @@ def test_the_benchmark_judges_every_shipped_partitions_deployed_step_and_marks_i
     for name, r in judged.items():
         op, target = r["target"].split()
         assert r["met"] == ops[op](r["value"], float(target)), name
+    for r in records:  # a figure of several rounds: its median lies within its spread
+        if "min" in r:
+            assert r["min"] <= r["value"] <= r["max"] and r["runs"] >= 2, r["name"]
+
+
+def test_the_bench_table_shows_the_median_and_the_spread_of_the_rounds() -> None:
+    table = FIGURES["bench"].tables[""]
+    rounds = {"name": "x/y", "value": 0.61, "unit": "ratio", "min": 0.55, "max": 0.7,
+              "runs": 3, "target": ">= 0.6", "met": True}
+    once = {"name": "lost", "value": 0.0, "unit": "transitions", "target": "<= 0",
+            "met": True}
+    lines = table.render([rounds, once]).splitlines()
+    assert lines[0] == "| record | median | spread | target | verdict |"
+    assert lines[2] == "| `x/y` | 0.610 | 0.550 - 0.700 | >= 0.6 | met |"
+    assert lines[3] == "| `lost` | 0 transitions |  | <= 0 | met |"
 
 
 def test_figures_of_the_shipped_partitions_were_made_with_the_shipped_files() -> None:
