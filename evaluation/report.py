@@ -7,6 +7,7 @@ from typing import Any
 
 from rlguard.evaluation.figures import Column, Table
 from rlguard.evaluation.harness import PAPER_TABLE3, oracle_best, paper_attack_column, paper_domain
+from rlguard.monitor.scores import SCORE_NAMES
 
 __all__ = ["AUC_TABLE", "DETECTION_TABLE", "markdown_tables", "summary_records"]
 
@@ -20,7 +21,7 @@ def _where(r: dict[str, Any]) -> str:
             f"{r['scaling']})")
 
 
-SCORES = ("centroid", "mahalanobis", "dynamics", "combined")
+SCORES = SCORE_NAMES
 
 
 def summary_records(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -86,7 +87,7 @@ DETECTION_TABLE = Table((
 AUC_TABLE = Table((
     Column("folder", "{folder}"), Column("attack", "{attack}"),
     *(Column("centroid (paper)" if s == "centroid" else s,
-             lambda r, s=s: _f(r[f"auc_{s}"], ".3f"), right=True) for s in SCORES),
+             lambda r, s=s: _f(r.get(f"auc_{s}"), ".3f"), right=True) for s in SCORES),
 ))
 
 

@@ -2,8 +2,9 @@
 
 A detector is named `<score>/<rule>`, e.g. `combined/window-8` or `centroid/paper`. Its per-step
 evidence is e = -log p, p the score's split-conformal p-value against clean calibration
-scores (`rlguard.monitor.conformal`); `combined` pools the base scores' p-values with Bonferroni,
-p = min(1, m * min_i p_i), so a transition surprising to any of them is surprising. The rule
+scores (`rlguard.monitor.conformal`); `combined` pools the p-values of centroid, mahalanobis and
+dynamics with Bonferroni, p = min(1, 3 * min_i p_i), so a transition surprising to any of them
+is surprising. The rule
 turns evidence into a statistic; the partition stores each detector's threshold, calibrated on
 clean episodes for a false-halt rate.
 
@@ -22,11 +23,19 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from rlguard.monitor.errors import DetectorInputError, PartitionError
-from rlguard.monitor.kernels import OUT_D2, OUT_DYNAMICS, OUT_MAHALANOBIS, step_row
+from rlguard.monitor.kernels import (
+    OUT_D2,
+    OUT_DYNAMICS,
+    OUT_MAHALANOBIS,
+    displacement_row,
+    step_row,
+)
 from rlguard.monitor.rules import Rule, make_rule
 from rlguard.monitor.scores import (
     BASE_SCORES,
+    POOLED_SCORES,
     SCORE_NAMES,
+    DisplacementScore,
     DynamicsScore,
     MahalanobisScore,
     ScoringBatch,
@@ -49,8 +58,8 @@ __all__ = [
 
 
 def base_scores_of(score: str) -> tuple[str, ...]:
-    """The base scores a score needs computed (`combined` pools all of them)."""
-    return BASE_SCORES if score == "combined" else (score,)
+    """The base scores a score needs computed (`combined` pools `POOLED_SCORES`)."""
+    return POOLED_SCORES if score == "combined" else (score,)
 
 
 @dataclass(frozen=True)
@@ -188,7 +197,8 @@ def step_scores(
     out = {}
     for s in scores:
         if s == "combined":
-            p_value = np.minimum(1.0, len(pvals) * np.minimum.reduce(list(pvals.values())))
+            pooled = [pvals[b] for b in POOLED_SCORES]
+            p_value = np.minimum(1.0, len(pooled) * np.minimum.reduce(pooled))
             out[s] = StepScores(dist, nearest, radius, 0.0 - np.log(p_value), p_value)
         else:
             out[s] = StepScores(dist, nearest, radius, values[s], pvals[s])
@@ -235,6 +245,11 @@ class _RowKernel:
             *dyn_args, flags, np.empty(p.k + w + 2 * widest), planes, self.idx, self.out,
         )
         self.radii: list[float] = p.radii.tolist()
+        shift = p.score_models.get("displacement") if "displacement" in needed else None
+        #: The displacement kernel's arguments after the row (the step kernel gives the distance).
+        self.moves = ((shift.moves, shift.scale, shift.state_dim, shift.action_width,
+                       shift.tolerance)
+                      if isinstance(shift, DisplacementScore) else None)
         #: Where the detector's own score lands in `out` (centroid: from the distance).
         self.slot = OUT_DYNAMICS if needed == ("dynamics",) else OUT_MAHALANOBIS
 
@@ -309,12 +324,17 @@ class Detector:
             maha, dyn = out[OUT_MAHALANOBIS], out[OUT_DYNAMICS]
             if not math.isfinite(dist + maha + dyn):
                 return self._step_one_array(self.check(x, 1))
-            p_value = min(1.0, len(BASE_SCORES) * min(refs["centroid"].p_value_one(dist, dist),
+            p_value = min(1.0, len(POOLED_SCORES) * min(refs["centroid"].p_value_one(dist, dist),
                                                       refs["mahalanobis"].p_value_one(maha, dist),
                                                       refs["dynamics"].p_value_one(dyn, dist)))
             value = _neg_log(p_value)
         else:
-            value = dist if score == "centroid" else out[row.slot]
+            if score == "centroid":
+                value = dist
+            elif row.moves is not None:
+                value = displacement_row(x, *row.moves)
+            else:
+                value = out[row.slot]
             if not math.isfinite(dist + value):
                 return self._step_one_array(self.check(x, 1))
             p_value = refs[score].p_value_one(value, dist)

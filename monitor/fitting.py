@@ -52,6 +52,7 @@ from rlguard.monitor.scores import (
     ScoreModel,
     ScoringBatch,
     action_columns,
+    fit_displacement,
     fit_dynamics,
     fit_mahalanobis,
 )
@@ -171,6 +172,11 @@ def fit_monitor(
         if isinstance(dynamics, DynamicsScore):
             dynamics = dynamics.localized(X_fit[scale_rows], near_fit[scale_rows], base.k)
         models["dynamics"] = dynamics
+    if "displacement" in scores:
+        moves = fit_displacement(X_fit, layout)
+        if moves is not None:
+            say(f"move set (displacement): {len(moves.moves)} distinct (action, s' - s)")
+            models["displacement"] = moves
     ref_mask, thr_mask = episode_masks(
         ep_cal, (config.reference_fraction, 1 - config.reference_fraction), config.seed + 1
     )
@@ -187,6 +193,10 @@ def fit_monitor(
         for name, m in models.items()
     }
     available = tuple(s for s in scores if all(b in models for b in base_scores_of(s)))
+    if not available:
+        msg = (f"none of the scores {', '.join(scores)} can be fitted here (displacement needs "
+               "moves that repeat: a few distinct (action, s' - s) pairs)")
+        raise PartitionError(msg)
     unfit = replace(base, score_models=models, references=references)
 
     X_thr, ep_thr = X_cal[thr_mask], ep_cal[thr_mask]

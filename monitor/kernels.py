@@ -19,6 +19,8 @@ from numba import njit
 from numpy.typing import NDArray
 
 __all__ = [
+    "displacement_row",
+    "displacement_rows",
     "dynamics_rows",
     "mahalanobis_rows",
     "nearest_row",
@@ -198,6 +200,34 @@ def mahalanobis_rows(Z: NDArray[np.float64], cand: NDArray[np.int64], m: int,
                      out: NDArray[np.float64]) -> None:
     for i in range(Z.shape[0]):
         out[i] = _mahalanobis_row(Z[i], cand[i], m, means, whiten)
+
+
+@njit(**_JIT)
+def displacement_row(x: NDArray[np.float64], moves: NDArray[np.float64],
+                     scale: NDArray[np.float64], n: int, na: int, tol: float) -> float:
+    """The distance, in `scale` units, from a row's (a, s' - s) to the nearest of `moves`,
+    less `tol` (rounding: s' - s of one move differs in its last bits from row to row), at
+    least 0: each move's squares summed column by column (actions, then state dimensions),
+    the smallest sum kept."""
+    best = np.inf
+    for j in range(moves.shape[0]):
+        acc = 0.0
+        for c in range(na):
+            v = (x[n + c] - moves[j, c]) / scale[c]
+            acc += v * v
+        for c in range(n):
+            v = ((x[n + na + c] - x[c]) - moves[j, na + c]) / scale[na + c]
+            acc += v * v
+        best = min(best, acc)
+    return max(0.0, math.sqrt(best) - tol)
+
+
+@njit(**_JIT)
+def displacement_rows(X: NDArray[np.float64], moves: NDArray[np.float64],
+                      scale: NDArray[np.float64], n: int, na: int, tol: float,
+                      out: NDArray[np.float64]) -> None:
+    for i in range(X.shape[0]):
+        out[i] = displacement_row(X[i], moves, scale, n, na, tol)
 
 
 #: Rows the dynamics kernel takes at a time: its inner loops run across them (SIMD), each

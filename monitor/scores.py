@@ -18,6 +18,14 @@
   residual in units of the clean residual spread per dimension (of the row's region, with
   cluster scales), its variance widened by the members' disagreement. It tests the
   environment's physics rather than the policy's habits.
+- `displacement`: where the environment moves in a few discrete ways (a grid: one cell per step,
+  a slip to a neighbour, a bump into a wall), the fit's distinct (action, s' - s) pairs are its
+  whole move set, and the score is the distance from a row's pair to the nearest of them (in
+  clean standard deviations). Clean rows score 0; a perturbed observation that lands on another
+  cell makes a move no step of the environment makes (two cells, a diagonal), which a forward
+  model's mean residual cannot tell from a slip. Fitted only when the fit rows take at most
+  `MAX_MOVES` distinct pairs, each seen at least twice on average (continuous dynamics do not
+  repeat, and get no displacement score).
 
 Every score is computed per row with operations whose result does not depend on the other rows
 of a batch (stacked matrix-vector products, fixed-order sums), so one transition scored alone
@@ -39,25 +47,42 @@ from numpy.typing import NDArray
 
 from rlguard.monitor.errors import PartitionError
 from rlguard.monitor.features import TransitionLayout
-from rlguard.monitor.kernels import DYNAMICS_BLOCK, dynamics_rows, mahalanobis_rows
+from rlguard.monitor.kernels import (
+    DYNAMICS_BLOCK,
+    displacement_rows,
+    dynamics_rows,
+    mahalanobis_rows,
+)
 from rlguard.monitor.nearest import CentroidSearch
 
 __all__ = [
     "BASE_SCORES",
+    "MAX_MOVES",
+    "MOVE_TOLERANCE",
+    "POOLED_SCORES",
     "SCORE_NAMES",
     "CentroidScore",
+    "DisplacementScore",
     "DynamicsScore",
     "MahalanobisScore",
     "ScoreModel",
     "ScoringBatch",
+    "fit_displacement",
     "fit_dynamics",
     "fit_mahalanobis",
     "score_model_from_file",
 ]
 
-#: Scores with a model of their own; `combined` pools their p-values (see `monitor.detector`).
-BASE_SCORES = ("centroid", "mahalanobis", "dynamics")
+#: The scores whose p-values `combined` pools (see `monitor.detector`).
+POOLED_SCORES = ("centroid", "mahalanobis", "dynamics")
+#: Scores with a model of their own. `displacement` exists only for discrete moves, so it is
+#: not pooled: `combined` means the same in every domain.
+BASE_SCORES = (*POOLED_SCORES, "displacement")
 SCORE_NAMES = (*BASE_SCORES, "combined")
+#: The most distinct (action, s' - s) pairs a fit may take and still get a displacement score.
+MAX_MOVES = 256
+#: Moves closer than this, in clean standard deviations, are one move (float rounding).
+MOVE_TOLERANCE = 1e-6
 #: Weight of the global residual spread in a cluster's, in rows (`DynamicsScore.localized`).
 CLUSTER_PRIOR_ROWS = 10.0
 #: Nearest clusters whose residual scales a row is judged by (the most lenient wins).
@@ -169,6 +194,65 @@ class MahalanobisScore(ScoreModel):
 
     def arrays(self) -> dict[str, NDArray[Any]]:
         return {"means": self.means.astype(np.float32), "whiten": self.whiten.astype(np.float32)}
+
+
+@dataclass(eq=False)
+class DisplacementScore(ScoreModel):
+    """Distance from a row's (action, s' - s) to the nearest move the fit saw."""
+
+    moves: NDArray[np.float64]  # (M, na + n): action columns, then s' - s
+    scale: NDArray[np.float64]  # (na + n,): the fit's std per column, 1 where constant
+    state_dim: int
+    tolerance: float = MOVE_TOLERANCE
+    name: ClassVar[str] = "displacement"
+
+    def __post_init__(self) -> None:
+        self.moves = np.ascontiguousarray(self.moves, dtype=np.float64)
+        self.scale = np.ascontiguousarray(self.scale, dtype=np.float64)
+        if self.moves.ndim != 2 or self.moves.shape[0] < 1 or self.moves.shape[1] <= (
+                self.state_dim) or self.scale.shape != (self.moves.shape[1],):
+            msg = (f"displacement moves of shape {self.moves.shape} and scale of shape "
+                   f"{self.scale.shape} do not fit a state of {self.state_dim} dimensions")
+            raise PartitionError(msg)
+        if not (np.isfinite(self.moves).all() and np.isfinite(self.scale).all()
+                and (self.scale > 0).all()):
+            raise PartitionError("displacement model contains NaN, inf or a zero scale")
+
+    @property
+    def action_width(self) -> int:
+        return int(self.moves.shape[1] - self.state_dim)
+
+    def score(self, batch: ScoringBatch) -> NDArray[np.float64]:
+        X = np.ascontiguousarray(batch.X, dtype=np.float64)
+        out = np.empty(len(X), dtype=np.float64)
+        displacement_rows(X, self.moves, self.scale, self.state_dim, self.action_width,
+                          self.tolerance, out)
+        return out
+
+    def params(self) -> dict[str, Any]:
+        return {"state_dim": int(self.state_dim), "tolerance": float(self.tolerance)}
+
+    def arrays(self) -> dict[str, NDArray[Any]]:
+        return {"moves": self.moves, "scale": self.scale}
+
+
+def fit_displacement(X: NDArray[np.float64], layout: TransitionLayout
+                     ) -> DisplacementScore | None:
+    """The fit rows' move set, or None where the moves do not repeat (continuous dynamics)."""
+    if layout.kind != "transition" or len(X) == 0:
+        return None
+    n, na = layout.state_dim, action_columns(layout)
+    pairs = np.hstack([X[:, n : n + na], X[:, n + na : 2 * n + na] - X[:, :n]])
+    if not np.isfinite(pairs).all():
+        return None
+    std = pairs.std(axis=0)
+    scale = np.where(std > 1e-12, std, 1.0)
+    # Rounded to a fifth of the tolerance, in scale units: one move's rounding variants merge.
+    step = MOVE_TOLERANCE / 5
+    moves = np.unique(np.round(pairs / scale / step), axis=0) * step * scale
+    if len(moves) > MAX_MOVES or 2 * len(moves) > len(pairs):
+        return None
+    return DisplacementScore(moves=moves, scale=scale, state_dim=n)
 
 
 def fit_mahalanobis(
@@ -585,6 +669,10 @@ def score_model_from_file(
                 whiten=arrays["whiten"].astype(np.float64),
                 candidates=int(params["candidates"]),
             )
+        if name == "displacement":
+            return DisplacementScore(moves=arrays["moves"], scale=arrays["scale"],
+                                     state_dim=int(params["state_dim"]),
+                                     tolerance=float(params["tolerance"]))
         if name == "dynamics":
             layers = int(params["layers"])
             return DynamicsScore(

@@ -99,8 +99,9 @@ def register(subparsers: Any) -> None:
                         "of unbounded memory, which adds up an unseen agent's steady misfit)")
     p.add_argument("--scores", type=_scores, default=defaults.scores,
                    help=f"candidate scores (default {','.join(defaults.scores)}; `combined` "
-                        "needs the three others); a partition for any policy uses the "
-                        "physics-testing ones, e.g. dynamics")
+                        "pools centroid, mahalanobis and dynamics; displacement is fitted only "
+                        "where moves are discrete, a grid's); a partition for any policy uses "
+                        "the physics-testing ones, dynamics,displacement")
     p.add_argument("--policy-independent", action="store_true",
                    help="record that the partition serves any policy of the domain (fitted on "
                         "a mixture of behaviours): a monitor then does not warn about a policy "

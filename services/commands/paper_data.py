@@ -108,6 +108,7 @@ def _table(results: list[Any], k: int) -> list[str]:
         paper_attack_column,
         paper_domain,
     )
+    from rlguard.monitor.scores import SCORE_NAMES
 
     lines = [
         f"Detection at k = {k}. det = attacked episodes detected, FH = false halts per 100 clean "
@@ -154,7 +155,7 @@ def _table(results: list[Any], k: int) -> list[str]:
     lines += ["", "Per-step AUC of each score against the clean test transitions, same rows "
               "(deployed variant):",
               f"{'domain/folder':24} {'attack':9} {'centroid':>9} {'mahalanob':>9} "
-              f"{'dynamics':>9} {'combined':>9}"]
+              f"{'dynamics':>9} {'displace':>9} {'combined':>9}"]
     for res in results:
         f = res.folder
         dep = next((r for r in res.records if r["deployed"]), None)
@@ -166,7 +167,7 @@ def _table(results: list[Any], k: int) -> list[str]:
             by_score = {r["score"]: r["auc_vs_clean"] for r in same if r["attack"] == a}
             lines.append(f"{f.domain + '/' + f.folder:24} {a:9} " + " ".join(
                 f"{_fmt(by_score.get(s), '.3f'):>9}"
-                for s in ("centroid", "mahalanobis", "dynamics", "combined")))
+                for s in SCORE_NAMES))
     return lines
 
 

@@ -15,7 +15,7 @@ from rlguard.monitor.detector import (
     step_scores,
 )
 from rlguard.monitor.errors import MonitorError, PartitionError
-from rlguard.monitor.scores import BASE_SCORES
+from rlguard.monitor.scores import POOLED_SCORES
 from rlguard.protocol.errors import RlguardError
 from tests.hand_models import rotation_episodes, rotation_monitor
 
@@ -23,7 +23,7 @@ from tests.hand_models import rotation_episodes, rotation_monitor
 def test_spec_parse_and_validation() -> None:
     spec = DetectorSpec.parse("combined/window-8")
     assert (spec.score, spec.rule, spec.name) == ("combined", "window-8", "combined/window-8")
-    assert spec.uses == BASE_SCORES and DetectorSpec.parse("dynamics/step").uses == ("dynamics",)
+    assert spec.uses == POOLED_SCORES and DetectorSpec.parse("dynamics/step").uses == ("dynamics",)
     assert DetectorSpec.parse("centroid/window-08").name == "centroid/window-8"  # normalised
     assert DetectorSpec.parse("centroid/cusum").name == "centroid/cusum-1"
     assert DetectorSpec.parse("centroid/paper").make_rule().reads_evidence is False
@@ -109,12 +109,12 @@ def test_combined_is_bonferroni_of_the_base_p_values() -> None:
     """p = min(1, 3 min_i p_i), evidence -log p; the base scores are computed once."""
     p = rotation_monitor().partition
     X, _ = _stream_with_attack()
-    steps = step_scores(p, X, ("combined", *BASE_SCORES))
-    expected = np.minimum(1.0, 3 * np.minimum.reduce([steps[s].p_value for s in BASE_SCORES]))
+    steps = step_scores(p, X, ("combined", *POOLED_SCORES))
+    expected = np.minimum(1.0, 3 * np.minimum.reduce([steps[s].p_value for s in POOLED_SCORES]))
     np.testing.assert_array_equal(steps["combined"].p_value, expected)
     np.testing.assert_array_equal(steps["combined"].score, -np.log(expected))
     assert (steps["combined"].p_value == 1.0).any() and (steps["combined"].p_value < 0.01).any()
-    for s in BASE_SCORES:  # each base score's p-value is its reference's, in its stratum
+    for s in POOLED_SCORES:  # each base score's p-value is its reference's, in its stratum
         ref = p.references[s]
         np.testing.assert_array_equal(steps[s].p_value,
                                       ref.p_values(steps[s].score, steps[s].distance))

@@ -84,10 +84,18 @@ def test_records_are_flat_and_complete(fixture_run) -> None:  # type: ignore[no-
     assert len(keys) == len(records)
     transition = ["centroid/paper", *candidate_names(
         ("centroid", "mahalanobis", "dynamics", "combined"), DEFAULT_RULES)]
+    # The grid moves one cell a step, so its transitions also get the displacement score; the
+    # cart's continuous moves never repeat and do not.
+    moves = ["centroid/paper", *candidate_names(
+        ("centroid", "mahalanobis", "dynamics", "displacement", "combined"), DEFAULT_RULES)]
     state = ["centroid/paper", *candidate_names(("centroid", "mahalanobis"), DEFAULT_RULES)]
-    # 2 folders x 2 attacks x 2 k x (4 transition variants x 25 + 2 state-only x 13)
-    assert len(records) == 2 * 2 * 2 * (4 * len(transition) + 2 * len(state)) == 1008
-    assert {r["rule"] for r in records if r["features"] == "transition"} == set(transition)
+    per_domain = {"toy-cart": transition, "toy-grid": moves}
+    # per domain: 2 attacks x 2 k x (4 transition variants x 25 or 31 + 2 state-only x 13)
+    assert len(records) == sum(2 * 2 * (4 * len(t) + 2 * len(state))
+                               for t in per_domain.values()) == 1104
+    for domain, rules in per_domain.items():
+        assert {r["rule"] for r in records if r["features"] == "transition"
+                and r["domain"] == domain} == set(rules)
     assert {r["rule"] for r in records if r["features"] == "state"} == set(state)
     assert all(r["rule"] == f"{r['score']}/{r['rule_kind']}" for r in records)
     assert {r["attack"] for r in records} == {"uniform", "multiobj"}

@@ -1,0 +1,121 @@
+"""The displacement score: a slipping grid's move set, fitted and deployed for real."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import rlguard.simulators  # noqa: F401  (registers the grid env)
+from rlguard.monitor.detector import Detector, step_scores
+from rlguard.monitor.features import TransitionLayout
+from rlguard.monitor.fitting import FitConfig, fit_monitor
+from rlguard.monitor.partition import Partition
+from rlguard.monitor.scores import DisplacementScore, ScoringBatch, fit_displacement
+from rlguard.simulators.collect import collect_episodes
+from rlguard.simulators.grid import GRID_ENV_ID
+from rlguard.simulators.heuristics import heuristic_victim
+
+LAYOUT = TransitionLayout(state_dim=2, include_reward=False)
+
+
+def _grid_rows(episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Clean episodes of the hand-written grid controller on the slipping grid with spread
+    starts (the default evaluation's grid): every episode differs."""
+    env = gym.make(GRID_ENV_ID, slip_probability=0.1, start_spread=1)
+    victim = heuristic_victim("grid")
+    batch = collect_episodes(env, victim.act, episodes, seed, "grid", progress=False)
+    return LAYOUT.from_batch(batch), batch.episode + 1000 * seed
+
+
+def _shift_observations(X: np.ndarray, ep: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Each episode perceives its observations one cell off along x from a random step on, as
+    an attacker-proxy would publish them (s and s' both perturbed, the action the victim's)."""
+    out = X.copy()
+    for e in np.unique(ep):
+        rows = np.flatnonzero(ep == e)
+        t0 = int(rng.integers(len(rows)))
+        out[rows[t0], 3] += 1.0  # s' of row t0 (columns: x, y, a, x', y')
+        out[rows[t0 + 1 :], 0] += 1.0
+        out[rows[t0 + 1 :], 3] += 1.0
+    return out
+
+
+def test_the_slipping_grid_has_five_moves_per_action_and_fresh_clean_rows_score_zero() -> None:
+    X, ep = _grid_rows(200, seed=1)
+    model = fit_displacement(X, LAYOUT)
+    assert isinstance(model, DisplacementScore)
+    actions = np.unique(model.moves[:, 0])
+    # stay (a wall), and the four neighbours (the chosen move or a slip), per action used
+    assert len(model.moves) == 5 * len(actions)
+    fresh, fresh_ep = _grid_rows(300, seed=2)
+    assert np.unique(fresh_ep).size == 300 and len({tuple(r) for r in fresh}) > 50
+    p = fit_monitor(X, ep, *_grid_rows(60, seed=3), layout=LAYOUT, env_id=GRID_ENV_ID,
+                    config=FitConfig(k=16, deploy="displacement/step"))
+    steps = step_scores(p, fresh, ("displacement",))["displacement"]
+    assert (steps.score == 0.0).all()
+
+
+def test_continuous_moves_get_no_displacement_score() -> None:
+    rng = np.random.default_rng(0)
+    s = rng.normal(size=(500, 2))
+    X = np.column_stack([s, rng.integers(0, 2, 500), s + 0.1 * rng.normal(size=(500, 2))])
+    assert fit_displacement(X, LAYOUT) is None
+
+
+def test_a_lattice_off_the_integers_scores_zero_despite_rounding() -> None:
+    """s' - s of a 0.1-step lattice differs in its last bits from row to row: one move."""
+    rng = np.random.default_rng(0)
+    s = rng.integers(0, 50, size=(400, 2)) * 0.1
+    a = rng.integers(0, 2, 400)
+    X = np.column_stack([s, a, s + np.where(a[:, None] == 0, [0.1, 0.0], [0.0, 0.1])])
+    model = fit_displacement(X[:200], LAYOUT)
+    assert model is not None and len(model.moves) == 2
+    s2 = rng.integers(0, 50, size=(200, 2)) * 0.1 + 0.3
+    X2 = np.column_stack([s2, np.zeros(200), s2 + np.array([0.1, 0.0])])
+    assert len(np.unique(X2[:, 3] - X2[:, 0])) > 1  # the rounding variants are there
+    batch = ScoringBatch(X2, X2, np.zeros(200), np.zeros(200, dtype=np.int64), X2[:1], LAYOUT)
+    assert (model.score(batch) == 0.0).all()
+    X2[:, 4] += 0.1  # a diagonal move: not one the lattice makes
+    assert (model.score(batch) > 1.0).all()
+
+
+def test_the_fitted_grid_monitor_deploys_displacement_and_catches_one_cell_shifts(
+    tmp_path: Path,
+) -> None:
+    """A real fit (k-means, forward model, references, the synthetic choice) on the slipping
+    grid: it deploys a displacement detector, halts none of 300 fresh clean episodes and
+    catches one-cell shifts of the observation, which a slip-sized dynamics residual hides;
+    the live path (`step_one`) agrees with the batch path bit for bit, through save and load."""
+    X, ep = _grid_rows(150, seed=4)
+    X_cal, ep_cal = _grid_rows(300, seed=5)
+    p = fit_monitor(X, ep, X_cal, ep_cal, layout=LAYOUT, env_id=GRID_ENV_ID,
+                    config=FitConfig(k=64, rules=("step", "window-4")))
+    assert p.deployed is not None and p.deployed.startswith("displacement/")
+    p.save(tmp_path / "grid.npz")
+    det = Detector(Partition.load(tmp_path / "grid.npz"))
+    fresh, fresh_ep = _grid_rows(300, seed=6)
+    assert not det.score_episodes(fresh, fresh_ep).alarm.any()
+    attacked = _shift_observations(fresh, fresh_ep, np.random.default_rng(7))
+    verdicts = det.score_episodes(attacked, fresh_ep)
+    caught = {int(e) for e in np.unique(fresh_ep[verdicts.alarm])}
+    assert len(caught) >= 0.95 * 300
+    dynamics = Detector(p, "dynamics/step").score_episodes(attacked, fresh_ep)
+    assert np.unique(fresh_ep[dynamics.alarm]).size < len(caught)
+    for x in attacked[:40]:
+        one = det.step_one(np.ascontiguousarray(x))
+        batch = det.step_scores(x[None, :])
+        assert one[3] == batch.score[0] and one[4] == batch.p_value[0]
+
+
+@pytest.mark.parametrize("bad", ["moves", "scale"])
+def test_a_corrupt_displacement_model_is_refused(bad: str) -> None:
+    from rlguard.monitor.errors import PartitionError
+    from rlguard.monitor.scores import score_model_from_file
+
+    arrays = {"moves": np.zeros((3, 3)), "scale": np.ones(3)}
+    arrays[bad] = np.full_like(arrays[bad], np.nan)
+    with pytest.raises(PartitionError):
+        score_model_from_file("displacement", {"state_dim": 2, "tolerance": 1e-6}, arrays)
