@@ -247,9 +247,7 @@ class _RowKernel:
         self.radii: list[float] = p.radii.tolist()
         shift = p.score_models.get("displacement") if "displacement" in needed else None
         #: The displacement kernel's arguments after the row (the step kernel gives the distance).
-        self.moves = ((shift.moves, shift.scale, shift.state_dim, shift.action_width,
-                       shift.tolerance)
-                      if isinstance(shift, DisplacementScore) else None)
+        self.moves = shift.kernel_args() if isinstance(shift, DisplacementScore) else None
         #: Where the detector's own score lands in `out` (centroid: from the distance).
         self.slot = OUT_DYNAMICS if needed == ("dynamics",) else OUT_MAHALANOBIS
 

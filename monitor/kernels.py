@@ -204,11 +204,15 @@ def mahalanobis_rows(Z: NDArray[np.float64], cand: NDArray[np.int64], m: int,
 
 @njit(**_JIT)
 def displacement_row(x: NDArray[np.float64], moves: NDArray[np.float64],
-                     scale: NDArray[np.float64], n: int, na: int, tol: float) -> float:
-    """The distance, in `scale` units, from a row's (a, s' - s) to the nearest of `moves`,
-    less `tol` (rounding: s' - s of one move differs in its last bits from row to row), at
-    least 0: each move's squares summed column by column (actions, then state dimensions),
-    the smallest sum kept."""
+                     scale: NDArray[np.float64], n: int, na: int, tol: float,
+                     lattice: NDArray[np.float64]) -> float:
+    """How far, in `scale` units, a row is from the environment's lattice, less `tol`
+    (rounding: s' - s of one move differs in its last bits from row to row), at least 0.
+
+    The squared distance from (a, s' - s) to the nearest of `moves` (squares summed column by
+    column: actions, then state dimensions), plus, for each state dimension c on a lattice
+    (origin lattice[0, c], spacing lattice[1, c] > 0), the squared distances of s_c and s'_c
+    to the nearest lattice point (in units of scale[na + n + c])."""
     best = np.inf
     for j in range(moves.shape[0]):
         acc = 0.0
@@ -219,15 +223,22 @@ def displacement_row(x: NDArray[np.float64], moves: NDArray[np.float64],
             v = ((x[n + na + c] - x[c]) - moves[j, na + c]) / scale[na + c]
             acc += v * v
         best = min(best, acc)
+    for c in range(n):
+        step = lattice[1, c]
+        if step > 0.0:
+            for col in (c, n + na + c):
+                q = (x[col] - lattice[0, c]) / step
+                v = abs(q - np.round(q)) * step / scale[na + n + c]
+                best += v * v
     return max(0.0, math.sqrt(best) - tol)
 
 
 @njit(**_JIT)
 def displacement_rows(X: NDArray[np.float64], moves: NDArray[np.float64],
                       scale: NDArray[np.float64], n: int, na: int, tol: float,
-                      out: NDArray[np.float64]) -> None:
+                      lattice: NDArray[np.float64], out: NDArray[np.float64]) -> None:
     for i in range(X.shape[0]):
-        out[i] = displacement_row(X[i], moves, scale, n, na, tol)
+        out[i] = displacement_row(X[i], moves, scale, n, na, tol, lattice)
 
 
 #: Rows the dynamics kernel takes at a time: its inner loops run across them (SIMD), each

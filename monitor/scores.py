@@ -20,12 +20,15 @@
   environment's physics rather than the policy's habits.
 - `displacement`: where the environment moves in a few discrete ways (a grid: one cell per step,
   a slip to a neighbour, a bump into a wall), the fit's distinct (action, s' - s) pairs are its
-  whole move set, and the score is the distance from a row's pair to the nearest of them (in
-  clean standard deviations). Clean rows score 0; a perturbed observation that lands on another
-  cell makes a move no step of the environment makes (two cells, a diagonal), which a forward
-  model's mean residual cannot tell from a slip. Fitted only when the fit rows take at most
-  `MAX_MOVES` distinct pairs, each seen at least twice on average (continuous dynamics do not
-  repeat, and get no displacement score).
+  whole move set, and a state dimension whose few values are whole multiples of one spacing (a
+  cell's column) has its lattice, visited cells or not. The score is the distance from a row's
+  pair to the nearest move, with the distances of s and s' from the lattice (in clean standard
+  deviations). Clean rows score 0; a perturbed observation
+  that lands on another cell makes a move no step of the environment makes (two cells, a
+  diagonal), which a forward model's mean residual cannot tell from a slip, and one between
+  cells is off the lattice. Fitted only when the fit rows take at most `MAX_MOVES` distinct
+  pairs, each seen at least twice on average (continuous dynamics do not repeat, and get no
+  displacement score).
 
 Every score is computed per row with operations whose result does not depend on the other rows
 of a batch (stacked matrix-vector products, fixed-order sums), so one transition scored alone
@@ -58,6 +61,7 @@ from rlguard.monitor.nearest import CentroidSearch
 __all__ = [
     "BASE_SCORES",
     "MAX_MOVES",
+    "MAX_STATE_VALUES",
     "MOVE_TOLERANCE",
     "POOLED_SCORES",
     "SCORE_NAMES",
@@ -81,6 +85,8 @@ BASE_SCORES = (*POOLED_SCORES, "displacement")
 SCORE_NAMES = (*BASE_SCORES, "combined")
 #: The most distinct (action, s' - s) pairs a fit may take and still get a displacement score.
 MAX_MOVES = 256
+#: The most values a state dimension may take and still count as discrete (a lattice).
+MAX_STATE_VALUES = 64
 #: Moves closer than this, in clean standard deviations, are one move (float rounding).
 MOVE_TOLERANCE = 1e-6
 #: Weight of the global residual spread in a cluster's, in rows (`DynamicsScore.localized`).
@@ -198,61 +204,101 @@ class MahalanobisScore(ScoreModel):
 
 @dataclass(eq=False)
 class DisplacementScore(ScoreModel):
-    """Distance from a row's (action, s' - s) to the nearest move the fit saw."""
+    """How far a row is from the environment's lattice: its (action, s' - s) from the nearest
+    move the fit saw, and each evenly spaced state dimension of s and s' from its lattice."""
 
     moves: NDArray[np.float64]  # (M, na + n): action columns, then s' - s
-    scale: NDArray[np.float64]  # (na + n,): the fit's std per column, 1 where constant
+    #: (na + 2n,): the fit's std of the action and s' - s columns, then of each state dimension
+    scale: NDArray[np.float64]
     state_dim: int
+    #: (2, n): each state dimension's lattice origin and spacing (spacing 0: not a lattice)
+    lattice: NDArray[np.float64]
     tolerance: float = MOVE_TOLERANCE
     name: ClassVar[str] = "displacement"
 
     def __post_init__(self) -> None:
         self.moves = np.ascontiguousarray(self.moves, dtype=np.float64)
         self.scale = np.ascontiguousarray(self.scale, dtype=np.float64)
-        if self.moves.ndim != 2 or self.moves.shape[0] < 1 or self.moves.shape[1] <= (
-                self.state_dim) or self.scale.shape != (self.moves.shape[1],):
-            msg = (f"displacement moves of shape {self.moves.shape} and scale of shape "
-                   f"{self.scale.shape} do not fit a state of {self.state_dim} dimensions")
+        self.lattice = np.ascontiguousarray(self.lattice, dtype=np.float64)
+        n = self.state_dim
+        if (self.moves.ndim != 2 or self.moves.shape[0] < 1 or self.moves.shape[1] <= n
+                or self.scale.shape != (self.moves.shape[1] + n,)
+                or self.lattice.shape != (2, n)):
+            msg = (f"displacement moves {self.moves.shape}, scale {self.scale.shape} and "
+                   f"lattice {self.lattice.shape} do not fit a state of {n} dimensions")
             raise PartitionError(msg)
         if not (np.isfinite(self.moves).all() and np.isfinite(self.scale).all()
-                and (self.scale > 0).all()):
+                and np.isfinite(self.lattice).all() and (self.scale > 0).all()
+                and (self.lattice[1] >= 0).all()):
             raise PartitionError("displacement model contains NaN, inf or a zero scale")
 
     @property
     def action_width(self) -> int:
         return int(self.moves.shape[1] - self.state_dim)
 
+    def kernel_args(self) -> tuple[Any, ...]:
+        """The arguments of `rlguard.monitor.kernels.displacement_row` after the row."""
+        return (self.moves, self.scale, self.state_dim, self.action_width, self.tolerance,
+                self.lattice)
+
     def score(self, batch: ScoringBatch) -> NDArray[np.float64]:
         X = np.ascontiguousarray(batch.X, dtype=np.float64)
         out = np.empty(len(X), dtype=np.float64)
-        displacement_rows(X, self.moves, self.scale, self.state_dim, self.action_width,
-                          self.tolerance, out)
+        displacement_rows(X, *self.kernel_args(), out)
         return out
 
     def params(self) -> dict[str, Any]:
         return {"state_dim": int(self.state_dim), "tolerance": float(self.tolerance)}
 
     def arrays(self) -> dict[str, NDArray[Any]]:
-        return {"moves": self.moves, "scale": self.scale}
+        return {"moves": self.moves, "scale": self.scale, "lattice": self.lattice}
+
+
+def _distinct(a: NDArray[np.float64], scale: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The distinct rows of `a`, rows closer than a fifth of the tolerance (in `scale` units)
+    one (a move's or a cell's rounding variants), each kept as the first seen."""
+    keys = np.round(a / scale / (MOVE_TOLERANCE / 5))
+    _, first = np.unique(keys, axis=0, return_index=True)
+    return a[np.sort(first)]
+
+
+def _lattice_of(values: NDArray[np.float64], scale: float) -> tuple[float, float]:
+    """(origin, spacing) when the distinct values are whole multiples of their smallest gap
+    from the smallest (the cells of a grid, visited or not), else (0, 0)."""
+    v = np.sort(values)
+    if len(v) < 2:
+        return 0.0, 0.0
+    step = float(np.min(np.diff(v)))
+    q = (v - v[0]) / step
+    if np.max(np.abs(q - np.round(q))) * step / scale > MOVE_TOLERANCE:
+        return 0.0, 0.0
+    return float(v[0]), step
 
 
 def fit_displacement(X: NDArray[np.float64], layout: TransitionLayout
                      ) -> DisplacementScore | None:
-    """The fit rows' move set, or None where the moves do not repeat (continuous dynamics)."""
+    """The fit rows' moves and each state dimension's lattice, or None where the moves do not
+    repeat (continuous dynamics). A dimension is on a lattice when it takes at most
+    `MAX_STATE_VALUES` values, each seen twice on average, all whole multiples of one spacing."""
     if layout.kind != "transition" or len(X) == 0:
         return None
     n, na = layout.state_dim, action_columns(layout)
     pairs = np.hstack([X[:, n : n + na], X[:, n + na : 2 * n + na] - X[:, :n]])
-    if not np.isfinite(pairs).all():
+    states = np.vstack([X[:, :n], X[:, n + na : 2 * n + na]])
+    if not (np.isfinite(pairs).all() and np.isfinite(states).all()):
         return None
-    std = pairs.std(axis=0)
+    std = np.concatenate([pairs.std(axis=0), states.std(axis=0)])
     scale = np.where(std > 1e-12, std, 1.0)
-    # Rounded to a fifth of the tolerance, in scale units: one move's rounding variants merge.
-    step = MOVE_TOLERANCE / 5
-    moves = np.unique(np.round(pairs / scale / step), axis=0) * step * scale
+    moves = _distinct(pairs, scale[: na + n])
     if len(moves) > MAX_MOVES or 2 * len(moves) > len(pairs):
         return None
-    return DisplacementScore(moves=moves, scale=scale, state_dim=n)
+    lattice = np.zeros((2, n))
+    for c in range(n):
+        sc = scale[na + n + c : na + n + c + 1]
+        values = _distinct(states[:, c : c + 1], sc)[:, 0]
+        if len(values) <= MAX_STATE_VALUES and 2 * len(values) <= len(states):
+            lattice[:, c] = _lattice_of(values, float(sc[0]))
+    return DisplacementScore(moves=moves, scale=scale, state_dim=n, lattice=lattice)
 
 
 def fit_mahalanobis(
@@ -672,6 +718,7 @@ def score_model_from_file(
         if name == "displacement":
             return DisplacementScore(moves=arrays["moves"], scale=arrays["scale"],
                                      state_dim=int(params["state_dim"]),
+                                     lattice=arrays["lattice"],
                                      tolerance=float(params["tolerance"]))
         if name == "dynamics":
             layers = int(params["layers"])

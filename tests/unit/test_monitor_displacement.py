@@ -73,13 +73,33 @@ def test_a_lattice_off_the_integers_scores_zero_despite_rounding() -> None:
     X = np.column_stack([s, a, s + np.where(a[:, None] == 0, [0.1, 0.0], [0.0, 0.1])])
     model = fit_displacement(X[:200], LAYOUT)
     assert model is not None and len(model.moves) == 2
-    s2 = rng.integers(0, 50, size=(200, 2)) * 0.1 + 0.3
+    assert np.allclose(model.lattice[1], 0.1)  # 0.1 apart, whatever the rounding
+    s2 = rng.integers(0, 49, size=(200, 2)) * 0.1
     X2 = np.column_stack([s2, np.zeros(200), s2 + np.array([0.1, 0.0])])
     assert len(np.unique(X2[:, 3] - X2[:, 0])) > 1  # the rounding variants are there
     batch = ScoringBatch(X2, X2, np.zeros(200), np.zeros(200, dtype=np.int64), X2[:1], LAYOUT)
     assert (model.score(batch) == 0.0).all()
     X2[:, 4] += 0.1  # a diagonal move: not one the lattice makes
     assert (model.score(batch) > 1.0).all()
+
+
+def test_a_constant_offset_between_cells_is_off_the_lattice() -> None:
+    """Shifting every observation by half a column keeps each move one the grid makes (the
+    moves alone cannot see it); s and s' leave the lattice of columns."""
+    X, _ = _grid_rows(200, seed=1)
+    model = fit_displacement(X, LAYOUT)
+    assert model is not None and model.lattice[1].tolist() == [1.0, 1.0]  # one cell apart
+    fresh, _ = _grid_rows(50, seed=2)
+    shifted = fresh.copy()
+    shifted[:, [0, 3]] += 0.5
+    batch = ScoringBatch(shifted, shifted, np.zeros(len(fresh)),
+                         np.zeros(len(fresh), dtype=np.int64), fresh[:1], LAYOUT)
+    assert (model.score(batch) > 0.2).all()
+    whole = fresh.copy()
+    whole[:, [0, 3]] -= 1.0  # a whole column: every move and every cell one the grid has
+    batch = ScoringBatch(whole, whole, np.zeros(len(fresh)),
+                         np.zeros(len(fresh), dtype=np.int64), fresh[:1], LAYOUT)
+    assert (model.score(batch) == 0.0).all()
 
 
 def test_the_fitted_grid_monitor_deploys_displacement_and_catches_one_cell_shifts(
@@ -110,12 +130,12 @@ def test_the_fitted_grid_monitor_deploys_displacement_and_catches_one_cell_shift
         assert one[3] == batch.score[0] and one[4] == batch.p_value[0]
 
 
-@pytest.mark.parametrize("bad", ["moves", "scale"])
+@pytest.mark.parametrize("bad", ["moves", "scale", "lattice"])
 def test_a_corrupt_displacement_model_is_refused(bad: str) -> None:
     from rlguard.monitor.errors import PartitionError
     from rlguard.monitor.scores import score_model_from_file
 
-    arrays = {"moves": np.zeros((3, 3)), "scale": np.ones(3)}
+    arrays = {"moves": np.zeros((3, 3)), "scale": np.ones(5), "lattice": np.zeros((2, 2))}
     arrays[bad] = np.full_like(arrays[bad], np.nan)
     with pytest.raises(PartitionError):
         score_model_from_file("displacement", {"state_dim": 2, "tolerance": 1e-6}, arrays)

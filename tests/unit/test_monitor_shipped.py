@@ -39,7 +39,10 @@ def test_shipped_partition_deploys_a_resolved_detector(domain: str) -> None:
     cal = p.calibrated(p.deployed)
     assert cal is not None and cal.resolved
     assert cal.halted <= cal.target_rate * cal.episodes
-    assert set(p.score_models) == set(p.references) == {"centroid", "mahalanobis", "dynamics"}
+    # The grid moves one cell a step: its file also has the displacement score.
+    scores = {"centroid", "mahalanobis", "dynamics"} | ({"displacement"} if domain == "grid"
+                                                         else set())
+    assert set(p.score_models) == set(p.references) == scores
     assert Detector(p).threshold == cal.threshold
 
 
