@@ -245,6 +245,63 @@ def displacement_rows(X: NDArray[np.float64], moves: NDArray[np.float64],
 #: row's own operations staying in the order a single row has.
 DYNAMICS_BLOCK = 32
 
+# -- tanh ---------------------------------------------------------------------------------------
+# libm's tanh is a call per value (numba has no vector tanh without Intel's SVML): 5 members'
+# hidden layers make 640 calls a row, most of a dynamics step. `_tanh` is plain arithmetic
+# instead, so a layer's values go through it in SIMD lanes: within 4 ulp of libm's (3.3e-16
+# at most, measured over 10^6 values from 1e-300 to 25; tests/unit/test_monitor_kernels.py),
+# NaN kept, +-0 kept, the same value for a row alone and in a batch.
+#   tanh(a) = -(e^(-2a) - 1) / (e^(-2a) + 1), a = |x| (at most 20: tanh is 1 in float64 from
+#   19.06), e^y - 1 = 2^k (p - 1) + (2^k - 1) for y = k ln2 + r, |r| <= ln2 / 2 (Cody-Waite
+#   reduction, fdlibm's split of ln2), p - 1 by its Taylor series to r^13 (error < 2e-16).
+_LN2_HI = 6.93147180369123816490e-01
+_LN2_LO = 1.90821492927058770002e-10
+_INV_LN2 = 1.44269504088896338700e00
+_ROUND = 6755399441055744.0  # 1.5 x 2^52: (y + _ROUND) - _ROUND rounds y to an integer
+_C1, _C2, _C3, _C4, _C5, _C6, _C7 = (1.0, 1.0 / 2, 1.0 / 6, 1.0 / 24, 1.0 / 120, 1.0 / 720,
+                                     1.0 / 5040)
+_C8, _C9, _C10, _C11, _C12, _C13 = (1.0 / 40320, 1.0 / 362880, 1.0 / 3628800, 1.0 / 39916800,
+                                    1.0 / 479001600, 1.0 / 6227020800)
+# The helpers divide only by em1 + 2 >= 1: numpy's error model (no zero check, which would
+# stop the loops from vectorising).
+_TANH_JIT = {**_JIT, "error_model": "numpy"}
+
+
+@njit(inline="always", **_TANH_JIT)
+def _tanh(v: float) -> float:
+    a = abs(v)
+    a = a if a <= 20.0 else 20.0  # NaN too: every lane stays finite, NaN is put back below
+    y = -2.0 * a
+    kf = (y * _INV_LN2 + _ROUND) - _ROUND
+    r = (y - kf * _LN2_HI) - kf * _LN2_LO
+    pm1 = r * (_C1 + r * (_C2 + r * (_C3 + r * (_C4 + r * (_C5 + r * (_C6 + r * (
+        _C7 + r * (_C8 + r * (_C9 + r * (_C10 + r * (_C11 + r * (_C12 + r * _C13))))))))))))
+    k = np.int64(-kf)  # 0 .. 58: 2^-k from its bits, exactly
+    s = ((0.5 if k & 1 else 1.0) * (0.25 if k & 2 else 1.0) * (0.0625 if k & 4 else 1.0)
+         * (2.0**-8 if k & 8 else 1.0) * (2.0**-16 if k & 16 else 1.0)
+         * (2.0**-32 if k & 32 else 1.0))
+    em1 = s * pm1 + (s - 1.0)
+    z = (0.0 - em1) / (em1 + 2.0)
+    return math.copysign(z, v) if v == v else v
+
+
+@njit(**_TANH_JIT)
+def tanh_into(h: NDArray[np.float64], g: NDArray[np.float64], bias: NDArray[np.float64],
+              cols: int) -> None:
+    """h[c] = tanh(g[c] + bias[c]) for c < cols (one row's hidden layer)."""
+    for c in range(cols):
+        h[c] = _tanh(g[c] + bias[c])
+
+
+@njit(**_TANH_JIT)
+def _tanh_block(H: NDArray[np.float64], G: NDArray[np.float64], bias: NDArray[np.float64],
+                cols: int, count: int) -> None:
+    """H[c, b] = tanh(G[c, b] + bias[c]) for c < cols, b < count (a block's hidden layer)."""
+    for c in range(cols):
+        bc = bias[c]
+        for b in range(count):
+            H[c, b] = _tanh(G[c, b] + bc)
+
 
 @njit(**_JIT)
 def _forward_block(X: NDArray[np.float64], start: int, count: int,
@@ -252,7 +309,7 @@ def _forward_block(X: NDArray[np.float64], start: int, count: int,
                    H: NDArray[np.float64], G: NDArray[np.float64]) -> None:
     """One member's layers (its weights from params[off]) for rows start..start+count of X;
     the output is left in H[:n, :count]. For each row: h_c = sum_r h_r W_rc summed from r = 0
-    up, then + b_c, then tanh (not after the last layer)."""
+    up, then + b_c, then tanh (`_tanh`; not after the last layer)."""
     n_in = layout[0]
     layers = layout[2]
     for i in range(n_in):
@@ -274,12 +331,13 @@ def _forward_block(X: NDArray[np.float64], start: int, count: int,
                 w = W[r, c]
                 for b in range(count):
                     G[c, b] += H[r, b] * w
-        last = layer == layers - 1
-        for c in range(cols):
-            bc = bias[c]
-            for b in range(count):
-                v = G[c, b] + bc
-                H[c, b] = v if last else math.tanh(v)
+        if layer == layers - 1:
+            for c in range(cols):
+                bc = bias[c]
+                for b in range(count):
+                    H[c, b] = G[c, b] + bc
+        else:
+            _tanh_block(H, G, bias, cols, count)
 
 
 @njit(**_JIT)
@@ -302,17 +360,26 @@ def _forward_one(x: NDArray[np.float64], params: NDArray[np.float64],
         w0 = W[0]
         for c in range(cols):
             g[c] = h0 * w0[c]
-        for r in range(1, rows):
+        # Four inputs a pass over the outputs: each output's sum keeps its order (r = 1, 2,
+        # 3, ...), with a quarter of the passes' overhead (the loop over c is the SIMD one).
+        r = 1
+        while r + 3 < rows:
+            h1, h2, h3, h4 = h[r], h[r + 1], h[r + 2], h[r + 3]
+            w1, w2, w3, w4 = W[r], W[r + 1], W[r + 2], W[r + 3]
+            for c in range(cols):
+                g[c] = (((g[c] + h1 * w1[c]) + h2 * w2[c]) + h3 * w3[c]) + h4 * w4[c]
+            r += 4
+        while r < rows:
             hr = h[r]
             wr = W[r]
             for c in range(cols):
                 g[c] += hr * wr[c]
+            r += 1
         if layer == layers - 1:
             for c in range(cols):
                 h[c] = g[c] + bias[c]
         else:
-            for c in range(cols):
-                h[c] = math.tanh(g[c] + bias[c])
+            tanh_into(h, g, bias, cols)
     return h[: layout[1]]
 
 

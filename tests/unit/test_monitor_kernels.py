@@ -156,3 +156,27 @@ def test_step_row_overflow_takes_the_array_path_and_its_error() -> None:
         step_scores(p, huge[None, :], (det.spec.score,))
     assert type(one.value) is type(many.value)
     assert det._row is not None and det._row.out[OUT_D2] == np.inf
+
+
+def test_the_kernels_tanh_is_libms_to_4_ulp_and_keeps_nan_zeros_and_infinities() -> None:
+    """The dynamics layers' tanh (`kernels._tanh`, SIMD arithmetic instead of libm calls):
+    within 4 ulp of `math.tanh` from 1e-300 to beyond its saturation, and exact where libm's
+    is exact (signed zeros, +-1 at infinity, NaN through)."""
+    import math
+
+    from rlguard.monitor.kernels import tanh_into
+
+    rng = np.random.default_rng(5)
+    x = np.concatenate([rng.normal(size=50_000) * s for s in (1e-6, 0.01, 0.3, 1.0, 3.0, 10.0)]
+                       + [np.geomspace(1e-300, 30, 2000), -np.geomspace(1e-300, 30, 2000)])
+    out = np.empty_like(x)
+    zero = np.full_like(x, -0.0)  # the bias: x + -0.0 is x, signed zeros included
+    tanh_into(out, x, zero, len(x))
+    ref = np.array([math.tanh(v) for v in x])
+    ulp = np.abs(out - ref) / np.spacing(np.abs(ref))
+    assert ulp.max() <= 4.0 and ulp.mean() < 0.5
+    special = np.array([0.0, -0.0, np.inf, -np.inf, np.nan, 19.5, -19.5, 1e308])
+    got = np.empty_like(special)
+    tanh_into(got, special, np.full_like(special, -0.0), len(special))
+    assert got[:4].tolist() == [0.0, -0.0, 1.0, -1.0] and np.signbit(got[1])
+    assert np.isnan(got[4]) and got[5:].tolist() == [1.0, -1.0, 1.0]
