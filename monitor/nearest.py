@@ -161,7 +161,9 @@ class CentroidSearch:
             picked[:, i] = approx.argmin(axis=1)
             values[:, i] = approx[rows, picked[:, i]]
             approx[rows, picked[:, i]] = np.inf
-        runner_up = (approx.min(axis=1) if m < self.k
+        # The value at argmin, not min: the same value (NaN too: argmin points at the first
+        # NaN, min returns one), and numpy's argmin along a row is twice as fast as its min.
+        runner_up = (approx[rows, approx.argmin(axis=1)] if m < self.k
                      else np.full(len(z), np.inf, dtype=approx.dtype))
         settle_candidates(picked, values, runner_up, z, self.ct, tol, idx_out, d2_out,
                           np.empty(self.k, dtype=np.float64))
