@@ -51,24 +51,28 @@ def main() -> int:
     node = MonitorNode(MonitorNodeSettings(run_id="bench", partition=path),
                        DroppingBus(), partition)  # type: ignore[arg-type]
     key = Keys("bench").perceived_stream
-    kinds = {
-        "per-step": ([Delivery("stream", key, b)
-                      for b in stream_payloads(partition, "bench", 5000)], 1),
-        "block of 64": ([Delivery("stream", key, b)
-                         for b in block_payloads(partition, "bench", 64_000, 64)], 64),
-    }
-    for name, (deliveries, rows) in kinds.items():
-        for d in deliveries[:50]:  # warm: kernels loaded, caches filled
+
+    def deliveries(kind: str, session: str) -> list[Delivery]:
+        # A monitor scores a (session, step) once: each pass sends its own session.
+        payloads = (stream_payloads(partition, "bench", 5000, session=session)
+                    if kind == "per-step" else
+                    block_payloads(partition, "bench", 64_000, 64, session=session))
+        return [Delivery("stream", key, b) for b in payloads]
+
+    for name, rows in (("per-step", 1), ("block of 64", 64)):
+        for d in deliveries(name, f"{name}-warm")[:50]:  # warm: kernels loaded, caches filled
             node.handle(d)
+        timed = deliveries(name, f"{name}-timed")
         t0 = time.perf_counter()
-        for d in deliveries:
+        for d in timed:
             node.handle(d)
         dt = time.perf_counter() - t0
-        print(f"{name}: {dt / len(deliveries) * 1e6:.1f} us a message, "
-              f"{len(deliveries) * rows / dt:,.0f} rows/s")
+        print(f"{name}: {dt / len(timed) * 1e6:.1f} us a message, "
+              f"{len(timed) * rows / dt:,.0f} rows/s")
+        profiled = deliveries(name, f"{name}-profiled")[:1000]
         profile = cProfile.Profile()
         profile.enable()
-        for d in deliveries[:1000]:
+        for d in profiled:
             node.handle(d)
         profile.disable()
         pstats.Stats(profile).sort_stats("tottime").print_stats(args.top)

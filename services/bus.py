@@ -20,6 +20,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
+from typing import Any, Protocol
 
 import zenoh
 import zenoh.ext
@@ -139,6 +140,12 @@ class SampleLoss:
     count: int
 
 
+class Inbox(Protocol):
+    """Where a subscription puts what it receives (a queue, or a tagging stand-in)."""
+
+    def put(self, item: Any, /) -> None: ...
+
+
 class Bus:
     """One zenoh session of one node: publishers, subscriptions into an inbox, liveliness."""
 
@@ -200,13 +207,17 @@ class Bus:
         if not self.session.is_closed():
             self.session.close()
 
-    def subscribe(self, key_expr: str, channel: str) -> None:
+    def subscribe(self, key_expr: str, channel: str, inbox: Inbox | None = None,
+                  losses: Inbox | None = None, remote_only: bool = False) -> None:
         """Deliver every sample matching `key_expr` into the inbox, tagged with `channel`.
 
         Samples a router outage dropped are recovered from the publishers' caches; those that
-        cannot be are put on `losses`.
+        cannot be are put on `losses`. `inbox` and `losses` stand in for the bus's own, and
+        `remote_only` leaves out this session's own puts (nodes sharing one session, which
+        hand those to each other themselves: `rlguard.services.colocated`).
         """
-        inbox, losses = self.inbox, self.losses
+        inbox = self.inbox if inbox is None else inbox
+        losses = self.losses if losses is None else losses
 
         def on_sample(sample: zenoh.Sample) -> None:
             inbox.put(Delivery(channel, str(sample.key_expr), sample.payload.to_bytes()))
@@ -217,13 +228,14 @@ class Bus:
         subscriber = zenoh.ext.declare_advanced_subscriber(
             self.session, key_expr, on_sample,
             recovery=zenoh.ext.RecoveryConfig(heartbeat=True), subscriber_detection=True,
+            allowed_origin=zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY,
         )
         self._subscribers.append(subscriber)
         self._listeners.append(subscriber.sample_miss_listener(on_miss))
 
-    def watch_liveliness(self, key_expr: str, channel: str) -> None:
+    def watch_liveliness(self, key_expr: str, channel: str, inbox: Inbox | None = None) -> None:
         """Deliver each token matching `key_expr` appearing (and already there) or going."""
-        inbox = self.inbox
+        inbox = self.inbox if inbox is None else inbox
 
         def on_sample(sample: zenoh.Sample) -> None:
             gone = sample.kind == zenoh.SampleKind.DELETE

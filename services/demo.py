@@ -3,6 +3,8 @@
 The demo process listens on one loopback port (the hub every node connects to), starts the
 monitor, proxy and victim as child processes, waits for their liveliness, starts the env, and
 watches the run as an observer: episode ends, scores, alarms, ground truth, error reports.
+By default the env, proxy and victim are one child (`rlguard node colocated`, one session:
+what passes between them stays in the process); `colocate=False` runs each on its own.
 """
 
 from __future__ import annotations
@@ -173,8 +175,12 @@ def _node_command(kind: str, settings: DemoSettings, port: int, partition: Path,
     if kind == "victim":
         return [*base, "--domain", settings.domain]
     episodes = settings.clean_episodes + settings.attack_episodes
-    return [*base, "--domain", settings.domain, "--episodes", str(episodes),
-            "--seed", str(settings.seed), "--await", "proxy,victim,monitor"]
+    env = ["--domain", settings.domain, "--episodes", str(episodes), "--seed", str(settings.seed),
+           "--await", "proxy,victim,monitor"]
+    if kind == "colocated":  # env, proxy and victim: the env's flags and the proxy's attack
+        return [*base, *env, "--attack", settings.attack,
+                "--attack-from-episode", str(settings.clean_episodes)]
+    return [*base, *env]
 
 
 def resolve_partition(settings: DemoSettings) -> Path:
@@ -259,9 +265,13 @@ def run_demo(settings: DemoSettings, out: TextIO = sys.stdout,
                   f"{settings.clean_episodes}, detector {detector}, partition "
                   f"{partition.partition_id} (k={partition.k}), bus tcp/127.0.0.1:{port}",
                   file=out)
-            for kind in ("monitor", "proxy", "victim"):
+            # The colocated child runs the env too: it starts once the monitor is alive, and
+            # it is the child whose exit ends the run ("env").
+            kinds = {"monitor": "monitor", "env": "colocated"} if settings.colocate else {
+                "monitor": "monitor", "proxy": "proxy", "victim": "victim"}
+            for name, kind in kinds.items():
                 # Children's stdout (their counters) would interleave with the live lines.
-                children[kind] = subprocess.Popen(
+                children[name] = subprocess.Popen(
                     _node_command(kind, settings, port, partition_path, detector),
                     stdout=subprocess.DEVNULL)
             missing = bus.await_nodes(settings.run_id, ("monitor", "proxy", "victim"),
@@ -270,9 +280,10 @@ def run_demo(settings: DemoSettings, out: TextIO = sys.stdout,
                 msg = f"nodes {sorted(missing)} did not come up"
                 raise DemoError(msg)
             t_ready = time.monotonic()
-            children["env"] = subprocess.Popen(
-                _node_command("env", settings, port, partition_path, detector),
-                stdout=subprocess.DEVNULL)
+            if not settings.colocate:
+                children["env"] = subprocess.Popen(
+                    _node_command("env", settings, port, partition_path, detector),
+                    stdout=subprocess.DEVNULL)
             deadline = t_ready + settings.timeout_s
             next_check = 0.0
             while time.monotonic() < deadline:

@@ -410,6 +410,10 @@ class DemoSettings(_LayeredSettings):
     #: 0 picks a free port on 127.0.0.1.
     port: Annotated[int, Field(ge=0, le=65535)] = 0
     timeout_s: PositiveSeconds = 120.0
+    #: The env, proxy and victim in one process on one session (`rlguard node colocated`):
+    #: of a gated step's five hops only the monitor's two cross the router. False: each node
+    #: its own process, every hop through the router.
+    colocate: bool = True
 
 
 _SETTINGS_CLASSES: tuple[type[_LayeredSettings], ...] = (

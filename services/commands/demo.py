@@ -38,6 +38,10 @@ def register(subparsers: Any) -> None:
                         help="hub port (default: 0, a free one)")
     parser.add_argument("--timeout", type=float, default=SUPPRESS, dest="timeout_s",
                         help=default_help(d, "timeout_s"))
+    parser.add_argument("--separate", dest="colocate", action="store_false", default=SUPPRESS,
+                        help="run the env, proxy and victim each in its own process (default:"
+                        " the three in one, `rlguard node colocated`, and only the monitor's"
+                        " hops through the router)")
     parser.add_argument("--json", type=Path, default=None, dest="json_path",
                         help="write the summary as JSON here")
     parser.add_argument("--plot", type=Path, default=None, dest="plot_path",

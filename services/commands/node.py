@@ -122,7 +122,8 @@ _CLASSES: dict[str, type[Any]] = {"env": EnvNodeSettings, "proxy": ProxyNodeSett
 
 def register(subparsers: Any) -> None:
     parser = subparsers.add_parser(
-        "node", help="run one node (env, proxy, victim, monitor)",
+        "node", help="run one node (env, proxy, victim, monitor), or env, proxy and victim together"
+        " (colocated)",
         description="Run one node. Its settings come from the flags given, then RLGUARD_..."
         " environment variables (nested with __), then --config FILE (TOML), then defaults.")
     kinds = parser.add_subparsers(dest="node", metavar="NODE", required=True)
@@ -130,10 +131,68 @@ def register(subparsers: Any) -> None:
 
     env = kinds.add_parser("env", help="the simulator: steps the domain, publishes transitions",
                            **suppress)
+    _env_arguments(env)
+    proxy = kinds.add_parser("proxy", help="the attacker-proxy between env and victim",
+                             **suppress)
+    _proxy_arguments(proxy)
+    victim = kinds.add_parser("victim", help="the trained agent", **suppress)
+    _victim_arguments(victim)
+    # The three nodes of one host in one process: every flag of each (--domain and --seed are
+    # the env's and the proxy's both, as the demo gives them).
+    colocated = kinds.add_parser(
+        "colocated",
+        help="env, proxy and victim in one process on one session (the attack still applied"
+        " between them): two network hops a gated step instead of five",
+        description="The env, proxy and victim of one run in one process, on one zenoh session:"
+        " each keeps its keys and messages, but what passes between them stays in the process"
+        " (only the monitor's hops cross the router). The run ends with the env.", **suppress)
+    _env_arguments(colocated)
+    _proxy_arguments(colocated, common=False)
+    _victim_arguments(colocated, common=False)
+    monitor = kinds.add_parser("monitor", help="the detector: scores, alarms", **suppress)
+    m = MonitorNodeSettings
+    monitor.add_argument("--partition", type=Path,
+                         help=f"partition file {default_help(m, 'partition')}")
+    monitor.add_argument("--detector", type=detector_name, help=detector_help())
+    monitor.add_argument("--max-runs", type=int,
+                         help=f"runs whose state is kept at once {default_help(m, 'max_runs')}")
+    monitor.add_argument("--share-runs", action="store_true",
+                         help="share the wildcard's runs with the other members of the pool"
+                         " alive (needs --run-id '*', the default); docs/scale-out.md")
+    monitor.add_argument("--pool", help=f"the pool's name {default_help(m, 'pool')}")
+    monitor.add_argument("--member-id",
+                         help="this member's id in the pool, kept across restarts so a restart"
+                         " takes back only its own runs (default: a random one)")
+    monitor.add_argument("--state-every", type=int,
+                         help="publish each run's evidence for a successor every N scored"
+                         f" messages {default_help(m, 'state_every')}")
+
+    for sub in (victim, colocated, monitor):
+        sub.add_argument("--metrics-port", type=int, dest="metrics_port",
+                         help="serve Prometheus metrics on http://ADDRESS:PORT/metrics (0: any"
+                         " free port, logged) " + default_help(m, "metrics_port"))
+        sub.add_argument("--metrics-address", dest="metrics_address",
+                         help="address the metrics server binds "
+                         + default_help(m, "metrics_address"))
+
+    for sub in (env, proxy, victim, monitor, colocated):
+        cls = _CLASSES.get(sub.prog.rsplit(" ", 1)[-1], EnvNodeSettings)
+        sub.add_argument("--config", type=Path, default=None,
+                         help="TOML settings file (top-level keys and a [node] table)")
+        sub.add_argument("--run-id", dest="run_id", help=f"run id {default_help(cls, 'run_id')}")
+        sub.add_argument("--idle-timeout", type=float, dest="idle_timeout_s",
+                         help="seconds without work before stopping "
+                         + default_help(cls, "idle_timeout_s"))
+        add_bus_arguments(sub)
+        sub.set_defaults(func=run)
+
+
+def _env_arguments(env: argparse.ArgumentParser, common: bool = True) -> None:
     e = EnvNodeSettings
-    env.add_argument("--domain", help=f"domain name {default_help(e, 'domain')}")
+    if common:
+        env.add_argument("--domain", help=f"domain name {default_help(e, 'domain')}")
+        env.add_argument("--seed", type=int, help=f"env seed {default_help(e, 'seed')}")
     env.add_argument("--episodes", type=int, help=f"episodes to run {default_help(e, 'episodes')}")
-    env.add_argument("--seed", type=int, help=f"env seed {default_help(e, 'seed')}")
     env.add_argument("--await", dest="await_nodes", type=lambda s: [n for n in s.split(",") if n],
                      help="comma-separated nodes that must be alive first ('' for none) "
                      + default_help(e, "await_nodes"))
@@ -142,14 +201,15 @@ def register(subparsers: Any) -> None:
     env.add_argument("--action-timeout", dest="action_timeout_s", type=float,
                      help=f"seconds without an action {default_help(e, 'action_timeout_s')}")
 
-    proxy = kinds.add_parser("proxy", help="the attacker-proxy between env and victim",
-                             **suppress)
+
+def _proxy_arguments(proxy: argparse.ArgumentParser, common: bool = True) -> None:
     p = ProxyNodeSettings
-    proxy.add_argument("--domain", help=f"domain name {default_help(p, 'domain')}")
+    if common:
+        proxy.add_argument("--domain", help=f"domain name {default_help(p, 'domain')}")
+        proxy.add_argument("--seed", type=int, help=f"attack seed {default_help(p, 'seed')}")
     proxy.add_argument("--attack", help="none, uniform, strategic, qvalue, mo-0.2, mo-0.7, fgsm,"
                        f" pgd, evasive-greedy, evasive-offset, evasive-drift, evasive-learned "
                        f"{default_help(p, 'attack')}")
-    proxy.add_argument("--seed", type=int, help=f"attack seed {default_help(p, 'seed')}")
     proxy.add_argument("--attack-from-episode", type=int,
                        help="relay clean before this episode (attack_on/attack_off controls"
                        " switch it at the next episode start) "
@@ -165,9 +225,11 @@ def register(subparsers: Any) -> None:
     proxy.add_argument("--attack-detector", help="evasive-*: the detector evaded (default: the "
                        "partition's deployed one)")
 
-    victim = kinds.add_parser("victim", help="the trained agent", **suppress)
+
+def _victim_arguments(victim: argparse.ArgumentParser, common: bool = True) -> None:
     v = VictimNodeSettings
-    victim.add_argument("--domain", help=f"domain name {default_help(v, 'domain')}")
+    if common:
+        victim.add_argument("--domain", help=f"domain name {default_help(v, 'domain')}")
     victim.add_argument("--checkpoint", type=Path,
                         help=f"victim checkpoint {default_help(v, 'checkpoint')}")
     victim.add_argument("--no-gate", dest="gate_on_monitor", action="store_false",
@@ -196,65 +258,38 @@ def register(subparsers: Any) -> None:
                         help="trust only verdicts of this partition (default: the first"
                         " monitor seen alive pins it)")
 
-    monitor = kinds.add_parser("monitor", help="the detector: scores, alarms", **suppress)
-    m = MonitorNodeSettings
-    monitor.add_argument("--partition", type=Path,
-                         help=f"partition file {default_help(m, 'partition')}")
-    monitor.add_argument("--detector", type=detector_name, help=detector_help())
-    monitor.add_argument("--max-runs", type=int,
-                         help=f"runs whose state is kept at once {default_help(m, 'max_runs')}")
-    monitor.add_argument("--share-runs", action="store_true",
-                         help="share the wildcard's runs with the other members of the pool"
-                         " alive (needs --run-id '*', the default); docs/scale-out.md")
-    monitor.add_argument("--pool", help=f"the pool's name {default_help(m, 'pool')}")
-    monitor.add_argument("--member-id",
-                         help="this member's id in the pool, kept across restarts so a restart"
-                         " takes back only its own runs (default: a random one)")
-    monitor.add_argument("--state-every", type=int,
-                         help="publish each run's evidence for a successor every N scored"
-                         f" messages {default_help(m, 'state_every')}")
-
-    for sub in (victim, monitor):
-        sub.add_argument("--metrics-port", type=int, dest="metrics_port",
-                         help="serve Prometheus metrics on http://ADDRESS:PORT/metrics (0: any"
-                         " free port, logged) " + default_help(m, "metrics_port"))
-        sub.add_argument("--metrics-address", dest="metrics_address",
-                         help="address the metrics server binds "
-                         + default_help(m, "metrics_address"))
-
-    for sub in (env, proxy, victim, monitor):
-        cls = _CLASSES[sub.prog.rsplit(" ", 1)[-1]]
-        sub.add_argument("--config", type=Path, default=None,
-                         help="TOML settings file (top-level keys and a [node] table)")
-        sub.add_argument("--run-id", dest="run_id", help=f"run id {default_help(cls, 'run_id')}")
-        sub.add_argument("--idle-timeout", type=float, dest="idle_timeout_s",
-                         help="seconds without work before stopping "
-                         + default_help(cls, "idle_timeout_s"))
-        add_bus_arguments(sub)
-        sub.set_defaults(func=run)
 
 
-def _settings(args: argparse.Namespace) -> Any:
-    given = {name: getattr(args, name) for name in (*_FIELDS[args.node], "run_id",
+def _settings(args: argparse.Namespace, kind: str | None = None) -> Any:
+    kind = kind or args.node
+    given = {name: getattr(args, name) for name in (*_FIELDS[kind], "run_id",
                                                       "idle_timeout_s") if hasattr(args, name)}
     bus = bus_overrides(args)
     if bus:
         given["bus"] = bus
-    return load_settings(_CLASSES[args.node], args.config, **given)
+    return load_settings(_CLASSES[kind], args.config, **given)
 
 
 def run(args: argparse.Namespace) -> int:
-    settings = _settings(args)
     # SIGINT and SIGTERM end the loop: the node stops, closes its session and reports.
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set())
                 for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        stats = run_node(settings, stop, lambda node: print(node.describe(), flush=True))
+        if args.node == "colocated":
+            from rlguard.services.colocated import run_colocated
+
+            settings = [_settings(args, kind) for kind in ("env", "proxy", "victim")]
+            every = run_colocated(settings, settings[0].bus, stop,
+                                  lambda node: print(node.describe(), flush=True))
+        else:
+            every = {args.node: run_node(_settings(args), stop,
+                                         lambda node: print(node.describe(), flush=True))}
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-    rejected = ", ".join(f"{c}: {n}" for c, n in sorted(stats.errors_by_channel.items()))
-    print(f"{args.node} node done: received {stats.received}, published {stats.published}, "
-          f"rejected {stats.errors}" + (f" ({rejected})" if rejected else ""), flush=True)
+    for name, stats in every.items():
+        rejected = ", ".join(f"{c}: {n}" for c, n in sorted(stats.errors_by_channel.items()))
+        print(f"{name} node done: received {stats.received}, published {stats.published}, "
+              f"rejected {stats.errors}" + (f" ({rejected})" if rejected else ""), flush=True)
     return 0

@@ -184,22 +184,30 @@ class Node(ABC):
             try:
                 delivery = self.bus.inbox.get(timeout=_POLL_S)
             except queue.Empty:
-                try:
-                    self.on_tick()
-                except (RlguardError, ValidationError) as exc:
-                    self.report_error("tick", "", exc)
+                self.tick()
                 if time.monotonic() - last_activity > self.idle_timeout_s:
                     log.info("%s: idle for %.0f s, stopping", self.name, self.idle_timeout_s)
                     break
                 continue
             last_activity = time.monotonic()
-            self.stats.received += 1
-            try:
-                self.handle(delivery)
-                self.on_tick()
-            # A ValidationError here is an outgoing message the input made unbuildable.
-            except (RlguardError, ValidationError) as exc:
-                self.report_error(delivery.channel, delivery.key, exc, delivery.payload)
+            self.dispatch(delivery)
+
+    def dispatch(self, delivery: Delivery) -> None:
+        """Handle one delivery, then the tick; bad input is counted and reported, not raised."""
+        self.stats.received += 1
+        try:
+            self.handle(delivery)
+            self.on_tick()
+        # A ValidationError here is an outgoing message the input made unbuildable.
+        except (RlguardError, ValidationError) as exc:
+            self.report_error(delivery.channel, delivery.key, exc, delivery.payload)
+
+    def tick(self) -> None:
+        """`on_tick` between deliveries, its errors reported."""
+        try:
+            self.on_tick()
+        except (RlguardError, ValidationError) as exc:
+            self.report_error("tick", "", exc)
 
     def stop(self) -> None:
         """Called once when the loop ends; the default does nothing."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import time
 import uuid
 
@@ -140,22 +141,18 @@ class EnvNode(Node):
         s = np.asarray(self.obs, dtype=np.float64)
         self.obs, reward, terminated, truncated, _ = self.env.step(action.action)
         self.episode_return += float(reward)
-        self.publish(
-            self.keys.true_stream,
-            Transition(
-                run_id=self.run_id,
-                episode=self.episode,
-                step=self.step,
-                global_step=self.global_step,
-                s=s.tolist(),
-                a=action.action,
-                s_next=np.asarray(self.obs, dtype=np.float64).tolist(),
-                r=float(reward),
-                terminated=bool(terminated),
-                truncated=bool(truncated),
-                session=self.session,
-            ),
-        )
+        s_next = np.asarray(self.obs, dtype=np.float64)
+        fields = {"run_id": self.run_id, "episode": self.episode, "step": self.step,
+                  "global_step": self.global_step, "s": s.tolist(), "a": action.action,
+                  "s_next": s_next.tolist(), "r": float(reward),
+                  "terminated": bool(terminated), "truncated": bool(truncated),
+                  "session": self.session}
+        if np.isfinite(s_next).all() and math.isfinite(fields["r"]):
+            # Every field valid by construction (the states of one env, finite): encoded
+            # without building the model (`publish_fields`, the same bytes).
+            self.publish_fields(self.keys.true_stream, Transition, **fields)
+        else:  # the model refuses it, and the loop reports why
+            self.publish(self.keys.true_stream, Transition(**fields))
         self.step += 1
         self.global_step += 1
         self.waiting_since = time.monotonic()

@@ -114,7 +114,11 @@ class ProxyNode(Node):
         if self.decision is not None and action.episode == self.episode:
             # The decision on the observation the victim acted upon may swap its action.
             executed = executed_action(action.action, self.decision)
-        self.publish(self.keys.executed_action, action.model_copy(update={"action": executed}))
+        # A validated action with the count it carried or the attack's swap (an action of the
+        # domain): encoded without building the model (`publish_fields`, the same bytes).
+        self.publish_fields(self.keys.executed_action, Action, run_id=action.run_id,
+                            timestamp=action.timestamp, episode=action.episode,
+                            step=action.step, action=int(executed))
 
     def _on_transition(self, true: Transition) -> None:
         if true.episode != self.episode:
@@ -126,15 +130,14 @@ class ProxyNode(Node):
         (self.attack if self.active else self.clean).see_transition(victim_action, true.r)
         decision = self._decide(obs_true)
         obs_perceived = perceive(obs_true, decision)
-        perceived = true.model_copy(
-            update={
-                "s": self.perceived_obs.tolist(),
-                "a": victim_action,
-                "s_next": obs_perceived.tolist(),
-                "r": perceived_reward(true.r, decision),
-            }
-        )
-        self.publish(self.keys.perceived_stream, perceived)
+        # The true transition with what the victim perceives in place: a copy that validates
+        # nothing (as `model_copy(update=...)` did), encoded straight from its fields.
+        self.publish_fields(
+            self.keys.perceived_stream, Transition, run_id=true.run_id,
+            timestamp=true.timestamp, episode=true.episode, step=true.step,
+            global_step=true.global_step, s=self.perceived_obs.tolist(), a=victim_action,
+            s_next=obs_perceived.tolist(), r=perceived_reward(true.r, decision),
+            terminated=true.terminated, truncated=true.truncated, session=true.session)
         self.publish(
             self.keys.ground_truth,
             GroundTruth(

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -71,6 +71,9 @@ class _PendingStep:
     global_step: int
     #: The transition's action (what the reconstruction steps with).
     action: int | list[float] = 0
+    #: The policy's action on `observation`, chosen while the monitor scores the transition
+    #: (sent only after a clean verdict): off the loop's path from verdict to action.
+    chosen: int | None = None
 
 
 class VictimNode(Node):
@@ -314,12 +317,14 @@ class VictimNode(Node):
             log.warning("victim: ACTING UNGUARDED in episode %d: no monitor of partition %s "
                         "is alive (--on-monitor-loss continue)", episode, self.trusted_partition)
 
-    def _act(self, episode: int, step: int, observation: np.ndarray) -> None:
-        action = self.victim.act(observation)
-        self.publish(
-            self.keys.action,
-            Action(run_id=self.run_id, episode=episode, step=step, action=int(action)),
-        )
+    def _act(self, episode: int, step: int, observation: np.ndarray,
+             chosen: int | None = None) -> None:
+        """Send the policy's action on `observation` (`chosen`: already computed on it)."""
+        action = self.victim.act(observation) if chosen is None else chosen
+        # Counts this node took from validated messages and the policy's argmax: valid, so
+        # encoded without building the model (`publish_fields`, the same bytes).
+        self.publish_fields(self.keys.action, Action, run_id=self.run_id, episode=episode,
+                            step=step, action=int(action))
 
     def _on_start(self, start: EpisodeStart) -> None:
         if start.episode <= self.episode:
@@ -380,6 +385,8 @@ class VictimNode(Node):
         if not self.settings.gate_on_monitor:
             self._act_ungated(pending)
             return
+        if self.reconstructor is None:  # else what is acted on depends on the verdict
+            pending = replace(pending, chosen=int(self.victim.act(observation)))
         score = self.early_scores.pop((transition.global_step, judged), None)
         self.pending[transition.global_step] = pending
         if score is not None:
@@ -450,24 +457,24 @@ class VictimNode(Node):
                 self._act_tracked(pending)
                 return
             self._act_observed(pending.episode, pending.next_step, pending.observation,
-                               pending.action)
+                               pending.action, pending.chosen)
             return
         value = score.distance if score.statistic is None else score.statistic
         why = f"score at step {score.step}: {value:.4g} > {score.threshold:.4g} ({score.rule})"
         if self.settings.on_alarm == "continue":
             log.info("victim: %s; acting on the observation (--on-alarm continue)", why)
-            self._act(pending.episode, pending.next_step, pending.observation)
+            self._act(pending.episode, pending.next_step, pending.observation, pending.chosen)
         elif self.reconstructor is not None:
             self._act_recovered(pending, why)
         else:
             self._halt(why, "alarm")
 
     def _act_observed(self, episode: int, step: int, observation: np.ndarray,
-                      action: int | list[float]) -> None:
+                      action: int | list[float], chosen: int | None = None) -> None:
         """Act on the observation as it came (the reconstruction follows it unflagged)."""
         if self.reconstructor is not None:
             self.reconstructor.step(action, observation, False)
-        self._act(episode, step, observation)
+        self._act(episode, step, observation, chosen)
 
     def _act_tracked(self, pending: _PendingStep) -> None:
         """An unflagged step: the observation as it came, unless the reconstruction still
@@ -538,7 +545,7 @@ class VictimNode(Node):
                 break  # a halt below cleared the rest
             if self.settings.on_monitor_timeout == "act":
                 self._act_observed(pending.episode, pending.next_step, pending.observation,
-                                   pending.action)
+                                   pending.action, pending.chosen)
             else:
                 self._halt(f"no score for step {global_step} within "
                            f"{self.settings.monitor_timeout_s} s", "monitor_timeout")

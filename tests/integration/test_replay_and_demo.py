@@ -10,6 +10,7 @@ import sys
 import time
 from dataclasses import replace as dc_replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -228,12 +229,22 @@ def test_record_score_replay_round_trip(hub: Hub, tmp_path: Path) -> None:
 
 
 def test_demo_detects_attack_halts_agent_and_leaves_no_process(tmp_path: Path) -> None:
-    """`rlguard demo --json` reports the attack detected, the agent halted, no clean halts."""
+    """`rlguard demo --json` reports the attack detected, the agent halted, no clean halts;
+    the env, proxy and victim in one process (the default) or each in its own (`--separate`)
+    run the same episodes, step for step."""
+    colocated = _demo(tmp_path, [])
+    separate = _demo(tmp_path, ["--separate"])
+    assert colocated["episodes"] == separate["episodes"]
+    assert colocated["first_alarm_step"] == separate["first_alarm_step"]
+
+
+def _demo(tmp_path: Path, flags: list[str]) -> dict[str, Any]:
     out = tmp_path / "summary.json"
     run_id = f"demo-test-{os.getpid()}"
     proc = subprocess.run(
         [sys.executable, "-m", "rlguard", "demo", "--clean-episodes", "3",
-         "--attack-episodes", "2", "--timeout", "90", "--run-id", run_id, "--json", str(out)],
+         "--attack-episodes", "2", "--timeout", "90", "--run-id", run_id, "--json", str(out),
+         *flags],
         cwd=REPO, capture_output=True, text=True, timeout=150, check=False,
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -253,6 +264,7 @@ def test_demo_detects_attack_halts_agent_and_leaves_no_process(tmp_path: Path) -
     leftover = subprocess.run(["pgrep", "-f", "--", f"--run-id {run_id} "],
                               capture_output=True, text=True, check=False)
     assert leftover.stdout.strip() == ""
+    return summary
 
 
 def test_killed_recorder_leaves_a_readable_file(hub: Hub, tmp_path: Path) -> None:

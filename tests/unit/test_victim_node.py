@@ -23,6 +23,7 @@ from rlguard.protocol import (
     ProtocolError,
     Score,
     Transition,
+    decode,
     digest,
     encode,
 )
@@ -56,6 +57,10 @@ class RecordingBus:
 
     def publish(self, key: str, message: Message) -> None:
         self.published.append((key, message))
+
+    def publish_raw(self, key: str, payload: bytes) -> None:
+        """The node's own hot-path output, encoded from its fields: kept as its message."""
+        self.published.append((key, decode(payload)))
 
 
 PARTITION = "0123456789ab"
