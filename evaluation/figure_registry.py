@@ -64,7 +64,7 @@ def register(figure: Figure) -> Figure:
 register(Figure(
     name="bench",
     command=("python", "benchmarks/run.py", "--json", "{out}"),
-    minutes=8,
+    minutes=10,  # every figure in 3 rounds
     doc="docs/performance.md: every performance figure against its baseline of the same run",
     fields=("name", "value", "unit"),
     tables={
