@@ -55,7 +55,7 @@ import shutil
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -65,7 +65,9 @@ from rlguard.simulators.attacks.base import AttackDecision, AttackStrategy, no_a
 from rlguard.simulators.attacks.wrappers import AttackedEnv
 from rlguard.simulators.domains import get_domain, make_env
 from rlguard.simulators.errors import DomainError
-from rlguard.simulators.victims import Victim, load_victim
+
+if TYPE_CHECKING:  # the victims' torch loads only when a victim is (the CLI's start-up stays light)
+    from rlguard.simulators.victims import Victim
 
 __all__ = [
     "ATTACK_FILES",
@@ -338,7 +340,10 @@ def export_domain(
     ):
         if value < 1:
             raise ValueError(f"{name} must be >= 1, got {value}")
-    victim = victim if victim is not None else load_victim(spec.name)
+    if victim is None:
+        from rlguard.simulators.victims import load_victim
+
+        victim = load_victim(spec.name)
     base = Path(root) / spec.name
     folders = list(MO_FOLDERS)
     main_dir, other_dirs = base / folders[0], [base / f for f in folders[1:]]

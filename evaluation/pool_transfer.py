@@ -15,7 +15,6 @@ over every stopped episode of the pool.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -23,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from rlguard.evaluation.figures import Column, Table
+from rlguard.evaluation.pool_config import DEFAULT_POOL_ATTACKS, POOL_SEED, PoolConfig
 from rlguard.evaluation.transfer import TransferConfig, VictimRef, evaluate_domain
 from rlguard.monitor.conformal import clopper_pearson
 from rlguard.monitor.partition import Partition
@@ -33,19 +33,6 @@ __all__ = [
     "DEFAULT_POOL_ATTACKS", "POOL_SEED", "PoolConfig", "evaluate_pools", "format_pool_tables",
     "plot_pools", "pool_records", "pool_tables", "pool_victims", "summarise_pools",
 ]
-
-DEFAULT_POOL_ATTACKS = ("uniform", "mo-0.7", "strategic", "qvalue")
-POOL_SEED = 600_000  # far from every fit (10_000-47_000), the tests and the manifest (900_000)
-
-
-@dataclass(frozen=True)
-class PoolConfig:
-    clean_episodes: int = 20
-    attack_episodes: int = 5
-    attacks: tuple[str, ...] = DEFAULT_POOL_ATTACKS
-    seed: int = POOL_SEED
-    pools: tuple[str, ...] = POOLS
-
 
 def pool_victims(domain: str, pools: Sequence[str], seed: int, root: Path = POOL_DIR,
                  names: Sequence[str] | None = None) -> list[VictimRef]:
@@ -67,7 +54,7 @@ def pool_victims(domain: str, pools: Sequence[str], seed: int, root: Path = POOL
 
 def evaluate_pools(
     partitions: Sequence[Path],
-    config: PoolConfig = PoolConfig(),
+    config: PoolConfig | None = None,
     *,
     root: Path = POOL_DIR,
     names: Sequence[str] | None = None,
@@ -76,8 +63,9 @@ def evaluate_pools(
     """One record per (partition, agent), as `evaluate_domain` gives, with the agent's pool.
 
     Partitions are grouped by their domain; each agent's episodes are collected once and
-    scored by every partition of its domain.
+    scored by every partition of its domain. `config`: `PoolConfig()` when not given.
     """
+    config = config or PoolConfig()
     by_domain: dict[str, list[Path]] = {}
     for path in partitions:
         env_id = Partition.load(path).env_id

@@ -30,9 +30,8 @@ from rlguard.monitor.conformal import clopper_pearson
 from rlguard.monitor.detector import Detector
 from rlguard.monitor.partition import Partition
 from rlguard.simulators.attacks import make_attack
-from rlguard.simulators.domains import get_domain
+from rlguard.simulators.domains import CHECKPOINT_DIR, default_checkpoint_path, get_domain
 from rlguard.simulators.heuristics import HEURISTIC
-from rlguard.simulators.victims import CHECKPOINT_DIR, default_checkpoint_path, load_victim
 
 __all__ = [
     "DEFAULT_ATTACKS",
@@ -157,7 +156,12 @@ def evaluate_domain(
                  for p in (partitions if partitions is not None else domain_partitions(domain))]
     records: list[dict[str, Any]] = []
     for ref in victims:
-        victim = ref.load() if ref.load is not None else load_victim(domain, ref.path)
+        if ref.load is not None:
+            victim = ref.load()
+        else:
+            from rlguard.simulators.victims import load_victim
+
+            victim = load_victim(domain, ref.path)
         say(f"{domain}: {ref.name}: {config.clean_episodes} clean episodes")
         clean = collect_episodes(victim, domain, make_attack("none", domain, seed=config.seed),
                                  config.clean_episodes, config.seed, unperturbed_reset=False,

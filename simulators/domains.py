@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Literal
 
 import gymnasium as gym
@@ -264,3 +265,14 @@ def reset_at(env: gym.Env, name: str, obs: ArrayLike,
     base.state = np.array([theta1, theta2, w1, w2])
     return np.array([np.cos(theta1), np.sin(theta1), np.cos(theta2), np.sin(theta2), w1, w2],
                     dtype=np.float32)
+
+
+#: The shipped victims' checkpoints (`rlguard.simulators.victims` loads them).
+CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
+CHECKPOINT_EXTENSIONS = {"dqn": "pt", "dynaq": "npz"}
+
+
+def default_checkpoint_path(domain: str) -> Path:
+    """Where the shipped checkpoint of `domain` lives."""
+    spec = get_domain(domain)
+    return CHECKPOINT_DIR / f"{spec.name}.{CHECKPOINT_EXTENSIONS[spec.algorithm]}"

@@ -31,7 +31,11 @@ import torch
 from numpy.typing import ArrayLike, NDArray
 from torch import nn
 
-from rlguard.simulators.domains import DomainSpec, get_domain
+from rlguard.simulators.domains import (
+    DomainSpec,
+    default_checkpoint_path,
+    get_domain,
+)
 from rlguard.simulators.errors import CheckpointError
 from rlguard.simulators.grid import GRID_SIZE, obs_to_cells
 from rlguard.simulators.heuristics import (
@@ -44,8 +48,6 @@ from rlguard.simulators.heuristics import (
 DQN_FORMAT = "rlguard.dqn"
 DYNAQ_FORMAT = "rlguard.dynaq"
 CHECKPOINT_FORMAT_VERSION = 1
-CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
-CHECKPOINT_EXTENSIONS = {"dqn": "pt", "dynaq": "npz"}
 
 
 @runtime_checkable
@@ -276,12 +278,6 @@ def _check_version(path: Path, version: object) -> None:
 def _check_domain(path: Path, saved: str, expected: str | None) -> None:
     if expected is not None and saved != expected:
         raise CheckpointError(f"{path}: checkpoint is for domain {saved!r}, not {expected!r}")
-
-
-def default_checkpoint_path(domain: str) -> Path:
-    """Where the shipped checkpoint of `domain` lives."""
-    spec = get_domain(domain)
-    return CHECKPOINT_DIR / f"{spec.name}.{CHECKPOINT_EXTENSIONS[spec.algorithm]}"
 
 
 def policy_identity(domain: str, path: str | Path | None = None) -> str:

@@ -10,7 +10,7 @@ from typing import Any
 
 
 def register(subparsers: Any) -> None:
-    from rlguard.evaluation.pool_transfer import PoolConfig
+    from rlguard.evaluation.pool_config import PoolConfig
     from rlguard.simulators.pool import POOL_DIR, POOLS
 
     defaults = PoolConfig()

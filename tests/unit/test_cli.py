@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -81,3 +83,19 @@ def test_every_command_reports_bad_settings_in_one_line(
     err = capsys.readouterr().err
     assert err.startswith(f"rlguard {command[0]}: invalid setting ")
     assert "Traceback" not in err
+
+
+def test_help_loads_no_agent_framework() -> None:
+    """`rlguard --help` builds every command's parser without importing torch (seconds of
+    start-up): defaults come from light modules, victims load when a command runs."""
+    code = ("import runpy, sys, contextlib, io\n"
+            "sys.argv = ['rlguard', '--help']\n"
+            "with contextlib.redirect_stdout(io.StringIO()):\n"
+            "    try:\n"
+            "        runpy.run_module('rlguard', run_name='__main__')\n"
+            "    except SystemExit:\n"
+            "        pass\n"
+            "print(sorted(m for m in ('torch', 'stable_baselines3') if m in sys.modules))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120, check=True)
+    assert done.stdout.strip() == "[]", done.stdout + done.stderr
