@@ -28,6 +28,7 @@ from rlguard.monitor.features import Scaling, TransitionLayout, resolve_scaling
 from rlguard.monitor.nearest import CentroidSearch, nearest_centroid
 from rlguard.monitor.scores import (
     CentroidScore,
+    DisplacementScore,
     MahalanobisScore,
     ScoreModel,
     score_model_from_file,
@@ -186,6 +187,14 @@ class Partition:
         scale = getattr(dyn, "cluster_scale", None)
         if scale is not None and scale.shape[0] != k:
             msg = f"dynamics model has scales for {scale.shape[0]} clusters, partition has {k}"
+            raise PartitionError(msg)
+        moves = self.score_models.get("displacement")
+        if isinstance(moves, DisplacementScore) and (
+                self.layout.kind != "transition" or moves.state_dim != self.layout.state_dim
+                or moves.action_width != self.layout.width - 2 * self.layout.state_dim
+                - (1 if self.layout.include_reward else 0)):
+            msg = (f"displacement model is for {moves.state_dim} state and {moves.action_width} "
+                   f"action columns, the layout has {self.layout.to_dict()}")
             raise PartitionError(msg)
         names = [d.name for d in self.detectors]
         if len(set(names)) != len(names):

@@ -139,3 +139,17 @@ def test_a_corrupt_displacement_model_is_refused(bad: str) -> None:
     arrays[bad] = np.full_like(arrays[bad], np.nan)
     with pytest.raises(PartitionError):
         score_model_from_file("displacement", {"state_dim": 2, "tolerance": 1e-6}, arrays)
+
+
+def test_a_displacement_model_for_another_layout_is_refused() -> None:
+    from dataclasses import replace
+
+    from rlguard.monitor.errors import PartitionError
+
+    X, ep = _grid_rows(60, seed=1)
+    p = fit_monitor(X, ep, *_grid_rows(30, seed=3), layout=LAYOUT, env_id=GRID_ENV_ID,
+                    config=FitConfig(k=8, deploy="displacement/step"))
+    wide = DisplacementScore(moves=np.zeros((2, 4)), scale=np.ones(7), state_dim=3,
+                             lattice=np.zeros((2, 3)))
+    with pytest.raises(PartitionError, match="displacement model is for 3 state"):
+        replace(p, score_models={**p.score_models, "displacement": wide})
