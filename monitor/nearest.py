@@ -118,7 +118,12 @@ class CentroidSearch:
         d2 = np.empty((n, m), dtype=np.float64)
         if n == 0:
             return idx, d2
-        safe = np.abs(Z).max(axis=1) <= _F32_SAFE if self.f32 else np.zeros(n, dtype=bool)
+        if not self.f32:
+            safe = np.zeros(n, dtype=bool)
+        elif np.abs(Z).max() <= _F32_SAFE:  # the usual case: one reduction, not one a row
+            safe = np.ones(n, dtype=bool)
+        else:
+            safe = np.abs(Z).max(axis=1) <= _F32_SAFE
         for start in range(0, n, _CHUNK_ROWS):
             stop = min(start + _CHUNK_ROWS, n)
             z = Z[start:stop]
@@ -152,18 +157,22 @@ class CentroidSearch:
             approx = z @ self._neg2_ct
             approx += self.c_norm2
             tol = 2.0 * (_REL_TOL_F64 * (zz + self.c_max) + _ABS_TOL_F64)
-        rows = np.arange(len(z))
+        # Flat indices into the (rows, k) block (a fresh C array: the view writes through):
+        # cheaper than 2-D fancy indexing.
+        base = np.arange(len(z)) * approx.shape[1]
+        flat = approx.reshape(-1)
         # The m smallest by repeated min passes (numpy's SIMD argmin: a compiled scan of the
         # row is 9x slower), then the runner-up after them; the kernel settles the rest.
         picked = np.empty((len(z), m), dtype=np.int64)
         values = np.empty((len(z), m), dtype=approx.dtype)
         for i in range(m):
             picked[:, i] = approx.argmin(axis=1)
-            values[:, i] = approx[rows, picked[:, i]]
-            approx[rows, picked[:, i]] = np.inf
+            at = base + picked[:, i]
+            values[:, i] = flat[at]
+            flat[at] = np.inf
         # The value at argmin, not min: the same value (NaN too: argmin points at the first
         # NaN, min returns one), and numpy's argmin along a row is twice as fast as its min.
-        runner_up = (approx[rows, approx.argmin(axis=1)] if m < self.k
+        runner_up = (flat[base + approx.argmin(axis=1)] if m < self.k
                      else np.full(len(z), np.inf, dtype=approx.dtype))
         settle_candidates(picked, values, runner_up, z, self.ct, tol, idx_out, d2_out,
                           np.empty(self.k, dtype=np.float64))

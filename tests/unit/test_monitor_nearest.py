@@ -41,6 +41,10 @@ def test_batch_and_one_row_equal_brute_force_on_shipped_partitions(domain: str, 
     idx, d2 = p.search.many(Z, m)
     np.testing.assert_array_equal(idx, want_idx)
     np.testing.assert_array_equal(d2, want_d2)
+    # Without the huge rows every row is float32-safe (the batch's one-reduction check).
+    safe_idx, safe_d2 = p.search.many(Z[:-10], m)
+    np.testing.assert_array_equal(safe_idx, want_idx[:-10])
+    np.testing.assert_array_equal(safe_d2, want_d2[:-10])
     for i in range(0, len(Z), 7):
         j_one, d2_one = p.search.one(Z[i], m)
         assert j_one == idx[i].tolist()
