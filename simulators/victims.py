@@ -122,9 +122,38 @@ class DQNVictim:
         if array.shape[-1] != self.spec.state_dim or array.ndim not in (1, 2):
             msg = f"{self.domain}: expected ({self.spec.state_dim},) or (N, {self.spec.state_dim})"
             raise ValueError(f"{msg} observations, got shape {array.shape}")
-        with torch.no_grad():
-            q = self.network(torch.from_numpy(array))
+        layers = self._plain_layers()
+        with torch.inference_mode():
+            x = torch.from_numpy(array)
+            if layers is None:
+                q = self.network(x)
+            else:  # the module's own operations, without its call machinery
+                (offset, scale), *layers = layers
+                q = (x - offset) / scale
+                for i, (weight, bias) in enumerate(layers):
+                    q = torch.nn.functional.linear(q, weight, bias)
+                    if i < len(layers) - 1:
+                        q = torch.relu(q)
         return q.numpy().astype(np.float64)
+
+    def _plain_layers(self) -> list[Any] | None:
+        """(obs offset, obs scale), then the (weight, bias) of each layer of a `QNetwork` of
+        Linear layers with ReLU between them: its forward as plain calls on the same tensors
+        (detached views of its storage: the same operations, the same values, without the
+        module machinery's per-call cost); None for any other network."""
+        cached = self.__dict__.get("_layers", False)
+        if cached is not False:
+            return cached  # type: ignore[no-any-return]
+        mods = list(self.network.layers) if isinstance(self.network, QNetwork) else []
+        linear = mods[0::2]
+        plain = (len(mods) % 2 == 1 and all(isinstance(m, nn.Linear) for m in linear)
+                 and all(isinstance(m, nn.ReLU) for m in mods[1::2])
+                 and all(m.bias is not None for m in linear))
+        net = self.network
+        layers = ([(net.obs_offset.detach(), net.obs_scale.detach()),
+                   *((m.weight.detach(), m.bias.detach()) for m in linear)] if plain else None)
+        self.__dict__["_layers"] = layers
+        return layers
 
     def act(self, obs: ArrayLike) -> int:
         return int(np.argmax(self.q_values(obs)))

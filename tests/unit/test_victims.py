@@ -66,6 +66,31 @@ def test_dqn_q_values_single_and_batch(name: str) -> None:
         victim.q_values(np.zeros(get_domain(name).state_dim + 1))
 
 
+@pytest.mark.parametrize("name", DQN_DOMAINS)
+def test_dqn_q_values_are_the_modules_forward_bit_for_bit(name: str) -> None:
+    """`q_values` runs the network's layers as plain calls (`DQNVictim._plain_layers`): the
+    module's values exactly, one observation and a batch, after the weights change too."""
+    victim = load_victim(name)
+    assert isinstance(victim, DQNVictim) and victim._plain_layers() is not None
+    obs = np.random.default_rng(4).normal(size=(500, victim.spec.state_dim)) * 3
+
+    def module(x: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return victim.network(torch.from_numpy(x.astype(np.float32))).numpy().astype(
+                np.float64)
+
+    one = np.stack([victim.q_values(o) for o in obs])
+    assert one.tobytes() == np.stack([module(o) for o in obs]).tobytes()
+    assert victim.q_values(obs).tobytes() == module(obs).tobytes()
+    with torch.no_grad():  # trained further in place: the plain calls read the same storage
+        victim.network.layers[0].weight.mul_(1.5)
+    assert victim.q_values(obs[0]).tobytes() == module(obs[0]).tobytes()
+    # A network of another shape goes through its module.
+    other = DQNVictim(name, torch.nn.Sequential(torch.nn.Linear(victim.spec.state_dim,
+                                                                victim.n_actions)))
+    assert other._plain_layers() is None and other.q_values(obs[0]).shape == (victim.n_actions,)
+
+
 def test_dqn_gradients_flow_to_the_observation() -> None:
     victim = load_victim("cartpole")
     assert isinstance(victim, DQNVictim)
