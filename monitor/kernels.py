@@ -242,8 +242,10 @@ def displacement_rows(X: NDArray[np.float64], moves: NDArray[np.float64],
 
 
 #: Rows the dynamics kernel takes at a time: its inner loops run across them (SIMD), each
-#: row's own operations staying in the order a single row has.
-DYNAMICS_BLOCK = 32
+#: row's own operations staying in the order a single row has. 256, not 32: the inner loops
+#: run 4 times longer between the weight loads (25k-row batches ~30% faster; one 64-row block
+#: of the node is one pass either way).
+DYNAMICS_BLOCK = 256
 
 # -- tanh ---------------------------------------------------------------------------------------
 # libm's tanh is a call per value (numba has no vector tanh without Intel's SVML): 5 members'
