@@ -81,7 +81,8 @@ partitions: $(STAMP)
 # around the states parts 1-5 visited (300). Every part is collected for every domain; a domain's
 # shipped partition is fitted on the parts in ANY_PARTS_<domain> (parts 6-7 only where they
 # lowered the false halts of unseen agents, docs/transfer.md). Fitted with the physics scores only
-# (dynamics, and displacement where moves are discrete: the grid), k = 1024, 40% of the episodes for the fit, the rest for references (a third), the
+# (dynamics, and physics, dynamics pooled with displacement, where moves are discrete: the grid),
+# k = 1024, 40% of the episodes for the fit, the rest for references (a third), the
 # choice of the deployed rule (half the others) and thresholds (the last), for 0.5% false halts
 # per clean episode.
 ANY_PARTS_grid := 1 2 3 4 5
@@ -112,7 +113,7 @@ collect-any: $(STAMP)
 
 partitions-any: collect-any
 	$(foreach d,$(DOMAINS),$(BIN)/rlguard fit $(foreach i,$(ANY_PARTS_$(d)),--data out/$(d)-any-$(i).npz) \
-	  --k 1024 --holdout-fraction 0.6 --target-rate 0.005 --scores dynamics,displacement --policy-independent \
+	  --k 1024 --holdout-fraction 0.6 --target-rate 0.005 --scores physics,dynamics --policy-independent \
 	  --out monitor/partitions/$(d)-any.npz &&) true
 
 # Every partition against the shipped victim and the evaluation-only ones (docs/transfer.md).

@@ -2,9 +2,10 @@
 
 A detector is named `<score>/<rule>`, e.g. `combined/window-8` or `centroid/paper`. Its per-step
 evidence is e = -log p, p the score's split-conformal p-value against clean calibration
-scores (`rlguard.monitor.conformal`); `combined` pools the p-values of centroid, mahalanobis and
-dynamics with Bonferroni, p = min(1, 3 * min_i p_i), so a transition surprising to any of them
-is surprising. The rule
+scores (`rlguard.monitor.conformal`); a pooled score pools base scores' p-values with
+Bonferroni, p = min(1, m * min_i p_i), so a transition surprising to any of them is surprising:
+`combined` centroid, mahalanobis and dynamics, `physics` dynamics and displacement
+(`rlguard.monitor.scores.POOLS`). The rule
 turns evidence into a statistic; the partition stores each detector's threshold, calibrated on
 clean episodes for a false-halt rate.
 
@@ -34,6 +35,7 @@ from rlguard.monitor.rules import Rule, make_rule
 from rlguard.monitor.scores import (
     BASE_SCORES,
     POOLED_SCORES,
+    POOLS,
     SCORE_NAMES,
     DisplacementScore,
     DynamicsScore,
@@ -58,8 +60,8 @@ __all__ = [
 
 
 def base_scores_of(score: str) -> tuple[str, ...]:
-    """The base scores a score needs computed (`combined` pools `POOLED_SCORES`)."""
-    return POOLED_SCORES if score == "combined" else (score,)
+    """The base scores a score needs computed (a pooled score's, `POOLS`)."""
+    return POOLS.get(score, (score,))
 
 
 @dataclass(frozen=True)
@@ -196,8 +198,8 @@ def step_scores(
     radius = p.radii[nearest]
     out = {}
     for s in scores:
-        if s == "combined":
-            pooled = [pvals[b] for b in POOLED_SCORES]
+        if s in POOLS:
+            pooled = [pvals[b] for b in POOLS[s]]
             p_value = np.minimum(1.0, len(pooled) * np.minimum.reduce(pooled))
             out[s] = StepScores(dist, nearest, radius, 0.0 - np.log(p_value), p_value)
         else:
@@ -314,6 +316,8 @@ class Detector:
         if (row is None or type(x) is not np.ndarray or x.dtype != np.float64
                 or x.shape != (self.width,)):
             return self._step_one_array(self.check(x, 1))
+        if not x.flags.c_contiguous:  # the compiled calls take one layout only
+            x = np.ascontiguousarray(x)
         out = row.run(x)
         dist = math.sqrt(out[OUT_D2])
         score = self.spec.score
@@ -325,6 +329,14 @@ class Detector:
             p_value = min(1.0, len(POOLED_SCORES) * min(refs["centroid"].p_value_one(dist, dist),
                                                       refs["mahalanobis"].p_value_one(maha, dist),
                                                       refs["dynamics"].p_value_one(dyn, dist)))
+            value = _neg_log(p_value)
+        elif score == "physics":
+            dyn = out[OUT_DYNAMICS]
+            shift = displacement_row(x, *row.moves)
+            if not math.isfinite(dist + dyn + shift):
+                return self._step_one_array(self.check(x, 1))
+            p_value = min(1.0, 2 * min(refs["dynamics"].p_value_one(dyn, dist),
+                                       refs["displacement"].p_value_one(shift, dist)))
             value = _neg_log(p_value)
         else:
             if score == "centroid":
@@ -437,7 +449,7 @@ class DetectorStream:
         d = self.detector
         dist, nearest, radius, score, p_value = d.step_one(x)
         if self.rule.reads_evidence:
-            value = score if d.spec.score == "combined" else _neg_log(p_value)
+            value = score if d.spec.score in POOLS else _neg_log(p_value)
         else:
             value = dist - radius
         stat = self.rule.update(value)

@@ -46,7 +46,7 @@ from rlguard.monitor.errors import PartitionError
 from rlguard.monitor.features import TransitionLayout
 from rlguard.monitor.partition import CalibratedDetector, Partition, fit_partition
 from rlguard.monitor.scores import (
-    SCORE_NAMES,
+    DEFAULT_SCORES,
     CentroidScore,
     DynamicsScore,
     ScoreModel,
@@ -97,7 +97,7 @@ class FitConfig:
     #: matter there); the rest set the thresholds, where episodes matter: with the largest of
     #: n clean maxima as threshold, P(false-halt rate > 1%) = 0.99^n, 2% at n = 400.
     reference_fraction: float = 1 / 3
-    scores: tuple[str, ...] = SCORE_NAMES
+    scores: tuple[str, ...] = DEFAULT_SCORES
     rules: tuple[str, ...] = DEFAULT_RULES
     #: A detector name to deploy, or None to choose one on synthetic perturbations.
     deploy: str | None = None
@@ -159,10 +159,11 @@ def fit_monitor(
     models: dict[str, ScoreModel] = {"centroid": CentroidScore()}
     Z_fit = base.transform(X_fit)
     _, near_fit = base.nearest(Z_fit)
-    if "mahalanobis" in scores or "combined" in scores:
+    needed = {b for s in scores for b in base_scores_of(s)}
+    if "mahalanobis" in needed:
         say("cluster shapes (mahalanobis)")
         models["mahalanobis"] = fit_mahalanobis(Z_fit, near_fit, base.centroids)
-    if layout.kind == "transition" and ("dynamics" in scores or "combined" in scores):
+    if layout.kind == "transition" and "dynamics" in needed:
         model_rows, scale_rows = dynamics_split(ep_fit, config)
         if dynamics is None:
             say(f"forward dynamics model (dynamics) on {np.unique(ep_fit[model_rows]).size} "
@@ -172,10 +173,10 @@ def fit_monitor(
         if isinstance(dynamics, DynamicsScore):
             dynamics = dynamics.localized(X_fit[scale_rows], near_fit[scale_rows], base.k)
         models["dynamics"] = dynamics
-    if "displacement" in scores:
+    if "displacement" in needed:
         moves = fit_displacement(X_fit, layout)
         if moves is not None:
-            say(f"move set (displacement): {len(moves.moves)} distinct (action, s' - s)")
+            say(f"move set (displacement): {len(moves.moves)} distinct s' - s")
             models["displacement"] = moves
     ref_mask, thr_mask = episode_masks(
         ep_cal, (config.reference_fraction, 1 - config.reference_fraction), config.seed + 1
@@ -195,7 +196,7 @@ def fit_monitor(
     available = tuple(s for s in scores if all(b in models for b in base_scores_of(s)))
     if not available:
         msg = (f"none of the scores {', '.join(scores)} can be fitted here (displacement needs "
-               "moves that repeat: a few distinct (action, s' - s) pairs)")
+               "moves that repeat: a few distinct s' - s)")
         raise PartitionError(msg)
     unfit = replace(base, score_models=models, references=references)
 

@@ -204,23 +204,22 @@ def mahalanobis_rows(Z: NDArray[np.float64], cand: NDArray[np.int64], m: int,
 
 @njit(**_JIT)
 def displacement_row(x: NDArray[np.float64], moves: NDArray[np.float64],
-                     scale: NDArray[np.float64], n: int, na: int, tol: float,
+                     scale: NDArray[np.float64], tol: NDArray[np.float64], n: int, na: int,
                      lattice: NDArray[np.float64]) -> float:
-    """How far, in `scale` units, a row is from the environment's lattice, less `tol`
-    (rounding: s' - s of one move differs in its last bits from row to row), at least 0.
+    """How far a row is from the environment's lattice, in `scale` units, each column's
+    difference less its rounding tolerance `tol` (raw units) first, at least 0.
 
-    The squared distance from (a, s' - s) to the nearest of `moves` (squares summed column by
-    column: actions, then state dimensions), plus, for each state dimension c on a lattice
-    (origin lattice[0, c], spacing lattice[1, c] > 0), the squared distances of s_c and s'_c
-    to the nearest lattice point (in units of scale[na + n + c])."""
+    The squared distance from s' - s to the nearest of `moves` (squares summed dimension by
+    dimension), plus, for each state dimension c on a lattice (origin lattice[0, c], spacing
+    lattice[1, c] > 0), the squared distances of s_c and s'_c to the nearest lattice point.
+    `scale` and `tol` hold the s' - s columns, then each state dimension; `na` is the action's
+    width in the row."""
     best = np.inf
     for j in range(moves.shape[0]):
         acc = 0.0
-        for c in range(na):
-            v = (x[n + c] - moves[j, c]) / scale[c]
-            acc += v * v
         for c in range(n):
-            v = ((x[n + na + c] - x[c]) - moves[j, na + c]) / scale[na + c]
+            d = (x[n + na + c] - x[c]) - moves[j, c]
+            v = max(0.0, abs(d) - tol[c]) / scale[c]
             acc += v * v
         best = min(best, acc)
     for c in range(n):
@@ -228,17 +227,17 @@ def displacement_row(x: NDArray[np.float64], moves: NDArray[np.float64],
         if step > 0.0:
             for col in (c, n + na + c):
                 q = (x[col] - lattice[0, c]) / step
-                v = abs(q - np.round(q)) * step / scale[na + n + c]
+                v = max(0.0, abs(q - np.round(q)) * step - tol[n + c]) / scale[n + c]
                 best += v * v
-    return max(0.0, math.sqrt(best) - tol)
+    return math.sqrt(best)
 
 
 @njit(**_JIT)
 def displacement_rows(X: NDArray[np.float64], moves: NDArray[np.float64],
-                      scale: NDArray[np.float64], n: int, na: int, tol: float,
+                      scale: NDArray[np.float64], tol: NDArray[np.float64], n: int, na: int,
                       lattice: NDArray[np.float64], out: NDArray[np.float64]) -> None:
     for i in range(X.shape[0]):
-        out[i] = displacement_row(X[i], moves, scale, n, na, tol, lattice)
+        out[i] = displacement_row(X[i], moves, scale, tol, n, na, lattice)
 
 
 #: Rows the dynamics kernel takes at a time: its inner loops run across them (SIMD), each

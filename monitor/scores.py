@@ -19,16 +19,17 @@
   cluster scales), its variance widened by the members' disagreement. It tests the
   environment's physics rather than the policy's habits.
 - `displacement`: where the environment moves in a few discrete ways (a grid: one cell per step,
-  a slip to a neighbour, a bump into a wall), the fit's distinct (action, s' - s) pairs are its
-  whole move set, and a state dimension whose few values are whole multiples of one spacing (a
-  cell's column) has its lattice, visited cells or not. The score is the distance from a row's
-  pair to the nearest move, with the distances of s and s' from the lattice (in clean standard
-  deviations). Clean rows score 0; a perturbed observation
-  that lands on another cell makes a move no step of the environment makes (two cells, a
-  diagonal), which a forward model's mean residual cannot tell from a slip, and one between
-  cells is off the lattice. Fitted only when the fit rows take at most `MAX_MOVES` distinct
-  pairs, each seen at least twice on average (continuous dynamics do not repeat, and get no
-  displacement score).
+  a slip to a neighbour, a bump into a wall), the fit's distinct s' - s are its whole move set,
+  and a state dimension whose few values are whole multiples of one spacing (a cell's column)
+  has its lattice, visited cells or not. The score is the distance from a row's s' - s to the
+  nearest move, with the distances of s and s' from the lattice (in clean standard deviations,
+  each difference less a few float32 ulps). Clean rows score 0; a perturbed observation that
+  lands on another cell makes a move no step of the environment makes (two cells, a diagonal),
+  which a forward model's mean residual cannot tell from a slip, and one between cells is off
+  the lattice. Fitted only when the fit rows make at most `MAX_MOVES` distinct moves, from at
+  least twice as many distinct (state, action) pairs (continuous dynamics do not repeat, and
+  get no displacement score). A frozen observation (a stay, as at a wall) is a move the grid
+  makes: `physics` pools this score with `dynamics`, which sees it, and is what a fit deploys.
 
 Every score is computed per row with operations whose result does not depend on the other rows
 of a batch (stacked matrix-vector products, fixed-order sums), so one transition scored alone
@@ -60,10 +61,12 @@ from rlguard.monitor.nearest import CentroidSearch
 
 __all__ = [
     "BASE_SCORES",
+    "DEFAULT_SCORES",
     "MAX_MOVES",
     "MAX_STATE_VALUES",
-    "MOVE_TOLERANCE",
     "POOLED_SCORES",
+    "POOLS",
+    "ROUNDING",
     "SCORE_NAMES",
     "CentroidScore",
     "DisplacementScore",
@@ -79,16 +82,28 @@ __all__ = [
 
 #: The scores whose p-values `combined` pools (see `monitor.detector`).
 POOLED_SCORES = ("centroid", "mahalanobis", "dynamics")
-#: Scores with a model of their own. `displacement` exists only for discrete moves, so it is
-#: not pooled: `combined` means the same in every domain.
+#: Scores with a model of their own. `displacement` exists only for discrete moves, so
+#: `combined` does not pool it and means the same in every domain.
 BASE_SCORES = (*POOLED_SCORES, "displacement")
-SCORE_NAMES = (*BASE_SCORES, "combined")
-#: The most distinct (action, s' - s) pairs a fit may take and still get a displacement score.
+#: Each pooled score and the base scores whose p-values it pools (Bonferroni). `physics` tests
+#: the environment twice: a frozen observation is a move a grid makes (a stay at a wall), which
+#: the displacement score alone cannot see and the forward model does.
+POOLS: dict[str, tuple[str, ...]] = {"physics": ("dynamics", "displacement"),
+                                     "combined": POOLED_SCORES}
+SCORE_NAMES = (*BASE_SCORES, *POOLS)
+#: The candidate scores of a fit unless told, in the order ties are broken: `displacement` is
+#: deployed only within `physics` unless named, and `physics` comes before `dynamics`: where
+#: moves are discrete it adds the move set and the lattice, whose clean score is 0, so a tie on
+#: the synthetic perturbations (all off the lattice) goes to the detector an attacker who stays
+#: on the lattice still meets. Elsewhere `physics` does not exist and the order is unchanged.
+DEFAULT_SCORES = ("centroid", "mahalanobis", "physics", "dynamics", "combined")
+#: The most distinct moves (s' - s) a fit may make and still get a displacement score.
 MAX_MOVES = 256
 #: The most values a state dimension may take and still count as discrete (a lattice).
 MAX_STATE_VALUES = 64
-#: Moves closer than this, in clean standard deviations, are one move (float rounding).
-MOVE_TOLERANCE = 1e-6
+#: Values closer than this share of a column's magnitude are one value: a few float32 ulps
+#: (observations arrive as float32; s' - s of one move differs in its last bits row to row).
+ROUNDING = 8 * float(np.finfo(np.float32).eps)
 #: Weight of the global residual spread in a cluster's, in rows (`DynamicsScore.localized`).
 CLUSTER_PRIOR_ROWS = 10.0
 #: Nearest clusters whose residual scales a row is judged by (the most lenient wins).
@@ -204,41 +219,42 @@ class MahalanobisScore(ScoreModel):
 
 @dataclass(eq=False)
 class DisplacementScore(ScoreModel):
-    """How far a row is from the environment's lattice: its (action, s' - s) from the nearest
-    move the fit saw, and each evenly spaced state dimension of s and s' from its lattice."""
+    """How far a row is from the environment's lattice: its s' - s from the nearest move the
+    fit saw, and each evenly spaced state dimension of s and s' from its lattice."""
 
-    moves: NDArray[np.float64]  # (M, na + n): action columns, then s' - s
-    #: (na + 2n,): the fit's std of the action and s' - s columns, then of each state dimension
+    moves: NDArray[np.float64]  # (M, n): s' - s
+    #: (2n,): the fit's std of each s' - s column, then of each state dimension
     scale: NDArray[np.float64]
+    #: (2n,): each column's rounding tolerance in its own units (float32 observations)
+    tolerance: NDArray[np.float64]
     state_dim: int
+    #: The action's width in a row (the row's columns: s, a, s'[, r])
+    action_width: int
     #: (2, n): each state dimension's lattice origin and spacing (spacing 0: not a lattice)
     lattice: NDArray[np.float64]
-    tolerance: float = MOVE_TOLERANCE
     name: ClassVar[str] = "displacement"
 
     def __post_init__(self) -> None:
         self.moves = np.ascontiguousarray(self.moves, dtype=np.float64)
         self.scale = np.ascontiguousarray(self.scale, dtype=np.float64)
+        self.tolerance = np.ascontiguousarray(self.tolerance, dtype=np.float64)
         self.lattice = np.ascontiguousarray(self.lattice, dtype=np.float64)
         n = self.state_dim
-        if (self.moves.ndim != 2 or self.moves.shape[0] < 1 or self.moves.shape[1] <= n
-                or self.scale.shape != (self.moves.shape[1] + n,)
-                or self.lattice.shape != (2, n)):
-            msg = (f"displacement moves {self.moves.shape}, scale {self.scale.shape} and "
-                   f"lattice {self.lattice.shape} do not fit a state of {n} dimensions")
+        if (self.moves.ndim != 2 or self.moves.shape[0] < 1 or self.moves.shape[1] != n
+                or self.scale.shape != (2 * n,) or self.tolerance.shape != (2 * n,)
+                or self.lattice.shape != (2, n) or self.action_width < 1):
+            msg = (f"displacement moves {self.moves.shape}, scale {self.scale.shape}, "
+                   f"tolerance {self.tolerance.shape} and lattice {self.lattice.shape} do not "
+                   f"fit a state of {n} dimensions")
             raise PartitionError(msg)
-        if not (np.isfinite(self.moves).all() and np.isfinite(self.scale).all()
-                and np.isfinite(self.lattice).all() and (self.scale > 0).all()
-                and (self.lattice[1] >= 0).all()):
+        arrays = (self.moves, self.scale, self.tolerance, self.lattice)
+        if not (all(np.isfinite(a).all() for a in arrays) and (self.scale > 0).all()
+                and (self.tolerance >= 0).all() and (self.lattice[1] >= 0).all()):
             raise PartitionError("displacement model contains NaN, inf or a zero scale")
-
-    @property
-    def action_width(self) -> int:
-        return int(self.moves.shape[1] - self.state_dim)
 
     def kernel_args(self) -> tuple[Any, ...]:
         """The arguments of `rlguard.monitor.kernels.displacement_row` after the row."""
-        return (self.moves, self.scale, self.state_dim, self.action_width, self.tolerance,
+        return (self.moves, self.scale, self.tolerance, self.state_dim, self.action_width,
                 self.lattice)
 
     def score(self, batch: ScoringBatch) -> NDArray[np.float64]:
@@ -248,57 +264,72 @@ class DisplacementScore(ScoreModel):
         return out
 
     def params(self) -> dict[str, Any]:
-        return {"state_dim": int(self.state_dim), "tolerance": float(self.tolerance)}
+        return {"state_dim": int(self.state_dim), "action_width": int(self.action_width)}
 
     def arrays(self) -> dict[str, NDArray[Any]]:
-        return {"moves": self.moves, "scale": self.scale, "lattice": self.lattice}
+        return {"moves": self.moves, "scale": self.scale, "tolerance": self.tolerance,
+                "lattice": self.lattice}
 
 
-def _distinct(a: NDArray[np.float64], scale: NDArray[np.float64]) -> NDArray[np.float64]:
-    """The distinct rows of `a`, rows closer than a fifth of the tolerance (in `scale` units)
-    one (a move's or a cell's rounding variants), each kept as the first seen."""
-    keys = np.round(a / scale / (MOVE_TOLERANCE / 5))
+def _distinct(a: NDArray[np.float64], tol: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The distinct rows of `a`, rows within about `tol` (per column) of each other one (a
+    move's or a cell's rounding variants), each kept as the first seen."""
+    keys = np.round(a / np.where(tol > 0, 2 * tol, 1.0))
     _, first = np.unique(keys, axis=0, return_index=True)
     return a[np.sort(first)]
 
 
-def _lattice_of(values: NDArray[np.float64], scale: float) -> tuple[float, float]:
-    """(origin, spacing) when the distinct values are whole multiples of their smallest gap
-    from the smallest (the cells of a grid, visited or not), else (0, 0)."""
+def _lattice_of(values: NDArray[np.float64], tol: float) -> tuple[float, float]:
+    """(origin, spacing) when the distinct values are whole multiples of one spacing from the
+    smallest (the cells of a grid, visited or not), else (0, 0). The spacing is the range over
+    its whole number of steps, so its error does not grow away from the cells seen."""
     v = np.sort(values)
     if len(v) < 2:
         return 0.0, 0.0
-    step = float(np.min(np.diff(v)))
+    span = float(v[-1] - v[0])
+    steps = round(span / float(np.min(np.diff(v))))
+    step = span / steps
     q = (v - v[0]) / step
-    if np.max(np.abs(q - np.round(q))) * step / scale > MOVE_TOLERANCE:
+    if np.max(np.abs(q - np.round(q))) * step > 2 * tol:
         return 0.0, 0.0
     return float(v[0]), step
 
 
 def fit_displacement(X: NDArray[np.float64], layout: TransitionLayout
                      ) -> DisplacementScore | None:
-    """The fit rows' moves and each state dimension's lattice, or None where the moves do not
-    repeat (continuous dynamics). A dimension is on a lattice when it takes at most
-    `MAX_STATE_VALUES` values, each seen twice on average, all whole multiples of one spacing."""
+    """The fit rows' moves (s' - s, whatever the action: a slip makes any move under any
+    action, and a move never seen under one action halts nobody) and each state dimension's
+    lattice, or None where the moves do not repeat (continuous dynamics): at most `MAX_MOVES`
+    moves, each made from two distinct (state, action) pairs on average. A dimension is on a
+    lattice when it takes at most `MAX_STATE_VALUES` values, each seen twice on average, all
+    whole multiples of one spacing.
+    Values closer than `ROUNDING` of a column's magnitude are one (float32 observations)."""
     if layout.kind != "transition" or len(X) == 0:
         return None
     n, na = layout.state_dim, action_columns(layout)
-    pairs = np.hstack([X[:, n : n + na], X[:, n + na : 2 * n + na] - X[:, :n]])
+    shifts = X[:, n + na : 2 * n + na] - X[:, :n]
     states = np.vstack([X[:, :n], X[:, n + na : 2 * n + na]])
-    if not (np.isfinite(pairs).all() and np.isfinite(states).all()):
+    if not (np.isfinite(X[:, : 2 * n + na]).all()):
         return None
-    std = np.concatenate([pairs.std(axis=0), states.std(axis=0)])
+    std = np.concatenate([shifts.std(axis=0), states.std(axis=0)])
     scale = np.where(std > 1e-12, std, 1.0)
-    moves = _distinct(pairs, scale[: na + n])
-    if len(moves) > MAX_MOVES or 2 * len(moves) > len(pairs):
+    state_tol = ROUNDING * np.max(np.abs(states), axis=0)
+    action_tol = ROUNDING * np.max(np.abs(X[:, n : n + na]), axis=0)
+    tol = np.concatenate([2 * state_tol, state_tol])
+    moves = _distinct(shifts, tol[:n])
+    if len(moves) > MAX_MOVES:
+        return None
+    origins = _distinct(np.hstack([X[:, :n], X[:, n : n + na]]),
+                        np.concatenate([state_tol, action_tol]))
+    if len(origins) < 2 * len(moves):  # continuous moves replayed, not a lattice's moves
         return None
     lattice = np.zeros((2, n))
     for c in range(n):
-        sc = scale[na + n + c : na + n + c + 1]
-        values = _distinct(states[:, c : c + 1], sc)[:, 0]
+        values = _distinct(states[:, c : c + 1], state_tol[c : c + 1])[:, 0]
         if len(values) <= MAX_STATE_VALUES and 2 * len(values) <= len(states):
-            lattice[:, c] = _lattice_of(values, float(sc[0]))
-    return DisplacementScore(moves=moves, scale=scale, state_dim=n, lattice=lattice)
+            lattice[:, c] = _lattice_of(values, float(state_tol[c]))
+    return DisplacementScore(moves=moves, scale=scale, tolerance=tol, state_dim=n,
+                             action_width=na, lattice=lattice)
 
 
 def fit_mahalanobis(
@@ -717,9 +748,10 @@ def score_model_from_file(
             )
         if name == "displacement":
             return DisplacementScore(moves=arrays["moves"], scale=arrays["scale"],
+                                     tolerance=arrays["tolerance"],
                                      state_dim=int(params["state_dim"]),
-                                     lattice=arrays["lattice"],
-                                     tolerance=float(params["tolerance"]))
+                                     action_width=int(params["action_width"]),
+                                     lattice=arrays["lattice"])
         if name == "dynamics":
             layers = int(params["layers"])
             return DynamicsScore(

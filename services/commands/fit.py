@@ -99,9 +99,10 @@ def register(subparsers: Any) -> None:
                         "of unbounded memory, which adds up an unseen agent's steady misfit)")
     p.add_argument("--scores", type=_scores, default=defaults.scores,
                    help=f"candidate scores (default {','.join(defaults.scores)}; `combined` "
-                        "pools centroid, mahalanobis and dynamics; displacement is fitted only "
-                        "where moves are discrete, a grid's); a partition for any policy uses "
-                        "the physics-testing ones, dynamics,displacement")
+                        "pools centroid, mahalanobis and dynamics, `physics` dynamics and "
+                        "displacement, which is fitted only where moves are discrete, a "
+                        "grid's); a partition for any policy uses the physics-testing ones, "
+                        "physics,dynamics")
     p.add_argument("--policy-independent", action="store_true",
                    help="record that the partition serves any policy of the domain (fitted on "
                         "a mixture of behaviours): a monitor then does not warn about a policy "

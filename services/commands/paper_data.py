@@ -154,8 +154,8 @@ def _table(results: list[Any], k: int) -> list[str]:
             )
     lines += ["", "Per-step AUC of each score against the clean test transitions, same rows "
               "(deployed variant):",
-              f"{'domain/folder':24} {'attack':9} {'centroid':>9} {'mahalanob':>9} "
-              f"{'dynamics':>9} {'displace':>9} {'combined':>9}"]
+              f"{'domain/folder':24} {'attack':9} "
+              + " ".join(f"{s[:9]:>9}" for s in SCORE_NAMES)]
     for res in results:
         f = res.folder
         dep = next((r for r in res.records if r["deployed"]), None)

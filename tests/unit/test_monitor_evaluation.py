@@ -84,10 +84,10 @@ def test_records_are_flat_and_complete(fixture_run) -> None:  # type: ignore[no-
     assert len(keys) == len(records)
     transition = ["centroid/paper", *candidate_names(
         ("centroid", "mahalanobis", "dynamics", "combined"), DEFAULT_RULES)]
-    # The grid moves one cell a step, so its transitions also get the displacement score; the
-    # cart's continuous moves never repeat and do not.
+    # The grid moves one cell a step, so its transitions also get the physics score (dynamics
+    # with displacement); the cart's continuous moves never repeat and do not.
     moves = ["centroid/paper", *candidate_names(
-        ("centroid", "mahalanobis", "dynamics", "displacement", "combined"), DEFAULT_RULES)]
+        ("centroid", "mahalanobis", "dynamics", "physics", "combined"), DEFAULT_RULES)]
     state = ["centroid/paper", *candidate_names(("centroid", "mahalanobis"), DEFAULT_RULES)]
     per_domain = {"toy-cart": transition, "toy-grid": moves}
     # per domain: 2 attacks x 2 k x (4 transition variants x 25 or 31 + 2 state-only x 13)

@@ -69,11 +69,12 @@ def test_fit_writes_calibrated_partition(
     assert args.func(args) == 0
     p = Partition.load(out, expected_layout=TransitionLayout(2), expected_env_id="toy")
     assert p.fit_stats.n_train == 7 * 7 and p.k == 5
-    # The toy moves by a fixed drift, one move per action: a displacement score too.
+    # The toy moves by a fixed drift, whatever the action: a displacement score too (pooled in
+    # physics; displacement alone is a candidate only when named).
     assert set(p.score_models) == {"centroid", "mahalanobis", "dynamics", "displacement"}
-    assert len(p.score_models["displacement"].moves) == 2  # type: ignore[attr-defined]
+    assert len(p.score_models["displacement"].moves) == 1  # type: ignore[attr-defined]
     assert [d.name for d in p.detectors] == [
-        f"{s}/{r}" for s in ("centroid", "mahalanobis", "dynamics", "displacement", "combined")
+        f"{s}/{r}" for s in ("centroid", "mahalanobis", "physics", "dynamics", "combined")
         for r in ("step", "window-4")]
     # ceil(0.3 * 10) = 3 held-out episodes: a third (1) gives the references, 2 the thresholds:
     # one chooses the deployed detector, the other sets the thresholds.

@@ -74,7 +74,7 @@ def test_table_has_a_row_per_pair(grid_records: list[dict]) -> None:
     # The shipped partition records its policy: the retrained victim is not among them.
     assert table[4].startswith("| grid | grid.npz | `centroid/step` | grid-seed1 | no | 100.0 [")
     assert table[5].startswith(
-        "| grid | grid-any.npz | `displacement/step` | grid-seed1 | no | 0.0")
+        "| grid | grid-any.npz | `physics/step` | grid-seed1 | no | 0.0")
 
 
 def test_cli_writes_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
