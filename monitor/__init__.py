@@ -4,7 +4,8 @@
 - `partition`: Algorithm 1's k-means partition, eq. 6 radii, exact nearest-centroid search, and
   the one checksummed partition file (scores, references, calibrated detectors, `meta`).
 - `scores`: per-step scores fitted on the partition's rows: `centroid` (the paper's distance),
-  `mahalanobis` (each cluster's own shape), `dynamics` (a forward-model residual).
+  `mahalanobis` (each cluster's own shape), `dynamics` (a forward-model residual),
+  `displacement` (a grid's move set and lattice), and the pooled `physics` and `combined`.
 - `conformal`: clean references (split-conformal p-values, stratified by centroid distance),
   episode thresholds for a false-halt rate, Clopper-Pearson intervals.
 - `rules`: the rule registry (`step`, `window-N`, `cusum-A`, `page-hinkley-A`, `paper`), online
