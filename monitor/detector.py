@@ -262,7 +262,8 @@ class _RowKernel:
         return cls(partition, needed) if fitted else None
 
     def run(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
-        step_row(np.ascontiguousarray(x), *self.args)
+        """`x`: a C-contiguous float64 row (`Detector.step_one` makes it one)."""
+        step_row(x, *self.args)
         return self.out
 
 

@@ -27,34 +27,11 @@ def _reconstructor(domain: str) -> Reconstructor:
     return Reconstructor.from_partition(partition, PerturbationBudget(**threat_budget(domain)))
 
 
-def _run(domain: str, attack: str, rec: Reconstructor, flag: bool) -> tuple[list[float],
-                                                                             list[float]]:
-    """One episode, every transition flagged (`flag`) or none; the agent acts on the
-    estimates. The L-inf errors of the estimates and of the observations, per step."""
-    victim = load_victim(domain)
-    env = AttackedEnv(make_env(domain, seed=SEED),
-                      make_attack(attack, domain, seed=SEED, victim=victim), victim)
-    obs, info = env.reset()
-    rec.reset(obs)
-    acted = np.asarray(obs, dtype=np.float64)
-    est_err, obs_err = [], []
-    done = False
-    while not done:
-        action = victim.act(acted)
-        obs, _, terminated, truncated, info = env.step(action)
-        step = rec.step(action, obs, flag)
-        est_err.append(float(np.abs(step.estimate - info["obs_true"]).max()))
-        obs_err.append(float(np.abs(np.asarray(obs) - info["obs_true"]).max()))
-        acted = step.estimate
-        done = terminated or truncated
-    return est_err, obs_err
-
-
 @pytest.mark.parametrize("domain", ["cartpole", "mountaincar"])
 def test_uniform_attack_is_undone(domain: str) -> None:
     """Every step perturbed by a vector of the set: the estimate is the true state (up to the
     model's residual), while the observation is off by the vector."""
-    est_err, obs_err = _run(domain, "uniform", _reconstructor(domain), flag=True)
+    est_err, obs_err, *_ = _run_episode(domain, "uniform", _reconstructor(domain), None)
     vectors = np.abs(PerturbationBudget(**threat_budget(domain)).vectors).max(axis=1)
     assert min(obs_err) >= vectors.min() - 1e-6  # the attack did perturb every step
     assert np.mean(est_err) < 0.05 * np.mean(obs_err)
