@@ -6,7 +6,8 @@ from that JSON when it is not already a list of flat records, and its tables), r
 `<!-- /figure:NAME -->` on their own lines where the table goes (`figure:NAME:VIEW` for
 another of its tables), run `python -m rlguard.evaluation.figures render`, and commit both the
 document and `docs/figures/NAME.json`. `minutes` is what `make figures` should expect on 2
-shared cores.
+shared cores: the `seconds` of the figure's last run (its JSON's `meta`) rounded up with about
+20% to spare; `tests/unit/test_figures.py` fails when the two drift far apart.
 """
 
 from __future__ import annotations
@@ -64,7 +65,7 @@ def register(figure: Figure) -> Figure:
 register(Figure(
     name="bench",
     command=("python", "benchmarks/run.py", "--json", "{out}"),
-    minutes=10,  # every figure in 3 rounds
+    minutes=4,  # every figure in 3 rounds
     doc="docs/performance.md: every performance figure against its baseline of the same run",
     fields=("name", "value", "unit"),
     tables={
@@ -82,7 +83,7 @@ register(Figure(
 register(Figure(
     name="transfer",
     command=("rlguard", "transfer", "--json", "{out}"),
-    minutes=15,
+    minutes=4,
     doc="docs/transfer.md: every partition beside every victim, uniform and MO attacks",
     fields=("domain", "partition", "victim", "detector", "false_halts_per_100", "attacks"),
     tables={
@@ -105,7 +106,7 @@ register(Figure(
 register(Figure(
     name="transfer-stq",
     command=("rlguard", "transfer", "--attacks", "strategic", "qvalue", "--json", "{out}"),
-    minutes=3,
+    minutes=2,
     doc="docs/transfer.md: the same pairs under the strategic and Q-value attacks",
     fields=("domain", "partition", "victim", "detector", "false_halts_per_100", "attacks"),
     tables={"": transfer_table(("strategic", "qvalue"))},
@@ -125,17 +126,17 @@ def _paper_evaluation(name: str, command: tuple[str, ...], minutes: float, doc: 
 _paper_evaluation(
     "paper-data",
     ("rlguard", "paper-data", "../shared/paper-data", "--json", "{out}", "--elbow-runs", "0"),
-    10, "docs/evaluation.md: the paper's evaluation on the authors' published data "
+    2, "docs/evaluation.md: the paper's evaluation on the authors' published data "
         "(../shared/paper-data, GPL-3.0, read in place: only our figures are committed)")
 _paper_evaluation(
-    "simulated", ("python", "benchmarks/simulated.py", "--json", "{out}"), 20,
+    "simulated", ("python", "benchmarks/simulated.py", "--json", "{out}"), 9,
     "docs/evaluation.md: the paper's evaluation on our four simulators (rlguard "
     "simulate-data --validation-episodes 400, then rlguard paper-data)")
 
 register(Figure(
     name="attack-table",
     command=("rlguard", "attack-table", "--json", "{out}", "--episodes", "20"),
-    minutes=6,
+    minutes=2,
     doc="docs/attacks.md: what each attack costs each shipped victim (true return, paired drop)",
     fields=("domain", "attack", "clean_return", "attacked_return", "return_drop", "hurts"),
     tables={"": Table((
@@ -158,7 +159,7 @@ register(Figure(
     # Seed 93000 was never used for a choice (the mechanism was chosen on the table's 20000).
     command=("rlguard", "attack-table", "--recover", "--json", "{out}", "--episodes", "50",
              "--seed", "93000", "--plot", "docs/img/recovery.png"),
-    minutes=8,
+    minutes=9,
     doc="docs/recovery.md: per domain and paper attack, clean / unguarded / halted / recovered "
         "return on paired episodes (on_alarm=recover against today's halt)",
     fields=("domain", "attack", "episodes", "clean_return", "unguarded_return", "halted_return",
@@ -179,13 +180,13 @@ register(Figure(
 ))
 
 
-for _domain, _minutes in (("grid", 3), ("cartpole", 20), ("mountaincar", 15), ("acrobot", 20)):
+for _domain in ("grid", "cartpole", "mountaincar", "acrobot"):
     register(Figure(
         name=f"pool-{_domain}",
         command=("rlguard", "pool", "--partition", f"monitor/partitions/{_domain}.npz",
                  "--partition", f"monitor/partitions/{_domain}-any.npz", "--json", "{out}",
                  "--png", f"docs/img/pool_{_domain}.png"),
-        minutes=_minutes,
+        minutes=1,
         doc="docs/agent-pool.md: the shipped partitions beside the validation and test pools",
         fields=("row", "domain", "partition", "pool", "false_halts", "clean_episodes", "attacks"),
         tables=pool_tables(DEFAULT_POOL_ATTACKS),
@@ -226,7 +227,7 @@ register(Figure(
     name="adaptive",
     command=("rlguard", "attack-table", "--adaptive", "--json", "{out}", "--episodes", "10",
              "--eps", *(str(e) for e in ADAPTIVE_EPS), "--plot", "docs/img/adaptive.png"),
-    minutes=40,
+    minutes=12,
     doc="docs/attacks.md: detector-aware attackers, damage unguarded without stealth and "
         "undetected while guarded, per domain, partition, attack and budget",
     records=adaptive_rows,
@@ -250,7 +251,7 @@ register(Figure(
     name="fresh-halts",
     command=("python", "benchmarks/fresh_halts.py", "--episodes", "400", "--seed", "77000",
              "--json", "{out}"),
-    minutes=25,
+    minutes=1,
     doc="docs/calibration.md: every shipped partition on fresh clean episodes of its domain's "
         "shipped victim beside the 95% rate bound its fit printed",
     fields=("file", "deployed", "halted", "episodes", "ci95_per_100", "bound95_per_100",
@@ -270,7 +271,7 @@ register(Figure(
 register(Figure(
     name="own-fit",
     command=("python", "benchmarks/own_fit.py", "--json", "{out}"),
-    minutes=12,
+    minutes=6,
     doc="docs/calibration.md: the test pool's learned agents, each with its own partition "
         "(rlguard collect --episodes 400, rlguard fit --k 1024), on fresh clean and attacked "
         "episodes",
@@ -302,9 +303,9 @@ RELIABILITY_TABLE = Table((
 ))
 
 for _suite, _minutes, _doc in (
-        ("security", 8, "docs/security.md: attacks of someone who knows the monitor (issue 18)"),
-        ("faults", 4, "docs/security.md: forgery, monitor loss, router restart, fuzz, load"),
-        ("pool", 6, "docs/scale-out.md: the monitor pool's failover (issue 22)")):
+        ("security", 3, "docs/security.md: attacks of someone who knows the monitor (issue 18)"),
+        ("faults", 2, "docs/security.md: forgery, monitor loss, router restart, fuzz, load"),
+        ("pool", 1, "docs/scale-out.md: the monitor pool's failover (issue 22)")):
     register(Figure(
         name=f"reliability-{_suite}",
         command=("python", "benchmarks/reliability.py", "--only", _suite, "--report",
@@ -336,7 +337,7 @@ register(Figure(
 register(Figure(
     name="physical-limits",
     command=("python", "benchmarks/physical_limits.py", "--episodes", "10", "--json", "{out}"),
-    minutes=3,
+    minutes=1,
     doc="docs/attacks.md: symmetries of the dynamics no transition detector can see",
     fields=("case", "domain", "true_return", "policy_halted", "any_halted"),
     tables={"": Table((
@@ -363,7 +364,7 @@ register(Figure(
     name="adaptive-judged",
     command=("rlguard", "attack-table", "--adaptive", "--json", "{out}", "--domains",
              "mountaincar", "acrobot", "--eps", "0.5", "--episodes", "20", "--seed", "21000"),
-    minutes=15,
+    minutes=3,
     doc="docs/attacks.md: the judged gym cells of `adaptive` at eps 0.5, every adaptive attack, "
         "on 20 other episodes (seed 21000)",
     fields=("domain", "partition", "attack", "epsilon", "undetected_damage", "judged"),
