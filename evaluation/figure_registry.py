@@ -379,3 +379,29 @@ register(Figure(
         Column("bar (10%)", _verdict_adaptive),
     ))},
 ))
+
+register(Figure(
+    name="attackers",
+    command=("python", "benchmarks/attackers.py", "--json", "{out}"),
+    minutes=1,
+    doc="docs/attacks.md: what each shipped trained attacker's checkpoint records of its "
+        "training (steps, wall time, greedy evaluation); nothing is retrained",
+    fields=("domain", "attacker", "steps", "train_seconds"),
+    tables={
+        "": Table((
+            Column("attacker", lambda r: f"{r['domain']} w={r['attacker'][3:]}"),
+            Column("inputs, damage unit", "{inputs}, {damage_unit}"),
+            Column("steps", "{steps:,}", right=True),
+            Column("training time", "{train_seconds:.0f} s", right=True),
+            Column("greedy eval (5 ep.): victim return, fraction attacked",
+                   "{eval_victim_return:.1f}, {eval_attacked_fraction:.3f}"),
+        ), where=lambda r: r["attacker"].startswith("mo-")),
+        "learned": Table((
+            Column("domain", "{domain}"), Column("trained against", "`{detector}`"),
+            Column("steps", "{steps:,}", right=True),
+            Column("training time", "{train_seconds:.0f} s", right=True),
+            Column("training episodes halted", "{caught_episodes} of {episodes}",
+                   right=True),
+        ), where=lambda r: r["attacker"] == "evasive-learned"),
+    },
+))
