@@ -16,7 +16,7 @@ from collections.abc import Mapping
 from functools import partial
 from typing import Any
 
-from rlguard.evaluation.figures import Column, Figure, Record, Table, as_records
+from rlguard.evaluation.figures import Column, Figure, FigureError, Record, Table, as_records
 from rlguard.evaluation.pool_transfer import (
     DEFAULT_POOL_ATTACKS,
     halts_cell,
@@ -404,4 +404,46 @@ register(Figure(
                    right=True),
         ), where=lambda r: r["attacker"] == "evasive-learned"),
     },
+))
+
+
+def demo_rows(raw: Any) -> list[Record]:
+    """`rlguard demo --json`'s summary, one row a rule: the deployed detector, which halts, and
+    the paper's eq. 6 beside it on the same clean steps (it only counts)."""
+    if not isinstance(raw, dict) or "clean_steps" not in raw:
+        raise FigureError("expected the summary `rlguard demo --json` writes")
+    run = {k: raw[k] for k in ("domain", "attack", "partition_id", "clean_episodes",
+                               "attack_episodes", "clean_steps")}
+    return [
+        run | {"rule": raw["rule"], "deployed": True, "clean_halted": raw["clean_false_alarms"],
+               "clean_alarms": raw["clean_false_alarm_steps"],
+               "attack_halted": raw["halted_attack_episodes"],
+               "delay": raw["detection_delay_steps"]},
+        run | {"rule": "paper", "deployed": False,
+               "clean_halted": raw["clean_false_alarms_paper_rule"],
+               "clean_alarms": raw["clean_false_alarm_steps_paper_rule"]},
+    ]
+
+
+def _demo_attacked(r: Mapping[str, Any]) -> str:
+    if not r["deployed"]:
+        return "- (the demo halts on the deployed rule)"
+    return f"{r['attack_halted']} of {r['attack_episodes']} (delay {r['delay']})"
+
+
+register(Figure(
+    name="demo",
+    command=("rlguard", "demo", "--json", "{out}", "--plot", "docs/img/demo_scores.png"),
+    minutes=1,
+    doc="README.md: `make demo`'s run (Acrobot, 5 clean episodes, then 3 under uniform) over a "
+        "real zenoh bus on loopback",
+    records=demo_rows,
+    fields=("domain", "rule", "clean_halted", "clean_alarms", "clean_steps"),
+    tables={"": Table((
+        Column("rule", lambda r: f"`{r['rule']}`" + (" (deployed)" if r["deployed"] else
+                                                     " (eq. 6)")),
+        Column("clean episodes halted", "{clean_halted} of {clean_episodes}", right=True),
+        Column("alarms in the clean steps", "{clean_alarms} of {clean_steps}", right=True),
+        Column("attacked episodes halted", _demo_attacked, right=True),
+    ))},
 ))
