@@ -447,3 +447,29 @@ register(Figure(
         Column("attacked episodes halted", _demo_attacked, right=True),
     ))},
 ))
+
+
+def _family_cell(r: Mapping[str, Any], family: str) -> str:
+    v = r["detection"].get(family)
+    return "-" if v is None else f"{v:.0%}"
+
+
+def _selection_table() -> Table:
+    from rlguard.monitor.synthetic import FAMILIES
+
+    return Table((
+        Column("file", "`{file}`"), Column("deployed", "`{deployed}`"),
+        Column("selection episodes", "{selection_episodes}", right=True),
+        *(Column(f, partial(_family_cell, family=f), right=True) for f in FAMILIES),
+    ))
+
+
+register(Figure(
+    name="selection",
+    command=("python", "benchmarks/selection.py", "--json", "{out}"),
+    minutes=1,
+    doc="docs/evaluation.md: per shipped partition, the share of perturbed selection episodes "
+        "its deployed detector caught per synthetic family, as its fit stored it",
+    fields=("file", "deployed", "selection_episodes", "detection"),
+    tables={"": _selection_table()},
+))

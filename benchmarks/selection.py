@@ -1,0 +1,52 @@
+"""What each shipped partition's fit saw of its deployed detector on synthetic perturbations.
+
+`python benchmarks/selection.py [--json OUT]` (from the repo root) reads the selection table
+every `rlguard fit` stores in its partition (`partition.selection`) and writes one flat record a
+shipped file: the deployed detector, how many selection episodes the families perturbed, and
+per synthetic family (`rlguard.monitor.synthetic.FAMILIES`) the share of perturbed episodes it
+detected. Nothing is refitted: the figure is what the shipped files' fits measured, so a refit
+(`make partitions`, `make partitions-any`) changes it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from rlguard.monitor.partition import Partition
+from rlguard.monitor.synthetic import FAMILIES
+
+PARTITIONS = Path(__file__).resolve().parents[1] / "monitor" / "partitions"
+DOMAINS = ("grid", "cartpole", "mountaincar", "acrobot")
+
+
+def record(path: Path) -> dict[str, Any]:
+    selection = Partition.load(path).selection
+    deployed = selection["deployed"]
+    per_family = selection["candidates"][deployed]["per_family"]
+    return {"file": path.name, "deployed": deployed,
+            "selection_episodes": selection["selection_episodes"],
+            "detection": {f: per_family[f]["detection"] for f in FAMILIES if f in per_family}}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--json", type=Path, default=None, help="write the records here")
+    args = ap.parse_args()
+    rows = [record(PARTITIONS / f"{d}{kind}.npz") for d in DOMAINS for kind in ("", "-any")]
+    for r in rows:
+        print(f"{r['file']:22s} {r['deployed']:26s} " + " ".join(
+            f"{f} {v:.0%}" for f, v in r["detection"].items()))
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(rows, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
