@@ -26,10 +26,13 @@ DOMAINS = ("grid", "cartpole", "mountaincar", "acrobot")
 
 
 def record(path: Path) -> dict[str, Any]:
-    selection = Partition.load(path).selection
+    partition = Partition.load(path)
+    selection = partition.selection
     deployed = selection["deployed"]
     per_family = selection["candidates"][deployed]["per_family"]
-    return {"file": path.name, "deployed": deployed,
+    # `partition` and `partition_id` let tests/unit/test_figures.py see a refit file.
+    return {"file": path.name, "partition": path.name, "partition_id": partition.partition_id,
+            "deployed": deployed,
             "selection_episodes": selection["selection_episodes"],
             "detection": {f: per_family[f]["detection"] for f in FAMILIES if f in per_family}}
 
