@@ -9,7 +9,7 @@ rewritten from those files by `render`, and `tests/unit/test_figures.py` fails w
 committed region differs from the rendering of its committed JSON.
 
     python -m rlguard.evaluation.figures list                 # names, commands, minutes
-    python -m rlguard.evaluation.figures make NAME [NAME...]  # run (all when none named), then render
+    python -m rlguard.evaluation.figures make NAME [NAME...]  # run (all if none), then render
     python -m rlguard.evaluation.figures render               # rewrite the regions from the JSONs
     python -m rlguard.evaluation.figures check                # exit 1 when a region is stale
 
