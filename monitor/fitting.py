@@ -27,6 +27,16 @@
    halves hold every behaviour. Among the tied candidates, those whose mean rate over the
    groups is at most twice the target come first (if none is, the lowest mean), then the
    halvings as above.
+5. A fit for any policy (`groups` given) promises its rate for an episode of any length up to
+   the longest the data hold, under every behaviour it was fitted on. An episode's maximum
+   grows with its length, and in a mixture the behaviours whose steps score highest need not be
+   those that run long (Acrobot: the trained victim swings fast and finishes in ~85 steps,
+   random play is slow and runs 500): an agent that swings like the first for as long as the
+   second was halted in 10-20% of its clean episodes beside a threshold that held for both.
+   So each behaviour g, of mean episode length L_g, gets the threshold at which an episode of
+   the longest length T made of its steps is halted at the target rate: its own episodes'
+   maxima at the rate 1 - (1 - rate)^(L_g / T) (T / L_g of its episodes end to end, the tail
+   model's estimate beyond its largest), and every threshold is at least the largest of these.
 """
 
 from __future__ import annotations
@@ -110,6 +120,49 @@ class FitConfig:
     #: Of the threshold episodes, the share that chooses the deployed detector; the others set
     #: the thresholds and their rate bounds (none when a detector is given with `deploy`).
     selection_fraction: float = 0.5
+
+
+@dataclass(frozen=True)
+class Behaviours:
+    """The behaviour and the length (steps) of each of a set of episodes (in the order of
+    `episode_maxima`), and the longest episode of the fit's data: what the full-length
+    threshold (module docstring, 5) needs."""
+
+    groups: NDArray[np.int64]
+    lengths: NDArray[np.int64]
+    longest: int
+
+    def subset(self, mask: NDArray[np.bool_]) -> Behaviours:
+        return Behaviours(self.groups[mask], self.lengths[mask], self.longest)
+
+
+def full_length_thresholds(
+    maxima: NDArray[np.float64], behaviours: Behaviours, rate: float
+) -> dict[str, float]:
+    """Per behaviour: the threshold that halts a clean episode of `behaviours.longest` steps of
+    that behaviour at `rate`, from its own episodes' maxima (module docstring, 5)."""
+    out: dict[str, float] = {}
+    for g in np.unique(behaviours.groups).tolist():
+        mine = behaviours.groups == g
+        share = float(np.mean(behaviours.lengths[mine])) / behaviours.longest
+        out[str(g)] = conformal_threshold(maxima[mine], 1.0 - (1.0 - rate) ** share)[0]
+    return out
+
+
+def _threshold(maxima: NDArray[np.float64], rate: float, behaviours: Behaviours | None, *,
+               tail_confidence: float | None = None) -> tuple[float, bool]:
+    """The conformal threshold of `maxima`, raised to the full-length one of every behaviour
+    when there are behaviours."""
+    threshold, resolved = conformal_threshold(maxima, rate, tail_confidence=tail_confidence)
+    if behaviours is not None:
+        threshold = max(threshold, *full_length_thresholds(maxima, behaviours, rate).values())
+    return threshold, resolved
+
+
+def _episode_lengths(episodes: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Rows per episode, in the order of `episode_maxima` (first appearance)."""
+    _, first, counts = np.unique(episodes, return_index=True, return_counts=True)
+    return counts[np.argsort(first)]
 
 
 def candidate_names(scores: tuple[str, ...], rules: tuple[str, ...]) -> list[str]:
@@ -211,14 +264,20 @@ def fit_monitor(
     order = _episode_order(ep_thr)
     sel_ep, fin_ep = (np.isin(order, ep_thr[rows]) for rows in (sel_rows, fin_rows))
     maxima = {name: _clean_maxima(name, clean, ep_thr) for name in names}
-    detectors = [_calibrate(name, maxima[name][fin_ep], config.target_rate) for name in names]
+    behaviours = None if groups is None else Behaviours(
+        _episode_groups(groups[thr_mask], ep_thr), _episode_lengths(ep_thr),
+        int(max(_episode_lengths(ep_fit).max(), _episode_lengths(ep_cal).max())))
+    fin_behaviours = None if behaviours is None else behaviours.subset(fin_ep)
+    detectors = [_calibrate(name, maxima[name][fin_ep], config.target_rate, fin_behaviours)
+                 for name in names]
     partition = replace(unfit, detectors=tuple(detectors))
     if config.deploy is not None:
         if config.deploy not in names:
             msg = f"--deploy {config.deploy!r} is not a candidate ({', '.join(names)})"
             raise PartitionError(msg)
         selection = {"chosen_by": "given", "deployed": config.deploy,
-                     **_split_record(order, sel_ep, fin_ep, disjoint=False)}
+                     **_split_record(order, sel_ep, fin_ep, disjoint=False),
+                     **_full_length_record(names, maxima, fin_ep, fin_behaviours, config)}
         return replace(partition, deployed=config.deploy, selection=selection)
 
     n = layout.state_dim
@@ -226,7 +285,8 @@ def fit_monitor(
                                               + action_columns(layout)]]) if (
         layout.kind == "transition") else X_fit
     sel_max = {name: maxima[name][sel_ep] for name in names}
-    sel_threshold = {name: conformal_threshold(sel_max[name], config.target_rate)[0]
+    sel_behaviours = None if behaviours is None else behaviours.subset(sel_ep)
+    sel_threshold = {name: _threshold(sel_max[name], config.target_rate, sel_behaviours)[0]
                      for name in names}
     perturbed = perturb_episodes(X_thr[sel_rows], ep_thr[sel_rows], layout, states.std(axis=0),
                                  states.mean(axis=0), seed=config.seed, families=config.families)
@@ -235,10 +295,9 @@ def fit_monitor(
         name: {"per_family": {}, "cv_false_halt_rate": _cross_false_halts(
             sel_max[name], config.target_rate, config.seed)} for name in names
     }
-    thr_groups = None if groups is None else _episode_groups(groups[thr_mask], ep_thr)[sel_ep]
-    if thr_groups is not None and np.unique(thr_groups).size >= 2:
+    if sel_behaviours is not None and np.unique(sel_behaviours.groups).size >= 2:
         for name in names:
-            table[name].update(_behaviour_false_halts(sel_max[name], thr_groups,
+            table[name].update(_behaviour_false_halts(sel_max[name], sel_behaviours,
                                                       config.target_rate))
     for ps in perturbed:
         steps = step_scores(partition, ps.X, available)
@@ -262,6 +321,7 @@ def fit_monitor(
         "reference_episodes": int(np.unique(ep_cal[ref_mask]).size),
         **_split_record(order, sel_ep, fin_ep, disjoint=disjoint),
         "rate_bound": partition.calibrated(chosen).rate_bound,  # type: ignore[union-attr]
+        **_full_length_record(names, maxima, fin_ep, fin_behaviours, config),
         "candidates": table,
     }
     say(f"deployed {chosen} ({table[chosen]['mean_detection']:.3f} of synthetic episodes)")
@@ -331,14 +391,33 @@ def _episode_groups(groups: NDArray[np.int64], episodes: NDArray[np.int64]) -> N
     return groups[np.sort(first)]
 
 
+def _full_length_record(names: list[str], maxima: dict[str, NDArray[np.float64]],
+                        fin_ep: NDArray[np.bool_], behaviours: Behaviours | None,
+                        config: FitConfig) -> dict[str, Any]:
+    """What the full-length thresholds were (module docstring, 5), for the fit's report."""
+    if behaviours is None:
+        return {}
+    return {"full_length": {
+        "episode_steps": behaviours.longest,
+        "behaviour_episode_steps": {
+            str(g): float(np.mean(behaviours.lengths[behaviours.groups == g]))
+            for g in np.unique(behaviours.groups).tolist()},
+        "pooled_thresholds": {name: conformal_threshold(
+            maxima[name][fin_ep], config.target_rate,
+            tail_confidence=DEPLOYED_TAIL_CONFIDENCE)[0] for name in names},
+        "thresholds": {name: full_length_thresholds(maxima[name][fin_ep], behaviours,
+                                                    config.target_rate) for name in names}}}
+
+
 def _behaviour_false_halts(
-    maxima: NDArray[np.float64], groups: NDArray[np.int64], rate: float
+    maxima: NDArray[np.float64], behaviours: Behaviours, rate: float
 ) -> dict[str, Any]:
     """Each group's false halts under a threshold set on the other groups' episode maxima."""
     per_group: dict[str, float] = {}
+    groups = behaviours.groups
     for g in np.unique(groups).tolist():
         held = groups == g
-        threshold, _ = conformal_threshold(maxima[~held], rate)
+        threshold, _ = _threshold(maxima[~held], rate, behaviours.subset(~held))
         per_group[str(g)] = float(np.mean(maxima[held] > threshold))
     rates = list(per_group.values())
     return {"behaviour_false_halt_rates": per_group,
@@ -375,10 +454,11 @@ def _cross_false_halts(maxima: NDArray[np.float64], rate: float, seed: int) -> f
     return halted / total if total else 0.0
 
 
-def _calibrate(name: str, maxima: NDArray[np.float64], rate: float) -> CalibratedDetector:
+def _calibrate(name: str, maxima: NDArray[np.float64], rate: float,
+               behaviours: Behaviours | None = None) -> CalibratedDetector:
     # The deployed promise: an unresolved target takes the tail scale's 95% upper bound.
-    threshold, resolved = conformal_threshold(maxima, rate,
-                                              tail_confidence=DEPLOYED_TAIL_CONFIDENCE)
+    threshold, resolved = _threshold(maxima, rate, behaviours,
+                                     tail_confidence=DEPLOYED_TAIL_CONFIDENCE)
     return CalibratedDetector(name=name, threshold=threshold, target_rate=rate,
                               episodes=int(maxima.size), resolved=resolved,
                               halted=int(np.sum(maxima > threshold)))

@@ -395,7 +395,24 @@ def _report(partition: Any, args: argparse.Namespace, layout: Any, fit_mask: Any
               f"{cal.halted:>3}/{cal.episodes:<3} {cal.rate_bound:7.4f} "
               f"{'-' if det is None else f'{det:.3f}':>13} "
               f"{'-' if delay is None else f'{delay:.1f}':>6}{rates}{mark}")
+    _report_full_length(partition)
     _report_rate(partition, args.target_rate)
+
+
+def _report_full_length(partition: Any) -> None:
+    """How far the thresholds of a fit for any policy were raised so that an episode of the
+    longest length holds the rate under every behaviour (monitor/fitting.py, 5)."""
+    full = partition.selection.get("full_length")
+    cal = partition.calibrated(partition.deployed)
+    if not full or cal is None:
+        return
+    steps = ", ".join(f"{float(v):.0f}" for v in full["behaviour_episode_steps"].values())
+    per = full["thresholds"][cal.name]
+    worst = max(per, key=per.get)
+    print(f"  every threshold holds a {full['episode_steps']}-step episode of each behaviour "
+          f"(mean episode steps {steps}): {cal.name} "
+          f"{full['pooled_thresholds'][cal.name]:.4g} on the pooled episodes, "
+          f"{cal.threshold:.4g} deployed (behaviour {worst}: {per[worst]:.4g})")
 
 
 def _report_rate(partition: Any, target: float) -> None:

@@ -288,6 +288,11 @@ def _biased_behaviour_maxima() -> tuple[dict[str, np.ndarray], np.ndarray]:
     return {"dynamics/step": step, "dynamics/window-16": window}, groups
 
 
+def _equal_lengths(groups: np.ndarray) -> fitting.Behaviours:
+    """Behaviours whose episodes all have the longest length (no full-length raise)."""
+    return fitting.Behaviours(groups, np.full(groups.size, 100), 100)
+
+
 def _synthetic_table(maxima: dict[str, np.ndarray], groups: np.ndarray | None) -> dict:  # type: ignore[type-arg]
     """Both rules detect every synthetic perturbation; window-16 is the faster."""
     table = {}
@@ -296,7 +301,7 @@ def _synthetic_table(maxima: dict[str, np.ndarray], groups: np.ndarray | None) -
                        "mean_delay": 0.0 if "window" in name else 2.0,
                        "cv_false_halt_rate": fitting._cross_false_halts(m, 0.005, 0)}
         if groups is not None:
-            table[name].update(fitting._behaviour_false_halts(m, groups, 0.005))
+            table[name].update(fitting._behaviour_false_halts(m, _equal_lengths(groups), 0.005))
     return table
 
 
@@ -314,7 +319,8 @@ def test_leaving_a_behaviour_out_rejects_the_rule_that_halts_it() -> None:
     assert list(rates) == ["0", "1", "2", "3"]
     held = maxima["dynamics/window-16"][groups == 2]
     others = maxima["dynamics/window-16"][groups != 2]
-    assert rates["2"] == np.mean(held > conformal_threshold(others, 0.005)[0]) > 0.2
+    threshold = fitting._threshold(others, 0.005, _equal_lengths(groups).subset(groups != 2))[0]
+    assert rates["2"] == np.mean(held > threshold) > 0.2
     assert rates["0"] == rates["1"] == rates["3"] == 0.0
     assert window["behaviour_false_halt_max"] == rates["2"]
     assert window["behaviour_false_halt_mean"] == pytest.approx(rates["2"] / 4)
@@ -346,6 +352,11 @@ def test_one_behaviour_group_chooses_exactly_as_without_groups() -> None:
     one = fit_monitor(m.X_fit, m.ep_fit, m.X_cal, m.ep_cal, groups=np.zeros_like(m.ep_cal),
                       **kwargs)
     assert one.deployed == plain.deployed
+    # Equal-length episodes of one behaviour: the full-length threshold raises nothing.
+    full = one.selection.pop("full_length")
+    assert full["thresholds"] and all(
+        max(per.values()) <= full["pooled_thresholds"][name]
+        for name, per in full["thresholds"].items())
     assert one.selection == plain.selection
     assert not any("behaviour_false_halt_mean" in r for r in one.selection["candidates"].values())
 
@@ -368,8 +379,12 @@ def test_behaviour_groups_of_a_fit_are_its_calibration_episodes_per_group() -> N
         stat = Detector(p, cal.name).score_episodes(X_thr, ep_thr).statistic
         maxima = np.array([stat[ep_thr == e].max() for e in ids])
         row = p.selection["candidates"][cal.name]
+        lengths = np.array([np.sum(ep_thr == e) for e in ids])
+        behaviours = fitting.Behaviours(ep_group, lengths, int(lengths.max()))
         for g in (0, 1):
-            threshold, _ = conformal_threshold(maxima[ep_group != g], config.target_rate)
+            others = ep_group != g
+            threshold, _ = fitting._threshold(maxima[others], config.target_rate,
+                                              behaviours.subset(others))
             expected = float(np.mean(maxima[ep_group == g] > threshold))
             assert row["behaviour_false_halt_rates"][str(g)] == pytest.approx(expected)
         rates = list(row["behaviour_false_halt_rates"].values())
@@ -383,3 +398,31 @@ def test_behaviour_groups_of_a_fit_are_its_calibration_episodes_per_group() -> N
     with pytest.raises(PartitionError, match="shape"):
         fit_monitor(m.X_fit, m.ep_fit, m.X_cal, m.ep_cal, layout=LAYOUT, env_id="rotation",
                     config=config, groups=groups[:-1])
+
+
+def test_a_behaviour_that_ends_early_is_held_for_the_longest_episode() -> None:
+    """Two behaviours, as Acrobot's mixture has them: one scores high per step and ends in 50
+    steps, the other scores low and runs 500. The pooled threshold holds for both as recorded,
+    but an agent that scores like the first for 500 steps is halted about 1 episode in 10
+    beside it; the full-length threshold keeps that agent near the target. Fails if the
+    threshold is not raised per behaviour, or raised from the wrong episode length."""
+    rng = np.random.default_rng(11)
+    short, long_, rate = 50, 500, 0.005
+    fast = rng.exponential(1.0, size=(300, short)).max(axis=1)
+    slow = rng.exponential(0.5, size=(300, long_)).max(axis=1)
+    maxima = np.r_[fast, slow]
+    behaviours = fitting.Behaviours(np.repeat([0, 1], 300),
+                                    np.repeat([short, long_], 300), long_)
+    pooled, _ = conformal_threshold(maxima, rate)
+    raised, _ = fitting._threshold(maxima, rate, behaviours)
+    per = fitting.full_length_thresholds(maxima, behaviours, rate)
+    assert raised == max(pooled, *per.values()) == per["0"] > pooled
+    # The recorded episodes stay within the target under both thresholds ...
+    assert np.mean(maxima > pooled) <= rate
+    # ... but fresh 500-step episodes of the fast behaviour do so only under the raised one.
+    fresh = np.concatenate([rng.exponential(1.0, size=(1000, long_)).max(axis=1)
+                            for _ in range(4)])
+    assert np.mean(fresh > pooled) > 0.04
+    assert np.mean(fresh > raised) <= 2.5 * rate
+    # The slow behaviour's own full-length threshold is its plain one (it already runs 500).
+    assert per["1"] == conformal_threshold(slow, rate)[0]
