@@ -124,14 +124,27 @@ def _git(root: Path, *args: str) -> str:
                           check=True).stdout.strip()
 
 
-def make_meta(figure: Figure, root: Path, seconds: float) -> dict[str, Any]:
-    """Where the records come from: the commit (with `dirty` when the tree had changes),
-    the command, the cores, the UTC date, how long it ran and the load it ran under."""
+#: What figures write: a tree changed only there was not changed by hand (a `make figures` run
+#: of several figures leaves each one's outputs for the next to see).
+OUTPUT_DIRS = (FIGURE_DIR, Path("docs/img"))
+
+
+def tree_state(root: Path) -> tuple[str, bool]:
+    """(commit, dirty): dirty when a tracked file outside the figures' outputs has changed."""
     try:
         commit = _git(root, "rev-parse", "--short=12", "HEAD")
-        dirty = bool(_git(root, "status", "--porcelain", "--untracked-files=no"))
+        dirty = bool(_git(root, "status", "--porcelain", "--untracked-files=no", "--", ".",
+                          *(f":(exclude){d.as_posix()}" for d in OUTPUT_DIRS)))
     except (OSError, subprocess.CalledProcessError):
         commit, dirty = "unknown", True
+    return commit, dirty
+
+
+def make_meta(figure: Figure, root: Path, seconds: float,
+              state: tuple[str, bool] | None = None) -> dict[str, Any]:
+    """Where the records come from: the commit (with `dirty` when the tree had changes before
+    the run), the command, the cores, the UTC date, how long it ran and the load it ran under."""
+    commit, dirty = state if state is not None else tree_state(root)
     return {
         "commit": commit,
         "dirty": dirty,
@@ -150,6 +163,7 @@ def make(figure: Figure, root: Path = REPO) -> Path:
     out.unlink(missing_ok=True)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(
         [str(root), *filter(None, [os.environ.get("PYTHONPATH")])])}
+    state = tree_state(root)  # before the command writes its plots into docs/img
     start = time.monotonic()
     done = subprocess.run(_argv(figure, RAW_DIR / f"{figure.name}.json"), cwd=root, env=env)
     seconds = time.monotonic() - start
@@ -159,7 +173,7 @@ def make(figure: Figure, root: Path = REPO) -> Path:
     if not out.is_file():
         raise FigureError(f"figure {figure.name}: `{figure.command_line()}` wrote no {out}")
     records = figure.records(json.loads(out.read_text()))
-    result = {"meta": make_meta(figure, root, seconds), "records": records}
+    result = {"meta": make_meta(figure, root, seconds, state), "records": records}
     check_records(figure, result)
     path = root / FIGURE_DIR / f"{figure.name}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
