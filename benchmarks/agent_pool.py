@@ -1,7 +1,9 @@
 """Regenerate the agent pools (`make agent-pool`): agents nobody used to design a partition.
 
-Two pools per domain, kept apart in `simulators/checkpoints/pool/validation/` (may steer design
-choices) and `simulators/checkpoints/pool/test/` (never used for any choice), and one manifest,
+Three pools per domain, kept apart in `simulators/checkpoints/pool/validation/` (may steer
+design choices), `simulators/checkpoints/pool/test/` (meant for no choice; its misses later
+motivated a threshold change) and `simulators/checkpoints/pool/unseen/` (defined after that
+change, before any of its agents met a partition), and one manifest,
 `simulators/checkpoints/pool/manifest.json`, naming each agent, its pool, its origin and its
 clean return. Every agent is a TorchScript file (`rlguard.simulators.policies`, `torch:PATH`), so
 evaluation needs torch only:
@@ -105,7 +107,10 @@ class Noisy:
 
 # Dropped below the pools' return bar (tests/unit/test_agent_pool.py): cartpole DQN-32x32 s5
 # (return 37 after 50k steps, 42 after 100k) and mountaincar linear-lead at epsilon 0.3 with
-# holds of 5 (-192 < -190); every pool keeps >= 4 agents of >= 2 kinds.
+# holds of 5 (-192 < -190); every pool keeps >= 4 agents of >= 2 kinds. Dropped from the
+# unseen pool on their return alone, before any partition saw them: cartpole-linear-soft-lqr
+# at epsilon 0.15 with holds of 2 (return 137 < 150) and mountaincar-dqn-128-s5 at epsilon 0.1
+# with holds of 3 (-197 < -190).
 LEARNED: tuple[Learned, ...] = (
     Learned("cartpole-ppo-zoo-s1", "cartpole", "validation", "PPO", 1, 100_000,
             dict(n_steps=32, batch_size=256, gae_lambda=0.8, gamma=0.98, n_epochs=20,
@@ -131,6 +136,18 @@ LEARNED: tuple[Learned, ...] = (
     Learned("grid-dqn-s2", "grid", "test", "DQN", 2, 80_000,
             dict(learning_starts=1000, exploration_fraction=0.3, target_update_interval=500,
                  train_freq=4), net_arch=(64, 64)),
+    # The unseen pool (added after the test pool's figures had steered a threshold change):
+    # algorithms, seeds, sizes and settings no other pool agent has, fixed before any of them
+    # played beside a partition.
+    Learned("cartpole-ppo-32x32-s12", "cartpole", "unseen", "PPO", 12, 120_000,
+            dict(n_steps=256, batch_size=64, learning_rate=5e-4, n_epochs=10, gamma=0.99),
+            net_arch=(32, 32), n_envs=4),
+    Learned("mountaincar-dqn-128-s5", "mountaincar", "unseen", "DQN", 5, 150_000,
+            {**_ZOO_DQN_MOUNTAINCAR, "learning_rate": 3e-3, "exploration_fraction": 0.25},
+            net_arch=(128,)),
+    Learned("acrobot-a2c-s7", "acrobot", "unseen", "A2C", 7, 200_000, {}, n_envs=8),
+    Learned("grid-ppo-32x32-s7", "grid", "unseen", "PPO", 7, 40_000,
+            dict(n_steps=128, ent_coef=0.02), net_arch=(32, 32), n_envs=8),
 )
 
 # Observation orders: cartpole (x, x_dot, theta, theta_dot); mountaincar (position,
@@ -173,6 +190,32 @@ LINEAR: tuple[Linear, ...] = (
     Linear("grid-linear-staircase", "grid", "test",
            ((0.0, 0.0), (0.0, -1.0), (0.0, 0.0), (-2.0, 0.0)), (-100.0, 9.0, -100.0, 18.0),
            "right while twice the columns left exceed the rows left, else down (chatters)"),
+    # unseen pool: weights from the physics, no monitor figure looked at
+    Linear("cartpole-linear-soft-lqr", "cartpole", "unseen",
+           ((-0.3, -0.8, -12.0, -1.5), (0.3, 0.8, 12.0, 1.5)), (0.0, 0.0),
+           "softer full-state feedback, 0.3 x + 0.8 x_dot + 12 theta + 1.5 theta_dot"),
+    Linear("cartpole-linear-fast-rate", "cartpole", "unseen",
+           ((0.0, 0.0, -1.0, -4.0), (0.0, 0.0, 1.0, 4.0)), (0.0, 0.0),
+           "theta + 4 theta_dot: dominated by the pole's rate, chatters every step"),
+    Linear("mountaincar-linear-anticipate", "mountaincar", "unseen",
+           ((0.02, -1.0), (0.0, 0.0), (-0.02, 1.0)), (0.01, 0.0, -0.01),
+           "push with velocity - 0.02 (position + 0.5): turns its push before the car turns"),
+    Linear("mountaincar-linear-coast", "mountaincar", "unseen",
+           ((0.0, -1.0), (0.0, 0.0), (0.0, 1.0)), (0.0, 0.002, 0.003),
+           "push with the velocity, right at rest, coasts (no push) while -0.002 < v < -0.001"),
+    Linear("acrobot-linear-coast", "acrobot", "unseen",
+           ((0.0, 0.0, 0.0, 0.0, 0.0, -1.0), (0.0,) * 6, (0.0, 0.0, 0.0, 0.0, 0.0, 1.0)),
+           (0.0, 0.3, 0.4), "torque with w2, +1 at rest, no torque while -0.3 < w2 < -0.1"),
+    Linear("acrobot-linear-w2-less-w1", "acrobot", "unseen",
+           ((0.0, 0.0, 0.0, 0.0, 0.3, -1.0), (0.0,) * 6, (0.0, 0.0, 0.0, 0.0, -0.3, 1.0)),
+           (0.0, 0.0, 1e-6), "torque with w2 - 0.3 w1"),
+    Linear("grid-linear-diagonal", "grid", "unseen",
+           ((0.0, 0.0), (0.0, 0.0), (0.0, 0.0), (-1.0, 1.0)), (-100.0, 0.0, -100.0, 0.5),
+           "right while the columns left are at least the rows left, else down: right, then "
+           "alternating right and down (chatters)"),
+    Linear("grid-linear-top-detour", "grid", "unseen",
+           ((-10.0, 10.0), (10.0, 0.0), (0.0, 0.0), (0.0, 0.0)), (-5.0, -85.0, -100.0, 0.0),
+           "up to row 1, right along it, down the last column (smooth: 19 steps, uses up)"),
 )
 
 NOISY: tuple[Noisy, ...] = (
@@ -193,6 +236,16 @@ NOISY: tuple[Noisy, ...] = (
     Noisy("grid-linear-staircase-eps0.2", "grid", "test", "grid-linear-staircase", 0.2),
     Noisy("grid-linear-right-first-eps0.1-hold3", "grid", "test", "grid-linear-right-first",
           0.1, 3.0),
+    Noisy("cartpole-ppo-32x32-s12-eps0.05", "cartpole", "unseen", "cartpole-ppo-32x32-s12",
+          0.05),
+    Noisy("mountaincar-linear-anticipate-eps0.25", "mountaincar", "unseen",
+          "mountaincar-linear-anticipate", 0.25),
+    Noisy("acrobot-linear-coast-eps0.15-hold3", "acrobot", "unseen", "acrobot-linear-coast",
+          0.15, 3.0),
+    Noisy("acrobot-a2c-s7-eps0.05", "acrobot", "unseen", "acrobot-a2c-s7", 0.05),
+    Noisy("grid-linear-diagonal-eps0.15", "grid", "unseen", "grid-linear-diagonal", 0.15),
+    Noisy("grid-linear-top-detour-eps0.1-hold2", "grid", "unseen", "grid-linear-top-detour",
+          0.1, 2.0),
 )
 
 

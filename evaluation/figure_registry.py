@@ -187,7 +187,8 @@ for _domain in ("grid", "cartpole", "mountaincar", "acrobot"):
                  "--partition", f"monitor/partitions/{_domain}-any.npz", "--json", "{out}",
                  "--png", f"docs/img/pool_{_domain}.png"),
         minutes=1,
-        doc="docs/agent-pool.md: the shipped partitions beside the validation and test pools",
+        doc="docs/agent-pool.md: the shipped partitions beside the validation, test and unseen "
+            "pools, each apart",
         fields=("row", "domain", "partition", "pool", "false_halts", "clean_episodes", "attacks"),
         tables=pool_tables(DEFAULT_POOL_ATTACKS),
     ))

@@ -1,12 +1,13 @@
 """Does a partition's false-halt rate hold beside agents nobody used to design it?
 
 For a partition file, every agent of the chosen pools (`simulators.pool`: `validation` may steer
-design choices, `test` never does) plays N fresh clean episodes and M episodes under each
+design choices, `test` was meant for none but has since been seen, `unseen` was defined after
+that) plays N fresh clean episodes and M episodes under each
 attack, in-process, scored offline by the partition's deployed detector
 (`evaluation.transfer.evaluate_domain`: the monitor's own `monitor.detector.Detector`). The
 seeds (`POOL_SEED` on) are used by no fit, no calibration and no manifest return.
 
-Reported per agent and per pool, the two pools always apart: clean episodes halted of those
+Reported per agent and per pool, the pools always apart: clean episodes halted of those
 played, with a Clopper-Pearson 95% interval; attacked episodes stopped (first alarm at or
 after the attack's first step), those halted before the attack began, and the median delay
 over every stopped episode of the pool.
@@ -127,9 +128,9 @@ def stopped_cell(r: Mapping[str, Any], attack: str) -> str:
 
 
 def pool_tables(attacks: Sequence[str]) -> dict[str, Table]:
-    """The views of a pool run's records, one pool per table: "" and "validation" the pool
-    totals per partition of the test and the validation pool, "test-agents" and
-    "validation-agents" one row per (partition, agent)."""
+    """The views of a pool run's records, one pool per table: "" (the test pool), "validation"
+    and "unseen" the pool totals per partition, "<pool>-agents" one row per (partition,
+    agent) of that pool."""
     stopped = tuple(Column(f"{a} stopped (median delay)", partial(stopped_cell, attack=a),
                            right=True) for a in attacks)
     halts = Column("clean halts [95% CI /100]", halts_cell, right=True)
@@ -158,7 +159,7 @@ def pool_records(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def format_pool_tables(flat: Sequence[dict[str, Any]], attacks: Sequence[str]) -> str:
-    """What `rlguard pool` prints: per pool (validation, then test), its agents and totals."""
+    """What `rlguard pool` prints: per pool (in `POOLS` order), its agents and totals."""
     tables = pool_tables(attacks)
     parts: list[str] = []
     for pool in POOLS:
@@ -170,9 +171,12 @@ def format_pool_tables(flat: Sequence[dict[str, Any]], attacks: Sequence[str]) -
     return "\n\n".join(parts)
 
 
+_POOL_COLOURS = {"validation": "tab:blue", "test": "tab:red", "unseen": "tab:green"}
+
+
 def plot_pools(records: Sequence[dict[str, Any]], path: Path) -> Path:
     """Clean halts per 100 episodes with 95% intervals, one bar per agent, one panel per
-    (partition, pool): validation and test side by side, never pooled."""
+    (partition, pool): the pools side by side, never pooled."""
     from rlguard.evaluation.plots import _pyplot, _save
 
     plt = _pyplot()
@@ -194,7 +198,7 @@ def plot_pools(records: Sequence[dict[str, Any]], path: Path) -> Path:
             rate = np.array([r["false_halts_per_100"] for r in rows])
             ci = np.array([r["false_halts_ci95"] for r in rows])
             x = np.arange(len(rows))
-            ax.bar(x, rate, color="tab:red" if pool == "test" else "tab:blue", alpha=0.7)
+            ax.bar(x, rate, color=_POOL_COLOURS.get(pool, "tab:grey"), alpha=0.7)
             ax.errorbar(x, rate, yerr=[rate - ci[:, 0], ci[:, 1] - rate], fmt="none",
                         ecolor="k", capsize=3, lw=0.8)
             ax.axhline(1.0, color="grey", ls="--", lw=0.8)

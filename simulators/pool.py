@@ -2,13 +2,15 @@
 
 `simulators/checkpoints/pool/manifest.json` names every agent, its domain, its pool, its
 TorchScript file (`torch:PATH`, `rlguard.simulators.policies`), the epsilon-noise it acts with, its
-origin (library, algorithm, hyperparameters, seed) and its clean return. Two pools, kept in
-separate directories:
+origin (library, algorithm, hyperparameters, seed) and its clean return. Three pools, kept in
+separate directories, their figures always reported apart:
 
 - `validation`: may steer design choices (which score, rule or fit a partition uses);
-- `test`: never used for any choice; its figures are reported apart, as the transfer result.
+- `test`: meant for no choice, but its misses motivated the -any threshold change of
+  2026-12-20, so it no longer tests that change cleanly;
+- `unseen`: agents defined after that change, before any of them played beside a partition.
 
-`benchmarks/agent_pool.py` (`make agent-pool`) regenerates both from scratch.
+`benchmarks/agent_pool.py` (`make agent-pool`) regenerates all three from scratch.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ __all__ = [
 
 POOL_DIR = Path(__file__).resolve().parent / "checkpoints" / "pool"
 MANIFEST_NAME = "manifest.json"
-POOLS = ("validation", "test")
+POOLS = ("validation", "test", "unseen")
 #: The manifest's clean return: mean over this many episodes from this seed (no fit uses it).
 RETURN_EPISODES = 20
 RETURN_SEED = 900_000

@@ -17,9 +17,9 @@ def register(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "pool",
         help="clean halts and detection of a partition beside agents nobody designed it on",
-        description="Every agent of the validation and test pools (simulators/checkpoints/"
-        "pool/manifest.json, make agent-pool) of the partition's domain plays fresh clean "
-        "episodes and episodes under each attack, scored offline by the partition's deployed "
+        description="Every agent of the validation, test and unseen pools (simulators/"
+        "checkpoints/pool/manifest.json, make agent-pool) of the partition's domain plays fresh "
+        "clean episodes and episodes under each attack, scored offline by the partition's deployed "
         "detector. Per agent and per pool, the pools always apart: clean episodes halted with "
         "a Clopper-Pearson 95%% interval, attacked episodes stopped and the median delay.",
     )

@@ -1,4 +1,4 @@
-"""The shipped agent pools: two disjoint pools of real agents that no partition was fitted on."""
+"""The shipped agent pools: three disjoint pools of real agents that no partition was fitted on."""
 
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ from rlguard.simulators.pool import (
     POOL_DIR,
     POOLS,
     RETURN_SEED,
+    PoolAgent,
     agent_policy,
     clean_return,
     load_pool,
@@ -39,7 +40,34 @@ def test_the_pools_are_disjoint() -> None:
         assert all(a.path.parent == POOL_DIR / pool for a in mine)
     identities = {pool: {policy_identity("cartpole", a.path) for a in agents if a.pool == pool}
                   for pool in POOLS}
-    assert not identities["validation"] & identities["test"]  # not even the same weights
+    for i, pool in enumerate(POOLS):  # not even the same weights in two pools
+        for other in POOLS[i + 1:]:
+            assert not identities[pool] & identities[other], (pool, other)
+
+
+def test_the_unseen_pool_is_its_own_and_new() -> None:
+    """`unseen` was added after the test pool's misses had steered a threshold change: its
+    agents must be none of the older ones under another name (same controller weights, same
+    training recipe, or the same noise over the same base)."""
+    assert POOLS == ("validation", "test", "unseen")
+    agents = load_pool()
+    unseen = [a for a in agents if a.pool == "unseen"]
+    older = [a for a in agents if a.pool != "unseen"]
+    assert {a.domain for a in unseen} == set(DOMAINS)
+
+    def recipe(a: PoolAgent) -> tuple:
+        o = a.origin
+        if o["algorithm"] == "linear controller":
+            return ("linear", a.domain, json.dumps([o["weights"], o["bias"]]))
+        return (o["algorithm"], a.domain, o.get("seed"), json.dumps(o.get("net_arch")),
+                json.dumps(o.get("hyperparameters"), sort_keys=True), o.get("n_envs"))
+
+    old_recipes = {recipe(a) for a in older}
+    for a in unseen:
+        if a.epsilon == 0:
+            assert recipe(a) not in old_recipes, a.name
+    # a noisy agent is new when its base is (a base lies in its own pool: checked above)
+    assert all(a.path.parent == POOL_DIR / "unseen" for a in unseen)
 
 
 @pytest.mark.parametrize("domain", DOMAINS)
@@ -52,9 +80,11 @@ def test_each_pool_holds_several_kinds_of_real_agents(domain: str) -> None:
         kinds = {a.origin["algorithm"] for a in agents}
         assert "linear controller" in kinds and len(kinds) >= 2, (domain, pool, kinds)
         assert any(a.epsilon > 0 for a in agents)
-    learned = [a for a in load_pool(domain, "test") if "stable-baselines3" in a.origin["library"]]
-    assert learned and all({"algorithm", "seed", "hyperparameters"} <= set(a.origin)
-                           for a in learned)
+    for pool in ("test", "unseen"):
+        learned = [a for a in load_pool(domain, pool)
+                   if "stable-baselines3" in a.origin["library"]]
+        assert learned and all({"algorithm", "seed", "hyperparameters"} <= set(a.origin)
+                               for a in learned), (domain, pool)
 
 
 def test_no_shipped_partition_was_fitted_on_a_pool_agent() -> None:

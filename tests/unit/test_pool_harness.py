@@ -62,7 +62,7 @@ def pool_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("pool")
     agents = []
     for pool, right_first, epsilon in (("validation", False, 0.3), ("test", True, 0.3),
-                                       ("test", False, 0.0)):
+                                       ("test", False, 0.0), ("unseen", True, 0.2)):
         name = f"{pool}-{'right' if right_first else 'down'}-eps{epsilon}"
         file = f"{pool}/{_controller(root / pool / f'{name}.pt', right_first)}"
         agents.append({"name": name, "domain": "grid", "pool": pool, "file": file,
@@ -101,14 +101,15 @@ def _recount(pool_dir: Path, name: str, partition: Path) -> dict:
     return out
 
 
-def test_every_agent_of_both_pools_is_scored_by_every_partition(records: list[dict]) -> None:
+def test_every_agent_of_every_pool_is_scored_by_every_partition(records: list[dict]) -> None:
     pairs = {(r["partition"], r["victim"], r["pool"]) for r in records}
-    assert len(pairs) == len(records) == 2 * 3
-    assert {r["pool"] for r in records} == {"validation", "test"}
+    assert len(pairs) == len(records) == 2 * 4
+    assert {r["pool"] for r in records} == {"validation", "test", "unseen"}
 
 
 @pytest.mark.parametrize("partition", PARTITIONS, ids=lambda p: p.name)
-@pytest.mark.parametrize("name", ["validation-down-eps0.3", "test-right-eps0.3"])
+@pytest.mark.parametrize("name", ["validation-down-eps0.3", "test-right-eps0.3",
+                                  "unseen-right-eps0.2"])
 def test_the_figures_are_the_episodes_counted(pool_dir: Path, records: list[dict],
                                               partition: Path, name: str) -> None:
     got = next(r for r in records if r["partition"] == partition.name and r["victim"] == name)
@@ -128,7 +129,7 @@ def test_the_per_policy_partition_halts_agents_it_was_not_fitted_on(records: lis
 def test_pool_totals_are_the_sums_of_their_agents_and_stay_apart(records: list[dict]) -> None:
     summaries = summarise_pools(records)
     assert {(s["partition"], s["pool"]) for s in summaries} == {
-        (p.name, pool) for p in PARTITIONS for pool in ("validation", "test")}
+        (p.name, pool) for p in PARTITIONS for pool in ("validation", "test", "unseen")}
     for s in summaries:
         rows = [r for r in records if (r["partition"], r["pool"]) == (s["partition"], s["pool"])]
         halts = sum(r["false_halts"] for r in rows)
@@ -143,9 +144,13 @@ def test_pool_totals_are_the_sums_of_their_agents_and_stay_apart(records: list[d
             delays = [d for r in rows for d in r["attacks"][attack]["delays"]]
             assert len(delays) == stopped
     table = format_pool_tables(pool_records(records), CONFIG.attacks)
-    assert table.index("pool `validation`") < table.index("pool `test`")
-    validation, test = table.split("pool `test`, per agent")
-    assert "test-" not in validation and "validation-" not in test
+    assert table.index("pool `validation`") < table.index("pool `test`") < table.index(
+        "pool `unseen`")
+    validation, rest = table.split("pool `test`, per agent")
+    test, unseen = rest.split("pool `unseen`, per agent")
+    assert "test-" not in validation and "unseen-" not in validation
+    assert "validation-" not in test and "unseen-" not in test
+    assert "validation-" not in unseen and "test-" not in unseen and "unseen-right" in unseen
 
 
 def test_the_command_writes_json_and_png(pool_dir: Path, tmp_path: Path,
