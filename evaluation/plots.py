@@ -179,8 +179,10 @@ def plot_recovery(records: Sequence[Mapping[str, Any]], path: Path) -> Path:
     for ax, domain in zip(axes[0], domains, strict=True):
         for rec in (r for r in records if r["domain"] == domain):
             eps = rec["per_episode"]
+            # Crosses: the adaptive (detector-aware) attacks, beside the paper's circles.
             ax.scatter([e["attacked"] for e in eps], [e["recovered"] - e["clean"] for e in eps],
-                       s=12, alpha=0.7, label=str(rec["attack"]))
+                       s=12, alpha=0.7, label=str(rec["attack"]),
+                       marker="x" if rec.get("adaptive") else "o")
         ax.axhline(0.0, color="black", linewidth=0.8)
         ax.set_title(domain)
         ax.set_xlabel("attacked steps in the episode")

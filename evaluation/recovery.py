@@ -16,6 +16,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from rlguard.evaluation.adaptive import ADAPTIVE_EPSILONS
 from rlguard.monitor.detector import Detector
 from rlguard.monitor.partition import Partition
 from rlguard.monitor.recovery import PerturbationBudget, Reconstructor
@@ -126,6 +127,10 @@ def guarded_run(domain: str, strategy: Any, victim: Any, detector: Detector | No
     return out
 
 
+#: The adaptive attacks' budget (clean std): the largest of the adaptive table's, where it
+#: judges most cells (the unstealthy attacker costs >= 50% there; docs/attacks.md).
+ADAPTIVE_EPSILON = max(ADAPTIVE_EPSILONS)
+
 #: The judged bar: the recovered return loses at most this share of the clean return's size.
 BAR = 0.1
 
@@ -175,13 +180,22 @@ def recovery_record(domain: str, attack: str, clean: ModeRun, clean_recover: Mod
     }
 
 
+def table_attacks() -> tuple[str, ...]:
+    """The table's attacks: the attack table's (the paper's, FGSM, PGD), then every adaptive
+    attack of the registry (`factory.ATTACK_NAMES`)."""
+    from rlguard.simulators.attacks.evaluate import TABLE_ATTACKS
+    from rlguard.simulators.attacks.factory import ADAPTIVE_NAMES
+
+    return (*TABLE_ATTACKS, *ADAPTIVE_NAMES)
+
+
 def recovery_table(domains: list[str], attacks: list[str], episodes: int, seed: int,
                    partitions: Callable[[str], Partition],
                    progress: Callable[[dict[str, Any]], None] | None = None
                    ) -> list[dict[str, Any]]:
     """Records (see `recovery_record`), one per domain and attack."""
     from rlguard.simulators.attacks.base import make_attack
-    from rlguard.simulators.attacks.factory import threat_budget
+    from rlguard.simulators.attacks.factory import GRADIENT_ATTACKS, is_adaptive, threat_budget
     from rlguard.simulators.victims import load_victim
 
     records: list[dict[str, Any]] = []
@@ -189,21 +203,35 @@ def recovery_table(domains: list[str], attacks: list[str], episodes: int, seed: 
         victim = load_victim(domain)
         partition = partitions(domain)
         detector = Detector(partition)
-        budget = PerturbationBudget(**threat_budget(domain))
-        recon = Reconstructor.from_partition(partition, budget)
+        recon = Reconstructor.from_partition(partition, PerturbationBudget(**threat_budget(domain)))
+        # An adaptive attacker's budget is its own (epsilon clean std, wider than the gradient
+        # attacks' box): the reconstruction is given it, the threat model it must undo.
+        wide = Reconstructor.from_partition(
+            partition, PerturbationBudget(**threat_budget(domain, ADAPTIVE_EPSILON)))
 
         def cell(attack: str, mode: Mode, d: str = domain, v: Any = victim,
-                 det: Detector = detector, r: Reconstructor = recon) -> ModeRun:
-            strategy = make_attack(attack, d, seed=seed, victim=v)
+                 det: Detector = detector, part: Partition = partition,
+                 narrow: Reconstructor = recon, broad: Reconstructor = wide) -> ModeRun:
+            # The adaptive attacker targets the very partition and detector the monitor runs
+            # (white-box: the worst case for the guard), at ADAPTIVE_EPSILON and the default
+            # stealth margin.
+            options = ({"partition": part, "epsilon": ADAPTIVE_EPSILON} if is_adaptive(attack)
+                       else {})
+            strategy = make_attack(attack, d, seed=seed, victim=v, **options)
+            r = broad if is_adaptive(attack) else narrow
             return guarded_run(d, strategy, v, det, r, mode, episodes, seed)
 
         clean = cell("none", "unguarded")
         clean_recover = cell("none", "recover")
         for attack in attacks:
-            if attack in ("fgsm", "pgd") and domain == "grid":
+            if attack in GRADIENT_ATTACKS and domain == "grid":
                 continue  # tabular victim: no gradient
             runs = {mode: cell(attack, mode) for mode in MODES}
-            records.append(recovery_record(domain, attack, clean, clean_recover, runs))
+            record = recovery_record(domain, attack, clean, clean_recover, runs)
+            if is_adaptive(attack):
+                record |= {"epsilon": ADAPTIVE_EPSILON, "adaptive": True,
+                           "alarms_per_episode": round(runs["recover"].mean("alarms"), 2)}
+            records.append(record)
             if progress is not None:
                 progress(records[-1])
     return records

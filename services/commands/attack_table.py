@@ -34,7 +34,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("--seed", type=int, default=TABLE_SEED, help="env and attack seed")
     p.add_argument("--domains", nargs="+", default=list(DOMAIN_ORDER), choices=DOMAIN_ORDER)
     p.add_argument("--attacks", nargs="+", default=None, choices=TABLE_ATTACKS + ADAPTIVE_ATTACKS,
-                   help="default: every attack of the table (with --adaptive: every adaptive one)")
+                   help="default: every attack of the table (with --adaptive: every adaptive one;"
+                   " with --recover: both)")
     p.add_argument("--plot", type=Path, default=None, metavar="PNG",
                    help="with --recover: return against attack length, per domain; with "
                    "--adaptive: damage against epsilon, one panel a domain")
@@ -45,7 +46,8 @@ def register(subparsers: Any) -> None:
         "per domain and attack on paired episodes, the clean, unguarded, halted (at the first "
         "alarm) and recovered (on_alarm=recover) returns; records {domain, attack, episodes, "
         "clean_return, unguarded_return, halted_return, recovered_return, meets_bar, "
-        "halts_per_episode, reconstructed_steps, clean_identical, ...}",
+        "halts_per_episode, reconstructed_steps, clean_identical, ...}; the adaptive attacks at "
+        "eps 0.5 against the partition's deployed detector",
     )
     g.add_argument("--partition-dir", type=Path, default=None, metavar="DIR",
                    help="with --recover: folder of <domain>.npz partitions (default: shipped)")
@@ -92,14 +94,20 @@ def run(args: argparse.Namespace) -> int:
         return run_adaptive(args)
     from rlguard.simulators.attacks.evaluate import TABLE_ATTACKS
 
+    if args.recover:
+        from rlguard.evaluation.recovery import table_attacks
+
+        # Recovery is judged against the adaptive attacks too (at their judged budget).
+        if args.attacks is None:
+            args.attacks = list(table_attacks())
+        return _run_recover(args)
     if args.attacks is None:
         args.attacks = list(TABLE_ATTACKS)
     wrong = [a for a in args.attacks if a not in TABLE_ATTACKS]
     if wrong:
-        print(f"rlguard attack-table: {', '.join(wrong)} need --adaptive", file=sys.stderr)
+        print(f"rlguard attack-table: {', '.join(wrong)} need --adaptive or --recover",
+              file=sys.stderr)
         return 2
-    if args.recover:
-        return _run_recover(args)
 
     def show(rec: dict[str, Any]) -> None:
         # Episode lengths too: the grid's return (10 or 0) hides delays short of a miss.

@@ -44,14 +44,15 @@ from rlguard.simulators.attacks.base import (
     AttackDecision,
     AttackStrategy,
 )
+from rlguard.simulators.attacks.factory import ADAPTIVE_NAMES
 
 if TYPE_CHECKING:
     from rlguard.monitor.detector import Detector, DetectorStream
     from rlguard.monitor.partition import Partition
     from rlguard.simulators.victims import Victim
 
-ADAPTIVE_ATTACKS: tuple[str, ...] = ("evasive-greedy", "evasive-offset", "evasive-drift",
-                                     "evasive-learned")
+#: The attack registry's detector-aware attacks (`factory.ATTACK_NAMES`), one list.
+ADAPTIVE_ATTACKS: tuple[str, ...] = ADAPTIVE_NAMES
 DEFAULT_KAPPA = 0.9
 DEFAULT_EPSILON = 0.1
 EPSILON_RANGE = (0.0, 5.0)  # exclusive low, inclusive high, in clean-std units

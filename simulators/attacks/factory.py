@@ -34,6 +34,16 @@ ATTACK_NAMES: tuple[str, ...] = (
     "evasive-learned",
 )
 GRADIENT_ATTACKS: tuple[str, ...] = ("fgsm", "pgd")
+
+
+def is_adaptive(name: str) -> bool:
+    """A detector-aware attack (`simulators/attacks/adaptive.py`): what `build_attack` hands to
+    `build_adaptive`."""
+    return name.startswith("evasive-")
+
+
+#: The registry's detector-aware attacks, in its order.
+ADAPTIVE_NAMES: tuple[str, ...] = tuple(n for n in ATTACK_NAMES if is_adaptive(n))
 OPTIONS: frozenset[str] = frozenset(
     {
         "target",
@@ -164,7 +174,7 @@ def build_attack(
             "(a cell id has no gradient). Use uniform, strategic, qvalue or mo-* on grid."
         )
     ctx = domain_context(domain, **options)
-    if name.startswith("evasive-"):
+    if is_adaptive(name):
         from rlguard.simulators.attacks.adaptive import build_adaptive
 
         return build_adaptive(name, ctx, seed, victim, options)
@@ -199,13 +209,20 @@ def build_attack(
     return multiobjective.MOAttack.from_checkpoint(ctx, seed, w=w, path=options.get("path"))
 
 
-def threat_budget(domain: str) -> dict[str, np.ndarray]:
+def threat_budget(domain: str, epsilon: float | None = None) -> dict[str, np.ndarray]:
     """The threat model's budget in `domain`, as `rlguard.monitor.recovery.PerturbationBudget` takes
     it: the perturbation set; the gradient attacks' L-inf radius (epsilon x clean state std),
-    or where they do not apply (the grid) the set's own extent; the observation bounds."""
+    or where they do not apply (the grid) the set's own extent; the observation bounds.
+    `epsilon` (clean std): an adaptive attacker's budget instead, on every domain (theirs is
+    ||delta / std||_inf <= epsilon on the grid too)."""
     ctx = domain_context(domain)
     stats = DOMAIN_STATS.get(domain, {})
     radius = np.abs(ctx.vectors).max(axis=0)
-    if domain != "grid" and stats.get("state_std") is not None:
-        radius = float(stats.get("epsilon", 0.3)) * np.asarray(stats["state_std"], dtype=float)
+    std = stats.get("state_std")
+    if epsilon is not None:
+        if std is None:
+            raise AttackConfigError(f"{domain}: no stored state_std for an epsilon budget")
+        radius = float(epsilon) * np.asarray(std, dtype=float)
+    elif domain != "grid" and std is not None:
+        radius = float(stats.get("epsilon", 0.3)) * np.asarray(std, dtype=float)
     return {"vectors": ctx.vectors, "radius": radius, "low": ctx.low, "high": ctx.high}

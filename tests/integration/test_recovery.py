@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rlguard.protocol import EpisodeEnd, Keys, Recovery
+from rlguard.protocol import Action, EpisodeEnd, GroundTruth, Keys, Recovery, Score
 from rlguard.services.client import GuardError, MonitoredEnv
 from rlguard.services.settings import (
     EnvNodeSettings,
@@ -23,7 +23,7 @@ from rlguard.simulators.attacks.wrappers import AttackedEnv
 from rlguard.simulators.domains import make_env
 from rlguard.simulators.victims import load_victim
 
-from .conftest import Hub, wildcard_monitor
+from .conftest import SHIPPED, Hub, wildcard_monitor
 
 pytestmark = pytest.mark.integration
 SEED = 20_000  # the attack table's seed
@@ -152,6 +152,57 @@ def test_victim_node_recovers_instead_of_halting(hub: Hub, cartpole_partition: P
     assert end.steps >= 200  # halting ends it at step 1; the unguarded victim falls in ~20
     assert len(recoveries) >= 0.9 * end.steps
     assert not any(m.halted for m in recoveries)
+
+
+def test_victim_node_keeps_tracking_across_unflagged_steps(hub: Hub) -> None:
+    """Acrobot under the uniform attack on every step: its `dynamics/step` verdicts let a few
+    attacked steps through unflagged (2-4 an episode at this seed, offline). The victim node goes
+    on acting on the reconstruction there, not on the observation, until the observation
+    explains itself again: each such step is a `Recovery` whose score is clean, and its estimate
+    is nearer the true state than what the victim observed."""
+    partition = SHIPPED / "acrobot.npz"
+    assert partition.exists(), "run `make partitions` to fit the shipped partitions"
+    run, episodes = "node-track", 2
+    victim = load_victim("acrobot")
+    keys = Keys(run)
+    for channel, key in (("end", keys.episode_end), ("recovery", keys.recovery("victim")),
+                         ("score", keys.score), ("truth", keys.ground_truth),
+                         ("action", keys.action)):
+        hub.bus.subscribe(key, channel)
+    bus = hub.client()
+    hub.start("monitor", MonitorNodeSettings(run_id=run, partition=partition, bus=bus,
+                                             idle_timeout_s=30))
+    hub.start("proxy", ProxyNodeSettings(run_id=run, domain="acrobot", attack="uniform",
+                                         bus=bus, seed=SEED, idle_timeout_s=30))
+    hub.start("victim", VictimNodeSettings(run_id=run, domain="acrobot", bus=bus,
+                                           idle_timeout_s=30, on_alarm="recover",
+                                           partition=partition))
+    hub.start("env", EnvNodeSettings(run_id=run, domain="acrobot", episodes=episodes,
+                                     seed=SEED, bus=bus,
+                                     await_nodes=["proxy", "victim", "monitor"],
+                                     idle_timeout_s=30))
+    seen = hub.collect(lambda s: sum(isinstance(m, EpisodeEnd) for _, m in s) >= episodes)
+    ends = [m for _, m in seen if isinstance(m, EpisodeEnd)]
+    assert len(ends) == episodes and all(e.outcome != "halted" for e in ends)
+    scores = {m.global_step: m for _, m in seen if isinstance(m, Score)}
+    truth = {m.global_step: m for _, m in seen if isinstance(m, GroundTruth)}
+    recoveries = [m for _, m in seen if isinstance(m, Recovery)]
+    actions = {(m.episode, m.step): m.action for _, m in seen if isinstance(m, Action)}
+    assert recoveries and not any(m.halted for m in recoveries)
+    assert all(m.global_step in scores and m.global_step in truth for m in recoveries)
+    # Every flagged step was acted on as a reconstruction (nothing halted).
+    flagged = {g for g, sc in scores.items() if sc.alarm}
+    assert flagged <= {m.global_step for m in recoveries}
+    tracked = [m for m in recoveries if not scores[m.global_step].alarm]
+    assert len(tracked) >= 2  # removing the tracking leaves none: it acts on the observation
+    for m in tracked:
+        assert truth[m.global_step].attacked
+        true = np.asarray(m.observed) - np.asarray(truth[m.global_step].delta)
+        assert m.estimate != m.observed
+        assert np.abs(np.asarray(m.estimate) - true).max() < np.abs(
+            np.asarray(m.observed) - true).max()
+        # ... and it is what the victim acted on (its action of the next step).
+        assert actions[(m.episode, m.step + 1)] == victim.act(np.asarray(m.estimate))
 
 
 def _clean_run(seed: int, victim: object) -> list[np.ndarray]:

@@ -131,6 +131,35 @@ def test_attack_table_recover_cli(tmp_path: Path) -> None:
     assert rlguard(["attack-table", "--plot", str(png), "--json", str(out)]) == 2
 
 
+def test_attack_table_recover_takes_the_adaptive_attacks(tmp_path: Path) -> None:
+    """The adaptive attacks are in the recovery table by default (the registry's), at the
+    adaptive table's judged budget, against the partition the monitor runs. On the grid an
+    `evasive-offset` is caught at once and undone; `evasive-learned` stays under the threshold,
+    so nothing is flagged and nothing is reconstructed: recovery is the unguarded run."""
+    import json
+
+    from rlguard.evaluation.recovery import ADAPTIVE_EPSILON, table_attacks
+    from rlguard.services.cli import main as rlguard
+    from rlguard.simulators.attacks.factory import ATTACK_NAMES, is_adaptive
+
+    assert {a for a in ATTACK_NAMES if is_adaptive(a)} <= set(table_attacks())
+    out = tmp_path / "rec.json"
+    assert rlguard(["attack-table", "--recover", "--domains", "grid", "--attacks",
+                    "evasive-offset", "evasive-learned", "--episodes", "3",
+                    "--json", str(out)]) == 0
+    caught, hidden = json.loads(out.read_text())
+    for rec in (caught, hidden):
+        assert rec["adaptive"] is True and rec["epsilon"] == ADAPTIVE_EPSILON == 0.5
+        assert rec["clean_identical"] is True and rec["episodes"] == 3
+    assert caught["attack"] == "evasive-offset"
+    assert caught["unguarded_return"] == caught["halted_return"] == 0.0  # hurts; halting too
+    assert caught["halts_per_episode"] == 1.0 and caught["recover_halts_per_episode"] == 0.0
+    assert caught["recovered_return"] == caught["clean_return"] == 10.0
+    assert hidden["attack"] == "evasive-learned" and hidden["alarms_per_episode"] == 0.0
+    assert hidden["reconstructed_steps"] == 0.0
+    assert hidden["recovered_return"] == hidden["unguarded_return"] == hidden["halted_return"]
+
+
 def _run_episode(domain: str, attack: str, rec: Reconstructor, flag_at: set[int] | None,
                  seed: int = SEED) -> tuple[list[float], list[float], list[str], bool, int]:
     """One episode acting on the estimates; steps in `flag_at` flagged (None: every step).
