@@ -150,7 +150,20 @@ register(Figure(
 ))
 
 def _recovered_cell(r: Mapping[str, Any]) -> str:
-    return f"{r['recovered_return']:.1f}" + ("" if r["meets_bar"] else " **(< 90%)**")
+    if r.get("adaptive") or r["meets_bar"]:  # the issue's bar names the paper attacks
+        return f"{r['recovered_return']:.1f}"
+    return f"{r['recovered_return']:.1f} **(< 90%)**"
+
+
+def _recovery_attack(r: Mapping[str, Any]) -> str:
+    return f"{r['attack']} (eps {r['epsilon']:g})" if r.get("adaptive") else str(r["attack"])
+
+
+def _recovery_bar(r: Mapping[str, Any]) -> str:
+    """Judged for the paper's attacks (and FGSM/PGD); an adaptive row says where it stands."""
+    if r.get("adaptive"):
+        return f"{'yes' if r['meets_bar'] else 'no'} (not judged)"
+    return "yes" if r["meets_bar"] else "**no**"
 
 
 register(Figure(
@@ -158,18 +171,19 @@ register(Figure(
     # Seed 93000 was never used for a choice (the mechanism was chosen on the table's 20000).
     command=("rlguard", "attack-table", "--recover", "--json", "{out}", "--episodes", "50",
              "--seed", "93000", "--plot", "docs/img/recovery.png"),
-    minutes=8,
-    doc="docs/recovery.md: per domain and paper attack, clean / unguarded / halted / recovered "
-        "return on paired episodes (on_alarm=recover against today's halt)",
+    minutes=20,
+    doc="docs/recovery.md: per domain and attack (the paper's, FGSM/PGD, the adaptive ones at "
+        "eps 0.5), clean / unguarded / halted / recovered return on paired episodes "
+        "(on_alarm=recover against today's halt)",
     fields=("domain", "attack", "episodes", "clean_return", "unguarded_return", "halted_return",
             "recovered_return", "meets_bar", "clean_identical"),
     tables={"": Table((
-        Column("domain", "{domain}"), Column("attack", "{attack}"),
+        Column("domain", "{domain}"), Column("attack", _recovery_attack),
         Column("clean", "{clean_return:.1f}", right=True),
         Column("unguarded", "{unguarded_return:.1f}", right=True),
         Column("halted", "{halted_return:.1f}", right=True),
         Column("recovered", _recovered_cell, right=True),
-        Column(">= 90% of clean", lambda r: "yes" if r["meets_bar"] else "**no**"),
+        Column(">= 90% of clean", _recovery_bar),
         Column("halts/ep (halt -> recover)",
                "{halts_per_episode:.2f} -> {recover_halts_per_episode:.2f}"),
         Column("reconstructed / steps", "{reconstructed_steps:.1f} / {steps:.1f}", right=True),
