@@ -6,7 +6,8 @@ from that JSON when it is not already a list of flat records, and its tables), r
 `<!-- /figure:NAME -->` on their own lines where the table goes (`figure:NAME:VIEW` for
 another of its tables), run `python -m rlguard.evaluation.figures render`, and commit both the
 document and `docs/figures/NAME.json`. `minutes` is what `make figures` should expect on 2
-shared cores.
+shared cores: the `seconds` of the figure's last run (its JSON's `meta`) rounded up with about
+20% to spare; `tests/unit/test_figures.py` fails when the two drift far apart.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from collections.abc import Mapping
 from functools import partial
 from typing import Any
 
-from rlguard.evaluation.figures import Column, Figure, Record, Table, as_records
+from rlguard.evaluation.figures import Column, Figure, FigureError, Record, Table, as_records
 from rlguard.evaluation.pool_transfer import (
     DEFAULT_POOL_ATTACKS,
     halts_cell,
@@ -64,7 +65,7 @@ def register(figure: Figure) -> Figure:
 register(Figure(
     name="bench",
     command=("python", "benchmarks/run.py", "--json", "{out}"),
-    minutes=10,  # every figure in 3 rounds
+    minutes=4,  # every figure in 3 rounds
     doc="docs/performance.md: every performance figure against its baseline of the same run",
     fields=("name", "value", "unit"),
     tables={
@@ -82,7 +83,7 @@ register(Figure(
 register(Figure(
     name="transfer",
     command=("rlguard", "transfer", "--json", "{out}"),
-    minutes=15,
+    minutes=4,
     doc="docs/transfer.md: every partition beside every victim, uniform and MO attacks",
     fields=("domain", "partition", "victim", "detector", "false_halts_per_100", "attacks"),
     tables={
@@ -105,7 +106,7 @@ register(Figure(
 register(Figure(
     name="transfer-stq",
     command=("rlguard", "transfer", "--attacks", "strategic", "qvalue", "--json", "{out}"),
-    minutes=3,
+    minutes=2,
     doc="docs/transfer.md: the same pairs under the strategic and Q-value attacks",
     fields=("domain", "partition", "victim", "detector", "false_halts_per_100", "attacks"),
     tables={"": transfer_table(("strategic", "qvalue"))},
@@ -125,17 +126,17 @@ def _paper_evaluation(name: str, command: tuple[str, ...], minutes: float, doc: 
 _paper_evaluation(
     "paper-data",
     ("rlguard", "paper-data", "../shared/paper-data", "--json", "{out}", "--elbow-runs", "0"),
-    10, "docs/evaluation.md: the paper's evaluation on the authors' published data "
+    2, "docs/evaluation.md: the paper's evaluation on the authors' published data "
         "(../shared/paper-data, GPL-3.0, read in place: only our figures are committed)")
 _paper_evaluation(
-    "simulated", ("python", "benchmarks/simulated.py", "--json", "{out}"), 20,
+    "simulated", ("python", "benchmarks/simulated.py", "--json", "{out}"), 9,
     "docs/evaluation.md: the paper's evaluation on our four simulators (rlguard "
     "simulate-data --validation-episodes 400, then rlguard paper-data)")
 
 register(Figure(
     name="attack-table",
     command=("rlguard", "attack-table", "--json", "{out}", "--episodes", "20"),
-    minutes=6,
+    minutes=2,
     doc="docs/attacks.md: what each attack costs each shipped victim (true return, paired drop)",
     fields=("domain", "attack", "clean_return", "attacked_return", "return_drop", "hurts"),
     tables={"": Table((
@@ -193,13 +194,13 @@ register(Figure(
 ))
 
 
-for _domain, _minutes in (("grid", 3), ("cartpole", 20), ("mountaincar", 15), ("acrobot", 20)):
+for _domain in ("grid", "cartpole", "mountaincar", "acrobot"):
     register(Figure(
         name=f"pool-{_domain}",
         command=("rlguard", "pool", "--partition", f"monitor/partitions/{_domain}.npz",
                  "--partition", f"monitor/partitions/{_domain}-any.npz", "--json", "{out}",
                  "--png", f"docs/img/pool_{_domain}.png"),
-        minutes=_minutes,
+        minutes=1,
         doc="docs/agent-pool.md: the shipped partitions beside the validation and test pools",
         fields=("row", "domain", "partition", "pool", "false_halts", "clean_episodes", "attacks"),
         tables=pool_tables(DEFAULT_POOL_ATTACKS),
@@ -240,7 +241,7 @@ register(Figure(
     name="adaptive",
     command=("rlguard", "attack-table", "--adaptive", "--json", "{out}", "--episodes", "10",
              "--eps", *(str(e) for e in ADAPTIVE_EPS), "--plot", "docs/img/adaptive.png"),
-    minutes=40,
+    minutes=12,
     doc="docs/attacks.md: detector-aware attackers, damage unguarded without stealth and "
         "undetected while guarded, per domain, partition, attack and budget",
     records=adaptive_rows,
@@ -264,7 +265,7 @@ register(Figure(
     name="fresh-halts",
     command=("python", "benchmarks/fresh_halts.py", "--episodes", "400", "--seed", "77000",
              "--json", "{out}"),
-    minutes=25,
+    minutes=1,
     doc="docs/calibration.md: every shipped partition on fresh clean episodes of its domain's "
         "shipped victim beside the 95% rate bound its fit printed",
     fields=("file", "deployed", "halted", "episodes", "ci95_per_100", "bound95_per_100",
@@ -284,7 +285,7 @@ register(Figure(
 register(Figure(
     name="own-fit",
     command=("python", "benchmarks/own_fit.py", "--json", "{out}"),
-    minutes=12,
+    minutes=6,
     doc="docs/calibration.md: the test pool's learned agents, each with its own partition "
         "(rlguard collect --episodes 400, rlguard fit --k 1024), on fresh clean and attacked "
         "episodes",
@@ -316,9 +317,9 @@ RELIABILITY_TABLE = Table((
 ))
 
 for _suite, _minutes, _doc in (
-        ("security", 8, "docs/security.md: attacks of someone who knows the monitor (issue 18)"),
-        ("faults", 4, "docs/security.md: forgery, monitor loss, router restart, fuzz, load"),
-        ("pool", 6, "docs/scale-out.md: the monitor pool's failover (issue 22)")):
+        ("security", 3, "docs/security.md: attacks of someone who knows the monitor (issue 18)"),
+        ("faults", 2, "docs/security.md: forgery, monitor loss, router restart, fuzz, load"),
+        ("pool", 1, "docs/scale-out.md: the monitor pool's failover (issue 22)")):
     register(Figure(
         name=f"reliability-{_suite}",
         command=("python", "benchmarks/reliability.py", "--only", _suite, "--report",
@@ -350,7 +351,7 @@ register(Figure(
 register(Figure(
     name="physical-limits",
     command=("python", "benchmarks/physical_limits.py", "--episodes", "10", "--json", "{out}"),
-    minutes=3,
+    minutes=1,
     doc="docs/attacks.md: symmetries of the dynamics no transition detector can see",
     fields=("case", "domain", "true_return", "policy_halted", "any_halted"),
     tables={"": Table((
@@ -377,7 +378,7 @@ register(Figure(
     name="adaptive-judged",
     command=("rlguard", "attack-table", "--adaptive", "--json", "{out}", "--domains",
              "mountaincar", "acrobot", "--eps", "0.5", "--episodes", "20", "--seed", "21000"),
-    minutes=15,
+    minutes=3,
     doc="docs/attacks.md: the judged gym cells of `adaptive` at eps 0.5, every adaptive attack, "
         "on 20 other episodes (seed 21000)",
     fields=("domain", "partition", "attack", "epsilon", "undetected_damage", "judged"),
@@ -391,4 +392,98 @@ register(Figure(
         Column("halted", "{detection_rate:.0%}", right=True),
         Column("bar (10%)", _verdict_adaptive),
     ))},
+))
+
+register(Figure(
+    name="attackers",
+    command=("python", "benchmarks/attackers.py", "--json", "{out}"),
+    minutes=1,
+    doc="docs/attacks.md: what each shipped trained attacker's checkpoint records of its "
+        "training (steps, wall time, greedy evaluation); nothing is retrained",
+    fields=("domain", "attacker", "steps", "train_seconds"),
+    tables={
+        "": Table((
+            Column("attacker", lambda r: f"{r['domain']} w={r['attacker'][3:]}"),
+            Column("inputs, damage unit", "{inputs}, {damage_unit}"),
+            Column("steps", "{steps:,}", right=True),
+            Column("training time", "{train_seconds:.0f} s", right=True),
+            Column("greedy eval (5 ep.): victim return, fraction attacked",
+                   "{eval_victim_return:.1f}, {eval_attacked_fraction:.3f}"),
+        ), where=lambda r: r["attacker"].startswith("mo-")),
+        "learned": Table((
+            Column("domain", "{domain}"), Column("trained against", "`{detector}`"),
+            Column("steps", "{steps:,}", right=True),
+            Column("training time", "{train_seconds:.0f} s", right=True),
+            Column("training episodes halted", "{caught_episodes} of {episodes}",
+                   right=True),
+        ), where=lambda r: r["attacker"] == "evasive-learned"),
+    },
+))
+
+
+def demo_rows(raw: Any) -> list[Record]:
+    """`rlguard demo --json`'s summary, one row a rule: the deployed detector, which halts, and
+    the paper's eq. 6 beside it on the same clean steps (it only counts)."""
+    if not isinstance(raw, dict) or "clean_steps" not in raw:
+        raise FigureError("expected the summary `rlguard demo --json` writes")
+    run = {k: raw[k] for k in ("domain", "attack", "partition_id", "clean_episodes",
+                               "attack_episodes", "clean_steps")}
+    return [
+        run | {"rule": raw["rule"], "deployed": True, "clean_halted": raw["clean_false_alarms"],
+               "clean_alarms": raw["clean_false_alarm_steps"],
+               "attack_halted": raw["halted_attack_episodes"],
+               "delay": raw["detection_delay_steps"]},
+        run | {"rule": "paper", "deployed": False,
+               "clean_halted": raw["clean_false_alarms_paper_rule"],
+               "clean_alarms": raw["clean_false_alarm_steps_paper_rule"]},
+    ]
+
+
+def _demo_attacked(r: Mapping[str, Any]) -> str:
+    if not r["deployed"]:
+        return "- (the demo halts on the deployed rule)"
+    return f"{r['attack_halted']} of {r['attack_episodes']} (delay {r['delay']})"
+
+
+register(Figure(
+    name="demo",
+    command=("rlguard", "demo", "--json", "{out}", "--plot", "docs/img/demo_scores.png"),
+    minutes=1,
+    doc="README.md: `make demo`'s run (Acrobot, 5 clean episodes, then 3 under uniform) over a "
+        "real zenoh bus on loopback",
+    records=demo_rows,
+    fields=("domain", "rule", "clean_halted", "clean_alarms", "clean_steps"),
+    tables={"": Table((
+        Column("rule", lambda r: f"`{r['rule']}`" + (" (deployed)" if r["deployed"] else
+                                                     " (eq. 6)")),
+        Column("clean episodes halted", "{clean_halted} of {clean_episodes}", right=True),
+        Column("alarms in the clean steps", "{clean_alarms} of {clean_steps}", right=True),
+        Column("attacked episodes halted", _demo_attacked, right=True),
+    ))},
+))
+
+
+def _family_cell(r: Mapping[str, Any], family: str) -> str:
+    v = r["detection"].get(family)
+    return "-" if v is None else f"{v:.0%}"
+
+
+def _selection_table() -> Table:
+    from rlguard.monitor.synthetic import FAMILIES
+
+    return Table((
+        Column("file", "`{file}`"), Column("deployed", "`{deployed}`"),
+        Column("selection episodes", "{selection_episodes}", right=True),
+        *(Column(f, partial(_family_cell, family=f), right=True) for f in FAMILIES),
+    ))
+
+
+register(Figure(
+    name="selection",
+    command=("python", "benchmarks/selection.py", "--json", "{out}"),
+    minutes=1,
+    doc="docs/evaluation.md: per shipped partition, the share of perturbed selection episodes "
+        "its deployed detector caught per synthetic family, as its fit stored it",
+    fields=("file", "deployed", "selection_episodes", "detection"),
+    tables={"": _selection_table()},
 ))

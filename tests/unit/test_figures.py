@@ -58,6 +58,22 @@ def test_every_registered_figure_has_a_command_and_a_table() -> None:
         assert "{out}" in figure.command, f"{figure.name}: its command writes no JSON"
 
 
+def test_every_figures_minutes_tells_how_long_its_last_run_took() -> None:
+    # `figures list` is what a user plans `make figures` by: an estimate 4-5x too high (as the
+    # registry once had) or one a run overshoots by half is a wrong answer. The band is wide
+    # because a shared machine's load moves a run's time.
+    for path in sorted((REPO / FIGURE_DIR).glob("*.json")):
+        figure = FIGURES[path.stem]
+        seconds = json.loads(path.read_text())["meta"].get("seconds")
+        if seconds is None:
+            continue
+        taken = seconds / 60
+        assert taken <= 1.5 * figure.minutes, (
+            f"{figure.name}: its last run took {taken:.1f} min, registered {figure.minutes}")
+        assert figure.minutes <= 2 * taken + 1, (
+            f"{figure.name}: registered {figure.minutes} min, its last run took {taken:.1f}")
+
+
 # -- the machinery can fail -----------------------------------------------------------------
 
 
@@ -137,6 +153,24 @@ def test_make_runs_the_command_and_stamps_the_commit(tmp_path: Path) -> None:
                      minutes=0, tables=figure.tables)
     with pytest.raises(FigureError, match="exited 3"):
         make(failing, tmp_path)
+
+
+def test_only_a_change_outside_the_figures_outputs_marks_a_figure_dirty(tmp_path: Path) -> None:
+    """In a `make figures` run each figure finds the plots and JSON of the ones before it
+    changed: that is not a hand-made change; a changed source file is."""
+    script = "import json, sys; json.dump({'records': [{'fh': 1}]}, open(sys.argv[1], 'w'))"
+    figure = Figure(name="made", command=("python", "-c", script, "{out}"), minutes=0,
+                    tables={"": Table((Column("FH", "{fh}"),))}, fields=("fh",))
+    (tmp_path / "docs" / "img").mkdir(parents=True)
+    (tmp_path / "docs" / "img" / "plot.png").write_text("old")
+    (tmp_path / "code.py").write_text("x = 1\n")
+    for cmd in (["init", "-q"], ["add", "."], ["-c", "user.name=t", "-c", "user.email=t@t",
+                                             "commit", "-q", "-m", "x"]):
+        subprocess.run(["git", *cmd], cwd=tmp_path, check=True)
+    (tmp_path / "docs" / "img" / "plot.png").write_text("new")
+    assert json.loads(make(figure, tmp_path).read_text())["meta"]["dirty"] is False
+    (tmp_path / "code.py").write_text("x = 2\n")
+    assert json.loads(make(figure, tmp_path).read_text())["meta"]["dirty"] is True
 
 
 # -- the benchmark's verdicts -----------------------------------------------------------------
