@@ -21,7 +21,7 @@ def register(subparsers: Any) -> None:
         "checkpoints/pool/manifest.json, make agent-pool) of the partition's domain plays fresh "
         "clean episodes and episodes under each attack, scored offline by the partition's deployed "
         "detector. Per agent and per pool, the pools always apart: clean episodes halted with "
-        "a Clopper-Pearson 95%% interval, attacked episodes stopped and the median delay.",
+        "a Clopper-Pearson 95% interval, attacked episodes stopped and the median delay.",
     )
     p.add_argument("--partition", type=Path, action="append", required=True,
                    help="partition file (repeatable; any domains)")
