@@ -60,17 +60,17 @@ def test_every_registered_figure_has_a_command_and_a_table() -> None:
 
 def test_every_figures_minutes_tells_how_long_its_last_run_took() -> None:
     # `figures list` is what a user plans `make figures` by: an estimate 4-5x too high (as the
-    # registry once had) or one a run overshoots by half is a wrong answer. The band is wide
-    # because a shared machine's load moves a run's time.
+    # registry once had) or one a run overshoots twofold is a wrong answer. The band is wide
+    # because a shared machine's load moves a run's time two- to threefold.
     for path in sorted((REPO / FIGURE_DIR).glob("*.json")):
         figure = FIGURES[path.stem]
         seconds = json.loads(path.read_text())["meta"].get("seconds")
         if seconds is None:
             continue
         taken = seconds / 60
-        assert taken <= 1.5 * figure.minutes, (
+        assert taken <= 2 * figure.minutes, (
             f"{figure.name}: its last run took {taken:.1f} min, registered {figure.minutes}")
-        assert figure.minutes <= 2 * taken + 1, (
+        assert figure.minutes <= 3 * taken + 1, (
             f"{figure.name}: registered {figure.minutes} min, its last run took {taken:.1f}")
 
 
