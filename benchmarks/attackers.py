@@ -10,14 +10,13 @@ what `rlguard train-attacker` wrote when it made the shipped files, so a retrain
 
 from __future__ import annotations
 
-import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.stored_figure import run
 from rlguard.simulators.attacks.learned import learned_path
 from rlguard.simulators.attacks.multiobjective import attacker_path
 
@@ -48,18 +47,13 @@ def records() -> list[dict[str, Any]]:
     return rows
 
 
+def _line(r: dict[str, Any]) -> str:
+    return (f"{r['domain']:12s} {r['attacker']:16s} {r['steps']:>7,} steps "
+            f"{r['train_seconds']:7.1f} s")
+
+
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--json", type=Path, default=None, help="write the records here")
-    args = ap.parse_args()
-    rows = records()
-    for r in rows:
-        print(f"{r['domain']:12s} {r['attacker']:16s} {r['steps']:>7,} steps "
-              f"{r['train_seconds']:7.1f} s")
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(rows, indent=1) + "\n")
-    return 0
+    return run(__doc__, records, _line)
 
 
 if __name__ == "__main__":

@@ -10,14 +10,13 @@ detected. Nothing is refitted: the figure is what the shipped files' fits measur
 
 from __future__ import annotations
 
-import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.stored_figure import run
 from rlguard.monitor.partition import Partition
 from rlguard.monitor.synthetic import FAMILIES
 
@@ -37,18 +36,14 @@ def record(path: Path) -> dict[str, Any]:
             "detection": {f: per_family[f]["detection"] for f in FAMILIES if f in per_family}}
 
 
+def _line(r: dict[str, Any]) -> str:
+    return f"{r['file']:22s} {r['deployed']:26s} " + " ".join(
+        f"{f} {v:.0%}" for f, v in r["detection"].items())
+
+
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--json", type=Path, default=None, help="write the records here")
-    args = ap.parse_args()
-    rows = [record(PARTITIONS / f"{d}{kind}.npz") for d in DOMAINS for kind in ("", "-any")]
-    for r in rows:
-        print(f"{r['file']:22s} {r['deployed']:26s} " + " ".join(
-            f"{f} {v:.0%}" for f, v in r["detection"].items()))
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(rows, indent=1) + "\n")
-    return 0
+    return run(__doc__, lambda: [record(PARTITIONS / f"{d}{kind}.npz") for d in DOMAINS
+                                 for kind in ("", "-any")], _line)
 
 
 if __name__ == "__main__":

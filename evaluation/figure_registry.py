@@ -488,3 +488,25 @@ register(Figure(
     fields=("file", "deployed", "selection_episodes", "detection"),
     tables={"": _selection_table()},
 ))
+
+
+register(Figure(
+    name="full-length",
+    command=("python", "benchmarks/full_length.py", "--json", "{out}"),
+    minutes=1,
+    doc="docs/calibration.md: per shipped -any file and behaviour, the mean episode length and "
+        "the threshold that holds a full-length episode of it, beside the pooled and deployed "
+        "thresholds, as its fit stored them",
+    fields=("file", "deployed", "behaviour", "data", "mean_episode_steps",
+            "longest_episode_steps", "full_length_threshold", "pooled_threshold",
+            "deployed_threshold"),
+    tables={"": Table((
+        Column("file", "`{file}`"), Column("deployed", "`{deployed}`"),
+        Column("behaviour (data)", "{behaviour} (`{data}`)"),
+        Column("mean episode steps", "{mean_episode_steps:.0f}", right=True),
+        Column("longest", "{longest_episode_steps}", right=True),
+        Column("full-length threshold", "{full_length_threshold:.2f}", right=True),
+        Column("pooled", "{pooled_threshold:.2f}", right=True),
+        Column("deployed threshold", "{deployed_threshold:.2f}", right=True),
+    ))},
+))
