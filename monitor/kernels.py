@@ -324,14 +324,69 @@ def _forward_block(X: NDArray[np.float64], start: int, count: int,
         W = params[off : off + rows * cols].reshape((rows, cols))
         bias = params[off + rows * cols : off + rows * cols + cols]
         off += rows * cols + cols
-        for c in range(cols):
-            w0 = W[0, c]
+        # Four outputs by four inputs a pass over the block's rows: each pass loads 4 input
+        # rows and updates 4 output rows with 16 weights held in registers, a sixteenth of
+        # the passes (and of their loop set-up, most of a 64-row block's time) of one input
+        # for one output. Every output's sum keeps its order (r = 0, 1, 2, ...).
+        c = 0
+        while c + 3 < cols:
+            g0, g1, g2, g3 = G[c], G[c + 1], G[c + 2], G[c + 3]
+            w = W[0]
+            a0, a1, a2, a3 = w[c], w[c + 1], w[c + 2], w[c + 3]
+            h = H[0]
             for b in range(count):
-                G[c, b] = H[0, b] * w0
-            for r in range(1, rows):
-                w = W[r, c]
+                x = h[b]
+                g0[b] = x * a0
+                g1[b] = x * a1
+                g2[b] = x * a2
+                g3[b] = x * a3
+            r = 1
+            while r + 3 < rows:
+                p, q, s, t = W[r], W[r + 1], W[r + 2], W[r + 3]
+                p0, p1, p2, p3 = p[c], p[c + 1], p[c + 2], p[c + 3]
+                q0, q1, q2, q3 = q[c], q[c + 1], q[c + 2], q[c + 3]
+                s0, s1, s2, s3 = s[c], s[c + 1], s[c + 2], s[c + 3]
+                t0, t1, t2, t3 = t[c], t[c + 1], t[c + 2], t[c + 3]
+                h1, h2, h3, h4 = H[r], H[r + 1], H[r + 2], H[r + 3]
                 for b in range(count):
-                    G[c, b] += H[r, b] * w
+                    x1, x2, x3, x4 = h1[b], h2[b], h3[b], h4[b]
+                    g0[b] = (((g0[b] + x1 * p0) + x2 * q0) + x3 * s0) + x4 * t0
+                    g1[b] = (((g1[b] + x1 * p1) + x2 * q1) + x3 * s1) + x4 * t1
+                    g2[b] = (((g2[b] + x1 * p2) + x2 * q2) + x3 * s2) + x4 * t2
+                    g3[b] = (((g3[b] + x1 * p3) + x2 * q3) + x3 * s3) + x4 * t3
+                r += 4
+            while r < rows:
+                p = W[r]
+                p0, p1, p2, p3 = p[c], p[c + 1], p[c + 2], p[c + 3]
+                h = H[r]
+                for b in range(count):
+                    x = h[b]
+                    g0[b] += x * p0
+                    g1[b] += x * p1
+                    g2[b] += x * p2
+                    g3[b] += x * p3
+                r += 1
+            c += 4
+        while c < cols:  # the last few outputs (an output layer of 6): one at a time
+            g0 = G[c]
+            a0 = W[0, c]
+            h = H[0]
+            for b in range(count):
+                g0[b] = h[b] * a0
+            r = 1
+            while r + 3 < rows:
+                p0, q0, s0, t0 = W[r, c], W[r + 1, c], W[r + 2, c], W[r + 3, c]
+                h1, h2, h3, h4 = H[r], H[r + 1], H[r + 2], H[r + 3]
+                for b in range(count):
+                    g0[b] = (((g0[b] + h1[b] * p0) + h2[b] * q0) + h3[b] * s0) + h4[b] * t0
+                r += 4
+            while r < rows:
+                p0 = W[r, c]
+                h = H[r]
+                for b in range(count):
+                    g0[b] += h[b] * p0
+                r += 1
+            c += 1
         if layer == layers - 1:
             for c in range(cols):
                 bc = bias[c]
