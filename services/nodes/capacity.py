@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time
 from collections import OrderedDict
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from typing import Generic, TypeVar
 
 from rlguard.protocol import ProtocolError
@@ -70,6 +70,23 @@ class BoundedTable(Generic[K, V]):
         value = make()
         self._items[key] = (value, now)
         return value
+
+    def admit_many(self, keys: Iterable[K], make: Callable[[], V], now: float | None = None,
+                   on_evict: Callable[[K, V], None] | None = None) -> list[V]:
+        """`admit` of each key in turn, all at one time (a block's lanes): the entries there
+        are marked active in place, a call a key fewer than `admit` and `get` take."""
+        now = time.monotonic() if now is None else now
+        items = self._items
+        out = []
+        for key in keys:
+            item = items.get(key)
+            if item is None:
+                out.append(self.admit(key, make, now, on_evict))
+                continue
+            items[key] = (item[0], now)
+            items.move_to_end(key)
+            out.append(item[0])
+        return out
 
     def pop(self, key: K) -> V | None:
         item = self._items.pop(key, None)

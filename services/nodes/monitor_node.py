@@ -202,7 +202,10 @@ class MonitorNode(Node):
         run.publishing = False
 
     def _lane(self, run: _Run, lane: int, session: str | None) -> _Lane:
-        return run.lanes.admit((lane, session), lambda: _Lane(self.detector.stream()))
+        return run.lanes.admit((lane, session), self._new_lane)
+
+    def _new_lane(self) -> _Lane:
+        return _Lane(self.detector.stream())
 
     def _refuse(self, why: str) -> None:
         self.refused_steps += 1
@@ -476,23 +479,32 @@ class MonitorNode(Node):
             raise ProtocolError(msg)
         lanes_of = cols["lane"].tolist()
         episodes, global_steps = cols["episode"].tolist(), cols["global_step"].tolist()
-        # Every row checked before any state moves: a refused block changes nothing.
-        streams = {i: self._lane(run, i, block.session) for i in set(lanes_of)}
+        # Every row checked before any state moves: a refused block changes nothing. The
+        # block's lanes are marked active at one time; a row that breaks the order goes to
+        # `_check_step`, which refuses it (the test inlined: a call a row costs more than it).
+        lanes = list(set(lanes_of))
+        streams = dict(zip(lanes, run.lanes.admit_many(
+            [(i, block.session) for i in lanes], self._new_lane), strict=True))
         last = {i: (s.stream.episode, s.last_global_step) for i, s in streams.items()}
         for lane, episode, global_step in zip(lanes_of, episodes, global_steps, strict=True):
-            self._check_step(streams[lane], episode, global_step, last[lane])
+            current, last_step = last[lane]
+            if global_step <= last_step or (current is not None and episode < current):
+                self._check_step(streams[lane], episode, global_step, last[lane])
             last[lane] = (episode, global_step)
         # Columns are validated finite; an overflowing row fails the block (DetectorInputError).
         X = self.layout.vectorize(cols["s"], cols["a"], cols["s_next"], cols["r"])
         steps = self.detector.step_scores(X)
         values = self.detector.rule_inputs(steps).tolist()
         threshold = self.detector.threshold
-        statistic = np.empty(block.rows)
-        for i, (lane, episode, value) in enumerate(zip(lanes_of, episodes, values, strict=True)):
+        statistics = []
+        for lane, episode, global_step, value in zip(lanes_of, episodes, global_steps, values,
+                                                     strict=True):
             state = streams[lane]
-            state.stream.enter(episode)
-            state.last_global_step = global_steps[i]
-            statistic[i] = state.stream.update(value)
+            stream = state.stream
+            stream.enter(episode)
+            state.last_global_step = global_step
+            statistics.append(stream.rule.update(value))  # `DetectorStream.update`
+        statistic = np.array(statistics, dtype=np.float64)
         if not publish:
             return
         alarm = statistic > threshold
