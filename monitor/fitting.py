@@ -30,9 +30,9 @@
 5. A fit for any policy (`groups` given) promises its rate for an episode of any length up to
    the longest the data hold, under every behaviour it was fitted on. An episode's maximum
    grows with its length, and in a mixture the behaviours whose steps score highest need not be
-   those that run long (Acrobot: the trained victim swings fast and finishes in ~85 steps,
-   random play is slow and runs 500): an agent that swings like the first for as long as the
-   second was halted in 10-20% of its clean episodes beside a threshold that held for both.
+   those that run long (Acrobot: the trained victim swings fast and finishes in ~85 steps, a
+   partly trained one barely swings and runs 500): agents that swing like the first for longer
+   were halted in 10-20% of their clean episodes beside a threshold that held for both.
    So each behaviour g, of mean episode length L_g, gets the threshold at which an episode of
    the longest length T made of its steps is halted at the target rate: its own episodes'
    maxima at the rate 1 - (1 - rate)^(L_g / T) (T / L_g of its episodes end to end, the tail
