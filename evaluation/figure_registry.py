@@ -90,9 +90,9 @@ register(Figure(
         "": transfer_table(("uniform", "mo-0.2", "mo-0.7")),
         # One row per victim: the clean episodes are the same for both partitions of a domain.
         # README: each policy-independent partition beside the agents it never saw.
-        "unseen": Table((
+        "held-out": Table((
             Column("domain", "{domain}"), Column("partition", "{partition}"),
-            Column("detector", "`{detector}`"), Column("unseen agent", "{victim}"),
+            Column("detector", "`{detector}`"), Column("held-out victim", "{victim}"),
             Column("false halts /100 [95% CI]", false_halts_cell, right=True),
             *(Column(f"{a} det. (delay)", partial(attack_cell, attack=a), right=True)
               for a in ("uniform", "mo-0.2", "mo-0.7"))),

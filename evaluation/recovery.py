@@ -189,12 +189,28 @@ def table_attacks() -> tuple[str, ...]:
     return (*TABLE_ATTACKS, *ADAPTIVE_NAMES)
 
 
+def attack_setup(attack: str, domain: str, seed: int, victim: Any, partition: Partition,
+                 narrow: Reconstructor, wide: Reconstructor) -> tuple[Any, Reconstructor]:
+    """The attack of one cell and the reconstruction that faces it. An adaptive attacker
+    targets the very partition and detector the monitor runs (white-box: the worst case for
+    the guard), at ADAPTIVE_EPSILON and the default stealth margin, and its budget is its own
+    (epsilon clean std, wider than the gradient attacks' box): the reconstruction is given it,
+    the threat model it must undo. Every other attack meets the narrow box."""
+    from rlguard.simulators.attacks.base import make_attack
+    from rlguard.simulators.attacks.factory import is_adaptive
+
+    if is_adaptive(attack):
+        strategy = make_attack(attack, domain, seed=seed, victim=victim, partition=partition,
+                               epsilon=ADAPTIVE_EPSILON)
+        return strategy, wide
+    return make_attack(attack, domain, seed=seed, victim=victim), narrow
+
+
 def recovery_table(domains: list[str], attacks: list[str], episodes: int, seed: int,
                    partitions: Callable[[str], Partition],
                    progress: Callable[[dict[str, Any]], None] | None = None
                    ) -> list[dict[str, Any]]:
     """Records (see `recovery_record`), one per domain and attack."""
-    from rlguard.simulators.attacks.base import make_attack
     from rlguard.simulators.attacks.factory import GRADIENT_ATTACKS, is_adaptive, threat_budget
     from rlguard.simulators.victims import load_victim
 
@@ -204,21 +220,13 @@ def recovery_table(domains: list[str], attacks: list[str], episodes: int, seed: 
         partition = partitions(domain)
         detector = Detector(partition)
         recon = Reconstructor.from_partition(partition, PerturbationBudget(**threat_budget(domain)))
-        # An adaptive attacker's budget is its own (epsilon clean std, wider than the gradient
-        # attacks' box): the reconstruction is given it, the threat model it must undo.
         wide = Reconstructor.from_partition(
             partition, PerturbationBudget(**threat_budget(domain, ADAPTIVE_EPSILON)))
 
         def cell(attack: str, mode: Mode, d: str = domain, v: Any = victim,
                  det: Detector = detector, part: Partition = partition,
                  narrow: Reconstructor = recon, broad: Reconstructor = wide) -> ModeRun:
-            # The adaptive attacker targets the very partition and detector the monitor runs
-            # (white-box: the worst case for the guard), at ADAPTIVE_EPSILON and the default
-            # stealth margin.
-            options = ({"partition": part, "epsilon": ADAPTIVE_EPSILON} if is_adaptive(attack)
-                       else {})
-            strategy = make_attack(attack, d, seed=seed, victim=v, **options)
-            r = broad if is_adaptive(attack) else narrow
+            strategy, r = attack_setup(attack, d, seed, v, part, narrow, broad)
             return guarded_run(d, strategy, v, det, r, mode, episodes, seed)
 
         clean = cell("none", "unguarded")

@@ -138,25 +138,31 @@ class Behaviours:
 
 def full_length_thresholds(
     maxima: NDArray[np.float64], behaviours: Behaviours, rate: float
-) -> dict[str, float]:
-    """Per behaviour: the threshold that halts a clean episode of `behaviours.longest` steps of
-    that behaviour at `rate`, from its own episodes' maxima (module docstring, 5)."""
-    out: dict[str, float] = {}
+) -> dict[str, tuple[float, bool]]:
+    """Per behaviour: (threshold, resolved), the threshold that halts a clean episode of
+    `behaviours.longest` steps of that behaviour at `rate`, from its own episodes' maxima
+    (module docstring, 5); resolved False where they are too few for that rate and the tail
+    model extrapolates."""
+    out: dict[str, tuple[float, bool]] = {}
     for g in np.unique(behaviours.groups).tolist():
         mine = behaviours.groups == g
         share = float(np.mean(behaviours.lengths[mine])) / behaviours.longest
-        out[str(g)] = conformal_threshold(maxima[mine], 1.0 - (1.0 - rate) ** share)[0]
+        out[str(g)] = conformal_threshold(maxima[mine], 1.0 - (1.0 - rate) ** share)
     return out
 
 
 def _threshold(maxima: NDArray[np.float64], rate: float, behaviours: Behaviours | None, *,
                tail_confidence: float | None = None) -> tuple[float, bool]:
     """The conformal threshold of `maxima`, raised to the full-length one of every behaviour
-    when there are behaviours."""
-    threshold, resolved = conformal_threshold(maxima, rate, tail_confidence=tail_confidence)
-    if behaviours is not None:
-        threshold = max(threshold, *full_length_thresholds(maxima, behaviours, rate).values())
-    return threshold, resolved
+    when there are behaviours; resolved only if the pooled target and the threshold that binds
+    both are (a raise the tail model extrapolated is a promise the episodes cannot check)."""
+    pooled, resolved = conformal_threshold(maxima, rate, tail_confidence=tail_confidence)
+    if behaviours is None:
+        return pooled, resolved
+    threshold, binding = max([(pooled, resolved),
+                              *full_length_thresholds(maxima, behaviours, rate).values()],
+                             key=lambda pair: pair[0])
+    return threshold, resolved and binding
 
 
 def _episode_lengths(episodes: NDArray[np.int64]) -> NDArray[np.int64]:
@@ -397,16 +403,21 @@ def _full_length_record(names: list[str], maxima: dict[str, NDArray[np.float64]]
     """What the full-length thresholds were (module docstring, 5), for the fit's report."""
     if behaviours is None:
         return {}
+    raised = {name: full_length_thresholds(maxima[name][fin_ep], behaviours, config.target_rate)
+              for name in names}
     return {"full_length": {
         "episode_steps": behaviours.longest,
         "behaviour_episode_steps": {
             str(g): float(np.mean(behaviours.lengths[behaviours.groups == g]))
             for g in np.unique(behaviours.groups).tolist()},
+        "behaviour_episodes": {str(g): int(np.sum(behaviours.groups == g))
+                               for g in np.unique(behaviours.groups).tolist()},
         "pooled_thresholds": {name: conformal_threshold(
             maxima[name][fin_ep], config.target_rate,
             tail_confidence=DEPLOYED_TAIL_CONFIDENCE)[0] for name in names},
-        "thresholds": {name: full_length_thresholds(maxima[name][fin_ep], behaviours,
-                                                    config.target_rate) for name in names}}}
+        "thresholds": {name: {g: t for g, (t, _) in per.items()} for name, per in raised.items()},
+        "resolved": {name: {g: ok for g, (_, ok) in per.items()} for name, per in raised.items()},
+    }}
 
 
 def _behaviour_false_halts(

@@ -7,12 +7,15 @@ import itertools
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from rlguard.protocol.batch import TransitionBatch
 from rlguard.protocol.errors import RlguardError
+
+if TYPE_CHECKING:
+    from rlguard.monitor.partition import Partition
 
 
 def candidate_rules(given: tuple[str, ...] | None, policy_independent: bool
@@ -227,9 +230,13 @@ def run(args: argparse.Namespace) -> int:
         seconds = time.perf_counter() - t0
         deployed = partition.calibrated(partition.deployed)
         if args.strict and deployed is not None and not deployed.resolved:
-            msg = (f"{deployed.episodes} threshold episodes cannot resolve the target rate "
-                   f"{args.target_rate:g} (needs at least {_episodes_needed(args.target_rate)}): "
-                   "collect more clean episodes or raise --holdout-fraction; nothing written")
+            behaviour = extrapolated_behaviour(partition)
+            why = (f"{deployed.episodes} threshold episodes cannot resolve the target rate "
+                   f"{args.target_rate:g} (needs at least {_episodes_needed(args.target_rate)})"
+                   ) if behaviour is None else (
+                f"behaviour {behaviour}'s threshold episodes cannot resolve the rate a "
+                "full-length episode of it needs at the target")
+            msg = f"{why}: collect more clean episodes or raise --holdout-fraction; nothing written"
             raise RlguardError(msg)
         partition.save(args.out)
     except RlguardError as exc:
@@ -399,23 +406,45 @@ def _report(partition: Any, args: argparse.Namespace, layout: Any, fit_mask: Any
     _report_rate(partition, args.target_rate)
 
 
-def _report_full_length(partition: Any) -> None:
+def _report_full_length(partition: Partition) -> None:
     """How far the thresholds of a fit for any policy were raised so that an episode of the
-    longest length holds the rate under every behaviour (monitor/fitting.py, 5)."""
+    longest length holds the rate under every behaviour (monitor/fitting.py, 5), and whether
+    the threshold that binds is one the tail model extrapolated."""
     full = partition.selection.get("full_length")
     cal = partition.calibrated(partition.deployed)
     if not full or cal is None:
         return
-    steps = ", ".join(f"{float(v):.0f}" for v in full["behaviour_episode_steps"].values())
+    steps = ", ".join(f"{g}: {float(v):.0f}" for g, v in full["behaviour_episode_steps"].items())
     per = full["thresholds"][cal.name]
     worst = max(per, key=per.get)
+    extrapolated = extrapolated_behaviour(partition)
     print(f"  every threshold holds a {full['episode_steps']}-step episode of each behaviour "
           f"(mean episode steps {steps}): {cal.name} "
           f"{full['pooled_thresholds'][cal.name]:.4g} on the pooled episodes, "
           f"{cal.threshold:.4g} deployed (behaviour {worst}: {per[worst]:.4g})")
+    if extrapolated is not None:
+        print(f"rlguard fit: WARNING: the deployed threshold is behaviour {extrapolated}'s "
+              f"full-length one, extrapolated by the tail model from its "
+              f"{full['behaviour_episodes'][extrapolated]} "
+              f"threshold episodes (too few for the rate a {full['episode_steps']}-step episode "
+              "needs at its episodes' length); the 95% bound below covers the threshold "
+              "episodes at their own lengths", file=sys.stderr)
 
 
-def _report_rate(partition: Any, target: float) -> None:
+def extrapolated_behaviour(partition: Partition) -> str | None:
+    """The behaviour whose full-length threshold, extrapolated by the tail model, is the
+    deployed one (monitor/fitting.py, 5); None where the deployed threshold is not such."""
+    full = partition.selection.get("full_length")
+    cal = partition.calibrated(partition.deployed)
+    if not full or cal is None:
+        return None
+    per = full["thresholds"][cal.name]
+    worst = max(per, key=per.get)
+    binds = per[worst] >= cal.threshold and not full["resolved"][cal.name][worst]
+    return worst if binds else None
+
+
+def _report_rate(partition: Partition, target: float) -> None:
     """The deployed detector's promise: target, threshold episodes, resolved, 95% bound; a loud
     warning on stderr when the data cannot support the target."""
     cal = partition.calibrated(partition.deployed)
@@ -428,7 +457,7 @@ def _report_rate(partition: Any, target: float) -> None:
         print("  note: the deployed detector was given (--deploy) or too few episodes to split; "
               "its threshold episodes made no choice")
     needed = _episodes_needed(target)
-    if not cal.resolved:
+    if not cal.resolved and extrapolated_behaviour(partition) is None:
         print(f"rlguard fit: WARNING: {cal.episodes} threshold episodes cannot resolve the target "
               f"{target:g} (needs at least {needed}): the threshold comes from a tail model of the "
               f"clean maxima, and the data support only a rate <= {cal.rate_bound:.4f} (95%); "

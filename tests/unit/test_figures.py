@@ -157,19 +157,24 @@ def test_make_runs_the_command_and_stamps_the_commit(tmp_path: Path) -> None:
 
 def test_only_a_change_outside_the_figures_outputs_marks_a_figure_dirty(tmp_path: Path) -> None:
     """In a `make figures` run each figure finds the plots and JSON of the ones before it
-    changed: that is not a hand-made change; a changed source file is."""
-    script = "import json, sys; json.dump({'records': [{'fh': 1}]}, open(sys.argv[1], 'w'))"
-    figure = Figure(name="made", command=("python", "-c", script, "{out}"), minutes=0,
+    changed: that is not a hand-made change; a changed source file is, and the state is the
+    tree's before the command runs (what the command itself writes does not count)."""
+    writes_code = ("import json, sys, pathlib; pathlib.Path('code.py').write_text('x = 3'); "
+                   "json.dump({'records': [{'fh': 1}]}, open(sys.argv[1], 'w'))")
+    figure = Figure(name="made", command=("python", "-c", writes_code, "{out}"), minutes=0,
                     tables={"": Table((Column("FH", "{fh}"),))}, fields=("fh",))
-    (tmp_path / "docs" / "img").mkdir(parents=True)
+    for d in ("docs/img", "docs/figures"):
+        (tmp_path / d).mkdir(parents=True)
     (tmp_path / "docs" / "img" / "plot.png").write_text("old")
+    (tmp_path / "docs" / "figures" / "other.json").write_text("{}")
     (tmp_path / "code.py").write_text("x = 1\n")
     for cmd in (["init", "-q"], ["add", "."], ["-c", "user.name=t", "-c", "user.email=t@t",
                                              "commit", "-q", "-m", "x"]):
         subprocess.run(["git", *cmd], cwd=tmp_path, check=True)
     (tmp_path / "docs" / "img" / "plot.png").write_text("new")
+    (tmp_path / "docs" / "figures" / "other.json").write_text('{"changed": 1}')
     assert json.loads(make(figure, tmp_path).read_text())["meta"]["dirty"] is False
-    (tmp_path / "code.py").write_text("x = 2\n")
+    assert (tmp_path / "code.py").read_text() == "x = 3"  # the command did change a source
     assert json.loads(make(figure, tmp_path).read_text())["meta"]["dirty"] is True
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,6 +17,8 @@ from rlguard.monitor.fitting import DEFAULT_RULES, FitConfig, candidate_names, f
 from rlguard.monitor.splits import episode_masks
 from rlguard.monitor.synthetic import FAMILIES, perturb_episodes
 from tests.hand_models import LAYOUT, ROTATION_CONFIG, rotation_episodes, rotation_monitor
+
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _halted_episodes(det: Detector, X: np.ndarray, episodes: np.ndarray) -> int:
@@ -289,7 +292,8 @@ def _biased_behaviour_maxima() -> tuple[dict[str, np.ndarray], np.ndarray]:
 
 
 def _equal_lengths(groups: np.ndarray) -> fitting.Behaviours:
-    """Behaviours whose episodes all have the longest length (no full-length raise)."""
+    """Behaviours whose episodes all have the longest length: each one's full-length
+    threshold is its own threshold at the target."""
     return fitting.Behaviours(groups, np.full(groups.size, 100), 100)
 
 
@@ -319,7 +323,10 @@ def test_leaving_a_behaviour_out_rejects_the_rule_that_halts_it() -> None:
     assert list(rates) == ["0", "1", "2", "3"]
     held = maxima["dynamics/window-16"][groups == 2]
     others = maxima["dynamics/window-16"][groups != 2]
-    threshold = fitting._threshold(others, 0.005, _equal_lengths(groups).subset(groups != 2))[0]
+    # Equal lengths: each other group's own threshold at the target, and the pooled one.
+    threshold = max(conformal_threshold(others, 0.005)[0], *(
+        conformal_threshold(maxima["dynamics/window-16"][groups == g], 0.005)[0]
+        for g in (0, 1, 3)))
     assert rates["2"] == np.mean(held > threshold) > 0.2
     assert rates["0"] == rates["1"] == rates["3"] == 0.0
     assert window["behaviour_false_halt_max"] == rates["2"]
@@ -353,10 +360,9 @@ def test_one_behaviour_group_chooses_exactly_as_without_groups() -> None:
                       **kwargs)
     assert one.deployed == plain.deployed
     # Equal-length episodes of one behaviour: the full-length threshold raises nothing.
-    full = one.selection.pop("full_length")
-    assert full["thresholds"] and all(
-        max(per.values()) <= full["pooled_thresholds"][name]
-        for name, per in full["thresholds"].items())
+    assert one.detectors == plain.detectors
+    assert "full_length" in one.selection
+    one.selection.pop("full_length")
     assert one.selection == plain.selection
     assert not any("behaviour_false_halt_mean" in r for r in one.selection["candidates"].values())
 
@@ -379,12 +385,12 @@ def test_behaviour_groups_of_a_fit_are_its_calibration_episodes_per_group() -> N
         stat = Detector(p, cal.name).score_episodes(X_thr, ep_thr).statistic
         maxima = np.array([stat[ep_thr == e].max() for e in ids])
         row = p.selection["candidates"][cal.name]
-        lengths = np.array([np.sum(ep_thr == e) for e in ids])
-        behaviours = fitting.Behaviours(ep_group, lengths, int(lengths.max()))
         for g in (0, 1):
+            # Every episode 40 steps: the other behaviour's own threshold, or the pooled one.
             others = ep_group != g
-            threshold, _ = fitting._threshold(maxima[others], config.target_rate,
-                                              behaviours.subset(others))
+            threshold = max(conformal_threshold(maxima[others], config.target_rate)[0],
+                            conformal_threshold(maxima[ep_group == 1 - g],
+                                                config.target_rate)[0])
             expected = float(np.mean(maxima[ep_group == g] > threshold))
             assert row["behaviour_false_halt_rates"][str(g)] == pytest.approx(expected)
         rates = list(row["behaviour_false_halt_rates"].values())
@@ -404,8 +410,9 @@ def test_a_behaviour_that_ends_early_is_held_for_the_longest_episode() -> None:
     """Two behaviours, as Acrobot's mixture has them: one scores high per step and ends in 50
     steps, the other scores low and runs 500. The pooled threshold holds for both as recorded,
     but an agent that scores like the first for 500 steps is halted about 1 episode in 10
-    beside it; the full-length threshold keeps that agent near the target. Fails if the
-    threshold is not raised per behaviour, or raised from the wrong episode length."""
+    beside it; the full-length threshold keeps that agent within 2.5x the target (the tail
+    model's estimate from 300 maxima falls a little short of it). Fails if the threshold
+    is not raised per behaviour, or raised from the wrong episode length."""
     rng = np.random.default_rng(11)
     short, long_, rate = 50, 500, 0.005
     fast = rng.exponential(1.0, size=(300, short)).max(axis=1)
@@ -416,7 +423,8 @@ def test_a_behaviour_that_ends_early_is_held_for_the_longest_episode() -> None:
     pooled, _ = conformal_threshold(maxima, rate)
     raised, _ = fitting._threshold(maxima, rate, behaviours)
     per = fitting.full_length_thresholds(maxima, behaviours, rate)
-    assert raised == max(pooled, *per.values()) == per["0"] > pooled
+    assert raised == max(pooled, *(t for t, _ in per.values())) == per["0"][0] > pooled
+    assert per["0"][1] is False  # 300 episodes cannot resolve 1 - 0.995^(1/10): extrapolated
     # The recorded episodes stay within the target under both thresholds ...
     assert np.mean(maxima > pooled) <= rate
     # ... but fresh 500-step episodes of the fast behaviour do so only under the raised one.
@@ -425,4 +433,55 @@ def test_a_behaviour_that_ends_early_is_held_for_the_longest_episode() -> None:
     assert np.mean(fresh > pooled) > 0.04
     assert np.mean(fresh > raised) <= 2.5 * rate
     # The slow behaviour's own full-length threshold is its plain one (it already runs 500).
-    assert per["1"] == conformal_threshold(slow, rate)[0]
+    assert per["1"] == conformal_threshold(slow, rate)
+
+
+def test_a_fit_for_any_policy_deploys_each_behaviours_full_length_threshold() -> None:
+    """Two behaviours of the rotation, one with its calibration episodes cut to 10 of their 40
+    steps: every stored threshold is the largest of the pooled one and each behaviour's
+    threshold for a 40-step episode of its steps (its episodes' maxima at
+    1 - (1 - rate)^(L / 40)), counted here on the threshold episodes the fit lists, and the
+    short behaviour raises some. Fails if the deployed thresholds are not raised."""
+    m = rotation_monitor()
+    config = replace(ROTATION_CONFIG, scores=("centroid", "mahalanobis"))
+    step = np.concatenate([np.arange(n) for n in np.unique(m.ep_cal, return_counts=True)[1]])
+    keep = (m.ep_cal % 2 == 0) | (step < 10)
+    X_cal, ep_cal = m.X_cal[keep], m.ep_cal[keep]
+    p = fit_monitor(m.X_fit, m.ep_fit, X_cal, ep_cal, layout=LAYOUT, env_id="rotation",
+                    config=config, groups=(ep_cal % 2).astype(np.int64))
+    rows = np.isin(ep_cal, p.selection["threshold_episode_ids"])
+    X_thr, ep_thr = X_cal[rows], ep_cal[rows]
+    ids = list(dict.fromkeys(ep_thr.tolist()))
+    behaviour = np.array([e % 2 for e in ids])
+    steps = np.array([np.sum(ep_thr == e) for e in ids])
+    assert set(steps[behaviour == 1].tolist()) == {10} and set(steps[behaviour == 0]) == {40}
+    raised = 0
+    for cal in p.detectors:
+        stat = Detector(p, cal.name).score_episodes(X_thr, ep_thr).statistic
+        maxima = np.array([stat[ep_thr == e].max() for e in ids])
+        pooled, _ = conformal_threshold(maxima, config.target_rate,
+                                        tail_confidence=fitting.DEPLOYED_TAIL_CONFIDENCE)
+        own = [conformal_threshold(maxima[behaviour == b],
+                                   1 - (1 - config.target_rate) ** (n / 40))[0]
+               for b, n in ((0, 40), (1, 10))]
+        assert cal.threshold == pytest.approx(max(pooled, *own)), cal.name
+        raised += cal.threshold > pooled
+    assert raised > 0
+    assert p.selection["full_length"]["episode_steps"] == 40
+
+
+@pytest.mark.parametrize("domain", ["grid", "cartpole", "mountaincar", "acrobot"])
+def test_every_shipped_any_file_deploys_its_full_length_threshold(domain: str) -> None:
+    """The shipped -any files are fitted with the full-length raise: each stored threshold is
+    the largest of its pooled and per-behaviour thresholds, and resolved only where the one
+    that binds is."""
+    from rlguard.monitor.partition import Partition
+
+    p = Partition.load(REPO / "monitor" / "partitions" / f"{domain}-any.npz")
+    full = p.selection["full_length"]
+    for cal in p.detectors:
+        per = full["thresholds"][cal.name]
+        assert cal.threshold == max(full["pooled_thresholds"][cal.name], *per.values())
+        binding = max(per, key=per.get)
+        if per[binding] == cal.threshold:
+            assert cal.resolved <= full["resolved"][cal.name][binding]

@@ -160,6 +160,27 @@ def test_attack_table_recover_takes_the_adaptive_attacks(tmp_path: Path) -> None
     assert hidden["recovered_return"] == hidden["unguarded_return"] == hidden["halted_return"]
 
 
+def test_an_adaptive_cell_attacks_the_served_partition_and_meets_its_own_box() -> None:
+    """`attack_setup`, the wiring of one recovery cell: an adaptive attack is built against
+    the partition the monitor serves (here the grid's -any file, not the attack's default),
+    at the adaptive budget, and faces the wide reconstruction; a paper attack faces the narrow
+    one. Fails if the adaptive options or the wide box are dropped."""
+    from rlguard.evaluation.recovery import ADAPTIVE_EPSILON, attack_setup
+    from rlguard.simulators.victims import load_victim
+
+    served = Partition.load(SHIPPED / "grid-any.npz")
+    narrow = Reconstructor.from_partition(served, PerturbationBudget(**threat_budget("grid")))
+    wide = Reconstructor.from_partition(
+        served, PerturbationBudget(**threat_budget("grid", ADAPTIVE_EPSILON)))
+    assert not np.allclose(narrow.budget.radius, wide.budget.radius)
+    victim = load_victim("grid")
+    strategy, rec = attack_setup("evasive-offset", "grid", 0, victim, served, narrow, wide)
+    assert rec is wide and strategy.partition is served
+    assert strategy.epsilon == ADAPTIVE_EPSILON == 0.5
+    strategy, rec = attack_setup("uniform", "grid", 0, victim, served, narrow, wide)
+    assert rec is narrow and not hasattr(strategy, "partition")
+
+
 def _run_episode(domain: str, attack: str, rec: Reconstructor, flag_at: set[int] | None,
                  seed: int = SEED) -> tuple[list[float], list[float], list[str], bool, int]:
     """One episode acting on the estimates; steps in `flag_at` flagged (None: every step).
