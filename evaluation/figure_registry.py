@@ -90,9 +90,9 @@ register(Figure(
         "": transfer_table(("uniform", "mo-0.2", "mo-0.7")),
         # One row per victim: the clean episodes are the same for both partitions of a domain.
         # README: each policy-independent partition beside the agents it never saw.
-        "unseen": Table((
+        "held-out": Table((
             Column("domain", "{domain}"), Column("partition", "{partition}"),
-            Column("detector", "`{detector}`"), Column("unseen agent", "{victim}"),
+            Column("detector", "`{detector}`"), Column("held-out victim", "{victim}"),
             Column("false halts /100 [95% CI]", false_halts_cell, right=True),
             *(Column(f"{a} det. (delay)", partial(attack_cell, attack=a), right=True)
               for a in ("uniform", "mo-0.2", "mo-0.7"))),
@@ -487,4 +487,26 @@ register(Figure(
         "its deployed detector caught per synthetic family, as its fit stored it",
     fields=("file", "deployed", "selection_episodes", "detection"),
     tables={"": _selection_table()},
+))
+
+
+register(Figure(
+    name="full-length",
+    command=("python", "benchmarks/full_length.py", "--json", "{out}"),
+    minutes=1,
+    doc="docs/calibration.md: per shipped -any file and behaviour, the mean episode length and "
+        "the threshold that holds a full-length episode of it, beside the pooled and deployed "
+        "thresholds, as its fit stored them",
+    fields=("file", "deployed", "behaviour", "data", "mean_episode_steps",
+            "longest_episode_steps", "full_length_threshold", "pooled_threshold",
+            "deployed_threshold"),
+    tables={"": Table((
+        Column("file", "`{file}`"), Column("deployed", "`{deployed}`"),
+        Column("behaviour (data)", "{behaviour} (`{data}`)"),
+        Column("mean episode steps", "{mean_episode_steps:.0f}", right=True),
+        Column("longest", "{longest_episode_steps}", right=True),
+        Column("full-length threshold", "{full_length_threshold:.2f}", right=True),
+        Column("pooled", "{pooled_threshold:.2f}", right=True),
+        Column("deployed threshold", "{deployed_threshold:.2f}", right=True),
+    ))},
 ))
