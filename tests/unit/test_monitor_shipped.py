@@ -91,9 +91,15 @@ def _fresh_halts(name: str, episodes: int, seed: int) -> tuple[Partition, int]:
 def _agrees_with_its_bound(p: Partition, halted: int, episodes: int) -> None:
     """The partition's own promise (its 95% rate bound, from threshold episodes its detector
     choice never saw) is not refuted by fresh episodes: the fresh rate's 99% lower confidence
-    bound lies below the promised bound, and below the 1 per 100 bar."""
+    bound lies below the promised bound, and below the 1 per 100 bar. Its threshold episodes
+    resolve the target; a file for any policy may deploy a behaviour's full-length threshold
+    instead, which the tail model extrapolated (monitor/fitting.py, 5), and says so."""
+    from rlguard.services.commands.fit import extrapolated_behaviour
+
     cal = p.calibrated(p.deployed)
-    assert cal is not None and cal.resolved
+    assert cal is not None
+    assert cal.resolved or (extrapolated_behaviour(p) is not None
+                            and (cal.episodes + 1) * cal.target_rate >= 1), p.env_id
     low = clopper_pearson(halted, episodes, 0.98)[0]
     assert low <= cal.rate_bound and low <= 0.01, (p.env_id, halted, episodes, cal.rate_bound)
 
