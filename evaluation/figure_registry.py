@@ -55,6 +55,13 @@ def _verdict(r: Mapping[str, Any]) -> str:
 FIGURES: dict[str, Figure] = {}
 
 
+def stored_figure(name: str, script: str, **spec: Any) -> Figure:
+    """A figure read from what the repository stores (partitions, checkpoints) by
+    `benchmarks/<script>.py --json OUT` (`benchmarks/stored_figure.py`): under a minute."""
+    return Figure(name=name, command=("python", f"benchmarks/{script}.py", "--json", "{out}"),
+                  minutes=1, **spec)
+
+
 def register(figure: Figure) -> Figure:
     if figure.name in FIGURES:
         raise ValueError(f"figure {figure.name!r} registered twice")
@@ -395,10 +402,8 @@ register(Figure(
     ))},
 ))
 
-register(Figure(
-    name="attackers",
-    command=("python", "benchmarks/attackers.py", "--json", "{out}"),
-    minutes=1,
+register(stored_figure(
+    "attackers", "attackers",
     doc="docs/attacks.md: what each shipped trained attacker's checkpoint records of its "
         "training (steps, wall time, greedy evaluation); nothing is retrained",
     fields=("domain", "attacker", "steps", "train_seconds"),
@@ -479,10 +484,8 @@ def _selection_table() -> Table:
     ))
 
 
-register(Figure(
-    name="selection",
-    command=("python", "benchmarks/selection.py", "--json", "{out}"),
-    minutes=1,
+register(stored_figure(
+    "selection", "selection",
     doc="docs/evaluation.md: per shipped partition, the share of perturbed selection episodes "
         "its deployed detector caught per synthetic family, as its fit stored it",
     fields=("file", "deployed", "selection_episodes", "detection"),
@@ -490,10 +493,8 @@ register(Figure(
 ))
 
 
-register(Figure(
-    name="full-length",
-    command=("python", "benchmarks/full_length.py", "--json", "{out}"),
-    minutes=1,
+register(stored_figure(
+    "full-length", "full_length",
     doc="docs/calibration.md: per shipped -any file and behaviour, the mean episode length and "
         "the threshold that holds a full-length episode of it, beside the pooled and deployed "
         "thresholds, as its fit stored them",

@@ -165,10 +165,12 @@ def _threshold(maxima: NDArray[np.float64], rate: float, behaviours: Behaviours 
     return threshold, resolved and binding
 
 
-def _episode_lengths(episodes: NDArray[np.int64]) -> NDArray[np.int64]:
-    """Rows per episode, in the order of `episode_maxima` (first appearance)."""
+def _per_episode(episodes: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Each episode's first row and its number of rows, in the order of `episode_maxima`
+    (first appearance): index a per-row array with the first to get one value per episode."""
     _, first, counts = np.unique(episodes, return_index=True, return_counts=True)
-    return counts[np.argsort(first)]
+    order = np.argsort(first)
+    return first[order], counts[order]
 
 
 def candidate_names(scores: tuple[str, ...], rules: tuple[str, ...]) -> list[str]:
@@ -267,12 +269,13 @@ def fit_monitor(
         f"episodes" + (f", chosen on {np.unique(ep_thr[sel_rows]).size} others"
                        if disjoint else ""))
     clean = step_scores(unfit, X_thr, available)
-    order = _episode_order(ep_thr)
+    first, lengths = _per_episode(ep_thr)
+    order = ep_thr[first]
     sel_ep, fin_ep = (np.isin(order, ep_thr[rows]) for rows in (sel_rows, fin_rows))
     maxima = {name: _clean_maxima(name, clean, ep_thr) for name in names}
     behaviours = None if groups is None else Behaviours(
-        _episode_groups(groups[thr_mask], ep_thr), _episode_lengths(ep_thr),
-        int(max(_episode_lengths(ep_fit).max(), _episode_lengths(ep_cal).max())))
+        groups[thr_mask][first], lengths,
+        int(max(_per_episode(ep_fit)[1].max(), _per_episode(ep_cal)[1].max())))
     fin_behaviours = None if behaviours is None else behaviours.subset(fin_ep)
     detectors = [_calibrate(name, maxima[name][fin_ep], config.target_rate, fin_behaviours)
                  for name in names]
@@ -364,12 +367,6 @@ def _selection_split(
     return sel, fin
 
 
-def _episode_order(episodes: NDArray[np.int64]) -> NDArray[np.int64]:
-    """Episode ids in order of first appearance (the order of `episode_maxima`)."""
-    _, first = np.unique(episodes, return_index=True)
-    return episodes[np.sort(first)]
-
-
 def _split_record(order: NDArray[np.int64], sel_ep: NDArray[np.bool_],
                   fin_ep: NDArray[np.bool_], *, disjoint: bool) -> dict[str, Any]:
     """Which calibration episodes chose the detector and which set the thresholds."""
@@ -389,12 +386,6 @@ def _check_groups(groups: NDArray[np.int64], ep_cal: NDArray[np.int64]) -> None:
     if np.any(per_run != groups):
         msg = "groups must be constant within each calibration episode"
         raise PartitionError(msg)
-
-
-def _episode_groups(groups: NDArray[np.int64], episodes: NDArray[np.int64]) -> NDArray[np.int64]:
-    """One group per episode, in the order of `episode_maxima` (first appearance)."""
-    _, first = np.unique(episodes, return_index=True)
-    return groups[np.sort(first)]
 
 
 def _full_length_record(names: list[str], maxima: dict[str, NDArray[np.float64]],
