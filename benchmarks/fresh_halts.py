@@ -25,6 +25,7 @@ from tqdm import tqdm
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.stored_figure import partition_files  # noqa: E402
 from rlguard.monitor.conformal import clopper_pearson  # noqa: E402
 from rlguard.monitor.detector import Detector, step_scores  # noqa: E402
 from rlguard.monitor.partition import Partition  # noqa: E402
@@ -68,12 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=77000, help="collection seed (no fit used it)")
     ap.add_argument("--json", type=Path, default=None, help="write the rows here")
     args = ap.parse_args(argv)
-    if args.episodes < 1:
-        ap.error(f"--episodes must be >= 1, got {args.episodes}")
-    paths = args.partitions or sorted((ROOT / "monitor" / "partitions").glob("*.npz"))
-    missing = [p for p in paths if not p.is_file()]
-    if missing:
-        ap.error(f"no such partition file: {missing[0]}")
+    paths = partition_files(ap, args.partitions, episodes=args.episodes)
     rows = [judge(p, args.episodes, args.seed) for p in tqdm(paths, desc="partitions")]
     for r in rows:
         pv = " ".join(f"{s} {v['p<0.01']:.4f}/{v['p<0.001']:.5f}" for s, v in r["p_values"].items())

@@ -22,3 +22,19 @@ def run(doc: str | None, rows: Callable[[], list[dict[str, Any]]],
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(records, indent=1) + "\n")
     return 0
+
+
+PARTITION_DIR = Path(__file__).resolve().parents[1] / "monitor" / "partitions"
+
+
+def partition_files(ap: argparse.ArgumentParser, given: list[Path], pattern: str = "*.npz",
+                    episodes: int | None = None) -> list[Path]:
+    """The partition files a benchmark was given (default: the shipped ones matching
+    `pattern`); a missing file, or `episodes` below 1, is the parser's error."""
+    if episodes is not None and episodes < 1:
+        ap.error(f"--episodes must be >= 1, got {episodes}")
+    paths = given or sorted(PARTITION_DIR.glob(pattern))
+    missing = [p for p in paths if not p.is_file()]
+    if missing:
+        ap.error(f"no such partition file: {missing[0]}")
+    return paths

@@ -511,3 +511,25 @@ register(stored_figure(
         Column("deployed threshold", "{deployed_threshold:.2f}", right=True),
     ))},
 ))
+
+
+register(Figure(
+    name="rule-memory",
+    command=("python", "benchmarks/rule_memory.py", "--episodes", "100", "--seed", "610000",
+             "--json", "{out}"),
+    minutes=4,
+    doc="docs/agent-pool.md (validation): every candidate rule of each shipped -any file beside "
+        "the validation and test pools, 100 clean episodes an agent: why a fit for any policy "
+        "prefers the rule of shorter memory",
+    fields=("file", "detector", "memory", "deployed", "threshold", "clean_episodes",
+            "false_halts", "agents_with_halts", "worst_ratio"),
+    tables={"": Table((
+        Column("file", "`{file}`"),
+        Column("detector", lambda r: f"`{r['detector']}`" + (" (deployed)" if r["deployed"]
+                                                             else "")),
+        Column("threshold", "{threshold:.2f}", right=True),
+        Column("clean halts", "{false_halts}/{clean_episodes}", right=True),
+        Column("agents with a halt", "{agents_with_halts}", right=True),
+        Column("worst max / threshold", "{worst_ratio:.2f}", right=True),
+    ))},
+))

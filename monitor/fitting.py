@@ -26,7 +26,9 @@
    see a rule that halts one behaviour only (a biased residual added up over many steps): both
    halves hold every behaviour. Among the tied candidates, those whose mean rate over the
    groups is at most twice the target come first (if none is, the lowest mean), then the
-   halvings as above.
+   halvings as above, then the rule of shorter memory (a per-step rule before windows): an
+   agent no behaviour was misfits a little at every step, and a window adds that up
+   (`choice_key`; figure `rule-memory`).
 5. A fit for any policy (`groups` given) promises its rate for an episode of any length up to
    the longest the data hold, under every behaviour it was fitted on. An episode's maximum
    grows with its length, and in a mixture the behaviours whose steps score highest need not be
@@ -232,7 +234,8 @@ def fit_monitor(
             dynamics = fit_dynamics(X_fit[model_rows], ep_fit[model_rows], layout,
                                     seed=config.seed, on_epoch=on_epoch)
         if isinstance(dynamics, DynamicsScore):
-            dynamics = dynamics.localized(X_fit[scale_rows], near_fit[scale_rows], base.k)
+            dynamics = dynamics.localized(X_fit[scale_rows], near_fit[scale_rows], base.k,
+                                          centroids=base.centroids)
         models["dynamics"] = dynamics
     if "displacement" in needed:
         moves = fit_displacement(X_fit, layout)
@@ -306,8 +309,8 @@ def fit_monitor(
     }
     if sel_behaviours is not None and np.unique(sel_behaviours.groups).size >= 2:
         for name in names:
-            table[name].update(_behaviour_false_halts(sel_max[name], sel_behaviours,
-                                                      config.target_rate))
+            table[name].update(mixture_columns(name, sel_max[name], sel_behaviours,
+                                               config.target_rate))
     for ps in perturbed:
         steps = step_scores(partition, ps.X, available)
         for name in names:
@@ -411,6 +414,15 @@ def _full_length_record(names: list[str], maxima: dict[str, NDArray[np.float64]]
     }}
 
 
+def mixture_columns(name: str, maxima: NDArray[np.float64], behaviours: Behaviours,
+                    rate: float) -> dict[str, Any]:
+    """A candidate's selection columns for a mixture of behaviours: each group's false halts
+    left out (`_behaviour_false_halts`) and its rule's memory (None: unbounded)."""
+    memory = DetectorSpec.parse(name).make_rule().memory
+    return {**_behaviour_false_halts(maxima, behaviours, rate),
+            "memory": memory if math.isfinite(memory) else None}  # JSON has no inf
+
+
 def _behaviour_false_halts(
     maxima: NDArray[np.float64], behaviours: Behaviours, rate: float
 ) -> dict[str, Any]:
@@ -483,15 +495,23 @@ def _detection(
             "median_delay": float(np.median(delays)) if delays else None}
 
 
-def choice_key(row: dict[str, Any], target_rate: float) -> tuple[float, bool, float, float]:
+def choice_key(row: dict[str, Any], target_rate: float) -> tuple[float, bool, float, float,
+                                                              float]:
     """Among equally detecting candidates: holds on a left-out behaviour (when the row has
-    behaviour groups; else, or if none does, the lowest such rate), holds out of sample,
-    shorter delay, lower rate."""
+    behaviour groups; else, or if none does, the lowest such rate), holds out of sample, then
+    for a mixture of behaviours the rule of shorter memory, then shorter delay, lower rate.
+
+    A policy-independent partition serves agents none of its behaviours was: such an agent's
+    residuals are a little above the clean ones at every step (its states and actions are
+    others'), and a rule that averages steps adds that up where a per-step rule does not
+    (figure `rule-memory`: each -any file's candidates beside the validation and test pools).
+    """
     delay = row["mean_delay"] if row["mean_delay"] is not None else math.inf
     cv = row["cv_false_halt_rate"]
     behaviour = row.get("behaviour_false_halt_mean", 0.0)
+    memory = row.get("memory", 0.0) if "behaviour_false_halt_mean" in row else 0.0
     return (behaviour if behaviour > 2.0 * target_rate else 0.0, cv > 2.0 * target_rate,
-            delay, cv)
+            math.inf if memory is None else float(memory), delay, cv)
 
 
 def _choose(names: list[str], table: dict[str, dict[str, Any]], target_rate: float) -> str:

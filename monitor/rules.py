@@ -81,6 +81,12 @@ class Rule(ABC):
     def params(self) -> dict[str, Any]:
         return {}
 
+    @property
+    def memory(self) -> float:
+        """How many of the latest per-step values the statistic reads (inf: all since the
+        episode began)."""
+        return math.inf
+
     def state(self) -> dict[str, float | int | list[float]]:
         """Everything `update` reads, as plain numbers: a successor resumes from it exactly."""
         return {"statistic": self.statistic}
@@ -123,6 +129,10 @@ class Rule(ABC):
 class StepRule(Rule):
     name = "step"
 
+    @property
+    def memory(self) -> float:
+        return 1.0
+
     def reset(self) -> None:
         self.statistic = 0.0
 
@@ -150,6 +160,10 @@ class WindowRule(Rule):
 
     def params(self) -> dict[str, Any]:
         return {"window": self.window}
+
+    @property
+    def memory(self) -> float:
+        return float(self.window)
 
     def reset(self) -> None:
         self._recent: deque[float] = deque([_CLEAN_MEAN] * self.window, maxlen=self.window)

@@ -108,6 +108,8 @@ ROUNDING = 8 * float(np.finfo(np.float32).eps)
 CLUSTER_PRIOR_ROWS = 10.0
 #: Nearest clusters whose residual scales a row is judged by (the most lenient wins).
 CLUSTER_CANDIDATES = 3
+#: Fewest clean rows a cluster's neighbourhood pools before its spread stands for them.
+CLUSTER_HOOD_ROWS = 50
 
 
 def _fixed_order_sq_norm(v: NDArray[np.float64], *, squared: bool = False) -> NDArray[np.float64]:
@@ -379,6 +381,29 @@ def _f32(a: NDArray[np.float64]) -> NDArray[np.float64]:
     return a.astype(np.float32).astype(np.float64)
 
 
+def _hood_spread(
+    total: NDArray[np.float64], counts: NDArray[np.float64], centroids: NDArray[np.float64],
+    pooled: NDArray[np.float64],
+) -> NDArray[np.float64]:
+    """Per cluster, the mean squared residual of its neighbourhood: itself and its nearest
+    clusters (by centroid), widened one at a time until they hold `CLUSTER_HOOD_ROWS` rows;
+    `pooled` where every cluster together holds fewer. `total`: each cluster's summed squared
+    residuals (k, state_dim); `counts`: its rows (k,)."""
+    k = len(centroids)
+    c2 = _fixed_order_sq_norm(centroids)
+    d2 = c2[:, None] + c2[None, :] - 2.0 * centroids @ centroids.T
+    np.fill_diagonal(d2, -np.inf)  # a cluster is always first in its own neighbourhood
+    order = np.argsort(d2, axis=1, kind="stable")
+    rows = np.cumsum(counts[order], axis=1)
+    last = np.minimum((rows < CLUSTER_HOOD_ROWS).sum(axis=1), k - 1)
+    out = np.empty_like(total)
+    for j in range(k):
+        hood = order[j, : last[j] + 1]
+        n = rows[j, last[j]]
+        out[j] = total[hood].sum(axis=0) / n if n >= CLUSTER_HOOD_ROWS else pooled
+    return out
+
+
 @dataclass(eq=False)
 class DynamicsScore(ScoreModel):
     """Residual of a forward model f(s, a) -> s' - s, in clean residual units per dimension.
@@ -556,19 +581,29 @@ class DynamicsScore(ScoreModel):
 
     def localized(self, X: NDArray[np.float64], nearest: NDArray[np.int64], k: int,
                   prior_rows: float = CLUSTER_PRIOR_ROWS,
-                  candidates: int = CLUSTER_CANDIDATES) -> DynamicsScore:
+                  candidates: int = CLUSTER_CANDIDATES,
+                  centroids: NDArray[np.float64] | None = None) -> DynamicsScore:
         """This model with per-cluster residual scales from clean rows and their clusters.
 
-        A cluster's mean squared residual per dimension is shrunk towards the global one as if
-        the global one were `prior_rows` more rows of the cluster, so a small or empty cluster
-        takes the global spread rather than a noisy one.
+        A cluster's mean squared residual per dimension is shrunk towards a prior as if the
+        prior were `prior_rows` more rows of the cluster, so a small or empty cluster takes the
+        prior's spread rather than a noisy one. The prior is the global spread or, with
+        `centroids`, its neighbourhood's where that is wider: the cluster and its nearest
+        clusters pooled until they hold `CLUSTER_HOOD_ROWS` rows. A rare cluster in a region
+        the model predicts badly (MountainCar's wall, where the velocity is reset) then borrows
+        its neighbours' spread instead of the easy regions', while a rare cluster among easy
+        neighbours is never judged more tightly than the global spread: its few rows are too
+        few to say that a new agent's residuals there will be as small.
         """
         r2 = self.residuals(X) ** 2
         total = np.zeros((k, self.state_dim))
         np.add.at(total, nearest, r2)
-        counts = np.bincount(nearest, minlength=k).astype(np.float64)[:, None]
+        counts = np.bincount(nearest, minlength=k).astype(np.float64)
         pooled = r2.mean(axis=0)
-        scale = np.sqrt((total + prior_rows * pooled) / (counts + prior_rows))
+        prior = np.broadcast_to(pooled, total.shape)
+        if centroids is not None:
+            prior = np.maximum(_hood_spread(total, counts, centroids, pooled), pooled)
+        scale = np.sqrt((total + prior_rows * prior) / (counts[:, None] + prior_rows))
         return replace(self, cluster_scale=np.maximum(scale, 1e-6), candidates=candidates)
 
     def params(self) -> dict[str, Any]:

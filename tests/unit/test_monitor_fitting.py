@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 from pathlib import Path
 
@@ -251,8 +252,10 @@ def test_forward_model_scales_come_from_fit_episodes_it_never_trained_on() -> No
                     config=config, dynamics=model)
     near = p.nearest(p.transform(X_fit))[1]
     served = p.score_models["dynamics"]
-    own = model.localized(X_fit[scale_rows], near[scale_rows], p.k).cluster_scale
-    trained = model.localized(X_fit[model_rows], near[model_rows], p.k).cluster_scale
+    own = model.localized(X_fit[scale_rows], near[scale_rows], p.k,
+                          centroids=p.centroids).cluster_scale
+    trained = model.localized(X_fit[model_rows], near[model_rows], p.k,
+                              centroids=p.centroids).cluster_scale
     np.testing.assert_array_equal(served.cluster_scale, own)
     assert not np.array_equal(served.cluster_scale, trained)
 
@@ -305,8 +308,29 @@ def _synthetic_table(maxima: dict[str, np.ndarray], groups: np.ndarray | None) -
                        "mean_delay": 0.0 if "window" in name else 2.0,
                        "cv_false_halt_rate": fitting._cross_false_halts(m, 0.005, 0)}
         if groups is not None:
-            table[name].update(fitting._behaviour_false_halts(m, _equal_lengths(groups), 0.005))
+            table[name].update(fitting.mixture_columns(name, m, _equal_lengths(groups), 0.005))
     return table
+
+
+def test_a_mixture_deploys_the_rule_of_shorter_memory_among_equals() -> None:
+    """No behaviour is biased: both rules hold on every left-out behaviour and in the random
+    halvings, and both detect everything. For a mixture (a partition for any policy) the
+    per-step rule wins over the faster window, which would add up an unseen agent's steady
+    misfit; for one behaviour the shorter delay wins, as before."""
+    rng = np.random.default_rng(11)
+    groups = np.repeat(np.arange(4), 100)
+    maxima = {"dynamics/step": rng.normal(size=400), "dynamics/window-16": rng.normal(size=400)}
+    table = _synthetic_table(maxima, groups)
+    for name in maxima:
+        assert fitting.choice_key(table[name], 0.005)[:2] == (0.0, False)
+    assert table["dynamics/step"]["memory"] == 1 and table["dynamics/window-16"]["memory"] == 16
+    assert fitting._choose(list(maxima), table, 0.005) == "dynamics/step"
+    assert fitting._choose(list(maxima), _synthetic_table(maxima, None), 0.005) == (
+        "dynamics/window-16")
+    cusum = fitting.mixture_columns("dynamics/cusum-1", maxima["dynamics/step"],
+                                    _equal_lengths(groups), 0.005)
+    assert cusum["memory"] is None  # unbounded: last among equals
+    assert fitting.choice_key({**table["dynamics/step"], **cusum}, 0.005)[2] == math.inf
 
 
 def test_leaving_a_behaviour_out_rejects_the_rule_that_halts_it() -> None:
