@@ -46,10 +46,14 @@ from rlguard.services.settings import MonitorNodeSettings
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def base_module(rev: str, source: str, where: Path) -> ModuleType:
-    """The file `source` at `rev`, imported as a module of its own."""
+def base_module(rev: str, source: str, where: Path,
+                replace: tuple[str, str] | None = None) -> ModuleType:
+    """The file `source` at `rev`, imported as a module of its own (`replace`: an (old, new)
+    pair of its text first, e.g. to import another base module)."""
     text = subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:{source}"],
                           check=True, capture_output=True, text=True).stdout
+    if replace is not None:
+        text = text.replace(*replace)
     name = Path(source).stem + "_base"
     path = where / f"{name}.py"
     path.write_text(text)

@@ -27,7 +27,6 @@ the calibration says it did not resolve the target.
 
 from __future__ import annotations
 
-import bisect
 import math
 from dataclasses import dataclass
 from functools import cached_property
@@ -42,20 +41,22 @@ from rlguard.monitor.kernels import p_values_rows
 __all__ = [
     "DEFAULT_STRATA",
     "Reference",
+    "ReferenceTable",
     "TailReference",
     "clopper_pearson",
     "conformal_threshold",
     "episode_maxima",
     "rate_upper_bound",
+    "reference_table",
 ]
 
 #: At most this many order statistics are stored; a larger reference is thinned evenly.
 MAX_REFERENCE_POINTS = 16384
 DEFAULT_TAIL_FRACTION = 0.01
 _MIN_TAIL_POINTS = 20
-_P_FLOOR = 1e-300
-#: `_pack`: sorted scores of every stratum end to end, offsets, counts, tail scales.
-_Packed = tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]
+#: `reference_table`: references as the compiled p-value kernels take them (see there).
+ReferenceTable = tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64],
+                       NDArray[np.int64], NDArray[np.float64]]
 #: Quantiles of the clean centroid distance that bound the strata of a stratified reference.
 DEFAULT_STRATA = (0.5, 0.9, 0.99)
 #: A stratum keeps at least this many clean rows (edges that would leave fewer are dropped).
@@ -107,26 +108,11 @@ class TailReference:
 
     def p_values(self, scores: ArrayLike) -> NDArray[np.float64]:
         """Conformal p-values up to the clean maximum, the exponential tail beyond it."""
-        return _p_values(np.zeros(0), self._kernel_args, scores, None)
+        return _p_values(self._kernel_args, scores, None)
 
     @cached_property
-    def _kernel_args(self) -> _Packed:
-        return _pack((self,))
-
-    @cached_property
-    def _sorted_list(self) -> list[float]:
-        return self.sorted_scores.tolist()
-
-    def p_value_one(self, score: float) -> float:
-        """`p_values` of one score in plain floats: the kernel's operations, libm's exp."""
-        s = self._sorted_list
-        m = len(s)
-        if score > s[-1]:
-            tail = math.exp(-(score - s[-1]) / self.tail_scale) / (self.n + 1.0)
-            return min(max(tail, _P_FLOOR), 1.0)
-        at_least = (m - bisect.bisect_left(s, score)) / m
-        p = (1.0 + self.n * at_least) / (self.n + 1.0)
-        return min(max(p, _P_FLOOR), 1.0)
+    def _kernel_args(self) -> ReferenceTable:
+        return _table([(np.zeros(0), (self,))])
 
     def evidence(self, scores: ArrayLike) -> NDArray[np.float64]:
         """e = -log p: about Exp(1) on clean transitions, large on surprising ones."""
@@ -200,19 +186,11 @@ class Reference:
                  ) -> NDArray[np.float64]:
         if self.edges.size and distances is None:
             raise MonitorError("a stratified reference needs each row's centroid distance")
-        return _p_values(self.edges, self._kernel_args, scores, distances)
+        return _p_values(self._kernel_args, scores, distances)
 
     @cached_property
-    def _kernel_args(self) -> _Packed:
-        return _pack(self.parts)
-
-    @cached_property
-    def _edge_list(self) -> list[float]:
-        return self.edges.tolist()
-
-    def p_value_one(self, score: float, distance: float) -> float:
-        """`p_values` of one row, in plain floats: its stratum's `p_value_one`."""
-        return self.parts[bisect.bisect_right(self._edge_list, distance)].p_value_one(score)
+    def _kernel_args(self) -> ReferenceTable:
+        return reference_table((self,))
 
     def evidence(self, scores: ArrayLike, distances: ArrayLike | None = None
                  ) -> NDArray[np.float64]:
@@ -233,24 +211,39 @@ class Reference:
                                                                        strict=True)))
 
 
-def _pack(parts: tuple[TailReference, ...]) -> _Packed:
-    """The strata's sorted scores end to end, their offsets, counts and tail scales."""
+def reference_table(refs: tuple[Reference, ...]) -> ReferenceTable:
+    """References end to end, as `rlguard.monitor.kernels.p_value_of` takes them: `slots`
+    (references, 3), each one's edges [lo, hi) in `edges` and its first stratum; `edges`;
+    every stratum's sorted scores end to end; their offsets (strata + 1); and (2, strata) the
+    counts and tail scales. (The monitor's row kernel takes the references a detector pools
+    in one table.)"""
+    return _table([(r.edges, r.parts) for r in refs])
+
+
+def _table(strata: list[tuple[NDArray[np.float64], tuple[TailReference, ...]]]
+           ) -> ReferenceTable:
+    slots, edges, parts = [], [], []
+    for ref_edges, ref_parts in strata:
+        slots.append((len(edges), len(edges) + ref_edges.size, len(parts)))
+        edges += ref_edges.tolist()
+        parts += ref_parts
     sizes = [p.sorted_scores.size for p in parts]
-    return (np.concatenate([p.sorted_scores for p in parts]),
+    return (np.array(slots, dtype=np.int64), np.array(edges, dtype=np.float64),
+            np.concatenate([p.sorted_scores for p in parts]),
             np.r_[0, np.cumsum(sizes)].astype(np.int64),
-            np.array([float(p.n) for p in parts]), np.array([p.tail_scale for p in parts]))
+            np.array([[float(p.n) for p in parts], [p.tail_scale for p in parts]]))
 
 
-def _p_values(edges: NDArray[np.float64], packed: _Packed, scores: ArrayLike,
+def _p_values(table: ReferenceTable, scores: ArrayLike,
               distances: ArrayLike | None) -> NDArray[np.float64]:
     """Every row's p-value in one compiled pass (`rlguard.monitor.kernels.p_values_rows`)."""
     x = np.asarray(scores, dtype=np.float64)
     flat = np.ascontiguousarray(x.ravel())
-    d = (np.zeros(flat.size) if distances is None or not edges.size
+    d = (np.zeros(flat.size) if distances is None or not table[1].size
          else np.ascontiguousarray(np.broadcast_to(np.asarray(distances, dtype=np.float64),
                                                    x.shape).ravel()))
     out = np.empty(flat.size)
-    p_values_rows(flat, d, np.ascontiguousarray(edges, dtype=np.float64), *packed, _P_FLOOR, out)
+    p_values_rows(flat, d, *table, out)
     return out.reshape(x.shape)
 
 

@@ -18,23 +18,25 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from rlguard.monitor.conformal import reference_table
 from rlguard.monitor.errors import DetectorInputError, PartitionError
 from rlguard.monitor.kernels import (
+    OUT_CENTROID,
     OUT_D2,
+    OUT_DISPLACEMENT,
     OUT_DYNAMICS,
     OUT_MAHALANOBIS,
-    displacement_row,
+    OUT_P,
     step_row,
 )
 from rlguard.monitor.rules import Rule, make_rule
 from rlguard.monitor.scores import (
     BASE_SCORES,
-    POOLED_SCORES,
     POOLS,
     SCORE_NAMES,
     DisplacementScore,
@@ -103,9 +105,11 @@ class DetectorSpec:
         return base_scores_of(self.score)
 
 
-@dataclass(frozen=True)
-class Verdict:
-    """One transition: the paper's distance and radius, the detector's evidence and alarm."""
+class Verdict(NamedTuple):
+    """One transition: the paper's distance and radius, the detector's evidence and alarm.
+
+    A named tuple, not a frozen dataclass: as immutable, and made in a fifth of the time (one
+    is made a step, and a frozen dataclass sets each field through `object.__setattr__`)."""
 
     distance: float
     nearest: int
@@ -208,8 +212,11 @@ def step_scores(
 
 
 def _neg_log(p_value: float) -> float:
-    """-log p of one value by numpy's log, as `StepScores.evidence` takes it (0 for p = 1)."""
-    return float(0.0 - np.log(np.array([p_value]))[0])
+    """-log p of one value by numpy's log, as `StepScores.evidence` takes it (0 for p = 1).
+
+    numpy's log, not libm's: they differ in the last bit for some values. On a numpy scalar
+    it runs the same loop as on an array, at a third of the cost of making one."""
+    return 0.0 - float(np.log(np.float64(p_value)))
 
 
 class _RowKernel:
@@ -236,22 +243,31 @@ class _RowKernel:
         m = max(1, m_maha, m_dyn)
         scale = (np.ones((2, w)) if p.scaling is None
                  else np.ascontiguousarray(np.stack([p.scaling.mean, p.scaling.std])))
-        flags = np.array([m, p.scaling is not None, m_maha, dyn is not None, m_dyn],
-                         dtype=np.int64)
+        shift = p.score_models.get("displacement") if "displacement" in needed else None
+        if isinstance(shift, DisplacementScore):
+            shift_args = (shift.moves, shift.scale, shift.tolerance, shift.lattice)
+            shift_dims = (True, shift.state_dim, shift.action_width)
+        else:
+            shift_args = (np.zeros((1, 1)), np.ones(2), np.zeros(2), np.zeros((2, 1)))
+            shift_dims = (False, 0, 0)
+        #: Where each base score lands in `out`.
+        slots = {"centroid": OUT_CENTROID, "mahalanobis": OUT_MAHALANOBIS,
+                 "dynamics": OUT_DYNAMICS, "displacement": OUT_DISPLACEMENT}
+        #: The kernel's flags (`rlguard.monitor.kernels.step_row`).
+        self.flags = np.array([m, p.scaling is not None, m_maha, dyn is not None, m_dyn,
+                               *shift_dims, *(slots[s] for s in needed)], dtype=np.int64)
         self.idx = np.empty(m, dtype=np.int64)
         self.out = np.empty(OUT_D2 + m)
         self.args = (
             scale, p.search.ct,
             maha.means if isinstance(maha, MahalanobisScore) else np.zeros((1, 1)),
             maha.whiten if isinstance(maha, MahalanobisScore) else np.zeros((1, 1, 1)),
-            *dyn_args, flags, np.empty(p.k + w + 2 * widest), planes, self.idx, self.out,
+            *dyn_args, *shift_args, *reference_table(tuple(p.references[s] for s in needed)),
+            self.flags, np.empty(p.k + w + 2 * widest), planes, self.idx, self.out,
         )
         self.radii: list[float] = p.radii.tolist()
-        shift = p.score_models.get("displacement") if "displacement" in needed else None
-        #: The displacement kernel's arguments after the row (the step kernel gives the distance).
-        self.moves = shift.kernel_args() if isinstance(shift, DisplacementScore) else None
-        #: Where the detector's own score lands in `out` (centroid: from the distance).
-        self.slot = OUT_DYNAMICS if needed == ("dynamics",) else OUT_MAHALANOBIS
+        #: Where the detector's own score lands in `out` (a pooled score: its p-value).
+        self.slot = OUT_P if len(needed) > 1 else slots[needed[0]]
 
     @classmethod
     def of(cls, partition: Partition, score: str) -> _RowKernel | None:
@@ -319,38 +335,14 @@ class Detector:
             return self._step_one_array(self.check(x, 1))
         if not x.flags.c_contiguous:  # the compiled calls take one layout only
             x = np.ascontiguousarray(x)
-        out = row.run(x)
-        dist = math.sqrt(out[OUT_D2])
-        score = self.spec.score
-        refs = self.partition.references
-        if score == "combined":
-            maha, dyn = out[OUT_MAHALANOBIS], out[OUT_DYNAMICS]
-            if not math.isfinite(dist + maha + dyn):
-                return self._step_one_array(self.check(x, 1))
-            p_value = min(1.0, len(POOLED_SCORES) * min(refs["centroid"].p_value_one(dist, dist),
-                                                      refs["mahalanobis"].p_value_one(maha, dist),
-                                                      refs["dynamics"].p_value_one(dyn, dist)))
-            value = _neg_log(p_value)
-        elif score == "physics":
-            dyn = out[OUT_DYNAMICS]
-            shift = displacement_row(x, *row.moves)
-            if not math.isfinite(dist + dyn + shift):
-                return self._step_one_array(self.check(x, 1))
-            p_value = min(1.0, 2 * min(refs["dynamics"].p_value_one(dyn, dist),
-                                       refs["displacement"].p_value_one(shift, dist)))
-            value = _neg_log(p_value)
-        else:
-            if score == "centroid":
-                value = dist
-            elif row.moves is not None:
-                value = displacement_row(x, *row.moves)
-            else:
-                value = out[row.slot]
-            if not math.isfinite(dist + value):
-                return self._step_one_array(self.check(x, 1))
-            p_value = refs[score].p_value_one(value, dist)
+        # Plain floats from here on (numpy scalars are slower at everything).
+        out = row.run(x).tolist()
+        p_value = out[OUT_P]
+        if not math.isfinite(p_value):  # a score or the distance is not finite
+            return self._step_one_array(self.check(x, 1))
+        value = _neg_log(p_value) if row.slot == OUT_P else out[row.slot]
         j = int(row.idx[0])
-        return dist, j, row.radii[j], value, p_value
+        return out[OUT_CENTROID], j, row.radii[j], value, p_value
 
     def _step_one_array(self, x: NDArray[np.float64]) -> tuple[float, int, float, float, float]:
         steps = self.step_scores(x[None, :])  # raises on overflow, as for any batch

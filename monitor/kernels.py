@@ -24,6 +24,7 @@ __all__ = [
     "dynamics_rows",
     "mahalanobis_rows",
     "nearest_row",
+    "p_value_of",
     "p_values_rows",
     "settle_candidates",
     "step_row",
@@ -31,8 +32,11 @@ __all__ = [
 
 _JIT = {"cache": True, "nogil": True, "boundscheck": False}
 
-#: `step_row` output slots: the scores (NaN where not asked), then the m squared distances.
-OUT_MAHALANOBIS, OUT_DYNAMICS, OUT_D2 = 0, 1, 2
+#: `step_row` output slots: the base scores (NaN where not asked), the detector's p-value,
+#: then the m squared distances.
+OUT_CENTROID, OUT_MAHALANOBIS, OUT_DYNAMICS, OUT_DISPLACEMENT, OUT_P, OUT_D2 = range(6)
+#: The smallest p-value given (`rlguard.monitor.conformal`): -log p stays finite.
+P_FLOOR = 1e-300
 
 
 @njit(**_JIT)
@@ -137,42 +141,51 @@ def settle_candidates(picked: NDArray[np.int64], values: NDArray[np.floating],
 
 
 @njit(**_JIT)
-def p_values_rows(x: NDArray[np.float64], d: NDArray[np.float64], edges: NDArray[np.float64],
-                  sorted_all: NDArray[np.float64], starts: NDArray[np.int64],
-                  counts: NDArray[np.float64], scales: NDArray[np.float64], floor: float,
-                  out: NDArray[np.float64]) -> None:
-    """`rlguard.monitor.conformal.Reference.p_values` of scores x at centroid distances d.
+def p_value_of(v: float, d: float, ref: int, slots: NDArray[np.int64],
+               edges: NDArray[np.float64], scores: NDArray[np.float64],
+               starts: NDArray[np.int64], strata: NDArray[np.float64]) -> float:
+    """`rlguard.monitor.conformal.Reference.p_values` of score v at centroid distance d, by
+    reference `ref` of a `conformal.reference_table` (slots, edges, scores, starts, strata).
 
-    The stratum is the number of edges <= d; its sorted scores are
-    `sorted_all[starts[s]:starts[s + 1]]`, standing for `counts[s]` clean ones. Up to their
-    maximum the conformal p-value, beyond it the exponential tail of scale `scales[s]`, both
-    clipped to [floor, 1], in the operations `TailReference.p_value_one` uses (libm's exp).
+    The stratum is the number of the reference's edges <= d; its sorted scores are
+    `scores[starts[s]:starts[s + 1]]`, standing for `strata[0, s]` clean ones. Up to their
+    maximum the conformal p-value, beyond it the exponential tail of scale `strata[1, s]`,
+    both clipped to [P_FLOOR, 1] (libm's exp).
     """
-    for i in range(x.shape[0]):
-        v = x[i]
-        lo, hi = 0, edges.shape[0]
-        while lo < hi:  # bisect_right: NaN goes to the last stratum, as numpy's searchsorted
-            mid = (lo + hi) // 2
-            if d[i] < edges[mid]:
-                hi = mid
-            else:
-                lo = mid + 1
-        a, b = starts[lo], starts[lo + 1]
-        n = counts[lo]
-        top = sorted_all[b - 1]
-        if v > top:
-            p = math.exp(-(v - top) / scales[lo]) / (n + 1.0)
+    first, lo, hi = slots[ref, 0], slots[ref, 0], slots[ref, 1]
+    while lo < hi:  # bisect_right: NaN goes to the last stratum, as numpy's searchsorted
+        mid = (lo + hi) // 2
+        if d < edges[mid]:
+            hi = mid
         else:
-            m = b - a
-            left, right = a, b  # bisect_left: the first reference score >= v
-            while left < right:
-                mid = (left + right) // 2
-                if sorted_all[mid] < v:
-                    left = mid + 1
-                else:
-                    right = mid
-            p = (1.0 + n * ((m - (left - a)) / m)) / (n + 1.0)
-        out[i] = min(max(p, floor), 1.0)
+            lo = mid + 1
+    s = slots[ref, 2] + lo - first
+    a, b = starts[s], starts[s + 1]
+    n = strata[0, s]
+    top = scores[b - 1]
+    if v > top:
+        p = math.exp(-(v - top) / strata[1, s]) / (n + 1.0)
+    else:
+        m = b - a
+        left, right = a, b  # bisect_left: the first reference score >= v
+        while left < right:
+            mid = (left + right) // 2
+            if scores[mid] < v:
+                left = mid + 1
+            else:
+                right = mid
+        p = (1.0 + n * ((m - (left - a)) / m)) / (n + 1.0)
+    return min(max(p, P_FLOOR), 1.0)
+
+
+@njit(**_JIT)
+def p_values_rows(x: NDArray[np.float64], d: NDArray[np.float64], slots: NDArray[np.int64],
+                  edges: NDArray[np.float64], scores: NDArray[np.float64],
+                  starts: NDArray[np.int64], strata: NDArray[np.float64],
+                  out: NDArray[np.float64]) -> None:
+    """`p_value_of` each score x at distance d by the table's first reference."""
+    for i in range(x.shape[0]):
+        out[i] = p_value_of(x[i], d[i], 0, slots, edges, scores, starts, strata)
 
 
 @njit(**_JIT)
@@ -528,15 +541,26 @@ def dynamics_rows(X: NDArray[np.float64], params: NDArray[np.float64],
 def step_row(x: NDArray[np.float64], scale: NDArray[np.float64], ct: NDArray[np.float64],
              means: NDArray[np.float64], whiten: NDArray[np.float64],
              dyn_params: NDArray[np.float64], dyn_layout: NDArray[np.int64],
-             cluster_sq: NDArray[np.float64], flags: NDArray[np.int64],
-             work: NDArray[np.float64], P: NDArray[np.float64], idx: NDArray[np.int64],
-             out: NDArray[np.float64]) -> None:
-    """One row's scaling, m nearest centroids and the asked base scores, in one call.
+             cluster_sq: NDArray[np.float64], moves: NDArray[np.float64],
+             shift_scale: NDArray[np.float64], shift_tol: NDArray[np.float64],
+             lattice: NDArray[np.float64], ref_slots: NDArray[np.int64],
+             ref_edges: NDArray[np.float64], ref_scores: NDArray[np.float64],
+             ref_starts: NDArray[np.int64], ref_strata: NDArray[np.float64],
+             flags: NDArray[np.int64], work: NDArray[np.float64], P: NDArray[np.float64],
+             idx: NDArray[np.int64], out: NDArray[np.float64]) -> None:
+    """One row's scaling, m nearest centroids, the asked base scores and the detector's
+    p-value, in one call (a call's dispatch costs more than a p-value or the displacement).
 
     `scale` is (2, width): mean and std; `flags` [m, scaled, Mahalanobis candidates (0: not
-    asked), dynamics asked, dynamics cluster candidates (0: the global scale)], each at most
-    m; `work` holds k + width + 2 x the widest dynamics layer, P (members + 2, n, 1); `out`
-    (OUT_D2 + m) gets the scores and the m squared distances, `idx` the m nearest.
+    asked), dynamics asked, dynamics cluster candidates (0: the global scale), displacement
+    asked, its state width n and action width na, then the out slot of each score the
+    detector pools], each candidate count at most m; `moves`, `shift_scale`, `shift_tol` and
+    `lattice` are `displacement_row`'s; the `ref_` arrays a `conformal.reference_table` of the
+    pooled scores' references, in the order of their slots; `work` holds k + width + 2 x the
+    widest dynamics layer, P (members + 2, n, 1); `out` (OUT_D2 + m) gets the scores, the
+    p-value (NaN when a score or the distance is not finite) and the m squared distances,
+    `idx` the m nearest. The p-value of several scores is Bonferroni's, min(1, count x the
+    smallest).
     """
     w, k = ct.shape
     m = flags[0]
@@ -563,3 +587,19 @@ def step_row(x: NDArray[np.float64], scale: NDArray[np.float64], ct: NDArray[np.
                                             flags[4])
     else:
         out[OUT_DYNAMICS] = np.nan
+    out[OUT_DISPLACEMENT] = (displacement_row(x, moves, shift_scale, shift_tol, flags[6],
+                                              flags[7], lattice) if flags[5] else np.nan)
+    dist = math.sqrt(out[OUT_D2])
+    out[OUT_CENTROID] = dist
+    pooled = ref_slots.shape[0]
+    finite = math.isfinite(dist)
+    p = 1.0
+    for ref in range(pooled):
+        v = out[flags[8 + ref]]
+        finite = finite and math.isfinite(v)
+        p_ref = p_value_of(v, dist, ref, ref_slots, ref_edges, ref_scores, ref_starts,
+                           ref_strata)
+        p = p_ref if ref == 0 else min(p, p_ref)
+    if pooled > 1:
+        p = min(1.0, pooled * p)
+    out[OUT_P] = p if finite else np.nan

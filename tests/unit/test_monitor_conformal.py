@@ -228,9 +228,9 @@ def test_clopper_pearson_known_values() -> None:
 
 
 def test_one_row_equals_the_batch_bit_for_bit() -> None:
-    """`p_value_one` (plain floats) and the compiled batch pass give the same bits: on every
-    reference score (ties), between them, below the minimum, far into the tail, at the
-    stratum edges themselves, and for a thinned reference."""
+    """A row alone and in a batch gives the same bits: on every reference score (ties),
+    between them, below the minimum, far into the tail, at the stratum edges themselves,
+    and for a thinned reference."""
     v, d = _strata_data()
     refs = [Reference.fit(v, d, (0.5, 0.9, 0.99)), Reference.fit(v),
             Reference.fit(np.random.default_rng(2).gamma(2.0, size=3 * MAX_REFERENCE_POINTS))]
@@ -242,7 +242,7 @@ def test_one_row_equals_the_batch_bit_for_bit() -> None:
             [max(p.maximum for p in ref.parts) * 50.0, -1e9]])
         dist = rng.choice(np.concatenate([ref.edges, rng.uniform(0, 1.2, 50)]), scores.size)
         batch = ref.p_values(scores, dist)
-        one = np.array([ref.p_value_one(float(x), float(t)) for x, t in zip(scores, dist,
-                                                                          strict=True)])
+        one = np.array([ref.p_values(scores[i : i + 1], dist[i : i + 1])[0]
+                        for i in range(scores.size)])
         np.testing.assert_array_equal(batch, one)
         assert batch.min() < 1e-6  # the tail was reached: the test covers both branches

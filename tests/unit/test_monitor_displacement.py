@@ -131,7 +131,7 @@ def test_the_fitted_grid_monitor_deploys_physics_and_catches_one_cell_shifts(
     dynamics = Detector(p, "dynamics/step").score_episodes(attacked, fresh_ep)
     assert np.unique(fresh_ep[dynamics.alarm]).size < len(caught)
     row = det._row
-    assert row is not None and row.moves is not None
+    assert row is not None and row.flags[5]  # the row kernel scores the displacement
 
     def no_array_path(_x: np.ndarray) -> None:
         raise AssertionError("step_one left the compiled path")

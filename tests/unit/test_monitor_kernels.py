@@ -16,6 +16,8 @@ from rlguard.monitor.kernels import OUT_D2, nearest_row
 from rlguard.monitor.nearest import exact_sq
 from rlguard.monitor.partition import Partition
 from rlguard.monitor.scores import DynamicsScore, ScoringBatch
+from rlguard.simulators.collect import collect_clean
+from rlguard.simulators.victims import load_victim
 
 PARTITIONS = Path(__file__).resolve().parents[2] / "monitor" / "partitions"
 SHIPPED = sorted(p.stem for p in PARTITIONS.glob("*.npz"))
@@ -74,6 +76,39 @@ def test_one_row_equals_batch_for_every_score(name: str) -> None:
             assert stream.score_one(row) == batch[i], (det_name, i)
         alarms += int(batch.alarm.sum())
     assert alarms > 0  # the rows reach the alarm branch too
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_deployed_step_equals_the_batch_on_thousands_of_rows(name: str) -> None:
+    """The deployed detector one row at a time, as a monitor node runs it, against the batch
+    path (`score_episodes`: numpy, the batched forward model, the compiled p-values):
+    np.array_equal on every field of 4,000 rows of every shipped partition: 2,000 real clean
+    transitions of the domain's shipped victim, then 2,000 rows about its centroids. What the
+    shipped partitions' figures were made with stays bit for bit."""
+    p = Partition.load(PARTITIONS / f"{name}.npz")
+    clean = collect_clean(load_victim(p.env_id), p.env_id, 100, seed=515151, progress=False)
+    n = min(2000, len(clean.episode))
+    X = np.vstack([p.layout.from_batch(clean)[:n], _rows(p, np.random.default_rng(23), 2000)])
+    ep = np.concatenate([clean.episode[:n], 1000 + np.repeat(np.arange(20), 100)])
+    det = Detector(p)
+    batch = det.score_episodes(X, ep)
+    stream = det.stream()
+    one = []
+    for i, row in enumerate(X):
+        stream.enter(int(ep[i]))
+        one.append(stream.score_one(row))
+    columns = {
+        "distance": batch.steps.distance, "nearest": batch.steps.nearest,
+        "radius": batch.steps.radius, "score": batch.steps.score,
+        "p_value": batch.steps.p_value, "statistic": batch.statistic, "alarm": batch.alarm,
+    }
+    for field, want in columns.items():
+        got = np.array([getattr(v, field) for v in one])
+        assert got.shape == want.shape == (n + 2000,)
+        assert np.array_equal(got, want), (field, int(np.sum(got != want)))
+    assert 0 < batch.alarm.sum() < len(X)  # both branches of the rule
+    p_value = batch.steps.p_value  # the exponential tail and the conformal ranks both
+    assert (p_value < 1e-6).any() and (p_value > 0.1).any()
 
 
 @pytest.mark.parametrize("name", ["acrobot", "grid"])
