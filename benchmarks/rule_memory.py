@@ -20,7 +20,6 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from tqdm import tqdm
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -29,17 +28,13 @@ sys.path.insert(0, str(ROOT))
 from benchmarks.stored_figure import partition_files  # noqa: E402
 from rlguard.evaluation.export import collect_episodes  # noqa: E402
 from rlguard.evaluation.pool_transfer import pool_victims  # noqa: E402
-from rlguard.monitor.detector import Detector, DetectorSpec  # noqa: E402
+from rlguard.monitor.conformal import episode_maxima  # noqa: E402
+from rlguard.monitor.detector import Detector, DetectorSpec, step_scores  # noqa: E402
 from rlguard.monitor.partition import Partition  # noqa: E402
 from rlguard.simulators.attacks import make_attack  # noqa: E402
 from rlguard.simulators.domains import get_domain  # noqa: E402
 
 POOLS = ("validation", "test")
-
-
-def _episode_maxima(statistic: np.ndarray, episode: np.ndarray) -> np.ndarray:
-    starts = np.flatnonzero(np.r_[True, episode[1:] != episode[:-1]])
-    return np.maximum.reduceat(statistic, starts)
 
 
 def judge(path: Path, episodes: int, seed: int) -> list[dict[str, Any]]:
@@ -54,17 +49,17 @@ def judge(path: Path, episodes: int, seed: int) -> list[dict[str, Any]]:
         batch = collect_episodes(ref.load(), domain, make_attack("none", domain, seed=seed),
                                  episodes, seed, unperturbed_reset=False, env_kwargs={}).batch
         X = p.layout.from_batch(batch)
+        steps = step_scores(p, X, tuple({d.spec.score for d in detectors}))  # each score once
         for det in detectors:
-            ratio = _episode_maxima(det.score_episodes(X, batch.episode).statistic,
-                                    batch.episode) / det.threshold
+            verdict = det.judge(steps[det.spec.score], batch.episode)
+            ratio = episode_maxima(verdict.statistic, batch.episode) / det.threshold
             halts[det.name].append(int((ratio > 1).sum()))
             worst[det.name] = max(worst[det.name], float(ratio.max()))
     rows = []
     for det in detectors:
-        memory = DetectorSpec.parse(det.name).make_rule().memory
         rows.append({
             "file": path.name, "domain": domain, "detector": det.name,
-            "memory": memory if np.isfinite(memory) else None,
+            "memory": DetectorSpec.parse(det.name).memory,
             "deployed": det.name == p.deployed, "threshold": det.threshold,
             "agents": len(agents), "clean_episodes": episodes * len(agents),
             "false_halts": int(sum(halts[det.name])),

@@ -86,6 +86,13 @@ class DetectorSpec:
     def name(self) -> str:
         return f"{self.score}/{self.rule}"
 
+    @property
+    def memory(self) -> float | None:
+        """How many of the latest per-step values the rule reads; None: all since the episode
+        began (stored in JSON, which has no inf)."""
+        steps = make_rule(self.rule).memory
+        return steps if math.isfinite(steps) else None
+
     @classmethod
     def parse(cls, name: str) -> DetectorSpec:
         score, sep, rule = name.partition("/")

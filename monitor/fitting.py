@@ -418,9 +418,8 @@ def mixture_columns(name: str, maxima: NDArray[np.float64], behaviours: Behaviou
                     rate: float) -> dict[str, Any]:
     """A candidate's selection columns for a mixture of behaviours: each group's false halts
     left out (`_behaviour_false_halts`) and its rule's memory (None: unbounded)."""
-    memory = DetectorSpec.parse(name).make_rule().memory
     return {**_behaviour_false_halts(maxima, behaviours, rate),
-            "memory": memory if math.isfinite(memory) else None}  # JSON has no inf
+            "memory": DetectorSpec.parse(name).memory}
 
 
 def _behaviour_false_halts(
@@ -509,7 +508,7 @@ def choice_key(row: dict[str, Any], target_rate: float) -> tuple[float, bool, fl
     delay = row["mean_delay"] if row["mean_delay"] is not None else math.inf
     cv = row["cv_false_halt_rate"]
     behaviour = row.get("behaviour_false_halt_mean", 0.0)
-    memory = row.get("memory", 0.0) if "behaviour_false_halt_mean" in row else 0.0
+    memory = row.get("memory", 0.0)  # only a mixture's rows have it (`mixture_columns`)
     return (behaviour if behaviour > 2.0 * target_rate else 0.0, cv > 2.0 * target_rate,
             math.inf if memory is None else float(memory), delay, cv)
 

@@ -357,10 +357,7 @@ def fit_mahalanobis(
     # included): neighbours on the same manifold share its thin directions, where a global
     # pool would blur them.
     q = min(neighbours, k)
-    c2 = _fixed_order_sq_norm(centroids)
-    d2 = c2[:, None] + c2[None, :] - 2.0 * centroids @ centroids.T
-    np.fill_diagonal(d2, -np.inf)  # a cluster is always in its own neighbourhood
-    near = np.argsort(d2, axis=1, kind="stable")[:, :q]
+    near = _clusters_by_distance(centroids)[:, :q]
     target = scatter[near].sum(axis=1) / np.maximum(counts[near].sum(axis=1), 1.0)[:, None, None]
     pooled = scatter.sum(axis=0) / n
     empty_hood = counts[near].sum(axis=1) <= q  # only singletons around: the global pool
@@ -381,26 +378,28 @@ def _f32(a: NDArray[np.float64]) -> NDArray[np.float64]:
     return a.astype(np.float32).astype(np.float64)
 
 
-def _hood_spread(
-    total: NDArray[np.float64], counts: NDArray[np.float64], centroids: NDArray[np.float64],
-    pooled: NDArray[np.float64],
-) -> NDArray[np.float64]:
-    """Per cluster, the mean squared residual of its neighbourhood: itself and its nearest
-    clusters (by centroid), widened one at a time until they hold `CLUSTER_HOOD_ROWS` rows;
-    `pooled` where every cluster together holds fewer. `total`: each cluster's summed squared
-    residuals (k, state_dim); `counts`: its rows (k,)."""
-    k = len(centroids)
+def _clusters_by_distance(centroids: NDArray[np.float64]) -> NDArray[np.int64]:
+    """Row j: cluster j, then every other cluster by centroid distance, nearest first (ties
+    to the lower index)."""
     c2 = _fixed_order_sq_norm(centroids)
     d2 = c2[:, None] + c2[None, :] - 2.0 * centroids @ centroids.T
     np.fill_diagonal(d2, -np.inf)  # a cluster is always first in its own neighbourhood
-    order = np.argsort(d2, axis=1, kind="stable")
+    return np.argsort(d2, axis=1, kind="stable")
+
+
+def _hood_spread(
+    total: NDArray[np.float64], counts: NDArray[np.float64], centroids: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Per cluster, the mean squared residual of its neighbourhood: itself and its nearest
+    clusters, widened one at a time until they hold `CLUSTER_HOOD_ROWS` rows (every cluster
+    where all together hold fewer). `total`: each cluster's summed squared residuals
+    (k, state_dim); `counts`: its rows (k,)."""
+    order = _clusters_by_distance(centroids)
     rows = np.cumsum(counts[order], axis=1)
-    last = np.minimum((rows < CLUSTER_HOOD_ROWS).sum(axis=1), k - 1)
+    last = np.minimum((rows < CLUSTER_HOOD_ROWS).sum(axis=1), len(order) - 1)
     out = np.empty_like(total)
-    for j in range(k):
-        hood = order[j, : last[j] + 1]
-        n = rows[j, last[j]]
-        out[j] = total[hood].sum(axis=0) / n if n >= CLUSTER_HOOD_ROWS else pooled
+    for j, (hood, n) in enumerate(zip(order, rows[np.arange(len(order)), last], strict=True)):
+        out[j] = total[hood[: last[j] + 1]].sum(axis=0) / max(float(n), 1.0)
     return out
 
 
@@ -602,7 +601,7 @@ class DynamicsScore(ScoreModel):
         pooled = r2.mean(axis=0)
         prior = np.broadcast_to(pooled, total.shape)
         if centroids is not None:
-            prior = np.maximum(_hood_spread(total, counts, centroids, pooled), pooled)
+            prior = np.maximum(_hood_spread(total, counts, centroids), pooled)
         scale = np.sqrt((total + prior_rows * prior) / (counts[:, None] + prior_rows))
         return replace(self, cluster_scale=np.maximum(scale, 1e-6), candidates=candidates)
 

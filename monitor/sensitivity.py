@@ -203,8 +203,9 @@ def admissible(partition: Partition) -> list[str]:
     target = float(partition.selection.get("target_rate", 0.0))
     names = [n for n, row in table.items() if n in partition.detector_names
              and choice_key(row, target)[:2] == (0.0, False)]
-    # Ties in the minimax keep the first: the deployed one, then the fit's own order (shorter
-    # synthetic delay, lower out-of-sample rate), not the table's.
+    # Ties in the minimax keep the first: the deployed one, then the fit's own order (for a
+    # mixture the shorter rule memory, then the shorter synthetic delay, the lower
+    # out-of-sample rate), not the table's.
     return sorted(names, key=lambda n: (n != partition.deployed,
                                         choice_key(table[n], target)))
 

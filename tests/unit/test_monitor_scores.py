@@ -373,36 +373,42 @@ def test_localized_scales_by_hand() -> None:
 def test_a_rare_cluster_borrows_its_neighbourhoods_spread_never_below_the_global_one() -> None:
     """MountainCar's wall: a rare cluster beside clusters the model predicts badly takes their
     spread as its prior, not the global one; a rare cluster among easy neighbours keeps the
-    global prior (its neighbours' tighter spread says nothing of a new agent's residuals)."""
+    global prior (its neighbours' tighter spread says nothing of a new agent's residuals).
+    Neighbours are by centroid distance, not by index: the indices interleave the regions."""
     X, _ = rotation_episodes(2, 263, seed=4)
     m = _exact_model()
-    # Clusters 0-2 a hard region (centroids 0-2), 3-5 an easy one (centroids 10-12); 0 and 3
-    # hold 3 rows each, the others many.
-    sizes = [3, 60, 60, 3, 200, 200]
-    nearest = np.repeat(np.arange(6), sizes)[: len(X)]
+    # Hard region: clusters 0, 2, 4 (centroids 0, 1, 2); easy: 3, 1 (centroids 10, 11) and 5,
+    # whose centroid is cluster 4's. Clusters 0 and 3 hold 3 rows each, the others many.
+    centroids = np.array([[0.0], [11.0], [1.0], [10.0], [2.0], [2.0]])
+    sizes = [3, 200, 60, 3, 60, 200]
+    nearest = np.repeat(np.arange(6), sizes)
     assert len(nearest) == len(X)
-    rng = np.random.default_rng(2)
-    hard = nearest <= 2
+    hard = np.isin(nearest, [0, 2, 4])
     X = X.copy()
-    X[hard, 3:5] += rng.normal(0, 20 * NOISE, (int(hard.sum()), 2))
-    centroids = np.array([[0.0], [1.0], [2.0], [10.0], [11.0], [12.0]])
+    X[hard, 3:5] += np.random.default_rng(2).normal(0, 20 * NOISE, (int(hard.sum()), 2))
     r2 = m.residuals(X) ** 2
     total = np.stack([r2[nearest == j].sum(axis=0) for j in range(6)])
     pooled = r2.mean(axis=0)
     local = m.localized(X, nearest, 6, prior_rows=10.0, centroids=centroids)
-    # Cluster 0's neighbourhood: itself and cluster 1 (63 rows >= 50).
-    hood0 = (total[0] + total[1]) / 63
+    # Cluster 0's neighbourhood: itself and its nearest, cluster 2 (63 rows >= 50).
+    hood0 = (total[0] + total[2]) / 63
     assert (hood0 > 2 * pooled).all()
     np.testing.assert_allclose(local.cluster_scale[0], np.sqrt((total[0] + 10 * hood0) / 13),
                                rtol=1e-12)
-    # Cluster 3's neighbourhood (with cluster 4) is tighter than the global spread: global.
-    assert ((total[3] + total[4]) / 203 < pooled).all()
+    # Cluster 3's neighbourhood (with cluster 1, 203 rows) is tighter than the global spread.
+    assert ((total[3] + total[1]) / 203 < pooled).all()
     np.testing.assert_allclose(local.cluster_scale[3], np.sqrt((total[3] + 10 * pooled) / 13),
+                               rtol=1e-12)
+    # Cluster 5 shares hard cluster 4's centroid and still comes first in its own
+    # neighbourhood: its own 200 easy rows hold 50, so its prior is the global spread.
+    assert (total[5] / 200 < pooled).all() and (total[4] / 60 > pooled).all()
+    np.testing.assert_allclose(local.cluster_scale[5], np.sqrt((total[5] + 10 * pooled) / 210),
                                rtol=1e-12)
     # Without centroids, the global prior everywhere: cluster 0 is judged far more tightly.
     plain = m.localized(X, nearest, 6, prior_rows=10.0)
     assert (local.cluster_scale[0] > 1.3 * plain.cluster_scale[0]).all()
-    np.testing.assert_array_equal(local.cluster_scale[3:], plain.cluster_scale[3:])
+    np.testing.assert_array_equal(local.cluster_scale[[1, 3, 5]],
+                                  plain.cluster_scale[[1, 3, 5]])
 
 
 def test_localized_score_divides_by_the_nearest_clusters_scale() -> None:
