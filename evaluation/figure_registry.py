@@ -517,7 +517,7 @@ register(Figure(
     name="rule-memory",
     command=("python", "benchmarks/rule_memory.py", "--episodes", "100", "--seed", "610000",
              "--json", "{out}"),
-    minutes=4,
+    minutes=1,
     doc="docs/calibration.md (validation): every candidate rule of each shipped -any file beside "
         "the validation and test pools, 100 clean episodes an agent: why a fit for any policy "
         "prefers the rule of shorter memory",
