@@ -155,8 +155,8 @@ def test_victim_node_recovers_instead_of_halting(hub: Hub, cartpole_partition: P
 
 
 def test_victim_node_keeps_tracking_across_unflagged_steps(hub: Hub) -> None:
-    """Acrobot under the uniform attack on every step: its `dynamics/step` verdicts let a few
-    attacked steps through unflagged (2-4 an episode at this seed, offline). The victim node goes
+    """Acrobot under the uniform attack on every step: its deployed detector's verdicts let a
+    few attacked steps through unflagged (at this seed, offline). The victim node goes
     on acting on the reconstruction there, not on the observation, until the observation
     explains itself again: each such step is a `Recovery` whose score is clean, and its estimate
     is nearer the true state than what the victim observed."""
@@ -190,8 +190,10 @@ def test_victim_node_keeps_tracking_across_unflagged_steps(hub: Hub) -> None:
     actions = {(m.episode, m.step): m.action for _, m in seen if isinstance(m, Action)}
     assert recoveries and not any(m.halted for m in recoveries)
     assert all(m.global_step in scores and m.global_step in truth for m in recoveries)
-    # Every flagged step was acted on as a reconstruction (nothing halted).
-    flagged = {g for g, sc in scores.items() if sc.alarm}
+    # Every flagged step was acted on as a reconstruction (nothing halted), but an episode's
+    # last: after it the agent takes no action to reconstruct for.
+    last = {(e.episode, e.steps - 1) for e in ends}
+    flagged = {g for g, sc in scores.items() if sc.alarm and (sc.episode, sc.step) not in last}
     assert flagged <= {m.global_step for m in recoveries}
     tracked = [m for m in recoveries if not scores[m.global_step].alarm]
     assert len(tracked) >= 2  # removing the tracking leaves none: it acts on the observation
