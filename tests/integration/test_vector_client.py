@@ -1,6 +1,6 @@
 """`MonitoredVectorEnv` over a real bus: one block per step, the offline verdicts, lanes apart.
 
-CartPole (discrete actions) with the shipped victim and the shipped `cartpole-any.npz`, and
+CartPole (discrete actions) with the shipped victim and its shipped `cartpole.npz`, and
 Pendulum-v1 (a Box action) with random actions and the partition `rlguard collect` + `fit`
 make for it (`pendulum_partition`), each served with its calibrated deployed detector. The
 attack is a user's own wrapper, the example's observation noise, on one sub-env.
@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from examples.pendulum.attack import NoisyObservation
-from rlguard.monitor.detector import Detector
+from rlguard.monitor.detector import Detector, DetectorSpec
 from rlguard.monitor.partition import Partition
 from rlguard.protocol import EpisodeStart, Keys, Message, Transition, TransitionBlock
 from rlguard.services.client import AttackDetected, GuardError, MonitoredVectorEnv
@@ -51,9 +51,13 @@ def _cartpole() -> Case:
     from rlguard.simulators.victims import load_victim
 
     victim = load_victim("cartpole")
-    # cartpole-any's deployed rule (dynamics/window-4) has state within an episode: a lane's
-    # verdicts are the offline ones only if that lane's state alone is reset at its starts.
-    return Case(SHIPPED / "cartpole-any.npz", lambda: make_env("cartpole"),
+    # cartpole.npz's deployed rule (dynamics/page-hinkley-1) has state within an episode: a
+    # lane's verdicts are the offline ones only if that lane's state alone is reset at its
+    # starts. A stateless rule would not test that, so the case says so if a refit deploys one.
+    path = SHIPPED / "cartpole.npz"
+    deployed = Partition.load(path).deployed
+    assert deployed is not None and DetectorSpec.parse(deployed).memory != 1, deployed
+    return Case(path, lambda: make_env("cartpole"),
                 lambda _env, obs: np.array([victim.act(o) for o in obs]), sigma=0.5,
                 checks_spaces=False)
 
