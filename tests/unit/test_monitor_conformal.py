@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import bisect
 import math
 
 import numpy as np
@@ -227,22 +228,45 @@ def test_clopper_pearson_known_values() -> None:
     assert clopper_pearson(0, 0) == (0.0, 1.0)
 
 
-def test_one_row_equals_the_batch_bit_for_bit() -> None:
-    """A row alone and in a batch gives the same bits: on every reference score (ties),
-    between them, below the minimum, far into the tail, at the stratum edges themselves,
-    and for a thinned reference."""
+def _p_by_hand(ref: Reference, score: float, distance: float) -> float:
+    """The conformal p-value as the module docstring defines it, in plain floats: the stratum
+    of `distance`, (1 + n * share of its scores >= s) / (n + 1) up to its maximum, the
+    exponential tail beyond, clipped to [1e-300, 1]."""
+    part = ref.parts[bisect.bisect_right(ref.edges.tolist(), distance)]
+    s = part.sorted_scores.tolist()
+    if score > s[-1]:
+        p = math.exp(-(score - s[-1]) / part.tail_scale) / (part.n + 1.0)
+    else:
+        at_least = (len(s) - bisect.bisect_left(s, score)) / len(s)
+        p = (1.0 + part.n * at_least) / (part.n + 1.0)
+    return min(max(p, 1e-300), 1.0)
+
+
+def test_the_compiled_p_values_are_the_definition_bit_for_bit() -> None:
+    """The batch pass (`Reference.p_values`) and the one-row kernel (`kernels.p_value_of`,
+    each reference of a multi-reference table, as the monitor's row kernel reads them) give
+    the definition's bits: on every reference score (ties), between them, below the minimum,
+    far into the tail, at the stratum edges themselves, and for a thinned reference."""
+    from rlguard.monitor.conformal import reference_table
+    from rlguard.monitor.kernels import p_value_of
+
     v, d = _strata_data()
-    refs = [Reference.fit(v, d, (0.5, 0.9, 0.99)), Reference.fit(v),
-            Reference.fit(np.random.default_rng(2).gamma(2.0, size=3 * MAX_REFERENCE_POINTS))]
+    refs = (Reference.fit(v, d, (0.5, 0.9, 0.99)), Reference.fit(v),
+            Reference.fit(np.random.default_rng(2).gamma(2.0, size=3 * MAX_REFERENCE_POINTS)))
+    table = reference_table(refs)
     rng = np.random.default_rng(7)
-    for ref in refs:
+    for i, ref in enumerate(refs):
         scores = np.concatenate([
             *(p.sorted_scores[::7] for p in ref.parts),
             rng.uniform(-1.0, 2.0 * max(p.maximum for p in ref.parts), 300),
             [max(p.maximum for p in ref.parts) * 50.0, -1e9]])
         dist = rng.choice(np.concatenate([ref.edges, rng.uniform(0, 1.2, 50)]), scores.size)
-        batch = ref.p_values(scores, dist)
-        one = np.array([ref.p_values(scores[i : i + 1], dist[i : i + 1])[0]
-                        for i in range(scores.size)])
-        np.testing.assert_array_equal(batch, one)
-        assert batch.min() < 1e-6  # the tail was reached: the test covers both branches
+        want = np.array([_p_by_hand(ref, float(x), float(y)) for x, y in zip(scores, dist,
+                                                                                strict=True)])
+        np.testing.assert_array_equal(ref.p_values(scores, dist), want)
+        one = np.array([p_value_of(float(x), float(y), i, *table) for x, y in zip(scores, dist,
+                                                                                   strict=True)])
+        np.testing.assert_array_equal(one, want)
+        assert want.min() < 1e-6  # the tail was reached: the test covers both branches
+
+
