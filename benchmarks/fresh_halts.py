@@ -14,7 +14,6 @@ fraction of fresh per-step p-values below 0.01 and 0.001 (1% and 0.1% if calibra
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -25,7 +24,7 @@ from tqdm import tqdm
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.stored_figure import partition_files  # noqa: E402
+from benchmarks.stored_figure import partition_files, write_records  # noqa: E402
 from rlguard.monitor.conformal import clopper_pearson  # noqa: E402
 from rlguard.monitor.detector import Detector, step_scores  # noqa: E402
 from rlguard.monitor.partition import Partition  # noqa: E402
@@ -78,9 +77,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['per_100']:.2f} [{lo:.2f}, {hi:.2f}] per 100; promised <= "
               f"{r['bound95_per_100']:.2f} (95%, {r['threshold_episodes']} episodes, resolved "
               f"{r['resolved']}); p<0.01/p<0.001: {pv}")
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(rows, indent=2) + "\n")
+    write_records(args.json, rows)
     return 0
 
 

@@ -15,7 +15,6 @@ threshold. Those pools steered this choice, so it is a validation figure.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -25,7 +24,7 @@ from tqdm import tqdm
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.stored_figure import partition_files  # noqa: E402
+from benchmarks.stored_figure import partition_files, write_records  # noqa: E402
 from rlguard.evaluation.export import collect_episodes  # noqa: E402
 from rlguard.evaluation.pool_transfer import pool_victims  # noqa: E402
 from rlguard.monitor.conformal import episode_maxima  # noqa: E402
@@ -87,9 +86,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['false_halts']:3}/{r['clean_episodes']} ({r['agents_with_halts']} of "
               f"{r['agents']} agents), worst max/threshold {r['worst_ratio']:.2f}"
               + ("  <- deployed" if r["deployed"] else ""))
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(rows, indent=2) + "\n")
+    write_records(args.json, rows)
     return 0
 
 

@@ -18,10 +18,15 @@ def run(doc: str | None, rows: Callable[[], list[dict[str, Any]]],
     records = rows()
     for r in records:
         print(line(r))
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(records, indent=1) + "\n")
+    write_records(args.json, records)
     return 0
+
+
+def write_records(path: Path | None, records: list[dict[str, Any]]) -> None:
+    """A benchmark's records as the JSON `--json PATH` asks for (nothing without a path)."""
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(records, indent=1) + "\n")
 
 
 PARTITION_DIR = Path(__file__).resolve().parents[1] / "monitor" / "partitions"

@@ -133,3 +133,20 @@ def test_shipped_partition_records_its_envs_spaces(name: str) -> None:
     other = "acrobot" if domain != "acrobot" else "cartpole"
     with pytest.raises(SpaceMismatchError, match="observation_space"):
         check_spaces(recorded, make_env(other), name)
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in PARTITIONS.glob("*-any.npz")))
+def test_shipped_any_file_deploys_the_rule_its_stored_selection_chooses(name: str) -> None:
+    """A file for any policy deploys what `monitor.fitting._choose` picks from its own stored
+    selection table, whose rows carry each rule's memory: among the candidates within 1% of
+    the best synthetic detection that hold out of sample, the per-step rule (without the
+    memory key, the shorter delay or lower out-of-sample rate would pick a window for two of
+    the four files)."""
+    from rlguard.monitor import fitting
+
+    p = Partition.load(PARTITIONS / name)
+    table = p.selection["candidates"]
+    assert all(row["memory"] is not None for row in table.values())
+    names = [n for n in p.detector_names if n in table]
+    assert fitting._choose(names, table, p.selection["target_rate"]) == p.deployed
+    assert table[p.deployed]["memory"] == 1
